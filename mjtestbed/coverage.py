@@ -1,0 +1,105 @@
+"""Voronoi moments of all robots' waypoints over a quadrature grid on Q = [0, 1]^2.
+
+One Voronoi partition over every waypoint of every robot (eq. 1). The integrals of eqs. (2), (6), (7)
+and (19) are midpoint sums over a g x g grid of cells. Because phi = K^T a is linear in a, the moments
+are computed per basis function once per waypoint configuration (``BasisMoments``), and then give
+M, L, C for any parameter vector (each robot's estimate and the truth) by one matrix product.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+from scipy.spatial import cKDTree
+
+from mjtestbed.field import Basis, grid_centres
+
+
+@dataclass(frozen=True)
+class QuadratureGrid:
+    """Midpoints of a g x g grid over Q with the basis evaluated there once."""
+
+    points: np.ndarray  # (G, 2)
+    cell_area: float
+    basis_values: np.ndarray  # (G, m)
+
+    @classmethod
+    def build(cls, basis: Basis, resolution: int) -> "QuadratureGrid":
+        if resolution < 2:
+            raise ValueError(f"planner.quadrature must be >= 2, got {resolution}")
+        points = grid_centres(resolution)
+        return cls(points=points, cell_area=1.0 / resolution**2, basis_values=basis(points))
+
+
+@dataclass(frozen=True)
+class BasisMoments:
+    """Per-waypoint moments of every basis function over its Voronoi cell, weighted by W_s.
+
+    mass[i, j] = int_{V_i} W_s K_j dq; first[i, j] = int_{V_i} W_s K_j q dq; second_about[i, j] =
+    int_{V_i} W_s K_j |q - p_i|^2 dq. With these, M_i = mass[i] @ a, L_i = first[i] @ a and the
+    sensing part of H is 1/2 sum_i second_about[i] @ a.
+    """
+
+    waypoints: np.ndarray  # (W, 2), all robots' waypoints stacked
+    labels: np.ndarray  # (G,) index of the waypoint whose cell holds each grid point
+    mass: np.ndarray  # (W, m)
+    first: np.ndarray  # (W, m, 2)
+    second_about: np.ndarray  # (W, m)
+
+    def mass_of(self, a: np.ndarray) -> np.ndarray:
+        """M_i for parameters a (m,): shape (W,)."""
+        return self.mass @ a
+
+    def centroids(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M (W,), C (W, 2)) for parameters a (m,). Zero-mass cells get C = p (so e = 0)."""
+        mass = self.mass @ a
+        first = np.einsum("imk,m->ik", self.first, a)
+        has_mass = mass > 1e-12
+        centroid = np.where(has_mass[:, None], first / np.where(has_mass, mass, 1.0)[:, None], self.waypoints)
+        return mass, centroid
+
+    def b_matrices(self) -> np.ndarray:
+        """int_{V_i} W_s K(q) (q - p_i)^T dq for every waypoint: shape (W, m, 2) (eq. 19)."""
+        return self.first - self.mass[:, :, None] * self.waypoints[:, None, :]
+
+    def sensing_cost(self, a: np.ndarray) -> float:
+        """sum_i int_{V_i} W_s/2 |q - p_i|^2 phi(q) dq for parameters a (m,)."""
+        return 0.5 * float(np.sum(self.second_about @ a))
+
+
+def basis_moments(grid: QuadratureGrid, waypoints: np.ndarray, *, sensing_weight: float) -> BasisMoments:
+    """Assign the grid to the nearest waypoint and integrate every basis function over each cell.
+
+    Args:
+      grid: the quadrature grid.
+      waypoints: (W, 2) all robots' waypoints stacked.
+      sensing_weight: W_s, integrated inside the moments as in the paper.
+    """
+    waypoints = np.asarray(waypoints, dtype=float)
+    n_waypoints = len(waypoints)
+    distance, labels = cKDTree(waypoints).query(grid.points)
+    # A sparse (W, G) assignment matrix turns every per-cell sum into one product.
+    assign = scipy.sparse.csr_matrix(
+        (np.full(len(labels), sensing_weight * grid.cell_area), (labels, np.arange(len(labels)))),
+        shape=(n_waypoints, len(labels)),
+    )
+    values = grid.basis_values
+    # One product for all four moment families: [K, K x, K y, K |q - p|^2] stacked along columns.
+    stacked = np.concatenate(
+        [values, values * grid.points[:, [0]], values * grid.points[:, [1]], values * (distance**2)[:, None]], axis=1
+    )
+    mass, first_x, first_y, second_about = np.split(assign @ stacked, 4, axis=1)
+    first = np.stack([first_x, first_y], axis=-1)
+    return BasisMoments(waypoints=waypoints, labels=labels, mass=mass, first=first, second_about=second_about)
+
+
+def neighbour_cost(paths: list[np.ndarray], *, neighbour_weight: float) -> float:
+    """sum_r sum_i W_n/2 |p_i - p_{i+1}|^2 over each robot's closed path (the second term of eq. 2)."""
+    return 0.5 * neighbour_weight * sum(float(np.sum((np.roll(p, -1, axis=0) - p) ** 2)) for p in paths)
+
+
+def cost(moments: BasisMoments, paths: list[np.ndarray], a: np.ndarray, *, neighbour_weight: float) -> float:
+    """The locational cost H of eq. (2) for parameters a (m,)."""
+    return moments.sensing_cost(a) + neighbour_cost(paths, neighbour_weight=neighbour_weight)

@@ -1,0 +1,6 @@
+"""The exceptions that mean "bad input" (exit status 2, one line, no traceback) gathered in one place."""
+
+from mjtestbed.rundir import RunDirectoryError
+from mjtestbed.scenario import ScenarioError
+
+INPUT_ERRORS: tuple[type[Exception], ...] = (ScenarioError, RunDirectoryError)

@@ -1,0 +1,68 @@
+"""The paper's Figs. 4-11 as PNG plots, drawn from a run's metrics.csv (matplotlib, Agg backend)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mjtestbed.rundir import read_metrics
+
+
+@dataclass(frozen=True)
+class FigureSpec:
+    number: int
+    metric: str
+    title: str
+    ylabel: str
+    phases: tuple[str, ...]  # the phases the paper plots
+
+
+FIGURES = (
+    FigureSpec(4, "coef_error", "Basis coefficient error", r"mean$_r\ \|\hat a_r - a\|$", ("learning",)),
+    FigureSpec(5, "consensus_error", "Consensus error", r"mean$_{r,r'}\ \|\hat a_r - \hat a_{r'}\|$", ("learning",)),
+    FigureSpec(6, "integral_param_error", "Integral parameter error",
+               r"mean$_r \int_0^t w_r (\tilde\phi_{p_r})^2 d\tau$", ("learning",)),
+    FigureSpec(7, "lyapunov", "Lyapunov-like function in learning phase", r"$\mathcal{V}$", ("learning",)),
+    FigureSpec(8, "mean_waypoint_error", "Mean waypoint position error",
+               r"mean $I_i^r\|\hat M_i^r \hat e_i^r + \alpha_i^r\|$", ("shaping", "settling")),
+    FigureSpec(9, "lyapunov", "Lyapunov-like function in path shaping phase", r"$\mathcal{V}$", ("shaping", "settling")),
+    FigureSpec(10, "stability_margin", "Persistent sensing task's stability margin", r"$S$", ("shaping", "settling")),
+    FigureSpec(11, "mean_accumulation", "Mean accumulation function value", r"mean$_q Z(q)$", ("shaping", "settling")),
+)
+
+
+def plot_figures(run_dir: os.PathLike) -> list[Path]:
+    """Write figures/fig04_coef_error.png ... fig11_mean_accumulation.png; returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run_dir = Path(run_dir)
+    metrics = read_metrics(run_dir)
+    out = run_dir / "figures"
+    out.mkdir(exist_ok=True)
+    written = []
+    for spec in FIGURES:
+        rows = np.isin(metrics["phase"], spec.phases)
+        fig, ax = plt.subplots(figsize=(5.0, 3.4), dpi=110)
+        if spec.phases[0] == "learning":
+            x, xlabel = metrics["time"][rows], "time (s)"
+        else:
+            x, xlabel = metrics["iteration"][rows], "path shaping iteration"
+        ax.plot(x, metrics[spec.metric][rows], color="tab:blue", linewidth=1.2)
+        if spec.metric == "stability_margin":
+            ax.axhline(0.0, color="0.5", linewidth=0.8, linestyle="--")
+        ax.set_title(f"Fig. {spec.number}: {spec.title}", fontsize=10)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(spec.ylabel)
+        ax.grid(True, alpha=0.3)
+        fig.tight_layout()
+        path = out / f"fig{spec.number:02d}_{spec.metric}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(path)
+    return written

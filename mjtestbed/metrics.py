@@ -1,0 +1,100 @@
+"""The quantities of the paper's Figs. 4-11, one row per outer-loop iteration (DESIGN.md section 5)."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from mjtestbed.coverage import cost
+from mjtestbed.planner import Planner, PlanStep
+from mjtestbed.speed_lp import SpeedLP
+
+METRIC_NAMES = (
+    "coef_error",
+    "consensus_error",
+    "integral_param_error",
+    "lyapunov",
+    "mean_waypoint_error",
+    "stability_margin",
+    "stability_margin_est",
+    "mean_accumulation",
+    "max_accumulation",
+    "tracking_error",
+)
+
+
+def coefficient_error(estimates: np.ndarray, truth: np.ndarray) -> float:
+    """Mean over robots of |a_hat_r - a| (Fig. 4); estimates (N, m), truth (m,)."""
+    return float(np.mean(np.linalg.norm(estimates - truth, axis=1)))
+
+
+def consensus_error(estimates: np.ndarray) -> float:
+    """Mean over robot pairs of |a_hat_r - a_hat_r'| (Fig. 5); 0 for one robot."""
+    n = len(estimates)
+    pairs = [np.linalg.norm(estimates[i] - estimates[j]) for i in range(n) for j in range(i + 1, n)]
+    return float(np.mean(pairs)) if pairs else 0.0
+
+
+def integral_parameter_error(estimates: np.ndarray, truth: np.ndarray, information: np.ndarray) -> float:
+    """Mean over robots of int_0^t w_r (K_{p_r}(tau)^T a_tilde_r(t))^2 dtau = a_tilde^T Lambda_r a_tilde (Fig. 6)."""
+    errors = estimates - truth
+    return float(np.mean(np.einsum("ri,rij,rj->r", errors, information, errors)))
+
+
+def path_distances(points: np.ndarray, paths: Sequence[np.ndarray]) -> np.ndarray:
+    """Distance from each point (m, 2) to the nearest segment of any closed path: (m,)."""
+    best = np.full(len(points), np.inf)
+    for path in paths:
+        start, end = path, np.roll(path, -1, axis=0)
+        d = end - start
+        t = np.einsum("msk,sk->ms", points[:, None, :] - start[None], d) / np.maximum(np.sum(d * d, axis=1), 1e-300)
+        nearest = start[None] + np.clip(t, 0.0, 1.0)[..., None] * d[None]
+        best = np.minimum(best, np.min(np.linalg.norm(points[:, None, :] - nearest, axis=-1), axis=1))
+    return best
+
+
+class MetricsTracker:
+    """Computes every metric of an iteration from the planner's step and the true field.
+
+    Args:
+      truth: (m,) the true parameters a (known to the testbed, not to the robots).
+      poi: (k, 2) the true points of interest; phi: (k,) their true growth rates.
+    """
+
+    def __init__(self, planner: Planner, truth: np.ndarray, poi: np.ndarray, phi: np.ndarray):
+        self.planner = planner
+        self.truth = np.asarray(truth, dtype=float)
+        self.poi, self.phi = np.asarray(poi, dtype=float), np.asarray(phi, dtype=float)
+        s = planner.settings
+        self._true_lp = SpeedLP(rho=s.rho, consumption_rate=s.consumption_rate, v_min=s.v_min, v_max=s.v_max)
+        self._gain_inverse = 1.0 / np.asarray(planner.estimator.gains.adaptation_gain, dtype=float)
+        self.true_profile = None
+
+    def true_margin(self, paths: Sequence[np.ndarray]) -> float:
+        """The stability margin S under the true phi for the given paths."""
+        self.true_profile = self._true_lp.solve(list(paths), self.poi, self.phi, gradients=False)
+        return float(self.true_profile.margin)
+
+    def row(self, step: PlanStep, *, accumulation: np.ndarray, tracking_error: float) -> dict[str, float]:
+        """The metrics of one iteration, keyed by METRIC_NAMES."""
+        planner = self.planner
+        paths = [step.moments.waypoints[cells] for cells in planner.robot_slices()]
+        errors = step.estimates - self.truth
+        lyapunov = cost(step.moments, paths, self.truth, neighbour_weight=planner.settings.neighbour_weight)
+        lyapunov += 0.5 * float(np.sum(errors * errors * self._gain_inverse))
+        estimated = step.profiles[0]
+        if estimated is None:
+            estimated = planner.solve_speeds(0, gradients=False)
+        return {
+            "coef_error": coefficient_error(step.estimates, self.truth),
+            "consensus_error": consensus_error(step.estimates),
+            "integral_param_error": integral_parameter_error(step.estimates, self.truth, planner.estimator.information),
+            "lyapunov": lyapunov,
+            "mean_waypoint_error": float(np.mean(step.waypoint_errors)),
+            "stability_margin": self.true_margin(paths),
+            "stability_margin_est": float("nan") if estimated is None else float(estimated.margin),
+            "mean_accumulation": float(np.mean(accumulation)),
+            "max_accumulation": float(np.max(accumulation)),
+            "tracking_error": float(tracking_error),
+        }

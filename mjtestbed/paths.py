@@ -1,0 +1,163 @@
+"""Closed waypoint paths: zig-zag initial paths, arc length, and a reference that advances along a path.
+
+A path is an array of waypoints, shape (n, 2); segment j runs from waypoint j to waypoint j + 1 and the
+last segment wraps back to waypoint 0 (the paper's closed paths). Units are whatever the caller uses
+(environment units in the planner); speeds are per segment, in those units per second.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def segment_vectors(waypoints: np.ndarray) -> np.ndarray:
+    """Segment j's vector p_{j+1} - p_j of a closed path; waypoints (n, 2) -> (n, 2)."""
+    waypoints = np.asarray(waypoints, dtype=float)
+    return np.roll(waypoints, -1, axis=0) - waypoints
+
+
+def segment_lengths(waypoints: np.ndarray) -> np.ndarray:
+    """Lengths of the n segments of a closed path; waypoints (n, 2) -> (n,)."""
+    return np.linalg.norm(segment_vectors(waypoints), axis=1)
+
+
+def resample_closed(polyline: np.ndarray, n: int) -> np.ndarray:
+    """n points equally spaced in arc length along the closed polyline (k, 2), starting at its first vertex."""
+    vertices = np.asarray(polyline, dtype=float)
+    lengths = segment_lengths(vertices)
+    cumulative = np.concatenate([[0.0], np.cumsum(lengths)])
+    targets = np.arange(n) * cumulative[-1] / n
+    seg = np.clip(np.searchsorted(cumulative, targets, side="right") - 1, 0, len(vertices) - 1)
+    frac = (targets - cumulative[seg]) / np.where(lengths[seg] > 0, lengths[seg], 1.0)
+    return vertices[seg] + frac[:, None] * segment_vectors(vertices)[seg]
+
+
+def zigzag_paths(n_robots: int, n_waypoints: int, *, crossings: int = 5, inset: float = 0.06) -> list[np.ndarray]:
+    """Initial closed zig-zag paths, as in the paper's Fig. 3.
+
+    Q = [0, 1]^2 is cut into ``n_robots`` vertical strips; robot r zig-zags up its strip across
+    ``crossings`` levels and comes back down on the levels in between, so that between all robots most
+    of Q is traversed (which the adaptation law needs: the union of the paths must excite every basis
+    function). Each path is resampled to ``n_waypoints`` waypoints equally spaced in arc length.
+
+    Returns:
+      A list of n_robots arrays, shape (n_waypoints, 2), in environment units.
+    """
+    if n_robots < 1:
+        raise ValueError(f"robots.count must be >= 1, got {n_robots}")
+    if n_waypoints < 3:
+        raise ValueError(f"robots.waypoints must be >= 3, got {n_waypoints}")
+    paths = []
+    width = 1.0 / n_robots
+    levels = np.linspace(inset, 1.0 - inset, 2 * crossings + 1)
+    for r in range(n_robots):
+        left, right = r * width + inset / 2, (r + 1) * width - inset / 2
+        up = levels[0::2]  # the zig going up, alternately at the left and right edge
+        down = levels[1::2][::-1]  # the zag coming back down on the levels in between
+        side_up = np.where(np.arange(len(up)) % 2 == 0, left, right)
+        side_down = np.where(np.arange(len(down)) % 2 == 0, left + right - side_up[-1], side_up[-1])
+        vertices = np.concatenate([np.stack([side_up, up], 1), np.stack([side_down, down], 1)])
+        paths.append(resample_closed(vertices, n_waypoints))
+    return paths
+
+
+@dataclass(frozen=True)
+class ReferenceSample:
+    """The reference over a horizon. position and velocity have shape (H, 2) (path units, per second)."""
+
+    times: np.ndarray  # (H,) seconds from now
+    position: np.ndarray
+    velocity: np.ndarray
+
+
+class PathFollower:
+    """A point that advances along a closed path at a per-segment speed.
+
+    The point is held as (segment index, fraction along the segment), so when the outer loop moves
+    the waypoints the point moves with its segment and the reference does not jump.
+    """
+
+    def __init__(self, waypoints: np.ndarray, speeds: np.ndarray | float, *, segment: int = 0, fraction: float = 0.0):
+        """waypoints (n, 2); speeds (n,) per segment (> 0) or one speed for all."""
+        self._waypoints = np.array(waypoints, dtype=float)
+        self.segment = int(segment)
+        self.fraction = float(fraction)
+        self.distance_travelled = 0.0
+        self.segments_completed = 0
+        self.set_speeds(speeds)
+
+    @property
+    def waypoints(self) -> np.ndarray:
+        return self._waypoints
+
+    @property
+    def n_segments(self) -> int:
+        return len(self._waypoints)
+
+    def set_path(self, waypoints: np.ndarray) -> None:
+        """Replace the waypoints (same count); the point keeps its segment and fraction."""
+        waypoints = np.asarray(waypoints, dtype=float)
+        if waypoints.shape != self._waypoints.shape:
+            raise ValueError(f"path shape changed from {self._waypoints.shape} to {waypoints.shape}")
+        self._waypoints = waypoints.copy()
+
+    def set_speeds(self, speeds: np.ndarray | float) -> None:
+        speeds = np.broadcast_to(np.asarray(speeds, dtype=float), (self.n_segments,)).copy()
+        if not np.all(np.isfinite(speeds) & (speeds > 0)):
+            raise ValueError("segment speeds must be finite and positive")
+        self._speeds = speeds
+
+    @property
+    def speeds(self) -> np.ndarray:
+        return self._speeds
+
+    @property
+    def laps(self) -> float:
+        """Segments completed so far divided by the number of segments."""
+        return (self.segments_completed + self.fraction) / self.n_segments
+
+    def _locate(self, dt: float) -> tuple[int, float, int, float]:
+        """Where the point is after dt seconds: (segment, fraction, segments passed, distance)."""
+        segment, fraction, passed, distance = self.segment, self.fraction, 0, 0.0
+        lengths = segment_lengths(self._waypoints)
+        remaining = dt
+        while True:
+            length = lengths[segment]
+            time_left = (1.0 - fraction) * length / self._speeds[segment]
+            if remaining < time_left or (length == 0 and passed > self.n_segments):
+                if length > 0:
+                    fraction += remaining * self._speeds[segment] / length
+                    distance += remaining * self._speeds[segment]
+                return segment, fraction, passed, distance
+            remaining -= time_left
+            distance += (1.0 - fraction) * length
+            segment, fraction, passed = (segment + 1) % self.n_segments, 0.0, passed + 1
+
+    def advance(self, dt: float) -> None:
+        """Move the point forward by dt seconds (dt >= 0)."""
+        self.segment, self.fraction, passed, distance = self._locate(dt)
+        self.segments_completed += passed
+        self.distance_travelled += distance
+
+    def _point(self, segment: int, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+        start = self._waypoints[segment]
+        vector = self._waypoints[(segment + 1) % self.n_segments] - start
+        length = np.linalg.norm(vector)
+        direction = vector / length if length > 0 else np.zeros(2)
+        return start + fraction * vector, direction * self._speeds[segment]
+
+    @property
+    def position(self) -> np.ndarray:
+        return self._point(self.segment, self.fraction)[0]
+
+    def sample(self, times: np.ndarray) -> ReferenceSample:
+        """The reference at ``times`` (H,) seconds ahead (non-decreasing, >= 0), without moving the point."""
+        times = np.asarray(times, dtype=float)
+        positions = np.empty((len(times), 2))
+        velocities = np.empty((len(times), 2))
+        for k, t in enumerate(times):
+            segment, fraction, _, _ = self._locate(float(t))
+            positions[k], velocities[k] = self._point(segment, fraction)
+        return ReferenceSample(times=times, position=positions, velocity=velocities)

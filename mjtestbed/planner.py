@@ -1,0 +1,174 @@
+"""One outer-loop step of the persistent informative controller for all robots (pure numpy + HiGHS).
+
+Per iteration: the Voronoi moments of every waypoint (one partition over all robots), each robot's
+control law (11) with its own estimate, its estimated speed LP with the margin gradient (10), the gate
+(16), the waypoint update (15), and the adaptation step (20)-(23) with the b-term (19) of the same
+cells. Measurements between iterations are fed in by ``observe`` at the controller rate.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from mjtestbed.adaptation import AdaptationGains, ParameterEstimator
+from mjtestbed.coverage import BasisMoments, QuadratureGrid, basis_moments
+from mjtestbed.field import Basis
+from mjtestbed.informative import WaypointGate, neighbour_pull, waypoint_control
+from mjtestbed.speed_lp import SpeedLP, SpeedProfile
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """The gains of the waypoint law and of the speed LP (paper units)."""
+
+    gain: float = 90.0  # K
+    neighbour_weight: float = 6.0  # W_n
+    sensing_weight: float = 150.0  # W_s
+    dt: float = 0.01  # planner time per iteration
+    dwell: float = 0.009  # tau_dwell
+    quadrature: int = 100
+    rho: float = 0.12  # planning footprint radius
+    consumption_rate: float = 400.0  # c
+    v_min: float = 0.05
+    v_max: float = 0.5
+    poi_threshold: float = 1.0  # a grid point is of interest to robot r where phi_hat_r exceeds this
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    """What one planner iteration saw and did. Arrays are per robot: tuples of length N."""
+
+    moments: BasisMoments  # of the waypoints before the update
+    estimates: np.ndarray  # (N, m) a_hat before the update
+    controls: tuple  # (n_r, 2) u_i^r
+    gates: tuple  # (n_r,) I_i^r
+    gradient_norms: tuple  # (n_r,) |M_hat e_hat + alpha|
+    profiles: tuple  # SpeedProfile of each robot's estimate, or None in the learning phase
+    lp_failures: int  # LPs that did not solve this iteration (their previous profile was reused)
+
+    @property
+    def waypoint_errors(self) -> np.ndarray:
+        """I_i^r |M_hat e_hat + alpha| for every waypoint, stacked (W,) (Fig. 8)."""
+        return np.concatenate([g * n for g, n in zip(self.gates, self.gradient_norms)])
+
+
+class Planner:
+    """The paths, estimates and gates of all robots, advanced one outer-loop iteration at a time.
+
+    Args:
+      settings: gains.
+      basis: the basis functions K (known to the robots).
+      initial_paths: N arrays (n_r, 2) of waypoints in Q.
+      poi_candidates: (k, 2) the grid whose points become points of interest where phi_hat > threshold.
+      adaptation: gains of the adaptation law.
+    """
+
+    def __init__(
+        self,
+        settings: PlannerSettings,
+        basis: Basis,
+        initial_paths: Sequence[np.ndarray],
+        poi_candidates: np.ndarray,
+        *,
+        adaptation: AdaptationGains,
+    ):
+        self.settings = settings
+        self.basis = basis
+        self.paths = [np.array(p, dtype=float) for p in initial_paths]
+        self.poi_candidates = np.asarray(poi_candidates, dtype=float)
+        self._poi_basis = basis(self.poi_candidates)
+        self.grid = QuadratureGrid.build(basis, settings.quadrature)
+        self.estimator = ParameterEstimator(len(self.paths), basis.size, adaptation)
+        self.gates = [WaypointGate(len(p), dwell=settings.dwell) for p in self.paths]
+        self._lps = [self._new_lp() for _ in self.paths]
+        self._profiles: list[SpeedProfile | None] = [None] * len(self.paths)
+        self.time = 0.0
+        self.iteration = 0
+
+    def _new_lp(self) -> SpeedLP:
+        s = self.settings
+        return SpeedLP(rho=s.rho, consumption_rate=s.consumption_rate, v_min=s.v_min, v_max=s.v_max)
+
+    @property
+    def n_robots(self) -> int:
+        return len(self.paths)
+
+    def robot_slices(self) -> list[slice]:
+        """Where each robot's waypoints sit in the stacked (W, ...) arrays."""
+        ends = np.cumsum([len(p) for p in self.paths])
+        return [slice(int(end - len(p)), int(end)) for end, p in zip(ends, self.paths)]
+
+    def observe(self, positions: np.ndarray, phi_measured: np.ndarray, dt: float, *, learning: bool) -> None:
+        """Feed the measurements phi(p_r) taken at positions (N, 2) over dt seconds of flight."""
+        weight = self.estimator.gains.learning_weight if learning else 0.0
+        self.estimator.observe(self.basis(positions), phi_measured, dt, weight=weight)
+
+    def points_of_interest(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(points (k', 2), phi (k',)) of the candidate grid where phi = K^T a exceeds the threshold."""
+        phi = self._poi_basis @ a
+        keep = phi > self.settings.poi_threshold
+        return self.poi_candidates[keep], phi[keep]
+
+    def solve_speeds(self, robot: int, *, gradients: bool = True) -> SpeedProfile | None:
+        """Robot ``robot``'s speed LP on its own estimate (None while it knows no point of interest)."""
+        points, phi = self.points_of_interest(self.estimator.estimates[robot])
+        if len(points) == 0:
+            return None
+        return self._lps[robot].solve(self.paths, points, phi, gradients=gradients)
+
+    def step(self, robot_positions: np.ndarray, *, shaping: bool) -> PlanStep:
+        """One iteration. robot_positions (N, 2) in environment units (for the consensus weights)."""
+        s = self.settings
+        stacked = np.concatenate(self.paths)
+        moments = basis_moments(self.grid, stacked, sensing_weight=s.sensing_weight)
+        estimates = self.estimator.estimates.copy()
+        controls, gates, norms, velocities = [], [], [], []
+        lp_failures = 0
+        for r, (path, cells) in enumerate(zip(self.paths, self.robot_slices())):
+            mass, centroid = moments.centroids(estimates[r])
+            mass, centroid = mass[cells], centroid[cells]
+            u = waypoint_control(path, mass, centroid, gain=s.gain, neighbour_weight=s.neighbour_weight)
+            norms.append(np.linalg.norm(mass[:, None] * (centroid - path) + neighbour_pull(path, s.neighbour_weight), axis=1))
+            if shaping:
+                profile = self.solve_speeds(r)
+                if profile is None or not profile.ok:
+                    lp_failures += 1
+                    log.warning("speed LP of robot %d failed at iteration %d: %s", r, self.iteration,
+                                "no point of interest" if profile is None else profile.status)
+                    gate = np.zeros(len(path))  # without a margin gradient, do not risk moving the path
+                else:
+                    self._profiles[r] = profile
+                    gate = self.gates[r].update(self.time, profile.margin_gradients[r], u)
+            else:
+                gate = np.ones(len(path))  # I = 1, but the learning phase holds the waypoints still
+            controls.append(u)
+            gates.append(gate)
+            velocities.append(gate[:, None] * u if shaping else np.zeros_like(u))
+        velocity = np.concatenate(velocities)  # (W, 2) p_dot
+        b_per_waypoint = np.einsum("imk,ik->im", moments.b_matrices(), velocity)
+        b_terms = np.stack([b_per_waypoint[cells].sum(axis=0) for cells in self.robot_slices()])
+        self.estimator.step(s.dt, b_terms=b_terms, positions=np.asarray(robot_positions, dtype=float))
+        for r, cells in enumerate(self.robot_slices()):
+            self.paths[r] = np.clip(self.paths[r] + s.dt * velocity[cells], 0.0, 1.0)  # waypoints stay in Q
+        self.time += s.dt
+        self.iteration += 1
+        return PlanStep(
+            moments=moments,
+            estimates=estimates,
+            controls=tuple(controls),
+            gates=tuple(gates),
+            gradient_norms=tuple(norms),
+            profiles=tuple(self._profiles) if shaping else (None,) * self.n_robots,
+            lp_failures=lp_failures,
+        )
+
+    def current_speeds(self, robot: int) -> np.ndarray | None:
+        """The speeds (n_r,) of robot's latest successful LP, or None before the first."""
+        profile = self._profiles[robot]
+        return None if profile is None else profile.speeds(robot)

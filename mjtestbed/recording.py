@@ -1,0 +1,720 @@
+"""The rerun recording of a run (``recording.rrd``), and the one read-back helper for ``.rrd`` files.
+
+Layout (DESIGN.md section 6), every position in world metres:
+
+- timelines ``sim_time`` (duration, seconds of flight) and ``iteration`` (sequence, outer-loop index);
+- ``world/robots/robot_{r}``: Transform3D pose over ``sim_time`` (rerun quaternion order x, y, z, w),
+  with a static box and axes as the body marker, drawn in the robot's own frame;
+- ``world/footprints/robot_{r}``: a static circle of radius rho on the floor, in the entity's own frame,
+  moved under the robot by a Transform3D translation (x, y, 0) over ``sim_time``;
+- ``world/references/robot_{r}``: Points3D, the reference the controller tracks, over ``sim_time``;
+- ``world/paths/robot_{r}``: a closed LineStrips3D (first waypoint repeated), per iteration;
+- ``world/waypoints/robot_{r}``: Points3D of the waypoints, per iteration;
+- ``world/poi``: static Points3D of the points of interest (green, on the floor), radii growing with
+  the accumulation Z, per iteration;
+- ``metrics/<name>``: Scalars, per iteration.
+
+Iteration data carries both timelines; the robots' fast streams carry ``sim_time`` only. Colours, radii
+and names are logged once as static components; the time-varying components are never logged static
+(a static component shadows the temporal one of the same name in the viewer).
+
+Writing goes through one explicit ``rr.RecordingStream`` saved to a file; rows are buffered here and
+sent as columns (``send_columns``), which is what keeps ``log_robots`` cheap in the physics loop.
+``RunRecorder.close`` (or leaving its ``with`` block) sends the buffers and finalizes the file.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import uuid
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+
+from mjtestbed.frames import WorldFrame, wxyz_to_xyzw
+
+__all__ = [
+    "POI_COLOR",
+    "ROBOT_COLORS",
+    "RecordingContents",
+    "RecordingReadError",
+    "RunRecorder",
+    "poi_radii",
+    "read_recording",
+    "robot_colors",
+]
+
+SIM_TIME = "sim_time"
+ITERATION = "iteration"
+
+# Robot r's colour: blue and red as in the paper's figures, then tab10 without its greens (green is the
+# points of interest). Shape (8, 3), uint8; more robots cycle (see robot_colors).
+ROBOT_COLORS = np.array(
+    [
+        [31, 119, 180],  # blue
+        [214, 39, 40],  # red
+        [255, 127, 14],  # orange
+        [148, 103, 189],  # purple
+        [140, 86, 75],  # brown
+        [227, 119, 194],  # pink
+        [127, 127, 127],  # grey
+        [23, 190, 207],  # cyan
+    ],
+    dtype=np.uint8,
+)
+ROBOT_COLORS.setflags(write=False)
+POI_COLOR = np.array([44, 160, 44], dtype=np.uint8)
+POI_COLOR.setflags(write=False)
+WAYPOINT_COLOR = np.array([20, 20, 20], dtype=np.uint8)  # the paper draws waypoints as black circles
+
+# Marker sizes in metres (a Crazyflie-class quadrotor is ~0.1 m across).
+BODY_HALF_SIZE = (0.05, 0.05, 0.015)
+BODY_AXIS_LENGTH = 0.1
+PATH_LINE_RADIUS = 0.006
+FOOTPRINT_LINE_RADIUS = 0.004
+WAYPOINT_RADIUS = 0.012
+REFERENCE_RADIUS = 0.015
+POI_RADIUS_RANGE = (0.01, 0.05)  # radius at Z = 0 and at the frame's largest Z
+FOOTPRINT_SEGMENTS = 64
+
+_METRIC_NAME = re.compile(r"^[A-Za-z0-9_]+$")
+
+
+def robot_colors(n_robots: int) -> np.ndarray:
+    """Colours of robots 0 .. n_robots-1, shape (n_robots, 3) uint8, cycling ROBOT_COLORS past 8 robots."""
+    return ROBOT_COLORS[np.arange(n_robots) % len(ROBOT_COLORS)]
+
+
+def poi_radii(accumulation: np.ndarray, *, radius_range: tuple[float, float] = POI_RADIUS_RANGE) -> np.ndarray:
+    """Marker radii in metres for points of interest with accumulation Z, shape (m,) -> (m,).
+
+    Linear in Z from ``radius_range[0]`` at Z = 0 to ``radius_range[1]`` at this frame's largest Z, so
+    sizes compare points within one frame (Fig. 12); the values of Z are in the ``metrics/`` plots.
+    Negative or non-finite Z counts as 0.
+    """
+    z = np.asarray(accumulation, dtype=float)
+    z = np.where(np.isfinite(z) & (z > 0), z, 0.0)
+    r_min, r_max = radius_range
+    top = z.max(initial=0.0)
+    return r_min + (r_max - r_min) * (z / top if top > 0 else z)
+
+
+def _durations(seconds: Sequence[float]) -> np.ndarray:
+    # rerun's TimeColumn truncates float seconds to whole ns (0.3 s -> 299999999 ns) while set_time
+    # rounds; round here so columns and set_time agree.
+    return np.rint(np.asarray(seconds, dtype=float) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+
+
+def _time_columns(timelines: Sequence[str], times: Sequence[tuple]) -> list[rr.TimeColumn]:
+    """rerun index columns from per-row time stamps (one tuple per row, ordered like ``timelines``)."""
+    return [
+        rr.TimeColumn(name, duration=_durations(values))
+        if name == SIM_TIME
+        else rr.TimeColumn(name, sequence=np.asarray(values, dtype=np.int64))
+        for name, values in zip(timelines, zip(*times))
+    ]
+
+
+class _Buffer:
+    """Rows waiting to go out through ``send_columns``: one time stamp per timeline and a dict of
+    component batches per row. Appending only stores references (callers hand over fresh arrays), so
+    the physics loop pays little; the work happens once per flush.
+
+    Args:
+      archetype: the rerun archetype whose ``columns`` builds the component columns.
+      timelines: the timeline names, in the order of each row's time stamps.
+    """
+
+    def __init__(self, archetype: Any, timelines: tuple[str, ...]):
+        self.archetype = archetype
+        self.timelines = timelines
+        self._times: list[tuple] = []
+        self._rows: list[dict[str, Any]] = []
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def append(self, times: tuple, **components: Any) -> None:
+        self._times.append(times)
+        self._rows.append(components)
+
+    def _drain(self) -> tuple[list[rr.TimeColumn], list[dict[str, Any]]]:
+        indexes = _time_columns(self.timelines, self._times)
+        rows, self._times, self._rows = self._rows, [], []
+        return indexes, rows
+
+
+class _ColumnBuffer(_Buffer):
+    """Rows of one entity. A row's batches hold its instances (n waypoints (n, 3), m radii (m,), or a
+    list of line strips), the same count for every component of the row."""
+
+    def __init__(self, entity: str, archetype: Any, timelines: tuple[str, ...]):
+        super().__init__(archetype, timelines)
+        self.entity = entity
+
+    def flush(self, stream: rr.RecordingStream) -> None:
+        if not self._rows:
+            return
+        indexes, rows = self._drain()
+        lengths = [len(next(iter(row.values()))) for row in rows]
+        data = {}
+        for name in rows[0]:
+            batches = [row[name] for row in rows]
+            if isinstance(batches[0], list):  # line strips
+                items = [item for batch in batches for item in batch]
+                # equal-length strips as one (k, n, 3) array: rerun's fast path (a list costs ~80 us a strip)
+                data[name] = np.stack(items) if len({item.shape for item in items}) == 1 else items
+            else:
+                data[name] = np.concatenate(batches)
+        columns = self.archetype.columns(**data)
+        if any(length != 1 for length in lengths):
+            columns = columns.partition(lengths)
+        stream.send_columns(self.entity, indexes=indexes, columns=columns)
+
+
+class _FanOutBuffer(_Buffer):
+    """Rows of N entities with one instance each: a row's batches have shape (N, d), row r going to
+    entity r. One append per sample for all robots keeps the physics loop's cost flat in N.
+
+    Args:
+      entities: the N entity paths.
+      archetype, timelines: as for _Buffer.
+      convert: component name -> function applied to that component's stacked (t, N, d) array at flush.
+    """
+
+    def __init__(
+        self,
+        entities: Sequence[str],
+        archetype: Any,
+        timelines: tuple[str, ...],
+        *,
+        convert: Mapping[str, Any] = MappingProxyType({}),
+    ):
+        super().__init__(archetype, timelines)
+        self.entities = tuple(entities)
+        self.convert = convert
+
+    def __len__(self) -> int:
+        return len(self._rows) * len(self.entities)
+
+    def flush(self, stream: rr.RecordingStream) -> None:
+        if not self._rows:
+            return
+        indexes, rows = self._drain()
+        stacked = {}
+        for name in rows[0]:
+            column = np.stack([row[name] for row in rows])  # (t, N, d)
+            stacked[name] = self.convert[name](column) if name in self.convert else column
+        for r, entity in enumerate(self.entities):
+            columns = self.archetype.columns(**{name: column[:, r] for name, column in stacked.items()})
+            stream.send_columns(entity, indexes=indexes, columns=columns)
+
+
+def _default_blueprint(metric_names: Sequence[str]) -> rrb.Blueprint:
+    plots = [rrb.TimeSeriesView(origin=f"metrics/{name}", name=name) for name in metric_names]
+    if not plots:  # nothing declared: one plot of whatever is logged under metrics/
+        plots = [rrb.TimeSeriesView(origin="metrics", name="metrics")]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            # a light background so the black waypoints and coloured paths read as in the paper's figures
+            rrb.Spatial3DView(origin="world", name="world", background=[255, 255, 255]),
+            rrb.Grid(*plots, name="metrics"),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline=SIM_TIME),
+        collapse_panels=False,
+    )
+
+
+class RunRecorder:
+    """Writes a run to one ``.rrd`` file; use it as a context manager.
+
+    Args:
+      path: the ``.rrd`` file to create. An existing file is refused (FileExistsError) unless
+        ``overwrite`` is true, so an earlier run's recording is never lost by accident.
+      n_robots: number of robots N (>= 1).
+      frame: the map from environment units to world metres; every env-unit input goes through it.
+      poi: points of interest, shape (m, 2), environment units; drawn on the floor.
+      footprint_radius: sensor footprint radius rho, environment units (> 0).
+      metric_names: the metrics ``log_plan`` will log, one ``metrics/<name>`` entity and one plot each.
+        When given, other names are refused (they would be missing from the default blueprint); when
+        empty, any name matching [A-Za-z0-9_]+ is accepted and the blueprint shows one plot of all.
+      application_id: rerun application id.
+      overwrite: replace an existing file at ``path``.
+      flush_rows: buffered rows (over all entities) that trigger a ``send_columns`` of every buffer.
+        Larger batches mean fewer, bigger chunks: faster and smaller files; the file lags by at most
+        this many rows until ``flush`` or ``close``.
+      poi_radius_range: POI marker radius in metres at Z = 0 and at the frame's largest Z.
+    """
+
+    def __init__(
+        self,
+        path: os.PathLike | str,
+        *,
+        n_robots: int,
+        frame: WorldFrame,
+        poi: np.ndarray,
+        footprint_radius: float,
+        metric_names: Sequence[str] = (),
+        application_id: str = "mjtestbed",
+        overwrite: bool = False,
+        flush_rows: int = 5000,
+        poi_radius_range: tuple[float, float] = POI_RADIUS_RANGE,
+    ):
+        if int(n_robots) != n_robots or n_robots < 1:
+            raise ValueError(f"n_robots must be a positive integer, got {n_robots!r}")
+        poi = np.asarray(poi, dtype=float)
+        if poi.ndim != 2 or poi.shape[1] != 2:
+            raise ValueError(f"poi must have shape (m, 2), got {poi.shape}")
+        if not (np.isfinite(footprint_radius) and footprint_radius > 0):
+            raise ValueError(f"footprint_radius must be a positive number, got {footprint_radius!r}")
+        for name in metric_names:
+            _check_metric_name(name)
+        if flush_rows < 1:
+            raise ValueError(f"flush_rows must be >= 1, got {flush_rows!r}")
+        self.path = Path(path)
+        self.n_robots = int(n_robots)
+        self.frame = frame
+        self.n_poi = len(poi)
+        self._metric_names = tuple(metric_names)
+        self._flush_rows = int(flush_rows)
+        self._poi_radius_range = poi_radius_range
+        self._closed = False
+
+        # Claim the path atomically before rerun opens it (O_EXCL): two runs racing for one directory
+        # cannot both write, and an existing recording survives unless overwrite is asked for.
+        flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
+        try:
+            os.close(os.open(self.path, flags, 0o644))
+        except FileExistsError:
+            raise FileExistsError(f"{self.path} exists; pass overwrite=True to replace it") from None
+
+        try:
+            self._stream = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
+            # wall-clock stamps would add a third timeline, bytes, and run-to-run differences
+            self._stream.set_log_time_enabled(False)
+            self._stream.save(self.path, default_blueprint=_default_blueprint(self._metric_names))
+        except BaseException:
+            self.path.unlink(missing_ok=True)  # no empty placeholder left to look like a recording
+            raise
+
+        robots = [f"robot_{r}" for r in range(self.n_robots)]
+        both = (ITERATION, SIM_TIME)
+        self._robots = _FanOutBuffer(
+            [f"world/robots/{name}" for name in robots],
+            rr.Transform3D,
+            (SIM_TIME,),
+            convert={"quaternion": wxyz_to_xyzw},  # once per flush, not per sample
+        )
+        self._footprints = _FanOutBuffer([f"world/footprints/{name}" for name in robots], rr.Transform3D, (SIM_TIME,))
+        self._references = _FanOutBuffer([f"world/references/{name}" for name in robots], rr.Points3D, (SIM_TIME,))
+        self._waypoints = [_ColumnBuffer(f"world/waypoints/{name}", rr.Points3D, both) for name in robots]
+        self._paths = [_ColumnBuffer(f"world/paths/{name}", rr.LineStrips3D, both) for name in robots]
+        self._poi = _ColumnBuffer("world/poi", rr.Points3D, both)
+        self._metrics: dict[str, _ColumnBuffer] = {}
+        self._pending = 0  # rows in all buffers
+        self._log_static(poi_world=frame.to_world(poi, z=0.0), footprint_radius=footprint_radius)
+
+    # -- context manager -------------------------------------------------------------------------
+    def __enter__(self) -> RunRecorder:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()  # also on errors and Ctrl-C: an interrupted run keeps a readable recording
+
+    # -- logging ---------------------------------------------------------------------------------
+    def log_robots(
+        self,
+        sim_time: float,
+        *,
+        positions: np.ndarray,
+        quaternions: np.ndarray,
+        references: np.ndarray | None = None,
+    ) -> None:
+        """Robots' poses at ``sim_time`` (seconds), moving their footprints along.
+
+        Args:
+          positions: world positions, shape (N, 3), metres.
+          quaternions: body orientations, shape (N, 4), MuJoCo order (w, x, y, z).
+          references: the references the controllers track, shape (N, 3), metres; None to skip.
+        """
+        self._check_open()
+        positions = _shaped(positions, (self.n_robots, 3), "positions")
+        quaternions = _shaped(quaternions, (self.n_robots, 4), "quaternions")
+        if references is not None:
+            references = _shaped(references, (self.n_robots, 3), "references")
+        floor = positions * np.array([1.0, 1.0, 0.0])  # the footprint's centre, under the robot
+        times = (float(sim_time),)
+        self._robots.append(times, translation=positions, quaternion=quaternions)
+        self._footprints.append(times, translation=floor)
+        if references is not None:
+            self._references.append(times, positions=references)
+        self._pending += self.n_robots * (2 if references is None else 3)
+        self._maybe_flush()
+
+    def log_plan(
+        self,
+        iteration: int,
+        sim_time: float,
+        *,
+        waypoints: Sequence[np.ndarray],
+        accumulation: np.ndarray,
+        metrics: Mapping[str, float] | None = None,
+    ) -> None:
+        """One outer-loop iteration: paths, waypoints, POI sizes by Z, and metric values.
+
+        Args:
+          iteration: the outer-loop index k.
+          sim_time: flight time in seconds at this iteration.
+          waypoints: N arrays, robot r's of shape (n_r, 2), environment units (closed paths).
+          accumulation: Z at the points of interest, shape (m,).
+          metrics: metric name -> value (NaN allowed; the plot shows a gap).
+        """
+        self._check_open()
+        # validate everything before buffering anything: a refused call logs nothing
+        if len(waypoints) != self.n_robots:
+            raise ValueError(f"waypoints must hold {self.n_robots} arrays (one per robot), got {len(waypoints)}")
+        world = [self.frame.to_world(_polygon(points, f"waypoints[{r}]")) for r, points in enumerate(waypoints)]
+        radii = poi_radii(_shaped(accumulation, (self.n_poi,), "accumulation"), radius_range=self._poi_radius_range)
+        metrics = {name: np.array([float(value)]) for name, value in (metrics or {}).items()}
+        buffers = [self._metric(name) for name in metrics]
+        times = (int(iteration), float(sim_time))
+        for r, points in enumerate(world):
+            self._waypoints[r].append(times, positions=points)
+            # repeat the first waypoint: the path is closed
+            self._paths[r].append(times, strips=[np.concatenate([points, points[:1]])])
+        self._poi.append(times, radii=radii)
+        for buffer, value in zip(buffers, metrics.values()):
+            buffer.append(times, scalars=value)
+        self._pending += 2 * self.n_robots + 1 + len(metrics)
+        self._maybe_flush()
+
+    def flush(self) -> None:
+        """Send every buffered row to the stream and wait until rerun has written it to the file."""
+        self._check_open()
+        self._send_buffers()
+        self._stream.flush()
+
+    def close(self) -> None:
+        """Send the buffers and finalize the file (footer included). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._send_buffers()
+            self._stream.flush()
+        finally:
+            # disconnect() finalizes the file sink and writes the footer (chunk manifest) that
+            # read_recording checks; a file without it is treated as truncated.
+            self._stream.disconnect()
+
+    # -- internals -------------------------------------------------------------------------------
+    def _log_static(self, *, poi_world: np.ndarray, footprint_radius: float) -> None:
+        log = self._stream.log
+        log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        # POI positions are fixed; their radii are temporal, so they are not logged static here.
+        log("world/poi", rr.Points3D.from_fields(positions=poi_world, colors=POI_COLOR), static=True)
+        # rho in metres, through the frame's own map (a length: difference of two mapped points)
+        ends = self.frame.to_world(np.array([[footprint_radius, 0.0], [0.0, 0.0]]))
+        rho_m = float(np.linalg.norm(ends[0, :2] - ends[1, :2]))
+        angles = np.linspace(0.0, 2.0 * np.pi, FOOTPRINT_SEGMENTS + 1)  # first point repeated: closed
+        circle = np.stack([rho_m * np.cos(angles), rho_m * np.sin(angles), np.zeros_like(angles)], axis=1)
+        for r, color in enumerate(robot_colors(self.n_robots)):
+            label = f"robot_{r}"
+            log(
+                f"world/robots/{label}",
+                rr.Boxes3D(half_sizes=[BODY_HALF_SIZE], colors=color, labels=label, fill_mode="solid"),
+                rr.TransformAxes3D(BODY_AXIS_LENGTH),
+                static=True,
+            )
+            log(
+                f"world/footprints/{label}",
+                rr.LineStrips3D([circle], colors=color, radii=FOOTPRINT_LINE_RADIUS),
+                static=True,
+            )
+            log(f"world/paths/{label}", rr.LineStrips3D.from_fields(colors=color, radii=PATH_LINE_RADIUS), static=True)
+            log(
+                f"world/waypoints/{label}",
+                rr.Points3D.from_fields(colors=WAYPOINT_COLOR, radii=WAYPOINT_RADIUS),
+                static=True,
+            )
+            log(
+                f"world/references/{label}",
+                rr.Points3D.from_fields(colors=color, radii=REFERENCE_RADIUS),
+                static=True,
+            )
+        for name in self._metric_names:
+            self._style_metric(name)
+
+    def _style_metric(self, name: str) -> None:
+        if name in self._metrics:
+            return
+        if self._metric_names and name not in self._metric_names:
+            raise ValueError(f"metric {name!r} was not declared; declared: {', '.join(self._metric_names)}")
+        _check_metric_name(name)
+        self._stream.log(f"metrics/{name}", rr.SeriesLines(names=name), static=True)
+        self._metrics[name] = _ColumnBuffer(f"metrics/{name}", rr.Scalars, (ITERATION, SIM_TIME))
+
+    def _metric(self, name: str) -> _ColumnBuffer:
+        self._style_metric(name)  # first sight of an undeclared name: style it (or refuse it)
+        return self._metrics[name]
+
+    def _maybe_flush(self) -> None:
+        if self._pending >= self._flush_rows:
+            self._send_buffers()
+
+    def _send_buffers(self) -> None:
+        buffers = [self._robots, self._footprints, self._references, *self._waypoints, *self._paths, self._poi]
+        for buffer in [*buffers, *self._metrics.values()]:
+            buffer.flush(self._stream)
+        self._pending = 0
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"recorder for {self.path} is closed")
+
+
+def _check_metric_name(name: str) -> None:
+    if not _METRIC_NAME.match(name):
+        raise ValueError(f"metric name {name!r} must match [A-Za-z0-9_]+ (it becomes the path metrics/{name})")
+
+
+def _polygon(points: np.ndarray, name: str) -> np.ndarray:
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 2 or len(points) < 2:
+        raise ValueError(f"{name} must have shape (n, 2) with n >= 2, got {points.shape}")
+    return points
+
+
+def _shaped(array: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
+    # a copy: rows are buffered, and callers pass views of MuJoCo's state that the next step overwrites
+    array = np.array(array, dtype=float)
+    if array.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+    return array
+
+
+# ---------------------------------------------------------------------------------------------------
+# Reading
+
+
+class RecordingReadError(ValueError):
+    """An ``.rrd`` file that cannot be read: missing, not an RRD, truncated, or without a recording."""
+
+
+@dataclass(frozen=True)
+class RecordingContents:
+    """What ``read_recording`` found in an ``.rrd`` file.
+
+    Entity paths are written without the leading slash (``world/poi``); rerun's own entities
+    (``__properties``) are left out. Components are named as rerun names them, ``Archetype:field``
+    (``Transform3D:translation``, ``Points3D:positions``, ``Points3D:radii``, ``LineStrips3D:strips``).
+    Times come back as seconds (float) on ``sim_time`` and integers on ``iteration``. Positions were
+    stored as float32 by rerun: compare with a float32 tolerance.
+
+    Attributes:
+      path: the file read.
+      application_id: the recording's application id.
+      entity_paths: every entity with data.
+      timelines: every timeline in the recording.
+      views: the default blueprint's views as (kind, origin) pairs, e.g. ("3D", "world") and
+        ("TimeSeries", "metrics/lyapunov"); empty without a blueprint.
+      complete: False when read with ``allow_partial`` from a file without its footer.
+    """
+
+    path: Path
+    application_id: str
+    entity_paths: frozenset[str]
+    timelines: frozenset[str]
+    views: frozenset[tuple[str, str]]
+    complete: bool
+    _chunks: Mapping[str, tuple[pa.RecordBatch, ...]] = field(repr=False, compare=False)
+
+    def components(self, entity: str) -> frozenset[str]:
+        """Component names logged on ``entity`` (static or temporal)."""
+        return frozenset(
+            f.name for batch in self._entity(entity) for f in batch.schema if _kind(f) == "data"
+        )
+
+    def static(self, entity: str, component: str) -> np.ndarray | list:
+        """The static value of ``component`` on ``entity``: its instances, e.g. (k, 3) positions."""
+        rows = [
+            (_row_ids(batch)[i], value)
+            for batch in self._entity(entity)
+            if component in batch.schema.names and not _index_names(batch)
+            for i, value in _rows(batch.column(component))
+        ]
+        if not rows:
+            raise KeyError(f"{self.path}: no static {component} on {entity}")
+        return max(rows, key=lambda row: row[0])[1]  # the last one written wins
+
+    def series(self, entity: str, component: str, *, timeline: str) -> tuple[np.ndarray, list]:
+        """All temporal values of ``component`` on ``entity`` along ``timeline``, sorted by time.
+
+        Returns (times (t,), values): values[i] holds row i's instances, an array such as (1, 3) for a
+        translation or (n, 3) for n points, or a list of (n_j, 3) arrays for line strips.
+        """
+        rows = []
+        for batch in self._entity(entity):
+            if component not in batch.schema.names or timeline not in _index_names(batch):
+                continue
+            times, row_ids = _times(batch.column(timeline)), _row_ids(batch)
+            rows += [(times[i], row_ids[i], value) for i, value in _rows(batch.column(component))]
+        if not rows:
+            raise KeyError(f"{self.path}: no {component} on {entity} along timeline {timeline!r}")
+        rows.sort(key=lambda row: (row[0], row[1]))  # ties keep logging order (row ids grow)
+        return np.array([row[0] for row in rows]), [row[2] for row in rows]
+
+    def latest_at(self, entity: str, component: str, *, timeline: str, time: float) -> np.ndarray | list:
+        """The value of ``component`` on ``entity`` shown at ``time``: the last row at or before it."""
+        times, values = self.series(entity, component, timeline=timeline)
+        i = np.searchsorted(times, time, side="right") - 1
+        if i < 0:
+            raise KeyError(f"{self.path}: no {component} on {entity} at or before {timeline}={time}")
+        return values[i]
+
+    def scalars(self, name: str, *, timeline: str = ITERATION) -> tuple[np.ndarray, np.ndarray]:
+        """Metric ``metrics/<name>``: (times (t,), values (t,))."""
+        times, values = self.series(f"metrics/{name}", "Scalars:scalars", timeline=timeline)
+        return times, np.array([value[0] for value in values], dtype=float)
+
+    def translations(self, entity: str, *, timeline: str = SIM_TIME) -> tuple[np.ndarray, np.ndarray]:
+        """Transform3D translations of ``entity``: (times (t,), translations (t, 3)) in metres."""
+        times, translations = self.series(entity, "Transform3D:translation", timeline=timeline)
+        return times, np.concatenate(translations)
+
+    def poses(self, entity: str, *, timeline: str = SIM_TIME) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Transform3D of ``entity``: (times (t,), translations (t, 3), quaternions (t, 4) x, y, z, w)."""
+        times, translations = self.translations(entity, timeline=timeline)
+        quat_times, quaternions = self.series(entity, "Transform3D:quaternion", timeline=timeline)
+        if not np.array_equal(times, quat_times):
+            raise RecordingReadError(f"{self.path}: {entity} has translations and rotations at different times")
+        return times, translations, np.concatenate(quaternions)
+
+    def _entity(self, entity: str) -> tuple[pa.RecordBatch, ...]:
+        try:
+            return self._chunks[entity.lstrip("/")]
+        except KeyError:
+            raise KeyError(f"{self.path}: no entity {entity!r}") from None
+
+
+def read_recording(path: os.PathLike | str, *, allow_partial: bool = False) -> RecordingContents:
+    """Read an ``.rrd`` file with rerun's own reader (``rerun.chunk.RrdReader``).
+
+    Args:
+      path: the file.
+      allow_partial: also read a file without its footer (a writer that was killed before closing);
+        by default such a file is refused as truncated.
+
+    Raises:
+      RecordingReadError (a ValueError) naming the file when it is missing, not an RRD file,
+      truncated, or holds no recording.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingReadError(f"{path}: no such recording file")
+    try:
+        with warnings.catch_warnings():
+            # rerun warns about footer-less files; that case is decided below
+            warnings.simplefilter("ignore")
+            reader = rr.chunk.RrdReader(path)
+            entries = reader.recordings()
+            if not entries:
+                raise RecordingReadError(f"{path}: holds no recording")
+            complete = True
+            try:
+                chunks = reader.store(store=entries[0]).stream()
+            except (RuntimeError, ValueError) as error:
+                if not allow_partial:
+                    raise RecordingReadError(
+                        f"{path}: truncated or not closed by its writer ({error}); "
+                        "pass allow_partial=True to read what is there"
+                    ) from error
+                complete = False
+                chunks = reader.stream(store=entries[0])
+            batches = [chunk.to_record_batch() for chunk in chunks]
+            views = _blueprint_views(reader)
+    except RecordingReadError:
+        raise
+    except (RuntimeError, ValueError, OSError) as error:
+        raise RecordingReadError(f"{path}: cannot read as a rerun recording ({error})") from error
+
+    by_entity: dict[str, list[pa.RecordBatch]] = {}
+    timelines: set[str] = set()
+    for batch in batches:
+        entity = batch.schema.metadata[b"rerun:entity_path"].decode().lstrip("/")
+        if entity.startswith("__"):  # rerun's recording properties
+            continue
+        by_entity.setdefault(entity, []).append(batch)
+        timelines.update(_index_names(batch))
+    return RecordingContents(
+        path=path,
+        application_id=entries[0].application_id,
+        entity_paths=frozenset(by_entity),
+        timelines=frozenset(timelines),
+        views=views,
+        complete=complete,
+        _chunks=MappingProxyType({entity: tuple(chunks) for entity, chunks in by_entity.items()}),
+    )
+
+
+def _blueprint_views(reader: rr.chunk.RrdReader) -> frozenset[tuple[str, str]]:
+    views = set()
+    for entry in reader.blueprints():
+        for chunk in reader.stream(store=entry):
+            batch = chunk.to_record_batch()
+            if {"ViewBlueprint:class_identifier", "ViewBlueprint:space_origin"} <= set(batch.schema.names):
+                kinds = batch.column("ViewBlueprint:class_identifier").to_pylist()
+                origins = batch.column("ViewBlueprint:space_origin").to_pylist()
+                views.update((kind[0], origin[0]) for kind, origin in zip(kinds, origins) if kind and origin)
+    return frozenset(views)
+
+
+def _kind(field_: pa.Field) -> str:
+    return (field_.metadata or {}).get(b"rerun:kind", b"").decode()
+
+
+def _index_names(batch: pa.RecordBatch) -> list[str]:
+    return [f.name for f in batch.schema if _kind(f) == "index"]
+
+
+def _row_ids(batch: pa.RecordBatch) -> list[bytes]:
+    (control,) = [f.name for f in batch.schema if _kind(f) == "control"]
+    return batch.column(control).to_pylist()
+
+
+def _times(column: pa.Array) -> np.ndarray:
+    if pa.types.is_duration(column.type):
+        return column.cast(pa.duration("ns")).cast(pa.int64()).to_numpy() / 1e9
+    return column.to_numpy()
+
+
+def _rows(column: pa.ListArray) -> list[tuple[int, Any]]:
+    """(row index, instances) of each non-null row of a component column (null: not logged in that row)."""
+    return [(i, value) for i, value in enumerate(_split(column)) if value is not None]
+
+
+def _split(column: pa.ListArray) -> list[Any]:
+    """Each row's instances (an array, or a list for nested lists such as line strips); None if null."""
+    lengths = column.value_lengths().fill_null(0).to_numpy()
+    valid = column.is_valid().to_numpy(zero_copy_only=False)
+    instances = _instances(column.flatten())  # flatten() honours slicing and skips null rows
+    ends = np.cumsum(lengths)
+    return [instances[end - n : end] if ok else None for n, end, ok in zip(lengths, ends, valid)]
+
+
+def _instances(array: pa.Array) -> np.ndarray | list:
+    if pa.types.is_fixed_size_list(array.type):
+        return array.flatten().to_numpy(zero_copy_only=False).reshape(len(array), array.type.list_size)
+    if pa.types.is_list(array.type) or pa.types.is_large_list(array.type):
+        return _split(array)  # e.g. line strips: one (n, 3) array each
+    return array.to_numpy(zero_copy_only=False)

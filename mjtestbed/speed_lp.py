@@ -1,0 +1,690 @@
+"""Persistent-sensing speed LP (Smith, Schwager, Rus 2012), as DESIGN.md section 3 states it.
+
+N robots fly closed polylines in environment units; on robot r's segment j (waypoint j -> j+1, the
+last wrapping to 0) the inverse speed alpha_rj [s per unit length] is constant. With the period
+T_r = sum_j alpha_rj L_rj and the per-cycle coverage time tau_r(q) = sum_j alpha_rj l_rj(q) (l_rj(q):
+length of segment j inside the footprint disc of radius rho around q), the stability margin is
+
+    S = min over points of interest q (phi(q) > 0) of  sum_r c_r tau_r(q) / T_r - phi(q).
+
+Maximising S over the speeds is linear-fractional; Charnes-Cooper (y = alpha / T_r, t_r = 1 / T_r)
+turns it into the LP
+
+    maximise s   s.t.  sum_r c_r sum_j l_rj(q) y_rj - s >= phi(q)     for each point of interest q
+                       sum_j L_rj y_rj = 1                             for each robot r
+                       t_r / v_max <= y_rj <= t_r / v_min,  t_r >= 0,  s free.
+
+dS/dp for every waypoint comes from the same solve (envelope theorem): the LP's coefficients depend
+on the waypoints only through l_rj(q) and L_rj, so dS/dp = sum_k lambda_k (d A_k / dp) . x* with the
+optimal primal x* and the row duals lambda. HiGHS (1.16, sense maximise) reports row duals with the
+sign of d(objective)/d(row bound), i.e. lambda_q <= 0 on an active coverage row; with that
+convention dS/dA_kj = -lambda_k x_j (checked against finite differences in tests/test_speed_lp.py).
+
+Pure numpy + HiGHS; no MuJoCo, no casadi.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Sequence
+
+import highspy
+import numpy as np
+
+__all__ = [
+    "DEFAULT_HALF_CHORD_FLOOR",
+    "SpeedLP",
+    "SpeedLPStatus",
+    "SpeedProfile",
+    "benchmark_speed_lp",
+    "chord_length_gradients",
+    "chord_lengths",
+    "solve_speed_lp",
+]
+
+# The chord length 2 sqrt(rho^2 - h^2) has an unbounded derivative as the segment becomes tangent to
+# the disc (h -> rho). In the derivative only, the half chord w is floored at this fraction of rho:
+# |dl/dp| is then at most ~2/DEFAULT_HALF_CHORD_FLOOR (= 200) per unit of waypoint displacement,
+# and the cap is active only within ~rho * floor^2 / 2 (= 0.6e-5 for rho = 0.12) of tangency.
+DEFAULT_HALF_CHORD_FLOOR = 1e-2
+
+
+# --------------------------------------------------------------------------------------------------
+# Chord lengths
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _ChordGeometry:
+    """Geometry of segments a->b against discs (q, rho), per point (m) and segment (S)."""
+
+    length: np.ndarray  # (S,) |b - a|
+    direction: np.ndarray  # (S, 2) unit vector e along the segment (0 for a zero-length segment)
+    along: np.ndarray  # (m, S) s0 = (q - a) . e, arc length from a to the foot of q on the line
+    offset: np.ndarray  # (m, S) h = e x (q - a), signed distance of q from the line
+    half_chord: np.ndarray  # (m, S) w = sqrt(rho^2 - h^2) where the line cuts the disc, else 0
+    start_inside: np.ndarray  # (m, S) bool: the covered piece begins at a (a inside the disc)
+    end_inside: np.ndarray  # (m, S) bool: the covered piece ends at b (b inside the disc)
+    chord: np.ndarray  # (m, S) l, length of the segment inside the disc
+
+    def rows(self, index: np.ndarray) -> "_ChordGeometry":
+        """The same geometry for a subset of the points."""
+        per_point = ("along", "offset", "half_chord", "start_inside", "end_inside", "chord")
+        return dataclasses.replace(self, **{k: getattr(self, k)[index] for k in per_point})
+
+
+def _chord_geometry(starts: np.ndarray, ends: np.ndarray, points: np.ndarray, rho: float) -> _ChordGeometry:
+    # Arc-length form of DESIGN.md's u1,2 = (-B -/+ sqrt(D)) / 2A: the line meets the circle at
+    # s0 -/+ w (sqrt(D) = 2 |d| w), so l = max(0, min(s0 + w, |d|) - max(s0 - w, 0)); D <= 0 <=> w^2 <= 0.
+    # s0 and h are (m x 2) @ (2 x S) products: no (m, S, 2) temporaries.
+    d = ends - starts
+    length = np.hypot(d[:, 0], d[:, 1])
+    moving = length > 0.0
+    e = d / np.where(moving, length, 1.0)[:, None]
+    perp = np.column_stack([-e[:, 1], e[:, 0]])
+    along = points @ e.T - np.einsum("sd,sd->s", starts, e)
+    offset = points @ perp.T - np.einsum("sd,sd->s", starts, perp)
+    w2 = rho * rho - offset * offset
+    cuts = (w2 > 0.0) & moving
+    half = np.sqrt(np.where(cuts, w2, 0.0))
+    hi = np.minimum(along + half, length)
+    lo = np.maximum(along - half, 0.0)
+    return _ChordGeometry(
+        length=length,
+        direction=e,
+        along=along,
+        offset=offset,
+        half_chord=half,
+        start_inside=along - half <= 0.0,
+        end_inside=along + half >= length,
+        chord=np.where(cuts, np.maximum(hi - lo, 0.0), 0.0),
+    )
+
+
+def _check_segments(starts, ends, points, rho) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    starts = _as_finite_array("starts", starts, (None, 2))
+    ends = _as_finite_array("ends", ends, (starts.shape[0], 2))
+    points = _as_finite_array("points", points, (None, 2))
+    return starts, ends, points, _positive("rho", rho)
+
+
+def chord_lengths(starts: np.ndarray, ends: np.ndarray, points: np.ndarray, rho: float) -> np.ndarray:
+    """Length of each segment inside each disc of radius ``rho``.
+
+    Args:
+        starts: (S, 2) segment start points.
+        ends: (S, 2) segment end points.
+        points: (m, 2) disc centres.
+        rho: disc radius, > 0.
+
+    Returns:
+        (m, S) array; 0 where the segment misses the disc or only touches it (tangent).
+    """
+    return _chord_geometry(*_check_segments(starts, ends, points, rho)).chord
+
+
+def _chord_gradients(geo: _ChordGeometry, point: np.ndarray, seg: np.ndarray, rho: float, half_chord_floor: float):
+    """(d l/d start, d l/d end), each (P, 2), for the (point, segment) pairs given by index arrays (P,)."""
+    # l = E n + (1 - E)(s0 + w) - (1 - I)(s0 - w), E = end_inside, I = start_inside, n = |b - a|.
+    # With e along and nu = (-e_y, e_x) across the segment: dn/db = e = -dn/da,
+    # ds0/db = (h/n) nu, ds0/da = -e - (h/n) nu, dw/db = h s0/(n w) nu, dw/da = h (1 - s0/n)/w nu,
+    # which gives dl/da = -I e + c_a nu and dl/db = E e + c_b nu with the scalars below.
+    n = np.where(geo.length > 0.0, geo.length, 1.0)[seg]
+    e = geo.direction[seg]
+    nu = np.column_stack([-e[:, 1], e[:, 0]])
+    covered = geo.chord[point, seg] > 0.0
+    big_e = (covered & geo.end_inside[point, seg]).astype(float)
+    big_i = (covered & geo.start_inside[point, seg]).astype(float)
+    k_s0 = big_i - big_e
+    k_w = np.where(covered, 2.0 - big_e - big_i, 0.0)
+    w = np.maximum(geo.half_chord[point, seg], half_chord_floor * rho)  # the tangent cap
+    h, s0 = geo.offset[point, seg], geo.along[point, seg]
+    c_a = h * (k_w * (1.0 - s0 / n) / w - k_s0 / n)
+    c_b = h * (k_w * s0 / (n * w) + k_s0 / n)
+    return -big_i[:, None] * e + c_a[:, None] * nu, big_e[:, None] * e + c_b[:, None] * nu
+
+
+def chord_length_gradients(
+    starts: np.ndarray,
+    ends: np.ndarray,
+    points: np.ndarray,
+    rho: float,
+    *,
+    half_chord_floor: float = DEFAULT_HALF_CHORD_FLOOR,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Derivatives of :func:`chord_lengths` with respect to the segment's end points.
+
+    Args:
+        starts: (S, 2) segment start points.
+        ends: (S, 2) segment end points.
+        points: (m, 2) disc centres.
+        rho: disc radius, > 0.
+        half_chord_floor: near tangency the derivative grows like 1/w (w the half chord); w is
+            floored at ``half_chord_floor * rho`` in the derivative so it stays finite.
+
+    Returns:
+        (d l / d start, d l / d end), each (m, S, 2). Where l is not differentiable the one-sided
+        value of the current case is returned: 0 where the segment misses or is exactly tangent,
+        the "endpoint inside" branch where an endpoint lies exactly on the circle.
+    """
+    starts, ends, points, rho = _check_segments(starts, ends, points, rho)
+    floor = _positive("half_chord_floor", half_chord_floor)
+    geo = _chord_geometry(starts, ends, points, rho)
+    point, seg = np.nonzero(geo.chord > 0.0)  # elsewhere l = 0 on an open set (or tangent): 0
+    d_start = np.zeros(geo.chord.shape + (2,))
+    d_end = np.zeros_like(d_start)
+    d_start[point, seg], d_end[point, seg] = _chord_gradients(geo, point, seg, rho, floor)
+    return d_start, d_end
+
+
+# --------------------------------------------------------------------------------------------------
+# Results
+# --------------------------------------------------------------------------------------------------
+class SpeedLPStatus(str, enum.Enum):
+    """Outcome of a speed-LP solve; compares equal to its string value."""
+
+    OPTIMAL = "optimal"
+    NO_POINTS_OF_INTEREST = "no_points_of_interest"  # no phi > 0: every speed profile is stable
+    FAILED = "failed"  # the solver did not reach an optimum (see SpeedProfile.solver_status)
+
+
+@dataclass(frozen=True)
+class SpeedProfile:
+    """Optimal speeds, margin and margin gradient for one field; arrays are read-only.
+
+    Attributes:
+        inverse_speeds: per robot, (n_r,) alpha_rj in s per unit length on segment j -> j+1.
+        periods: (N,) T_r = sum_j alpha_rj L_rj in s. Of the optimal profiles (y fixes alpha only up
+            to a common factor per robot within the speed bounds) the shortest period is reported.
+        margin: S = s*, the stability margin in phi units per s; +inf without points of interest,
+            nan when the solve failed.
+        coverage_times: (N, m) tau_r(q) in s per cycle, for every point passed in (phi > 0 or not).
+        margin_gradients: per robot, (n_r, 2) dS/dp_i^r from the LP duals (zeros when the gradients
+            were not requested or there is no point of interest; nan when the solve failed).
+        status: SpeedLPStatus.
+        solver_status: HiGHS's model status string, for the log.
+        critical_points: indices into the points passed in whose constraint has a nonzero dual:
+            the points that pin the margin.
+        degenerate: the optimal basis is primal or dual degenerate, so S may have a kink here and
+            the gradient is the current basis's one-sided value (paper Remark III.1).
+        simplex_iterations: HiGHS simplex iterations of this solve (small after a warm start).
+    """
+
+    inverse_speeds: tuple[np.ndarray, ...]
+    periods: np.ndarray
+    margin: float
+    coverage_times: np.ndarray
+    margin_gradients: tuple[np.ndarray, ...]
+    status: SpeedLPStatus
+    solver_status: str
+    critical_points: np.ndarray
+    degenerate: bool
+    simplex_iterations: int
+
+    @property
+    def ok(self) -> bool:
+        """True when the speeds are the LP optimum (or no point of interest needs them)."""
+        return self.status is not SpeedLPStatus.FAILED
+
+    def speeds(self, robot: int) -> np.ndarray:
+        """(n_r,) speed on each segment of ``robot``'s path, in environment units per s."""
+        if not 0 <= robot < len(self.inverse_speeds):
+            raise ValueError(f"robot must be in [0, {len(self.inverse_speeds)}), got {robot}")
+        return 1.0 / self.inverse_speeds[robot]
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a)
+    a.setflags(write=False)
+    return a
+
+
+# --------------------------------------------------------------------------------------------------
+# Input checks
+# --------------------------------------------------------------------------------------------------
+def _as_finite_array(name: str, value, shape: tuple) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric array: {exc}") from None
+    if a.ndim != len(shape) or any(want is not None and got != want for got, want in zip(a.shape, shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite (no NaN or inf)")
+    return a
+
+
+def _positive(name: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
+    if not (math.isfinite(v) and v > 0.0):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """Validated inputs, flattened: segments of all robots one after another."""
+
+    starts: np.ndarray  # (S, 2)
+    ends: np.ndarray  # (S, 2)
+    sizes: tuple[int, ...]  # n_r
+    offsets: np.ndarray  # (N + 1,) segment index where robot r begins
+    next_waypoint: np.ndarray  # (S,) flat index of the waypoint segment s ends at
+    poi: np.ndarray  # (m, 2)
+    phi: np.ndarray  # (m,)
+
+
+def _problem(waypoints: Sequence[np.ndarray], poi, phi) -> _Problem:
+    if isinstance(waypoints, np.ndarray) and waypoints.ndim == 3:
+        waypoints = list(waypoints)  # (N, n, 2) is accepted as N paths of n waypoints
+    try:
+        paths = list(waypoints)
+    except TypeError:
+        raise ValueError("waypoints must be a sequence of (n_r, 2) arrays, one per robot") from None
+    if not paths:
+        raise ValueError("waypoints must hold at least one robot's path")
+    arrays = []
+    for r, p in enumerate(paths):
+        a = _as_finite_array(f"waypoints[{r}]", p, (None, 2))
+        if a.shape[0] < 2:
+            raise ValueError(f"waypoints[{r}] needs at least 2 waypoints for a closed path, got {a.shape[0]}")
+        arrays.append(a)
+    starts = np.concatenate(arrays)
+    ends = np.concatenate([np.roll(a, -1, axis=0) for a in arrays])  # closed: last segment wraps to 0
+    sizes = tuple(a.shape[0] for a in arrays)
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    seg_len = np.hypot(*(ends - starts).T)
+    for r in range(len(sizes)):
+        if not seg_len[offsets[r] : offsets[r + 1]].sum() > 0.0:
+            raise ValueError(f"waypoints[{r}] is a path of zero length: its period is undefined")
+    poi = _as_finite_array("poi", poi, (None, 2))
+    phi = _as_finite_array("phi", phi, (poi.shape[0],))
+    index = np.arange(offsets[-1])
+    next_waypoint = np.where(index + 1 == np.repeat(offsets[1:], sizes), np.repeat(offsets[:-1], sizes), index + 1)
+    return _Problem(starts, ends, sizes, offsets, next_waypoint, poi, phi)
+
+
+# --------------------------------------------------------------------------------------------------
+# The LP
+# --------------------------------------------------------------------------------------------------
+_INF = highspy.kHighsInf
+
+
+def _new_highs():
+    """A HiGHS instance with all output off.
+
+    highspy.Highs's own constructor enables its callbacks, which prints the version banner on
+    stdout before output_flag can be set (it would corrupt `mjtestbed bench --json`); the bare
+    binding it derives from has the same solver methods and prints nothing.
+    """
+    core = getattr(getattr(highspy, "_core", None), "_Highs", None)
+    h = core() if core is not None else highspy.Highs()
+    h.setOptionValue("output_flag", False)
+    return h
+_OPTIMAL = highspy.HighsModelStatus.kOptimal
+
+
+class SpeedLP:
+    """The speed LP with one persistent HiGHS instance.
+
+    Columns: y (all robots' segments, robot by robot), t (N), s. Rows: one coverage row per point
+    passed in (a free row where phi <= 0, so the LP keeps its size while the set of points of
+    interest changes), one period row per robot, then y - t/v_max >= 0 and y - t/v_min <= 0 per
+    segment. A re-solve of the same sizes starts from the previous optimal basis. Keep one instance
+    per field (each robot's estimate and the truth) so that each warm-starts from its own last solve.
+    """
+
+    def __init__(
+        self,
+        *,
+        rho: float,
+        consumption_rate: float | np.ndarray,
+        v_min: float,
+        v_max: float,
+        half_chord_floor: float = DEFAULT_HALF_CHORD_FLOOR,
+        warm_start: bool = True,
+        iteration_limit: int | None = None,
+    ):
+        """
+        Args:
+            rho: footprint radius, environment units, > 0.
+            consumption_rate: c, scalar or (N,) per robot, phi units per s while covering, > 0.
+            v_min, v_max: speed bounds, environment units per s, 0 < v_min < v_max.
+            half_chord_floor: tangent cap of the chord derivative (see chord_length_gradients).
+            warm_start: start each re-solve of the same sizes from the previous optimal basis.
+            iteration_limit: optional cap on simplex iterations (a real-time guard); a solve that
+                hits it is reported as FAILED.
+        """
+        self.rho = _positive("rho", rho)
+        c = np.asarray(consumption_rate, dtype=float)
+        if c.ndim > 1 or not np.all(np.isfinite(c)) or not np.all(c > 0.0):
+            raise ValueError(f"consumption_rate must be a positive scalar or (N,) array, got {consumption_rate!r}")
+        self.consumption_rate = c
+        self.v_min = _positive("v_min", v_min)
+        self.v_max = _positive("v_max", v_max)
+        if not self.v_min < self.v_max:
+            raise ValueError(f"v_min must be below v_max, got v_min={v_min}, v_max={v_max}")
+        self.half_chord_floor = _positive("half_chord_floor", half_chord_floor)
+        if iteration_limit is not None and (int(iteration_limit) != iteration_limit or iteration_limit < 0):
+            raise ValueError(f"iteration_limit must be a non-negative integer or None, got {iteration_limit!r}")
+        self.warm_start = bool(warm_start)
+        self._highs = _new_highs()
+        # A ~140-row LP: presolve costs more than it saves, and it would drop a supplied basis.
+        self._highs.setOptionValue("presolve", "off")
+        # Primal simplex: ~25% faster than the default dual here, cold and warm (BENCHMARKS.md).
+        self._highs.setOptionValue("simplex_strategy", 4)
+        if iteration_limit is not None:
+            self._highs.setOptionValue("simplex_iteration_limit", int(iteration_limit))
+        self._basis = None
+        self._shape: tuple | None = None
+
+    # -- public ----------------------------------------------------------------------------------
+    def solve(
+        self, waypoints: Sequence[np.ndarray], poi: np.ndarray, phi: np.ndarray, *, gradients: bool = True
+    ) -> SpeedProfile:
+        """Optimal speed profile for the field ``phi`` on the points ``poi``.
+
+        Args:
+            waypoints: N arrays (n_r, 2), closed paths in environment units (segment j is waypoint
+                j -> j+1, the last one wraps to 0). An (N, n, 2) array is accepted too.
+            poi: (m, 2) points; only those with phi > 0 are points of interest (constraints).
+            phi: (m,) growth rates at ``poi``.
+            gradients: also compute dS/dp for every waypoint (the envelope theorem, no extra solve).
+        """
+        prob = _problem(waypoints, poi, phi)
+        c_seg = self._segment_consumption(prob)
+        geo = _chord_geometry(prob.starts, prob.ends, prob.poi, self.rho)
+        active = prob.phi > 0.0
+        if not active.any():
+            return self._without_points_of_interest(prob, geo)
+        y, row_dual, status, iters, degenerate = self._run(prob, geo, c_seg, active)
+        if status != _OPTIMAL:
+            return self._failed(prob, geo, status, iters)
+        alpha, periods = self._inverse_speeds(prob, geo, y)
+        tau = self._coverage_times(prob, geo, alpha)
+        ratio = tau / periods[:, None]  # tau_r / T_r, invariant to the choice of period
+        slack = np.einsum("r,rm->m", self._robot_consumption(prob), ratio) - prob.phi
+        margin = float(slack[active].min())  # the margin of the speeds returned, = s* to round-off
+        cover_dual = row_dual[: prob.poi.shape[0]]
+        if gradients:
+            grads = self._margin_gradients(prob, geo, c_seg, y, row_dual)
+        else:
+            grads = [np.zeros((n, 2)) for n in prob.sizes]
+        return self._profile(
+            prob, alpha, periods, tau, margin, grads, SpeedLPStatus.OPTIMAL,
+            solver_status=self._highs.modelStatusToString(status),
+            critical_points=np.flatnonzero(cover_dual != 0.0),
+            degenerate=degenerate,
+            simplex_iterations=iters,
+        )  # fmt: skip
+
+    # -- LP assembly and solve ---------------------------------------------------------------------
+    def _robot_consumption(self, prob: _Problem) -> np.ndarray:
+        n_rob = len(prob.sizes)
+        c = self.consumption_rate
+        if c.ndim == 1 and c.shape[0] != n_rob:
+            raise ValueError(f"consumption_rate has {c.shape[0]} entries but there are {n_rob} robots")
+        return np.broadcast_to(c, (n_rob,)).astype(float)
+
+    def _segment_consumption(self, prob: _Problem) -> np.ndarray:
+        return np.repeat(self._robot_consumption(prob), prob.sizes)
+
+    def _matrix(self, prob: _Problem, geo: _ChordGeometry, c_seg: np.ndarray):
+        """Column-wise (CSC) constraint matrix in the shifted variables u = y - t/v_max (see _run).
+
+        Assembled densely and then compressed: a ~140 x 91 matrix, cheaper than building CSC by hand.
+        """
+        m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
+        robot = np.repeat(np.arange(n_rob), prob.sizes)
+        seg = np.arange(n_seg)
+        cover = geo.chord * c_seg  # (m, S): c_r l_rj(q)
+        a = np.zeros((n_seg + n_rob + 1, m + n_rob + n_seg))  # transposed: one row per LP column
+        a[:n_seg, :m] = cover.T
+        a[n_seg : n_seg + n_rob, :m] = np.add.reduceat(cover, prob.offsets[:-1], axis=1).T / self.v_max
+        a[-1, :m] = -1.0
+        a[seg, m + robot] = geo.length
+        a[n_seg + np.arange(n_rob), m + np.arange(n_rob)] = np.add.reduceat(geo.length, prob.offsets[:-1]) / self.v_max
+        a[seg, m + n_rob + seg] = 1.0
+        a[n_seg + robot, m + n_rob + seg] = -(1.0 / self.v_min - 1.0 / self.v_max)
+        col, row = np.nonzero(a)  # the nonzeros in column-major order
+        start = np.searchsorted(col, np.arange(a.shape[0] + 1)).astype(np.int32)
+        return (a.shape[1], a.shape[0]), start, row.astype(np.int32), a[col, row]
+
+    def _run(self, prob: _Problem, geo: _ChordGeometry, c_seg: np.ndarray, active: np.ndarray):
+        """Solve; returns (y, row duals, model status, iterations, degenerate).
+
+        The lower speed bound is a column bound after the shift y = u + t/v_max, u >= 0, which
+        saves one row per segment (y - t/v_max >= 0). The rows are the LP of the module docstring:
+        coverage (m), period (N), and the upper speed bound u - (1/v_min - 1/v_max) t <= 0 (S); the
+        coefficients of t in the first two blocks are those of y times 1/v_max, so the envelope
+        formula in y is unchanged (d A . x = d l . y).
+        """
+        (n_row, n_col), start, index, value = self._matrix(prob, geo, c_seg)
+        m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
+        cost = np.zeros(n_col)
+        cost[-1] = 1.0
+        col_lower = np.zeros(n_col)
+        col_lower[-1] = -_INF
+        col_upper = np.full(n_col, _INF)
+        row_lower = np.concatenate([np.where(active, prob.phi, -_INF), np.ones(n_rob), np.full(n_seg, -_INF)])
+        row_upper = np.concatenate([np.full(m, _INF), np.ones(n_rob), np.zeros(n_seg)])
+        h = self._highs
+        h.passModel(
+            n_col, n_row, len(value), int(highspy.MatrixFormat.kColwise), int(highspy.ObjSense.kMaximize), 0.0,
+            cost, col_lower, col_upper, row_lower, row_upper, start, index, value,
+            np.zeros(n_col, dtype=np.int32),  # integrality: all continuous
+        )  # fmt: skip
+        shape = (m, prob.sizes)
+        if self.warm_start and self._basis is not None and self._shape == shape:
+            h.setBasis(self._basis)
+        h.run()
+        status = h.getModelStatus()
+        iters = int(h.getInfo().simplex_iteration_count)
+        if status != _OPTIMAL:
+            self._basis, self._shape = None, None
+            return None, None, status, iters, True
+        sol = h.getSolution()
+        self._basis, self._shape = h.getBasis(), shape
+        x = np.asarray(sol.col_value)
+        row_dual = np.asarray(sol.row_dual)
+        degenerate = _is_degenerate(
+            np.concatenate([x, sol.row_value]), np.concatenate([sol.col_dual, row_dual]),
+            np.concatenate([col_lower, row_lower]), np.concatenate([col_upper, row_upper]), n_col,
+        )  # fmt: skip
+        y = x[:n_seg] + np.repeat(x[n_seg : n_seg + n_rob], prob.sizes) / self.v_max
+        return y, row_dual, status, iters, degenerate
+
+    # -- post-processing -----------------------------------------------------------------------------
+    @staticmethod
+    def _split(prob: _Problem, flat: np.ndarray) -> list[np.ndarray]:
+        return [flat[prob.offsets[r] : prob.offsets[r + 1]] for r in range(len(prob.sizes))]
+
+    def _inverse_speeds(self, prob: _Problem, geo: _ChordGeometry, y: np.ndarray):
+        # y fixes alpha = y / t_r only up to t_r in [v_min max y, v_max min y]; take the largest t_r,
+        # the shortest period (the fastest profile with the same margin). Zero-length segments
+        # carry no time and are left out of that choice.
+        alphas, periods = [], []
+        for yr, lr in zip(self._split(prob, y), self._split(prob, geo.length)):
+            moving = lr > 0.0
+            t_r = self.v_max * yr[moving].min()
+            a = np.clip(yr / t_r, 1.0 / self.v_max, 1.0 / self.v_min)
+            a[~moving] = 1.0 / self.v_max
+            alphas.append(a)
+            periods.append(float(a @ lr))
+        return np.concatenate(alphas), np.asarray(periods)
+
+    def _coverage_times(self, prob: _Problem, geo: _ChordGeometry, alpha: np.ndarray) -> np.ndarray:
+        weighted = geo.chord * alpha  # (m, S) time spent in each disc on each segment
+        return np.add.reduceat(weighted, prob.offsets[:-1], axis=1).T
+
+    def _margin_gradients(self, prob, geo, c_seg, y, row_dual) -> list[np.ndarray]:
+        m = prob.poi.shape[0]
+        lam = row_dual[:m]
+        mu = row_dual[m : m + len(prob.sizes)]
+        # Envelope theorem with HiGHS's (maximise) convention: dS/dA_kj = -dual_k x_j. Only the
+        # covered (point, segment) pairs of rows with a nonzero dual contribute.
+        point, seg = np.nonzero((lam != 0.0)[:, None] & (geo.chord > 0.0))
+        d_start, d_end = _chord_gradients(geo, point, seg, self.rho, self.half_chord_floor)
+        weight = (-lam[point] * c_seg[seg] * y[seg])[:, None]
+        # Period rows: L = |b - a|, dL/db = e = -dL/da.
+        robot = np.repeat(np.arange(len(prob.sizes)), prob.sizes)
+        d_len = (-mu[robot] * y)[:, None] * geo.direction
+        # Segment s runs from waypoint s to waypoint prob.next_waypoint[s] (flat indices).
+        n_wp = prob.starts.shape[0]
+        index = np.concatenate([seg, prob.next_waypoint[seg], np.arange(n_wp), prob.next_waypoint])
+        contrib = np.concatenate([weight * d_start, weight * d_end, -d_len, d_len])
+        grad = np.column_stack([np.bincount(index, contrib[:, k], minlength=n_wp) for k in range(2)])
+        return self._split(prob, grad)
+
+    def _uniform(self, prob: _Problem, geo: _ChordGeometry):
+        alpha = np.full(prob.starts.shape[0], 1.0 / self.v_max)
+        periods = np.array([lr.sum() / self.v_max for lr in self._split(prob, geo.length)])
+        return alpha, periods, self._coverage_times(prob, geo, alpha)
+
+    def _profile(self, prob, alpha, periods, tau, margin, grads, status, **diagnostics) -> SpeedProfile:
+        return SpeedProfile(
+            inverse_speeds=tuple(_frozen(a) for a in self._split(prob, alpha)),
+            periods=_frozen(periods),
+            margin=margin,
+            coverage_times=_frozen(tau),
+            margin_gradients=tuple(_frozen(g) for g in grads),
+            status=status,
+            **{"solver_status": "", "critical_points": np.zeros(0, dtype=int), "degenerate": False,
+               "simplex_iterations": 0, **diagnostics},
+        )  # fmt: skip
+
+    def _without_points_of_interest(self, prob: _Problem, geo: _ChordGeometry) -> SpeedProfile:
+        # Nothing to sense: S = -max over an empty set = +inf; fly the shortest period.
+        alpha, periods, tau = self._uniform(prob, geo)
+        grads = [np.zeros((n, 2)) for n in prob.sizes]
+        return self._profile(prob, alpha, periods, tau, math.inf, grads, SpeedLPStatus.NO_POINTS_OF_INTEREST)
+
+    def _failed(self, prob: _Problem, geo: _ChordGeometry, status, iters: int) -> SpeedProfile:
+        # A flyable fallback (v_max everywhere), but margin and gradients nan: no silent wrong number.
+        text = self._highs.modelStatusToString(status)
+        warnings.warn(f"speed LP not solved ({text}); falling back to v_max everywhere", RuntimeWarning, stacklevel=3)
+        alpha, periods, tau = self._uniform(prob, geo)
+        grads = [np.full((n, 2), np.nan) for n in prob.sizes]
+        return self._profile(
+            prob, alpha, periods, tau, math.nan, grads, SpeedLPStatus.FAILED,
+            solver_status=text, degenerate=True, simplex_iterations=iters,
+        )  # fmt: skip
+
+
+def _is_degenerate(values, duals, lower, upper, n_col: int, tol: float = 1e-9) -> bool:
+    """Whether the optimal vertex is primal or dual degenerate (arrays over columns then rows).
+
+    A basis has exactly n_col nonbasic entries, each on a bound with (generically) a nonzero dual.
+    More than n_col entries on a bound: a basic one sits on a bound too (primal degenerate, several
+    duals are optimal). Fewer than n_col nonzero duals: a nonbasic one has a zero dual (dual
+    degenerate, several primals are optimal). Either way S may have a kink at this point.
+    """
+    scale = tol * (1.0 + np.abs(values))
+    on_bound = (np.abs(values - lower) <= scale) | (np.abs(upper - values) <= scale)
+    return int(on_bound.sum()) != n_col or int((np.abs(duals) > tol).sum()) != n_col
+
+
+def solve_speed_lp(
+    waypoints: Sequence[np.ndarray],
+    poi: np.ndarray,
+    phi: np.ndarray,
+    *,
+    rho: float,
+    consumption_rate: float | np.ndarray,
+    v_min: float,
+    v_max: float,
+    gradients: bool = True,
+) -> SpeedProfile:
+    """One-shot :meth:`SpeedLP.solve` (a fresh HiGHS instance, cold start). Shapes as there."""
+    lp = SpeedLP(rho=rho, consumption_rate=consumption_rate, v_min=v_min, v_max=v_max)
+    return lp.solve(waypoints, poi, phi, gradients=gradients)
+
+
+# --------------------------------------------------------------------------------------------------
+# Benchmark
+# --------------------------------------------------------------------------------------------------
+def _zigzag_paths(n_robots: int, n_waypoints: int) -> list[np.ndarray]:
+    """Closed zig-zags, one horizontal band of Q per robot (a stand-in for the paper's Fig. 3)."""
+    paths = []
+    half = n_waypoints // 2
+    for r in range(n_robots):
+        lo, hi = r / n_robots + 0.05, (r + 1) / n_robots - 0.05
+        x_out = np.linspace(0.05, 0.95, half)
+        y_out = np.where(np.arange(half) % 2 == 0, lo, lo + 0.6 * (hi - lo))
+        x_back = np.linspace(0.95, 0.05, n_waypoints - half)
+        y_back = np.full(n_waypoints - half, hi)
+        paths.append(np.column_stack([np.concatenate([x_out, x_back]), np.concatenate([y_out, y_back])]))
+    return paths
+
+
+def benchmark_speed_lp(
+    *, n_robots: int = 2, n_waypoints: int = 44, n_poi: int = 52, repeats: int = 50, seed: int = 0
+) -> dict:
+    """Median wall times in ms of the speed LP on a paper-sized instance.
+
+    ``cold_ms``: a fresh SpeedLP (new HiGHS instance) solving without gradients; ``warm_ms``: a
+    re-solve on the same instance after every waypoint moved ~1e-3 (one outer-loop step);
+    ``warm_nowarm_ms``: the same re-solve with the warm start off (is the basis worth keeping?);
+    ``warm_with_gradients_ms``: the warm re-solve including dS/dp; ``gradient_ms``: dS/dp alone;
+    ``chord_ms``: the chord-length matrix alone; the median simplex iterations of cold and warm.
+    """
+    rng = np.random.default_rng(seed)
+    grid = (np.arange(10) + 0.5) / 10.0
+    cells = np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2)
+    poi = cells[rng.choice(len(cells), size=min(n_poi, len(cells)), replace=False)]
+    phi = rng.uniform(0.5, 1.5, len(poi))
+    kw = dict(rho=0.12, consumption_rate=60.0, v_min=0.05, v_max=0.5)
+    base = _zigzag_paths(n_robots, n_waypoints)
+
+    def moved():
+        return [p + rng.normal(scale=1e-3, size=p.shape) for p in base]
+
+    def timed(fn):
+        t0 = time.perf_counter()
+        out = fn()
+        return (time.perf_counter() - t0) * 1e3, out
+
+    cold, cold_it = [], []
+    for _ in range(repeats):
+        wps = moved()
+        ms, prof = timed(lambda: SpeedLP(**kw).solve(wps, poi, phi, gradients=False))
+        cold.append(ms)
+        cold_it.append(prof.simplex_iterations)
+    results = {}
+    for name, warm, grads in (("warm_ms", True, False), ("warm_nowarm_ms", False, False), ("warm_with_gradients_ms", True, True)):
+        lp = SpeedLP(**kw, warm_start=warm)
+        lp.solve(base, poi, phi, gradients=grads)
+        times, its = [], []
+        for _ in range(repeats):
+            wps = moved()
+            ms, prof = timed(lambda: lp.solve(wps, poi, phi, gradients=grads))
+            times.append(ms)
+            its.append(prof.simplex_iterations)
+        results[name] = float(np.median(times))
+        if name == "warm_ms":
+            results["warm_iterations"] = float(np.median(its))
+    # The gradient step alone, on the last warm solution.
+    lp = SpeedLP(**kw)
+    prob = _problem(base, poi, phi)
+    geo = _chord_geometry(prob.starts, prob.ends, prob.poi, lp.rho)
+    c_seg = lp._segment_consumption(prob)
+    y, row_dual, *_ = lp._run(prob, geo, c_seg, prob.phi > 0)
+    grad_t = [timed(lambda: lp._margin_gradients(prob, geo, c_seg, y, row_dual))[0] for _ in range(repeats)]
+    chord_t = [timed(lambda: _chord_geometry(prob.starts, prob.ends, prob.poi, lp.rho))[0] for _ in range(repeats)]
+    return {
+        "cold_ms": float(np.median(cold)),
+        "cold_iterations": float(np.median(cold_it)),
+        **results,
+        "gradient_ms": float(np.median(grad_t)),
+        "chord_ms": float(np.median(chord_t)),
+        "n_robots": n_robots,
+        "n_waypoints": n_waypoints,
+        "n_poi": int(len(poi)),
+    }
