@@ -8,6 +8,7 @@ metrics are written. ``KinematicFleet`` is the paper's simulation: points moving
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import logging
 import math
@@ -155,9 +156,11 @@ class Run:
     """One scenario run into one run directory."""
 
     def __init__(self, scenario: Scenario, out: Path, *, fleet_factory: Callable | None = None,
-                 on_progress: Callable[[Progress], None] | None = None, recorder=None):
+                 on_progress: Callable[[Progress], None] | None = None, recorder_factory: Callable | None = None):
         self.scenario = scenario
-        self.recorder = recorder  # a mjtestbed.recording.RunRecorder, or None
+        # recorder_factory(run) -> a context-managed mjtestbed.recording.RunRecorder, opened inside the run dir
+        self._recorder_factory = recorder_factory
+        self.recorder = None
         self.out = Path(out)
         self.on_progress = on_progress or (lambda progress: None)
         self.field = true_field(scenario)
@@ -227,10 +230,13 @@ class Run:
         scenario = self.scenario
         self.wall_start = wallclock.perf_counter()
         status, error = Status.COMPLETED, None
-        with RunDirectory(self.out, scenario_toml=to_toml(scenario)) as self.rundir:
+        with contextlib.ExitStack() as stack:
+            self.rundir = stack.enter_context(RunDirectory(self.out, scenario_toml=to_toml(scenario)))
             self.rundir.set_points_of_interest(self.poi, self.phi)
             self._write_summary(Status.COMPLETED, None, running=True)
             try:
+                if self._recorder_factory is not None:
+                    self.recorder = stack.enter_context(self._recorder_factory(self))
                 self._learning()
                 self._shaping()
             except KeyboardInterrupt:
@@ -300,6 +306,8 @@ class Run:
             "wall_time": wallclock.perf_counter() - self.wall_start,
             "iterations": dict(self.iterations),
             "final": {name: self.last_metrics.get(name) for name in METRIC_NAMES},
+            # the path periods T_r (s) of the true speed LP at the last iteration
+            "periods": None if self.metrics.true_profile is None else self.metrics.true_profile.periods.tolist(),
             "warnings": self.warnings[-50:],
             "warning_count": len(self.warnings),
             "versions": versions(),

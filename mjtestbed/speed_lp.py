@@ -16,9 +16,10 @@ turns it into the LP
 
 dS/dp for every waypoint comes from the same solve (envelope theorem): the LP's coefficients depend
 on the waypoints only through l_rj(q) and L_rj, so dS/dp = sum_k lambda_k (d A_k / dp) . x* with the
-optimal primal x* and the row duals lambda. HiGHS (1.16, sense maximise) reports row duals with the
-sign of d(objective)/d(row bound), i.e. lambda_q <= 0 on an active coverage row; with that
-convention dS/dA_kj = -lambda_k x_j (checked against finite differences in tests/test_speed_lp.py).
+optimal primal x* and the row duals lambda. HiGHS (1.16, sense maximise) reports each row dual as
+d(objective)/d(row bound): lambda_q = dS/dphi(q) <= 0 on an active coverage row, and the period
+row's dual is dS/d(rhs). So the Lagrangian is S = s - sum_k lambda_k (A_k x - b_k) and
+dS/dA_kj = -lambda_k x_j (checked against finite differences in tests/test_speed_lp.py).
 
 Pure numpy + HiGHS; no MuJoCo, no casadi.
 """
@@ -328,17 +329,19 @@ def _new_highs():
     h = core() if core is not None else highspy.Highs()
     h.setOptionValue("output_flag", False)
     return h
+
+
 _OPTIMAL = highspy.HighsModelStatus.kOptimal
 
 
 class SpeedLP:
     """The speed LP with one persistent HiGHS instance.
 
-    Columns: y (all robots' segments, robot by robot), t (N), s. Rows: one coverage row per point
-    passed in (a free row where phi <= 0, so the LP keeps its size while the set of points of
-    interest changes), one period row per robot, then y - t/v_max >= 0 and y - t/v_min <= 0 per
-    segment. A re-solve of the same sizes starts from the previous optimal basis. Keep one instance
-    per field (each robot's estimate and the truth) so that each warm-starts from its own last solve.
+    Columns: u = y - t/v_max (all robots' segments, robot by robot), t (N), s. Rows: one coverage
+    row per point passed in (a free row where phi <= 0, so the LP keeps its size while the set of
+    points of interest changes), one period row per robot, one upper speed bound per segment (see
+    _run). A re-solve of the same sizes starts from the previous optimal basis. Keep one instance per
+    field (each robot's estimate and the truth) so that each warm-starts from its own last solve.
     """
 
     def __init__(

@@ -1,0 +1,85 @@
+"""Run a scenario end to end: the fleet for its mode, the progress bar, the recording, the pictures."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from pathlib import Path
+
+from mjtestbed.loop import KinematicFleet, Progress, Run
+from mjtestbed.metrics import METRIC_NAMES
+from mjtestbed.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+
+class _ProgressBar:
+    """A tqdm bar per phase showing iteration, sim time and real-time factor."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self._bar = None
+        self._phase = None
+
+    def __call__(self, progress: Progress) -> None:
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+
+        if progress.phase != self._phase:
+            self.close()
+            self._phase = progress.phase
+            # disable=None: no bar when stderr is not a terminal (CI logs, pipes)
+            self._bar = tqdm(total=progress.total_iterations or None, desc=progress.phase.value, unit="it",
+                             file=sys.stderr, dynamic_ncols=True, leave=True, disable=None, mininterval=0.25)
+        self._bar.n = progress.iteration
+        margin = progress.metrics.get("stability_margin", float("nan"))
+        self._bar.set_postfix_str(f"t={progress.sim_time:7.1f}s rtf={progress.real_time_factor:5.1f}x S={margin:+.1f}",
+                                  refresh=False)
+        self._bar.refresh()
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+def fleet_factory(scenario: Scenario):
+    """The fleet for the scenario's mode: a callable (paths, learning_speed, frame) -> Fleet."""
+    if scenario.mode == "kinematic":
+        return lambda paths, speed, frame: KinematicFleet(paths, speed, frame)
+    from mjtestbed.physics import PhysicsFleet
+
+    return lambda paths, speed, frame: PhysicsFleet(scenario, paths, speed, frame)
+
+
+def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool = True, render: bool = True,
+                 record: bool = True) -> dict:
+    """Run ``scenario`` into the new run directory ``out``; returns summary.json's content."""
+    from mjtestbed.recording import RunRecorder
+
+    out = Path(out)
+    bar = _ProgressBar(progress)
+
+    def recorder(run: Run) -> RunRecorder:
+        return RunRecorder(out / "recording.rrd", n_robots=scenario.robots.count, frame=run.frame, poi=run.poi,
+                           footprint_radius=scenario.sensor.consume_radius, metric_names=METRIC_NAMES)
+
+    run = Run(scenario, out, fleet_factory=fleet_factory(scenario), on_progress=bar,
+              recorder_factory=recorder if record else None)
+    try:
+        summary = run.execute()
+    finally:
+        bar.close()
+    if render and summary["status"] != "failed":
+        render_run(out, iterations=None)
+    return summary
+
+
+def render_run(run_dir: os.PathLike, *, iterations=None) -> None:
+    """Figs. 4-11 from metrics.csv (and, once the renderer exists, the Fig. 12 snapshots)."""
+    from mjtestbed.figures import plot_figures
+
+    run_dir = Path(run_dir)
+    plot_figures(run_dir)

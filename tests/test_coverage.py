@@ -1,0 +1,105 @@
+"""Voronoi moments against exact polygon integrals and finite differences."""
+
+import numpy as np
+import pytest
+
+from mjtestbed.coverage import QuadratureGrid, basis_moments, cost
+from mjtestbed.field import Basis
+
+
+def clip_half_plane(polygon, normal, offset):
+    """Sutherland-Hodgman: keep the part of polygon (k, 2) where normal . x <= offset."""
+    out = []
+    for i in range(len(polygon)):
+        a, b = polygon[i], polygon[(i + 1) % len(polygon)]
+        da, db = normal @ a - offset, normal @ b - offset
+        if da <= 0:
+            out.append(a)
+        if da * db < 0:
+            out.append(a + da / (da - db) * (b - a))
+    return np.array(out)
+
+
+def exact_voronoi_cell(points, i):
+    cell = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    for j, p in enumerate(points):
+        if j != i:
+            # |q - p_i| <= |q - p_j|  <=>  2 (p_j - p_i) . q <= |p_j|^2 - |p_i|^2
+            cell = clip_half_plane(cell, 2 * (p - points[i]), p @ p - points[i] @ points[i])
+    return cell
+
+
+def polygon_area_centroid(polygon):
+    x, y = polygon[:, 0], polygon[:, 1]
+    cross = x * np.roll(y, -1) - np.roll(x, -1) * y
+    area = cross.sum() / 2
+    centroid = np.array([((x + np.roll(x, -1)) * cross).sum(), ((y + np.roll(y, -1)) * cross).sum()]) / (6 * area)
+    return area, centroid
+
+
+def constant_basis():
+    # one basis function that is 1 everywhere on Q: a huge-sigma Gaussian, renormalised
+    sigma = 1e3
+    return Basis(centres=np.array([[0.5, 0.5]]), sigma=sigma, rho_trunc=10.0), 2 * np.pi * sigma**2
+
+
+def test_moments_match_exact_voronoi_polygons_for_a_constant_field():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(0.05, 0.95, size=(12, 2))
+    basis, scale = constant_basis()
+    grid = QuadratureGrid.build(basis, 400)
+    w_s = 150.0
+    moments = basis_moments(grid, points, sensing_weight=w_s)
+    mass, centroid = moments.centroids(np.array([scale]))  # phi = 1
+    for i in range(len(points)):
+        area, exact_centroid = polygon_area_centroid(exact_voronoi_cell(points, i))
+        assert mass[i] == pytest.approx(w_s * area, rel=0.02, abs=w_s * 2e-4)
+        assert np.linalg.norm(centroid[i] - exact_centroid) < 3e-3
+    assert mass.sum() == pytest.approx(w_s, rel=1e-6)  # the cells tile Q (phi = 1 to within 1e-7)
+
+
+def test_cost_gradient_is_minus_mass_times_centroid_error():
+    """dH/dp_i = -M_i (C_i - p_i) - alpha_i (the paper, from [1]); checked by central differences."""
+    rng = np.random.default_rng(1)
+    basis = Basis(centres=rng.uniform(0.2, 0.8, size=(4, 2)), sigma=0.2, rho_trunc=0.5)
+    a = np.array([10.0, 5.0, 0.0, 20.0])
+    path = rng.uniform(0.1, 0.9, size=(6, 2))
+    grid = QuadratureGrid.build(basis, 300)
+
+    def H(p):
+        return cost(basis_moments(grid, p, sensing_weight=150.0), [p], a, neighbour_weight=6.0)
+
+    moments = basis_moments(grid, path, sensing_weight=150.0)
+    mass, centroid = moments.centroids(a)
+    alpha = 6.0 * (np.roll(path, -1, 0) + np.roll(path, 1, 0) - 2 * path)
+    analytic = -mass[:, None] * (centroid - path) - alpha
+    h = 2e-3
+    for i in range(len(path)):
+        for k in range(2):
+            plus, minus = path.copy(), path.copy()
+            plus[i, k] += h
+            minus[i, k] -= h
+            numeric = (H(plus) - H(minus)) / (2 * h)
+            assert numeric == pytest.approx(analytic[i, k], rel=0.05, abs=0.02 * np.abs(analytic).max())
+
+
+def test_b_matrices_are_the_moment_of_k_about_each_waypoint():
+    rng = np.random.default_rng(2)
+    basis = Basis(centres=rng.uniform(0, 1, size=(3, 2)), sigma=0.3, rho_trunc=1.0)
+    grid = QuadratureGrid.build(basis, 50)
+    points = rng.uniform(0, 1, size=(5, 2))
+    moments = basis_moments(grid, points, sensing_weight=2.0)
+    # slow plain reference: loop over the grid
+    reference = np.zeros((5, 3, 2))
+    for q, k in zip(grid.points, grid.basis_values):
+        i = np.argmin(np.linalg.norm(points - q, axis=1))
+        reference[i] += 2.0 * grid.cell_area * k[:, None] * (q - points[i])[None, :]
+    assert np.allclose(moments.b_matrices(), reference, atol=1e-12)
+
+
+def test_zero_mass_cells_have_no_centroid_error():
+    basis = Basis(centres=np.array([[0.1, 0.1]]), sigma=0.05, rho_trunc=0.1)
+    grid = QuadratureGrid.build(basis, 100)
+    points = np.array([[0.1, 0.1], [0.9, 0.9]])  # the second cell sees none of the field
+    mass, centroid = basis_moments(grid, points, sensing_weight=1.0).centroids(np.array([1.0]))
+    assert mass[1] == 0.0 and np.array_equal(centroid[1], points[1])

@@ -1,0 +1,61 @@
+"""Closed paths, the zig-zag initial paths and the path follower."""
+
+import numpy as np
+import pytest
+
+from mjtestbed.field import grid_centres
+from mjtestbed.metrics import path_distances
+from mjtestbed.paths import PathFollower, resample_closed, segment_lengths, zigzag_paths
+
+
+@pytest.mark.parametrize("n_robots", [1, 2, 4])
+def test_zigzag_paths_traverse_most_of_q(n_robots):
+    paths = zigzag_paths(n_robots, 44)
+    assert len(paths) == n_robots and all(p.shape == (44, 2) for p in paths)
+    assert all(np.all((p >= 0) & (p <= 1)) for p in paths)
+    near = path_distances(grid_centres(20), paths) <= 0.12
+    assert near.mean() > 0.9  # "between both robots, most of the environment is initially traversed"
+
+
+def test_resample_spacing_is_uniform_in_arc_length():
+    square = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=float)
+    points = resample_closed(square, 8)
+    assert np.allclose(segment_lengths(points), 0.5)
+
+
+def test_follower_advances_at_each_segment_speed():
+    square = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=float)
+    follower = PathFollower(square, np.array([1.0, 2.0, 0.5, 1.0]))
+    follower.advance(1.25)  # 1 s for segment 0, then 0.25 s at speed 2
+    assert follower.position == pytest.approx([1.0, 0.5])
+    follower.advance(0.25 + 2.0 + 1.0)  # the rest of segment 1, all of 2 and 3: back at the start
+    assert follower.position == pytest.approx([0.0, 0.0], abs=1e-12)
+    assert follower.laps == pytest.approx(1.0)
+    assert follower.distance_travelled == pytest.approx(4.0)
+
+
+def test_sample_does_not_move_the_follower_and_matches_advance():
+    path = zigzag_paths(1, 20)[0]
+    follower = PathFollower(path, np.linspace(0.1, 0.5, 20))
+    follower.advance(0.37)
+    before = follower.position.copy()
+    sample = follower.sample(np.array([0.0, 0.5, 3.0]))
+    assert np.array_equal(follower.position, before)
+    twin = PathFollower(path, np.linspace(0.1, 0.5, 20))
+    twin.advance(0.37 + 3.0)
+    assert sample.position[2] == pytest.approx(twin.position)
+    speed_at = PathFollower(path, np.linspace(0.1, 0.5, 20))
+    speed_at.advance(0.37 + 0.5)
+    assert np.linalg.norm(sample.velocity[1]) == pytest.approx(speed_at.speeds[speed_at.segment])
+
+
+def test_moving_the_path_moves_the_reference_continuously():
+    path = zigzag_paths(1, 20)[0]
+    follower = PathFollower(path, 0.3)
+    follower.advance(1.0)
+    before = follower.position.copy()
+    shift = np.array([0.01, -0.02])
+    follower.set_path(path + shift)
+    assert follower.position == pytest.approx(before + shift)  # moves with its segment, no jump
+    with pytest.raises(ValueError, match="shape"):
+        follower.set_path(path[:-1])

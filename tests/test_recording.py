@@ -1,0 +1,279 @@
+"""The rerun recording: a small synthetic run written to a real .rrd and read back with rerun's reader."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from mjtestbed.frames import WorldFrame
+from mjtestbed.recording import (
+    ROBOT_COLORS,
+    RecordingReadError,
+    RunRecorder,
+    read_recording,
+    robot_colors,
+)
+
+N_ROBOTS = 3
+N_ITERATIONS = 20
+SAMPLES_PER_ITERATION = 5
+OUTER_PERIOD = 0.1  # s; robot samples every 0.02 s, sim times such as 0.3 that are not exact in binary
+RHO = 0.12
+METRICS = ("lyapunov", "stability_margin")
+FRAME = WorldFrame(scale=2.0, altitude=1.0)
+# (w, x, y, z) with four distinct components: any reordering of the read-back is visible
+KNOWN_WXYZ = np.array([1.0, 2.0, 3.0, 4.0]) / np.sqrt(30.0)
+
+
+@dataclass(frozen=True)
+class Logged:
+    """What the synthetic run logged, to compare against the read-back."""
+
+    sim_times: np.ndarray  # (t,)
+    positions: np.ndarray  # (t, N, 3)
+    quaternions: np.ndarray  # (t, N, 4) wxyz
+    references: np.ndarray  # (t, N, 3)
+    waypoints: list  # per iteration, N arrays (n_r, 2)
+    accumulation: np.ndarray  # (k, m)
+    metrics: dict  # name -> (k,)
+    poi: np.ndarray  # (m, 2)
+
+
+def _write_run(path, *, flush_rows: int = 64) -> Logged:
+    """Robots on circles about the arena centre; 20 iterations; robot 1 holds KNOWN_WXYZ."""
+    rng = np.random.default_rng(7)
+    poi = rng.uniform(0.1, 0.9, size=(12, 2))
+    n_samples = N_ITERATIONS * SAMPLES_PER_ITERATION
+    sim_times = np.arange(n_samples) * OUTER_PERIOD / SAMPLES_PER_ITERATION
+    phase = sim_times[:, None] + 2.0 * np.pi * np.arange(N_ROBOTS) / N_ROBOTS
+    positions = np.stack([1.0 + 0.6 * np.cos(phase), 1.0 + 0.6 * np.sin(phase), np.full_like(phase, 1.0)], axis=-1)
+    yaw = phase + np.pi / 2
+    quaternions = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=-1)
+    quaternions[:, 1] = KNOWN_WXYZ
+    references = positions + 0.01
+    waypoints, accumulation = [], []
+    metrics = {name: rng.normal(size=N_ITERATIONS) for name in METRICS}
+    with RunRecorder(
+        path, n_robots=N_ROBOTS, frame=FRAME, poi=poi, footprint_radius=RHO, metric_names=METRICS, flush_rows=flush_rows
+    ) as recorder:
+        for k in range(N_ITERATIONS):
+            # n_r differs per robot; the iteration moves the paths
+            plan = [0.5 + (0.2 + 0.01 * k) * _circle(8 + r) for r in range(N_ROBOTS)]
+            z = rng.permutation(len(poi)) * (1.0 + k)  # distinct values, so their order is strict
+            recorder.log_plan(
+                k,
+                k * OUTER_PERIOD,
+                waypoints=plan,
+                accumulation=z,
+                metrics={name: values[k] for name, values in metrics.items()},
+            )
+            waypoints.append(plan)
+            accumulation.append(z)
+            for j in range(k * SAMPLES_PER_ITERATION, (k + 1) * SAMPLES_PER_ITERATION):
+                recorder.log_robots(
+                    sim_times[j], positions=positions[j], quaternions=quaternions[j], references=references[j]
+                )
+    return Logged(sim_times, positions, quaternions, references, waypoints, np.array(accumulation), metrics, poi)
+
+
+def _circle(n: int) -> np.ndarray:
+    angles = 2.0 * np.pi * np.arange(n) / n
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1)
+
+
+def _rgb(packed: np.ndarray) -> np.ndarray:
+    """rerun's packed 0xRRGGBBAA colours, shape (k,), to (k, 3) uint8."""
+    packed = np.asarray(packed, dtype=np.uint32)
+    return np.stack([(packed >> 24) & 0xFF, (packed >> 16) & 0xFF, (packed >> 8) & 0xFF], axis=1).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    path = tmp_path_factory.mktemp("recording") / "recording.rrd"
+    logged = _write_run(path)
+    return path, logged, read_recording(path)
+
+
+def test_every_entity_for_every_robot_and_both_timelines(run):
+    _, _, contents = run
+    kinds = ("robots", "paths", "waypoints", "footprints", "references")
+    expected = {f"world/{kind}/robot_{r}" for kind in kinds for r in range(N_ROBOTS)}
+    expected |= {"world/poi"} | {f"metrics/{name}" for name in METRICS}
+    assert expected <= contents.entity_paths, expected - contents.entity_paths
+    # log_time is switched off: exactly the two timelines of the contract
+    assert contents.timelines == {"sim_time", "iteration"}
+    assert contents.complete
+
+
+def test_metric_scalars_round_trip(run):
+    _, logged, contents = run
+    for name in METRICS:
+        iterations, values = contents.scalars(name)
+        np.testing.assert_array_equal(iterations, np.arange(N_ITERATIONS))
+        np.testing.assert_array_equal(values, logged.metrics[name])  # float64 all the way
+        times, _ = contents.scalars(name, timeline="sim_time")
+        np.testing.assert_allclose(times, np.arange(N_ITERATIONS) * OUTER_PERIOD, rtol=0, atol=1e-12)
+
+
+def test_robot_translation_round_trip(run):
+    _, logged, contents = run
+    for r in range(N_ROBOTS):
+        times, translations = contents.translations(f"world/robots/robot_{r}")
+        # every sample, flushed in several batches, comes back once and in time order; the times are
+        # whole nanoseconds, so only rounding to the nearest one (not truncation) brings them back
+        np.testing.assert_allclose(times, logged.sim_times, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(translations, logged.positions[:, r], atol=1e-6)  # stored as float32
+    j = 37
+    value = contents.latest_at(
+        "world/robots/robot_2", "Transform3D:translation", timeline="sim_time", time=logged.sim_times[j]
+    )
+    np.testing.assert_allclose(value[0], logged.positions[j, 2], atol=1e-6)
+
+
+def test_quaternions_come_back_in_rerun_order(run):
+    _, logged, contents = run
+    _, _, xyzw = contents.poses("world/robots/robot_1")
+    w, x, y, z = KNOWN_WXYZ
+    np.testing.assert_allclose(xyzw, np.tile([x, y, z, w], (len(xyzw), 1)), atol=1e-6)
+    # and a yaw about z: rerun's z and w carry sin and cos of half the yaw
+    _, _, xyzw0 = contents.poses("world/robots/robot_0")
+    np.testing.assert_allclose(xyzw0[:, [2, 3]], logged.quaternions[:, 0, [3, 0]], atol=1e-6)
+
+
+def test_paths_are_closed_strips_of_the_waypoints_in_metres(run):
+    _, logged, contents = run
+    for r in range(N_ROBOTS):
+        iterations, strips = contents.series(f"world/paths/robot_{r}", "LineStrips3D:strips", timeline="iteration")
+        np.testing.assert_array_equal(iterations, np.arange(N_ITERATIONS))
+        for k in (0, N_ITERATIONS - 1):
+            (strip,) = strips[k]
+            expected = FRAME.to_world(logged.waypoints[k][r])
+            assert len(strip) == len(expected) + 1
+            np.testing.assert_array_equal(strip[0], strip[-1])  # closed
+            np.testing.assert_allclose(strip[:-1], expected, atol=1e-6)
+            entity = f"world/waypoints/robot_{r}"
+            points = contents.latest_at(entity, "Points3D:positions", timeline="iteration", time=k)
+            np.testing.assert_allclose(points, expected, atol=1e-6)
+
+
+def test_poi_on_the_floor_green_and_sized_like_z(run):
+    _, logged, contents = run
+    positions = contents.static("world/poi", "Points3D:positions")
+    np.testing.assert_allclose(positions, FRAME.to_world(logged.poi, z=0.0), atol=1e-6)
+    assert (_rgb(contents.static("world/poi", "Points3D:colors")) == [44, 160, 44]).all()
+    iterations, radii = contents.series("world/poi", "Points3D:radii", timeline="iteration")
+    assert len(iterations) == N_ITERATIONS
+    for k in (0, 9, N_ITERATIONS - 1):
+        z = logged.accumulation[k]
+        np.testing.assert_array_equal(np.argsort(radii[k]), np.argsort(z))
+        assert np.all(np.diff(radii[k][np.argsort(z)]) > 0)  # strictly, since the Z are distinct
+
+
+def test_footprint_is_a_circle_of_rho_on_the_floor_under_the_robot(run):
+    _, logged, contents = run
+    for r in range(N_ROBOTS):
+        entity = f"world/footprints/robot_{r}"
+        (circle,) = contents.static(entity, "LineStrips3D:strips")
+        np.testing.assert_allclose(np.linalg.norm(circle[:, :2], axis=1), RHO * FRAME.scale, atol=1e-6)
+        np.testing.assert_array_equal(circle[:, 2], 0.0)
+        np.testing.assert_allclose(circle[0], circle[-1], atol=1e-6)  # closed
+        _, centres = contents.translations(entity)
+        expected = logged.positions[:, r] * [1.0, 1.0, 0.0]
+        np.testing.assert_allclose(centres, expected, atol=1e-6)
+
+
+def test_references_round_trip(run):
+    _, logged, contents = run
+    times, values = contents.series("world/references/robot_0", "Points3D:positions", timeline="sim_time")
+    np.testing.assert_allclose(times, logged.sim_times, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.concatenate(values), logged.references[:, 0], atol=1e-6)
+
+
+def test_static_styling_uses_the_robot_palette(run):
+    _, _, contents = run
+    for r in range(N_ROBOTS):
+        for kind, archetype in (("paths", "LineStrips3D"), ("footprints", "LineStrips3D"), ("references", "Points3D")):
+            color = _rgb(contents.static(f"world/{kind}/robot_{r}", f"{archetype}:colors"))
+            np.testing.assert_array_equal(color[0], ROBOT_COLORS[r])
+    # blue then red, and the palette cycles past its end
+    assert ROBOT_COLORS[0, 2] > ROBOT_COLORS[0, 0] and ROBOT_COLORS[1, 0] > ROBOT_COLORS[1, 2]
+    np.testing.assert_array_equal(robot_colors(len(ROBOT_COLORS) + 1)[-1], ROBOT_COLORS[0])
+
+
+def test_default_blueprint_has_the_world_view_and_one_plot_per_metric(run):
+    _, _, contents = run
+    assert ("3D", "world") in contents.views
+    assert {("TimeSeries", f"metrics/{name}") for name in METRICS} <= contents.views
+
+
+def test_existing_recording_is_not_overwritten_unless_asked(run, tmp_path):
+    path, logged, _ = run
+    before = path.read_bytes()
+    with pytest.raises(FileExistsError, match="recording.rrd"):
+        RunRecorder(path, n_robots=1, frame=FRAME, poi=logged.poi, footprint_radius=RHO)
+    assert path.read_bytes() == before  # no lost data
+    copy = tmp_path / "copy.rrd"
+    copy.write_bytes(before)
+    with RunRecorder(copy, n_robots=1, frame=FRAME, poi=logged.poi, footprint_radius=RHO, overwrite=True):
+        pass
+    assert "world/robots/robot_0" in read_recording(copy).entity_paths
+    assert "world/robots/robot_2" not in read_recording(copy).entity_paths  # really replaced
+
+
+def test_unreadable_files_raise_a_value_error_naming_the_file(run, tmp_path):
+    path, _, _ = run
+    data = path.read_bytes()
+    missing = tmp_path / "missing.rrd"
+    with pytest.raises(RecordingReadError, match="missing.rrd"):
+        read_recording(missing)
+    half = tmp_path / "half.rrd"
+    half.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="half.rrd"):
+        read_recording(half)
+    junk = tmp_path / "junk.rrd"
+    junk.write_bytes(b"not a rerun file " * 8)
+    with pytest.raises(RecordingReadError, match="junk.rrd"):
+        read_recording(junk)
+    # a writer killed before closing leaves no footer: refused by default, readable when asked
+    no_footer = tmp_path / "no_footer.rrd"
+    no_footer.write_bytes(data[:-8])
+    with pytest.raises(RecordingReadError, match="no_footer.rrd"):
+        read_recording(no_footer)
+    partial = read_recording(no_footer, allow_partial=True)
+    assert not partial.complete and "world/poi" in partial.entity_paths
+
+
+def test_interrupted_run_keeps_what_was_logged_and_buffers_copies(tmp_path):
+    path = tmp_path / "interrupted.rrd"
+    positions = np.array([[0.5, 0.5, 1.0]])
+    with pytest.raises(KeyboardInterrupt):
+        with RunRecorder(path, n_robots=1, frame=FRAME, poi=np.zeros((1, 2)), footprint_radius=RHO) as recorder:
+            recorder.log_robots(0.0, positions=positions, quaternions=np.array([[1.0, 0, 0, 0]]))
+            positions[0, 0] = 9.0  # the caller reuses its array (as MuJoCo's data.xpos is reused)
+            recorder.log_robots(0.02, positions=positions, quaternions=np.array([[1.0, 0, 0, 0]]))
+            raise KeyboardInterrupt
+    contents = read_recording(path)  # closed on the way out: footer present
+    _, translations = contents.translations("world/robots/robot_0")
+    np.testing.assert_allclose(translations[:, 0], [0.5, 9.0])
+    with pytest.raises(RuntimeError, match="closed"):
+        recorder.log_robots(0.04, positions=positions, quaternions=np.array([[1.0, 0, 0, 0]]))
+
+
+def test_bad_inputs_are_refused_with_the_argument_named(tmp_path):
+    path = tmp_path / "bad.rrd"
+    poi = np.zeros((3, 2))
+    with RunRecorder(path, n_robots=2, frame=FRAME, poi=poi, footprint_radius=RHO, metric_names=["lyapunov"]) as rec:
+        with pytest.raises(ValueError, match="positions"):
+            rec.log_robots(0.0, positions=np.zeros((3, 3)), quaternions=np.zeros((2, 4)))
+        with pytest.raises(ValueError, match="accumulation"):
+            rec.log_plan(0, 0.0, waypoints=[np.zeros((4, 2))] * 2, accumulation=np.zeros(2))
+        with pytest.raises(ValueError, match="lyapnov"):  # a typo is refused, not plotted nowhere
+            rec.log_plan(0, 0.0, waypoints=[np.zeros((4, 2))] * 2, accumulation=np.zeros(3), metrics={"lyapnov": 1})
+    # the refused calls logged nothing (only the static styling is there)
+    contents = read_recording(path)
+    with pytest.raises(KeyError):
+        contents.series("world/paths/robot_0", "LineStrips3D:strips", timeline="iteration")
+    with pytest.raises(KeyError):
+        contents.translations("world/robots/robot_0")

@@ -1,0 +1,495 @@
+"""Tests of mjtestbed.speed_lp against hand-solved LPs, dense sampling, finite differences and an
+independent scipy.optimize.linprog formulation of the same LP."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from scipy.optimize import linprog
+
+from mjtestbed.speed_lp import (
+    DEFAULT_HALF_CHORD_FLOOR,
+    SpeedLP,
+    SpeedLPStatus,
+    benchmark_speed_lp,
+    chord_length_gradients,
+    chord_lengths,
+    solve_speed_lp,
+)
+
+SQUARE = np.array([[0.2, 0.2], [0.8, 0.2], [0.8, 0.8], [0.2, 0.8]])  # side 0.6, counter-clockwise
+
+
+# --------------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------------
+def sampled_chords(starts, ends, points, rho, k=4001):
+    """(m, S) length inside each disc by sampling each segment at k midpoints."""
+    u = (np.arange(k) + 0.5) / k
+    pts = starts[None, :, None, :] + u[None, None, :, None] * (ends - starts)[None, :, None, :]
+    inside = np.linalg.norm(pts - points[:, None, None, :], axis=-1) < rho  # a tangent point has measure 0
+    return inside.mean(axis=-1) * np.linalg.norm(ends - starts, axis=1)[None, :]
+
+
+def segments(waypoints):
+    starts = np.concatenate(waypoints)
+    ends = np.concatenate([np.roll(w, -1, axis=0) for w in waypoints])
+    return starts, ends
+
+
+def kink_distance(starts, ends, points, rho):
+    """Smallest distance (in arc length or offset) of any (point, segment) pair from a chord kink:
+    tangency, or an end of the segment crossing the circle."""
+    d = ends - starts
+    n = np.linalg.norm(d, axis=1)
+    e = d / n[:, None]
+    f = points[:, None, :] - starts[None, :, :]
+    s0 = np.einsum("msd,sd->ms", f, e)
+    h = e[:, 0] * f[..., 1] - e[:, 1] * f[..., 0]
+    out = np.abs(np.abs(h) - rho)
+    cuts = np.abs(h) < rho
+    w = np.sqrt(np.where(cuts, rho**2 - h**2, 0.0))
+    for edge in (s0 - w, s0 + w):
+        for at in (0.0, n):
+            out = np.where(cuts, np.minimum(out, np.abs(edge - at)), out)
+    return float(out.min())
+
+
+def random_instance(seed, *, n_robots=2, n_waypoints=6, n_poi=5):
+    """Star-shaped random closed paths with points of interest scattered near their waypoints."""
+    rng = np.random.default_rng(seed)
+    paths = []
+    for _ in range(n_robots):
+        ang = np.sort(rng.uniform(0.0, 2 * np.pi, n_waypoints))
+        radius = rng.uniform(0.15, 0.3, n_waypoints)
+        paths.append(rng.uniform(0.3, 0.7, 2) + radius[:, None] * np.column_stack([np.cos(ang), np.sin(ang)]))
+    pool = np.concatenate(paths)
+    poi = pool[rng.choice(len(pool), n_poi, replace=False)] + rng.normal(scale=0.05, size=(n_poi, 2))
+    phi = rng.uniform(0.2, 1.0, n_poi)
+    return paths, poi, phi
+
+
+KW = dict(rho=0.12, consumption_rate=10.0, v_min=0.1, v_max=1.0)
+
+
+# --------------------------------------------------------------------------------------------------
+# chord lengths
+# --------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "start, end, point, expected",
+    [
+        ((0.0, 0.0), (1.0, 0.0), (0.5, 0.1), 0.0),  # tangent: touches the circle only
+        ((0.0, 0.0), (1.0, 0.0), (0.5, 0.3), 0.0),  # miss
+        ((0.45, 0.0), (0.55, 0.02), (0.5, 0.0), np.hypot(0.1, 0.02)),  # fully inside
+        ((0.5, 0.0), (1.0, 0.0), (0.5, 0.0), 0.1),  # start inside (at the centre)
+        ((0.0, 0.0), (0.55, 0.0), (0.5, 0.0), 0.15),  # end inside
+        ((0.0, 0.06), (1.0, 0.06), (0.5, 0.0), 2 * 0.08),  # passes through: 2 sqrt(0.1^2 - 0.06^2)
+        ((0.0, 0.0), (0.3, 0.0), (0.5, 0.0), 0.0),  # line cuts the disc, the segment stops short
+        ((0.5, 0.0), (0.5, 0.0), (0.5, 0.0), 0.0),  # zero-length segment
+    ],
+)
+def test_chord_length_named_cases(start, end, point, expected):
+    got = chord_lengths(np.array([start]), np.array([end]), np.array([point]), 0.1)
+    assert got.shape == (1, 1)
+    assert got[0, 0] == pytest.approx(expected, abs=1e-12)
+    length = np.linalg.norm(np.subtract(end, start))
+    if length > 0:
+        sampled = sampled_chords(np.array([start], float), np.array([end], float), np.array([point], float), 0.1)
+        assert got[0, 0] == pytest.approx(sampled[0, 0], abs=2 * length / 4001)  # a spacing per crossing
+
+
+def test_chord_lengths_match_dense_sampling():
+    rng = np.random.default_rng(0)
+    starts = rng.uniform(0, 1, (30, 2))
+    ends = starts + rng.normal(scale=0.15, size=(30, 2))
+    points = rng.uniform(0, 1, (20, 2))
+    got = chord_lengths(starts, ends, points, 0.12)
+    want = sampled_chords(starts, ends, points, 0.12)
+    assert (got > 0).sum() > 20  # the random set does exercise covered pairs
+    # Sampling error: at most one sample spacing per crossing of the circle.
+    assert np.abs(got - want).max() <= 2 * np.linalg.norm(ends - starts, axis=1).max() / 4001 + 1e-12
+
+
+def test_chord_gradients_match_finite_differences():
+    rng = np.random.default_rng(1)
+    starts = rng.uniform(0.2, 0.8, (60, 2))
+    ends = starts + rng.normal(scale=0.15, size=(60, 2))
+    points = starts[:20] + 0.5 * (ends - starts)[:20] * rng.uniform(0, 1, (20, 1)) + rng.uniform(-0.1, 0.1, (20, 2))
+    rho, h = 0.1, 1e-6
+    d_start, d_end = chord_length_gradients(starts, ends, points, rho)
+    # Each chord depends only on its own segment, so shifting every segment at once gives the
+    # central difference of every (point, segment) pair.
+    for grad, moving_start in ((d_start, True), (d_end, False)):
+        for k in range(2):
+            step = np.zeros_like(starts)
+            step[:, k] = h
+            if moving_start:
+                fd = (chord_lengths(starts + step, ends, points, rho) - chord_lengths(starts - step, ends, points, rho)) / (2 * h)
+            else:
+                fd = (chord_lengths(starts, ends + step, points, rho) - chord_lengths(starts, ends - step, points, rho)) / (2 * h)
+            # Pairs at a kink (tangency, an end on the circle) have one-sided derivatives: left out.
+            smooth = np.array([[kink_distance(starts[s : s + 1], ends[s : s + 1], points[q : q + 1], rho) > 1e-4
+                                for s in range(len(starts))] for q in range(len(points))])  # fmt: skip
+            np.testing.assert_allclose(grad[..., k][smooth], fd[smooth], atol=1e-6)
+    covered = chord_lengths(starts, ends, points, rho) > 0
+    assert (covered & smooth).sum() >= 30  # enough covered pairs were differentiated
+    assert np.all(d_start[~covered] == 0) and np.all(d_end[~covered] == 0)
+
+
+def test_chord_gradient_covers_every_case_by_hand():
+    # Horizontal segment a=(0,0) -> b=(1,0); disc centre q = (x, y).
+    a, b = np.array([[0.0, 0.0]]), np.array([[1.0, 0.0]])
+    rho = 0.1
+    # Through: l = 2 sqrt(rho^2 - y^2); moving both ends up by delta is moving q down: dl = 2y/w.
+    q = np.array([[0.5, 0.06]])
+    ds, de = chord_length_gradients(a, b, q, rho)
+    w = np.sqrt(rho**2 - 0.06**2)
+    np.testing.assert_allclose((ds + de)[0, 0], [0.0, 2 * 0.06 / w], atol=1e-12)
+    # Both ends inside: l = |b - a|.
+    ds, de = chord_length_gradients(np.array([[0.0, 0.0]]), np.array([[0.05, 0.0]]), np.array([[0.02, 0.0]]), rho)
+    np.testing.assert_allclose(ds[0, 0], [-1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(de[0, 0], [1.0, 0.0], atol=1e-12)
+
+
+def test_chord_gradient_is_capped_at_tangency():
+    a, b = np.array([[0.0, 0.0]]), np.array([[1.0, 0.0]])
+    rho = 0.1
+    # Exactly tangent: l = 0 and the one-sided derivative from the miss side, 0.
+    ds, de = chord_length_gradients(a, b, np.array([[0.5, rho]]), rho)
+    assert np.all(ds == 0) and np.all(de == 0)
+    # Just inside: the true |dl/dy| = 2y/w is ~1e5; the cap floors w at floor * rho.
+    y = rho * (1 - 1e-10)
+    ds, de = chord_length_gradients(a, b, np.array([[0.5, y]]), rho)
+    total = (ds + de)[0, 0, 1]
+    assert np.isfinite(total)
+    assert total == pytest.approx(2 * y / (DEFAULT_HALF_CHORD_FLOOR * rho), rel=1e-9)
+    # A custom floor moves the cap.
+    ds, de = chord_length_gradients(a, b, np.array([[0.5, y]]), rho, half_chord_floor=0.1)
+    assert (ds + de)[0, 0, 1] == pytest.approx(2 * y / (0.1 * rho), rel=1e-9)
+
+
+# --------------------------------------------------------------------------------------------------
+# the LP on instances solvable by hand
+# --------------------------------------------------------------------------------------------------
+def test_square_with_point_at_centre_any_speed_is_optimal():
+    # Every side has the same covered fraction, so tau/T = sum l / perimeter whatever the speeds.
+    rho, c, phi = 0.35, 10.0, 2.0
+    half = np.sqrt(rho**2 - 0.3**2)
+    expected = c * 4 * 2 * half / 2.4 - phi
+    for v_min, v_max in ((0.1, 1.0), (0.5, 0.6)):
+        prof = solve_speed_lp([SQUARE], np.array([[0.5, 0.5]]), np.array([phi]), rho=rho, consumption_rate=c, v_min=v_min, v_max=v_max)
+        assert prof.status == SpeedLPStatus.OPTIMAL
+        assert prof.margin == pytest.approx(expected, rel=1e-12)
+        # Every speed profile is optimal (dual degenerate): S has a kink here (shifting the square
+        # up gives the bottom side more chord and the top less, and the LP favours whichever
+        # gains), so the gradient is one-sided and the profile says so.
+        assert prof.degenerate
+        # Of the equally good profiles the shortest period is reported: the fastest side at v_max.
+        assert prof.speeds(0).max() == pytest.approx(v_max, rel=1e-12)
+
+
+def test_square_with_point_at_corner_goes_slow_while_covering():
+    # q at waypoint 0: segments 0 (start inside) and 3 (end inside) each cover rho. Optimum: v_min on
+    # them, v_max on 1 and 2; tau = 2 rho / v_min, T = 1.2 / v_min + 1.2 / v_max.
+    rho, c, phi, v_min, v_max = 0.1, 10.0, 0.5, 0.1, 1.0
+    prof = solve_speed_lp([SQUARE], np.array([[0.2, 0.2]]), np.array([phi]), rho=rho, consumption_rate=c, v_min=v_min, v_max=v_max)
+    tau, period = 2 * rho / v_min, 1.2 / v_min + 1.2 / v_max
+    assert prof.margin == pytest.approx(c * tau / period - phi, rel=1e-12)
+    np.testing.assert_allclose(prof.speeds(0), [v_min, v_max, v_max, v_min], rtol=1e-12)
+    np.testing.assert_allclose(prof.periods, [period], rtol=1e-12)
+    np.testing.assert_allclose(prof.coverage_times, [[tau]], rtol=1e-12)
+    assert list(prof.critical_points) == [0] and not prof.degenerate
+    # Gradient by hand. Moving waypoint 0 by +dx shortens segment 0 and its covered part by dx
+    # (segment 3 changes only to second order): d tau = d T = -alpha_0 dx, so
+    # dS/dx = -c alpha_0 (T - tau) / T^2; by symmetry the same in y. Moving waypoint 1 by +dx
+    # lengthens segment 0 only: dS/dx = -c tau alpha_0 / T^2; by +dy it shortens segment 1:
+    # dS/dy = +c tau alpha_1 / T^2.
+    a0, a1 = 1 / v_min, 1 / v_max
+    g = prof.margin_gradients[0]
+    np.testing.assert_allclose(g[0], [-c * a0 * (period - tau) / period**2] * 2, rtol=1e-9)
+    np.testing.assert_allclose(g[1], [-c * tau * a0 / period**2, c * tau * a1 / period**2], rtol=1e-9)
+
+
+@pytest.mark.parametrize("v_min, v_max", [(0.1, 1.0), (0.5, 0.6)])
+def test_two_corners_trade_off(v_min, v_max):
+    # Corners A = waypoint 0 (segments 0, 3) and C = waypoint 2 (segments 1, 2), 0.1 covered on each
+    # segment. With x the share of the period spent on A's segments, S = min(c x/6 - phi_A,
+    # c (1 - x)/6 - phi_C); x is free in [v_min, v_max] / (v_min + v_max). Interior optimum
+    # x* = 1/2 + 3 (phi_A - phi_C)/c, where S = c/12 - (phi_A + phi_C)/2; else clamped.
+    c, phi_a, phi_c = 10.0, 0.5, 0.2
+    x = np.clip(0.5 + 3 * (phi_a - phi_c) / c, v_min / (v_min + v_max), v_max / (v_min + v_max))
+    expected = min(c * x / 6 - phi_a, c * (1 - x) / 6 - phi_c)
+    prof = solve_speed_lp(
+        [SQUARE], np.array([[0.2, 0.2], [0.8, 0.8]]), np.array([phi_a, phi_c]),
+        rho=0.1, consumption_rate=c, v_min=v_min, v_max=v_max,
+    )  # fmt: skip
+    assert prof.margin == pytest.approx(expected, rel=1e-12)
+    alpha = prof.inverse_speeds[0]
+    assert (alpha[0] + alpha[3]) / alpha.sum() == pytest.approx(x, rel=1e-9)
+    if v_min == 0.1:
+        assert expected == pytest.approx(c / 12 - (phi_a + phi_c) / 2)  # the interior case
+        assert set(prof.critical_points) == {0, 1}
+    else:
+        assert list(prof.critical_points) == [0]  # clamped by the speed ratio: only A binds
+
+
+def test_two_robots_sharing_a_point_add_up_with_per_robot_rates():
+    # Robot 1 flies SQUARE, robot 2 a square of side 0.3 with the same corner (0.2, 0.2).
+    # Each robot's best share is rho / (side (1 + v_min/v_max)); S = c1 share1 + c2 share2 - phi.
+    small = np.array([[0.2, 0.2], [0.2, 0.5], [0.5, 0.5], [0.5, 0.2]])
+    rho, v_min, v_max, phi = 0.1, 0.1, 1.0, 3.0
+    c = np.array([10.0, 4.0])
+    share = [rho / (side * (1 + v_min / v_max)) for side in (0.6, 0.3)]
+    prof = solve_speed_lp([SQUARE, small], np.array([[0.2, 0.2]]), np.array([phi]), rho=rho, consumption_rate=c, v_min=v_min, v_max=v_max)
+    assert prof.margin == pytest.approx(c @ share - phi, rel=1e-12)
+    assert prof.periods.shape == (2,) and prof.coverage_times.shape == (2, 1)
+    np.testing.assert_allclose(prof.coverage_times[:, 0] / prof.periods, share, rtol=1e-12)
+
+
+def test_unreachable_point_pins_the_margin():
+    # Two points no path passes within rho of: S = -max phi over them, whatever the speeds.
+    poi = np.array([[0.2, 0.2], [0.5, 0.5], [0.95, 0.05]])
+    phi = np.array([0.5, 0.7, 0.4])
+    for v_min, v_max in ((0.1, 1.0), (0.3, 2.0)):
+        prof = solve_speed_lp([SQUARE], poi, phi, rho=0.1, consumption_rate=10.0, v_min=v_min, v_max=v_max)
+        assert prof.status == SpeedLPStatus.OPTIMAL
+        assert prof.margin == pytest.approx(-0.7, abs=1e-12)
+        assert list(prof.critical_points) == [1]
+        np.testing.assert_allclose(prof.coverage_times[0, 1:], 0.0)
+        np.testing.assert_allclose(prof.margin_gradients[0], 0.0, atol=1e-12)  # S is flat in p here
+
+
+def test_points_with_zero_rate_are_not_constraints():
+    # An uncovered point with phi = 0 (or < 0) is no point of interest and must not pin S at 0.
+    poi = np.array([[0.2, 0.2], [0.5, 0.5], [0.9, 0.9]])
+    with_zero = solve_speed_lp([SQUARE], poi, np.array([0.5, 0.0, -1.0]), **{**KW, "rho": 0.1})
+    alone = solve_speed_lp([SQUARE], poi[:1], np.array([0.5]), **{**KW, "rho": 0.1})
+    assert with_zero.margin == pytest.approx(alone.margin, rel=1e-12) and alone.margin > 0
+    assert with_zero.coverage_times.shape == (1, 3)
+
+
+def test_no_points_of_interest():
+    prof = solve_speed_lp([SQUARE], np.array([[0.5, 0.5]]), np.array([0.0]), **KW)
+    assert prof.status == SpeedLPStatus.NO_POINTS_OF_INTEREST and prof.ok
+    assert prof.margin == np.inf
+    np.testing.assert_allclose(prof.speeds(0), KW["v_max"])
+    np.testing.assert_allclose(prof.periods, [2.4 / KW["v_max"]])
+
+
+# --------------------------------------------------------------------------------------------------
+# the LP against independent references
+# --------------------------------------------------------------------------------------------------
+def linprog_margin(paths, poi, phi, *, rho, consumption_rate, v_min, v_max):
+    """The DESIGN.md LP in (y, t, s), written out independently for scipy's interior-point HiGHS."""
+    starts, ends = segments(paths)
+    n_seg, n_rob = starts.shape[0], len(paths)
+    robot = np.repeat(np.arange(n_rob), [len(p) for p in paths])
+    c = np.broadcast_to(consumption_rate, (n_rob,))[robot]
+    lengths = np.linalg.norm(ends - starts, axis=1)
+    keep = phi > 0
+    cover = chord_lengths(starts, ends, poi[keep], rho) * c
+    n_var = n_seg + n_rob + 1
+    rows, rhs = [], []
+    for k in range(cover.shape[0]):  # -(c l . y) + s <= -phi
+        row = np.zeros(n_var)
+        row[:n_seg], row[-1] = -cover[k], 1.0
+        rows.append(row), rhs.append(-phi[keep][k])
+    for j in range(n_seg):  # y - t/v_min <= 0 and t/v_max - y <= 0
+        for sign, v in ((1.0, v_min), (-1.0, v_max)):
+            row = np.zeros(n_var)
+            row[j], row[n_seg + robot[j]] = sign, -sign / v
+            rows.append(row), rhs.append(0.0)
+    a_eq = np.zeros((n_rob, n_var))
+    a_eq[robot, np.arange(n_seg)] = lengths
+    cost = np.zeros(n_var)
+    cost[-1] = -1.0
+    bounds = [(0, None)] * (n_seg + n_rob) + [(None, None)]
+    res = linprog(cost, A_ub=np.array(rows), b_ub=rhs, A_eq=a_eq, b_eq=np.ones(n_rob), bounds=bounds, method="highs-ipm")
+    assert res.status == 0, res.message
+    return -res.fun
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_linprog_reference_agrees(seed):
+    paths, poi, phi = random_instance(seed, n_robots=1 + seed % 3, n_waypoints=5 + seed, n_poi=4 + seed)
+    if seed == 5:
+        poi[0] = [0.02, 0.98]  # an unreachable point too
+    kw = {**KW, "consumption_rate": np.linspace(8.0, 12.0, len(paths))}
+    prof = solve_speed_lp(paths, poi, phi, **kw)
+    assert prof.margin == pytest.approx(linprog_margin(paths, poi, phi, **kw), abs=1e-7)
+    # The speeds returned are feasible and do achieve the margin reported.
+    starts, ends = segments(paths)
+    l = chord_lengths(starts, ends, poi, KW["rho"])
+    for r, alpha in enumerate(prof.inverse_speeds):
+        assert np.all(alpha >= 1 / KW["v_max"] - 1e-12) and np.all(alpha <= 1 / KW["v_min"] + 1e-12)
+        assert prof.speeds(r).max() == pytest.approx(KW["v_max"], rel=1e-12)  # the shortest period
+    alpha = np.concatenate(prof.inverse_speeds)
+    lengths = np.linalg.norm(ends - starts, axis=1)
+    robot = np.repeat(np.arange(len(paths)), [len(p) for p in paths])
+    period = np.bincount(robot, alpha * lengths)
+    tau = np.stack([np.bincount(robot, alpha * l[q], minlength=len(paths)) for q in range(len(poi))], axis=1)
+    np.testing.assert_allclose(prof.periods, period, rtol=1e-12)
+    np.testing.assert_allclose(prof.coverage_times, tau, rtol=1e-12, atol=1e-15)
+    margin = np.min((kw["consumption_rate"] @ (tau / period[:, None]) - phi)[phi > 0])
+    assert prof.margin == pytest.approx(margin, rel=1e-12)
+
+
+def test_margin_gradient_matches_central_differences():
+    # Random instances; S is differentiable where the optimal basis is neither primal nor dual
+    # degenerate and no chord sits at a kink. Others are skipped (not loosened) and counted.
+    h = 1e-6
+    tested = 0
+    for seed in range(12):
+        paths, poi, phi = random_instance(100 + seed)
+        lp = SpeedLP(**KW)
+        prof = lp.solve(paths, poi, phi)
+        starts, ends = segments(paths)
+        if prof.degenerate or kink_distance(starts, ends, poi, KW["rho"]) < 1e-4:
+            continue
+        scale = max(1.0, max(np.abs(g).max() for g in prof.margin_gradients))
+        for r, path in enumerate(paths):
+            fd = np.zeros_like(path)
+            for i in range(len(path)):
+                for k in range(2):
+                    moved = []
+                    for step in (h, -h):
+                        shifted = [p.copy() for p in paths]
+                        shifted[r][i, k] += step
+                        moved.append(lp.solve(shifted, poi, phi, gradients=False).margin)
+                    fd[i, k] = (moved[0] - moved[1]) / (2 * h)
+            np.testing.assert_allclose(prof.margin_gradients[r], fd, rtol=1e-6, atol=1e-6 * scale)
+        tested += 1
+        if tested == 5:
+            break
+    assert tested == 5, f"only {tested} non-degenerate instances among the seeds"
+
+
+def test_coverage_times_match_flying_the_path():
+    # Fly robot 0 along its path at the LP speeds in small time steps and clock the time inside
+    # each footprint: an independent check of tau_r(q) and T_r.
+    paths, poi, phi = random_instance(3)
+    prof = solve_speed_lp(paths, poi, phi, **KW)
+    path, speeds = paths[0], prof.speeds(0)
+    dt = 1e-4
+    inside = np.zeros(len(poi))
+    clock = 0.0
+    for j in range(len(path)):
+        a, b = path[j], path[(j + 1) % len(path)]
+        duration = np.linalg.norm(b - a) / speeds[j]
+        t = (np.arange(int(np.ceil(duration / dt))) + 0.5) * (duration / np.ceil(duration / dt))
+        pos = a + (t / duration)[:, None] * (b - a)
+        inside += (np.linalg.norm(pos[:, None, :] - poi[None], axis=-1) <= KW["rho"]).sum(axis=0) * (duration / len(t))
+        clock += duration
+    assert clock == pytest.approx(prof.periods[0], rel=1e-12)
+    np.testing.assert_allclose(prof.coverage_times[0], inside, atol=2 * dt)
+
+
+def test_warm_start_gives_the_cold_answer_in_fewer_iterations():
+    rng = np.random.default_rng(7)
+    paths, poi, phi = random_instance(11, n_waypoints=12, n_poi=12)
+    warm = SpeedLP(**KW)
+    warm.solve(paths, poi, phi)
+    warm_iters = cold_iters = 0
+    for _ in range(8):
+        paths = [p + rng.normal(scale=1e-3, size=p.shape) for p in paths]
+        phi = phi * rng.uniform(0.99, 1.01, phi.shape)
+        a = warm.solve(paths, poi, phi)
+        b = solve_speed_lp(paths, poi, phi, **KW)
+        assert a.margin == pytest.approx(b.margin, rel=1e-10, abs=1e-12)
+        if not (a.degenerate or b.degenerate):
+            for ga, gb in zip(a.margin_gradients, b.margin_gradients):
+                np.testing.assert_allclose(ga, gb, rtol=1e-8, atol=1e-10)
+        warm_iters += a.simplex_iterations
+        cold_iters += b.simplex_iterations
+    assert warm_iters < cold_iters / 2
+
+
+def test_failed_solve_is_reported_not_hidden():
+    lp = SpeedLP(**KW, iteration_limit=0)
+    paths, poi, phi = random_instance(2)
+    with pytest.warns(RuntimeWarning, match="speed LP not solved"):
+        prof = lp.solve(paths, poi, phi)
+    assert prof.status == SpeedLPStatus.FAILED and not prof.ok
+    assert np.isnan(prof.margin)
+    assert all(np.isnan(g).all() for g in prof.margin_gradients)
+    np.testing.assert_allclose(prof.speeds(1), KW["v_max"])  # a flyable fallback
+
+
+def test_profile_is_immutable():
+    prof = solve_speed_lp([SQUARE], np.array([[0.2, 0.2]]), np.array([0.5]), **KW)
+    with pytest.raises(Exception):
+        prof.margin = 0.0
+    with pytest.raises(ValueError):
+        prof.inverse_speeds[0][0] = 1.0
+    with pytest.raises(ValueError, match="robot"):
+        prof.speeds(1)
+
+
+# --------------------------------------------------------------------------------------------------
+# bad input
+# --------------------------------------------------------------------------------------------------
+POI, PHI = np.array([[0.2, 0.2]]), np.array([0.5])
+
+
+@pytest.mark.parametrize(
+    "changes, name",
+    [
+        ({"v_min": 1.0, "v_max": 1.0}, "v_min"),
+        ({"v_min": 2.0, "v_max": 1.0}, "v_min"),
+        ({"v_min": 0.0}, "v_min"),
+        ({"v_max": float("nan")}, "v_max"),
+        ({"rho": -0.1}, "rho"),
+        ({"rho": 0.0}, "rho"),
+        ({"consumption_rate": 0.0}, "consumption_rate"),
+        ({"consumption_rate": np.array([1.0, np.nan])}, "consumption_rate"),
+        ({"consumption_rate": np.ones((2, 2))}, "consumption_rate"),
+    ],
+)
+def test_bad_parameters_raise(changes, name):
+    with pytest.raises(ValueError, match=name):
+        SpeedLP(**{**KW, **changes})
+    with pytest.raises(ValueError, match=name):
+        solve_speed_lp([SQUARE], POI, PHI, **{**KW, **changes})
+
+
+@pytest.mark.parametrize(
+    "waypoints, poi, phi, name",
+    [
+        ([], POI, PHI, "waypoints"),
+        ([np.zeros((4, 3))], POI, PHI, r"waypoints\[0\]"),
+        ([SQUARE, np.where(SQUARE > 0.5, np.nan, SQUARE)], POI, PHI, r"waypoints\[1\]"),
+        ([SQUARE[:1]], POI, PHI, r"waypoints\[0\]"),
+        ([np.full((3, 2), 0.5)], POI, PHI, r"waypoints\[0\]"),  # a path of zero length
+        ([SQUARE], np.zeros((1, 3)), PHI, "poi"),
+        ([SQUARE], np.array([[np.inf, 0.2]]), PHI, "poi"),
+        ([SQUARE], POI, np.array([0.5, 0.1]), "phi"),
+        ([SQUARE], POI, np.array([np.nan]), "phi"),
+    ],
+)
+def test_bad_inputs_raise(waypoints, poi, phi, name):
+    with pytest.raises(ValueError, match=name):
+        solve_speed_lp(waypoints, poi, phi, **KW)
+
+
+def test_bad_chord_inputs_and_rate_count_raise():
+    with pytest.raises(ValueError, match="ends"):
+        chord_lengths(np.zeros((3, 2)), np.zeros((2, 2)), POI, 0.1)
+    with pytest.raises(ValueError, match="rho"):
+        chord_length_gradients(np.zeros((1, 2)), np.ones((1, 2)), POI, -1.0)
+    with pytest.raises(ValueError, match="half_chord_floor"):
+        chord_length_gradients(np.zeros((1, 2)), np.ones((1, 2)), POI, 0.1, half_chord_floor=0.0)
+    with pytest.raises(ValueError, match="iteration_limit"):
+        SpeedLP(**KW, iteration_limit=-1)
+    with pytest.raises(ValueError, match="consumption_rate"):  # 3 rates for 1 robot
+        solve_speed_lp([SQUARE], POI, PHI, **{**KW, "consumption_rate": np.ones(3)})
+
+
+def test_benchmark_reports_its_figures():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no failed solve inside the benchmark
+        out = benchmark_speed_lp(n_robots=2, n_waypoints=10, n_poi=12, repeats=2)
+    for key in ("cold_ms", "warm_ms", "warm_nowarm_ms", "warm_with_gradients_ms", "gradient_ms", "chord_ms"):
+        assert np.isfinite(out[key]) and out[key] > 0, key
+    assert out["n_poi"] == 12
