@@ -24,13 +24,16 @@ class QuadratureGrid:
     points: np.ndarray  # (G, 2)
     cell_area: float
     basis_values: np.ndarray  # (G, m)
+    first_moments: np.ndarray  # (G, 3m): [K, K x, K y], fixed with the grid, so computed once
 
     @classmethod
     def build(cls, basis: Basis, resolution: int) -> "QuadratureGrid":
         if resolution < 2:
             raise ValueError(f"planner.quadrature must be >= 2, got {resolution}")
         points = grid_centres(resolution)
-        return cls(points=points, cell_area=1.0 / resolution**2, basis_values=basis(points))
+        values = basis(points)
+        first = np.concatenate([values, values * points[:, [0]], values * points[:, [1]]], axis=1)
+        return cls(points=points, cell_area=1.0 / resolution**2, basis_values=values, first_moments=first)
 
 
 @dataclass(frozen=True)
@@ -85,12 +88,8 @@ def basis_moments(grid: QuadratureGrid, waypoints: np.ndarray, *, sensing_weight
         (np.full(len(labels), sensing_weight * grid.cell_area), (labels, np.arange(len(labels)))),
         shape=(n_waypoints, len(labels)),
     )
-    values = grid.basis_values
-    # One product for all four moment families: [K, K x, K y, K |q - p|^2] stacked along columns.
-    stacked = np.concatenate(
-        [values, values * grid.points[:, [0]], values * grid.points[:, [1]], values * (distance**2)[:, None]], axis=1
-    )
-    mass, first_x, first_y, second_about = np.split(assign @ stacked, 4, axis=1)
+    mass, first_x, first_y = np.split(assign @ grid.first_moments, 3, axis=1)
+    second_about = assign @ (grid.basis_values * (distance**2)[:, None])
     first = np.stack([first_x, first_y], axis=-1)
     return BasisMoments(waypoints=waypoints, labels=labels, mass=mass, first=first, second_about=second_about)
 

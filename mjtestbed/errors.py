@@ -2,5 +2,6 @@
 
 from mjtestbed.rundir import RunDirectoryError
 from mjtestbed.scenario import ScenarioError
+from mjtestbed.world.errors import ModelError
 
-INPUT_ERRORS: tuple[type[Exception], ...] = (ScenarioError, RunDirectoryError)
+INPUT_ERRORS: tuple[type[Exception], ...] = (ScenarioError, RunDirectoryError, ModelError)

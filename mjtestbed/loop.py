@@ -197,9 +197,10 @@ class Run:
             self.planner.observe(planar, self.field(planar), dt, learning=learning)
             self.accumulation.step(planar, dt)
             squared.append(np.sum((positions - references) ** 2, axis=1))
-            self.rundir.add_trajectory(self.sim_time, positions, references)
+            quaternions = self.fleet.quaternions()
+            self.rundir.add_trajectory(self.sim_time, positions, references, quaternions)
             if self.recorder is not None:
-                self.recorder.log_robots(self.sim_time, positions=positions, quaternions=self.fleet.quaternions(),
+                self.recorder.log_robots(self.sim_time, positions=positions, quaternions=quaternions,
                                          references=references)
         return float(np.sqrt(np.mean(squared)))
 
@@ -276,8 +277,9 @@ class Run:
         while True:
             phase = Phase.SHAPING if settle_until is None else Phase.SETTLING
             paths_before = [p.copy() for p in self.planner.paths]
+            time_before = self.sim_time
             metrics = self._iterate(phase, iteration)
-            self.rundir.add_paths(iteration, self.sim_time, paths_before,
+            self.rundir.add_paths(iteration, time_before, paths_before, self.accumulation.values,
                                   write=iteration in snapshots or iteration % 200 == 0)
             first_error = metrics["mean_waypoint_error"] if first_error is None else first_error
             iteration += 1
@@ -308,6 +310,7 @@ class Run:
             "final": {name: self.last_metrics.get(name) for name in METRIC_NAMES},
             # the path periods T_r (s) of the true speed LP at the last iteration
             "periods": None if self.metrics.true_profile is None else self.metrics.true_profile.periods.tolist(),
+            "fleet": self.fleet.report() if hasattr(self.fleet, "report") else {},
             "warnings": self.warnings[-50:],
             "warning_count": len(self.warnings),
             "versions": versions(),

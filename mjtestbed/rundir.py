@@ -60,8 +60,8 @@ class RunDirectory:
         self._metrics = csv.writer(self._metrics_file)
         self._metrics.writerow(METRICS_COLUMNS)
         self._metrics_file.flush()
-        self._paths: dict[str, list] = {"iteration": [], "time": [], "waypoints": []}
-        self._trajectory: dict[str, list] = {"time": [], "position": [], "reference": []}
+        self._paths: dict[str, list] = {"iteration": [], "time": [], "waypoints": [], "accumulation": []}
+        self._trajectory: dict[str, list] = {"time": [], "position": [], "reference": [], "quaternion": []}
         self._static: dict[str, np.ndarray] = {}
 
     def __enter__(self) -> "RunDirectory":
@@ -85,11 +85,16 @@ class RunDirectory:
     def set_points_of_interest(self, poi: np.ndarray, phi: np.ndarray) -> None:
         self._static = {"poi": np.asarray(poi, dtype=float), "phi": np.asarray(phi, dtype=float)}
 
-    def add_paths(self, iteration: int, time: float, paths: Sequence[np.ndarray], *, write: bool = True) -> None:
-        """Keep the waypoints (N, n, 2) of a shaping iteration; ``write`` rewrites paths.npz now."""
+    def add_paths(self, iteration: int, time: float, paths: Sequence[np.ndarray], accumulation: np.ndarray, *,
+                  write: bool = True) -> None:
+        """Keep the waypoints (N, n, 2) and Z at the points of interest (m,) of a shaping iteration.
+
+        ``write`` rewrites paths.npz now (snapshot iterations); otherwise it is written at the end.
+        """
         self._paths["iteration"].append(iteration)
         self._paths["time"].append(time)
         self._paths["waypoints"].append(np.stack(paths))
+        self._paths["accumulation"].append(np.array(accumulation, dtype=float))
         if write:
             self.flush_paths()
 
@@ -98,15 +103,18 @@ class RunDirectory:
             "iteration": np.asarray(self._paths["iteration"], dtype=np.int64),
             "time": np.asarray(self._paths["time"], dtype=float),
             "waypoints": np.asarray(self._paths["waypoints"], dtype=float),
+            "accumulation": np.asarray(self._paths["accumulation"], dtype=float),
             **self._static,
         }
         _atomic_write(self.path / "paths.npz", lambda f: np.savez(f, **arrays))
 
-    def add_trajectory(self, time: float, positions: np.ndarray, references: np.ndarray) -> None:
-        """One sample: positions and references (N, 3) in metres."""
+    def add_trajectory(self, time: float, positions: np.ndarray, references: np.ndarray,
+                       quaternions: np.ndarray) -> None:
+        """One sample: positions and references (N, 3) in metres, body quaternions (N, 4) w, x, y, z."""
         self._trajectory["time"].append(time)
         self._trajectory["position"].append(np.array(positions, dtype=float))
         self._trajectory["reference"].append(np.array(references, dtype=float))
+        self._trajectory["quaternion"].append(np.array(quaternions, dtype=float))
 
     def flush_trajectory(self) -> None:
         arrays = {key: np.asarray(values, dtype=float) for key, values in self._trajectory.items()}

@@ -203,8 +203,8 @@ class SpeedProfile:
         margin: S = s*, the stability margin in phi units per s; +inf without points of interest,
             nan when the solve failed.
         coverage_times: (N, m) tau_r(q) in s per cycle, for every point passed in (phi > 0 or not).
-        margin_gradients: per robot, (n_r, 2) dS/dp_i^r from the LP duals (zeros when the gradients
-            were not requested or there is no point of interest; nan when the solve failed).
+        margin_gradients: per robot, (n_r, 2) dS/dp_i^r from the LP duals; zeros when there is no
+            point of interest (S = inf whatever the paths), nan when not requested or the solve failed.
         status: SpeedLPStatus.
         solver_status: HiGHS's model status string, for the log.
         critical_points: indices into the points passed in whose constraint has a nonzero dual:
@@ -279,10 +279,9 @@ class _Problem:
     offsets: np.ndarray  # (N + 1,) segment index where robot r begins
     next_waypoint: np.ndarray  # (S,) flat index of the waypoint segment s ends at
     poi: np.ndarray  # (m, 2)
-    phi: np.ndarray  # (m,)
 
 
-def _problem(waypoints: Sequence[np.ndarray], poi, phi) -> _Problem:
+def _problem(waypoints: Sequence[np.ndarray], poi) -> _Problem:
     if isinstance(waypoints, np.ndarray) and waypoints.ndim == 3:
         waypoints = list(waypoints)  # (N, n, 2) is accepted as N paths of n waypoints
     try:
@@ -306,10 +305,9 @@ def _problem(waypoints: Sequence[np.ndarray], poi, phi) -> _Problem:
         if not seg_len[offsets[r] : offsets[r + 1]].sum() > 0.0:
             raise ValueError(f"waypoints[{r}] is a path of zero length: its period is undefined")
     poi = _as_finite_array("poi", poi, (None, 2))
-    phi = _as_finite_array("phi", phi, (poi.shape[0],))
     index = np.arange(offsets[-1])
     next_waypoint = np.where(index + 1 == np.repeat(offsets[1:], sizes), np.repeat(offsets[:-1], sizes), index + 1)
-    return _Problem(starts, ends, sizes, offsets, next_waypoint, poi, phi)
+    return _Problem(starts, ends, sizes, offsets, next_waypoint, poi)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -340,8 +338,9 @@ class SpeedLP:
     Columns: u = y - t/v_max (all robots' segments, robot by robot), t (N), s. Rows: one coverage
     row per point passed in (a free row where phi <= 0, so the LP keeps its size while the set of
     points of interest changes), one period row per robot, one upper speed bound per segment (see
-    _run). A re-solve of the same sizes starts from the previous optimal basis. Keep one instance per
-    field (each robot's estimate and the truth) so that each warm-starts from its own last solve.
+    _load). A re-solve of the same sizes starts from the previous optimal basis. For several fields
+    over the same paths (each robot's estimate and the truth) call :meth:`solve_fields`: it builds
+    the LP once and keeps one basis per field, so each field warm-starts from its own last solve.
     """
 
     def __init__(
@@ -385,8 +384,9 @@ class SpeedLP:
         self._highs.setOptionValue("simplex_strategy", 4)
         if iteration_limit is not None:
             self._highs.setOptionValue("simplex_iteration_limit", int(iteration_limit))
-        self._basis = None
-        self._shape: tuple | None = None
+        self._bases: dict[int, object] = {}  # field slot -> its last optimal HiGHS basis
+        self._shape: tuple | None = None  # (m, n_r per robot) the stored bases belong to
+        self._bounds: tuple[np.ndarray, np.ndarray] | None = None  # column then row bounds, loaded LP
 
     # -- public ----------------------------------------------------------------------------------
     def solve(
@@ -401,32 +401,66 @@ class SpeedLP:
             phi: (m,) growth rates at ``poi``.
             gradients: also compute dS/dp for every waypoint (the envelope theorem, no extra solve).
         """
-        prob = _problem(waypoints, poi, phi)
-        c_seg = self._segment_consumption(prob)
+        prob = _problem(waypoints, poi)
+        phi = _as_finite_array("phi", phi, (prob.poi.shape[0],))
+        return self._solve(prob, phi[None, :], gradients)[0]
+
+    def solve_fields(
+        self, waypoints: Sequence[np.ndarray], poi: np.ndarray, phis: np.ndarray, *, gradients: bool = True
+    ) -> tuple[SpeedProfile, ...]:
+        """One profile per field over the same paths and points (e.g. each robot's estimate and
+        the truth): chord lengths and the LP matrix are built once, and field k warm-starts from
+        field k's optimal basis of the previous call.
+
+        Args:
+            waypoints, poi: as in :meth:`solve`.
+            phis: (K, m) growth rates, one row per field.
+            gradients: as in :meth:`solve`.
+        """
+        prob = _problem(waypoints, poi)
+        phis = _as_finite_array("phis", phis, (None, prob.poi.shape[0]))
+        return self._solve(prob, phis, gradients)
+
+    def _solve(self, prob: _Problem, phis: np.ndarray, gradients: bool) -> tuple[SpeedProfile, ...]:
+        c_robot = self._robot_consumption(prob)
+        c_seg = np.repeat(c_robot, prob.sizes)
         geo = _chord_geometry(prob.starts, prob.ends, prob.poi, self.rho)
-        active = prob.phi > 0.0
-        if not active.any():
-            return self._without_points_of_interest(prob, geo)
-        y, row_dual, status, iters, degenerate = self._run(prob, geo, c_seg, active)
-        if status != _OPTIMAL:
-            return self._failed(prob, geo, status, iters)
-        alpha, periods = self._inverse_speeds(prob, geo, y)
-        tau = self._coverage_times(prob, geo, alpha)
-        ratio = tau / periods[:, None]  # tau_r / T_r, invariant to the choice of period
-        slack = np.einsum("r,rm->m", self._robot_consumption(prob), ratio) - prob.phi
-        margin = float(slack[active].min())  # the margin of the speeds returned, = s* to round-off
-        cover_dual = row_dual[: prob.poi.shape[0]]
-        if gradients:
-            grads = self._margin_gradients(prob, geo, c_seg, y, row_dual)
-        else:
-            grads = [np.zeros((n, 2)) for n in prob.sizes]
-        return self._profile(
-            prob, alpha, periods, tau, margin, grads, SpeedLPStatus.OPTIMAL,
-            solver_status=self._highs.modelStatusToString(status),
-            critical_points=np.flatnonzero(cover_dual != 0.0),
-            degenerate=degenerate,
-            simplex_iterations=iters,
-        )  # fmt: skip
+        shape = (prob.poi.shape[0], prob.sizes)
+        if shape != self._shape:  # stored bases are for another LP size
+            self._bases, self._shape = {}, shape
+        profiles = []
+        loaded = False
+        for slot, phi in enumerate(phis):
+            active = phi > 0.0
+            if not active.any():
+                profiles.append(self._without_points_of_interest(prob, geo))
+                continue
+            if not loaded:
+                self._load(prob, geo, c_seg)
+                loaded = True
+            y, row_dual, status, iters, degenerate = self._run(prob, phi, active, slot)
+            if status != _OPTIMAL:
+                profiles.append(self._failed(prob, geo, status, iters))
+                continue
+            alpha, periods = self._inverse_speeds(prob, geo, y)
+            tau = self._coverage_times(prob, geo, alpha)
+            ratio = tau / periods[:, None]  # tau_r / T_r, invariant to the choice of period
+            slack = c_robot @ ratio - phi
+            margin = float(slack[active].min())  # the margin of the speeds returned, = s* to round-off
+            if gradients:
+                grads = self._margin_gradients(prob, geo, c_seg, y, row_dual)
+            else:
+                grads = [np.full((n, 2), np.nan) for n in prob.sizes]  # not computed: no silent zeros
+            profiles.append(
+                self._profile(
+                    prob, alpha, periods, tau, margin, grads, SpeedLPStatus.OPTIMAL,
+                    solver_status=self._highs.modelStatusToString(status),
+                    critical_points=np.flatnonzero(row_dual[: prob.poi.shape[0]] != 0.0),
+                    degenerate=degenerate,
+                    simplex_iterations=iters,
+                )  # fmt: skip
+            )
+        return tuple(profiles)
 
     # -- LP assembly and solve ---------------------------------------------------------------------
     def _robot_consumption(self, prob: _Problem) -> np.ndarray:
@@ -440,7 +474,7 @@ class SpeedLP:
         return np.repeat(self._robot_consumption(prob), prob.sizes)
 
     def _matrix(self, prob: _Problem, geo: _ChordGeometry, c_seg: np.ndarray):
-        """Column-wise (CSC) constraint matrix in the shifted variables u = y - t/v_max (see _run).
+        """Column-wise (CSC) constraint matrix in the shifted variables u = y - t/v_max (see _load).
 
         Assembled densely and then compressed: a ~140 x 91 matrix, cheaper than building CSC by hand.
         """
@@ -460,8 +494,8 @@ class SpeedLP:
         start = np.searchsorted(col, np.arange(a.shape[0] + 1)).astype(np.int32)
         return (a.shape[1], a.shape[0]), start, row.astype(np.int32), a[col, row]
 
-    def _run(self, prob: _Problem, geo: _ChordGeometry, c_seg: np.ndarray, active: np.ndarray):
-        """Solve; returns (y, row duals, model status, iterations, degenerate).
+    def _load(self, prob: _Problem, geo: _ChordGeometry, c_seg: np.ndarray) -> None:
+        """Pass the LP of these paths to HiGHS, coverage rows still free (set per field in _run).
 
         The lower speed bound is a column bound after the shift y = u + t/v_max, u >= 0, which
         saves one row per segment (y - t/v_max >= 0). The rows are the LP of the module docstring:
@@ -476,31 +510,44 @@ class SpeedLP:
         col_lower = np.zeros(n_col)
         col_lower[-1] = -_INF
         col_upper = np.full(n_col, _INF)
-        row_lower = np.concatenate([np.where(active, prob.phi, -_INF), np.ones(n_rob), np.full(n_seg, -_INF)])
+        row_lower = np.concatenate([np.full(m, -_INF), np.ones(n_rob), np.full(n_seg, -_INF)])
         row_upper = np.concatenate([np.full(m, _INF), np.ones(n_rob), np.zeros(n_seg)])
-        h = self._highs
-        h.passModel(
+        self._highs.passModel(
             n_col, n_row, len(value), int(highspy.MatrixFormat.kColwise), int(highspy.ObjSense.kMaximize), 0.0,
             cost, col_lower, col_upper, row_lower, row_upper, start, index, value,
             np.zeros(n_col, dtype=np.int32),  # integrality: all continuous
         )  # fmt: skip
-        shape = (m, prob.sizes)
-        if self.warm_start and self._basis is not None and self._shape == shape:
-            h.setBasis(self._basis)
+        self._bounds = (np.concatenate([col_lower, row_lower]), np.concatenate([col_upper, row_upper]))
+
+    def _run(self, prob: _Problem, phi: np.ndarray, active: np.ndarray, slot: int):
+        """Solve the loaded LP for one field; returns (y, row duals, model status, iterations,
+        degenerate). ``slot`` names the field whose previous optimal basis starts the solve."""
+        h = self._highs
+        m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
+        n_col = n_seg + n_rob + 1
+        cover_lower = np.where(active, phi, -_INF)  # rows with phi <= 0 stay free: no constraint
+        h.changeRowsBounds(m, np.arange(m, dtype=np.int32), cover_lower, np.full(m, _INF))
+        basis = self._bases.get(slot)
+        if not self.warm_start:
+            h.clearSolver()  # otherwise HiGHS would start from the last field's basis
+        elif basis is not None:
+            h.setBasis(basis)
         h.run()
         status = h.getModelStatus()
         iters = int(h.getInfo().simplex_iteration_count)
         if status != _OPTIMAL:
-            self._basis, self._shape = None, None
+            self._bases.pop(slot, None)
+            h.clearSolver()  # the next field starts clean
             return None, None, status, iters, True
         sol = h.getSolution()
-        self._basis, self._shape = h.getBasis(), shape
+        self._bases[slot] = h.getBasis()
         x = np.asarray(sol.col_value)
         row_dual = np.asarray(sol.row_dual)
+        lower, upper = self._bounds
+        lower[n_col : n_col + m] = cover_lower
         degenerate = _is_degenerate(
-            np.concatenate([x, sol.row_value]), np.concatenate([sol.col_dual, row_dual]),
-            np.concatenate([col_lower, row_lower]), np.concatenate([col_upper, row_upper]), n_col,
-        )  # fmt: skip
+            np.concatenate([x, sol.row_value]), np.concatenate([sol.col_dual, row_dual]), lower, upper, n_col
+        )
         y = x[:n_seg] + np.repeat(x[n_seg : n_seg + n_rob], prob.sizes) / self.v_max
         return y, row_dual, status, iters, degenerate
 
@@ -513,15 +560,12 @@ class SpeedLP:
         # y fixes alpha = y / t_r only up to t_r in [v_min max y, v_max min y]; take the largest t_r,
         # the shortest period (the fastest profile with the same margin). Zero-length segments
         # carry no time and are left out of that choice.
-        alphas, periods = [], []
-        for yr, lr in zip(self._split(prob, y), self._split(prob, geo.length)):
-            moving = lr > 0.0
-            t_r = self.v_max * yr[moving].min()
-            a = np.clip(yr / t_r, 1.0 / self.v_max, 1.0 / self.v_min)
-            a[~moving] = 1.0 / self.v_max
-            alphas.append(a)
-            periods.append(float(a @ lr))
-        return np.concatenate(alphas), np.asarray(periods)
+        starts = prob.offsets[:-1]
+        moving = geo.length > 0.0
+        t = self.v_max * np.minimum.reduceat(np.where(moving, y, np.inf), starts)  # (N,)
+        robot = np.repeat(np.arange(len(prob.sizes)), prob.sizes)
+        alpha = np.where(moving, np.clip(y / t[robot], 1.0 / self.v_max, 1.0 / self.v_min), 1.0 / self.v_max)
+        return alpha, np.add.reduceat(alpha * geo.length, starts)
 
     def _coverage_times(self, prob: _Problem, geo: _ChordGeometry, alpha: np.ndarray) -> np.ndarray:
         weighted = geo.chord * alpha  # (m, S) time spent in each disc on each segment
@@ -630,64 +674,62 @@ def _zigzag_paths(n_robots: int, n_waypoints: int) -> list[np.ndarray]:
 def benchmark_speed_lp(
     *, n_robots: int = 2, n_waypoints: int = 44, n_poi: int = 52, repeats: int = 50, seed: int = 0
 ) -> dict:
-    """Median wall times in ms of the speed LP on a paper-sized instance.
+    """Median wall times in ms of the speed LP on a paper-sized instance (zig-zag paths, points of
+    interest on cells of the 10 x 10 grid), each repeat after every waypoint moved ~1e-3 (one
+    outer-loop step).
 
-    ``cold_ms``: a fresh SpeedLP (new HiGHS instance) solving without gradients; ``warm_ms``: a
-    re-solve on the same instance after every waypoint moved ~1e-3 (one outer-loop step);
-    ``warm_nowarm_ms``: the same re-solve with the warm start off (is the basis worth keeping?);
-    ``warm_with_gradients_ms``: the warm re-solve including dS/dp; ``gradient_ms``: dS/dp alone;
-    ``chord_ms``: the chord-length matrix alone; the median simplex iterations of cold and warm.
+    ``cold_ms``: a fresh SpeedLP (new HiGHS instance), no gradients; ``warm_ms``: a re-solve on the
+    same SpeedLP; ``warm_nowarm_ms``: that re-solve with warm_start=False; ``warm_with_gradients_ms``:
+    the warm re-solve including dS/dp; ``fields_ms``: one outer-loop iteration's N + 1 fields (the
+    truth and N estimates) through solve_fields, with gradients; ``gradient_ms``: dS/dp alone;
+    ``chord_ms``: the chord geometry alone; and the median simplex iterations cold and warm.
     """
     rng = np.random.default_rng(seed)
     grid = (np.arange(10) + 0.5) / 10.0
     cells = np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2)
     poi = cells[rng.choice(len(cells), size=min(n_poi, len(cells)), replace=False)]
     phi = rng.uniform(0.5, 1.5, len(poi))
+    phis = np.vstack([phi, phi * rng.uniform(0.7, 1.3, (n_robots, len(poi)))])  # truth + estimates
     kw = dict(rho=0.12, consumption_rate=60.0, v_min=0.05, v_max=0.5)
     base = _zigzag_paths(n_robots, n_waypoints)
 
-    def moved():
-        return [p + rng.normal(scale=1e-3, size=p.shape) for p in base]
+    def median_ms(step):
+        """Median time of step(paths) over the repeats, and all the outputs."""
+        times, outs = [], []
+        for _ in range(repeats):
+            paths = [p + rng.normal(scale=1e-3, size=p.shape) for p in base]
+            t0 = time.perf_counter()
+            outs.append(step(paths))
+            times.append((time.perf_counter() - t0) * 1e3)
+        return float(np.median(times)), outs
 
-    def timed(fn):
-        t0 = time.perf_counter()
-        out = fn()
-        return (time.perf_counter() - t0) * 1e3, out
+    def median_iterations(profiles):
+        return float(np.median([p.simplex_iterations for p in profiles]))
 
-    cold, cold_it = [], []
-    for _ in range(repeats):
-        wps = moved()
-        ms, prof = timed(lambda: SpeedLP(**kw).solve(wps, poi, phi, gradients=False))
-        cold.append(ms)
-        cold_it.append(prof.simplex_iterations)
-    results = {}
+    figures = {}
+    figures["cold_ms"], outs = median_ms(lambda p: SpeedLP(**kw).solve(p, poi, phi, gradients=False))
+    figures["cold_iterations"] = median_iterations(outs)
     for name, warm, grads in (("warm_ms", True, False), ("warm_nowarm_ms", False, False), ("warm_with_gradients_ms", True, True)):
         lp = SpeedLP(**kw, warm_start=warm)
-        lp.solve(base, poi, phi, gradients=grads)
-        times, its = [], []
-        for _ in range(repeats):
-            wps = moved()
-            ms, prof = timed(lambda: lp.solve(wps, poi, phi, gradients=grads))
-            times.append(ms)
-            its.append(prof.simplex_iterations)
-        results[name] = float(np.median(times))
+        lp.solve(base, poi, phi)
+        figures[name], outs = median_ms(lambda p: lp.solve(p, poi, phi, gradients=grads))
         if name == "warm_ms":
-            results["warm_iterations"] = float(np.median(its))
-    # The gradient step alone, on the last warm solution.
-    lp = SpeedLP(**kw)
-    prob = _problem(base, poi, phi)
+            figures["warm_iterations"] = median_iterations(outs)
+    lp_fields = SpeedLP(**kw)
+    lp_fields.solve_fields(base, poi, phis)
+    figures["fields_ms"], _ = median_ms(lambda p: lp_fields.solve_fields(p, poi, phis))
+    # The pieces alone, on the base instance.
+    prob = _problem(base, poi)
     geo = _chord_geometry(prob.starts, prob.ends, prob.poi, lp.rho)
     c_seg = lp._segment_consumption(prob)
-    y, row_dual, *_ = lp._run(prob, geo, c_seg, prob.phi > 0)
-    grad_t = [timed(lambda: lp._margin_gradients(prob, geo, c_seg, y, row_dual))[0] for _ in range(repeats)]
-    chord_t = [timed(lambda: _chord_geometry(prob.starts, prob.ends, prob.poi, lp.rho))[0] for _ in range(repeats)]
+    lp._load(prob, geo, c_seg)
+    y, row_dual, *_ = lp._run(prob, phi, phi > 0, 0)
+    figures["gradient_ms"], _ = median_ms(lambda p: lp._margin_gradients(prob, geo, c_seg, y, row_dual))
+    figures["chord_ms"], _ = median_ms(lambda p: _chord_geometry(prob.starts, prob.ends, prob.poi, lp.rho))
     return {
-        "cold_ms": float(np.median(cold)),
-        "cold_iterations": float(np.median(cold_it)),
-        **results,
-        "gradient_ms": float(np.median(grad_t)),
-        "chord_ms": float(np.median(chord_t)),
+        **figures,
         "n_robots": n_robots,
         "n_waypoints": n_waypoints,
         "n_poi": int(len(poi)),
+        "n_fields": int(len(phis)),
     }

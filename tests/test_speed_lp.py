@@ -270,6 +270,19 @@ def test_points_with_zero_rate_are_not_constraints():
     assert with_zero.coverage_times.shape == (1, 3)
 
 
+def test_repeated_waypoint_changes_nothing():
+    # A zero-length segment carries no time: the margin is that of the path without the repeat.
+    poi = np.array([[0.2, 0.2], [0.8, 0.8]])
+    phi = np.array([0.5, 0.2])
+    repeated = np.insert(SQUARE, 1, SQUARE[1], axis=0)
+    a = solve_speed_lp([SQUARE], poi, phi, **{**KW, "rho": 0.1})
+    b = solve_speed_lp([repeated], poi, phi, **{**KW, "rho": 0.1})
+    assert b.margin == pytest.approx(a.margin, rel=1e-12)
+    assert b.periods[0] == pytest.approx(a.periods[0], rel=1e-12)
+    assert np.all(np.isfinite(b.margin_gradients[0]))
+    assert np.all(np.isnan(solve_speed_lp([SQUARE], poi, phi, **KW, gradients=False).margin_gradients[0]))
+
+
 def test_no_points_of_interest():
     prof = solve_speed_lp([SQUARE], np.array([[0.5, 0.5]]), np.array([0.0]), **KW)
     assert prof.status == SpeedLPStatus.NO_POINTS_OF_INTEREST and prof.ok
@@ -404,6 +417,24 @@ def test_warm_start_gives_the_cold_answer_in_fewer_iterations():
         warm_iters += a.simplex_iterations
         cold_iters += b.simplex_iterations
     assert warm_iters < cold_iters / 2
+
+
+def test_solve_fields_matches_separate_solves_and_keeps_a_basis_per_field():
+    paths, poi, phi = random_instance(4, n_waypoints=10, n_poi=10)
+    phis = np.vstack([phi, phi * np.linspace(0.5, 1.5, len(phi)), np.zeros_like(phi), phi[::-1]])
+    lp = SpeedLP(**KW)
+    for call in range(2):
+        out = lp.solve_fields(paths, poi, phis)
+        assert len(out) == len(phis)
+        for prof, field in zip(out, phis):
+            ref = solve_speed_lp(paths, poi, field, **KW)
+            assert prof.status == ref.status
+            assert prof.margin == pytest.approx(ref.margin, rel=1e-10)
+            if call == 1 and prof.status == SpeedLPStatus.OPTIMAL:
+                assert prof.simplex_iterations == 0  # restarted from this field's own optimal basis
+    assert out[2].status == SpeedLPStatus.NO_POINTS_OF_INTEREST
+    with pytest.raises(ValueError, match="phis"):
+        lp.solve_fields(paths, poi, phi)
 
 
 def test_failed_solve_is_reported_not_hidden():

@@ -1,0 +1,262 @@
+"""The flight-controller interface, the tracking reference, solver outcomes and controller statistics.
+
+Every controller in this folder satisfies `FlightController`. The loop drives it at two rates:
+
+* `update(state, reference)` at the control rate (every `control_dt` seconds): plan (the NMPC
+  solves its optimal control problem here; the SE(3) controller stores the reference);
+* `actuate(state)` at the physics rate (every `physics_dt` seconds, `control_dt` an integer
+  multiple of it): turn the current plan into rotor thrust commands (4,) in newtons, e.g. through
+  the NMPC's inner body-rate loop. Called after `update` within the same step.
+
+`compute(state, reference)` is `update` followed by `actuate`, for a loop that runs everything at
+one rate. Units are SI and world metres throughout (DESIGN.md section 1: only `mjtestbed/world` and
+`controllers/` see metres); quaternions are MuJoCo's (w, x, y, z), body -> world.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = [
+    "ControllerStats",
+    "FlightController",
+    "RobotStateLike",
+    "SolverStatus",
+    "TrackingReference",
+    "check_rates",
+    "quat_to_rotation",
+    "reference_from_path",
+]
+
+
+@runtime_checkable
+class RobotStateLike(Protocol):
+    """What a controller reads of a robot (mjtestbed.world.arena.RobotState satisfies it).
+
+    position (3,) world m; velocity (3,) world m/s; quaternion (4,) w,x,y,z body -> world;
+    body_rates (3,) rad/s in the body frame; rotor_thrusts (4,) the current (lagged) thrusts, N.
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    quaternion: np.ndarray
+    body_rates: np.ndarray
+    rotor_thrusts: np.ndarray
+
+
+def _as_array(value, shape: tuple[int, ...], name: str) -> np.ndarray:
+    a = np.array(value, dtype=float)
+    if a.shape != shape:
+        raise ValueError(f"TrackingReference.{name} must have shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"TrackingReference.{name} must be finite")
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class TrackingReference:
+    """Where the robot should be over the next H + 1 sample times, in world metres.
+
+    Attributes:
+      times: (H+1,) seconds from now, non-decreasing, times[0] = 0 is the current instant.
+      position: (H+1, 3) reference positions, m.
+      velocity: (H+1, 3) reference velocities, m/s.
+      acceleration: (H+1, 3) reference accelerations, m/s^2, or None (then taken as zero: a
+        polyline's acceleration is zero on segments and a Dirac impulse at corners).
+      yaw: (H+1,) reference yaw angles, rad, or None (then 0: body x along world x).
+    """
+
+    times: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray | None = None
+    yaw: np.ndarray | None = None
+
+    def __post_init__(self):
+        times = np.array(self.times, dtype=float).reshape(-1)
+        n = len(times)
+        if n < 1:
+            raise ValueError("TrackingReference.times must hold at least one sample time")
+        if not (np.all(np.isfinite(times)) and np.all(np.diff(times) >= 0) and times[0] >= 0):
+            raise ValueError("TrackingReference.times must be finite, >= 0 and non-decreasing")
+        times.setflags(write=False)
+        object.__setattr__(self, "times", times)
+        object.__setattr__(self, "position", _as_array(self.position, (n, 3), "position"))
+        object.__setattr__(self, "velocity", _as_array(self.velocity, (n, 3), "velocity"))
+        if self.acceleration is not None:
+            object.__setattr__(self, "acceleration", _as_array(self.acceleration, (n, 3), "acceleration"))
+        if self.yaw is not None:
+            object.__setattr__(self, "yaw", _as_array(np.reshape(self.yaw, -1), (n,), "yaw"))
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+    @classmethod
+    def hover(cls, position: np.ndarray, times: np.ndarray, *, yaw: float = 0.0) -> "TrackingReference":
+        """Hold position (3,) at every sample time (H+1,)."""
+        times = np.asarray(times, dtype=float)
+        n = len(times)
+        return cls(times, np.tile(np.asarray(position, dtype=float), (n, 1)), np.zeros((n, 3)),
+                   np.zeros((n, 3)), np.full(n, float(yaw)))
+
+    def resample(self, times: np.ndarray) -> "TrackingReference":
+        """The reference at other sample times (M,), linearly interpolated, held beyond the ends."""
+        times = np.asarray(times, dtype=float)
+
+        def interp(a: np.ndarray | None) -> np.ndarray | None:
+            if a is None:
+                return None
+            if len(self.times) == 1:
+                return np.repeat(a[:1], len(times), axis=0)
+            if a.ndim == 1:
+                return np.interp(times, self.times, a)
+            return np.stack([np.interp(times, self.times, a[:, i]) for i in range(a.shape[1])], axis=1)
+
+        return TrackingReference(times, interp(self.position), interp(self.velocity),
+                                 interp(self.acceleration), interp(self.yaw))
+
+    def acceleration_or_zero(self) -> np.ndarray:
+        return np.zeros_like(self.position) if self.acceleration is None else self.acceleration
+
+    def yaw_or_zero(self) -> np.ndarray:
+        return np.zeros(len(self.times)) if self.yaw is None else self.yaw
+
+
+def reference_from_path(follower, times: np.ndarray, *, frame=None) -> TrackingReference:
+    """Sample a `mjtestbed.paths.PathFollower` (environment units) as a TrackingReference in metres.
+
+    Args:
+      follower: the PathFollower; it is not moved.
+      times: (H+1,) seconds ahead, e.g. a controller's `reference_times`.
+      frame: a `mjtestbed.frames.WorldFrame` (default: scale 2 m/unit, altitude 1 m).
+    """
+    from mjtestbed.frames import WorldFrame  # local: keeps `controllers` importable without it
+
+    frame = WorldFrame() if frame is None else frame
+    sample = follower.sample(np.asarray(times, dtype=float))
+    n = len(sample.times)
+    velocity = np.concatenate([frame.scale * sample.velocity, np.zeros((n, 1))], axis=1)
+    return TrackingReference(sample.times, frame.to_world(sample.position), velocity)
+
+
+def quat_to_rotation(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3), body -> world, of a unit quaternion (4,) w, x, y, z."""
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def check_rates(control_dt: float, physics_dt: float, *, owner: str) -> int:
+    """Physics steps per control period; raises ValueError unless it is a positive integer."""
+    for name, value in (("control_dt", control_dt), ("physics_dt", physics_dt)):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{owner}.{name} must be a positive number of seconds, got {value!r}")
+    ratio = control_dt / physics_dt
+    if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+        raise ValueError(f"{owner}.control_dt ({control_dt}) must be an integer multiple of "
+                         f"{owner}.physics_dt ({physics_dt})")
+    return int(round(ratio))
+
+
+class SolverStatus(enum.Enum):
+    """Outcome of one optimal-control solve. `.ok` says whether its plan may be flown."""
+
+    SOLVED = ("solved", "converged to the requested tolerance")
+    RTI_STEP = ("rti_step", "took its one real-time iteration (a QP step from the shifted plan)")
+    MAX_ITER = ("max_iter", "stopped at the iteration limit before converging")
+    INFEASIBLE = ("infeasible", "the problem was found (locally) infeasible")
+    QP_FAILED = ("qp_failed", "the QP subproblem solver failed")
+    NOT_FINITE = ("not_finite", "produced NaN or infinite values")
+    ERROR = ("error", "raised an error")
+    NOT_RUN = ("not_run", "has not been run yet")
+
+    def __init__(self, code: str, message: str):
+        self.code = code
+        self.message = message
+
+    @property
+    def ok(self) -> bool:
+        return self in (SolverStatus.SOLVED, SolverStatus.RTI_STEP)
+
+    def describe(self, solver: str = "the solver") -> str:
+        return f"{solver} {self.message}"
+
+
+@dataclass(frozen=True)
+class ControllerStats:
+    """A snapshot of a controller's counters since its last `reset`.
+
+    Attributes:
+      updates: calls of `update`.
+      solves: optimisation solves attempted (0 for controllers that do not solve any).
+      failures: solves whose status was not ok.
+      fallback_plan: updates flown on the shifted previous plan after a failure.
+      fallback_se3: updates handed to the SE(3) fallback after a failure.
+      non_finite_commands: actuate calls whose command was replaced because it was not finite.
+      last_status: the status of the last solve.
+      status_counts: how many solves ended with each status code.
+      solve_time_median_ms, solve_time_p99_ms: wall time per solve, ms (nan before any solve).
+      iterations_mean: mean solver iterations per solve (nan before any solve).
+      last_message: a human-readable account of the last fallback, '' if none.
+    """
+
+    updates: int = 0
+    solves: int = 0
+    failures: int = 0
+    fallback_plan: int = 0
+    fallback_se3: int = 0
+    non_finite_commands: int = 0
+    last_status: SolverStatus = SolverStatus.NOT_RUN
+    status_counts: dict = field(default_factory=dict)
+    solve_time_median_ms: float = float("nan")
+    solve_time_p99_ms: float = float("nan")
+    iterations_mean: float = float("nan")
+    last_message: str = ""
+
+    @property
+    def fallbacks(self) -> int:
+        return self.fallback_plan + self.fallback_se3
+
+
+@runtime_checkable
+class FlightController(Protocol):
+    """A flight controller: constructed as `Controller(params, config)`.
+
+    Attributes:
+      kind: registry name ("nmpc", "se3").
+      control_dt: period of `update`, s.
+      physics_dt: period of `actuate`, s (`control_dt` is an integer multiple of it).
+      reference_times: (H+1,) seconds ahead at which `update` wants its reference sampled;
+        a reference sampled at other times is interpolated onto these.
+      stats: a `ControllerStats` snapshot.
+    """
+
+    kind: str
+    control_dt: float
+    physics_dt: float
+
+    @property
+    def reference_times(self) -> np.ndarray: ...
+
+    @property
+    def stats(self) -> ControllerStats: ...
+
+    def reset(self, state: RobotStateLike) -> None:
+        """Forget plans and counters; the next `update` starts from `state`."""
+
+    def update(self, state: RobotStateLike, reference: TrackingReference) -> None:
+        """Plan from `state` towards `reference`; call every `control_dt`."""
+
+    def actuate(self, state: RobotStateLike) -> np.ndarray:
+        """Rotor thrust commands (4,) N, finite and within the rotor limits; call every `physics_dt`."""
+
+    def compute(self, state: RobotStateLike, reference: TrackingReference) -> np.ndarray:
+        """`update` then `actuate`: rotor thrust commands (4,) N."""

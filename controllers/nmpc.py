@@ -1,0 +1,419 @@
+"""Nonlinear MPC (casadi, multiple shooting, RK4) on the collective-thrust + body-rate model.
+
+Model (controllers/model.py): state (p, v, q) (10,), input (T, omega) (4,). Every `control_dt` the
+controller solves, from the measured state, over `horizon` intervals of `dt` seconds:
+
+    min  sum_k |p_k - p_ref|^2_Qp + |v_k - v_ref|^2_Qv + |vec(q_ref^* q_k)|^2_Qq
+                + (T_k - T_ref)^2 w_T + |omega_k|^2_Qw      + terminal_factor * (the state terms at N)
+    s.t. RK4 dynamics, T in [4 thrust_min, 4 thrust_max * thrust_headroom], |omega_i| <= rate_max_i
+
+and flies the first input: the collective thrust and body rates go to the inner rate loop
+(controllers/inner.py), which runs in `actuate` at the physics rate. T_ref and q_ref come from the
+reference acceleration by differential flatness (hover attitude at the reference yaw when there is
+no acceleration). The headroom below 4 thrust_max is left to the rate loop's torques.
+
+Warm start: the previous solution shifted by `control_dt` (interpolated when `dt` differs), its last
+stage held. Corners of a polyline path: the reference over the horizon already turns the corner, so
+the optimiser starts turning before it (a preview the SE(3) baseline does not have); the velocity
+jump costs only through the modest velocity weight, and no acceleration impulse is fed forward.
+
+Failures (SolverStatus not ok, or any non-finite number): the controller flies the shifted previous
+plan for at most `fallback_plan_steps` control periods, then hands over to the SE(3) controller until
+a solve succeeds again; each case is counted in `stats`, and `actuate` never returns NaN.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from dataclasses import asdict, dataclass
+
+import casadi as ca
+import numpy as np
+
+from controllers.base import (ControllerStats, RobotStateLike, SolverStatus, TrackingReference,
+                              check_rates)
+from controllers.geometric import SE3Config, SE3Controller
+from controllers.inner import BodyRateLoop
+from controllers.mixer import Mixer
+from controllers.model import NU, NX, continuous_dynamics, discrete_step
+from controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem, OcpSolution
+
+__all__ = ["NMPCConfig", "NMPCController", "benchmark_nmpc", "build_problem", "stage_references"]
+
+NY = 14  # per-stage reference: p (3), v (3), q (4), T (1), omega (3)
+
+
+def _triple(value, name: str, *, allow_zero: bool = True) -> tuple[float, float, float]:
+    try:
+        t = tuple(float(v) for v in np.broadcast_to(np.asarray(value, dtype=float), (3,)))
+    except (TypeError, ValueError):
+        raise ValueError(f"nmpc.{name} must be a number or 3 numbers, got {value!r}") from None
+    ok = all(np.isfinite(v) and (v >= 0 if allow_zero else v > 0) for v in t)
+    if not ok:
+        raise ValueError(f"nmpc.{name} must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+    return t
+
+
+@dataclass(frozen=True)
+class NMPCConfig:
+    """NMPC settings; the field names are those of a scenario's [controller] section (kind = "nmpc").
+
+    Attributes:
+      horizon: number of shooting intervals N (>= 1).
+      dt: shooting interval, s; the horizon spans horizon * dt seconds.
+      control_dt: period of `update` (one solve), s.
+      physics_dt: period of `actuate` (the inner rate loop), s.
+      solver: one of "rti", "sqpmethod", "fatrop", "ipopt" (see controllers/ocp.py).
+      max_iter: iteration limit of fatrop and ipopt (>= 0; 0 forces a failure, for tests).
+      sqp_iterations: SQP iterations per call of "rti" and "sqpmethod" (1 = real-time iteration;
+        0 forces a failure, for tests).
+      tol: convergence tolerance of the solvers.
+      jit: compile the solver's functions with gcc -O3 (falls back to un-jitted without a compiler).
+      position_weight, velocity_weight: (3,) world x, y, z.
+      attitude_weight: (3,) on the vector part of q_ref^* q (body x, y, z).
+      thrust_weight: on (T - T_ref), 1/N^2.
+      rate_weight: (3,) on the body rates.
+      terminal_factor: terminal weight = terminal_factor * the stage's state weights.
+      rate_max: (3,) body-rate bounds, rad/s.
+      thrust_headroom: share of 4 thrust_max the collective thrust may use, in (0, 1].
+      rate_gain: (3,) inner rate-loop gains, 1/s.
+      lag_compensation: motor-lag lead of the inner loop, >= 0.
+      fallback_plan_steps: control periods the previous plan may be flown after failures (>= 0).
+    """
+
+    horizon: int = 20
+    dt: float = 0.04
+    control_dt: float = 0.02
+    physics_dt: float = 0.002
+    solver: str = "rti"
+    max_iter: int = 50
+    sqp_iterations: int = 1
+    tol: float = 1e-6
+    jit: bool = True
+    position_weight: tuple = (200.0, 200.0, 400.0)
+    velocity_weight: tuple = (10.0, 10.0, 20.0)
+    attitude_weight: tuple = (1.0, 1.0, 20.0)
+    thrust_weight: float = 50.0
+    rate_weight: tuple = (0.05, 0.05, 0.05)
+    terminal_factor: float = 5.0
+    rate_max: tuple = (6.0, 6.0, 3.0)
+    thrust_headroom: float = 0.85
+    rate_gain: tuple = (20.0, 20.0, 10.0)
+    lag_compensation: float = 1.0
+    fallback_plan_steps: int = 5
+
+    def __post_init__(self):
+        if not (isinstance(self.horizon, (int, np.integer)) and self.horizon >= 1):
+            raise ValueError(f"nmpc.horizon must be an integer >= 1, got {self.horizon!r}")
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"nmpc.dt must be a positive number of seconds, got {self.dt!r}")
+        check_rates(self.control_dt, self.physics_dt, owner="nmpc")
+        if self.control_dt > self.horizon * self.dt:
+            raise ValueError(f"nmpc.control_dt ({self.control_dt}) must not exceed the horizon "
+                             f"horizon * dt = {self.horizon * self.dt}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"nmpc.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        for name in ("max_iter", "sqp_iterations", "fallback_plan_steps"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, np.integer)) and value >= 0):
+                raise ValueError(f"nmpc.{name} must be an integer >= 0, got {value!r}")
+        if not (np.isfinite(self.tol) and self.tol > 0):
+            raise ValueError(f"nmpc.tol must be > 0, got {self.tol!r}")
+        for name in ("position_weight", "velocity_weight", "attitude_weight", "rate_weight"):
+            object.__setattr__(self, name, _triple(getattr(self, name), name))
+        for name in ("rate_max", "rate_gain"):
+            object.__setattr__(self, name, _triple(getattr(self, name), name, allow_zero=False))
+        for name in ("thrust_weight", "terminal_factor", "lag_compensation"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"nmpc.{name} must be >= 0, got {value!r}")
+        if not (0 < self.thrust_headroom <= 1):
+            raise ValueError(f"nmpc.thrust_headroom must be in (0, 1], got {self.thrust_headroom!r}")
+        if not isinstance(self.jit, (bool, np.bool_)):
+            raise ValueError(f"nmpc.jit must be true or false, got {self.jit!r}")
+
+    @property
+    def iteration_limit(self) -> int:
+        return self.sqp_iterations if self.solver in ("rti", "sqpmethod") else self.max_iter
+
+
+def _quat_error(q_ref, q):
+    """Vector part of q_ref^* (x) q (casadi): small-angle half rotation from q_ref to q."""
+    w_r, v_r = q_ref[0], q_ref[1:4]
+    return w_r * q[1:4] - q[0] * v_r - ca.cross(v_r, q[1:4])
+
+
+def _params_key(params) -> str:
+    fields = ("mass", "inertia", "rotor_positions", "rotor_spin", "yaw_torque_coef", "thrust_min",
+              "thrust_max", "motor_time_constant", "linear_drag", "gravity")
+    return repr([np.round(np.asarray(getattr(params, f), dtype=float), 12).tolist() for f in fields])
+
+
+def build_problem(params, config: NMPCConfig) -> OcpProblem:
+    """The NMPC's OcpProblem for `params` and `config` (symbolic; compiled by MultipleShootingOCP)."""
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", NU)
+    y = ca.SX.sym("y", NY)
+    state_terms = ca.vertcat(x[0:3] - y[0:3], x[3:6] - y[3:6], _quat_error(y[6:10], x[6:10]))
+    stage = ca.Function("stage_residual", [x, u, y], [ca.vertcat(state_terms, u[0] - y[10], u[1:4] - y[11:14])])
+    terminal = ca.Function("terminal_residual", [x, y], [state_terms])
+    c = config
+    state_w = np.r_[c.position_weight, c.velocity_weight, c.attitude_weight]
+    stage_w = np.diag(np.r_[state_w, c.thrust_weight, c.rate_weight])
+    terminal_w = np.diag(c.terminal_factor * state_w)
+    lbu = np.r_[4 * params.thrust_min, -np.asarray(c.rate_max)]
+    ubu = np.r_[4 * params.thrust_max * c.thrust_headroom, np.asarray(c.rate_max)]
+    step = discrete_step(continuous_dynamics(params), c.dt)
+    shape = {k: v for k, v in asdict(c).items() if k not in ("control_dt", "physics_dt", "solver", "max_iter",
+                                                             "sqp_iterations", "tol", "jit", "rate_gain",
+                                                             "lag_compensation", "fallback_plan_steps")}
+    key = f"quadrotor-nmpc|{_params_key(params)}|{sorted(shape.items())}"
+    return OcpProblem(key, c.horizon, step, stage, terminal, stage_w, terminal_w, lbu, ubu)
+
+
+def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products of quaternions (n, 4) w, x, y, z."""
+    aw, av, bw, bv = a[:, :1], a[:, 1:], b[:, :1], b[:, 1:]
+    return np.concatenate([aw * bw - np.sum(av * bv, axis=1, keepdims=True),
+                           aw * bv + bw * av + np.cross(av, bv)], axis=1)
+
+
+def flat_attitudes(thrust_vectors: np.ndarray, yaws: np.ndarray) -> np.ndarray:
+    """Quaternions (n, 4) with body z along thrust_vectors (n, 3) and heading yaws (n,) rad.
+
+    q = q_yaw (x) q_tilt, q_tilt the shortest rotation taking e3 to R_z(yaw)^T b3: exact for the
+    thrust direction, and the heading of body x is yaw up to the tilt's second-order twist.
+    """
+    b3 = thrust_vectors / np.linalg.norm(thrust_vectors, axis=1, keepdims=True)
+    c, s = np.cos(yaws), np.sin(yaws)
+    local = np.stack([c * b3[:, 0] + s * b3[:, 1], -s * b3[:, 0] + c * b3[:, 1], b3[:, 2]], axis=1)
+    tilt = np.stack([1.0 + local[:, 2], -local[:, 1], local[:, 0], np.zeros(len(yaws))], axis=1)
+    tilt /= np.linalg.norm(tilt, axis=1, keepdims=True)  # thrust straight down is excluded upstream
+    yaw_q = np.stack([np.cos(yaws / 2), np.zeros_like(yaws), np.zeros_like(yaws), np.sin(yaws / 2)], axis=1)
+    return _quat_multiply(yaw_q, tilt)
+
+
+def stage_references(params, reference: TrackingReference) -> np.ndarray:
+    """Per-stage references (H+1, 14) [p, v, q_ref, T_ref, omega_ref] of a TrackingReference.
+
+    T_ref and q_ref by differential flatness from the acceleration (zero if absent), with the
+    drag of the reference velocity (body ~ world near hover) included; omega_ref = 0.
+    """
+    gravity = np.array([0.0, 0.0, params.gravity])
+    force = (params.mass * (reference.acceleration_or_zero() + gravity)
+             + np.asarray(params.linear_drag, dtype=float) * reference.velocity)
+    force[:, 2] = np.maximum(force[:, 2], 0.1 * params.mass * params.gravity)  # never ask for thrust down
+    out = np.zeros((len(reference), NY))
+    out[:, 0:3] = reference.position
+    out[:, 3:6] = reference.velocity
+    out[:, 6:10] = flat_attitudes(force, reference.yaw_or_zero())
+    out[:, 10] = np.linalg.norm(force, axis=1)
+    return out
+
+
+class NMPCController:
+    """The casadi NMPC with an inner body-rate loop. See the module docstring."""
+
+    kind = "nmpc"
+
+    def __init__(self, params, config: NMPCConfig | None = None):
+        self.params = params
+        self.config = NMPCConfig() if config is None else config
+        c = self.config
+        self.control_dt = c.control_dt
+        self.physics_dt = c.physics_dt
+        self.mixer = Mixer(params)
+        self.rate_loop = BodyRateLoop(params, c.rate_gain, lag_compensation=c.lag_compensation, mixer=self.mixer)
+        self.fallback = SE3Controller(params, SE3Config(control_dt=c.control_dt, physics_dt=c.physics_dt),
+                                      mixer=self.mixer)
+        self.problem = build_problem(params, c)
+        self.ocp = MultipleShootingOCP(self.problem, solver=c.solver, max_iter=c.iteration_limit, tol=c.tol,
+                                       jit=c.jit)
+        self._node_times = np.arange(c.horizon + 1) * c.dt
+        self._hover_u = np.r_[params.mass * params.gravity, 0.0, 0.0, 0.0]
+        self._plan: OcpSolution | None = None
+        self._reset_counters()
+
+    # -- Protocol ----------------------------------------------------------------------------------
+    @property
+    def reference_times(self) -> np.ndarray:
+        """(horizon+1,) the shooting nodes, k * dt."""
+        return self._node_times
+
+    @property
+    def plan(self) -> OcpSolution | None:
+        """The plan being flown (last successful solution: X (N+1, 10), U (N, 4)), or None."""
+        return self._plan
+
+    @property
+    def stats(self) -> ControllerStats:
+        times = np.array(self._solve_times) * 1e3
+        have = len(times) > 0
+        return ControllerStats(
+            updates=self._updates, solves=self._solves, failures=self._failures,
+            fallback_plan=self._fallback_plan, fallback_se3=self._fallback_se3,
+            non_finite_commands=self._non_finite, last_status=self._last_status,
+            status_counts=dict(self._status_counts),
+            solve_time_median_ms=float(np.median(times)) if have else float("nan"),
+            solve_time_p99_ms=float(np.percentile(times, 99)) if have else float("nan"),
+            iterations_mean=float(np.mean(self._iterations)) if have else float("nan"),
+            last_message=self._last_message)
+
+    def reset(self, state: RobotStateLike) -> None:
+        self._plan = None
+        self._reset_counters()
+        self.fallback.reset(state)
+        self._command = self._hover_u.copy()
+
+    def update(self, state: RobotStateLike, reference: TrackingReference) -> None:
+        self._updates += 1
+        self.fallback.update(state, reference)
+        x0 = self._state_vector(state)
+        y_ref = stage_references(self.params, reference.resample(self._node_times))
+        if not np.all(np.isfinite(x0)):
+            self._fail(SolverStatus.NOT_FINITE, "the measured state is not finite")
+            return
+        X_guess, U_guess, lam_g, lam_x = self._warm_start(x0)
+        solution = self.ocp.solve(x0, y_ref, X_guess=X_guess, U_guess=U_guess, lam_g=lam_g, lam_x=lam_x)
+        self._solves += 1
+        self._solve_times.append(solution.solve_time)
+        self._iterations.append(solution.iterations)
+        self._last_status = solution.status
+        self._status_counts[solution.status.code] = self._status_counts.get(solution.status.code, 0) + 1
+        if solution.status.ok:
+            self._plan, self._plan_age, self._consecutive_failures = solution, 0, 0
+            self._mode = "nmpc"
+            self._command = solution.U[0].copy()
+        else:
+            self._fail(solution.status, solution.status.describe(self.config.solver)
+                       + f" ({solution.return_status})")
+
+    def actuate(self, state: RobotStateLike) -> np.ndarray:
+        if self._mode == "se3":
+            thrusts = self.fallback.actuate(state)
+        else:
+            thrusts = self.rate_loop.thrusts(self._command[0], self._command[1:4], state)
+        if not np.all(np.isfinite(thrusts)):  # last line of defence: never command NaN
+            self._non_finite += 1
+            thrusts = np.full(4, self.params.hover_thrust)
+        return thrusts
+
+    def compute(self, state: RobotStateLike, reference: TrackingReference) -> np.ndarray:
+        self.update(state, reference)
+        return self.actuate(state)
+
+    # -- internals ---------------------------------------------------------------------------------
+    def _reset_counters(self) -> None:
+        self._updates = self._solves = self._failures = 0
+        self._fallback_plan = self._fallback_se3 = self._non_finite = 0
+        self._consecutive_failures = 0
+        self._plan_age = 0
+        self._solve_times = collections.deque(maxlen=100_000)
+        self._iterations = collections.deque(maxlen=100_000)
+        self._status_counts: dict[str, int] = {}
+        self._last_status = SolverStatus.NOT_RUN
+        self._last_message = ""
+        self._mode = "nmpc"
+        self._command = self._hover_u.copy()
+
+    def _state_vector(self, state: RobotStateLike) -> np.ndarray:
+        q = np.asarray(state.quaternion, dtype=float)
+        q = q / np.linalg.norm(q)
+        if q[0] < 0:  # q and -q are the same attitude; the cost's error term wants the w > 0 one
+            q = -q
+        return np.r_[np.asarray(state.position, dtype=float), np.asarray(state.velocity, dtype=float), q]
+
+    def _shifted(self, solution: OcpSolution, shift: float) -> tuple[np.ndarray, np.ndarray]:
+        """The solution's X (N+1, 10), U (N, 4) advanced by `shift` seconds, the end held."""
+        t = np.minimum(self._node_times + shift, self._node_times[-1])
+        X = np.stack([np.interp(t, self._node_times, solution.X[:, i]) for i in range(NX)], axis=1)
+        X[:, 6:10] /= np.linalg.norm(X[:, 6:10], axis=1, keepdims=True)
+        idx = np.minimum((t[:-1] / self.config.dt + 1e-9).astype(int), self.config.horizon - 1)
+        return X, solution.U[idx]
+
+    def _warm_start(self, x0: np.ndarray):
+        """Initial guess: the current plan shifted to now, else hover at the measured state."""
+        if self._plan is None:
+            X = np.tile(x0, (self.config.horizon + 1, 1))
+            U = np.tile(self._hover_u, (self.config.horizon, 1))
+            return X, U, None, None
+        X, U = self._shifted(self._plan, (self._plan_age + 1) * self.control_dt)
+        # multipliers help SQP only when the shift is exactly one stage; interior-point solvers
+        # start from their own barrier multipliers anyway
+        if self.config.solver == "sqpmethod" and self._plan_age == 0 and self.config.dt == self.control_dt:
+            return X, U, self._plan.lam_g, self._plan.lam_x
+        return X, U, None, None
+
+    def _fail(self, status: SolverStatus, message: str) -> None:
+        self._failures += 1
+        self._consecutive_failures += 1
+        self._last_status = status
+        if self._plan is not None:
+            self._plan_age += 1
+        age_s = self._plan_age * self.control_dt
+        if (self._plan is not None and self._consecutive_failures <= self.config.fallback_plan_steps
+                and age_s < self.config.horizon * self.config.dt):
+            self._fallback_plan += 1
+            self._mode = "nmpc"
+            self._command = self._plan.U[min(int(age_s / self.config.dt + 1e-9), self.config.horizon - 1)].copy()
+            self._last_message = f"{message}: flying the previous plan ({self._plan_age} periods old)"
+        else:
+            self._fallback_se3 += 1
+            self._mode = "se3"
+            self._plan = None  # stale: the next solve starts again from the measured state
+            self._last_message = f"{message}: SE(3) fallback"
+
+
+def benchmark_nmpc(*, solver: str = "rti", repeats: int = 200, config: NMPCConfig | None = None,
+                   params=None, warmup: int = 20, radius: float = 0.5, speed: float = 1.0) -> dict:
+    """Per-call solve time of the NMPC, warm-started, on a closed loop round a circle.
+
+    The plant is the NMPC's own RK4 model stepped at control_dt (so the figures do not depend on
+    MuJoCo); the robot starts on the circle. `warmup` solves are not timed.
+
+    Returns:
+      dict with solver, median_ms, p99_ms, mean_ms, iterations_mean, repeats, failures, horizon,
+      dt, jit, build_s (first construction in this process, including any compilation).
+    """
+    if params is None:
+        from mjtestbed.world.quadrotor import QuadrotorParams
+
+        params = QuadrotorParams.default()
+    base = NMPCConfig() if config is None else config
+    config = NMPCConfig(**(asdict(base) | {"solver": solver}))
+    start = time.perf_counter()
+    controller = NMPCController(params, config)
+    build_s = time.perf_counter() - start
+    plant = discrete_step(continuous_dynamics(params), config.control_dt)
+    omega = speed / radius
+    x = np.r_[radius, 0.0, 1.0, 0.0, speed, 0.0, 1.0, 0.0, 0.0, 0.0]
+
+    class _State:
+        pass
+
+    state = _State()
+    times, iterations, failures = [], [], 0
+    for i in range(warmup + repeats):
+        t = i * config.control_dt
+        tau = t + controller.reference_times
+        ref = TrackingReference(tau - t, np.stack([radius * np.cos(omega * tau), radius * np.sin(omega * tau),
+                                                   np.ones_like(tau)], 1),
+                                np.stack([-speed * np.sin(omega * tau), speed * np.cos(omega * tau),
+                                          np.zeros_like(tau)], 1))
+        state.position, state.velocity, state.quaternion = x[0:3], x[3:6], x[6:10]
+        state.body_rates, state.rotor_thrusts = np.zeros(3), np.full(4, params.hover_thrust)
+        before = controller.stats.solves
+        controller.update(state, ref)
+        if controller.stats.solves > before and i >= warmup:
+            times.append(controller._solve_times[-1] * 1e3)
+            iterations.append(controller._iterations[-1])
+            failures += int(not controller.stats.last_status.ok)
+        u = controller._command if controller._mode == "nmpc" else np.r_[params.mass * params.gravity, 0, 0, 0]
+        x = np.array(plant(x, u)).reshape(-1)
+        x[6:10] /= np.linalg.norm(x[6:10])
+    times = np.array(times)
+    return {"solver": solver, "median_ms": float(np.median(times)), "p99_ms": float(np.percentile(times, 99)),
+            "mean_ms": float(np.mean(times)), "iterations_mean": float(np.mean(iterations)),
+            "repeats": int(repeats), "failures": int(failures), "horizon": config.horizon, "dt": config.dt,
+            "jit": bool(config.jit), "build_s": build_s}

@@ -1,0 +1,128 @@
+"""`mjtestbed bench NAME`: the benchmarks, each a function returning {figure name: value}.
+
+Figures are medians over repeats (this machine is noisy); BENCHMARKS.md lists each figure's meaning
+and unit, with the command and the machine that produced it.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import tempfile
+import time
+from statistics import median
+from typing import Callable
+
+import numpy as np
+
+
+def _machine() -> dict:
+    return {"platform": platform.platform(), "processor": platform.machine(), "cpus": os.cpu_count(),
+            "python": platform.python_version()}
+
+
+def _planner_iteration_ms(n_robots: int, n_waypoints: int, quadrature: int, *, iterations: int) -> dict:
+    """Median ms of one path-shaping iteration (planner step + the iteration's metrics, with its true LP)."""
+    from mjtestbed import scenario as scenarios
+    from mjtestbed.field import grid_centres
+    from mjtestbed.loop import build_planner, true_field
+    from mjtestbed.metrics import MetricsTracker
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=[
+        "mode=kinematic", f"robots.count={n_robots}", f"robots.waypoints={n_waypoints}", f"planner.quadrature={quadrature}"])
+    field = true_field(scenario)
+    planner = build_planner(scenario, field.basis)
+    planner.estimator.estimates[:] = field.a  # as after a successful learning phase
+    candidates = grid_centres(scenario.planner.poi_grid)
+    phi = field(candidates)
+    metrics = MetricsTracker(planner, field.a, candidates[phi > 0], phi[phi > 0])
+    z = np.zeros(int((phi > 0).sum()))
+    step_ms, total_ms = [], []
+    for _ in range(iterations):
+        positions = np.stack([p[0] for p in planner.paths])
+        t0 = time.perf_counter()
+        step = planner.step(positions, shaping=True)
+        t1 = time.perf_counter()
+        metrics.row(step, accumulation=z, tracking_error=0.0)
+        t2 = time.perf_counter()
+        step_ms.append((t1 - t0) * 1e3)
+        total_ms.append((t2 - t0) * 1e3)
+    return {"planner_step_ms": median(step_ms), "iteration_ms": median(total_ms)}
+
+
+def bench_planner(*, iterations: int = 40) -> dict:
+    """One outer-loop iteration of the paper scenario, and how it grows with N, n and the grid."""
+    figures = {}
+    base = _planner_iteration_ms(2, 44, 100, iterations=iterations)
+    figures["paper_planner_step_ms"] = base["planner_step_ms"]
+    figures["paper_iteration_ms"] = base["iteration_ms"]
+    for n_robots in (4, 8):
+        figures[f"iteration_ms_N{n_robots}_n44_q100"] = _planner_iteration_ms(n_robots, 44, 100, iterations=iterations // 2)["iteration_ms"]
+    for n_waypoints in (22, 88):
+        figures[f"iteration_ms_N2_n{n_waypoints}_q100"] = _planner_iteration_ms(2, n_waypoints, 100, iterations=iterations // 2)["iteration_ms"]
+    for quadrature in (50, 200):
+        figures[f"iteration_ms_N2_n44_q{quadrature}"] = _planner_iteration_ms(2, 44, quadrature, iterations=iterations // 2)["iteration_ms"]
+    return figures
+
+
+def bench_kinematic() -> dict:
+    """Wall time of the whole kinematic paper run (no recording, no pictures)."""
+    from mjtestbed import scenario as scenarios
+    from mjtestbed.runner import run_scenario
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=["mode=kinematic"])
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        summary = run_scenario(scenario, os.path.join(tmp, "run"), progress=False, render=False, record=False)
+        wall = time.perf_counter() - t0
+    iterations = summary["iterations"]["learning"] + summary["iterations"]["shaping"]
+    return {"kinematic_run_wall_s": wall, "kinematic_run_sim_s": summary["sim_time"], "iterations": iterations,
+            "ms_per_iteration": 1e3 * wall / iterations}
+
+
+def bench_lp() -> dict:
+    from mjtestbed.speed_lp import benchmark_speed_lp
+
+    return benchmark_speed_lp()
+
+
+def bench_physics() -> dict:
+    from mjtestbed.world.bench import benchmark_physics
+
+    figures = {}
+    for n in (2, 8):
+        for key, value in benchmark_physics(n).items():
+            figures[f"N{n}_{key}"] = value
+    return figures
+
+
+def bench_recording() -> dict:
+    from mjtestbed.recording import benchmark_recording
+
+    with tempfile.TemporaryDirectory() as tmp:
+        return benchmark_recording(os.path.join(tmp, "bench.rrd"))
+
+
+BENCHMARKS: dict[str, tuple[Callable[[], dict], str]] = {
+    "planner": (bench_planner, "one outer-loop iteration (ms) for the paper scenario and its scaling"),
+    "kinematic": (bench_kinematic, "the whole kinematic paper run (s)"),
+    "lp": (bench_lp, "the speed LP: cold, warm and gradient times (ms)"),
+    "physics": (bench_physics, "MuJoCo physics steps per second for N = 2 and 8"),
+    "recording": (bench_recording, "rerun logging throughput and file size"),
+}
+
+
+def run_benchmark(name: str, *, command: str) -> dict:
+    function, _ = BENCHMARKS[name]
+    figures = function()
+    return {"figures": {k: float(v) if isinstance(v, (int, float, np.number)) else v for k, v in figures.items()},
+            "machine": _machine(), "command": command}
+
+
+def format_table(result: dict) -> str:
+    width = max(len(k) for k in result["figures"])
+    lines = [f"{'figure':<{width}}  value", f"{'-' * width}  -----"]
+    for key, value in result["figures"].items():
+        lines.append(f"{key:<{width}}  {value:.4g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+    lines.append(f"\nmachine: {result['machine']}\ncommand: {result['command']}")
+    return "\n".join(lines)

@@ -1,0 +1,99 @@
+"""The `physics` fleet: N MJCF quadrotors in MuJoCo, each flown by its flight controller.
+
+Each robot's reference is a `PathFollower` advancing along its current path at its LP speeds (the
+same follower the kinematic fleet uses as the robot itself). Per control period: every controller's
+`update` with the reference sampled over its horizon; per physics step: every controller's `actuate`
+(the inner rate loop), the rotor commands applied, one MuJoCo step.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict
+
+import numpy as np
+
+import controllers
+from controllers.base import check_rates, reference_from_path
+from mjtestbed.frames import WorldFrame
+from mjtestbed.paths import PathFollower
+from mjtestbed.scenario import Scenario
+from mjtestbed.world import Arena, WindParams
+
+log = logging.getLogger(__name__)
+
+
+class FlightFault(RuntimeError):
+    """A robot crashed or its state stopped being finite: the physics run cannot go on."""
+
+
+def controller_config(scenario: Scenario) -> dict:
+    """The controller's options with the scenario's rates filled in."""
+    options = dict(scenario.controller.options)
+    options["control_dt"] = 1.0 / scenario.loop.control_hz
+    options["physics_dt"] = scenario.world.physics_dt
+    return options
+
+
+class PhysicsFleet:
+    """Robots as rigid bodies in one MuJoCo arena, satisfying `mjtestbed.loop.Fleet`."""
+
+    def __init__(self, scenario: Scenario, paths: list[np.ndarray], speed: float, frame: WorldFrame):
+        self.frame = frame
+        world = scenario.world
+        wind = None
+        if world.wind_speed > 0 or world.gust_intensity > 0:
+            wind = WindParams(mean=np.array([world.wind_speed, 0.0, 0.0]), gust_std=world.gust_intensity)
+        self.followers = [PathFollower(p, speed) for p in paths]
+        starts = frame.to_world(np.stack([f.position for f in self.followers]))
+        self.arena = Arena(len(paths), physics_dt=world.physics_dt, initial_positions=starts, wind=wind,
+                           rng=np.random.default_rng(scenario.seed), arena_size=2 * frame.scale)
+        self.controllers = [controllers.make(scenario.controller.kind, self.arena.params, controller_config(scenario))
+                            for _ in paths]
+        self.steps_per_control = check_rates(1.0 / scenario.loop.control_hz, world.physics_dt, owner="loop")
+        self.arena.reset()
+        for r, controller in enumerate(self.controllers):
+            controller.reset(self.arena.state(r))
+
+    def set_paths(self, paths, speeds) -> None:
+        for follower, path, speed in zip(self.followers, paths, speeds):
+            follower.set_path(path)
+            follower.set_speeds(speed)
+
+    def advance(self, dt: float) -> None:
+        """Fly one control period of dt seconds (an integer number of physics steps)."""
+        steps = int(round(dt / self.arena.physics_dt))
+        if steps != self.steps_per_control:
+            raise ValueError(f"advance({dt}) must be one control period ({self.steps_per_control} physics steps)")
+        for r, (controller, follower) in enumerate(zip(self.controllers, self.followers)):
+            controller.update(self.arena.state(r), reference_from_path(follower, controller.reference_times,
+                                                                       frame=self.frame))
+        commands = np.empty((self.arena.n_robots, 4))
+        for _ in range(steps):
+            for r, controller in enumerate(self.controllers):
+                commands[r] = controller.actuate(self.arena.state(r))
+            self.arena.apply_rotor_thrusts(commands)
+            self.arena.step(1)
+        for follower in self.followers:
+            follower.advance(dt)
+        crashed = self.arena.crashed()
+        if np.any(crashed):
+            robots = ", ".join(f"robot_{r}" for r in np.flatnonzero(crashed))
+            raise FlightFault(f"{robots} crashed at t = {self.arena.time:.2f} s (contact, upside down or NaN state)")
+
+    def positions(self) -> np.ndarray:
+        return self.arena.positions()
+
+    def references(self) -> np.ndarray:
+        return self.frame.to_world(np.stack([f.position for f in self.followers]))
+
+    def quaternions(self) -> np.ndarray:
+        return np.stack([s.quaternion for s in self.arena.states()])
+
+    def report(self) -> dict:
+        """Controller counters for summary.json (solves, failures, fallbacks, ...)."""
+        report = {}
+        for r, controller in enumerate(self.controllers):
+            stats = controller.stats
+            report[f"robot_{r}"] = {**asdict(stats), "last_status": stats.last_status.code}
+        return report

@@ -1,0 +1,16 @@
+"""The MuJoCo side of mjtestbed: the quadrotor model and the world of N quadrotors."""
+
+import os
+
+# dm_control picks its GL backend when first imported; headless machines have EGL (or Mesa's
+# software EGL), not a display for GLFW. setdefault: a user's MUJOCO_GL still wins.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from mjtestbed.world.arena import Arena  # noqa: E402
+from mjtestbed.world.errors import ModelError  # noqa: E402
+from mjtestbed.world.quadrotor import QUADROTOR_XML, SCENE_XML, QuadrotorParams  # noqa: E402
+from mjtestbed.world.state import RobotState  # noqa: E402
+from mjtestbed.world.wind import WindParams  # noqa: E402
+
+__all__ = ["Arena", "ModelError", "QUADROTOR_XML", "SCENE_XML", "QuadrotorParams", "RobotState",
+           "WindParams"]

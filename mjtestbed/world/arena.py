@@ -1,0 +1,252 @@
+"""N quadrotors flying in one MuJoCo world: reset, rotor commands, stepping, state read-out.
+
+Conventions: the planner's unit square Q = [0,1]^2 maps to the floor square [0, s] x [0, s] m
+(s = `arena_size`, default 2 m, so world (x, y) = s * q); z is up, the floor is z = 0.
+Robot r's elements are named `robot_r/...`; `QuadrotorParams` describes each of them.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from mjtestbed.world import quadrotor
+from mjtestbed.world.compose import compose, robot_prefix
+from mjtestbed.world.loading import compile_mjcf
+from mjtestbed.world.quadrotor import QuadrotorParams
+from mjtestbed.world.state import RobotState
+from mjtestbed.world.wind import Gusts, WindParams
+
+DEFAULT_ALTITUDE = 1.0  # m
+# Warnings after which MuJoCo has reset mjData to qpos0: the flight is lost for every robot.
+_DIVERGED = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+             mujoco.mjtWarning.mjWARN_BADQACC)
+
+
+def _yaw_quaternions(yaws: np.ndarray) -> np.ndarray:
+    """(N, 4) w, x, y, z quaternions of rotations by `yaws` (N,) rad about world z."""
+    half = 0.5 * yaws
+    return np.stack([np.cos(half), np.zeros_like(half), np.zeros_like(half), np.sin(half)], axis=1)
+
+
+def default_positions(n_robots: int, arena_size: float, altitude: float = DEFAULT_ALTITUDE) -> np.ndarray:
+    """(N, 3) start positions: evenly on a circle of radius 0.3 s around the arena centre, m."""
+    centre = np.array([arena_size / 2, arena_size / 2])
+    if n_robots == 1:
+        xy = centre[None]
+    else:
+        angles = 2 * np.pi * np.arange(n_robots) / n_robots
+        xy = centre + 0.3 * arena_size * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    return np.column_stack([xy, np.full(n_robots, altitude)])
+
+
+class Arena:
+    """N Crazyflie-class quadrotors composed into the arena of scene.xml.
+
+    The rotor commands set with `apply_rotor_thrusts` hold until the next call; `step` advances
+    the physics. Drag (and wind, through the drag) is part of the model: see quadrotor.xml.
+    """
+
+    def __init__(self, n_robots: int, *, physics_dt: float = 0.002,
+                 initial_positions: np.ndarray | None = None,
+                 initial_yaws: np.ndarray | None = None,
+                 wind: WindParams | None = None,
+                 rng: np.random.Generator | None = None,
+                 arena_size: float = 2.0):
+        """Builds the world and resets it to hover at the initial states.
+
+        Args:
+            n_robots: number of quadrotors, >= 1.
+            physics_dt: physics time step, s.
+            initial_positions: (N, 3) start CoM positions in the world frame, m; default: a circle of
+                radius 0.3 arena_size around the arena centre at 1 m altitude.
+            initial_yaws: (N,) start headings about world z, rad; default 0.
+            wind: optional wind; None is still air.
+            rng: the source of the gusts' randomness; default `np.random.default_rng(0)`, so an
+                Arena is deterministic unless given another generator.
+            arena_size: side of the square arena, m; floor and cameras are scaled to it.
+
+        Raises:
+            ValueError: an argument has the wrong shape or value (the message names it).
+            ModelError: the MJCF files are missing or malformed.
+        """
+        if isinstance(n_robots, bool) or not isinstance(n_robots, (int, np.integer)) or n_robots < 1:
+            raise ValueError(f"n_robots: expected an integer >= 1, got {n_robots!r}")
+        if not (np.isfinite(physics_dt) and physics_dt > 0):
+            raise ValueError(f"physics_dt: expected a time step > 0 (s), got {physics_dt!r}")
+        if not (np.isfinite(arena_size) and arena_size > 0):
+            raise ValueError(f"arena_size: expected a length > 0 (m), got {arena_size!r}")
+        self.n_robots = int(n_robots)
+        self.arena_size = float(arena_size)
+
+        if initial_positions is None:
+            initial_positions = default_positions(self.n_robots, self.arena_size)
+        self._initial_positions = self._checked(initial_positions, (self.n_robots, 3), "initial_positions")
+        if initial_yaws is None:
+            initial_yaws = np.zeros(self.n_robots)
+        self._initial_yaws = self._checked(initial_yaws, (self.n_robots,), "initial_yaws")
+
+        root = compose(self.n_robots, arena_size=self.arena_size, physics_dt=float(physics_dt))
+        self.model = compile_mjcf(root, origin=f"{quadrotor.SCENE_XML} + {self.n_robots} x "
+                                               f"{quadrotor.QUADROTOR_XML}")
+        self.data = mujoco.MjData(self.model)
+
+        self.params = QuadrotorParams.from_model(self.model, prefix=robot_prefix(0))
+        for r in range(1, self.n_robots):  # all robots are the same model: one params.
+            QuadrotorParams.from_model(self.model, prefix=robot_prefix(r))
+        self._index_robots()
+
+        self.wind = wind
+        self._rng = rng if rng is not None else np.random.default_rng(0)
+        self._gusts = (Gusts(wind, self.n_robots, self.model.opt.timestep, self._rng)
+                       if wind is not None else None)
+        self.reset()
+
+    @staticmethod
+    def _checked(value, shape: tuple[int, ...], name: str) -> np.ndarray:
+        array = np.array(value, dtype=float)
+        if array.shape != shape or not np.all(np.isfinite(array)):
+            raise ValueError(f"{name}: expected finite numbers of shape {shape}, got shape {array.shape}")
+        return array
+
+    def _index_robots(self) -> None:
+        """Caches each robot's addresses in qpos, qvel, ctrl and act (arrays indexed [robot, k])."""
+        m = self.model
+        name2id = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
+        joints = [name2id(mujoco.mjtObj.mjOBJ_JOINT, robot_prefix(r)) for r in range(self.n_robots)]
+        qpos = m.jnt_qposadr[joints]
+        qvel = m.jnt_dofadr[joints]
+        self._pos_idx = qpos[:, None] + np.arange(3)
+        self._quat_idx = qpos[:, None] + np.arange(3, 7)
+        self._vel_idx = qvel[:, None] + np.arange(3)
+        self._rate_idx = qvel[:, None] + np.arange(3, 6)
+        self._thrust_idx = np.array([[name2id(mujoco.mjtObj.mjOBJ_ACTUATOR, robot_prefix(r) + a)
+                                      for a in quadrotor.THRUST_ACTUATORS] for r in range(self.n_robots)])
+        self._act_idx = m.actuator_actadr[self._thrust_idx]
+        self._drag_idx = np.array([[name2id(mujoco.mjtObj.mjOBJ_ACTUATOR, robot_prefix(r) + a)
+                                    for a in quadrotor.DRAG_ACTUATORS] for r in range(self.n_robots)])
+        self._body_ids = np.array([name2id(mujoco.mjtObj.mjOBJ_BODY, robot_prefix(r) + quadrotor.BODY)
+                                   for r in range(self.n_robots)])
+
+    @property
+    def time(self) -> float:
+        """Simulated time since the last reset, s."""
+        return float(self.data.time)
+
+    @property
+    def physics_dt(self) -> float:
+        return float(self.model.opt.timestep)
+
+    # -- Commands and stepping ---------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Back to the initial poses at rest, every rotor commanding and producing hover thrust.
+
+        Gusts are drawn afresh from their stationary distribution with the arena's generator,
+        which is not rewound: a second run after `reset` sees other gusts than the first.
+        """
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self._pos_idx] = self._initial_positions
+        self.data.qpos[self._quat_idx] = _yaw_quaternions(self._initial_yaws)
+        hover = self.params.hover_thrust
+        self.data.ctrl[self._thrust_idx] = hover
+        self.data.act[self._act_idx] = hover  # motors already spun up: no start-up transient.
+        if self._gusts is not None:
+            self._gusts.reset()
+        self._set_air_velocity()
+        self._diverged = False
+        mujoco.mj_forward(self.model, self.data)
+
+    def apply_rotor_thrusts(self, thrusts: np.ndarray) -> None:
+        """Sets the rotor thrust commands, N.
+
+        Args:
+            thrusts: (N, 4) commanded thrust of each robot's rotors 1-4, N; clipped to
+                [thrust_min, thrust_max].
+        """
+        thrusts = np.asarray(thrusts, dtype=float)
+        if thrusts.shape != (self.n_robots, 4):
+            raise ValueError(f"thrusts: expected shape ({self.n_robots}, 4), got {thrusts.shape}")
+        if not np.all(np.isfinite(thrusts)):
+            raise ValueError("thrusts: expected finite numbers, got NaN or inf")
+        self.data.ctrl[self._thrust_idx] = np.clip(thrusts, self.params.thrust_min, self.params.thrust_max)
+
+    def step(self, n_steps: int = 1) -> None:
+        """Advances the physics by `n_steps` time steps of `physics_dt`."""
+        if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+            raise ValueError(f"n_steps: expected an integer >= 1, got {n_steps!r}")
+        if self._gusts is None:
+            mujoco.mj_step(self.model, self.data, nstep=n_steps)
+        else:
+            for _ in range(n_steps):  # the body-frame air velocity changes as the robots turn.
+                self._gusts.advance()
+                self._set_air_velocity()
+                mujoco.mj_step(self.model, self.data)
+        if any(self.data.warning[w].number for w in _DIVERGED):
+            self._diverged = True  # MuJoCo found a NaN/inf state and reset the simulation.
+
+    def _set_air_velocity(self) -> None:
+        """Writes each robot's air velocity, in its body frame, to its drag actuators' ctrl."""
+        if self._gusts is None:
+            return
+        wind = self._gusts.velocities()  # (N, 3) world frame
+        self.data.ctrl[self._drag_idx] = _rotate_into_body(self.data.qpos[self._quat_idx], wind)
+
+    # -- Read-out ----------------------------------------------------------------------------
+
+    def positions(self) -> np.ndarray:
+        """(N, 3) CoM positions in the world frame, m."""
+        return self.data.qpos[self._pos_idx]
+
+    def state(self, robot: int) -> RobotState:
+        """The state of robot `robot` (0-based)."""
+        if not 0 <= robot < self.n_robots:
+            raise ValueError(f"robot: expected 0 <= robot < {self.n_robots}, got {robot!r}")
+        d = self.data
+        return RobotState(
+            position=d.qpos[self._pos_idx[robot]].copy(),
+            velocity=d.qvel[self._vel_idx[robot]].copy(),
+            quaternion=d.qpos[self._quat_idx[robot]].copy(),
+            body_rates=d.qvel[self._rate_idx[robot]].copy(),
+            rotor_thrusts=d.act[self._act_idx[robot]].copy(),
+        )
+
+    def states(self) -> list[RobotState]:
+        return [self.state(r) for r in range(self.n_robots)]
+
+    def crashed(self) -> np.ndarray:
+        """(N,) bool: robot r has a non-finite state, is upside down, or touches anything.
+
+        "Touches" is any contact of its body with the floor or another robot. The flags are for
+        the current state, except that after MuJoCo had to reset a diverged simulation (a NaN/inf
+        position, velocity or acceleration) every robot counts as crashed until `reset`.
+        """
+        if self._diverged:
+            return np.ones(self.n_robots, dtype=bool)
+        d = self.data
+        finite = (np.all(np.isfinite(d.qpos[self._pos_idx]), axis=1)
+                  & np.all(np.isfinite(d.qpos[self._quat_idx]), axis=1)
+                  & np.all(np.isfinite(d.qvel[self._vel_idx]), axis=1))
+        # Body z axis in the world: R[2, 2] = 1 - 2 (x^2 + y^2) for the quaternion (w, x, y, z).
+        q = d.qpos[self._quat_idx]
+        upside_down = 1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2) < 0
+        touching = np.zeros(self.n_robots, dtype=bool)
+        if d.ncon:
+            bodies = self.model.geom_bodyid[d.contact.geom[: d.ncon]].ravel()
+            touching = np.isin(self._body_ids, bodies)
+        return ~finite | upside_down | touching
+
+
+def _rotate_into_body(quats: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """(N, 3) R_r^T v_r for body->world quaternions `quats` (N, 4) and world `vectors` (N, 3)."""
+    # v' = v + w t + u x t with t = 2 u x v, u = -q_vec (the inverse rotation).
+    w, u = quats[:, :1], -quats[:, 1:]
+    t = 2.0 * _cross(u, vectors)
+    return vectors + w * t + _cross(u, t)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a x b for (N, 3) arrays; np.cross costs ~50x more on arrays this small."""
+    return np.column_stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+                            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]])
