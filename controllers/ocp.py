@@ -321,13 +321,23 @@ class _RealTimeIteration:
         wi, yi, lbw, ubw = ca.MX.sym("w", nw), ca.MX.sym("y", ny * (n + 1)), ca.MX.sym("lbw", nw), ca.MX.sym("ubw", nw)
         h_, g_, a_, b_, c_ = self.qp_data(wi, yi)
         sol = self.qp(h=h_, g=g_, a=a_, lba=b_, uba=b_, lbx=lbw - wi, ubx=ubw - wi)
-        self.step = ca.Function("rti_step", [wi, yi, lbw, ubw], [wi + sol["x"], sol["lam_a"], sol["lam_x"], c_])
+        dw = sol["x"]
+        # The QP's status is not visible from inside a Function (and casadi's HPIPM interface returns
+        # no usable multipliers), so check the step's primal residual (linearised dynamics, bounds)
+        # here; __call__ rejects steps that are not finite or not feasible.
+        primal = ca.fmax(ca.norm_inf(ca.mtimes(a_, dw) - b_),
+                         ca.fmax(ca.norm_inf(ca.fmax(lbw - wi - dw, 0)), ca.norm_inf(ca.fmax(dw - ubw + wi, 0))))
+        # lam_a/lam_x are outputs only because casadi's HPIPM interface writes them unchecked:
+        # leaving them unrequested (null) crashes it
+        self.step = ca.Function("rti_step", [wi, yi, lbw, ubw],
+                                [wi + dw, c_, primal, ca.norm_inf(b_), sol["lam_a"], sol["lam_x"]])
 
-    def __call__(self, w: np.ndarray, y: np.ndarray, lbw: np.ndarray, ubw: np.ndarray):
-        """One step from w (nw,); returns (w_new, lam_g, lam_x, cost at w, qp stats)."""
-        w_new, lam_g, lam_x, cost = self.step(w, y, lbw, ubw)
-        return (np.array(w_new).reshape(-1), np.array(lam_g).reshape(-1), np.array(lam_x).reshape(-1),
-                float(cost), self.qp.stats())
+    def __call__(self, w: np.ndarray, y: np.ndarray, lbw: np.ndarray, ubw: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        """One step from w (nw,); returns (w_new, cost at w, whether the QP step is feasible)."""
+        w_new, cost, primal, scale, _, _ = self.step(w, y, lbw, ubw)
+        w_new = np.array(w_new).reshape(-1)
+        ok = bool(np.isfinite(float(primal)) and float(primal) <= 1e-6 * (1.0 + float(scale)))
+        return w_new, float(cost), ok
 
 
 class MultipleShootingOCP:
@@ -410,24 +420,21 @@ class MultipleShootingOCP:
 
     def _solve_rti(self, args: dict) -> OcpSolution:
         start = time.perf_counter()
-        w, lam_g, lam_x, cost = args["x0"], None, None, float("nan")
+        w, cost = args["x0"], float("nan")
         status, return_status, done = SolverStatus.MAX_ITER, "no iteration taken", 0
         for _ in range(self.max_iter):
-            w, lam_g, lam_x, cost, stats = self.function(w, args["p"], args["lbx"], args["ubx"])
+            w, cost, feasible = self.function(w, args["p"], args["lbx"], args["ubx"])
             done += 1
-            return_status = str(stats.get("return_status", ""))
-            if not stats.get("success", False):
-                status = SolverStatus.QP_FAILED
+            if not feasible:
+                status, return_status = SolverStatus.QP_FAILED, "QP step infeasible or not finite"
                 break
-            status = SolverStatus.RTI_STEP
+            status, return_status = SolverStatus.RTI_STEP, "QP step taken"
         elapsed = time.perf_counter() - start
         if status.ok and not np.all(np.isfinite(w)):
             status = SolverStatus.NOT_FINITE
-        n, nx = self.problem.horizon, self.problem.nx
-        lam_g = np.full(n * nx, np.nan) if lam_g is None else lam_g
-        lam_x = np.full(self._nw, np.nan) if lam_x is None else lam_x
         X, U = self.unpack(w)
-        return OcpSolution(X, U, status, done, elapsed, cost, w, lam_g, lam_x, return_status)
+        # no multipliers: casadi's HPIPM interface does not return usable ones, and RTI needs none
+        return OcpSolution(X, U, status, done, elapsed, cost, w, np.empty(0), np.empty(0), return_status)
 
     def _status(self, stats: dict, iterations: int, return_status: str) -> SolverStatus:
         if self.solver == "sqpmethod":

@@ -56,6 +56,21 @@ class Status(str, enum.Enum):
         }[self]
 
 
+class Stopwatch:
+    """Wall time per named part of the run, for summary.json's `timing` and `mjtestbed bench run`."""
+
+    def __init__(self):
+        self.totals: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, part: str):
+        start = wallclock.perf_counter()
+        try:
+            yield
+        finally:
+            self.totals[part] = self.totals.get(part, 0.0) + wallclock.perf_counter() - start
+
+
 class Fleet(Protocol):
     """What the loop needs of the robots, kinematic or physical."""
 
@@ -180,6 +195,7 @@ class Run:
         self.iterations = {"learning": 0, "shaping": 0}
         self.warnings: list[str] = []
         self.last_metrics: dict[str, float] = {}
+        self.stopwatch = Stopwatch()
 
     # -- one iteration -------------------------------------------------------------------------------
     def _fly(self, duration: float, *, learning: bool) -> float:
@@ -188,26 +204,31 @@ class Run:
         substeps = int(round(loop.control_hz / loop.outer_hz))
         dt = duration / substeps
         squared = []
+        watch = self.stopwatch
         for _ in range(substeps):
-            self.fleet.advance(dt)
+            with watch("flight"):
+                self.fleet.advance(dt)
             self.sim_time += dt
-            positions = self.fleet.positions()
-            references = self.fleet.references()
-            planar = self.frame.to_env(positions)
-            self.planner.observe(planar, self.field(planar), dt, learning=learning)
-            self.accumulation.step(planar, dt)
-            squared.append(np.sum((positions - references) ** 2, axis=1))
-            quaternions = self.fleet.quaternions()
-            self.rundir.add_trajectory(self.sim_time, positions, references, quaternions)
-            if self.recorder is not None:
-                self.recorder.log_robots(self.sim_time, positions=positions, quaternions=quaternions,
-                                         references=references)
+            with watch("sensing"):
+                positions = self.fleet.positions()
+                references = self.fleet.references()
+                planar = self.frame.to_env(positions)
+                self.planner.observe(planar, self.field(planar), dt, learning=learning)
+                self.accumulation.step(planar, dt)
+                squared.append(np.sum((positions - references) ** 2, axis=1))
+            with watch("logging"):
+                quaternions = self.fleet.quaternions()
+                self.rundir.add_trajectory(self.sim_time, positions, references, quaternions)
+                if self.recorder is not None:
+                    self.recorder.log_robots(self.sim_time, positions=positions, quaternions=quaternions,
+                                             references=references)
         return float(np.sqrt(np.mean(squared)))
 
     def _iterate(self, phase: Phase, iteration: int) -> dict[str, float]:
         shaping = phase is not Phase.LEARNING
         robot_positions = self.frame.to_env(self.fleet.positions())
-        step = self.planner.step(robot_positions, shaping=shaping)
+        with self.stopwatch("planner"):
+            step = self.planner.step(robot_positions, shaping=shaping)
         if step.lp_failures:
             self.warnings.append(f"{phase.value} iteration {iteration}: {step.lp_failures} speed LP(s) failed")
         if shaping:
@@ -216,14 +237,16 @@ class Run:
             self.fleet.set_paths(self.planner.paths, speeds)
         start_time = self.sim_time
         tracking = self._fly(1.0 / self.scenario.loop.outer_hz, learning=not shaping)
-        metrics = self.metrics.row(step, accumulation=self.accumulation.values, tracking_error=tracking)
-        self.rundir.append_metrics(iteration, start_time, phase.value, metrics)
-        if self.recorder is not None:
-            waypoints = [step.moments.waypoints[cells] for cells in self.planner.robot_slices()]
-            self.recorder.log_plan(iteration, start_time, waypoints=waypoints, accumulation=self.accumulation.values,
-                                   metrics=metrics)
-        if iteration % 50 == 0:
-            self.rundir.flush_trajectory()
+        with self.stopwatch("metrics"):
+            metrics = self.metrics.row(step, accumulation=self.accumulation.values, tracking_error=tracking)
+        with self.stopwatch("logging"):
+            self.rundir.append_metrics(iteration, start_time, phase.value, metrics)
+            if self.recorder is not None:
+                waypoints = [step.moments.waypoints[cells] for cells in self.planner.robot_slices()]
+                self.recorder.log_plan(iteration, start_time, waypoints=waypoints,
+                                       accumulation=self.accumulation.values, metrics=metrics)
+            if iteration % 50 == 0:
+                self.rundir.flush_trajectory()
         return metrics
 
     # -- the whole run -------------------------------------------------------------------------------
@@ -311,6 +334,8 @@ class Run:
             # the path periods T_r (s) of the true speed LP at the last iteration
             "periods": None if self.metrics.true_profile is None else self.metrics.true_profile.periods.tolist(),
             "fleet": self.fleet.report() if hasattr(self.fleet, "report") else {},
+            # wall seconds per part; the fleet splits "flight" into its own parts where it can
+            "timing": {**self.stopwatch.totals, **(self.fleet.timing() if hasattr(self.fleet, "timing") else {})},
             "warnings": self.warnings[-50:],
             "warning_count": len(self.warnings),
             "versions": versions(),

@@ -82,6 +82,7 @@ class PathFollower:
     def __init__(self, waypoints: np.ndarray, speeds: np.ndarray | float, *, segment: int = 0, fraction: float = 0.0):
         """waypoints (n, 2); speeds (n,) per segment (> 0) or one speed for all."""
         self._waypoints = np.array(waypoints, dtype=float)
+        self._lengths = segment_lengths(self._waypoints)  # cached: sample() runs at the control rate
         self.segment = int(segment)
         self.fraction = float(fraction)
         self.distance_travelled = 0.0
@@ -102,6 +103,7 @@ class PathFollower:
         if waypoints.shape != self._waypoints.shape:
             raise ValueError(f"path shape changed from {self._waypoints.shape} to {waypoints.shape}")
         self._waypoints = waypoints.copy()
+        self._lengths = segment_lengths(self._waypoints)
 
     def set_speeds(self, speeds: np.ndarray | float) -> None:
         speeds = np.broadcast_to(np.asarray(speeds, dtype=float), (self.n_segments,)).copy()
@@ -118,28 +120,45 @@ class PathFollower:
         """Segments completed so far divided by the number of segments."""
         return (self.segments_completed + self.fraction) / self.n_segments
 
-    def _locate(self, dt: float) -> tuple[int, float, int, float]:
-        """Where the point is after dt seconds: (segment, fraction, segments passed, distance)."""
-        segment, fraction, passed, distance = self.segment, self.fraction, 0, 0.0
-        lengths = segment_lengths(self._waypoints)
-        remaining = dt
-        while True:
-            length = lengths[segment]
-            time_left = (1.0 - fraction) * length / self._speeds[segment]
-            if remaining < time_left or (length == 0 and passed > self.n_segments):
-                if length > 0:
-                    fraction += remaining * self._speeds[segment] / length
-                    distance += remaining * self._speeds[segment]
-                return segment, fraction, passed, distance
-            remaining -= time_left
-            distance += (1.0 - fraction) * length
-            segment, fraction, passed = (segment + 1) % self.n_segments, 0.0, passed + 1
+    def _locate(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where the point is after each of ``times`` (k,) seconds: (segment, fraction, segments passed).
+
+        Vectorised over the times: the segments ahead are laid out, lap after lap, with the time
+        each one takes; a search in their cumulative times finds the segment of each query.
+        """
+        n = self.n_segments
+        lengths = self._lengths
+        durations = lengths / self._speeds
+        period = float(durations.sum())
+        if period <= 0:  # a path of zero length: the point stays where it is
+            zeros = np.zeros(len(times), dtype=int)
+            return zeros + self.segment, np.full(len(times), self.fraction), zeros
+        laps = int(np.ceil(float(np.max(times, initial=0.0)) / period)) + 1
+        order = (self.segment + np.arange(n * laps + 1)) % n  # segments ahead, the current one first
+        ahead = durations[order]
+        ahead[0] *= 1.0 - self.fraction
+        ends = np.cumsum(ahead)  # the time at which each segment ahead is finished
+        passed = np.searchsorted(ends, times, side="right")  # whole segments finished by each time
+        starts = np.concatenate([[0.0], ends])[passed]
+        segment = order[passed]
+        first = passed == 0
+        covered = np.where(lengths[segment] > 0, (times - starts) * self._speeds[segment] / np.where(
+            lengths[segment] > 0, lengths[segment], 1.0), 0.0)
+        fraction = np.where(first, self.fraction + covered, covered)
+        return segment, np.minimum(fraction, 1.0), passed
 
     def advance(self, dt: float) -> None:
         """Move the point forward by dt seconds (dt >= 0)."""
-        self.segment, self.fraction, passed, distance = self._locate(dt)
-        self.segments_completed += passed
-        self.distance_travelled += distance
+        segment, fraction, passed = self._locate(np.array([float(dt)]))
+        lengths = self._lengths
+        start_distance = self.fraction * lengths[self.segment]
+        if passed[0] == 0:
+            self.distance_travelled += (fraction[0] - self.fraction) * lengths[self.segment]
+        else:
+            order = (self.segment + np.arange(int(passed[0]))) % self.n_segments
+            self.distance_travelled += lengths[order].sum() - start_distance + fraction[0] * lengths[segment[0]]
+        self.segment, self.fraction = int(segment[0]), float(fraction[0])
+        self.segments_completed += int(passed[0])
 
     def _point(self, segment: int, fraction: float) -> tuple[np.ndarray, np.ndarray]:
         start = self._waypoints[segment]
@@ -153,11 +172,12 @@ class PathFollower:
         return self._point(self.segment, self.fraction)[0]
 
     def sample(self, times: np.ndarray) -> ReferenceSample:
-        """The reference at ``times`` (H,) seconds ahead (non-decreasing, >= 0), without moving the point."""
+        """The reference at ``times`` (H,) seconds ahead (>= 0), without moving the point."""
         times = np.asarray(times, dtype=float)
-        positions = np.empty((len(times), 2))
-        velocities = np.empty((len(times), 2))
-        for k, t in enumerate(times):
-            segment, fraction, _, _ = self._locate(float(t))
-            positions[k], velocities[k] = self._point(segment, fraction)
-        return ReferenceSample(times=times, position=positions, velocity=velocities)
+        segment, fraction, _ = self._locate(times)
+        start = self._waypoints[segment]
+        vector = self._waypoints[(segment + 1) % self.n_segments] - start
+        length = np.linalg.norm(vector, axis=1)
+        direction = vector / np.where(length > 0, length, 1.0)[:, None]
+        return ReferenceSample(times=times, position=start + fraction[:, None] * vector,
+                               velocity=direction * self._speeds[segment][:, None])

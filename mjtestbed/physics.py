@@ -9,6 +9,7 @@ same follower the kinematic fleet uses as the robot itself). Per control period:
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import asdict
 
 import numpy as np
@@ -51,6 +52,7 @@ class PhysicsFleet:
         self.controllers = [controllers.make(scenario.controller.kind, self.arena.params, controller_config(scenario))
                             for _ in paths]
         self.steps_per_control = check_rates(1.0 / scenario.loop.control_hz, world.physics_dt, owner="loop")
+        self._timing = {"flight.controller_update": 0.0, "flight.inner_loop": 0.0, "flight.physics": 0.0}
         self.arena.reset()
         for r, controller in enumerate(self.controllers):
             controller.reset(self.arena.state(r))
@@ -65,15 +67,25 @@ class PhysicsFleet:
         steps = int(round(dt / self.arena.physics_dt))
         if steps != self.steps_per_control:
             raise ValueError(f"advance({dt}) must be one control period ({self.steps_per_control} physics steps)")
+        clock = time.perf_counter
+        t0 = clock()
         for r, (controller, follower) in enumerate(zip(self.controllers, self.followers)):
             controller.update(self.arena.state(r), reference_from_path(follower, controller.reference_times,
                                                                        frame=self.frame))
+        t1 = clock()
         commands = np.empty((self.arena.n_robots, 4))
+        inner = 0.0
         for _ in range(steps):
+            start = clock()
             for r, controller in enumerate(self.controllers):
                 commands[r] = controller.actuate(self.arena.state(r))
+            inner += clock() - start
             self.arena.apply_rotor_thrusts(commands)
             self.arena.step(1)
+        t2 = clock()
+        self._timing["flight.controller_update"] += t1 - t0
+        self._timing["flight.inner_loop"] += inner
+        self._timing["flight.physics"] += t2 - t1 - inner
         for follower in self.followers:
             follower.advance(dt)
         crashed = self.arena.crashed()
@@ -89,6 +101,10 @@ class PhysicsFleet:
 
     def quaternions(self) -> np.ndarray:
         return np.stack([s.quaternion for s in self.arena.states()])
+
+    def timing(self) -> dict[str, float]:
+        """Wall seconds in the controllers' update (NMPC solves), their inner loops, and MuJoCo."""
+        return dict(self._timing)
 
     def report(self) -> dict:
         """Controller counters for summary.json (solves, failures, fallbacks, ...)."""

@@ -203,6 +203,20 @@ class ControllerSection:
 
     def validate(self, prefix: str) -> None:
         _check(self.kind in ("nmpc", "se3"), f"{prefix}.kind", "must be one of 'nmpc', 'se3'", self.kind)
+        from controllers import config_class  # the controller's own config dataclass validates its options
+
+        config = config_class(self.kind)
+        rates = {"control_dt", "physics_dt"}  # set from loop.control_hz and world.physics_dt
+        for key in self.options:
+            if key in rates:
+                raise ScenarioError(f"{prefix}.options.{key} is set by the scenario's rates (loop.control_hz, world.physics_dt)")
+            if key not in config.__dataclass_fields__:
+                allowed = ", ".join(sorted(set(config.__dataclass_fields__) - rates))
+                raise ScenarioError(f"{prefix}.options.{key} is not a setting of the {self.kind!r} controller; allowed: {allowed}")
+        try:
+            config(**self.options)
+        except (TypeError, ValueError) as error:
+            raise ScenarioError(f"{prefix}.options: {error}") from None
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,6 @@ Pure numpy + HiGHS; no MuJoCo, no casadi.
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import math
 import time
@@ -70,11 +69,6 @@ class _ChordGeometry:
     start_inside: np.ndarray  # (m, S) bool: the covered piece begins at a (a inside the disc)
     end_inside: np.ndarray  # (m, S) bool: the covered piece ends at b (b inside the disc)
     chord: np.ndarray  # (m, S) l, length of the segment inside the disc
-
-    def rows(self, index: np.ndarray) -> "_ChordGeometry":
-        """The same geometry for a subset of the points."""
-        per_point = ("along", "offset", "half_chord", "start_inside", "end_inside", "chord")
-        return dataclasses.replace(self, **{k: getattr(self, k)[index] for k in per_point})
 
 
 def _chord_geometry(starts: np.ndarray, ends: np.ndarray, points: np.ndarray, rho: float) -> _ChordGeometry:
@@ -470,9 +464,6 @@ class SpeedLP:
             raise ValueError(f"consumption_rate has {c.shape[0]} entries but there are {n_rob} robots")
         return np.broadcast_to(c, (n_rob,)).astype(float)
 
-    def _segment_consumption(self, prob: _Problem) -> np.ndarray:
-        return np.repeat(self._robot_consumption(prob), prob.sizes)
-
     def _matrix(self, prob: _Problem, geo: _ChordGeometry, c_seg: np.ndarray):
         """Column-wise (CSC) constraint matrix in the shifted variables u = y - t/v_max (see _load).
 
@@ -592,10 +583,13 @@ class SpeedLP:
 
     def _uniform(self, prob: _Problem, geo: _ChordGeometry):
         alpha = np.full(prob.starts.shape[0], 1.0 / self.v_max)
-        periods = np.array([lr.sum() / self.v_max for lr in self._split(prob, geo.length)])
+        periods = np.add.reduceat(alpha * geo.length, prob.offsets[:-1])
         return alpha, periods, self._coverage_times(prob, geo, alpha)
 
-    def _profile(self, prob, alpha, periods, tau, margin, grads, status, **diagnostics) -> SpeedProfile:
+    def _profile(
+        self, prob, alpha, periods, tau, margin, grads, status, *,
+        solver_status="", critical_points=(), degenerate=False, simplex_iterations=0,
+    ) -> SpeedProfile:  # fmt: skip
         return SpeedProfile(
             inverse_speeds=tuple(_frozen(a) for a in self._split(prob, alpha)),
             periods=_frozen(periods),
@@ -603,9 +597,11 @@ class SpeedLP:
             coverage_times=_frozen(tau),
             margin_gradients=tuple(_frozen(g) for g in grads),
             status=status,
-            **{"solver_status": "", "critical_points": np.zeros(0, dtype=int), "degenerate": False,
-               "simplex_iterations": 0, **diagnostics},
-        )  # fmt: skip
+            solver_status=solver_status,
+            critical_points=_frozen(np.asarray(critical_points, dtype=int)),
+            degenerate=degenerate,
+            simplex_iterations=simplex_iterations,
+        )
 
     def _without_points_of_interest(self, prob: _Problem, geo: _ChordGeometry) -> SpeedProfile:
         # Nothing to sense: S = -max over an empty set = +inf; fly the shortest period.
@@ -616,7 +612,7 @@ class SpeedLP:
     def _failed(self, prob: _Problem, geo: _ChordGeometry, status, iters: int) -> SpeedProfile:
         # A flyable fallback (v_max everywhere), but margin and gradients nan: no silent wrong number.
         text = self._highs.modelStatusToString(status)
-        warnings.warn(f"speed LP not solved ({text}); falling back to v_max everywhere", RuntimeWarning, stacklevel=3)
+        warnings.warn(f"speed LP not solved ({text}); falling back to v_max everywhere", RuntimeWarning, stacklevel=4)
         alpha, periods, tau = self._uniform(prob, geo)
         grads = [np.full((n, 2), np.nan) for n in prob.sizes]
         return self._profile(
@@ -709,7 +705,8 @@ def benchmark_speed_lp(
     figures = {}
     figures["cold_ms"], outs = median_ms(lambda p: SpeedLP(**kw).solve(p, poi, phi, gradients=False))
     figures["cold_iterations"] = median_iterations(outs)
-    for name, warm, grads in (("warm_ms", True, False), ("warm_nowarm_ms", False, False), ("warm_with_gradients_ms", True, True)):
+    variants = (("warm_ms", True, False), ("warm_nowarm_ms", False, False), ("warm_with_gradients_ms", True, True))
+    for name, warm, grads in variants:
         lp = SpeedLP(**kw, warm_start=warm)
         lp.solve(base, poi, phi)
         figures[name], outs = median_ms(lambda p: lp.solve(p, poi, phi, gradients=grads))
@@ -721,7 +718,7 @@ def benchmark_speed_lp(
     # The pieces alone, on the base instance.
     prob = _problem(base, poi)
     geo = _chord_geometry(prob.starts, prob.ends, prob.poi, lp.rho)
-    c_seg = lp._segment_consumption(prob)
+    c_seg = np.repeat(lp._robot_consumption(prob), prob.sizes)
     lp._load(prob, geo, c_seg)
     y, row_dual, *_ = lp._run(prob, phi, phi > 0, 0)
     figures["gradient_ms"], _ = median_ms(lambda p: lp._margin_gradients(prob, geo, c_seg, y, row_dual))

@@ -39,8 +39,8 @@ def segments(waypoints):
     return starts, ends
 
 
-def kink_distance(starts, ends, points, rho):
-    """Smallest distance (in arc length or offset) of any (point, segment) pair from a chord kink:
+def kink_distances(starts, ends, points, rho):
+    """(m, S) distance (in arc length or offset) of each (point, segment) pair from a chord kink:
     tangency, or an end of the segment crossing the circle."""
     d = ends - starts
     n = np.linalg.norm(d, axis=1)
@@ -54,7 +54,7 @@ def kink_distance(starts, ends, points, rho):
     for edge in (s0 - w, s0 + w):
         for at in (0.0, n):
             out = np.where(cuts, np.minimum(out, np.abs(edge - at)), out)
-    return float(out.min())
+    return out
 
 
 def random_instance(seed, *, n_robots=2, n_waypoints=6, n_poi=5):
@@ -119,6 +119,7 @@ def test_chord_gradients_match_finite_differences():
     points = starts[:20] + 0.5 * (ends - starts)[:20] * rng.uniform(0, 1, (20, 1)) + rng.uniform(-0.1, 0.1, (20, 2))
     rho, h = 0.1, 1e-6
     d_start, d_end = chord_length_gradients(starts, ends, points, rho)
+    smooth = kink_distances(starts, ends, points, rho) > 1e-4  # kinks have one-sided derivatives
     # Each chord depends only on its own segment, so shifting every segment at once gives the
     # central difference of every (point, segment) pair.
     for grad, moving_start in ((d_start, True), (d_end, False)):
@@ -126,12 +127,10 @@ def test_chord_gradients_match_finite_differences():
             step = np.zeros_like(starts)
             step[:, k] = h
             if moving_start:
-                fd = (chord_lengths(starts + step, ends, points, rho) - chord_lengths(starts - step, ends, points, rho)) / (2 * h)
+                plus, minus = (starts + step, ends), (starts - step, ends)
             else:
-                fd = (chord_lengths(starts, ends + step, points, rho) - chord_lengths(starts, ends - step, points, rho)) / (2 * h)
-            # Pairs at a kink (tangency, an end on the circle) have one-sided derivatives: left out.
-            smooth = np.array([[kink_distance(starts[s : s + 1], ends[s : s + 1], points[q : q + 1], rho) > 1e-4
-                                for s in range(len(starts))] for q in range(len(points))])  # fmt: skip
+                plus, minus = (starts, ends + step), (starts, ends - step)
+            fd = (chord_lengths(*plus, points, rho) - chord_lengths(*minus, points, rho)) / (2 * h)
             np.testing.assert_allclose(grad[..., k][smooth], fd[smooth], atol=1e-6)
     covered = chord_lengths(starts, ends, points, rho) > 0
     assert (covered & smooth).sum() >= 30  # enough covered pairs were differentiated
@@ -179,7 +178,8 @@ def test_square_with_point_at_centre_any_speed_is_optimal():
     half = np.sqrt(rho**2 - 0.3**2)
     expected = c * 4 * 2 * half / 2.4 - phi
     for v_min, v_max in ((0.1, 1.0), (0.5, 0.6)):
-        prof = solve_speed_lp([SQUARE], np.array([[0.5, 0.5]]), np.array([phi]), rho=rho, consumption_rate=c, v_min=v_min, v_max=v_max)
+        kw = dict(rho=rho, consumption_rate=c, v_min=v_min, v_max=v_max)
+        prof = solve_speed_lp([SQUARE], np.array([[0.5, 0.5]]), np.array([phi]), **kw)
         assert prof.status == SpeedLPStatus.OPTIMAL
         assert prof.margin == pytest.approx(expected, rel=1e-12)
         # Every speed profile is optimal (dual degenerate): S has a kink here (shifting the square
@@ -194,7 +194,8 @@ def test_square_with_point_at_corner_goes_slow_while_covering():
     # q at waypoint 0: segments 0 (start inside) and 3 (end inside) each cover rho. Optimum: v_min on
     # them, v_max on 1 and 2; tau = 2 rho / v_min, T = 1.2 / v_min + 1.2 / v_max.
     rho, c, phi, v_min, v_max = 0.1, 10.0, 0.5, 0.1, 1.0
-    prof = solve_speed_lp([SQUARE], np.array([[0.2, 0.2]]), np.array([phi]), rho=rho, consumption_rate=c, v_min=v_min, v_max=v_max)
+    kw = dict(rho=rho, consumption_rate=c, v_min=v_min, v_max=v_max)
+    prof = solve_speed_lp([SQUARE], np.array([[0.2, 0.2]]), np.array([phi]), **kw)
     tau, period = 2 * rho / v_min, 1.2 / v_min + 1.2 / v_max
     assert prof.margin == pytest.approx(c * tau / period - phi, rel=1e-12)
     np.testing.assert_allclose(prof.speeds(0), [v_min, v_max, v_max, v_min], rtol=1e-12)
@@ -242,7 +243,8 @@ def test_two_robots_sharing_a_point_add_up_with_per_robot_rates():
     rho, v_min, v_max, phi = 0.1, 0.1, 1.0, 3.0
     c = np.array([10.0, 4.0])
     share = [rho / (side * (1 + v_min / v_max)) for side in (0.6, 0.3)]
-    prof = solve_speed_lp([SQUARE, small], np.array([[0.2, 0.2]]), np.array([phi]), rho=rho, consumption_rate=c, v_min=v_min, v_max=v_max)
+    kw = dict(rho=rho, consumption_rate=c, v_min=v_min, v_max=v_max)
+    prof = solve_speed_lp([SQUARE, small], np.array([[0.2, 0.2]]), np.array([phi]), **kw)
     assert prof.margin == pytest.approx(c @ share - phi, rel=1e-12)
     assert prof.periods.shape == (2,) and prof.coverage_times.shape == (2, 1)
     np.testing.assert_allclose(prof.coverage_times[:, 0] / prof.periods, share, rtol=1e-12)
@@ -319,7 +321,8 @@ def linprog_margin(paths, poi, phi, *, rho, consumption_rate, v_min, v_max):
     cost = np.zeros(n_var)
     cost[-1] = -1.0
     bounds = [(0, None)] * (n_seg + n_rob) + [(None, None)]
-    res = linprog(cost, A_ub=np.array(rows), b_ub=rhs, A_eq=a_eq, b_eq=np.ones(n_rob), bounds=bounds, method="highs-ipm")
+    res = linprog(cost, A_ub=np.array(rows), b_ub=rhs, A_eq=a_eq, b_eq=np.ones(n_rob), bounds=bounds,
+                  method="highs-ipm")  # interior point: another algorithm than the module's simplex
     assert res.status == 0, res.message
     return -res.fun
 
@@ -354,12 +357,12 @@ def test_margin_gradient_matches_central_differences():
     # degenerate and no chord sits at a kink. Others are skipped (not loosened) and counted.
     h = 1e-6
     tested = 0
-    for seed in range(12):
+    for seed in range(30):
         paths, poi, phi = random_instance(100 + seed)
         lp = SpeedLP(**KW)
         prof = lp.solve(paths, poi, phi)
         starts, ends = segments(paths)
-        if prof.degenerate or kink_distance(starts, ends, poi, KW["rho"]) < 1e-4:
+        if prof.degenerate or kink_distances(starts, ends, poi, KW["rho"]).min() < 1e-4:
             continue
         scale = max(1.0, max(np.abs(g).max() for g in prof.margin_gradients))
         for r, path in enumerate(paths):
@@ -404,12 +407,15 @@ def test_warm_start_gives_the_cold_answer_in_fewer_iterations():
     paths, poi, phi = random_instance(11, n_waypoints=12, n_poi=12)
     warm = SpeedLP(**KW)
     warm.solve(paths, poi, phi)
+    no_warm = SpeedLP(**KW, warm_start=False)
+    no_warm.solve(paths, poi, phi)
     warm_iters = cold_iters = 0
     for _ in range(8):
         paths = [p + rng.normal(scale=1e-3, size=p.shape) for p in paths]
         phi = phi * rng.uniform(0.99, 1.01, phi.shape)
         a = warm.solve(paths, poi, phi)
         b = solve_speed_lp(paths, poi, phi, **KW)
+        assert no_warm.solve(paths, poi, phi).simplex_iterations == b.simplex_iterations  # really cold
         assert a.margin == pytest.approx(b.margin, rel=1e-10, abs=1e-12)
         if not (a.degenerate or b.degenerate):
             for ga, gb in zip(a.margin_gradients, b.margin_gradients):
