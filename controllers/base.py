@@ -28,6 +28,7 @@ __all__ = [
     "SolverStatus",
     "TrackingReference",
     "check_rates",
+    "cross3",
     "quat_to_rotation",
     "reference_from_path",
 ]
@@ -120,6 +121,29 @@ class TrackingReference:
         return TrackingReference(times, interp(self.position), interp(self.velocity),
                                  interp(self.acceleration), interp(self.yaw))
 
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(position (3,), velocity (3,), acceleration (3,), yaw) at t seconds, interpolated linearly.
+
+        A cheap, unvalidated `resample` of one instant, for use at the physics rate.
+        """
+        times = self.times
+        if len(times) == 1 or t <= times[0]:
+            i, f = 0, 0.0
+        elif t >= times[-1]:
+            i, f = len(times) - 2, 1.0
+        else:
+            i = int(np.searchsorted(times, t, side="right")) - 1
+            span = times[i + 1] - times[i]
+            f = (t - times[i]) / span if span > 0 else 0.0
+        j = min(i + 1, len(times) - 1)
+
+        def lerp(a):
+            return a[i] + f * (a[j] - a[i])
+
+        acc = np.zeros(3) if self.acceleration is None else lerp(self.acceleration)
+        yaw = 0.0 if self.yaw is None else float(lerp(self.yaw))
+        return lerp(self.position), lerp(self.velocity), acc, yaw
+
     def acceleration_or_zero(self) -> np.ndarray:
         return np.zeros_like(self.position) if self.acceleration is None else self.acceleration
 
@@ -152,6 +176,11 @@ def quat_to_rotation(q: np.ndarray) -> np.ndarray:
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])
+
+
+def cross3(a, b) -> np.ndarray:
+    """a x b for two 3-vectors (np.cross costs ~10x more on vectors this small; this runs at 500 Hz)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def check_rates(control_dt: float, physics_dt: float, *, owner: str) -> int:

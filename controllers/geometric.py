@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.base import (ControllerStats, RobotStateLike, TrackingReference, check_rates,
+from controllers.base import (ControllerStats, RobotStateLike, TrackingReference, check_rates, cross3,
                               quat_to_rotation)
 from controllers.inner import BodyRateLoop
 from controllers.mixer import Mixer
@@ -124,10 +124,9 @@ class SE3Controller:
     def actuate(self, state: RobotStateLike) -> np.ndarray:
         if self._reference is None:
             self.reset(state)
-        ref = self._reference.resample(np.array([self._elapsed]))
+        position, velocity, acceleration, yaw = self._reference.at(self._elapsed)
         self._elapsed += self.physics_dt
-        wrench = self.wrench(state, ref.position[0], ref.velocity[0], ref.acceleration_or_zero()[0],
-                             float(ref.yaw_or_zero()[0]))
+        wrench = self.wrench(state, position, velocity, acceleration, yaw)
         return self._lag.compensate(self.mixer.thrusts(wrench), state)
 
     def compute(self, state: RobotStateLike, reference: TrackingReference) -> np.ndarray:
@@ -145,12 +144,12 @@ class SE3Controller:
         force = self._limit(force)
         b3 = force / np.linalg.norm(force)
         b1c = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-        b2 = np.cross(b3, b1c)
+        b2 = cross3(b3, b1c)
         b2 /= np.linalg.norm(b2)
-        rot_d = np.column_stack([np.cross(b2, b3), b2, b3])
+        rot_d = np.column_stack([cross3(b2, b3), b2, b3])
         e_r = 0.5 * _vee(rot_d.T @ rot - rot.T @ rot_d)
-        moment = -self._kr * e_r - self._kw * omega + np.cross(omega, np.asarray(self.params.inertia) * omega)
-        return np.r_[force @ rot[:, 2], moment]
+        moment = -self._kr * e_r - self._kw * omega + cross3(omega, np.asarray(self.params.inertia) * omega)
+        return np.array([force @ rot[:, 2], moment[0], moment[1], moment[2]])
 
     def _limit(self, force: np.ndarray) -> np.ndarray:
         """Keep the desired force within max_tilt of vertical and within the rotors' total thrust."""
@@ -160,6 +159,6 @@ class SE3Controller:
         h = np.linalg.norm(horizontal)
         if h > h_max:
             horizontal = horizontal * (h_max / h)
-        force = np.r_[horizontal, vertical]
+        force = np.array([horizontal[0], horizontal[1], vertical])
         norm = np.linalg.norm(force)
         return force * (self._thrust_cap / norm) if norm > self._thrust_cap else force

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from controllers.base import cross3
 from controllers.mixer import Mixer
 
 __all__ = ["BodyRateLoop"]
@@ -37,11 +38,12 @@ class BodyRateLoop:
     def torque(self, rates_des: np.ndarray, rates: np.ndarray) -> np.ndarray:
         """Body torque (3,) N m for desired and measured body rates (3,) rad/s."""
         j_omega = self.inertia * rates
-        return self.inertia * self.gains * (rates_des - rates) + np.cross(rates, j_omega)
+        return self.inertia * self.gains * (rates_des - rates) + cross3(rates, j_omega)
 
     def thrusts(self, collective: float, rates_des: np.ndarray, state) -> np.ndarray:
         """Rotor thrust commands (4,) N for a collective thrust (N) and desired body rates (3,) rad/s."""
-        wanted = self.mixer.thrusts(np.r_[collective, self.torque(np.asarray(rates_des), state.body_rates)])
+        torque = self.torque(np.asarray(rates_des), state.body_rates)
+        wanted = self.mixer.thrusts(np.array([collective, torque[0], torque[1], torque[2]]))
         return self.compensate(wanted, state)
 
     def compensate(self, wanted: np.ndarray, state) -> np.ndarray:

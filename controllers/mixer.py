@@ -35,7 +35,7 @@ class Mixer:
     def thrusts(self, wrench: np.ndarray) -> np.ndarray:
         """Rotor thrusts (4,) for a wrench (4,) [T, tau_x, tau_y, tau_z]; always finite and in limits."""
         wrench = np.asarray(wrench, dtype=float)
-        if not np.all(np.isfinite(wrench)):
+        if not np.isfinite(wrench).all():
             raise ValueError(f"mixer got a non-finite wrench {wrench}")
         lo, hi = self.thrust_min, self.thrust_max
         collective = self.inverse[:, 0] * wrench[0]
@@ -43,7 +43,7 @@ class Mixer:
         yaw = self.inverse[:, 3] * wrench[3]
 
         # 3. roll/pitch alone must fit in the band [lo, hi] (spread <= hi - lo).
-        spread = np.ptp(roll_pitch)
+        spread = roll_pitch.max() - roll_pitch.min()
         if spread > hi - lo:
             roll_pitch = roll_pitch * ((hi - lo) / spread)
         # 2. move the collective thrust (equal on all rotors) as little as possible.
@@ -57,4 +57,4 @@ class Mixer:
                 scale = min(scale, (hi - b) / y)
             elif y < 0:
                 scale = min(scale, (lo - b) / y)
-        return np.clip(base + max(scale, 0.0) * yaw, lo, hi)
+        return np.minimum(np.maximum(base + max(scale, 0.0) * yaw, lo), hi)

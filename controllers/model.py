@@ -78,7 +78,7 @@ def hover_linearisation(params) -> tuple[np.ndarray, np.ndarray]:
     ode = continuous_dynamics(params)
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU)
-    jac = ca.Function("jac", [x, u], [ca.jacobian(ode(x, u), x), ca.jacobian(ode(x, u), u)])
+    jac = ca.Function("hover_jacobians", [x, u], [ca.jacobian(ode(x, u), x), ca.jacobian(ode(x, u), u)])
     x_hover = np.r_[np.zeros(6), 1.0, 0.0, 0.0, 0.0]
     u_hover = np.r_[params.mass * params.gravity, 0.0, 0.0, 0.0]
     a, b = (np.array(m) for m in jac(x_hover, u_hover))

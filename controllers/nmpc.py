@@ -38,6 +38,7 @@ from controllers.inner import BodyRateLoop
 from controllers.mixer import Mixer
 from controllers.model import NU, NX, continuous_dynamics, discrete_step
 from controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem, OcpSolution
+from controllers.sim import circle_reference
 
 __all__ = ["NMPCConfig", "NMPCController", "benchmark_nmpc", "build_problem", "stage_references"]
 
@@ -247,6 +248,16 @@ class NMPCController:
         return self._plan
 
     @property
+    def last_solve(self) -> OcpSolution | None:
+        """The last solve's result (successful or not), or None before the first."""
+        return self._last_solve
+
+    @property
+    def command(self) -> np.ndarray | None:
+        """(4,) the (T, omega) the inner rate loop tracks now; None while the SE(3) fallback flies."""
+        return None if self._mode == "se3" else self._command.copy()
+
+    @property
     def stats(self) -> ControllerStats:
         times = np.array(self._solve_times) * 1e3
         have = len(times) > 0
@@ -276,6 +287,7 @@ class NMPCController:
             return
         X_guess, U_guess, lam_g, lam_x = self._warm_start(x0)
         solution = self.ocp.solve(x0, y_ref, X_guess=X_guess, U_guess=U_guess, lam_g=lam_g, lam_x=lam_x)
+        self._last_solve = solution
         self._solves += 1
         self._solve_times.append(solution.solve_time)
         self._iterations.append(solution.iterations)
@@ -314,6 +326,7 @@ class NMPCController:
         self._status_counts: dict[str, int] = {}
         self._last_status = SolverStatus.NOT_RUN
         self._last_message = ""
+        self._last_solve = None
         self._mode = "nmpc"
         self._command = self._hover_u.copy()
 
@@ -365,6 +378,15 @@ class NMPCController:
             self._last_message = f"{message}: SE(3) fallback"
 
 
+@dataclass(frozen=True)
+class _BenchState:
+    position: np.ndarray
+    velocity: np.ndarray
+    quaternion: np.ndarray
+    body_rates: np.ndarray
+    rotor_thrusts: np.ndarray
+
+
 def benchmark_nmpc(*, solver: str = "rti", repeats: int = 200, config: NMPCConfig | None = None,
                    params=None, warmup: int = 20, radius: float = 0.5, speed: float = 1.0) -> dict:
     """Per-call solve time of the NMPC, warm-started, on a closed loop round a circle.
@@ -386,34 +408,25 @@ def benchmark_nmpc(*, solver: str = "rti", repeats: int = 200, config: NMPCConfi
     controller = NMPCController(params, config)
     build_s = time.perf_counter() - start
     plant = discrete_step(continuous_dynamics(params), config.control_dt)
-    omega = speed / radius
+    circle = circle_reference(center=(0.0, 0.0, 1.0), radius=radius, speed=speed)
     x = np.r_[radius, 0.0, 1.0, 0.0, speed, 0.0, 1.0, 0.0, 0.0, 0.0]
 
-    class _State:
-        pass
-
-    state = _State()
     times, iterations, failures = [], [], 0
     for i in range(warmup + repeats):
-        t = i * config.control_dt
-        tau = t + controller.reference_times
-        ref = TrackingReference(tau - t, np.stack([radius * np.cos(omega * tau), radius * np.sin(omega * tau),
-                                                   np.ones_like(tau)], 1),
-                                np.stack([-speed * np.sin(omega * tau), speed * np.cos(omega * tau),
-                                          np.zeros_like(tau)], 1))
-        state.position, state.velocity, state.quaternion = x[0:3], x[3:6], x[6:10]
-        state.body_rates, state.rotor_thrusts = np.zeros(3), np.full(4, params.hover_thrust)
-        before = controller.stats.solves
+        ref = circle(i * config.control_dt, controller.reference_times)
+        state = _BenchState(x[0:3], x[3:6], x[6:10], np.zeros(3), np.full(4, params.hover_thrust))
         controller.update(state, ref)
-        if controller.stats.solves > before and i >= warmup:
-            times.append(controller._solve_times[-1] * 1e3)
-            iterations.append(controller._iterations[-1])
-            failures += int(not controller.stats.last_status.ok)
-        u = controller._command if controller._mode == "nmpc" else np.r_[params.mass * params.gravity, 0, 0, 0]
+        solve = controller.last_solve
+        if i >= warmup:
+            times.append(solve.solve_time * 1e3)
+            iterations.append(solve.iterations)
+            failures += int(not solve.status.ok)
+        u = controller.command
+        u = np.array([params.mass * params.gravity, 0.0, 0.0, 0.0]) if u is None else u
         x = np.array(plant(x, u)).reshape(-1)
         x[6:10] /= np.linalg.norm(x[6:10])
     times = np.array(times)
     return {"solver": solver, "median_ms": float(np.median(times)), "p99_ms": float(np.percentile(times, 99)),
             "mean_ms": float(np.mean(times)), "iterations_mean": float(np.mean(iterations)),
             "repeats": int(repeats), "failures": int(failures), "horizon": config.horizon, "dt": config.dt,
-            "jit": bool(config.jit), "build_s": build_s}
+            "jit": bool(config.jit and solver != "sqpmethod"), "build_s": build_s}

@@ -9,18 +9,23 @@ structure detection needs both. x_init enters as equal bounds on x_0 (no extra c
 HPIPM gets the plain stage structure N/nx/nu with ng = 0.
 
 Solvers (`SOLVERS`):
+  * "rti": our real-time iteration: one Gauss-Newton SQP step per call (constant-structure Hessian
+    J_r^T W J_r, no line search, full step from the shifted plan), the QP solved by HPIPM on the
+    stage structure. The QP data come from small per-stage SX functions mapped over the horizon,
+    generated as C and compiled with gcc -O3 (cached on disk, see below), so a call costs one
+    compiled evaluation plus one HPIPM solve;
+  * "sqpmethod": casadi's `sqpmethod` doing the same (max_iter 1, the Gauss-Newton Hessian given as
+    `hess_lag`, HPIPM as qpsol) on the flat SX NLP. Always un-jitted: casadi cannot deserialise
+    HPIPM, so its jit (minutes of gcc on the flat NLP) would rerun in every process;
   * "fatrop": interior point on the OCP structure (Riccati), exact Hessian;
-  * "ipopt": the general interior-point reference (MUMPS), exact Hessian;
-  * "sqp_rti": casadi `sqpmethod` with one iteration per call (real-time iteration), a constant
-    Gauss-Newton Hessian J_r^T W J_r (the constraint curvature is dropped, so no multiplier-dependent
-    term), no line search, and HPIPM as the structure-exploiting QP solver.
+  * "ipopt": the general interior-point reference (MUMPS), exact Hessian.
 
-The nlpsol Function is built once per process for each (problem key, solver options) and kept in
-`_CACHE`. With `jit=True` its derivative functions are compiled by gcc -O3 (casadi `jit`); without a
-compiler it falls back to the un-jitted Function. Solvers that casadi can serialise (fatrop, ipopt;
-HPIPM cannot be deserialised) are also saved, jitted, to a user cache directory
-(`$MJTESTBED_CACHE_DIR`, else `$XDG_CACHE_HOME/mjtestbed/casadi`, else `~/.cache/mjtestbed/casadi`) and
-loaded from there by later processes instead of being compiled again.
+Compilation: every solver is built once per process for each (problem key, options) and kept in
+`_CACHE`. With `jit=True`, "fatrop"/"ipopt" use casadi's `jit` (gcc -O3 via the shell compiler) and
+are then saved (`jit_serialize="link"`) to a user cache directory (`$MJTESTBED_CACHE_DIR/casadi`,
+else `$XDG_CACHE_HOME/mjtestbed/casadi`, else `~/.cache/mjtestbed/casadi`), from which later
+processes load them without compiling; "rti" keeps its compiled library there too. Without gcc,
+or when compiling fails, everything falls back to the un-jitted Functions.
 """
 
 from __future__ import annotations
@@ -182,7 +187,7 @@ def _jit_options(name: str) -> dict:
     directory = cache_dir()
     directory.mkdir(parents=True, exist_ok=True)
     return {"jit": True, "compiler": "shell", "jit_name": name, "jit_temp_suffix": True,
-            "jit_cleanup": False, "jit_serialize": "link",
+            "jit_cleanup": True, "jit_serialize": "link",
             "jit_options": {"flags": ["-O3"], "compiler": "gcc", "directory": str(directory) + os.sep,
                             "cleanup": False, "verbose": False}}
 
@@ -204,19 +209,25 @@ def _build(problem: OcpProblem, solver: str, max_iter: int, tol: float, jit: boo
         opts["hess_lag"] = _gauss_newton_hessian(nlp, residual, weight)
     function = None
     saved = cache_dir() / f"{solver}_{digest}.casadi"
-    serialisable = jit and solver != "sqpmethod"  # casadi cannot deserialise HPIPM
-    if serialisable and saved.exists():
+    jit = jit and solver != "sqpmethod"  # see the module docstring
+    if jit and saved.exists():
         try:
             function = ca.Function.load(str(saved))
         except RuntimeError:  # e.g. the linked .so was removed: compile again
             function = None
     if function is None and jit and compiler_available():
         try:
-            function = ca.nlpsol(f"nmpc_{solver}", _PLUGIN[solver], nlp, opts | _jit_options(f"nmpc_{digest}"))
-            if serialisable:
-                tmp = saved.with_suffix(f".{os.getpid()}.tmp")
-                function.save(str(tmp))
-                os.replace(tmp, saved)  # atomic: other processes never read a half-written file
+            # casadi's jit writes its C source into the working directory: keep that in the cache
+            jit_opts = _jit_options(f"nmpc_{digest}")  # creates the cache directory
+            previous = os.getcwd()
+            os.chdir(cache_dir())
+            try:
+                function = ca.nlpsol(f"nmpc_{solver}", _PLUGIN[solver], nlp, opts | jit_opts)
+            finally:
+                os.chdir(previous)
+            tmp = saved.with_suffix(f".{os.getpid()}.tmp")
+            function.save(str(tmp))
+            os.replace(tmp, saved)  # atomic: other processes never read a half-written file
         except RuntimeError as error:  # a broken toolchain must not stop the controller
             warnings.warn(f"casadi jit failed ({error}); using the un-jitted solver", RuntimeWarning)
             function = None
@@ -340,6 +351,12 @@ class _RealTimeIteration:
         return w_new, float(cost), ok
 
 
+_PLUGIN = {"fatrop": "fatrop", "ipopt": "ipopt", "sqpmethod": "sqpmethod"}
+
+_IPOPT_OK = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+_IPOPT_INFEASIBLE = {"Infeasible_Problem_Detected", "Restoration_Failed"}
+
+
 class MultipleShootingOCP:
     """The compiled OCP of `problem` for one solver. Cheap to construct after the first time."""
 
@@ -438,8 +455,8 @@ class MultipleShootingOCP:
 
     def _status(self, stats: dict, iterations: int, return_status: str) -> SolverStatus:
         if self.solver == "sqpmethod":
-            if return_status == "Solve_Succeeded":
-                return SolverStatus.SOLVED
+            if return_status in ("Solve_Succeeded", "Search_Direction_Becomes_Too_Small"):
+                return SolverStatus.SOLVED  # the second: the step fell below tolerance, i.e. converged
             if return_status == "Maximum_Iterations_Exceeded":
                 # one QP step was taken: that is what RTI means; zero steps is no plan at all
                 return SolverStatus.RTI_STEP if iterations >= 1 else SolverStatus.MAX_ITER

@@ -116,7 +116,7 @@ def fly(arena, controller: FlightController, reference: ReferenceSource, duratio
         command = controller.actuate(state)
         times[k] = t
         positions[k] = state.position
-        refs[k] = current.resample(np.array([since])).position[0]
+        refs[k] = current.at(since)[0]
         thrusts[k] = command
         commands[robot] = command
         arena.apply_rotor_thrusts(commands)

@@ -6,10 +6,13 @@ The estimate moves by
     d a_hat_r / dt = Gamma ( -b_r - gamma (Lambda_r a_hat_r - lambda_r) - zeta sum_r' l_rr' (a_hat_r - a_hat_r') )
 
 projected so that a_hat_r >= 0 (eqs. 20-23). With gamma = 3000 the gamma Lambda term is stiff: an
-explicit Euler step diverges once dt gamma eig(Lambda) > 2. We therefore step the whole linear part
-(the gamma Lambda term and the consensus coupling of all robots) by backward Euler, one (N m) linear
-solve, and keep the b-term explicit; the projection is then the clip to a_hat >= 0, which is the
-Euclidean projection onto the feasible set and so never moves an estimate away from the true a >= 0.
+explicit Euler step diverges once dt gamma eig(Lambda) > 2. We step the linear part by backward Euler,
+split in two (Lie splitting): first each robot's own measurement term, an (m x m) solve per robot,
+then the consensus coupling, an (N x N) solve shared by all parameters. Each half is unconditionally
+stable and contracts towards the true a when the measurements are exact, so the split keeps that
+property at a fraction of the cost of one dense (N m) solve. The b-term stays explicit; the projection
+is then the clip to a_hat >= 0, the Euclidean projection onto the feasible set, which never moves an
+estimate away from the true a >= 0.
 """
 
 from __future__ import annotations
@@ -85,17 +88,18 @@ class ParameterEstimator:
         b_terms: (N, m) the b_r of eq. (19); positions: (N, 2) robot positions for eq. (21).
         """
         n, m = self.estimates.shape
-        gamma_diag = self._gain_diag
+        gain = self._gain_diag
+        # 1. each robot's measurement term: (I + dt Gamma gamma Lambda_r) a = a_hat + dt Gamma (gamma lambda_r - b_r)
+        systems = np.eye(m) + dt * self.gains.gamma * gain[None, :, None] * self.information
+        rhs = self.estimates + dt * gain * (self.gains.gamma * self.measurements - b_terms)
+        estimates = np.linalg.solve(systems, rhs[:, :, None])[:, :, 0]
+        # 2. consensus: (I_N + dt Gamma_j L) a_j = a_j for every parameter j (one N x N system each)
         coupling = consensus_weights(positions, self.gains)
-        laplacian = np.diag(coupling.sum(axis=1)) - coupling
-        # (I + dt Gamma (gamma Lambda_r (+) zeta L (x) I_m)) a_new = a + dt Gamma (gamma lambda_r - b_r)
-        system = np.kron(laplacian, np.eye(m))
-        for r in range(n):
-            system[r * m : (r + 1) * m, r * m : (r + 1) * m] += self.gains.gamma * self.information[r]
-        system = np.eye(n * m) + dt * np.tile(gamma_diag, n)[:, None] * system
-        rhs = self.estimates + dt * gamma_diag * (self.gains.gamma * self.measurements - b_terms)
-        updated = np.linalg.solve(system, rhs.ravel()).reshape(n, m)
-        self.estimates = np.maximum(updated, 0.0)
+        if n > 1 and np.any(coupling):
+            laplacian = np.diag(coupling.sum(axis=1)) - coupling
+            systems = np.eye(n) + dt * gain[:, None, None] * laplacian  # (m, N, N)
+            estimates = np.linalg.solve(systems, estimates.T[:, :, None])[:, :, 0].T
+        self.estimates = np.maximum(estimates, 0.0)
 
     def errors(self, truth: np.ndarray) -> np.ndarray:
         """a_tilde_r = a_hat_r - a for every robot: (N, m)."""

@@ -80,6 +80,36 @@ def bench_kinematic() -> dict:
             "ms_per_iteration": 1e3 * wall / iterations}
 
 
+SHORT_RUN = ["loop.shaping_iterations=150", "loop.settle_periods=0", "render.snapshot_iterations=[0, 20]"]
+
+
+def _physics_run(overrides: list[str]) -> dict:
+    """Real-time factor of a physics run of the paper scenario, with recording, and its wall-time split."""
+    from mjtestbed import scenario as scenarios
+    from mjtestbed.runner import run_scenario
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=overrides)
+    with tempfile.TemporaryDirectory() as tmp:
+        summary = run_scenario(scenario, os.path.join(tmp, "run"), progress=False, render=False, record=True)
+    wall = summary["wall_time"]
+    figures = {"sim_time_s": summary["sim_time"], "wall_time_s": wall, "real_time_factor": summary["sim_time"] / wall}
+    for part, seconds in sorted(summary["timing"].items()):
+        figures[f"share_{part}"] = seconds / wall
+    for robot, stats in summary["fleet"].items():
+        figures[f"{robot}_solve_median_ms"] = stats["solve_time_median_ms"]
+    return figures
+
+
+def bench_run() -> dict:
+    """The paper scenario in physics mode, shortened: the learning lap and 150 shaping iterations."""
+    return _physics_run(SHORT_RUN)
+
+
+def bench_run_full() -> dict:
+    """The whole default physics run of the paper scenario (several minutes)."""
+    return _physics_run([])
+
+
 def bench_lp() -> dict:
     from mjtestbed.speed_lp import benchmark_speed_lp
 
@@ -109,6 +139,8 @@ BENCHMARKS: dict[str, tuple[Callable[[], dict], str]] = {
     "lp": (bench_lp, "the speed LP: cold, warm and gradient times (ms)"),
     "physics": (bench_physics, "MuJoCo physics steps per second for N = 2 and 8"),
     "recording": (bench_recording, "rerun logging throughput and file size"),
+    "run": (bench_run, "physics run of the paper scenario, shortened: real-time factor and wall-time split"),
+    "run-full": (bench_run_full, "the whole default physics run: real-time factor and wall-time split"),
 }
 
 

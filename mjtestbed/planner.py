@@ -109,18 +109,21 @@ class Planner:
         weight = self.estimator.gains.learning_weight if learning else 0.0
         self.estimator.observe(self.basis(positions), phi_measured, dt, weight=weight)
 
-    def points_of_interest(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(points (k', 2), phi (k',)) of the candidate grid where phi = K^T a exceeds the threshold."""
+    def interest(self, a: np.ndarray) -> np.ndarray:
+        """phi = K^T a on the candidate grid (k,), zeroed where it does not exceed the threshold.
+
+        The speed LP leaves points with phi <= 0 unconstrained, so every candidate can always be
+        passed: the LP keeps its size and HiGHS its warm start as points become of interest.
+        """
         phi = self._poi_basis @ a
-        keep = phi > self.settings.poi_threshold
-        return self.poi_candidates[keep], phi[keep]
+        return np.where(phi > self.settings.poi_threshold, phi, 0.0)
 
     def solve_speeds(self, robot: int, *, gradients: bool = True) -> SpeedProfile | None:
         """Robot ``robot``'s speed LP on its own estimate (None while it knows no point of interest)."""
-        points, phi = self.points_of_interest(self.estimator.estimates[robot])
-        if len(points) == 0:
+        phi = self.interest(self.estimator.estimates[robot])
+        if not np.any(phi > 0):
             return None
-        return self._lps[robot].solve(self.paths, points, phi, gradients=gradients)
+        return self._lps[robot].solve(self.paths, self.poi_candidates, phi, gradients=gradients)
 
     def step(self, robot_positions: np.ndarray, *, shaping: bool) -> PlanStep:
         """One iteration. robot_positions (N, 2) in environment units (for the consensus weights)."""

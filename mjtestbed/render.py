@@ -20,7 +20,6 @@ write a snapshot it rendered from its in-memory state under the same name.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import os
@@ -37,12 +36,14 @@ import mujoco
 from mjtestbed.frames import WorldFrame
 from mjtestbed.recording import POI_COLOR, WAYPOINT_COLOR, poi_radii, robot_colors
 from mjtestbed.rundir import RunDirectoryError, _atomic_write
+from mjtestbed.scenario import Scenario
 from mjtestbed.world import quadrotor
 from mjtestbed.world.compose import compose, robot_prefix
 from mjtestbed.world.loading import compile_mjcf
 
 __all__ = [
     "CAMERAS",
+    "RenderError",
     "RunSnapshots",
     "SnapshotRenderer",
     "SnapshotState",
@@ -50,9 +51,12 @@ __all__ = [
     "benchmark_render",
     "load_run",
     "render_snapshots",
+    "select_iterations",
     "snapshot_path",
     "write_png",
+    "write_run_snapshots",
     "write_snapshot",
+    "write_state_snapshots",
 ]
 
 log = logging.getLogger(__name__)
@@ -78,8 +82,11 @@ class SnapshotStyle:
         rendered during the run is the same as one re-rendered from the run directory.
       footprint_line_radius: radius of the capsules drawing the footprint rings.
       footprint_segments: capsules per ring.
-      emission: emission of the decorations (0..1): a little self-lighting keeps their colours close
-        to the palette under the scene's lights.
+      emission: emission of the decorations (0..1). With none (and no specular highlight) the scene's
+        headlight and sun make an upward-facing marker about 1.5x as bright as its palette colour, with
+        the palette's hue.
+      shadows: keep the scene's shadows (the robots' on the floor); off halves the time per frame
+        under Mesa's software renderer.
     """
 
     path_radius: float = 0.008
@@ -87,7 +94,8 @@ class SnapshotStyle:
     poi_radius_range: tuple[float, float] = (0.02, 0.07)
     footprint_line_radius: float = 0.009
     footprint_segments: int = 64
-    emission: float = 0.3
+    emission: float = 0.0
+    shadows: bool = True
 
     def __post_init__(self):
         lengths = {"path_radius": self.path_radius, "waypoint_radius": self.waypoint_radius,
@@ -121,6 +129,10 @@ class SnapshotState:
     accumulation: np.ndarray
     robot_positions: np.ndarray
     robot_quaternions: np.ndarray
+
+
+class RenderError(RuntimeError):
+    """The offscreen GL context could not be created (an environment problem, not bad input)."""
 
 
 def _rgba(color: np.ndarray, alpha: float = 1.0) -> np.ndarray:
@@ -194,16 +206,22 @@ class SnapshotRenderer:
 
         self._option = mujoco.MjvOption()  # default groups: visual geoms, no collision boxes or sites
         # model geoms + room for the decorations of a paper-sized state and then some; render checks.
-        self._renderer = mujoco.Renderer(self.model, height=self.height, width=self.width, max_geom=10_000)
+        self._renderer = None
+        try:
+            self._renderer = mujoco.Renderer(self.model, height=self.height, width=self.width, max_geom=10_000)
+        except Exception as error:  # no EGL library, no device, or mujoco imported with another backend
+            raise RenderError(
+                f"could not create an offscreen GL context (MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}): "
+                f"{type(error).__name__}: {error}. Headless machines need MUJOCO_GL=egl set before mujoco is "
+                "first imported, and the EGL libraries (Debian: libegl1 libgl1-mesa-dri)") from error
         self.gl_renderer = _gl_renderer_string()
         log.info("offscreen rendering with GL_RENDERER %r (MUJOCO_GL=%s), %dx%d",
                  self.gl_renderer, os.environ.get("MUJOCO_GL", ""), self.width, self.height)
 
     @classmethod
-    def for_scenario(cls, scenario, *, width: int | None = None, height: int | None = None,
+    def for_scenario(cls, scenario: Scenario, *, width: int | None = None, height: int | None = None,
                      style: SnapshotStyle = SnapshotStyle()) -> "SnapshotRenderer":
-        """The renderer a run of ``scenario`` (a ``mjtestbed.scenario.Scenario``) needs; size from its
-        ``render`` section unless given."""
+        """The renderer a run of ``scenario`` needs; image size from its ``render`` section unless given."""
         return cls(scenario.robots.count, frame=WorldFrame(scenario.world.scale, scenario.world.altitude),
                    footprint_radius=scenario.sensor.consume_radius,
                    width=scenario.render.width if width is None else width,
@@ -223,6 +241,13 @@ class SnapshotRenderer:
             self._renderer.close()
             self._renderer = None
 
+    @property
+    def scene(self) -> mujoco.MjvScene:
+        """The MjvScene of the last render (its cameras and geoms), for inspection."""
+        if self._renderer is None:
+            raise RuntimeError("SnapshotRenderer.scene used after close")
+        return self._renderer.scene
+
     # -- rendering ---------------------------------------------------------------------------
 
     def render(self, *, waypoints: np.ndarray, poi: np.ndarray, accumulation: np.ndarray,
@@ -230,7 +255,7 @@ class SnapshotRenderer:
         """One snapshot, shape (H, W, 3) uint8, row 0 at the top.
 
         Args:
-          waypoints: (N, n, 2) each robot's closed path, environment units (n >= 2).
+          waypoints: (N, n, 2) each robot's closed path, environment units (n >= 1).
           poi: (m, 2) points of interest, environment units.
           accumulation: (m,) accumulation Z at the points of interest.
           robot_positions: (N, 3) robot CoM positions, world metres.
@@ -242,8 +267,8 @@ class SnapshotRenderer:
         camera_id = self._camera(camera)
         n = self.n_robots
         waypoints = _array(waypoints, (n, None, 2), "waypoints")
-        if waypoints.shape[1] < 2:
-            raise ValueError(f"waypoints: expected at least 2 waypoints per robot, got shape {waypoints.shape}")
+        if waypoints.shape[1] < 1:
+            raise ValueError(f"waypoints: expected at least 1 waypoint per robot, got shape {waypoints.shape}")
         poi = _array(poi, (None, 2), "poi")
         accumulation = np.asarray(accumulation, dtype=float)  # non-finite Z is drawn as 0 (poi_radii)
         if accumulation.shape != (len(poi),):
@@ -255,10 +280,12 @@ class SnapshotRenderer:
             raise ValueError("robot_quaternions: expected non-zero quaternions (w, x, y, z)")
 
         for r in range(n):
-            self.data.joint(robot_prefix(r)).qpos = np.concatenate([positions[r], quaternions[r] / norms[r]])
+            self.data.joint(robot_prefix(r)).qpos[:] = np.concatenate([positions[r], quaternions[r] / norms[r]])
         mujoco.mj_forward(self.model, self.data)
         self._renderer.update_scene(self.data, camera=camera_id, scene_option=self._option)
-        self._decorate(self._renderer.scene, waypoints, poi, accumulation, positions)
+        scene = self._renderer.scene
+        scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.style.shadows
+        self._decorate(scene, waypoints, poi, accumulation, positions)
         return self._renderer.render()
 
     def render_state(self, state: SnapshotState, *, camera: str = "top") -> np.ndarray:
@@ -306,6 +333,7 @@ class SnapshotRenderer:
         mujoco.mjv_initGeom(geom, kind, np.asarray(size, dtype=float), np.asarray(pos, dtype=float),
                             np.eye(3).ravel(), rgba)
         geom.emission = self.style.emission
+        geom.specular = 0.0  # no white highlights: a marker keeps its hue (and the tests can classify it)
         geom.castshadow = False  # decorations are markers, not objects: no shadows on the floor
         scene.ngeom += 1
         return geom
@@ -367,10 +395,21 @@ def write_png(path: os.PathLike, image: np.ndarray) -> Path:
 
 
 def write_snapshot(run_dir: os.PathLike, iteration: int, image: np.ndarray, *, camera: str) -> Path:
-    """Writes a snapshot rendered during a run to ``run_dir/snapshots/`` under its standard name."""
+    """Writes one rendered snapshot (H, W, 3) uint8 to ``run_dir/snapshots/`` under its standard name."""
     snapshots = Path(run_dir) / "snapshots"
     snapshots.mkdir(exist_ok=True)
     return write_png(snapshot_path(snapshots, iteration, camera), image)
+
+
+def write_state_snapshots(renderer: SnapshotRenderer, run_dir: os.PathLike, iteration: int, state: SnapshotState, *,
+                          cameras: Sequence[str] = CAMERAS) -> list[Path]:
+    """Renders ``state`` from each camera and writes ``run_dir/snapshots/shaping_iter_<iteration>_<camera>.png``.
+
+    What a running loop calls at a snapshot iteration, with its in-memory state and a renderer it
+    keeps open for the run (``SnapshotRenderer.for_scenario``).
+    """
+    return [write_snapshot(run_dir, iteration, renderer.render_state(state, camera=camera), camera=camera)
+            for camera in cameras]
 
 
 @dataclass(frozen=True)
@@ -391,7 +430,7 @@ class RunSnapshots:
     """
 
     path: Path
-    scenario: object
+    scenario: Scenario
     iteration: np.ndarray
     time: np.ndarray
     waypoints: np.ndarray
@@ -527,10 +566,7 @@ def write_run_snapshots(run: RunSnapshots, *, iterations: Sequence[int] | None =
     written = []
     with SnapshotRenderer.for_scenario(run.scenario, width=width, height=height) as renderer:
         for iteration in chosen:
-            state = run.state(iteration)
-            for camera in cameras:
-                image = renderer.render_state(state, camera=camera)
-                written.append(write_snapshot(run.path, iteration, image, camera=camera))
+            written += write_state_snapshots(renderer, run.path, iteration, run.state(iteration), cameras=cameras)
     return written
 
 

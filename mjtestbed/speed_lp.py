@@ -14,12 +14,20 @@ turns it into the LP
                        sum_j L_rj y_rj = 1                             for each robot r
                        t_r / v_max <= y_rj <= t_r / v_min,  t_r >= 0,  s free.
 
+(solved in u = y - t/v_max >= 0, which turns the lower speed bound into a column bound). A point of
+interest that no path passes within rho of has the row -s >= phi(q), so it pins S at -phi(q) by
+itself. Points with phi <= 0 are kept as free rows: the caller may pass all candidate points.
+
 dS/dp for every waypoint comes from the same solve (envelope theorem): the LP's coefficients depend
 on the waypoints only through l_rj(q) and L_rj, so dS/dp = sum_k lambda_k (d A_k / dp) . x* with the
 optimal primal x* and the row duals lambda. HiGHS (1.16, sense maximise) reports each row dual as
 d(objective)/d(row bound): lambda_q = dS/dphi(q) <= 0 on an active coverage row, and the period
 row's dual is dS/d(rhs). So the Lagrangian is S = s - sum_k lambda_k (A_k x - b_k) and
 dS/dA_kj = -lambda_k x_j (checked against finite differences in tests/test_speed_lp.py).
+Where S is not differentiable (a chord at a kink, a degenerate optimal basis, an optimum about to
+switch basis: paper Remark III.1) this is the derivative of the current optimal basis, a one-sided
+value; SpeedProfile.degenerate flags degenerate bases, and the chord derivative is capped near
+tangency (DEFAULT_HALF_CHORD_FLOOR) so the gradient stays finite.
 
 Pure numpy + HiGHS; no MuJoCo, no casadi.
 """
@@ -74,14 +82,15 @@ class _ChordGeometry:
 def _chord_geometry(starts: np.ndarray, ends: np.ndarray, points: np.ndarray, rho: float) -> _ChordGeometry:
     # Arc-length form of DESIGN.md's u1,2 = (-B -/+ sqrt(D)) / 2A: the line meets the circle at
     # s0 -/+ w (sqrt(D) = 2 |d| w), so l = max(0, min(s0 + w, |d|) - max(s0 - w, 0)); D <= 0 <=> w^2 <= 0.
-    # s0 and h are (m x 2) @ (2 x S) products: no (m, S, 2) temporaries.
+    # s0 = q.e - a.e and h = q.nu - a.nu (nu = e turned +90 deg) as outer sums: no (m, S, 2)
+    # temporaries, and no BLAS call (its threads only cost time on these small shapes).
     d = ends - starts
     length = np.hypot(d[:, 0], d[:, 1])
     moving = length > 0.0
     e = d / np.where(moving, length, 1.0)[:, None]
-    perp = np.column_stack([-e[:, 1], e[:, 0]])
-    along = points @ e.T - np.einsum("sd,sd->s", starts, e)
-    offset = points @ perp.T - np.einsum("sd,sd->s", starts, perp)
+    qx, qy = points[:, :1], points[:, 1:]
+    along = qx * e[:, 0] + qy * e[:, 1] - (starts[:, 0] * e[:, 0] + starts[:, 1] * e[:, 1])
+    offset = qy * e[:, 0] - qx * e[:, 1] - (starts[:, 1] * e[:, 0] - starts[:, 0] * e[:, 1])
     w2 = rho * rho - offset * offset
     cuts = (w2 > 0.0) & moving
     half = np.sqrt(np.where(cuts, w2, 0.0))
@@ -291,16 +300,18 @@ def _problem(waypoints: Sequence[np.ndarray], poi) -> _Problem:
             raise ValueError(f"waypoints[{r}] needs at least 2 waypoints for a closed path, got {a.shape[0]}")
         arrays.append(a)
     starts = np.concatenate(arrays)
-    ends = np.concatenate([np.roll(a, -1, axis=0) for a in arrays])  # closed: last segment wraps to 0
     sizes = tuple(a.shape[0] for a in arrays)
     offsets = np.concatenate([[0], np.cumsum(sizes)])
-    seg_len = np.hypot(*(ends - starts).T)
-    for r in range(len(sizes)):
-        if not seg_len[offsets[r] : offsets[r + 1]].sum() > 0.0:
-            raise ValueError(f"waypoints[{r}] is a path of zero length: its period is undefined")
-    poi = _as_finite_array("poi", poi, (None, 2))
     index = np.arange(offsets[-1])
-    next_waypoint = np.where(index + 1 == np.repeat(offsets[1:], sizes), np.repeat(offsets[:-1], sizes), index + 1)
+    first = np.repeat(offsets[:-1], sizes)
+    next_waypoint = np.where(index + 1 == np.repeat(offsets[1:], sizes), first, index + 1)  # closed paths
+    ends = starts[next_waypoint]
+    d = ends - starts
+    path_length = np.add.reduceat(np.hypot(d[:, 0], d[:, 1]), offsets[:-1])
+    if not np.all(path_length > 0.0):
+        r = int(np.flatnonzero(~(path_length > 0.0))[0])
+        raise ValueError(f"waypoints[{r}] is a path of zero length: its period is undefined")
+    poi = _as_finite_array("poi", poi, (None, 2))
     return _Problem(starts, ends, sizes, offsets, next_waypoint, poi)
 
 
@@ -374,7 +385,7 @@ class SpeedLP:
         self._highs = _new_highs()
         # A ~140-row LP: presolve costs more than it saves, and it would drop a supplied basis.
         self._highs.setOptionValue("presolve", "off")
-        # Primal simplex: ~25% faster than the default dual here, cold and warm (BENCHMARKS.md).
+        # Primal simplex: ~20% faster than the default dual here, cold and warm (BENCHMARKS.md).
         self._highs.setOptionValue("simplex_strategy", 4)
         if iteration_limit is not None:
             self._highs.setOptionValue("simplex_iteration_limit", int(iteration_limit))
@@ -465,25 +476,33 @@ class SpeedLP:
         return np.broadcast_to(c, (n_rob,)).astype(float)
 
     def _matrix(self, prob: _Problem, geo: _ChordGeometry, c_seg: np.ndarray):
-        """Column-wise (CSC) constraint matrix in the shifted variables u = y - t/v_max (see _load).
-
-        Assembled densely and then compressed: a ~140 x 91 matrix, cheaper than building CSC by hand.
-        """
+        """Column-wise (CSC) constraint matrix in the shifted variables u = y - t/v_max (see _load):
+        ((rows, cols), column starts, row indices, values)."""
         m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
         robot = np.repeat(np.arange(n_rob), prob.sizes)
         seg = np.arange(n_seg)
         cover = geo.chord * c_seg  # (m, S): c_r l_rj(q)
-        a = np.zeros((n_seg + n_rob + 1, m + n_rob + n_seg))  # transposed: one row per LP column
-        a[:n_seg, :m] = cover.T
-        a[n_seg : n_seg + n_rob, :m] = np.add.reduceat(cover, prob.offsets[:-1], axis=1).T / self.v_max
-        a[-1, :m] = -1.0
-        a[seg, m + robot] = geo.length
-        a[n_seg + np.arange(n_rob), m + np.arange(n_rob)] = np.add.reduceat(geo.length, prob.offsets[:-1]) / self.v_max
-        a[seg, m + n_rob + seg] = 1.0
-        a[n_seg + robot, m + n_rob + seg] = -(1.0 / self.v_min - 1.0 / self.v_max)
-        col, row = np.nonzero(a)  # the nonzeros in column-major order
-        start = np.searchsorted(col, np.arange(a.shape[0] + 1)).astype(np.int32)
-        return (a.shape[1], a.shape[0]), start, row.astype(np.int32), a[col, row]
+        cover_t = np.add.reduceat(cover, prob.offsets[:-1], axis=1) / self.v_max  # (m, N): t's share
+        path_t = np.add.reduceat(geo.length, prob.offsets[:-1]) / self.v_max
+        j, q = np.nonzero(cover.T)
+        qt, rt = np.nonzero(cover_t)
+        moving = np.flatnonzero(geo.length > 0.0)
+        kappa = 1.0 / self.v_min - 1.0 / self.v_max
+        # (row, column, value) blocks: u in coverage / period / bound rows, t in the same, s.
+        blocks = (
+            (q, j, cover[q, j]),
+            (m + robot[moving], moving, geo.length[moving]),
+            (m + n_rob + seg, seg, np.ones(n_seg)),
+            (qt, n_seg + rt, cover_t[qt, rt]),
+            (m + np.arange(n_rob), n_seg + np.arange(n_rob), path_t),
+            (m + n_rob + seg, n_seg + robot, np.full(n_seg, -kappa)),
+            (np.arange(m), np.full(m, n_seg + n_rob), np.full(m, -1.0)),
+        )
+        rows, cols, values = (np.concatenate(parts) for parts in zip(*blocks))
+        order = np.argsort(cols, kind="stable")
+        n_col = n_seg + n_rob + 1
+        start = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n_col))]).astype(np.int32)
+        return (m + n_rob + n_seg, n_col), start, rows[order].astype(np.int32), values[order]
 
     def _load(self, prob: _Problem, geo: _ChordGeometry, c_seg: np.ndarray) -> None:
         """Pass the LP of these paths to HiGHS, coverage rows still free (set per field in _run).

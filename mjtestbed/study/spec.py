@@ -1,0 +1,355 @@
+"""The tracking study's spec (what to sweep, how long each case flies, how to read the runs) and its cases.
+
+A spec is a TOML file; every key is optional and defaults to DEFAULT_SPEC's value:
+
+    name = "tracking"                  # default output directory: studies/<name>
+    scenario = "paper"                 # base scenario: shipped name or file (relative to the spec file)
+    seed = 0                           # optional: replaces the scenario's seed in every case
+    overrides = ["loop.learning_laps=0.2", "loop.shaping_iterations=5", "loop.settle_periods=0"]
+    warmup = 0.5                       # s at the start of each run left out of the tracking statistics
+    phases = ["learning", "settling"]  # run phases whose samples the tracking statistics use
+
+    [sweep]                            # the cases are the product of these lists
+    speed_scale = [1.0, 2.0]           # multiplies speeds.v_min, speeds.v_max and speeds.learning
+    wind = [[0.0, 0.0], [1.0, 0.3]]    # [world.wind_speed, world.gust_intensity], m/s
+    controller = ["nmpc", "se3"]       # controller.kind
+    horizon = [10, 20]                 # controller.options.horizon of the NMPC cases; [] = the scenario's
+    inflation = [0.0, 0.025, 0.05, 0.1]  # sensor.consume_inflation
+
+`overrides` are the scenario's own `section.key=value` settings (validated like `mjtestbed run --set`),
+applied to every case: the place for the iteration budgets. Keys the sweep sets may not appear there.
+A case's identity is its resolved scenario: `Case.key` hashes its full TOML (every default filled in),
+which names its run directory, so a case is only ever flown once per study directory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import re
+import tomllib
+import types
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+from mjtestbed import scenario as scenarios
+from mjtestbed.scenario import ControllerSection, Scenario
+
+
+class StudyError(ValueError):
+    """A study spec (file or command-line flag) that is not valid; the message names the field."""
+
+
+CONTROLLER_KINDS = ("nmpc", "se3")
+PHASES = ("learning", "shaping", "settling")
+# The scenario keys each case sets from the sweep: a spec's `overrides` may not set them as well.
+SWEPT_KEYS = {
+    "mode": "the study (every case is a physics run)",
+    "world.wind_speed": "sweep.wind",
+    "world.gust_intensity": "sweep.wind",
+    "controller.kind": "sweep.controller",
+    "controller.options.horizon": "sweep.horizon",
+    "sensor.consume_inflation": "sweep.inflation",
+}
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+
+
+def _fail(name: str, message: str, value: Any) -> None:
+    raise StudyError(f"{name} {message}, got {_plain(value)!r}")
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, Wind):
+        return [value.speed, value.gust]
+    return value
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _as_tuple(owner: Any, field: str, name: str) -> tuple:
+    """The field as a tuple (lists are accepted, as TOML gives them); a frozen dataclass sets it once here."""
+    value = getattr(owner, field)
+    if not isinstance(value, (list, tuple)):
+        _fail(name, "must be a list", value)
+    value = tuple(value)
+    object.__setattr__(owner, field, value)
+    return value
+
+
+def _check_list(values: tuple, name: str, ok, allowed: str, *, empty: bool = False) -> None:
+    if not values and not empty:
+        _fail(name, f"must be a non-empty list of {allowed}", values)
+    if not all(ok(v) for v in values):
+        _fail(name, f"must be a list of {allowed}", values)
+    if len(set(values)) != len(values):
+        _fail(name, "must not repeat a value", values)
+
+
+@dataclass(frozen=True)
+class Wind:
+    """One disturbance level: mean wind along +x and the OU gusts' standard deviation, m/s."""
+
+    speed: float = 0.0  # world.wind_speed
+    gust: float = 0.0  # world.gust_intensity
+
+    @property
+    def label(self) -> str:
+        return f"wind {self.speed:g}+-{self.gust:g} m/s"
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """The axes of the study; its cases are the product of the lists (se3 cases ignore `horizon`)."""
+
+    speed_scale: tuple = (1.0, 2.0)
+    wind: tuple = (Wind(0.0, 0.0), Wind(1.0, 0.3))
+    controller: tuple = ("nmpc", "se3")
+    horizon: tuple = (10, 20)
+    inflation: tuple = (0.0, 0.025, 0.05, 0.1)
+
+    def __post_init__(self):
+        speeds = _as_tuple(self, "speed_scale", "sweep.speed_scale")
+        _check_list(speeds, "sweep.speed_scale", lambda k: _is_number(k) and k > 0, "positive numbers")
+        wind = _as_tuple(self, "wind", "sweep.wind")
+        _check_list(wind, "sweep.wind", lambda w: isinstance(w, Wind) and _is_number(w.speed) and _is_number(w.gust)
+                    and w.speed >= 0 and w.gust >= 0, "[mean wind, gust std] pairs of numbers >= 0 (m/s)")
+        kinds = _as_tuple(self, "controller", "sweep.controller")
+        _check_list(kinds, "sweep.controller", lambda k: k in CONTROLLER_KINDS, "'nmpc', 'se3'")
+        horizons = _as_tuple(self, "horizon", "sweep.horizon")
+        _check_list(horizons, "sweep.horizon", lambda h: isinstance(h, int) and not isinstance(h, bool) and h >= 1,
+                    "integers >= 1 (NMPC shooting intervals)", empty=True)
+        inflations = _as_tuple(self, "inflation", "sweep.inflation")
+        _check_list(inflations, "sweep.inflation", lambda x: _is_number(x) and 0 <= x <= 1, "numbers in [0, 1]")
+
+
+# Short budgets: a few simulated seconds per case (the learning phase is what the statistics read).
+DEFAULT_BUDGET = ("loop.learning_laps=0.2", "loop.shaping_iterations=5", "loop.settle_periods=0")
+QUICK_BUDGET = ("loop.learning_laps=0.15", "loop.shaping_iterations=1", "loop.settle_periods=0")
+
+
+@dataclass(frozen=True)
+class StudySpec:
+    """A tracking study. Validated on construction; `load_spec` reads one from TOML."""
+
+    name: str = "tracking"
+    scenario: str = "paper"  # shipped scenario name or scenario file
+    seed: int | None = None  # None: the scenario's seed; the same seed in every case (common random numbers)
+    overrides: tuple = DEFAULT_BUDGET  # scenario settings "section.key=value" applied to every case
+    warmup: float = 0.5  # s: the take-off from hover onto a moving reference is not steady tracking
+    # The reshaping transient (waypoints jumping while the estimate is poor) adds a finite amount to Z
+    # but cannot make it grow without bound, so by default it does not count towards the inflation.
+    phases: tuple = ("learning", "settling")
+    sweep: Sweep = Sweep()
+
+    def __post_init__(self):
+        if not (isinstance(self.name, str) and _NAME.fullmatch(self.name)):
+            _fail("name", "must be a non-empty name of letters, digits, '.', '_' or '-'", self.name)
+        if not (isinstance(self.scenario, str) and self.scenario):
+            _fail("scenario", "must be a shipped scenario name or a scenario file", self.scenario)
+        if self.seed is not None and not (isinstance(self.seed, int) and not isinstance(self.seed, bool)
+                                          and 0 <= self.seed < 2**63):
+            _fail("seed", "must be an integer in 0..2^63-1", self.seed)
+        overrides = _as_tuple(self, "overrides", "overrides")
+        for i, override in enumerate(overrides):
+            if not (isinstance(override, str) and "=" in override):
+                _fail(f"overrides[{i}]", "must be a string section.key=value", override)
+            key = override.partition("=")[0].strip()
+            if key in SWEPT_KEYS:
+                _fail(f"overrides[{i}]", f"sets {key}, which is set by {SWEPT_KEYS[key]}", override)
+        if not (_is_number(self.warmup) and self.warmup >= 0):
+            _fail("warmup", "must be a number of seconds >= 0", self.warmup)
+        phases = _as_tuple(self, "phases", "phases")
+        _check_list(phases, "phases", lambda p: p in PHASES, "'learning', 'shaping', 'settling'")
+        if not isinstance(self.sweep, Sweep):
+            _fail("sweep", "must be a table", self.sweep)
+
+
+DEFAULT_SPEC = StudySpec()
+# Two speeds, the paper's 5% against none: four short NMPC runs (about a minute here).
+QUICK_SPEC = StudySpec(name="tracking-quick", overrides=QUICK_BUDGET,
+                       sweep=Sweep(speed_scale=(1.0, 2.0), wind=(Wind(),), controller=("nmpc",), horizon=(),
+                                   inflation=(0.0, 0.05)))
+
+_SPEC_KEYS = {f.name for f in dataclasses.fields(StudySpec)}
+_SWEEP_KEYS = {f.name for f in dataclasses.fields(Sweep)}
+
+
+def spec_from_table(table: Mapping[str, Any], *, base_dir: Path | None = None, defaults: StudySpec = DEFAULT_SPEC
+                    ) -> StudySpec:
+    """A validated spec from a parsed TOML table; keys it leaves out keep `defaults`' values.
+
+    A relative `scenario` path is taken relative to ``base_dir`` (the spec file's folder) when a file is there.
+    """
+    for key in table:
+        if key not in _SPEC_KEYS:
+            raise StudyError(f"{key} is not a study setting; allowed: {', '.join(sorted(_SPEC_KEYS))}")
+    fields = {k: v for k, v in table.items() if k != "sweep"}
+    if "sweep" in table:
+        sweep = table["sweep"]
+        if not isinstance(sweep, Mapping):
+            _fail("sweep", "must be a table", sweep)
+        for key in sweep:
+            if key not in _SWEEP_KEYS:
+                raise StudyError(f"sweep.{key} is not a sweep axis; allowed: {', '.join(sorted(_SWEEP_KEYS))}")
+        axes = dict(sweep)
+        if "wind" in axes:
+            axes["wind"] = _winds(axes["wind"])
+        fields["sweep"] = dataclasses.replace(defaults.sweep, **axes)
+    if base_dir is not None and isinstance(fields.get("scenario"), str):
+        relative = Path(base_dir) / fields["scenario"]
+        if not Path(fields["scenario"]).is_absolute() and relative.is_file():
+            fields["scenario"] = str(relative.resolve())
+    return dataclasses.replace(defaults, **fields)
+
+
+def _winds(value: Any) -> tuple:
+    if not isinstance(value, (list, tuple)):
+        _fail("sweep.wind", "must be a list of [mean wind, gust std] pairs (m/s)", value)
+    winds = []
+    for i, pair in enumerate(value):
+        if isinstance(pair, Wind):
+            winds.append(pair)
+            continue
+        if not (isinstance(pair, (list, tuple)) and len(pair) == 2 and all(_is_number(v) for v in pair)):
+            _fail(f"sweep.wind[{i}]", "must be a [mean wind, gust std] pair of numbers (m/s)", pair)
+        winds.append(Wind(float(pair[0]), float(pair[1])))
+    return tuple(winds)
+
+
+def load_spec(path: str | Path) -> StudySpec:
+    """Read and validate a study spec file."""
+    path = Path(path)
+    if not path.is_file():
+        raise StudyError(f"study spec {str(path)!r} does not exist")
+    try:
+        table = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise StudyError(f"study spec {str(path)!r} is not valid TOML: {error}") from None
+    return spec_from_table(table, base_dir=path.parent)
+
+
+def override_spec(spec: StudySpec, *, overrides: tuple | list = (), wind: tuple | list | None = None,
+                  **changes: Any) -> StudySpec:
+    """The spec with command-line changes: None leaves a field as it is, ``overrides`` are appended.
+
+    ``changes`` may name StudySpec fields and sweep axes alike; ``wind`` takes (mean, gust) pairs.
+    """
+    changes = {k: v for k, v in changes.items() if v is not None}
+    if wind is not None:
+        changes["wind"] = _winds(wind)
+    unknown = set(changes) - _SPEC_KEYS - _SWEEP_KEYS
+    if unknown:
+        raise TypeError(f"override_spec: unknown field(s) {', '.join(sorted(unknown))}")
+    axes = {k: changes.pop(k) for k in list(changes) if k in _SWEEP_KEYS}
+    if axes:
+        changes["sweep"] = dataclasses.replace(spec.sweep, **axes)
+    if overrides:
+        changes["overrides"] = tuple(spec.overrides) + tuple(overrides)
+    return dataclasses.replace(spec, **changes)
+
+
+def spec_to_toml(spec: StudySpec) -> str:
+    """The spec as a TOML study file; `load_spec` reads it back to an equal spec."""
+    from mjtestbed.scenario import _toml_value  # the scenario writer's value syntax, one implementation
+
+    lines = [f"name = {_toml_value(spec.name)}", f"scenario = {_toml_value(spec.scenario)}"]
+    if spec.seed is not None:
+        lines.append(f"seed = {spec.seed}")
+    lines += [f"overrides = {_toml_value(list(spec.overrides))}", f"warmup = {_toml_value(spec.warmup)}",
+              f"phases = {_toml_value(list(spec.phases))}", "", "[sweep]"]
+    for axis in _SWEEP_KEYS_ORDERED:
+        lines.append(f"{axis} = {_toml_value(_plain(getattr(spec.sweep, axis)))}")
+    return "\n".join(lines) + "\n"
+
+
+_SWEEP_KEYS_ORDERED = tuple(f.name for f in dataclasses.fields(Sweep))
+
+
+# -- cases ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Case:
+    """One physics run of the study: the sweep's values and the scenario they resolve to."""
+
+    controller: str
+    horizon: int | None  # NMPC shooting intervals in effect; None for se3
+    speed_scale: float
+    wind: Wind
+    inflation: float
+    scenario: Scenario
+    toml: str  # the resolved scenario, every default filled in: what the run directory's scenario.toml holds
+    key: str  # hash of `toml`: the case's run directory name and cache key
+
+    @property
+    def flight(self) -> tuple:
+        """Everything that shapes the flight; cases differing only in inflation fly the same (seeded) flight."""
+        return (self.controller, self.horizon, self.speed_scale, self.wind)
+
+    @property
+    def flight_label(self) -> str:
+        controller = self.controller if self.horizon is None else f"{self.controller} h={self.horizon}"
+        return f"{controller}, speed x{self.speed_scale:g}, {self.wind.label}"
+
+    @property
+    def label(self) -> str:
+        return f"{self.flight_label}, inflation {100 * self.inflation:g}%"
+
+    @property
+    def v_max(self) -> float:
+        """The case's speed bound in m/s."""
+        return self.scenario.speeds.v_max * self.scenario.world.scale
+
+
+def case_key(toml: str) -> str:
+    return hashlib.sha256(toml.encode()).hexdigest()[:16]
+
+
+def scenario_path(spec: StudySpec) -> Path:
+    """The spec's base scenario file (a shipped name or a path)."""
+    from mjtestbed.cli import UsageError, resolve_scenario_path  # the `run` command's lookup, reused
+
+    try:
+        return resolve_scenario_path(spec.scenario)
+    except UsageError as error:
+        raise StudyError(f"scenario: {error}") from None
+
+
+def expand_cases(spec: StudySpec) -> tuple[Case, ...]:
+    """Every case of the spec, each scenario validated, in sweep order; raises before anything runs."""
+    base = scenarios.load(scenario_path(spec), overrides=spec.overrides)
+    seed = base.seed if spec.seed is None else spec.seed
+    sweep = spec.sweep
+    from controllers import config_class
+
+    cases: dict[str, Case] = {}
+    for kind in sweep.controller:
+        # switching controller drops the base scenario's options, which belong to the other kind
+        options = dict(base.controller.options) if base.controller.kind == kind else {}
+        if kind == "nmpc":
+            default = options.get("horizon", config_class("nmpc").__dataclass_fields__["horizon"].default)
+            horizons = sweep.horizon or (default,)
+        else:
+            horizons = (None,)
+        for horizon in horizons:
+            case_options = options if horizon is None else {**options, "horizon": horizon}
+            controller = ControllerSection(kind=kind, options=types.MappingProxyType(dict(case_options)))
+            for scale in sweep.speed_scale:
+                speeds = dataclasses.replace(base.speeds, v_min=base.speeds.v_min * scale,
+                                             v_max=base.speeds.v_max * scale, learning=base.speeds.learning * scale)
+                for wind in sweep.wind:
+                    world = dataclasses.replace(base.world, wind_speed=float(wind.speed),
+                                                gust_intensity=float(wind.gust))
+                    for inflation in sweep.inflation:
+                        sensor = dataclasses.replace(base.sensor, consume_inflation=float(inflation))
+                        scenario = base.replace(mode="physics", seed=seed, controller=controller, speeds=speeds,
+                                                world=world, sensor=sensor)
+                        toml = scenarios.to_toml(scenario)
+                        case = Case(kind, horizon, float(scale), wind, float(inflation), scenario, toml, case_key(toml))
+                        cases.setdefault(case.key, case)
+    return tuple(cases.values())

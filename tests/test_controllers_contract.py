@@ -1,0 +1,161 @@
+"""The flight-controller contract, over every controller in controllers/, plus the mixer and the reference."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import inspect
+import pkgutil
+
+import numpy as np
+import pytest
+
+import controllers
+from controllers.base import FlightController, SolverStatus, TrackingReference
+from controllers.mixer import Mixer
+from mjtestbed.world import Arena, QuadrotorParams
+
+
+@pytest.fixture(scope="module")
+def params():
+    return QuadrotorParams.default()
+
+
+def _controller_classes():
+    """Every class in controllers/ that declares a registry `kind` (so a new one cannot hide)."""
+    found = {}
+    for info in pkgutil.iter_modules(controllers.__path__):
+        module = importlib.import_module(f"controllers.{info.name}")
+        for _, cls in inspect.getmembers(module, inspect.isclass):
+            if cls.__module__ == module.__name__ and isinstance(getattr(cls, "kind", None), str):
+                found[cls.kind] = cls
+    return found
+
+
+def test_every_controller_in_the_folder_is_registered():
+    classes = _controller_classes()
+    assert set(classes) == set(controllers.CONTROLLERS)
+    for kind, cls in classes.items():
+        assert controllers.CONTROLLERS[kind][0] is cls
+
+
+@pytest.mark.parametrize("kind", sorted(controllers.CONTROLLERS))
+def test_controller_contract(kind, params):
+    controller = controllers.make(kind, params)
+    assert isinstance(controller, FlightController)
+    assert controller.kind == kind
+    ratio = controller.control_dt / controller.physics_dt
+    assert ratio == pytest.approx(round(ratio)) and round(ratio) >= 1
+    times = controller.reference_times
+    assert times.ndim == 1 and times[0] == 0.0 and np.all(np.diff(times) > 0)
+
+    arena = Arena(1, initial_positions=[[1.0, 1.0, 1.0]])
+    controller.reset(arena.state(0))
+    assert controller.stats.updates == 0
+    # Asked to move 5 cm along +x: every command is finite, within the rotor limits, and the robot
+    # moves towards the target (the first physics does something sensible).
+    target = TrackingReference.hover([1.05, 1.0, 1.0], times)
+    steps = round(ratio)
+    for k in range(steps * 25):
+        state = arena.state(0)
+        if k % steps == 0:
+            controller.update(state, target)
+        thrusts = controller.actuate(state)
+        assert thrusts.shape == (4,)
+        assert np.all(np.isfinite(thrusts))
+        assert np.all(thrusts >= params.thrust_min - 1e-12) and np.all(thrusts <= params.thrust_max + 1e-12)
+        arena.apply_rotor_thrusts(thrusts[None])
+        arena.step(1)
+    assert arena.state(0).position[0] > 1.0 + 0.005
+    stats = controller.stats
+    assert stats.updates == 25
+    assert isinstance(stats, controllers.ControllerStats)
+    assert stats.fallbacks == 0 and stats.non_finite_commands == 0
+
+    # compute() is update() then actuate(): same command from the same starting point.
+    controller.reset(arena.state(0))
+    a = controller.compute(arena.state(0), target)
+    controller.reset(arena.state(0))
+    controller.update(arena.state(0), target)
+    b = controller.actuate(arena.state(0))
+    np.testing.assert_allclose(a, b, atol=1e-9)
+    # reset() forgets the counters
+    controller.reset(arena.state(0))
+    assert controller.stats.updates == 0
+
+
+@pytest.mark.parametrize("kind", sorted(controllers.CONTROLLERS))
+def test_config_is_frozen_validated_and_maps_from_a_dict(kind, params):
+    config_cls = controllers.config_class(kind)
+    config = config_cls()
+    assert dataclasses.is_dataclass(config)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.control_dt = 0.01
+    # A scenario's [controller] table maps 1:1 onto the fields (lists become tuples).
+    fields = {f.name for f in dataclasses.fields(config_cls)}
+    assert {"control_dt", "physics_dt"} <= fields
+    with pytest.raises(ValueError, match="control_dt"):
+        config_cls(control_dt=0.003, physics_dt=0.002)  # not an integer multiple
+    with pytest.raises(ValueError, match="bogus"):
+        controllers.make(kind, params, {"bogus": 1})
+    with pytest.raises(ValueError, match="kind"):
+        controllers.make("pid", params)
+
+
+def test_nmpc_config_errors_name_the_field_and_allowed_values():
+    with pytest.raises(ValueError, match=r"nmpc\.solver must be one of rti, sqpmethod, fatrop, ipopt"):
+        controllers.NMPCConfig(solver="acados")
+    with pytest.raises(ValueError, match=r"nmpc\.horizon"):
+        controllers.NMPCConfig(horizon=0)
+    with pytest.raises(ValueError, match=r"nmpc\.position_weight"):
+        controllers.NMPCConfig(position_weight=(1.0, -1.0, 1.0))
+    with pytest.raises(ValueError, match=r"se3\.max_tilt"):
+        controllers.SE3Config(max_tilt=2.0)
+    config = controllers.NMPCConfig(position_weight=[1, 2, 3], rate_max=5)
+    assert config.position_weight == (1.0, 2.0, 3.0) and config.rate_max == (5.0, 5.0, 5.0)
+
+
+def test_solver_status_messages():
+    for status in SolverStatus:
+        assert status.message and status.describe("fatrop").startswith("fatrop ")
+    assert SolverStatus.SOLVED.ok and SolverStatus.RTI_STEP.ok
+    assert not any(s.ok for s in (SolverStatus.MAX_ITER, SolverStatus.NOT_FINITE, SolverStatus.QP_FAILED))
+
+
+def test_mixer_inverts_the_allocation_and_keeps_priorities(params):
+    mixer = Mixer(params)
+    rng = np.random.default_rng(0)
+    # Feasible wrenches come back exactly (mixer.thrusts is the inverse of the MJCF allocation).
+    for _ in range(20):
+        thrusts = rng.uniform(params.thrust_min + 0.01, params.thrust_max - 0.01, 4)
+        np.testing.assert_allclose(mixer.thrusts(mixer.wrench(thrusts)), thrusts, atol=1e-12)
+    # Physics check of the allocation: a roll torque raises the +y rotors (rotors 3, 4: y > 0).
+    t = mixer.thrusts([4 * params.hover_thrust, 1e-4, 0, 0])
+    assert t[2] > t[1] and t[3] > t[0]
+    # An infeasible yaw demand is scaled down; roll/pitch and collective thrust are kept exactly.
+    hover = 4 * params.hover_thrust
+    wanted = np.array([hover, 2e-4, -1e-4, 1.0])
+    got = mixer.wrench(mixer.thrusts(wanted))
+    np.testing.assert_allclose(got[:3], wanted[:3], atol=1e-12)
+    assert 0 < got[3] < wanted[3]
+    # Impossible collective thrust: clipped into the limits, roll torque kept.
+    t = mixer.thrusts([10.0, 1e-4, 0, 0])
+    assert np.all(t <= params.thrust_max) and np.all(t >= params.thrust_min)
+    assert mixer.wrench(t)[1] == pytest.approx(1e-4, rel=1e-9)
+    with pytest.raises(ValueError):
+        mixer.thrusts([np.nan, 0, 0, 0])
+
+
+def test_tracking_reference_validates_and_interpolates():
+    times = np.array([0.0, 0.1, 0.2])
+    pos = np.array([[0, 0, 1], [1, 0, 1], [2, 0, 1.0]])
+    ref = TrackingReference(times, pos, np.tile([10.0, 0, 0], (3, 1)))
+    np.testing.assert_allclose(ref.resample([0.05, 0.3]).position, [[0.5, 0, 1], [2, 0, 1]])
+    np.testing.assert_allclose(ref.at(0.15)[0], [1.5, 0, 1])
+    assert ref.at(0.15)[3] == 0.0 and np.all(ref.at(0.15)[2] == 0)
+    with pytest.raises(ValueError, match="position"):
+        TrackingReference(times, pos[:2], np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="non-decreasing"):
+        TrackingReference(times[::-1], pos, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        TrackingReference(times, pos * np.nan, np.zeros((3, 3)))

@@ -1,0 +1,143 @@
+"""The controllers flying the MuJoCo quadrotor (real model, real physics): hover, circle, zig-zag, faults."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import controllers
+from controllers.base import TrackingReference
+from controllers.nmpc import NMPCConfig, NMPCController, benchmark_nmpc
+from controllers.sim import PathReference, circle_reference, fly
+from mjtestbed import field
+from mjtestbed.frames import WorldFrame
+from mjtestbed.paths import PathFollower, zigzag_paths
+from mjtestbed.speed_lp import solve_speed_lp
+from mjtestbed.world import Arena, QuadrotorParams
+
+CENTER = np.array([1.0, 1.0, 1.0])
+RADIUS, SPEED = 0.5, 1.0
+LAP = 2 * np.pi * RADIUS / SPEED
+
+
+@pytest.fixture(scope="module")
+def params():
+    return QuadrotorParams.default()
+
+
+def _hold(position):
+    position = np.asarray(position, dtype=float)
+    return lambda t, times: TrackingReference.hover(position, times)
+
+
+def test_nmpc_hover_holds_within_1cm(params):
+    arena = Arena(1, initial_positions=[CENTER])
+    controller = NMPCController(params)
+    log = fly(arena, controller, _hold(CENTER), 2.0)
+    assert not log.crashed
+    assert log.errors().max() < 0.01
+    # Displaced 5 cm: back within 1 cm after 1.5 s and held there.
+    target = CENTER + [0.03, -0.03, 0.03]
+    log = fly(arena, controller, _hold(target), 3.0)
+    print(f"hover: max error after settling {1e3 * log.errors(after=1.5).max():.2f} mm")
+    assert log.errors(after=1.5).max() < 0.01
+    assert log.stats.failures == 0
+
+
+def test_nmpc_tracks_a_1m_per_s_circle_within_3cm_rms(params):
+    arena = Arena(1, initial_positions=[CENTER + [RADIUS, 0, 0]])
+    controller = NMPCController(params)
+    log = fly(arena, controller, circle_reference(center=CENTER, radius=RADIUS, speed=SPEED), 1.6 * LAP)
+    rms = log.rms(after=LAP)
+    print(f"circle r=0.5 m at 1 m/s: RMS after the first lap {1e3 * rms:.2f} mm, "
+          f"solve median {log.stats.solve_time_median_ms:.2f} ms")
+    assert not log.crashed
+    assert rms < 0.03
+    assert log.stats.failures == 0 and log.stats.fallbacks == 0
+
+
+def _zigzag_speeds(path: np.ndarray, paths: list[np.ndarray]) -> tuple[np.ndarray, str]:
+    """The speed LP's speeds for robot 0 on the paper's field, else the alternating stand-in."""
+    basis = field.paper_basis()
+    phi_field = field.SensoryField(basis, field.parameters_from_active(basis.size, field.PAPER_ACTIVE,
+                                                                       field.PAPER_VALUE))
+    grid = (np.arange(10) + 0.5) / 10
+    cells = np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2)
+    phi = phi_field(cells)
+    poi = field.points_of_interest(cells, phi)
+    profile = solve_speed_lp(paths, cells[poi], phi[poi], rho=0.12, consumption_rate=1200.0,
+                             v_min=0.05, v_max=0.5, gradients=False)
+    if profile.ok:
+        return profile.speeds(0), "LP"
+    return np.where(np.arange(len(path)) % 2 == 0, 0.05, 0.5), "stand-in"
+
+
+@pytest.mark.slow
+def test_zigzag_at_lp_speeds_nmpc_beats_se3(params):
+    paths = zigzag_paths(2, 44)
+    speeds, source = _zigzag_speeds(paths[0], paths)
+    frame = WorldFrame()
+    duration = 12.0  # about 1.4 laps of robot 0's zig-zag at 1 m/s: every kind of corner
+    results = {}
+    for kind in ("nmpc", "se3"):
+        follower = PathFollower(paths[0], speeds)
+        arena = Arena(1, initial_positions=[frame.to_world(follower.position)])
+        log = fly(arena, controllers.make(kind, params), PathReference(follower, frame), duration)
+        assert not log.crashed, kind
+        results[kind] = (log.rms(after=1.0), log.errors(after=1.0).max())
+    print(f"zig-zag ({source} speeds {2 * speeds.min():.2f}-{2 * speeds.max():.2f} m/s, {duration} s): "
+          f"NMPC RMS {1e3 * results['nmpc'][0]:.1f} mm (max {1e3 * results['nmpc'][1]:.1f}), "
+          f"SE(3) RMS {1e3 * results['se3'][0]:.1f} mm (max {1e3 * results['se3'][1]:.1f})")
+    assert results["nmpc"][1] < 0.25  # not lost: within a quarter metre at the sharpest corners
+    assert results["nmpc"][0] < results["se3"][0]
+
+
+def test_forced_solver_failure_falls_back_to_se3_and_keeps_flying(params):
+    arena = Arena(1, initial_positions=[CENTER + [RADIUS, 0, 0]])
+    controller = NMPCController(params, NMPCConfig(solver="fatrop", max_iter=0, jit=False))
+    log = fly(arena, controller, circle_reference(center=CENTER, radius=RADIUS, speed=SPEED), 2.0)
+    stats = log.stats
+    assert not log.crashed
+    assert stats.failures == stats.updates == stats.fallback_se3 > 0
+    assert stats.last_status.code == "max_iter" and "SE(3) fallback" in stats.last_message
+    assert np.all(np.isfinite(log.thrusts))
+    assert log.rms(after=1.0) < 0.05  # the SE(3) controller flies the circle meanwhile
+
+
+def test_injected_nan_flies_the_shifted_plan(params):
+    """A NaN in the measured state every 10th update: the shifted previous plan bridges it."""
+    arena = Arena(1, initial_positions=[CENTER + [RADIUS, 0, 0]])
+    controller = NMPCController(params)
+    source = circle_reference(center=CENTER, radius=RADIUS, speed=SPEED)
+    steps = round(controller.control_dt / arena.physics_dt)
+    controller.reset(arena.state(0))
+    errors, injected = [], 0
+    for k in range(round(1.5 * LAP / arena.physics_dt)):
+        state = arena.state(0)
+        if k % steps == 0:
+            update = k // steps
+            measured = state
+            if update % 10 == 9:
+                measured = dataclasses.replace(state, position=np.array([np.nan, 0.0, 0.0]))
+                injected += 1
+            controller.update(measured, source(arena.time, controller.reference_times))
+        thrusts = controller.actuate(state)
+        assert np.all(np.isfinite(thrusts))
+        arena.apply_rotor_thrusts(thrusts[None])
+        arena.step(1)
+        if arena.time > LAP:
+            errors.append(np.linalg.norm(arena.state(0).position - source(arena.time, np.zeros(1)).position[0]))
+    stats = controller.stats
+    assert not arena.crashed()[0]
+    assert stats.failures == stats.fallback_plan == injected > 0
+    assert stats.fallback_se3 == 0
+    assert "previous plan" in stats.last_message
+    assert np.sqrt(np.mean(np.square(errors))) < 0.03
+
+
+def test_benchmark_reports_its_figures(params):
+    figures = benchmark_nmpc(solver="rti", repeats=5, warmup=2, params=params)
+    assert figures["failures"] == 0 and figures["iterations_mean"] == 1.0
+    assert 0 < figures["median_ms"] <= figures["p99_ms"]

@@ -1,0 +1,491 @@
+"""Fig. 12 snapshots (mjtestbed/render.py) on real EGL renders: what is drawn where, in which colour.
+
+Pixels are located with the renderer's camera projection, which is checked first against MuJoCo's own
+OpenGL camera and against rendered spheres at known places. Colours are classified by hue (the scene's
+lights brighten the palette but keep its hues): black waypoints, green points of interest, each
+robot's colour for its path, footprint ring and body.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import mujoco
+import numpy as np
+import pytest
+from matplotlib.colors import rgb_to_hsv
+from PIL import Image
+from scipy import ndimage
+
+from mjtestbed import cli, render
+from mjtestbed.recording import POI_COLOR, ROBOT_COLORS
+from mjtestbed.render import CAMERAS, SnapshotRenderer, SnapshotState
+from mjtestbed.rundir import RunDirectoryError
+
+SIZE = (320, 240)  # the run fixture's render.width, render.height
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+# -- fixtures --------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A short kinematic run (paths.npz holds shaping iterations 0..29), snapshots at 320 x 240."""
+    out = tmp_path_factory.mktemp("render") / "run"
+    status = cli.main(["run", "--mode", "kinematic", "--out", str(out), "--quiet", "--no-render",
+                       "--set", "loop.learning_laps=0.2", "--set", "loop.shaping_iterations=30",
+                       "--set", "loop.settle_periods=0", "--set", "render.snapshot_iterations=[0, 20]",
+                       "--set", f"render.width={SIZE[0]}", "--set", f"render.height={SIZE[1]}"])
+    assert status == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def run(run_dir):
+    return render.load_run(run_dir)
+
+
+@pytest.fixture(scope="module")
+def renderer(run):
+    with SnapshotRenderer.for_scenario(run.scenario) as snapshot_renderer:
+        yield snapshot_renderer
+
+
+@pytest.fixture(scope="module")
+def rendered(run, renderer):
+    """rendered(iteration, camera) -> the image of the run's state, rendered once per module."""
+    cache = {}
+
+    def get(iteration: int, camera: str = "top") -> np.ndarray:
+        if (iteration, camera) not in cache:
+            cache[iteration, camera] = renderer.render_state(run.state(iteration), camera=camera)
+        return cache[iteration, camera]
+
+    return get
+
+
+# -- helpers ---------------------------------------------------------------------------------------
+
+def _hue(rgb) -> float:
+    return float(rgb_to_hsv(np.asarray(rgb, dtype=float) / 255.0)[0])
+
+
+def _hue_class(image: np.ndarray, hue: float, *, tolerance: float = 0.05) -> np.ndarray:
+    """(H, W) bool: saturated, not dark pixels within ``tolerance`` (circular) of ``hue``."""
+    hsv = rgb_to_hsv(image / 255.0)
+    distance = np.abs((hsv[..., 0] - hue + 0.5) % 1.0 - 0.5)
+    return (distance < tolerance) & (hsv[..., 1] > 0.45) & (hsv[..., 2] > 0.3)
+
+
+def is_green(image):
+    return _hue_class(image, _hue(POI_COLOR), tolerance=0.07)
+
+
+def is_robot(image, r):
+    return _hue_class(image, _hue(ROBOT_COLORS[r]))
+
+
+def is_dark(image):
+    return image.max(axis=-1) < 50  # the floor is >= ~100 in every channel, black geoms ~30
+
+
+def pixel_index(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, columns) of the pixels nearest (k, 2) (column, row) projections."""
+    ij = np.rint(pixels).astype(int)
+    return ij[:, 1], ij[:, 0]
+
+
+def segment_distance(points: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """(k,) distance from each of (k, 2) points to the nearest of the (s, 2) -> (s, 2) segments."""
+    d = ends - starts
+    t = np.einsum("ksj,sj->ks", points[:, None] - starts[None], d) / np.maximum((d * d).sum(-1), 1e-12)
+    nearest = starts[None] + np.clip(t, 0, 1)[..., None] * d[None]
+    return np.linalg.norm(points[:, None] - nearest, axis=-1).min(axis=1)
+
+
+def closed_segments(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end points (n, 2) of the closed polyline through (n, 2) pixels."""
+    return pixels, np.roll(pixels, -1, axis=0)
+
+
+def pixels_per_metre(renderer: SnapshotRenderer, z: float) -> float:
+    """Image scale of the top camera, px/m, on the horizontal plane at height z."""
+    a, b = renderer.project(np.array([[1.0, 1.0, z], [1.1, 1.0, z]]))
+    return float(np.linalg.norm(b - a) / 0.1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Where a snapshot's decorations land in one camera's image, pixels (column, row)."""
+
+    paths: list  # per robot (n, 2): its waypoints, at flight altitude
+    rings: list  # per robot (k, 2): points along its footprint ring on the floor
+    robots: np.ndarray  # (N, 2) robot CoMs
+    robot_radius: np.ndarray  # (N,) how far each robot's body reaches in the image
+    under_robots: np.ndarray  # (N, 2) the floor points under them (ring centres, shadows)
+    poi: np.ndarray  # (m, 2)
+
+    def clear_of(self, points: np.ndarray, *, paths=None, robots=None, rings=None, poi=None,
+                 shadows=None) -> np.ndarray:
+        """(k,) bool: points farther than the given margins (pixels; None: ignore) from every path
+        (segments and waypoints), robot body, footprint ring, point of interest and robot shadow."""
+        ok = np.ones(len(points), dtype=bool)
+        for margin, polylines in ((paths, self.paths), (rings, self.rings)):
+            if margin is not None:
+                for line in polylines:
+                    ok &= segment_distance(points, *closed_segments(line)) > margin
+        for margin, centres, extra in ((robots, self.robots, self.robot_radius), (poi, self.poi, 0.0),
+                                       (shadows, self.under_robots, self.robot_radius)):
+            if margin is not None:
+                ok &= np.all(np.linalg.norm(points[:, None] - centres[None], axis=-1) > extra + margin, axis=1)
+        return ok
+
+
+def layout(renderer: SnapshotRenderer, state: SnapshotState, camera: str) -> Layout:
+    frame = renderer.frame
+    project = lambda points: renderer.project(points, camera=camera)  # noqa: E731
+    angles = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+    circle = renderer.footprint_radius_m * np.column_stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)])
+    floor = np.column_stack([state.robot_positions[:, :2], np.zeros(len(state.robot_positions))])
+    robots = project(state.robot_positions)
+    # a quadrotor with its rotor discs reaches ~0.06 m from its centre; 0.08 m for its ring of pixels
+    reach = state.robot_positions[:, None] + 0.08 * np.concatenate([np.eye(3), -np.eye(3)])[None]
+    radius = np.linalg.norm(project(reach) - robots[:, None], axis=-1).max(axis=1)
+    return Layout(paths=[project(frame.to_world(w)) for w in state.waypoints],
+                  rings=[project(centre + circle) for centre in floor], robots=robots, robot_radius=radius,
+                  under_robots=project(floor), poi=project(frame.to_world(state.poi, z=0.0)))
+
+
+def far_away_state(run, *, poi=None, accumulation=None, waypoints=None, positions=None, quaternions=None):
+    """A state of the run's N robots with everything not given placed far outside the cameras' view."""
+    n = run.scenario.robots.count
+    offsets = np.array([[0.0, 0.0], [1e-4, 0.0], [0.0, 1e-4]])
+    return SnapshotState(
+        waypoints=np.array(-5.0 - np.arange(n)[:, None, None] + offsets[None]) if waypoints is None else waypoints,
+        poi=np.array([[-5.0, 5.0]]) if poi is None else poi,
+        accumulation=np.zeros(1) if accumulation is None else accumulation,
+        robot_positions=np.column_stack([np.full(n, -9.0), -9.0 + np.arange(n), np.ones(n)]) if positions is None
+        else positions,
+        robot_quaternions=np.tile(IDENTITY, (n, 1)) if quaternions is None else quaternions)
+
+
+def blob_centroids(mask: np.ndarray) -> np.ndarray:
+    """(k, 2) (column, row) centroids of the connected components of ``mask``."""
+    labels, count = ndimage.label(mask)
+    return np.array(ndimage.center_of_mass(mask, labels, range(1, count + 1)))[:, ::-1].reshape(-1, 2)
+
+
+# -- the camera projection -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("camera", CAMERAS)
+def test_projection_agrees_with_mujocos_gl_camera(run, renderer, camera):
+    """project() (from cam_xpos, cam_xmat, fovy) against the OpenGL camera mjv_updateScene built."""
+    renderer.render_state(far_away_state(run), camera=camera)
+    scene = renderer.scene
+    gl = mujoco.mjv_averageCamera(scene.camera[0], scene.camera[1])  # the mono camera
+    forward, up = np.array(gl.forward, dtype=float), np.array(gl.up, dtype=float)
+    right = np.cross(forward, up)
+    points = np.random.default_rng(1).uniform([0, 0, 0], [2, 2, 1.2], size=(50, 3))
+    rel = points - np.array(gl.pos, dtype=float)
+    depth, x, y = rel @ forward, rel @ right, rel @ up
+    # glFrustum(center -+ halfwidth, bottom, top, near): halfwidth matches the image's aspect ratio
+    near, bottom, top = gl.frustum_near, gl.frustum_bottom, gl.frustum_top
+    half_width = 0.5 * (top - bottom) * renderer.width / renderer.height
+    ndc_x = (near * x / depth - gl.frustum_center) / half_width
+    ndc_y = (2 * near * y / depth - (top + bottom)) / (top - bottom)
+    expected = np.column_stack([(ndc_x + 1) / 2 * renderer.width - 0.5, (1 - ndc_y) / 2 * renderer.height - 0.5])
+    np.testing.assert_allclose(renderer.project(points, camera=camera), expected, atol=1e-3)
+
+
+@pytest.mark.parametrize("camera", CAMERAS)
+def test_projection_lands_on_rendered_spheres(run, renderer, camera):
+    """Known geoms: each robot's path collapsed onto one spot is a black sphere at flight altitude, and
+    lone points of interest are green spheres on the floor; their blobs sit where project() says."""
+    spots = np.array([[0.3, 0.4], [0.7, 0.6]])
+    offsets = np.array([[0.0, 0.0], [1e-4, 0.0], [0.0, 1e-4]])
+    poi = np.array([[0.5, 0.5], [0.2, 0.75], [0.85, 0.3]])
+    state = far_away_state(run, waypoints=spots[:, None] + offsets[None], poi=poi, accumulation=np.ones(3))
+    image = renderer.render_state(state, camera=camera)
+    frame = renderer.frame
+
+    for points, mask, tolerance in ((frame.to_world(spots), is_dark(image), 0.5),
+                                    # half-buried spheres: off-axis the visible cap's centroid moves ~0.5 px
+                                    (frame.to_world(poi, z=0.0), is_green(image), 1.0)):
+        centroids = blob_centroids(mask)
+        projected = renderer.project(points, camera=camera)
+        nearest = np.linalg.norm(projected[:, None] - centroids[None], axis=-1).min(axis=1)
+        assert np.all(nearest < tolerance), (camera, nearest)
+
+
+# -- what is drawn, in which colour ----------------------------------------------------------------
+
+@pytest.mark.parametrize("camera", CAMERAS)
+def test_waypoints_dark_and_points_of_interest_green(run, renderer, rendered, camera):
+    state = run.state(20)
+    image = rendered(20, camera)
+    where = layout(renderer, state, camera)
+
+    waypoints = np.concatenate(where.paths)
+    world = renderer.frame.to_world(np.concatenate(state.waypoints))
+    # spheres at least 3 px across (far ones in the perspective view are blurred into the path line)
+    radius_px = np.linalg.norm(renderer.project(world + [renderer.style.waypoint_radius, 0, 0], camera=camera)
+                               - waypoints, axis=1)
+    visible = where.clear_of(waypoints, robots=1) & (radius_px >= 1.5)  # robots fly on the paths, above
+    assert visible.sum() > 0.5 * len(waypoints)
+    assert np.all(is_dark(image)[pixel_index(waypoints[visible])])
+
+    # points of interest that no path, waypoint, robot or ring covers in this view
+    clear = where.clear_of(where.poi, paths=4, robots=2, rings=3)
+    assert clear.sum() >= 10, clear.sum()
+    assert np.all(is_green(image)[pixel_index(where.poi[clear])])
+    # and no green on the path lines themselves, though they cross points of interest
+    midpoints = np.concatenate([(a + b) / 2 for a, b in (closed_segments(p) for p in where.paths)])
+    assert not np.any(is_green(image)[pixel_index(midpoints[where.clear_of(midpoints, robots=1)])])
+
+
+@pytest.mark.parametrize("camera", CAMERAS)
+def test_paths_and_footprint_rings_in_robot_colours(run, renderer, rendered, camera):
+    """Robot r's path (between its waypoints) and footprint ring are drawn in robot r's colour."""
+    state = run.state(20)
+    image = rendered(20, camera)
+    where = layout(renderer, state, camera)
+    for r in range(run.scenario.robots.count):
+        others = [q for q in range(run.scenario.robots.count) if q != r]
+        own, foreign = is_robot(image, r), np.any([is_robot(image, q) for q in others], axis=0)
+        # everything of the other robots, and all points of interest, are obstacles here
+        obstacles = dataclasses.replace(where, paths=[where.paths[q] for q in others],
+                                        rings=[where.rings[q] for q in others])
+        starts, ends = closed_segments(where.paths[r])
+        long_enough = np.linalg.norm(ends - starts, axis=1) > 8  # the path shows between the spheres
+        mids = ((starts + ends) / 2)[long_enough]
+        mids = mids[obstacles.clear_of(mids, paths=4, robots=2, rings=4, poi=8)]
+        assert len(mids) >= 10
+        rows, columns = pixel_index(mids)
+        assert own[rows, columns].mean() > 0.9
+        assert not np.any(foreign[rows, columns])
+
+        ring = where.rings[r]
+        ring = ring[obstacles.clear_of(ring, paths=4, robots=2, rings=4, poi=8)
+                    & dataclasses.replace(where, rings=[]).clear_of(ring, paths=4, robots=2)]
+        assert len(ring) >= 60
+        # the ring is ~1.5 px wide here: some pixel of its 3 x 3 neighbourhood is robot r's colour
+        rows, columns = pixel_index(ring)
+        hood = ndimage.maximum_filter(own, size=3)
+        assert hood[rows, columns].mean() > 0.95
+        assert not np.any(foreign[rows, columns])
+
+
+def test_footprint_ring_has_the_consuming_radius(run, renderer, rendered):
+    """Top view (image plane parallel to the floor): robot r's ring pixels lie on a circle around the
+    point under the robot, of radius consume_radius * scale metres, all the way round."""
+    state = run.state(20)
+    image = rendered(20, "top")
+    where = layout(renderer, state, "top")
+    assert renderer.footprint_radius_m == pytest.approx(run.scenario.sensor.consume_radius * run.scenario.world.scale)
+    ring_px = renderer.footprint_radius_m * pixels_per_metre(renderer, 0.0)
+    rows, columns = np.indices(image.shape[:2])
+    pixels = np.column_stack([columns.ravel(), rows.ravel()]).astype(float)
+    for r, centre in enumerate(where.under_robots):
+        radius = np.linalg.norm(pixels - centre, axis=1)
+        band = (np.abs(radius - ring_px) < 0.3 * ring_px) & is_robot(image, r).ravel()
+        band &= segment_distance(pixels, *closed_segments(where.paths[r])) > 4  # its own path crosses it
+        assert band.sum() > 30
+        assert np.median(radius[band]) == pytest.approx(ring_px, abs=0.75)
+        angles = np.arctan2(pixels[band, 1] - centre[1], pixels[band, 0] - centre[0])
+        sectors = np.unique(np.floor((angles + np.pi) / (2 * np.pi) * 36).astype(int)).size
+        assert sectors >= 24, sectors  # most of the circle; the path and the robot hide the rest
+
+
+def test_green_blobs_match_points_of_interest_ordered_by_z(run, renderer):
+    """The run's points of interest with iteration 20's Z, paths and robots moved out of view: one green
+    blob per point, at the point, and larger blobs for larger Z."""
+    k = int(np.flatnonzero(run.iteration == 20)[0])
+    z = run.accumulation[k]
+    assert np.ptp(z) > 0
+    state = far_away_state(run, poi=run.poi, accumulation=z)
+    image = renderer.render_state(state, camera="top")
+
+    labels, count = ndimage.label(is_green(image))
+    assert count == len(run.poi)
+    centres = renderer.project(renderer.frame.to_world(run.poi, z=0.0))
+    at_centres = labels[pixel_index(centres)]
+    assert np.all(at_centres > 0) and len(np.unique(at_centres)) == len(run.poi)
+    areas = ndimage.sum_labels(np.ones_like(labels), labels, at_centres)
+
+    # radius step between two points, px: blobs whose radii differ by >= 1 px must be ordered like Z
+    r0, r1 = renderer.style.poi_radius_range
+    radius_px = (r0 + (r1 - r0) * np.clip(z, 0, None) / z.max()) * pixels_per_metre(renderer, 0.0)
+    apart = radius_px[:, None] - radius_px[None, :] >= 1.0
+    assert apart.sum() > 100
+    assert np.all((areas[:, None] > areas[None, :])[apart])
+    # equal Z, equal size (within a pixel of radius)
+    same = np.isclose(z[:, None], z[None, :])
+    equivalent_radius = np.sqrt(areas / np.pi)
+    assert np.all(np.abs(equivalent_radius[:, None] - equivalent_radius[None, :])[same] < 1.0)
+
+
+def test_robots_drawn_at_their_poses_in_their_colours(run, renderer):
+    positions = np.array([[0.6, 1.4, 1.0], [1.4, 0.6, 1.0]])
+    level = far_away_state(run, positions=positions)
+    half = np.sqrt(0.5)
+    rolled = dataclasses.replace(level, robot_quaternions=np.array([[half, half, 0, 0], IDENTITY]))  # robot 0 on its side
+    projected = renderer.project(positions)
+    rows, columns = np.indices((renderer.height, renderer.width))
+    near = [np.hypot(columns - c, rows - r) < 15 for c, r in projected]
+
+    image = renderer.render_state(level)
+    areas = []
+    for r in range(2):
+        own = is_robot(image, r) & near[r]
+        assert own.sum() >= 20
+        assert np.allclose(ndimage.center_of_mass(own)[::-1], projected[r], atol=1.0)
+        assert not np.any(is_robot(image, 1 - r) & near[r])  # the robots are told apart by colour
+        areas.append(own.sum())
+    tilted = renderer.render_state(rolled)
+    assert (is_robot(tilted, 0) & near[0]).sum() < 0.5 * areas[0]  # seen edge-on from above
+    assert (is_robot(tilted, 1) & near[1]).sum() == areas[1]
+
+
+def test_iteration_20_differs_from_0_where_the_paths_moved(run, renderer, rendered):
+    before, after = rendered(0), rendered(20)
+    changed = np.abs(before.astype(int) - after.astype(int)).max(axis=-1) > 30
+    at0, at20 = layout(renderer, run.state(0), "top"), layout(renderer, run.state(20), "top")
+
+    # where a waypoint of one iteration lies clear of everything drawn in the other, the image changed
+    for here, there in ((at20, at0), (at0, at20)):
+        points = np.concatenate(here.paths)
+        clear = there.clear_of(points, paths=5, robots=3, rings=4, poi=8, shadows=3) & here.clear_of(points, robots=1)
+        assert clear.sum() >= 10
+        assert np.all(changed[pixel_index(points[clear])])
+
+    # ... and little changed anywhere else: away from both iterations' paths, robots, rings, robot
+    # shadows and points of interest (whose Z, hence size, changed too)
+    rows, columns = np.indices(changed.shape)
+    pixels = np.column_stack([columns.ravel(), rows.ravel()]).astype(float)
+    poi_px = renderer.style.poi_radius_range[1] * pixels_per_metre(renderer, 0.0) + 2
+    elsewhere = np.ones(len(pixels), dtype=bool)
+    for where in (at0, at20):
+        elsewhere &= where.clear_of(pixels, paths=4, robots=3, rings=3, poi=poi_px, shadows=3)
+    assert elsewhere.mean() > 0.4
+    assert changed.ravel()[elsewhere].mean() < 0.002
+    assert changed.ravel()[~elsewhere].mean() > 0.05
+
+
+def test_same_state_renders_bit_identical(run, rendered):
+    first = rendered(20)
+    rendered(0)  # another state in between: nothing of it may stay in the scene
+    with SnapshotRenderer.for_scenario(run.scenario) as fresh:
+        again = fresh.render_state(run.state(20))
+        assert np.array_equal(again, first)
+        assert np.array_equal(fresh.render_state(run.state(20)), first)
+    assert not np.array_equal(rendered(0), first)
+
+
+def test_gl_renderer_is_logged_once(caplog):
+    with caplog.at_level(logging.INFO, logger="mjtestbed.render"):
+        with SnapshotRenderer(1, footprint_radius=0.1, width=32, height=24) as snapshot_renderer:
+            image = snapshot_renderer.render(waypoints=np.zeros((1, 2, 2)), poi=np.zeros((1, 2)),
+                                             accumulation=np.zeros(1), robot_positions=np.array([[0.0, 0.0, 1.0]]),
+                                             robot_quaternions=IDENTITY[None])
+    assert image.shape == (24, 32, 3) and image.dtype == np.uint8
+    assert isinstance(snapshot_renderer.gl_renderer, str) and snapshot_renderer.gl_renderer.strip()
+    messages = [record.getMessage() for record in caplog.records if "GL_RENDERER" in record.getMessage()]
+    assert len(messages) == 1 and snapshot_renderer.gl_renderer in messages[0]
+
+
+def test_render_rejects_bad_state(run, renderer):
+    good = run.state(0)
+    with pytest.raises(ValueError, match="waypoints"):
+        renderer.render_state(dataclasses.replace(good, waypoints=good.waypoints[:1]))
+    with pytest.raises(ValueError, match="accumulation"):
+        renderer.render_state(dataclasses.replace(good, accumulation=good.accumulation[:-1]))
+    with pytest.raises(ValueError, match="robot_quaternions"):
+        renderer.render_state(dataclasses.replace(good, robot_quaternions=np.zeros((2, 4))))
+    with pytest.raises(ValueError, match="camera"):
+        renderer.render_state(good, camera="side")
+
+
+# -- run directories and the CLI -------------------------------------------------------------------
+
+def test_render_command_writes_the_snapshots(run_dir, rendered, capsys):
+    assert cli.main(["render", str(run_dir)]) == 0
+    snapshots = sorted(p.name for p in (run_dir / "snapshots").iterdir())
+    assert snapshots == [f"shaping_iter_{k:04d}_{c}.png" for k in (0, 20) for c in sorted(CAMERAS)]
+    # what the command wrote is the render of the state at that iteration, pixel for pixel
+    written = np.asarray(Image.open(run_dir / "snapshots" / "shaping_iter_0020_top.png").convert("RGB"))
+    assert np.array_equal(written, rendered(20))
+    assert written.shape == (SIZE[1], SIZE[0], 3)
+    assert len(list((run_dir / "figures").glob("fig*.png"))) == 8
+
+
+def test_default_iterations_skip_the_ones_the_run_lacks(run):
+    wanted = dataclasses.replace(run.scenario.render, snapshot_iterations=(0, 20, 1130))
+    longer = dataclasses.replace(run, scenario=run.scenario.replace(render=wanted))
+    assert render.select_iterations(longer, None) == [0, 20]
+    assert render.select_iterations(run, [20, 3]) == [3, 20]
+    with pytest.raises(RunDirectoryError, match=r"1130.*0\.\.29"):
+        render.select_iterations(run, [0, 1130])
+
+
+def _copy_run(run_dir, target, *, without=(), replace=None):
+    target.mkdir()
+    for name in ("scenario.toml", "paths.npz", "trajectory.npz", "metrics.csv"):
+        if name not in without:
+            (target / name).write_bytes((run_dir / name).read_bytes())
+    for name, content in (replace or {}).items():
+        (target / name).write_bytes(content)
+    return target
+
+
+def _paths_without_waypoints(run_dir) -> bytes:
+    import io
+
+    with np.load(run_dir / "paths.npz") as npz:
+        arrays = {key: npz[key] for key in npz.files if key != "waypoints"}
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+BROKEN = {
+    "missing directory": (None, "no such run directory"),
+    "no scenario.toml": (dict(without=("scenario.toml",)), "scenario.toml"),
+    "bad scenario.toml": (dict(replace={"scenario.toml": b"[robots]\ncount = 'two'\n"}), "scenario.toml"),
+    "no paths.npz": (dict(without=("paths.npz",)), "paths.npz"),
+    "corrupt paths.npz": (dict(replace={"paths.npz": b"PK\x03\x04 not really a zip"}), "paths.npz"),
+    "paths.npz without waypoints": ("waypoints", "'waypoints'"),
+    "no trajectory.npz": (dict(without=("trajectory.npz",)), "trajectory.npz"),
+    "no metrics.csv": (dict(without=("metrics.csv",)), "metrics.csv"),
+    "garbage metrics.csv": (dict(replace={"metrics.csv": b"iteration,time\n1,2,3,4\n"}), "metrics.csv"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BROKEN))
+def test_render_command_on_broken_run_dir_exits_2_with_one_line(run_dir, tmp_path, capsys, case):
+    how, named = BROKEN[case]
+    target = tmp_path / "run"
+    if how == "waypoints":
+        _copy_run(run_dir, target, replace={"paths.npz": _paths_without_waypoints(run_dir)})
+    elif how is not None:
+        _copy_run(run_dir, target, **how)
+    assert cli.main(["render", str(target)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("mjtestbed: error: "), err
+    assert named in err and str(target) in err
+    assert not (target / "snapshots").exists() and not (target / "figures").exists()
+
+
+def test_render_command_names_a_missing_iteration(run_dir, tmp_path, capsys):
+    target = _copy_run(run_dir, tmp_path / "run")
+    assert cli.main(["render", str(target), "--iterations", "0", "1130"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "1130" in err and "0..29" in err, err
+    assert not (target / "snapshots").exists()  # nothing written, not even iteration 0
+
+
+def test_benchmark_render_reports_times():
+    figures = render.benchmark_render(sizes=((64, 48),), repeats=1)
+    assert figures["gl_renderer"]
+    for key in ("init_ms_64x48", "snapshot_ms_64x48_top", "snapshot_ms_64x48_perspective", "png_ms_64x48"):
+        assert 0 < figures[key] < 60_000
