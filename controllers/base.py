@@ -27,6 +27,7 @@ __all__ = [
     "RobotStateLike",
     "SolverStatus",
     "TrackingReference",
+    "as_triple",
     "check_rates",
     "cross3",
     "quat_to_rotation",
@@ -176,6 +177,20 @@ def quat_to_rotation(q: np.ndarray) -> np.ndarray:
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])
+
+
+def as_triple(value, field: str, *, allow_zero: bool = False) -> tuple[float, float, float]:
+    """A config field given as one number or three, as a tuple of 3 floats (> 0, or >= 0).
+
+    Raises ValueError naming `field` (e.g. "nmpc.rate_max") and what it allows.
+    """
+    try:
+        triple = tuple(float(v) for v in np.broadcast_to(np.asarray(value, dtype=float), (3,)))
+    except (TypeError, ValueError):
+        raise ValueError(f"{field} must be a number or 3 numbers, got {value!r}") from None
+    if not all(np.isfinite(v) and (v >= 0 if allow_zero else v > 0) for v in triple):
+        raise ValueError(f"{field} must be {'>= 0' if allow_zero else '> 0'} (finite), got {value!r}")
+    return triple
 
 
 def cross3(a, b) -> np.ndarray:

@@ -22,22 +22,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.base import (ControllerStats, RobotStateLike, TrackingReference, check_rates, cross3,
+from controllers.base import (ControllerStats, RobotStateLike, TrackingReference, as_triple, check_rates, cross3,
                               quat_to_rotation)
 from controllers.inner import BodyRateLoop
 from controllers.mixer import Mixer
 
 __all__ = ["SE3Config", "SE3Controller"]
-
-
-def _positive_triple(value, name: str) -> tuple[float, float, float]:
-    try:
-        t = tuple(float(v) for v in np.broadcast_to(np.asarray(value, dtype=float), (3,)))
-    except (TypeError, ValueError):
-        raise ValueError(f"se3.{name} must be a number or 3 numbers, got {value!r}") from None
-    if not all(np.isfinite(v) and v > 0 for v in t):
-        raise ValueError(f"se3.{name} must be positive, got {value!r}")
-    return t
 
 
 @dataclass(frozen=True)
@@ -67,7 +57,7 @@ class SE3Config:
     def __post_init__(self):
         check_rates(self.control_dt, self.physics_dt, owner="se3")
         for name in ("position_gain", "velocity_gain", "attitude_gain", "rate_gain"):
-            object.__setattr__(self, name, _positive_triple(getattr(self, name), name))
+            object.__setattr__(self, name, as_triple(getattr(self, name), f"se3.{name}"))
         if not (0 < self.max_tilt < np.pi / 2):
             raise ValueError(f"se3.max_tilt must be in (0, pi/2) rad, got {self.max_tilt!r}")
         if not (np.isfinite(self.lag_compensation) and self.lag_compensation >= 0):
@@ -101,6 +91,7 @@ class SE3Controller:
         self._reference: TrackingReference | None = None
         self._elapsed = 0.0
         self._updates = 0
+        self._non_finite = 0
 
     @property
     def reference_times(self) -> np.ndarray:
@@ -109,12 +100,13 @@ class SE3Controller:
 
     @property
     def stats(self) -> ControllerStats:
-        return ControllerStats(updates=self._updates)
+        return ControllerStats(updates=self._updates, non_finite_commands=self._non_finite)
 
     def reset(self, state: RobotStateLike) -> None:
         self._reference = TrackingReference.hover(state.position, self.reference_times)
         self._elapsed = 0.0
         self._updates = 0
+        self._non_finite = 0
 
     def update(self, state: RobotStateLike, reference: TrackingReference) -> None:
         self._reference = reference
@@ -127,7 +119,14 @@ class SE3Controller:
         position, velocity, acceleration, yaw = self._reference.at(self._elapsed)
         self._elapsed += self.physics_dt
         wrench = self.wrench(state, position, velocity, acceleration, yaw)
-        return self._lag.compensate(self.mixer.thrusts(wrench), state)
+        if not np.isfinite(wrench).all():  # a non-finite state: hover thrust, never NaN
+            self._non_finite += 1
+            return np.full(4, self.params.hover_thrust)
+        thrusts = self._lag.compensate(self.mixer.thrusts(wrench), state)
+        if not np.isfinite(thrusts).all():  # e.g. NaN rotor thrusts in the state
+            self._non_finite += 1
+            return np.full(4, self.params.hover_thrust)
+        return thrusts
 
     def compute(self, state: RobotStateLike, reference: TrackingReference) -> np.ndarray:
         self.update(state, reference)

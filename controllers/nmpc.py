@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass
 import casadi as ca
 import numpy as np
 
-from controllers.base import (ControllerStats, RobotStateLike, SolverStatus, TrackingReference,
+from controllers.base import (ControllerStats, RobotStateLike, SolverStatus, TrackingReference, as_triple,
                               check_rates)
 from controllers.geometric import SE3Config, SE3Controller
 from controllers.inner import BodyRateLoop
@@ -45,17 +45,6 @@ __all__ = ["NMPCConfig", "NMPCController", "benchmark_nmpc", "build_problem", "s
 NY = 14  # per-stage reference: p (3), v (3), q (4), T (1), omega (3)
 
 
-def _triple(value, name: str, *, allow_zero: bool = True) -> tuple[float, float, float]:
-    try:
-        t = tuple(float(v) for v in np.broadcast_to(np.asarray(value, dtype=float), (3,)))
-    except (TypeError, ValueError):
-        raise ValueError(f"nmpc.{name} must be a number or 3 numbers, got {value!r}") from None
-    ok = all(np.isfinite(v) and (v >= 0 if allow_zero else v > 0) for v in t)
-    if not ok:
-        raise ValueError(f"nmpc.{name} must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
-    return t
-
-
 @dataclass(frozen=True)
 class NMPCConfig:
     """NMPC settings; the field names are those of a scenario's [controller] section (kind = "nmpc").
@@ -65,12 +54,16 @@ class NMPCConfig:
       dt: shooting interval, s; the horizon spans horizon * dt seconds.
       control_dt: period of `update` (one solve), s.
       physics_dt: period of `actuate` (the inner rate loop), s.
-      solver: one of "rti", "sqpmethod", "fatrop", "ipopt" (see controllers/ocp.py).
+      solver: one of "rti", "sqpmethod", "fatrop", "ipopt" (see controllers/ocp.py). The default
+        "rti" was chosen by benchmark (BENCHMARKS.md, NMPC): the only one under 1 ms per call that
+        meets the tracking goals; "ipopt" is the reference in the tests.
       max_iter: iteration limit of fatrop and ipopt (>= 0; 0 forces a failure, for tests).
       sqp_iterations: SQP iterations per call of "rti" and "sqpmethod" (1 = real-time iteration;
         0 forces a failure, for tests).
       tol: convergence tolerance of the solvers.
-      jit: compile the solver's functions with gcc -O3 (falls back to un-jitted without a compiler).
+      jit: compile the "rti" solver's QP-data function with gcc -O3, cached in the user cache
+        directory (falls back to un-jitted without a compiler); the nlpsol solvers always run
+        un-jitted (controllers/ocp.py says why).
       position_weight, velocity_weight: (3,) world x, y, z.
       attitude_weight: (3,) on the vector part of q_ref^* q (body x, y, z).
       thrust_weight: on (T - T_ref), 1/N^2.
@@ -83,8 +76,8 @@ class NMPCConfig:
       fallback_plan_steps: control periods the previous plan may be flown after failures (>= 0).
     """
 
-    horizon: int = 20
-    dt: float = 0.04
+    horizon: int = 10
+    dt: float = 0.08
     control_dt: float = 0.02
     physics_dt: float = 0.002
     solver: str = "rti"
@@ -122,9 +115,9 @@ class NMPCConfig:
         if not (np.isfinite(self.tol) and self.tol > 0):
             raise ValueError(f"nmpc.tol must be > 0, got {self.tol!r}")
         for name in ("position_weight", "velocity_weight", "attitude_weight", "rate_weight"):
-            object.__setattr__(self, name, _triple(getattr(self, name), name))
+            object.__setattr__(self, name, as_triple(getattr(self, name), f"nmpc.{name}", allow_zero=True))
         for name in ("rate_max", "rate_gain"):
-            object.__setattr__(self, name, _triple(getattr(self, name), name, allow_zero=False))
+            object.__setattr__(self, name, as_triple(getattr(self, name), f"nmpc.{name}"))
         for name in ("thrust_weight", "terminal_factor", "lag_compensation"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
@@ -232,6 +225,7 @@ class NMPCController:
         self.ocp = MultipleShootingOCP(self.problem, solver=c.solver, max_iter=c.iteration_limit, tol=c.tol,
                                        jit=c.jit)
         self._node_times = np.arange(c.horizon + 1) * c.dt
+        self._node_times.setflags(write=False)
         self._hover_u = np.r_[params.mass * params.gravity, 0.0, 0.0, 0.0]
         self._plan: OcpSolution | None = None
         self._reset_counters()
@@ -305,7 +299,10 @@ class NMPCController:
         if self._mode == "se3":
             thrusts = self.fallback.actuate(state)
         else:
-            thrusts = self.rate_loop.thrusts(self._command[0], self._command[1:4], state)
+            try:
+                thrusts = self.rate_loop.thrusts(self._command[0], self._command[1:4], state)
+            except ValueError:  # the mixer refuses a non-finite wrench (e.g. NaN body rates)
+                thrusts = np.full(4, np.nan)
         if not np.all(np.isfinite(thrusts)):  # last line of defence: never command NaN
             self._non_finite += 1
             thrusts = np.full(4, self.params.hover_thrust)

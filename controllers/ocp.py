@@ -15,17 +15,19 @@ Solvers (`SOLVERS`):
     generated as C and compiled with gcc -O3 (cached on disk, see below), so a call costs one
     compiled evaluation plus one HPIPM solve;
   * "sqpmethod": casadi's `sqpmethod` doing the same (max_iter 1, the Gauss-Newton Hessian given as
-    `hess_lag`, HPIPM as qpsol) on the flat SX NLP. Always un-jitted: casadi cannot deserialise
-    HPIPM, so its jit (minutes of gcc on the flat NLP) would rerun in every process;
+    `hess_lag`, HPIPM as qpsol, no line search) on the flat SX NLP;
   * "fatrop": interior point on the OCP structure (Riccati), exact Hessian;
   * "ipopt": the general interior-point reference (MUMPS), exact Hessian.
 
 Compilation: every solver is built once per process for each (problem key, options) and kept in
-`_CACHE`. With `jit=True`, "fatrop"/"ipopt" use casadi's `jit` (gcc -O3 via the shell compiler) and
-are then saved (`jit_serialize="link"`) to a user cache directory (`$MJTESTBED_CACHE_DIR/casadi`,
-else `$XDG_CACHE_HOME/mjtestbed/casadi`, else `~/.cache/mjtestbed/casadi`), from which later
-processes load them without compiling; "rti" keeps its compiled library there too. Without gcc,
-or when compiling fails, everything falls back to the un-jitted Functions.
+`_CACHE`. With `jit=True`, "rti" generates C for its QP-data function and compiles it with
+gcc -O3 into a shared library in a user cache directory (`$MJTESTBED_CACHE_DIR/casadi`, else
+`$XDG_CACHE_HOME/mjtestbed/casadi`, else `~/.cache/mjtestbed/casadi`, never the repository), named by
+a hash of the problem, so later processes load it without compiling (a few seconds the first
+time). Without gcc, or if compiling fails, it runs the un-jitted Function. The nlpsol solvers run
+un-jitted: casadi's `jit` of the flat NLP was measured at ~6 min of gcc -O3 for "sqpmethod" (for
+0.7 ms less per call), and did not finish in 20 min for "fatrop"; and casadi cannot deserialise
+HPIPM, so a jitted "sqpmethod" could not even be cached across processes.
 """
 
 from __future__ import annotations
@@ -183,18 +185,9 @@ def _solver_options(problem: OcpProblem, solver: str, max_iter: int, tol: float)
     raise ValueError(f"nmpc.solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
 
 
-def _jit_options(name: str) -> dict:
-    directory = cache_dir()
-    directory.mkdir(parents=True, exist_ok=True)
-    return {"jit": True, "compiler": "shell", "jit_name": name, "jit_temp_suffix": True,
-            "jit_cleanup": True, "jit_serialize": "link",
-            "jit_options": {"flags": ["-O3"], "compiler": "gcc", "directory": str(directory) + os.sep,
-                            "cleanup": False, "verbose": False}}
-
-
 def _build(problem: OcpProblem, solver: str, max_iter: int, tol: float, jit: bool):
     """The compiled solver (an nlpsol Function, or a _RealTimeIteration for "rti"), cached per process."""
-    key = f"{problem.key}|{solver}|{max_iter}|{tol}|jit={jit}|casadi={ca.__version__}"
+    key = f"{problem.key}|{solver}|{max_iter}|{tol}"
     if solver == "rti":
         key = f"{problem.key}|rti|jit={jit}"  # the iteration count is applied per call
     if key in _CACHE:
@@ -202,37 +195,12 @@ def _build(problem: OcpProblem, solver: str, max_iter: int, tol: float, jit: boo
     if solver == "rti":
         _CACHE[key] = _RealTimeIteration(problem, jit=jit)
         return _CACHE[key]
-    digest = hashlib.sha1(key.encode()).hexdigest()[:16]
     nlp, residual, weight = _nlp(problem)
     opts = _solver_options(problem, solver, max_iter, tol)
     if solver == "sqpmethod":
         opts["hess_lag"] = _gauss_newton_hessian(nlp, residual, weight)
-    function = None
-    saved = cache_dir() / f"{solver}_{digest}.casadi"
-    jit = jit and solver != "sqpmethod"  # see the module docstring
-    if jit and saved.exists():
-        try:
-            function = ca.Function.load(str(saved))
-        except RuntimeError:  # e.g. the linked .so was removed: compile again
-            function = None
-    if function is None and jit and compiler_available():
-        try:
-            # casadi's jit writes its C source into the working directory: keep that in the cache
-            jit_opts = _jit_options(f"nmpc_{digest}")  # creates the cache directory
-            previous = os.getcwd()
-            os.chdir(cache_dir())
-            try:
-                function = ca.nlpsol(f"nmpc_{solver}", _PLUGIN[solver], nlp, opts | jit_opts)
-            finally:
-                os.chdir(previous)
-            tmp = saved.with_suffix(f".{os.getpid()}.tmp")
-            function.save(str(tmp))
-            os.replace(tmp, saved)  # atomic: other processes never read a half-written file
-        except RuntimeError as error:  # a broken toolchain must not stop the controller
-            warnings.warn(f"casadi jit failed ({error}); using the un-jitted solver", RuntimeWarning)
-            function = None
-    if function is None:
-        function = ca.nlpsol(f"nmpc_{solver}", _PLUGIN[solver], nlp, opts)
+    # No casadi `jit` here (see the module docstring): on the flat NLP it costs minutes of gcc.
+    function = ca.nlpsol(f"nmpc_{solver}", _PLUGIN[solver], nlp, opts)
     _CACHE[key] = function
     return function
 
@@ -264,7 +232,7 @@ def _compiled(functions: list[ca.Function], name: str) -> list[ca.Function]:
     """The functions compiled by gcc -O3 into one shared library in cache_dir(), loaded as externals.
 
     The library is built once (named by `name`, a hash of the problem) and reused by later
-    processes. Without a compiler, or if compiling fails, the SX functions are returned unchanged.
+    processes. Without a compiler, or if compiling fails, the functions are returned unchanged.
     """
     directory = cache_dir()
     library = directory / f"{name}.so"

@@ -50,8 +50,26 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("name", help="benchmark name (see `mjtestbed bench list`)")
     bench.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
 
-    study = commands.add_parser("study", help="parameter studies (tracking)")
+    study = commands.add_parser("study", help="parameter studies (tracking): a sweep of physics runs, resumable")
     study.add_argument("name", choices=("tracking",))
+    study.add_argument("spec", nargs="?", type=Path, help="study spec TOML (default: the built-in default study)")
+    study.add_argument("--quick", action="store_true", help="the tiny built-in study (4 short runs) instead")
+    study.add_argument("--out", type=Path, help="study directory (default: studies/<name>); rerun to resume")
+    study.add_argument("--scenario", help="base scenario file or shipped name")
+    study.add_argument("--seed", type=int, help="seed of every case (default: the scenario's)")
+    study.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                       help="scenario setting for every case (repeatable), after the spec's overrides")
+    study.add_argument("--speed-scale", type=float, nargs="+", metavar="K", help="sweep: speed bound scales")
+    study.add_argument("--wind", nargs="+", metavar="MEAN:GUST", help="sweep: wind levels, m/s, e.g. 0:0 1:0.3")
+    study.add_argument("--controller", nargs="+", metavar="KIND", help="sweep: nmpc and/or se3")
+    study.add_argument("--horizon", type=int, nargs="+", metavar="N", help="sweep: NMPC horizons")
+    study.add_argument("--inflation", type=float, nargs="+", metavar="X", help="sweep: inflations, e.g. 0 0.05")
+    study.add_argument("--warmup", type=float, help="s left out of the tracking statistics at each run's start")
+    study.add_argument("--backend", choices=("local", "ray"), default="local", help="local process pool or Ray")
+    study.add_argument("--address", help="ray: cluster address (default: a local instance)")
+    study.add_argument("--workers", type=int, help="local: worker processes (default: all cores)")
+    study.add_argument("--dry-run", action="store_true", help="list the cases and which are cached, run nothing")
+    study.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -125,7 +143,27 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_study(args) -> int:
-    raise UsageError("`mjtestbed study tracking` is not built yet (issue 7)")
+    from mjtestbed import study
+
+    if args.quick and args.spec:
+        raise UsageError("--quick and a spec file exclude each other")
+    spec = study.load_spec(args.spec) if args.spec else study.QUICK_SPEC if args.quick else study.DEFAULT_SPEC
+    spec = study.override_spec(spec, scenario=args.scenario, seed=args.seed, overrides=args.overrides,
+                               warmup=args.warmup, speed_scale=args.speed_scale, wind=args.wind,
+                               controller=args.controller, horizon=args.horizon, inflation=args.inflation)
+    out = args.out or Path("studies") / spec.name
+    if args.dry_run:
+        for case in study.expand_cases(spec):
+            cached = study.is_finished(study.case_dir(out, case), case)
+            print(f"{case.key}  {'cached ' if cached else 'to run  '}{case.label}")
+        return EXIT_OK
+    result = study.run_study(spec, out, backend=args.backend, workers=args.workers, address=args.address,
+                             progress=not args.quiet)
+    print((out / "results.md").read_text().split("## Cases")[0].rstrip())
+    failed = [r for r in result.results if not r.completed]
+    print(f"{len(result.ran)} case(s) run, {len(result.results) - len(result.ran)} cached, {len(failed)} not "
+          f"completed: {out}", file=sys.stderr)
+    return EXIT_FAILED if failed else EXIT_OK
 
 
 def main(argv: list[str] | None = None) -> int:

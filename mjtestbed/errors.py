@@ -2,6 +2,7 @@
 
 from mjtestbed.rundir import RunDirectoryError
 from mjtestbed.scenario import ScenarioError
+from mjtestbed.study.spec import StudyError
 from mjtestbed.world.errors import ModelError
 
-INPUT_ERRORS: tuple[type[Exception], ...] = (ScenarioError, RunDirectoryError, ModelError)
+INPUT_ERRORS: tuple[type[Exception], ...] = (ScenarioError, RunDirectoryError, ModelError, StudyError)

@@ -13,9 +13,10 @@ the MuJoCo scene after ``mjv_updateScene``:
 - the quadrotors themselves, their frame and propellers tinted with their robot's colour.
 
 ``SnapshotRenderer`` owns the GL context (one per renderer, reused for every snapshot: building it
-costs far more than a frame); ``render_snapshots`` re-renders a run directory's snapshots into
-``snapshots/shaping_iter_0020_top.png`` etc.; ``write_snapshot`` is the helper a running loop uses to
-write a snapshot it rendered from its in-memory state under the same name.
+costs more than a frame); ``render_snapshots`` re-renders a run directory's snapshots into
+``snapshots/shaping_iter_0020_top.png`` etc.; a running loop keeps one ``SnapshotRenderer.for_scenario``
+open and calls ``write_state_snapshots`` (or ``render`` + ``write_snapshot``) with its in-memory state,
+which writes the same files.
 """
 
 from __future__ import annotations
@@ -83,10 +84,10 @@ class SnapshotStyle:
       footprint_line_radius: radius of the capsules drawing the footprint rings.
       footprint_segments: capsules per ring.
       emission: emission of the decorations (0..1). With none (and no specular highlight) the scene's
-        headlight and sun make an upward-facing marker about 1.5x as bright as its palette colour, with
+        headlight and sun make an upward-facing marker ~1.4-1.5x as bright as its palette colour, with
         the palette's hue.
-      shadows: keep the scene's shadows (the robots' on the floor); off halves the time per frame
-        under Mesa's software renderer.
+      shadows: keep the scene's shadows (the robots' on the floor); off roughly halves the time per
+        frame under Mesa's software renderer (the 2048 px shadow map).
     """
 
     path_radius: float = 0.008
@@ -105,9 +106,11 @@ class SnapshotStyle:
                 raise ValueError(f"SnapshotStyle.{name}: expected a length > 0 (m), got {value!r}")
         r0, r1 = self.poi_radius_range
         if not (np.isfinite(r0) and np.isfinite(r1) and 0 < r0 <= r1):
-            raise ValueError(f"SnapshotStyle.poi_radius_range: expected 0 < r0 <= r1 (m), got {self.poi_radius_range!r}")
+            raise ValueError("SnapshotStyle.poi_radius_range: expected 0 < r0 <= r1 (m), "
+                             f"got {self.poi_radius_range!r}")
         if not (isinstance(self.footprint_segments, int) and self.footprint_segments >= 3):
-            raise ValueError(f"SnapshotStyle.footprint_segments: expected an integer >= 3, got {self.footprint_segments!r}")
+            raise ValueError("SnapshotStyle.footprint_segments: expected an integer >= 3, "
+                             f"got {self.footprint_segments!r}")
         if not 0 <= self.emission <= 1:
             raise ValueError(f"SnapshotStyle.emission: expected a number in [0, 1], got {self.emission!r}")
 
@@ -160,9 +163,10 @@ def _gl_renderer_string() -> str:
 class SnapshotRenderer:
     """Offscreen renders of the N-robot arena with paths, waypoints, points of interest and footprints.
 
-    One GL context and one compiled model for the renderer's lifetime; use it as a context manager
-    (or call ``close``) to free the context. Not thread-safe: the GL context is current on the thread
-    that renders.
+    One GL context and one compiled model (the arena of scene.xml with N quadrotors, composed like
+    ``world.Arena``'s) for the renderer's lifetime; use it as a context manager (or call ``close``) to
+    free the context. Creating it logs the GL_RENDERER string at INFO, once, and keeps it in
+    ``gl_renderer``. Not thread-safe: the GL context is current on the thread that renders.
 
     Args:
       n_robots: number of robots N >= 1.
@@ -324,8 +328,9 @@ class SnapshotRenderer:
             for a, b in zip(ring[:-1], ring[1:]):
                 self._connector(scene, a, b, style.footprint_line_radius, rgba)
         poi_rgba = _rgba(POI_COLOR)
+        radii = poi_radii(accumulation, radius_range=style.poi_radius_range)
         # centred on the floor: seen from above each point is a disc of its full radius
-        for point, radius in zip(self.frame.to_world(poi, z=0.0), poi_radii(accumulation, radius_range=style.poi_radius_range)):
+        for point, radius in zip(self.frame.to_world(poi, z=0.0), radii):
             self._sphere(scene, point, radius, poi_rgba)
 
     def _new_geom(self, scene: mujoco.MjvScene, kind: int, size, pos, rgba) -> mujoco.MjvGeom:
@@ -451,16 +456,37 @@ class RunSnapshots:
 
     def state(self, iteration: int) -> SnapshotState:
         """The state at path-shaping iteration ``iteration``: its waypoints and Z, and the robots at the
-        trajectory sample nearest the iteration's start time."""
-        k = int(np.flatnonzero(self.iteration == iteration)[0])
+        trajectory sample nearest the iteration's start time.
+
+        Raises:
+          RunDirectoryError: the iteration is not in paths.npz, or its waypoints or robot poses are not
+            finite numbers (a crashed flight: the message names the file and the time).
+        """
+        ks = np.flatnonzero(self.iteration == iteration)
+        if not len(ks):
+            raise RunDirectoryError(f"{self.path / 'paths.npz'}: no path-shaping iteration {iteration}; "
+                                    f"available: {self.available()}")
+        k = int(ks[0])
         sample = int(np.argmin(np.abs(self.trajectory_time - self.time[k])))
-        return SnapshotState(waypoints=self.waypoints[k], poi=self.poi, accumulation=self.accumulation[k],
-                             robot_positions=self.positions[sample], robot_quaternions=self.quaternions[sample])
+        state = SnapshotState(waypoints=self.waypoints[k], poi=self.poi, accumulation=self.accumulation[k],
+                              robot_positions=self.positions[sample], robot_quaternions=self.quaternions[sample])
+        if not (np.all(np.isfinite(state.waypoints)) and np.all(np.isfinite(state.poi))):
+            raise RunDirectoryError(f"{self.path / 'paths.npz'}: iteration {iteration} has non-finite waypoints "
+                                    "or points of interest")
+        if not (np.all(np.isfinite(state.robot_positions)) and np.all(np.isfinite(state.robot_quaternions))):
+            raise RunDirectoryError(f"{self.path / 'trajectory.npz'}: non-finite robot pose at t = "
+                                    f"{self.trajectory_time[sample]:.3f} s (iteration {iteration})")
+        return state
 
 
-def _load_npz(path: Path, shapes: dict[str, tuple]) -> dict[str, np.ndarray]:
-    """The arrays ``shapes`` names from ``path``, each of the given number of dimensions and finite
-    (None: any). Raises RunDirectoryError naming the file (and the key)."""
+def _load_npz(path: Path, shapes: dict[str, str], dims: dict[str, int]) -> dict[str, np.ndarray]:
+    """The arrays ``shapes`` names from the .npz file ``path``, as floats.
+
+    ``shapes`` maps each key to its shape, e.g. "k,N,n,2": digits are sizes, names are sizes that must
+    agree across arrays (bound in ``dims`` by the first array that has them, or beforehand). An empty
+    array stands for "no rows yet" (a run stopped early) whatever its shape. Raises RunDirectoryError
+    naming the file and the key.
+    """
     if not path.is_file():
         raise RunDirectoryError(f"{path}: file not found (is this a run directory?)")
     try:
@@ -468,12 +494,23 @@ def _load_npz(path: Path, shapes: dict[str, tuple]) -> dict[str, np.ndarray]:
             arrays = {key: np.asarray(npz[key]) for key in shapes if key in npz.files}
     except Exception as error:  # truncated or garbage files: zipfile, pickle and format errors
         raise RunDirectoryError(f"{path}: not a readable .npz file ({type(error).__name__}: {error})") from None
-    for key, ndim in shapes.items():
-        if key not in arrays:
-            raise RunDirectoryError(f"{path}: has no array {key!r}")
-        if arrays[key].ndim != ndim or not np.issubdtype(arrays[key].dtype, np.number):
-            raise RunDirectoryError(f"{path}: {key!r} should be a {ndim}-d numeric array, got {arrays[key].dtype} "
-                                    f"of shape {arrays[key].shape}")
+    missing = [key for key in shapes if key not in arrays]
+    if missing:
+        raise RunDirectoryError(f"{path}: has no array {missing[0]!r}")
+    # arrays with rows first: they fix the sizes the empty ones are given
+    for key in sorted(shapes, key=lambda key: arrays[key].size == 0):
+        names, array = shapes[key].split(","), arrays[key]
+        if array.size == 0 and array.ndim != len(names):
+            array = array.reshape([0] + [int(d) if d.isdigit() else dims.get(d, 0) for d in names[1:]])
+        wanted = "(" + ", ".join(d if d.isdigit() or d not in dims else f"{d}={dims[d]}" for d in names) + ")"
+        if not (np.issubdtype(array.dtype, np.number) and array.ndim == len(names)):
+            raise RunDirectoryError(f"{path}: {key!r} has {array.dtype} of shape {array.shape}, expected numbers "
+                                    f"of shape {wanted}")
+        for size, d in zip(array.shape, names):
+            if size != (int(d) if d.isdigit() else dims.setdefault(d, size)):
+                raise RunDirectoryError(f"{path}: {key!r} has shape {array.shape}, expected {wanted} "
+                                        f"(N = robots.count of scenario.toml)")
+        arrays[key] = array.astype(float)
     return arrays
 
 
@@ -497,34 +534,16 @@ def load_run(run_dir: os.PathLike) -> RunSnapshots:
     except scenarios.ScenarioError as error:
         raise RunDirectoryError(f"{toml}: {error}") from None
 
-    paths = _load_npz(path / "paths.npz", {"iteration": 1, "time": 1, "waypoints": 4, "accumulation": 2,
-                                           "poi": 2})
-    trajectory = _load_npz(path / "trajectory.npz", {"time": 1, "position": 3, "quaternion": 3})
-    n_robots, k, m = scenario.robots.count, len(paths["iteration"]), len(paths["poi"])
-    checks = [
-        ("paths.npz", "waypoints", paths["waypoints"].shape[:2] == (k, n_robots) and paths["waypoints"].shape[3] == 2,
-         f"(k={k}, N={n_robots}, n, 2)"),
-        ("paths.npz", "time", paths["time"].shape == (k,), f"(k={k},)"),
-        ("paths.npz", "accumulation", paths["accumulation"].shape == (k, m), f"(k={k}, m={m})"),
-        ("paths.npz", "poi", paths["poi"].shape[1:] == (2,), "(m, 2)"),
-        ("trajectory.npz", "position", trajectory["position"].shape == (len(trajectory["time"]), n_robots, 3),
-         f"(t={len(trajectory['time'])}, N={n_robots}, 3)"),
-        ("trajectory.npz", "quaternion", trajectory["quaternion"].shape == (len(trajectory["time"]), n_robots, 4),
-         f"(t={len(trajectory['time'])}, N={n_robots}, 4)"),
-    ]
-    arrays = {"paths.npz": paths, "trajectory.npz": trajectory}
-    for file, key, ok, wanted in checks:
-        if not ok:
-            raise RunDirectoryError(f"{path / file}: {key!r} has shape {arrays[file][key].shape}, expected {wanted} "
-                                    f"for the {n_robots} robots of scenario.toml")
-    if k and not len(trajectory["time"]):
+    dims = {"N": scenario.robots.count}
+    paths = _load_npz(path / "paths.npz", {"iteration": "k", "time": "k", "waypoints": "k,N,n,2",
+                                           "accumulation": "k,m", "poi": "m,2"}, dims)
+    trajectory = _load_npz(path / "trajectory.npz", {"time": "t", "position": "t,N,3", "quaternion": "t,N,4"}, dims)
+    if len(paths["iteration"]) and not len(trajectory["time"]):
         raise RunDirectoryError(f"{path / 'trajectory.npz'}: holds no samples, so the robots' poses are unknown")
     return RunSnapshots(path=path, scenario=scenario, iteration=paths["iteration"].astype(np.int64),
-                        time=paths["time"].astype(float), waypoints=paths["waypoints"].astype(float),
-                        accumulation=paths["accumulation"].astype(float), poi=paths["poi"].astype(float),
-                        trajectory_time=trajectory["time"].astype(float),
-                        positions=trajectory["position"].astype(float),
-                        quaternions=trajectory["quaternion"].astype(float))
+                        time=paths["time"], waypoints=paths["waypoints"], accumulation=paths["accumulation"],
+                        poi=paths["poi"], trajectory_time=trajectory["time"], positions=trajectory["position"],
+                        quaternions=trajectory["quaternion"])
 
 
 def select_iterations(run: RunSnapshots, iterations: Sequence[int] | None) -> list[int]:
@@ -563,10 +582,11 @@ def write_run_snapshots(run: RunSnapshots, *, iterations: Sequence[int] | None =
     if not chosen:
         log.warning("%s: no snapshot to render (paths.npz holds iterations %s)", run.path, run.available())
         return []
+    states = {iteration: run.state(iteration) for iteration in chosen}  # every state checked up front
     written = []
     with SnapshotRenderer.for_scenario(run.scenario, width=width, height=height) as renderer:
-        for iteration in chosen:
-            written += write_state_snapshots(renderer, run.path, iteration, run.state(iteration), cameras=cameras)
+        for iteration, state in states.items():
+            written += write_state_snapshots(renderer, run.path, iteration, state, cameras=cameras)
     return written
 
 
@@ -606,12 +626,22 @@ def _benchmark_state(n_robots: int = 2, n_waypoints: int = 44, grid: int = 10) -
                          robot_positions=positions, robot_quaternions=quaternions)
 
 
+def _median_ms(function, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        function()
+        times.append(1e3 * (time.perf_counter() - t0))
+    return median(times)
+
+
 def benchmark_render(*, sizes: Sequence[tuple[int, int]] = ((640, 480), (1280, 960)), repeats: int = 10) -> dict:
     """Time per snapshot (median over ``repeats`` renders per camera) at each (width, height) in ``sizes``.
 
     Figures: ``init_ms_WxH`` (model, GL context), ``snapshot_ms_WxH_<camera>`` (scene update,
-    decorations, render and read-back of one image), ``png_ms_WxH`` (PNG encoding and atomic write),
-    and ``gl_renderer``. A paper-sized state: 2 robots x 44 waypoints, 52 points of interest.
+    decorations, render and read-back of one image), ``snapshot_ms_WxH_top_no_shadows`` (the same with
+    ``SnapshotStyle(shadows=False)``), ``png_ms_WxH`` (PNG encoding and atomic write), and
+    ``gl_renderer``. A paper-sized state: 2 robots x 44 waypoints, 52 points of interest.
     """
     import tempfile
 
@@ -626,17 +656,14 @@ def benchmark_render(*, sizes: Sequence[tuple[int, int]] = ((640, 480), (1280, 9
             with renderer:
                 figures["gl_renderer"] = renderer.gl_renderer
                 for camera in CAMERAS:
-                    renderer.render_state(state, camera=camera)  # warm-up: first frame compiles shaders
-                    times = []
-                    for _ in range(repeats):
-                        t0 = time.perf_counter()
-                        image = renderer.render_state(state, camera=camera)
-                        times.append(1e3 * (time.perf_counter() - t0))
-                    figures[f"snapshot_ms_{tag}_{camera}"] = median(times)
-                png = []
-                for i in range(max(3, repeats // 2)):
-                    t0 = time.perf_counter()
-                    write_png(Path(tmp) / f"{tag}_{i}.png", image)
-                    png.append(1e3 * (time.perf_counter() - t0))
-                figures[f"png_ms_{tag}"] = median(png)
+                    renderer.render_state(state, camera=camera)  # warm-up: the first frame sets GL state up
+                    figures[f"snapshot_ms_{tag}_{camera}"] = _median_ms(
+                        lambda: renderer.render_state(state, camera=camera), repeats)
+                image = renderer.render_state(state)
+                figures[f"png_ms_{tag}"] = _median_ms(lambda: write_png(Path(tmp) / f"{tag}.png", image),
+                                                      max(3, repeats // 2))
+            with SnapshotRenderer(2, footprint_radius=0.126, width=width, height=height,
+                                  style=SnapshotStyle(shadows=False)) as plain:
+                plain.render_state(state)
+                figures[f"snapshot_ms_{tag}_top_no_shadows"] = _median_ms(lambda: plain.render_state(state), repeats)
     return figures

@@ -96,7 +96,8 @@ def render_run(run_dir: os.PathLike, *, iterations=None) -> list[Path]:
     try:
         columns = read_metrics(metrics_csv)
     except (OSError, ValueError, IndexError, UnicodeDecodeError) as error:  # empty, truncated or garbage
-        raise RunDirectoryError(f"{metrics_csv}: not a readable metrics table ({type(error).__name__}: {error})") from None
+        raise RunDirectoryError(
+            f"{metrics_csv}: not a readable metrics table ({type(error).__name__}: {error})") from None
     needed = [name for name in METRICS_COLUMNS[:3] + tuple(spec.metric for spec in FIGURES) if name not in columns]
     if needed:
         raise RunDirectoryError(f"{metrics_csv}: has no column {needed[0]!r}")

@@ -72,6 +72,12 @@ def test_controller_contract(kind, params):
     assert isinstance(stats, controllers.ControllerStats)
     assert stats.fallbacks == 0 and stats.non_finite_commands == 0
 
+    # A corrupted measurement never turns into a NaN command.
+    broken = dataclasses.replace(arena.state(0), body_rates=np.full(3, np.nan))
+    thrusts = controller.actuate(broken)
+    assert np.all(np.isfinite(thrusts)) and np.all(thrusts <= params.thrust_max)
+    assert controller.stats.non_finite_commands == 1
+
     # compute() is update() then actuate(): same command from the same starting point.
     controller.reset(arena.state(0))
     a = controller.compute(arena.state(0), target)

@@ -49,7 +49,7 @@ def test_nmpc_hover_holds_within_1cm(params):
 def test_nmpc_tracks_a_1m_per_s_circle_within_3cm_rms(params):
     arena = Arena(1, initial_positions=[CENTER + [RADIUS, 0, 0]])
     controller = NMPCController(params)
-    log = fly(arena, controller, circle_reference(center=CENTER, radius=RADIUS, speed=SPEED), 1.6 * LAP)
+    log = fly(arena, controller, circle_reference(center=CENTER, radius=RADIUS, speed=SPEED), 2.0 * LAP)
     rms = log.rms(after=LAP)
     print(f"circle r=0.5 m at 1 m/s: RMS after the first lap {1e3 * rms:.2f} mm, "
           f"solve median {log.stats.solve_time_median_ms:.2f} ms")

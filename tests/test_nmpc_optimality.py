@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from controllers.model import NX, hover_linearisation
+from controllers.model import discrete_step, hover_linearisation
 from controllers.nmpc import NMPCConfig, build_problem, stage_references
 from controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem
 from controllers.sim import circle_reference
@@ -28,8 +28,6 @@ def lqr_problem(params):
     nx, nu = b.shape
     x, u, y = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("y", nx + nu)
     ode = ca.Function("linear_ode", [x, u], [ca.mtimes(a, x) + ca.mtimes(b, u)])
-    from controllers.model import discrete_step
-
     step = discrete_step(ode, CONFIG.dt)
     jac = ca.Function("step_jacobians", [x, u], [ca.jacobian(step(x, u), x), ca.jacobian(step(x, u), u)])
     a_d, b_d = (np.array(m) for m in jac(np.zeros(nx), np.zeros(nu)))  # RK4 of a linear ODE is linear

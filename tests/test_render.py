@@ -15,11 +15,12 @@ import mujoco
 import numpy as np
 import pytest
 from matplotlib.colors import rgb_to_hsv
+from matplotlib.path import Path as MplPath
 from PIL import Image
 from scipy import ndimage
 
 from mjtestbed import cli, render
-from mjtestbed.recording import POI_COLOR, ROBOT_COLORS
+from mjtestbed.recording import POI_COLOR, ROBOT_COLORS, poi_radii
 from mjtestbed.render import CAMERAS, SnapshotRenderer, SnapshotState
 from mjtestbed.rundir import RunDirectoryError
 
@@ -47,22 +48,40 @@ def run(run_dir):
 
 
 @pytest.fixture(scope="module")
-def renderer(run):
-    with SnapshotRenderer.for_scenario(run.scenario) as snapshot_renderer:
-        yield snapshot_renderer
+def renderers(run):
+    """renderers(size) -> the module's renderer of that (width, height), built on first use."""
+    built = {}
+
+    def get(size=SIZE) -> SnapshotRenderer:
+        if size not in built:
+            built[size] = SnapshotRenderer.for_scenario(run.scenario, width=size[0], height=size[1])
+        return built[size]
+
+    yield get
+    for snapshot_renderer in built.values():
+        snapshot_renderer.close()
 
 
 @pytest.fixture(scope="module")
-def rendered(run, renderer):
-    """rendered(iteration, camera) -> the image of the run's state, rendered once per module."""
+def renderer(renderers):
+    return renderers(SIZE)
+
+
+@pytest.fixture(scope="module")
+def rendered(run, renderers):
+    """rendered(iteration, camera, size) -> the image of the run's state, rendered once per module."""
     cache = {}
 
-    def get(iteration: int, camera: str = "top") -> np.ndarray:
-        if (iteration, camera) not in cache:
-            cache[iteration, camera] = renderer.render_state(run.state(iteration), camera=camera)
-        return cache[iteration, camera]
+    def get(iteration: int, camera: str = "top", size=SIZE) -> np.ndarray:
+        if (iteration, camera, size) not in cache:
+            cache[iteration, camera, size] = renderers(size).render_state(run.state(iteration), camera=camera)
+        return cache[iteration, camera, size]
 
     return get
+
+
+# Far waypoints and thin lines in the perspective view need the default snapshot size to be resolved.
+VIEWS = [("top", SIZE), ("perspective", (640, 480))]
 
 
 # -- helpers ---------------------------------------------------------------------------------------
@@ -71,37 +90,33 @@ def _hue(rgb) -> float:
     return float(rgb_to_hsv(np.asarray(rgb, dtype=float) / 255.0)[0])
 
 
-def _hue_class(image: np.ndarray, hue: float, *, tolerance: float = 0.05) -> np.ndarray:
+def hsv_of(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) hue, saturation, value in [0, 1] of an (H, W, 3) uint8 image."""
+    return rgb_to_hsv(image / 255.0)
+
+
+def _hue_class(hsv: np.ndarray, hue: float, *, tolerance: float = 0.05) -> np.ndarray:
     """(H, W) bool: saturated, not dark pixels within ``tolerance`` (circular) of ``hue``."""
-    hsv = rgb_to_hsv(image / 255.0)
     distance = np.abs((hsv[..., 0] - hue + 0.5) % 1.0 - 0.5)
     return (distance < tolerance) & (hsv[..., 1] > 0.45) & (hsv[..., 2] > 0.3)
 
 
-def is_green(image):
-    return _hue_class(image, _hue(POI_COLOR), tolerance=0.07)
+def is_green(hsv):
+    return _hue_class(hsv, _hue(POI_COLOR), tolerance=0.07)
 
 
-def is_robot(image, r):
-    return _hue_class(image, _hue(ROBOT_COLORS[r]))
+def is_robot(hsv, r):
+    return _hue_class(hsv, _hue(ROBOT_COLORS[r]))
 
 
-def is_dark(image):
-    return image.max(axis=-1) < 50  # the floor is >= ~100 in every channel, black geoms ~30
+def is_dark(hsv):
+    return hsv[..., 2] < 50 / 255  # the floor is >= ~100 in every channel, black geoms ~30
 
 
 def pixel_index(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(rows, columns) of the pixels nearest (k, 2) (column, row) projections."""
     ij = np.rint(pixels).astype(int)
     return ij[:, 1], ij[:, 0]
-
-
-def segment_distance(points: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """(k,) distance from each of (k, 2) points to the nearest of the (s, 2) -> (s, 2) segments."""
-    d = ends - starts
-    t = np.einsum("ksj,sj->ks", points[:, None] - starts[None], d) / np.maximum((d * d).sum(-1), 1e-12)
-    nearest = starts[None] + np.clip(t, 0, 1)[..., None] * d[None]
-    return np.linalg.norm(points[:, None] - nearest, axis=-1).min(axis=1)
 
 
 def closed_segments(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -115,30 +130,58 @@ def pixels_per_metre(renderer: SnapshotRenderer, z: float) -> float:
     return float(np.linalg.norm(b - a) / 0.1)
 
 
+def distance_map(shape: tuple[int, int], lines=(), discs=()) -> np.ndarray:
+    """(H, W) distance in pixels from each pixel to the nearest closed polyline in ``lines`` (each (n, 2)
+    pixels) or filled disc in ``discs`` ((centre (2,), radius) pairs); inf where there is none. Both are
+    rasterised (lines at 1/4 px steps), so distances are good to ~0.5 px."""
+    marks = np.zeros(shape, dtype=bool)
+    points = [np.zeros((0, 2))]
+    for line in lines:
+        for a, b in zip(*closed_segments(line)):
+            points.append(a + np.linspace(0, 1, int(4 * np.linalg.norm(b - a)) + 2)[:, None] * (b - a))
+    for centre, radius in discs:
+        reach = int(np.ceil(max(radius, 0.0)))
+        offsets = np.stack(np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1)), -1).reshape(-1, 2)
+        offsets = offsets[np.hypot(*offsets.T) <= max(radius, 0.5)]
+        points.append(np.rint(centre) + offsets)
+    rows, columns = pixel_index(np.concatenate(points))
+    inside = (rows >= 0) & (rows < shape[0]) & (columns >= 0) & (columns < shape[1])
+    marks[rows[inside], columns[inside]] = True
+    return ndimage.distance_transform_edt(~marks) if marks.any() else np.full(shape, np.inf)
+
+
 @dataclasses.dataclass(frozen=True)
 class Layout:
     """Where a snapshot's decorations land in one camera's image, pixels (column, row)."""
 
+    shape: tuple  # (H, W) of the image
     paths: list  # per robot (n, 2): its waypoints, at flight altitude
     rings: list  # per robot (k, 2): points along its footprint ring on the floor
     robots: np.ndarray  # (N, 2) robot CoMs
     robot_radius: np.ndarray  # (N,) how far each robot's body reaches in the image
     under_robots: np.ndarray  # (N, 2) the floor points under them (ring centres, shadows)
     poi: np.ndarray  # (m, 2)
+    poi_radius: np.ndarray  # (m,) each point of interest's sphere radius in the image
 
-    def clear_of(self, points: np.ndarray, *, paths=None, robots=None, rings=None, poi=None,
-                 shadows=None) -> np.ndarray:
-        """(k,) bool: points farther than the given margins (pixels; None: ignore) from every path
-        (segments and waypoints), robot body, footprint ring, point of interest and robot shadow."""
-        ok = np.ones(len(points), dtype=bool)
-        for margin, polylines in ((paths, self.paths), (rings, self.rings)):
+    def clear(self, *, paths=None, robots=None, rings=None, poi=None, shadows=None) -> np.ndarray:
+        """(H, W) bool: pixels farther than the given margins (pixels; None: ignore) from every path
+        (segments and waypoints), robot body, footprint ring, point-of-interest sphere and robot shadow."""
+        ok = np.ones(self.shape, dtype=bool)
+        for margin, lines in ((paths, self.paths), (rings, self.rings)):
             if margin is not None:
-                for line in polylines:
-                    ok &= segment_distance(points, *closed_segments(line)) > margin
-        for margin, centres, extra in ((robots, self.robots, self.robot_radius), (poi, self.poi, 0.0),
+                ok &= distance_map(self.shape, lines=lines) > margin
+        for margin, centres, radii in ((robots, self.robots, self.robot_radius), (poi, self.poi, self.poi_radius),
                                        (shadows, self.under_robots, self.robot_radius)):
             if margin is not None:
-                ok &= np.all(np.linalg.norm(points[:, None] - centres[None], axis=-1) > extra + margin, axis=1)
+                ok &= distance_map(self.shape, discs=zip(centres, radii)) > margin
+        return ok
+
+    def clear_of(self, points: np.ndarray, **margins) -> np.ndarray:
+        """(k,) bool: ``clear(**margins)`` at the (k, 2) pixels (False outside the image)."""
+        rows, columns = pixel_index(points)
+        inside = (rows >= 0) & (rows < self.shape[0]) & (columns >= 0) & (columns < self.shape[1])
+        ok = np.zeros(len(points), dtype=bool)
+        ok[inside] = self.clear(**margins)[rows[inside], columns[inside]]
         return ok
 
 
@@ -152,9 +195,13 @@ def layout(renderer: SnapshotRenderer, state: SnapshotState, camera: str) -> Lay
     # a quadrotor with its rotor discs reaches ~0.06 m from its centre; 0.08 m for its ring of pixels
     reach = state.robot_positions[:, None] + 0.08 * np.concatenate([np.eye(3), -np.eye(3)])[None]
     radius = np.linalg.norm(project(reach) - robots[:, None], axis=-1).max(axis=1)
-    return Layout(paths=[project(frame.to_world(w)) for w in state.waypoints],
+    poi = frame.to_world(state.poi, z=0.0)
+    poi_px = project(poi)
+    sizes = poi_radii(state.accumulation, radius_range=renderer.style.poi_radius_range)
+    poi_radius = np.linalg.norm(project(poi + sizes[:, None] * [1.0, 0.0, 0.0]) - poi_px, axis=1)
+    return Layout(shape=(renderer.height, renderer.width), paths=[project(frame.to_world(w)) for w in state.waypoints],
                   rings=[project(centre + circle) for centre in floor], robots=robots, robot_radius=radius,
-                  under_robots=project(floor), poi=project(frame.to_world(state.poi, z=0.0)))
+                  under_robots=project(floor), poi=poi_px, poi_radius=poi_radius)
 
 
 def far_away_state(run, *, poi=None, accumulation=None, waypoints=None, positions=None, quaternions=None):
@@ -170,6 +217,14 @@ def far_away_state(run, *, poi=None, accumulation=None, waypoints=None, position
         robot_quaternions=np.tile(IDENTITY, (n, 1)) if quaternions is None else quaternions)
 
 
+def over_floor(renderer: SnapshotRenderer, pixels: np.ndarray, camera: str) -> np.ndarray:
+    """(k,) bool: the (k, 2) pixels lie inside the floor plane's outline in the image."""
+    floor = renderer.model.geom("floor")
+    (cx, cy, _), (hx, hy, _) = floor.pos, floor.size
+    corners = np.array([[cx - hx, cy - hy, 0], [cx + hx, cy - hy, 0], [cx + hx, cy + hy, 0], [cx - hx, cy + hy, 0]])
+    return MplPath(renderer.project(corners, camera=camera)).contains_points(pixels)
+
+
 def blob_centroids(mask: np.ndarray) -> np.ndarray:
     """(k, 2) (column, row) centroids of the connected components of ``mask``."""
     labels, count = ndimage.label(mask)
@@ -179,17 +234,23 @@ def blob_centroids(mask: np.ndarray) -> np.ndarray:
 # -- the camera projection -------------------------------------------------------------------------
 
 @pytest.mark.parametrize("camera", CAMERAS)
-def test_projection_agrees_with_mujocos_gl_camera(run, renderer, camera):
-    """project() (from cam_xpos, cam_xmat, fovy) against the OpenGL camera mjv_updateScene built."""
-    renderer.render_state(far_away_state(run), camera=camera)
+def test_projection_matches_mujocos_camera_and_rendered_spheres(run, renderer, camera):
+    """project() (from cam_xpos, cam_xmat, fovy) against the OpenGL camera mjv_updateScene built, and
+    against known geoms: each robot's path collapsed onto one spot is a black sphere at flight altitude,
+    lone points of interest are green spheres on the floor; their blobs sit where project() says."""
+    spots = np.array([[0.3, 0.4], [0.7, 0.6]])
+    offsets = np.array([[0.0, 0.0], [1e-4, 0.0], [0.0, 1e-4]])
+    poi = np.array([[0.5, 0.5], [0.2, 0.75], [0.85, 0.3]])
+    state = far_away_state(run, waypoints=spots[:, None] + offsets[None], poi=poi, accumulation=np.ones(3))
+    hsv = hsv_of(renderer.render_state(state, camera=camera))
+
     scene = renderer.scene
-    gl = mujoco.mjv_averageCamera(scene.camera[0], scene.camera[1])  # the mono camera
+    gl = mujoco.mjv_averageCamera(scene.camera[0], scene.camera[1])  # the mono camera of the two eyes
     forward, up = np.array(gl.forward, dtype=float), np.array(gl.up, dtype=float)
-    right = np.cross(forward, up)
     points = np.random.default_rng(1).uniform([0, 0, 0], [2, 2, 1.2], size=(50, 3))
-    rel = points - np.array(gl.pos, dtype=float)
-    depth, x, y = rel @ forward, rel @ right, rel @ up
-    # glFrustum(center -+ halfwidth, bottom, top, near): halfwidth matches the image's aspect ratio
+    relative = points - np.array(gl.pos, dtype=float)
+    depth, x, y = relative @ forward, relative @ np.cross(forward, up), relative @ up
+    # glFrustum(center -+ half width, bottom, top, near), the half width matching the image's aspect
     near, bottom, top = gl.frustum_near, gl.frustum_bottom, gl.frustum_top
     half_width = 0.5 * (top - bottom) * renderer.width / renderer.height
     ndc_x = (near * x / depth - gl.frustum_center) / half_width
@@ -197,21 +258,10 @@ def test_projection_agrees_with_mujocos_gl_camera(run, renderer, camera):
     expected = np.column_stack([(ndc_x + 1) / 2 * renderer.width - 0.5, (1 - ndc_y) / 2 * renderer.height - 0.5])
     np.testing.assert_allclose(renderer.project(points, camera=camera), expected, atol=1e-3)
 
-
-@pytest.mark.parametrize("camera", CAMERAS)
-def test_projection_lands_on_rendered_spheres(run, renderer, camera):
-    """Known geoms: each robot's path collapsed onto one spot is a black sphere at flight altitude, and
-    lone points of interest are green spheres on the floor; their blobs sit where project() says."""
-    spots = np.array([[0.3, 0.4], [0.7, 0.6]])
-    offsets = np.array([[0.0, 0.0], [1e-4, 0.0], [0.0, 1e-4]])
-    poi = np.array([[0.5, 0.5], [0.2, 0.75], [0.85, 0.3]])
-    state = far_away_state(run, waypoints=spots[:, None] + offsets[None], poi=poi, accumulation=np.ones(3))
-    image = renderer.render_state(state, camera=camera)
     frame = renderer.frame
-
-    for points, mask, tolerance in ((frame.to_world(spots), is_dark(image), 0.5),
+    for points, mask, tolerance in ((frame.to_world(spots), is_dark(hsv), 0.5),
                                     # half-buried spheres: off-axis the visible cap's centroid moves ~0.5 px
-                                    (frame.to_world(poi, z=0.0), is_green(image), 1.0)):
+                                    (frame.to_world(poi, z=0.0), is_green(hsv), 1.0)):
         centroids = blob_centroids(mask)
         projected = renderer.project(points, camera=camera)
         nearest = np.linalg.norm(projected[:, None] - centroids[None], axis=-1).min(axis=1)
@@ -220,59 +270,66 @@ def test_projection_lands_on_rendered_spheres(run, renderer, camera):
 
 # -- what is drawn, in which colour ----------------------------------------------------------------
 
-@pytest.mark.parametrize("camera", CAMERAS)
-def test_waypoints_dark_and_points_of_interest_green(run, renderer, rendered, camera):
-    state = run.state(20)
-    image = rendered(20, camera)
+@pytest.mark.parametrize("camera, size", VIEWS)
+def test_waypoints_dark_and_points_of_interest_green(run, renderers, rendered, camera, size):
+    state, renderer = run.state(20), renderers(size)
+    image = rendered(20, camera, size)
+    hsv = hsv_of(image)
     where = layout(renderer, state, camera)
+    k = size[0] / SIZE[0]  # margins in pixels grow with the image
 
     waypoints = np.concatenate(where.paths)
     world = renderer.frame.to_world(np.concatenate(state.waypoints))
-    # spheres at least 3 px across (far ones in the perspective view are blurred into the path line)
+    # spheres at least 3 px across, seen against the floor (the far sky is dark too); the robots fly
+    # on their paths, above them
     radius_px = np.linalg.norm(renderer.project(world + [renderer.style.waypoint_radius, 0, 0], camera=camera)
                                - waypoints, axis=1)
-    visible = where.clear_of(waypoints, robots=1) & (radius_px >= 1.5)  # robots fly on the paths, above
+    visible = where.clear_of(waypoints, robots=1) & (radius_px >= 1.5) & over_floor(renderer, waypoints, camera)
     assert visible.sum() > 0.5 * len(waypoints)
-    assert np.all(is_dark(image)[pixel_index(waypoints[visible])])
+    # the darkest pixel within 1 px: a sphere a few px across can have its centre pixel half path line
+    darkest = ndimage.minimum_filter(image.max(axis=-1), size=3)
+    assert np.all(darkest[pixel_index(waypoints[visible])] < 50)
 
     # points of interest that no path, waypoint, robot or ring covers in this view
-    clear = where.clear_of(where.poi, paths=4, robots=2, rings=3)
+    clear = where.clear_of(where.poi, paths=4 * k, robots=2 * k, rings=3 * k)
     assert clear.sum() >= 10, clear.sum()
-    assert np.all(is_green(image)[pixel_index(where.poi[clear])])
+    assert np.all(is_green(hsv)[pixel_index(where.poi[clear])])
     # and no green on the path lines themselves, though they cross points of interest
     midpoints = np.concatenate([(a + b) / 2 for a, b in (closed_segments(p) for p in where.paths)])
-    assert not np.any(is_green(image)[pixel_index(midpoints[where.clear_of(midpoints, robots=1)])])
+    assert not np.any(is_green(hsv)[pixel_index(midpoints[where.clear_of(midpoints, robots=1)])])
 
 
-@pytest.mark.parametrize("camera", CAMERAS)
-def test_paths_and_footprint_rings_in_robot_colours(run, renderer, rendered, camera):
+@pytest.mark.parametrize("camera, size", VIEWS)
+def test_paths_and_footprint_rings_in_robot_colours(run, renderers, rendered, camera, size):
     """Robot r's path (between its waypoints) and footprint ring are drawn in robot r's colour."""
-    state = run.state(20)
-    image = rendered(20, camera)
+    state, renderer = run.state(20), renderers(size)
+    hsv = hsv_of(rendered(20, camera, size))
     where = layout(renderer, state, camera)
-    for r in range(run.scenario.robots.count):
-        others = [q for q in range(run.scenario.robots.count) if q != r]
-        own, foreign = is_robot(image, r), np.any([is_robot(image, q) for q in others], axis=0)
-        # everything of the other robots, and all points of interest, are obstacles here
+    k = size[0] / SIZE[0]  # margins in pixels grow with the image
+    n_robots = run.scenario.robots.count
+    colours = [is_robot(hsv, r) for r in range(n_robots)]
+    for r in range(n_robots):
+        others = [q for q in range(n_robots) if q != r]
+        own, foreign = colours[r], np.any([colours[q] for q in others], axis=0)
+        # the other robots' paths and rings, every robot and every point of interest are in the way
         obstacles = dataclasses.replace(where, paths=[where.paths[q] for q in others],
-                                        rings=[where.rings[q] for q in others])
+                                        rings=[where.rings[q] for q in others]).clear(
+            paths=4 * k, robots=2 * k, rings=4 * k, poi=2 * k)
         starts, ends = closed_segments(where.paths[r])
-        long_enough = np.linalg.norm(ends - starts, axis=1) > 8  # the path shows between the spheres
+        long_enough = np.linalg.norm(ends - starts, axis=1) > 8 * k  # the path shows between the spheres
         mids = ((starts + ends) / 2)[long_enough]
-        mids = mids[obstacles.clear_of(mids, paths=4, robots=2, rings=4, poi=8)]
+        mids = mids[obstacles[pixel_index(mids)]]
         assert len(mids) >= 10
         rows, columns = pixel_index(mids)
         assert own[rows, columns].mean() > 0.9
         assert not np.any(foreign[rows, columns])
 
         ring = where.rings[r]
-        ring = ring[obstacles.clear_of(ring, paths=4, robots=2, rings=4, poi=8)
-                    & dataclasses.replace(where, rings=[]).clear_of(ring, paths=4, robots=2)]
-        assert len(ring) >= 60
-        # the ring is ~1.5 px wide here: some pixel of its 3 x 3 neighbourhood is robot r's colour
+        ring = ring[obstacles[pixel_index(ring)] & where.clear_of(ring, paths=4 * k)]  # its own path crosses it
+        assert len(ring) >= 40, len(ring)  # of 180
+        # the ring is ~1.5 px wide at 320 x 240: some pixel of its 3 x 3 neighbourhood is robot r's colour
         rows, columns = pixel_index(ring)
-        hood = ndimage.maximum_filter(own, size=3)
-        assert hood[rows, columns].mean() > 0.95
+        assert ndimage.maximum_filter(own, size=3)[rows, columns].mean() > 0.95
         assert not np.any(foreign[rows, columns])
 
 
@@ -280,19 +337,18 @@ def test_footprint_ring_has_the_consuming_radius(run, renderer, rendered):
     """Top view (image plane parallel to the floor): robot r's ring pixels lie on a circle around the
     point under the robot, of radius consume_radius * scale metres, all the way round."""
     state = run.state(20)
-    image = rendered(20, "top")
+    hsv = hsv_of(rendered(20, "top"))
     where = layout(renderer, state, "top")
     assert renderer.footprint_radius_m == pytest.approx(run.scenario.sensor.consume_radius * run.scenario.world.scale)
     ring_px = renderer.footprint_radius_m * pixels_per_metre(renderer, 0.0)
-    rows, columns = np.indices(image.shape[:2])
-    pixels = np.column_stack([columns.ravel(), rows.ravel()]).astype(float)
+    rows, columns = np.indices(hsv.shape[:2])
     for r, centre in enumerate(where.under_robots):
-        radius = np.linalg.norm(pixels - centre, axis=1)
-        band = (np.abs(radius - ring_px) < 0.3 * ring_px) & is_robot(image, r).ravel()
-        band &= segment_distance(pixels, *closed_segments(where.paths[r])) > 4  # its own path crosses it
+        radius = np.hypot(columns - centre[0], rows - centre[1])
+        band = (np.abs(radius - ring_px) < 0.3 * ring_px) & is_robot(hsv, r)
+        band &= distance_map(where.shape, lines=[where.paths[r]]) > 4  # its own path crosses it
         assert band.sum() > 30
         assert np.median(radius[band]) == pytest.approx(ring_px, abs=0.75)
-        angles = np.arctan2(pixels[band, 1] - centre[1], pixels[band, 0] - centre[0])
+        angles = np.arctan2(rows[band] - centre[1], columns[band] - centre[0])
         sectors = np.unique(np.floor((angles + np.pi) / (2 * np.pi) * 36).astype(int)).size
         assert sectors >= 24, sectors  # most of the circle; the path and the robot hide the rest
 
@@ -300,49 +356,49 @@ def test_footprint_ring_has_the_consuming_radius(run, renderer, rendered):
 def test_green_blobs_match_points_of_interest_ordered_by_z(run, renderer):
     """The run's points of interest with iteration 20's Z, paths and robots moved out of view: one green
     blob per point, at the point, and larger blobs for larger Z."""
-    k = int(np.flatnonzero(run.iteration == 20)[0])
-    z = run.accumulation[k]
+    z = run.state(20).accumulation
     assert np.ptp(z) > 0
-    state = far_away_state(run, poi=run.poi, accumulation=z)
-    image = renderer.render_state(state, camera="top")
+    image = renderer.render_state(far_away_state(run, poi=run.poi, accumulation=z), camera="top")
 
-    labels, count = ndimage.label(is_green(image))
+    labels, count = ndimage.label(is_green(hsv_of(image)))
     assert count == len(run.poi)
     centres = renderer.project(renderer.frame.to_world(run.poi, z=0.0))
     at_centres = labels[pixel_index(centres)]
     assert np.all(at_centres > 0) and len(np.unique(at_centres)) == len(run.poi)
     areas = ndimage.sum_labels(np.ones_like(labels), labels, at_centres)
 
-    # radius step between two points, px: blobs whose radii differ by >= 1 px must be ordered like Z
+    # the documented mapping, in pixels: blobs whose radii differ by >= 1 px are ordered like Z
     r0, r1 = renderer.style.poi_radius_range
     radius_px = (r0 + (r1 - r0) * np.clip(z, 0, None) / z.max()) * pixels_per_metre(renderer, 0.0)
     apart = radius_px[:, None] - radius_px[None, :] >= 1.0
     assert apart.sum() > 100
     assert np.all((areas[:, None] > areas[None, :])[apart])
-    # equal Z, equal size (within a pixel of radius)
+    # equal Z, equal size (within a pixel of radius); Z = 0 still shows (r0 is 1.7 px here)
     same = np.isclose(z[:, None], z[None, :])
     equivalent_radius = np.sqrt(areas / np.pi)
     assert np.all(np.abs(equivalent_radius[:, None] - equivalent_radius[None, :])[same] < 1.0)
+    assert np.all(areas >= 4)
 
 
 def test_robots_drawn_at_their_poses_in_their_colours(run, renderer):
     positions = np.array([[0.6, 1.4, 1.0], [1.4, 0.6, 1.0]])
     level = far_away_state(run, positions=positions)
     half = np.sqrt(0.5)
-    rolled = dataclasses.replace(level, robot_quaternions=np.array([[half, half, 0, 0], IDENTITY]))  # robot 0 on its side
+    # robot 0 rolled onto its side, robot 1 level
+    rolled = dataclasses.replace(level, robot_quaternions=np.array([[half, half, 0, 0], IDENTITY]))
     projected = renderer.project(positions)
     rows, columns = np.indices((renderer.height, renderer.width))
     near = [np.hypot(columns - c, rows - r) < 15 for c, r in projected]
 
-    image = renderer.render_state(level)
+    hsv = hsv_of(renderer.render_state(level))
     areas = []
     for r in range(2):
-        own = is_robot(image, r) & near[r]
+        own = is_robot(hsv, r) & near[r]
         assert own.sum() >= 20
         assert np.allclose(ndimage.center_of_mass(own)[::-1], projected[r], atol=1.0)
-        assert not np.any(is_robot(image, 1 - r) & near[r])  # the robots are told apart by colour
+        assert not np.any(is_robot(hsv, 1 - r) & near[r])  # the robots are told apart by colour
         areas.append(own.sum())
-    tilted = renderer.render_state(rolled)
+    tilted = hsv_of(renderer.render_state(rolled))
     assert (is_robot(tilted, 0) & near[0]).sum() < 0.5 * areas[0]  # seen edge-on from above
     assert (is_robot(tilted, 1) & near[1]).sum() == areas[1]
 
@@ -355,43 +411,25 @@ def test_iteration_20_differs_from_0_where_the_paths_moved(run, renderer, render
     # where a waypoint of one iteration lies clear of everything drawn in the other, the image changed
     for here, there in ((at20, at0), (at0, at20)):
         points = np.concatenate(here.paths)
-        clear = there.clear_of(points, paths=5, robots=3, rings=4, poi=8, shadows=3) & here.clear_of(points, robots=1)
+        clear = there.clear_of(points, paths=5, robots=3, rings=4, poi=2, shadows=3) & here.clear_of(points, robots=1)
         assert clear.sum() >= 10
         assert np.all(changed[pixel_index(points[clear])])
 
     # ... and little changed anywhere else: away from both iterations' paths, robots, rings, robot
     # shadows and points of interest (whose Z, hence size, changed too)
-    rows, columns = np.indices(changed.shape)
-    pixels = np.column_stack([columns.ravel(), rows.ravel()]).astype(float)
-    poi_px = renderer.style.poi_radius_range[1] * pixels_per_metre(renderer, 0.0) + 2
-    elsewhere = np.ones(len(pixels), dtype=bool)
-    for where in (at0, at20):
-        elsewhere &= where.clear_of(pixels, paths=4, robots=3, rings=3, poi=poi_px, shadows=3)
+    elsewhere = (at0.clear(paths=4, robots=3, rings=3, poi=2, shadows=3)
+                 & at20.clear(paths=4, robots=3, rings=3, poi=2, shadows=3))
     assert elsewhere.mean() > 0.4
-    assert changed.ravel()[elsewhere].mean() < 0.002
-    assert changed.ravel()[~elsewhere].mean() > 0.05
+    assert changed[elsewhere].mean() < 0.002
+    assert changed[~elsewhere].mean() > 0.05
 
 
-def test_same_state_renders_bit_identical(run, rendered):
+def test_same_state_renders_bit_identical(run, renderer, rendered):
+    """Again after another state (nothing of it stays in the scene); the render command's PNG, from
+    another renderer, is compared in test_render_command_writes_the_snapshots."""
     first = rendered(20)
-    rendered(0)  # another state in between: nothing of it may stay in the scene
-    with SnapshotRenderer.for_scenario(run.scenario) as fresh:
-        again = fresh.render_state(run.state(20))
-        assert np.array_equal(again, first)
-        assert np.array_equal(fresh.render_state(run.state(20)), first)
     assert not np.array_equal(rendered(0), first)
-
-
-def test_gl_renderer_is_logged_once(caplog):
-    with caplog.at_level(logging.INFO, logger="mjtestbed.render"):
-        with SnapshotRenderer(1, footprint_radius=0.1, width=32, height=24) as snapshot_renderer:
-            image = snapshot_renderer.render(waypoints=np.zeros((1, 2, 2)), poi=np.zeros((1, 2)),
-                                             accumulation=np.zeros(1), robot_positions=np.array([[0.0, 0.0, 1.0]]),
-                                             robot_quaternions=IDENTITY[None])
-    assert image.shape == (24, 32, 3) and image.dtype == np.uint8
-    assert isinstance(snapshot_renderer.gl_renderer, str) and snapshot_renderer.gl_renderer.strip()
-    messages = [record.getMessage() for record in caplog.records if "GL_RENDERER" in record.getMessage()]
-    assert len(messages) == 1 and snapshot_renderer.gl_renderer in messages[0]
+    assert np.array_equal(renderer.render_state(run.state(20)), first)
 
 
 def test_render_rejects_bad_state(run, renderer):
@@ -408,14 +446,22 @@ def test_render_rejects_bad_state(run, renderer):
 
 # -- run directories and the CLI -------------------------------------------------------------------
 
-def test_render_command_writes_the_snapshots(run_dir, rendered, capsys):
-    assert cli.main(["render", str(run_dir)]) == 0
+@pytest.mark.slow
+def test_render_command_writes_the_snapshots_and_logs_the_gl_renderer(run_dir, renderer, rendered, caplog):
+    with caplog.at_level(logging.INFO, logger="mjtestbed.render"):
+        assert cli.main(["render", str(run_dir)]) == 0
+    # one renderer for all four snapshots, its GL_RENDERER logged once
+    logged = [record.getMessage() for record in caplog.records if "GL_RENDERER" in record.getMessage()]
+    assert isinstance(renderer.gl_renderer, str) and renderer.gl_renderer.strip()
+    assert len(logged) == 1 and renderer.gl_renderer in logged[0]
+
     snapshots = sorted(p.name for p in (run_dir / "snapshots").iterdir())
     assert snapshots == [f"shaping_iter_{k:04d}_{c}.png" for k in (0, 20) for c in sorted(CAMERAS)]
-    # what the command wrote is the render of the state at that iteration, pixel for pixel
+    # what the command wrote is the render of the state at that iteration, pixel for pixel, though
+    # another renderer (GL context) drew it
     written = np.asarray(Image.open(run_dir / "snapshots" / "shaping_iter_0020_top.png").convert("RGB"))
-    assert np.array_equal(written, rendered(20))
     assert written.shape == (SIZE[1], SIZE[0], 3)
+    assert np.array_equal(written, rendered(20))
     assert len(list((run_dir / "figures").glob("fig*.png"))) == 8
 
 
@@ -484,8 +530,32 @@ def test_render_command_names_a_missing_iteration(run_dir, tmp_path, capsys):
     assert not (target / "snapshots").exists()  # nothing written, not even iteration 0
 
 
+def test_run_stopped_before_path_shaping_has_no_snapshots(run_dir, tmp_path):
+    """paths.npz and trajectory.npz as an early interrupt leaves them (no rows yet): nothing to render,
+    not an error."""
+    import io
+
+    with np.load(run_dir / "paths.npz") as npz:
+        poi, phi = npz["poi"], npz["phi"]
+    files = {}
+    for name, arrays in (("paths.npz", dict(iteration=np.zeros(0, np.int64), time=np.zeros(0), waypoints=np.zeros(0),
+                                            accumulation=np.zeros(0), poi=poi, phi=phi)),
+                         ("trajectory.npz", dict(time=np.zeros(0), position=np.zeros(0), reference=np.zeros(0),
+                                                 quaternion=np.zeros(0)))):
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        files[name] = buffer.getvalue()
+    target = _copy_run(run_dir, tmp_path / "run", replace=files)
+    assert render.load_run(target).waypoints.shape == (0, 2, 0, 2)
+    assert render.render_snapshots(target) == []
+    with pytest.raises(RunDirectoryError, match="available: none"):
+        render.render_snapshots(target, iterations=[0])
+
+
+@pytest.mark.slow
 def test_benchmark_render_reports_times():
     figures = render.benchmark_render(sizes=((64, 48),), repeats=1)
     assert figures["gl_renderer"]
-    for key in ("init_ms_64x48", "snapshot_ms_64x48_top", "snapshot_ms_64x48_perspective", "png_ms_64x48"):
+    for key in ("init_ms_64x48", "snapshot_ms_64x48_top", "snapshot_ms_64x48_perspective", "png_ms_64x48",
+                "snapshot_ms_64x48_top_no_shadows"):
         assert 0 < figures[key] < 60_000

@@ -173,10 +173,13 @@ class Recommendation:
 
     @property
     def verdict(self) -> str:
+        if not math.isfinite(self.required_inflation):
+            return "no tracking samples in the analysis window: lower warmup or widen phases"
         need = f"{100 * self.required_inflation:.1f}%"
         paper = "5% is enough" if self.paper_enough else "5% is not enough"
         if not self.final_margin > 0:
-            return f"needs {need} ({paper}); plan not stable yet (S = {self.final_margin:.3g} <= 0): Z grows whatever the inflation"
+            return (f"needs {need} ({paper}); the plan's own S = {self.final_margin:.3g} <= 0 (budget too short?), "
+                    "so no inflation carries the LP's guarantee yet")
         return f"Z bounded from {need} ({paper})"
 
 

@@ -5,7 +5,7 @@ A spec is a TOML file; every key is optional and defaults to DEFAULT_SPEC's valu
     name = "tracking"                  # default output directory: studies/<name>
     scenario = "paper"                 # base scenario: shipped name or file (relative to the spec file)
     seed = 0                           # optional: replaces the scenario's seed in every case
-    overrides = ["loop.learning_laps=0.2", "loop.shaping_iterations=5", "loop.settle_periods=0"]
+    overrides = ["loop.learning_laps=0.15", "loop.shaping_iterations=1", "loop.settle_periods=0"]
     warmup = 0.5                       # s at the start of each run left out of the tracking statistics
     phases = ["learning", "settling"]  # run phases whose samples the tracking statistics use
 
@@ -128,9 +128,10 @@ class Sweep:
         _check_list(inflations, "sweep.inflation", lambda x: _is_number(x) and 0 <= x <= 1, "numbers in [0, 1]")
 
 
-# Short budgets: a few simulated seconds per case (the learning phase is what the statistics read).
-DEFAULT_BUDGET = ("loop.learning_laps=0.2", "loop.shaping_iterations=5", "loop.settle_periods=0")
-QUICK_BUDGET = ("loop.learning_laps=0.15", "loop.shaping_iterations=1", "loop.settle_periods=0")
+# A short budget: 1-3 simulated seconds per case, mostly the learning lap the statistics read (0.15 of the
+# initial zig-zag at the learning speed, then one shaping iteration). Z's steady state and S > 0 need the
+# scenario's own budgets (hundreds of seconds per case).
+SHORT_BUDGET = ("loop.learning_laps=0.15", "loop.shaping_iterations=1", "loop.settle_periods=0")
 
 
 @dataclass(frozen=True)
@@ -140,7 +141,7 @@ class StudySpec:
     name: str = "tracking"
     scenario: str = "paper"  # shipped scenario name or scenario file
     seed: int | None = None  # None: the scenario's seed; the same seed in every case (common random numbers)
-    overrides: tuple = DEFAULT_BUDGET  # scenario settings "section.key=value" applied to every case
+    overrides: tuple = SHORT_BUDGET  # scenario settings "section.key=value" applied to every case
     warmup: float = 0.5  # s: the take-off from hover onto a moving reference is not steady tracking
     # The reshaping transient (waypoints jumping while the estimate is poor) adds a finite amount to Z
     # but cannot make it grow without bound, so by default it does not count towards the inflation.
@@ -172,7 +173,7 @@ class StudySpec:
 
 DEFAULT_SPEC = StudySpec()
 # Two speeds, the paper's 5% against none: four short NMPC runs (about a minute here).
-QUICK_SPEC = StudySpec(name="tracking-quick", overrides=QUICK_BUDGET,
+QUICK_SPEC = StudySpec(name="tracking-quick",
                        sweep=Sweep(speed_scale=(1.0, 2.0), wind=(Wind(),), controller=("nmpc",), horizon=(),
                                    inflation=(0.0, 0.05)))
 
@@ -216,6 +217,12 @@ def _winds(value: Any) -> tuple:
         if isinstance(pair, Wind):
             winds.append(pair)
             continue
+        if isinstance(pair, str):  # the command line's MEAN:GUST
+            mean, _, gust = pair.partition(":")
+            try:
+                pair = (float(mean), float(gust or 0.0))
+            except ValueError:
+                _fail(f"--wind {pair}", "must look like MEAN:GUST in m/s, e.g. 1:0.3", pair)
         if not (isinstance(pair, (list, tuple)) and len(pair) == 2 and all(_is_number(v) for v in pair)):
             _fail(f"sweep.wind[{i}]", "must be a [mean wind, gust std] pair of numbers (m/s)", pair)
         winds.append(Wind(float(pair[0]), float(pair[1])))
@@ -238,7 +245,8 @@ def override_spec(spec: StudySpec, *, overrides: tuple | list = (), wind: tuple 
                   **changes: Any) -> StudySpec:
     """The spec with command-line changes: None leaves a field as it is, ``overrides`` are appended.
 
-    ``changes`` may name StudySpec fields and sweep axes alike; ``wind`` takes (mean, gust) pairs.
+    ``changes`` may name StudySpec fields and sweep axes alike; ``wind`` takes (mean, gust) pairs or
+    "MEAN:GUST" strings.
     """
     changes = {k: v for k, v in changes.items() if v is not None}
     if wind is not None:
@@ -337,6 +345,7 @@ def expand_cases(spec: StudySpec) -> tuple[Case, ...]:
         else:
             horizons = (None,)
         for horizon in horizons:
+            # the horizon in effect is always written out, so that it is part of the case's hash
             case_options = options if horizon is None else {**options, "horizon": horizon}
             controller = ControllerSection(kind=kind, options=types.MappingProxyType(dict(case_options)))
             for scale in sweep.speed_scale:

@@ -1,0 +1,182 @@
+"""`mjtestbed study tracking`: the spec, the cache, the local and Ray backends, and what the runs show.
+
+The physics tests share one tiny local study (NMPC at two speed scales, no inflation, ~1-2 s of flight
+each) and extend, resume or repeat it; every case is a real MuJoCo run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from mjtestbed import scenario as scenarios
+from mjtestbed.cli import main
+from mjtestbed.scenario import ScenarioError
+from mjtestbed.study import (DEFAULT_SPEC, QUICK_SPEC, StudyError, StudySpec, Sweep, Wind, case_dir, expand_cases,
+                             is_finished, load_spec, override_spec, run_study, spec_from_table, spec_to_toml)
+from mjtestbed.study.spec import case_key
+
+REPO = Path(__file__).resolve().parent.parent
+# 0.1 of the learning lap at x1 is 1.8 s of flight, at x2 0.9 s; then one shaping iteration
+TINY = StudySpec(name="tiny", overrides=("loop.learning_laps=0.1", "loop.shaping_iterations=1", "loop.settle_periods=0"),
+                 sweep=Sweep(speed_scale=(1.0, 2.0), wind=(Wind(),), controller=("nmpc",), horizon=(10,), inflation=(0.0,)))
+
+
+# -- the spec (no flight) --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("table, field", [
+    ({"sweep": {"inflation": [0.0, 1.5]}}, "sweep.inflation"),
+    ({"sweep": {"inflation": [0.05, 0.05]}}, "sweep.inflation"),
+    ({"sweep": {"controller": ["pid"]}}, "sweep.controller"),
+    ({"sweep": {"speed_scale": []}}, "sweep.speed_scale"),
+    ({"sweep": {"horizon": [0]}}, "sweep.horizon"),
+    ({"sweep": {"wind": [[1.0]]}}, "sweep.wind[0]"),
+    ({"sweep": {"speed": [1.0]}}, "sweep.speed"),
+    ({"warmup": -1}, "warmup"),
+    ({"phases": ["cruise"]}, "phases"),
+    ({"name": "a b"}, "name"),
+    ({"overrides": ["sensor.consume_inflation=0.1"]}, "overrides[0]"),
+    ({"budget": 3}, "budget"),
+])
+def test_bad_spec_is_one_error_naming_the_field(table, field):
+    with pytest.raises(StudyError) as error:
+        spec_from_table(table)
+    assert str(error.value).startswith(field + " "), str(error.value)
+    assert "\n" not in str(error.value)
+
+
+def test_bad_spec_file_exits_2_with_the_field(tmp_path, capsys):
+    spec = tmp_path / "bad.toml"
+    spec.write_text('[sweep]\ncontroller = ["nmpc", "lqr"]\n')
+    assert main(["study", "tracking", str(spec), "--out", str(tmp_path / "out")]) == 2
+    message = capsys.readouterr().err.strip()
+    assert message.startswith("mjtestbed: error: sweep.controller") and "'lqr'" in message and "\n" not in message
+    assert not (tmp_path / "out").exists()  # nothing written for a bad spec
+    # a bad scenario setting in the spec is caught before anything runs, named by the scenario's field
+    with pytest.raises(ScenarioError, match=r"^loop\.learning_laps"):
+        expand_cases(override_spec(QUICK_SPEC, overrides=["loop.learning_laps=-1"]))
+    with pytest.raises(StudyError, match=r"^scenario: .*'no-such-scenario'"):
+        expand_cases(override_spec(QUICK_SPEC, scenario="no-such-scenario"))
+
+
+def test_ray_missing_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError
+    with pytest.raises(StudyError, match=r"backend 'ray' needs Ray.*mjtestbed\[ray\]"):
+        run_study(TINY, tmp_path / "study", backend="ray", progress=False)
+    assert not any((tmp_path / "study" / "cases").iterdir())  # nothing was flown
+
+
+def test_unreachable_ray_address_is_a_clear_error(tmp_path):
+    with pytest.raises(StudyError, match=r"^address '127\.0\.0\.1:1': no Ray cluster answers there"):
+        run_study(TINY, tmp_path / "study", backend="ray", address="127.0.0.1:1", progress=False)
+    with pytest.raises(StudyError, match=r"^address applies to the ray backend only"):
+        run_study(TINY, tmp_path / "other", address="127.0.0.1:1", progress=False)
+    assert not (tmp_path / "other").exists()
+
+
+def test_default_spec_file_and_cases():
+    spec = load_spec(REPO / "tools" / "tracking_study.toml")
+    assert spec == DEFAULT_SPEC
+    assert spec_from_table(tomllib.loads(spec_to_toml(spec))) == spec
+    cases = expand_cases(spec)
+    # 2 speeds x 2 winds x 4 inflations x (nmpc at 2 horizons + se3, which has no horizon)
+    assert len(cases) == 48 == len({c.key for c in cases})
+    assert {c.horizon for c in cases if c.controller == "se3"} == {None}
+    fast = next(c for c in cases if c.controller == "nmpc" and c.horizon == 20 and c.speed_scale == 2.0
+                and c.wind == Wind(1.0, 0.3) and c.inflation == 0.025)
+    resolved = scenarios.from_dict(tomllib.loads(fast.toml))
+    base = scenarios.load(scenarios.default_path())
+    assert resolved.mode == "physics" and resolved.controller.options["horizon"] == 20
+    assert resolved.speeds.v_max == pytest.approx(2 * base.speeds.v_max)
+    assert resolved.speeds.learning == pytest.approx(2 * base.speeds.learning)
+    assert (resolved.world.wind_speed, resolved.world.gust_intensity, resolved.sensor.consume_inflation) == (1.0, 0.3, 0.025)
+    assert fast.key == case_key(scenarios.to_toml(resolved))  # the key is the hash of the resolved scenario
+
+
+# -- physics: one tiny local study, then extended, resumed and repeated on Ray ---------------------------
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study") / "tiny"
+    result = run_study(TINY, out, workers=2, progress=False)
+    tables = {name: (out / name).read_text() for name in ("results.csv", "recommendations.csv")}
+    return result, out, tables
+
+
+def _by_speed(result):
+    return {r.case.speed_scale: r for r in result.results}
+
+
+@pytest.mark.slow
+def test_tiny_study_runs_and_tracking_error_grows_with_speed(tiny):
+    result, out, tables = tiny
+    assert result.completed and len(result.ran) == 2
+    for name in ("results.csv", "results.md", "recommendations.csv", "study.json", "study.toml",
+                 "tracking_vs_speed.png", "margin_vs_inflation.png"):
+        assert (out / name).stat().st_size > 0, name
+    slow, fast = _by_speed(result)[1.0].measurement, _by_speed(result)[2.0].measurement
+    assert slow.samples > 20 and fast.samples > 10
+    assert fast.mean_ref_speed == pytest.approx(2 * slow.mean_ref_speed, rel=0.05)  # the learning speed doubled
+    assert fast.rms_xy > 1.5 * slow.rms_xy and fast.max_xy > slow.max_xy
+    assert 0 < slow.coverage_inflation <= slow.required_inflation  # the exact figure never exceeds the bound
+    rec = {r.speed_scale: r for r in result.recommendations}
+    assert rec[2.0].required_inflation > rec[1.0].required_inflation
+    assert rec[2.0].required_inflation == pytest.approx(fast.max_xy / (0.12 * 2.0))
+
+
+@pytest.mark.slow
+def test_zero_inflation_accumulates_more_than_the_recommended(tiny, tmp_path):
+    result, out, _ = tiny
+    needed = result.recommendations[[r.speed_scale for r in result.recommendations].index(2.0)].required_inflation
+    recommended = math.ceil(needed * 200) / 200  # up to the next 0.5%
+    study = tmp_path / "extended"
+    shutil.copytree(out, study)
+    extended = run_study(override_spec(TINY, speed_scale=[2.0], inflation=[0.0, recommended]), study, progress=False)
+    zero, covered = sorted(extended.results, key=lambda r: r.case.inflation)
+    assert extended.ran == (covered.case.key,)  # the zero-inflation case came from the cache
+    assert zero.measurement.max_xy == covered.measurement.max_xy  # inflation does not change the (seeded) flight
+    assert covered.measurement.margin_loss == 0 and covered.measurement.missed_coverage == 0
+    assert zero.measurement.margin_loss > 0 and zero.measurement.missed_coverage > 0
+    assert zero.measurement.mean_accumulation > covered.measurement.mean_accumulation
+    assert extended.recommendations[0].consistent
+
+
+@pytest.mark.slow
+def test_interrupted_study_reruns_only_the_unfinished_case(tiny, tmp_path, capsys):
+    result, out, tables = tiny
+    study = tmp_path / "resumed"
+    shutil.copytree(out, study, copy_function=shutil.copy2)
+    slow, fast = _by_speed(result)[1.0].case, _by_speed(result)[2.0].case
+    kept = {p: p.stat().st_mtime_ns for p in case_dir(study, slow).rglob("*") if p.is_file()}
+    # a case is finished only when its summary says completed, for exactly its scenario
+    summary_path = case_dir(study, fast) / "summary.json"
+    summary = json.loads(summary_path.read_text())
+    summary_path.write_text(json.dumps({**summary, "status": "interrupted"}))
+    assert not is_finished(case_dir(study, fast), fast) and is_finished(case_dir(study, slow), slow)
+    summary_path.unlink()  # as a run killed before its first summary
+    spec_file = tmp_path / "tiny.toml"
+    spec_file.write_text(spec_to_toml(TINY))
+    assert main(["study", "tracking", str(spec_file), "--out", str(study), "--dry-run"]) == 0
+    listing = capsys.readouterr().out
+    assert f"{slow.key}  cached" in listing and f"{fast.key}  to run" in listing
+    assert main(["study", "tracking", str(spec_file), "--out", str(study), "--quiet"]) == 0
+    ran = {c["key"] for c in json.loads((study / "study.json").read_text())["cases"] if c["ran"]}
+    assert ran == {fast.key}
+    assert {p: p.stat().st_mtime_ns for p in case_dir(study, slow).rglob("*") if p.is_file()} == kept
+    assert (study / "results.csv").read_text() == tables["results.csv"]  # the re-flown case measured the same
+
+
+@pytest.mark.slow
+def test_ray_backend_gives_the_same_tables(tiny, tmp_path):
+    _, _, tables = tiny
+    study = tmp_path / "ray"
+    result = run_study(TINY, study, backend="ray", progress=False)
+    assert result.completed and len(result.ran) == 2 and result.backend == "ray"
+    for name, text in tables.items():
+        assert (study / name).read_text() == text, name
