@@ -38,6 +38,9 @@ class Mixer:
         if not np.isfinite(wrench).all():
             raise ValueError(f"mixer got a non-finite wrench {wrench}")
         lo, hi = self.thrust_min, self.thrust_max
+        exact = self.inverse @ wrench
+        if lo <= exact.min() and exact.max() <= hi:  # the common case: nothing to give up
+            return exact
         collective = self.inverse[:, 0] * wrench[0]
         roll_pitch = self.inverse[:, 1:3] @ wrench[1:3]
         yaw = self.inverse[:, 3] * wrench[3]
