@@ -133,12 +133,19 @@ def bench_recording() -> dict:
         return benchmark_recording(os.path.join(tmp, "bench.rrd"))
 
 
+def bench_render() -> dict:
+    from mjtestbed.render import benchmark_render
+
+    return benchmark_render()
+
+
 BENCHMARKS: dict[str, tuple[Callable[[], dict], str]] = {
     "planner": (bench_planner, "one outer-loop iteration (ms) for the paper scenario and its scaling"),
     "kinematic": (bench_kinematic, "the whole kinematic paper run (s)"),
     "lp": (bench_lp, "the speed LP: cold, warm and gradient times (ms)"),
     "physics": (bench_physics, "MuJoCo physics steps per second for N = 2 and 8"),
     "recording": (bench_recording, "rerun logging throughput and file size"),
+    "render": (bench_render, "offscreen EGL snapshot time (ms) at 640x480 and 1280x960"),
     "run": (bench_run, "physics run of the paper scenario, shortened: real-time factor and wall-time split"),
     "run-full": (bench_run_full, "the whole default physics run: real-time factor and wall-time split"),
 }

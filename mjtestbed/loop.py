@@ -171,8 +171,13 @@ class Run:
     """One scenario run into one run directory."""
 
     def __init__(self, scenario: Scenario, out: Path, *, fleet_factory: Callable | None = None,
-                 on_progress: Callable[[Progress], None] | None = None, recorder_factory: Callable | None = None):
+                 on_progress: Callable[[Progress], None] | None = None, recorder_factory: Callable | None = None,
+                 on_snapshot: Callable[..., None] | None = None):
         self.scenario = scenario
+        # on_snapshot(iteration, *, waypoints, poi, accumulation, robot_positions, robot_quaternions) at each
+        # of render.snapshot_iterations, with what paths.npz and trajectory.npz keep of that iteration;
+        # it returns a warning for summary.json, or None
+        self.on_snapshot = on_snapshot
         # recorder_factory(run) -> a context-managed mjtestbed.recording.RunRecorder, opened inside the run dir
         self._recorder_factory = recorder_factory
         self.recorder = None
@@ -301,9 +306,17 @@ class Run:
             phase = Phase.SHAPING if settle_until is None else Phase.SETTLING
             paths_before = [p.copy() for p in self.planner.paths]
             time_before = self.sim_time
+            poses_before = (self.fleet.positions(), self.fleet.quaternions())
             metrics = self._iterate(phase, iteration)
             self.rundir.add_paths(iteration, time_before, paths_before, self.accumulation.values,
                                   write=iteration in snapshots or iteration % 200 == 0)
+            if iteration in snapshots and self.on_snapshot is not None:
+                with self.stopwatch("rendering"):
+                    problem = self.on_snapshot(iteration, waypoints=np.stack(paths_before), poi=self.poi,
+                                               accumulation=self.accumulation.values.copy(),
+                                               robot_positions=poses_before[0], robot_quaternions=poses_before[1])
+                if problem:  # e.g. no GL context: the run's numbers stand, its pictures are missing
+                    self.warnings.append(problem)
             first_error = metrics["mean_waypoint_error"] if first_error is None else first_error
             iteration += 1
             self.iterations["shaping"] = iteration

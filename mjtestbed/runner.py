@@ -66,15 +66,49 @@ def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool = True,
         return RunRecorder(out / "recording.rrd", n_robots=scenario.robots.count, frame=run.frame, poi=run.poi,
                            footprint_radius=scenario.sensor.consume_radius, metric_names=METRIC_NAMES)
 
+    snapshots = _LiveSnapshots(scenario, out) if render else None
     run = Run(scenario, out, fleet_factory=fleet_factory(scenario), on_progress=bar,
-              recorder_factory=recorder if record else None)
+              recorder_factory=recorder if record else None, on_snapshot=snapshots)
     try:
         summary = run.execute()
     finally:
         bar.close()
+        if snapshots is not None:
+            snapshots.close()
     if render and summary["status"] != "failed":
-        render_run(out, iterations=None)
+        from mjtestbed.figures import plot_figures
+
+        plot_figures(out)  # the snapshots were rendered live, as the run reached them
     return summary
+
+
+class _LiveSnapshots:
+    """Renders the Fig. 12 snapshots while the run goes, with one renderer kept open for the run."""
+
+    def __init__(self, scenario: Scenario, out: Path):
+        self.scenario, self.out = scenario, out
+        self.renderer = None
+        self.error: str | None = None
+
+    def __call__(self, iteration: int, **state) -> str | None:
+        """Render and write one snapshot; returns a warning the first time rendering is impossible."""
+        from mjtestbed.render import RenderError, SnapshotRenderer, SnapshotState, write_state_snapshots
+
+        if self.error:
+            return None
+        try:
+            if self.renderer is None:
+                self.renderer = SnapshotRenderer.for_scenario(self.scenario)
+            write_state_snapshots(self.renderer, self.out, iteration, SnapshotState(**state))
+        except RenderError as error:  # no GL here: say so once, keep flying
+            self.error = f"snapshots not rendered: {error}"
+            log.warning(self.error)
+            return self.error
+        return None
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
 
 
 def render_run(run_dir: os.PathLike, *, iterations=None) -> list[Path]:
