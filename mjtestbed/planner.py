@@ -125,24 +125,6 @@ class Planner:
             return None
         return self._lps[robot].solve(self.paths, self.poi_candidates, phi, gradients=gradients)
 
-    def _solve_all_speeds(self) -> list[SpeedProfile | None]:
-        """Every robot's speed LP. Robots whose estimates agree to 1e-9 (consensus has converged) share
-        one solve: the LP depends on the estimate only through phi_hat, so their answers would agree
-        to the same precision, and N robots cost one LP instead of N."""
-        profiles: list[SpeedProfile | None] = []
-        solved: list[tuple[np.ndarray, SpeedProfile | None]] = []
-        for r in range(self.n_robots):
-            phi = self.interest(self.estimator.estimates[r])
-            tolerance = 1e-9 * max(float(np.max(phi, initial=0.0)), 1.0)
-            for other, profile in solved:
-                if np.allclose(other, phi, rtol=0.0, atol=tolerance):
-                    break
-            else:
-                profile = self.solve_speeds(r)
-                solved.append((phi, profile))
-            profiles.append(profile)
-        return profiles
-
     def step(self, robot_positions: np.ndarray, *, shaping: bool) -> PlanStep:
         """One iteration. robot_positions (N, 2) in environment units (for the consensus weights)."""
         s = self.settings
@@ -151,14 +133,13 @@ class Planner:
         estimates = self.estimator.estimates.copy()
         controls, gates, norms, velocities = [], [], [], []
         lp_failures = 0
-        profiles = self._solve_all_speeds() if shaping else [None] * self.n_robots
         for r, (path, cells) in enumerate(zip(self.paths, self.robot_slices())):
             mass, centroid = moments.centroids(estimates[r])
             mass, centroid = mass[cells], centroid[cells]
             u = waypoint_control(path, mass, centroid, gain=s.gain, neighbour_weight=s.neighbour_weight)
             norms.append(np.linalg.norm(mass[:, None] * (centroid - path) + neighbour_pull(path, s.neighbour_weight), axis=1))
             if shaping:
-                profile = profiles[r]
+                profile = self.solve_speeds(r)
                 if profile is None or not profile.ok:
                     lp_failures += 1
                     log.warning("speed LP of robot %d failed at iteration %d: %s", r, self.iteration,

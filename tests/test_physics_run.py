@@ -1,8 +1,8 @@
 """Physics-in-the-loop runs: the paper's claims with MuJoCo quadrotors, the recording, faults and Ctrl-C.
 
-The default physics run of scenarios/paper.toml takes minutes; these tests use a short configuration
-of it (faster learning lap, 150 shaping iterations, one settling period), which still exercises every
-phase, and hold it to the kinematic run of the same configuration.
+The session fixture `physics_paper_run` (tests/conftest.py) is the README's main job: the default
+scenario (scenarios/paper.toml, physics mode) run whole, ~2 minutes here; it is held to the same
+claims as the kinematic run, and its final paths to the kinematic run's.
 """
 
 import json
@@ -14,89 +14,66 @@ import time
 
 import numpy as np
 import pytest
+from paper_claims import check_learning, check_shaping
 
 from mjtestbed import scenario as scenarios
-from mjtestbed.metrics import METRIC_NAMES, path_distances
+from mjtestbed.metrics import METRIC_NAMES
 from mjtestbed.recording import read_recording
 from mjtestbed.rundir import read_metrics
 from mjtestbed.runner import run_scenario
 
-SHORT = ["speeds.learning=0.5", "loop.shaping_iterations=150", "loop.settle_periods=1",
-         "render.snapshot_iterations=[0, 20]"]
-A_NORM = 180.0
-
-
-def short_scenario(mode, *extra):
-    return scenarios.load(scenarios.default_path(), overrides=[f"mode={mode}", *SHORT, *extra])
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("physics")
-    physics = run_scenario(short_scenario("physics"), root / "physics", progress=False, render=False, record=True)
-    kinematic = run_scenario(short_scenario("kinematic"), root / "kinematic", progress=False, render=False,
-                             record=False)
-    return root, physics, kinematic
+SHORT = ["loop.learning_laps=0.2", "loop.shaping_iterations=8", "loop.settle_periods=0",
+         "render.snapshot_iterations=[0]"]
 
 
 @pytest.mark.slow
-def test_physics_run_reproduces_the_paper_claims(runs):
-    root, summary, _ = runs
+def test_default_physics_run_reproduces_the_paper_claims(physics_paper_run):
+    out, summary = physics_paper_run
     assert summary["status"] == "completed", summary["error"]
-    metrics = read_metrics(root / "physics")
-    learning = {k: v[metrics["phase"] == "learning"] for k, v in metrics.items()}
-    shaping = {k: v[metrics["phase"] != "learning"] for k, v in metrics.items()}
-    assert learning["coef_error"][-1] < 0.05 * A_NORM
-    assert learning["consensus_error"][-1] < 0.01 * A_NORM
-    assert learning["integral_param_error"][-1] < 1e-3 * learning["integral_param_error"].max()
-    v = learning["lyapunov"]
-    assert np.max(np.diff(v)) <= 0.005 * v[0]
-    v = shaping["lyapunov"]
-    assert np.max(np.diff(v)) <= 0.005 * v[0]
-    assert shaping["mean_waypoint_error"][-1] < 0.02 * shaping["mean_waypoint_error"][0]
-    margin = shaping["stability_margin"]
-    assert margin[0] < 0 < margin[-1]
+    assert summary["mode"] == "physics" and summary["warning_count"] == 0
+    check_learning(out)
+    check_shaping(out)
     # real robots: the tracking error is reported, non-zero, and small against the footprint (0.252 m)
-    tracking = metrics["tracking_error"]
-    assert np.all(tracking > 0) and np.median(tracking) < 0.05 and tracking.max() < 0.2
-    paths = np.load(root / "physics" / "paths.npz")
-    assert np.all(path_distances(paths["poi"], list(paths["waypoints"][-1])) <= 0.12)
+    tracking = read_metrics(out)["tracking_error"]
+    print(f"tracking error: median {np.median(tracking):.4f} m, RMS {np.sqrt(np.mean(tracking**2)):.4f} m, "
+          f"max {tracking.max():.4f} m")
+    assert np.all(tracking > 0) and np.median(tracking) < 0.02 and np.sqrt(np.mean(tracking**2)) < 0.03
+    for robot, stats in summary["fleet"].items():
+        assert stats["failures"] == 0 and stats["solves"] > 0, robot
 
 
 @pytest.mark.slow
-def test_physics_paths_are_close_to_the_kinematic_paths(runs):
-    root, _, _ = runs
-    physics = np.load(root / "physics" / "paths.npz")["waypoints"][-1]
-    kinematic = np.load(root / "kinematic" / "paths.npz")["waypoints"][-1]
+def test_physics_paths_are_close_to_the_kinematic_paths(physics_paper_run, kinematic_paper_run):
+    physics = np.load(physics_paper_run[0] / "paths.npz")["waypoints"][-1]
+    kinematic = np.load(kinematic_paper_run[0] / "paths.npz")["waypoints"][-1]
     distance = np.linalg.norm(physics - kinematic, axis=-1)
     print(f"mean waypoint distance physics vs kinematic: {distance.mean():.4f} units, max {distance.max():.4f}")
-    assert distance.mean() < 0.02  # environment units: 4 cm on the 2 m arena
+    assert distance.mean() < 0.03  # environment units: 6 cm on the 2 m arena, a quarter of rho
 
 
 @pytest.mark.slow
-def test_recording_holds_every_entity_and_metric(runs):
-    root, _, _ = runs
-    contents = read_recording(root / "physics" / "recording.rrd")
+def test_recording_holds_every_entity_and_metric(physics_paper_run):
+    out, _ = physics_paper_run
+    contents = read_recording(out / "recording.rrd")
     assert {"sim_time", "iteration"} <= contents.timelines
     for r in range(2):
         for kind in ("robots", "paths", "waypoints", "footprints", "references"):
             assert f"world/{kind}/robot_{r}" in contents.entity_paths
     assert "world/poi" in contents.entity_paths
-    metrics = read_metrics(root / "physics")
+    metrics = read_metrics(out)
     for name in METRIC_NAMES:
         iterations, values = contents.scalars(name)
         assert np.array_equal(iterations, metrics["iteration"]), name
         assert np.allclose(values, metrics[name], equal_nan=True), name
     times, positions = contents.translations("world/robots/robot_0")
-    trajectory = np.load(root / "physics" / "trajectory.npz")
+    trajectory = np.load(out / "trajectory.npz")
     assert len(times) == len(trajectory["time"])
     assert np.allclose(positions, trajectory["position"][:, 0], atol=1e-5)  # rerun stores float32
 
 
 @pytest.mark.slow
 def test_same_seed_gives_identical_physics_metrics(tmp_path):
-    scenario = short_scenario("physics", "loop.learning_laps=0.2", "loop.shaping_iterations=8", "loop.settle_periods=0",
-                              "world.gust_intensity=0.2")
+    scenario = scenarios.load(scenarios.default_path(), overrides=[*SHORT, "world.gust_intensity=0.2"])
     texts = []
     for name in ("a", "b"):
         summary = run_scenario(scenario, tmp_path / name, progress=False, render=False, record=False)

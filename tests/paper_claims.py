@@ -1,0 +1,63 @@
+"""The paper's Section IV claims as checks on a run directory, shared by the kinematic and physics tests."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from mjtestbed.metrics import path_distances
+from mjtestbed.rundir import read_metrics
+
+A_NORM = 60.0 * 3  # |a| of the paper's field: nine parameters of 60
+RHO = 0.12
+
+
+def _phase(metrics, *names):
+    rows = np.isin(metrics["phase"], names)
+    return {key: value[rows] for key, value in metrics.items()}
+
+
+def _max_rise(values):
+    return float(np.max(np.diff(values), initial=0.0))
+
+
+def check_learning(run_dir: Path) -> None:
+    learning = _phase(read_metrics(run_dir), "learning")
+    assert learning["coef_error"][-1] < 0.05 * A_NORM  # Fig. 4
+    assert learning["consensus_error"][-1] < 0.01 * A_NORM  # Fig. 5
+    integral = learning["integral_param_error"]  # Fig. 6: tends to zero
+    assert integral[-1] < 1e-3 * integral.max()
+    v = learning["lyapunov"]  # Fig. 7: non-increasing
+    assert _max_rise(v) <= 0.005 * v[0]
+    assert v[-1] < v[0]
+
+
+def check_shaping(run_dir: Path, *, settled: bool = True) -> None:
+    metrics = read_metrics(run_dir)
+    shaping = _phase(metrics, "shaping", "settling")
+    v = shaping["lyapunov"]  # Fig. 9: non-increasing and levelling off
+    assert _max_rise(v) <= 0.005 * v[0]
+    tail = v[len(v) * 3 // 4 :]
+    assert tail.max() - tail.min() < 0.01 * (v[0] - v[-1])
+    error = shaping["mean_waypoint_error"]  # Fig. 8
+    assert error[-1] < 0.02 * error[0]
+    margin = shaping["stability_margin"]  # Fig. 10
+    assert margin[0] < 0 < margin[-1]
+    paths = np.load(Path(run_dir) / "paths.npz")
+    distances = path_distances(paths["poi"], list(paths["waypoints"][-1]))
+    assert np.all(distances <= RHO)  # every point of interest within rho of some path
+    if not settled:
+        return
+    # Fig. 11: Z is periodic in steady state, so compare whole periods of the slowest path: the last
+    # period's mean must not exceed the one before (no upward trend), and Z must stay bounded.
+    summary = json.loads((Path(run_dir) / "summary.json").read_text())
+    z, t = shaping["mean_accumulation"], shaping["time"]
+    period = max(summary["periods"])
+    last = t >= t[-1] - period
+    before = (t >= t[-1] - 2 * period) & ~last
+    assert t[-1] - t[0] > 3 * period
+    assert z[last].mean() <= 1.05 * z[before].mean()
+    assert z[last].max() <= 1.1 * z[~last].max()  # bounded: the last period reaches no new height
+    assert shaping["max_accumulation"][last].max() <= 1.1 * shaping["max_accumulation"][before].max()
