@@ -181,6 +181,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mjtestbed: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except RuntimeError as error:
+        from mjtestbed.render import RenderError
+
+        if not isinstance(error, RenderError):
+            raise
+        print(f"mjtestbed: error: {error}", file=sys.stderr)  # no GL on this machine: one line, no traceback
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

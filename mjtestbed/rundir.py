@@ -23,7 +23,8 @@ RUN_MARKER = "summary.json"
 
 
 class RunDirectoryError(ValueError):
-    """The output directory cannot take a new run (it holds one already, or is not a directory)."""
+    """A run directory that cannot be used: an --out that would overwrite an earlier run or is not a
+    directory, or a run directory given to read (render) that is missing, broken or lacks what is asked."""
 
 
 def _atomic_write(path: Path, write) -> None:

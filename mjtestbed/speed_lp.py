@@ -672,8 +672,9 @@ def solve_speed_lp(
 # --------------------------------------------------------------------------------------------------
 # Benchmark
 # --------------------------------------------------------------------------------------------------
-def _zigzag_paths(n_robots: int, n_waypoints: int) -> list[np.ndarray]:
-    """Closed zig-zags, one horizontal band of Q per robot (a stand-in for the paper's Fig. 3)."""
+def _banded_zigzags(n_robots: int, n_waypoints: int) -> list[np.ndarray]:
+    """Closed zig-zags, one horizontal band of Q per robot, that pass near every cell of the 10 x 10
+    grid (unlike mjtestbed.paths.zigzag_paths, whose misses would pin S and leave the LP trivial)."""
     paths = []
     half = n_waypoints // 2
     for r in range(n_robots):
@@ -706,7 +707,7 @@ def benchmark_speed_lp(
     phi = rng.uniform(0.5, 1.5, len(poi))
     phis = np.vstack([phi, phi * rng.uniform(0.7, 1.3, (n_robots, len(poi)))])  # truth + estimates
     kw = dict(rho=0.12, consumption_rate=60.0, v_min=0.05, v_max=0.5)
-    base = _zigzag_paths(n_robots, n_waypoints)
+    base = _banded_zigzags(n_robots, n_waypoints)
 
     def median_ms(step):
         """Median time of step(paths) over the repeats, and all the outputs."""
