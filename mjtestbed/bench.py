@@ -133,6 +133,20 @@ def bench_recording() -> dict:
         return benchmark_recording(os.path.join(tmp, "bench.rrd"))
 
 
+def bench_nmpc() -> dict:
+    """Per-call solve time of the NMPC for each solver, on the closed-loop circle of benchmark_nmpc."""
+    from controllers import NMPCConfig, benchmark_nmpc
+
+    figures = {}
+    for solver, jit, repeats in (("rti", True, 300), ("rti", False, 300), ("sqpmethod", False, 200),
+                                 ("fatrop", False, 60), ("ipopt", False, 60)):
+        name = solver + ("_jit" if jit else "")
+        result = benchmark_nmpc(solver=solver, repeats=repeats, config=NMPCConfig(solver=solver, jit=jit))
+        for key in ("median_ms", "p99_ms", "iterations_mean", "failures"):
+            figures[f"{name}_{key}"] = result[key]
+    return figures
+
+
 def bench_render() -> dict:
     from mjtestbed.render import benchmark_render
 
@@ -145,6 +159,7 @@ BENCHMARKS: dict[str, tuple[Callable[[], dict], str]] = {
     "lp": (bench_lp, "the speed LP: cold, warm and gradient times (ms)"),
     "physics": (bench_physics, "MuJoCo physics steps per second for N = 2 and 8"),
     "recording": (bench_recording, "rerun logging throughput and file size"),
+    "nmpc": (bench_nmpc, "NMPC solve time per call (ms) and iterations for rti, sqpmethod, fatrop, ipopt"),
     "render": (bench_render, "offscreen EGL snapshot time (ms) at 640x480 and 1280x960"),
     "run": (bench_run, "physics run of the paper scenario, shortened: real-time factor and wall-time split"),
     "run-full": (bench_run_full, "the whole default physics run: real-time factor and wall-time split"),

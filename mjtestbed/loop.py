@@ -324,8 +324,8 @@ class Run:
             if settle_until is None:
                 converged = metrics["mean_waypoint_error"] <= loop.convergence_tol * max(first_error, 1e-12)
                 if (converged and iteration > last_snapshot) or iteration >= budget:
-                    periods = [self.metrics.true_profile.periods.max()] if self.metrics.true_profile is not None else [0.0]
-                    settle = min(loop.settle_periods * float(max(periods)), loop.max_settle_iterations / loop.outer_hz)
+                    slowest = float(self.metrics.true_profile.periods.max())  # set by this iteration's metrics
+                    settle = min(loop.settle_periods * slowest, loop.max_settle_iterations / loop.outer_hz)
                     settle_until = self.sim_time + settle
                     log.info("shaping %s after %d iterations; settling for %.1f s",
                              "converged" if converged else "reached its budget", iteration, settle)

@@ -72,7 +72,8 @@ class MetricsTracker:
         self.true_profile = None
 
     def true_margin(self, paths: Sequence[np.ndarray]) -> float:
-        """The stability margin S under the true phi for the given paths."""
+        """The stability margin S under the true phi for the given paths; the LP's whole answer is
+        kept in ``true_profile`` (the loop reads the path periods from it)."""
         self.true_profile = self._true_lp.solve(list(paths), self.poi, self.phi, gradients=False)
         return float(self.true_profile.margin)
 
