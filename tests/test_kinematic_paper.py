@@ -30,6 +30,19 @@ def test_run_completes_and_writes_the_run_directory(kinematic_paper_run):
 
 
 @pytest.mark.slow
+def test_fig12_snapshots_show_the_paths_moving(kinematic_paper_run):
+    from PIL import Image
+
+    out, _ = kinematic_paper_run
+    first, last = (np.asarray(Image.open(out / "snapshots" / f"shaping_iter_{k:04d}_top.png")).astype(int)
+                   for k in (0, 1130))
+    assert first.shape == last.shape
+    changed = np.any(np.abs(first - last) > 24, axis=-1).mean()
+    # the paths moved (iteration 1130 is not iteration 0), but the floor and the arena did not
+    assert 0.01 < changed < 0.5, changed
+
+
+@pytest.mark.slow
 def test_learning_phase_claims(kinematic_paper_run):
     check_learning(kinematic_paper_run[0])
 
