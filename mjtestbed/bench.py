@@ -24,7 +24,7 @@ def _machine() -> dict:
 def _planner_iteration_ms(n_robots: int, n_waypoints: int, quadrature: int, *, iterations: int) -> dict:
     """Median ms of one path-shaping iteration (planner step + the iteration's metrics, with its true LP)."""
     from mjtestbed import scenario as scenarios
-    from mjtestbed.field import grid_centres
+    from mjtestbed.field import grid_centres, points_of_interest
     from mjtestbed.loop import build_planner, true_field
     from mjtestbed.metrics import MetricsTracker
 
@@ -34,9 +34,9 @@ def _planner_iteration_ms(n_robots: int, n_waypoints: int, quadrature: int, *, i
     planner = build_planner(scenario, field.basis)
     planner.estimator.estimates[:] = field.a  # as after a successful learning phase
     candidates = grid_centres(scenario.planner.poi_grid)
-    phi = field(candidates)
-    metrics = MetricsTracker(planner, field.a, candidates[phi > 0], phi[phi > 0])
-    z = np.zeros(int((phi > 0).sum()))
+    poi, phi = points_of_interest(candidates, field(candidates))
+    metrics = MetricsTracker(planner, field.a, poi, phi)
+    z = np.zeros(len(poi))
     step_ms, total_ms = [], []
     for _ in range(iterations):
         positions = np.stack([p[0] for p in planner.paths])

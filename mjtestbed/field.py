@@ -92,6 +92,8 @@ class SensoryField:
         return self.basis(q) @ self.a
 
 
-def points_of_interest(grid_points: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """Boolean mask (k,) of the grid points whose growth rate phi (k,) is positive."""
-    return np.asarray(phi) > 0
+def points_of_interest(grid_points: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The points of interest: the grid points (k, 2) whose growth rate phi (k,) is positive, and
+    their phi; shapes (m, 2) and (m,)."""
+    interest = np.asarray(phi) > 0
+    return np.asarray(grid_points)[interest], np.asarray(phi)[interest]

@@ -23,7 +23,7 @@ import numpy as np
 from mjtestbed import __version__
 from mjtestbed.accumulation import AccumulationField
 from mjtestbed.adaptation import AdaptationGains
-from mjtestbed.field import SensoryField, grid_centres, paper_basis, parameters_from_active
+from mjtestbed.field import SensoryField, grid_centres, paper_basis, parameters_from_active, points_of_interest
 from mjtestbed.frames import WorldFrame
 from mjtestbed.metrics import METRIC_NAMES, MetricsTracker
 from mjtestbed.paths import PathFollower, zigzag_paths
@@ -186,16 +186,14 @@ class Run:
         self.field = true_field(scenario)
         self.planner = build_planner(scenario, self.field.basis)
         candidates = grid_centres(scenario.planner.poi_grid)
-        phi = self.field(candidates)
-        interest = phi > 0
-        self.poi, self.phi = candidates[interest], phi[interest]
+        self.poi, self.phi = points_of_interest(candidates, self.field(candidates))
         self.accumulation = AccumulationField(self.poi, self.phi, consumption_rate=scenario.sensor.consumption_rate,
                                               radius=scenario.sensor.consume_radius)
         self.metrics = MetricsTracker(self.planner, self.field.a, self.poi, self.phi)
         self.frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
         paths = [p.copy() for p in self.planner.paths]
-        self.fleet: Fleet = (fleet_factory or (lambda paths, speed, frame: KinematicFleet(paths, speed, frame)))(
-            paths, scenario.speeds.learning, self.frame)
+        # fleet_factory(paths, learning_speed, frame) -> Fleet; the kinematic fleet by default
+        self.fleet: Fleet = (fleet_factory or KinematicFleet)(paths, scenario.speeds.learning, self.frame)
         self.sim_time = 0.0
         self.iterations = {"learning": 0, "shaping": 0}
         self.warnings: list[str] = []

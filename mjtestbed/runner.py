@@ -48,7 +48,7 @@ class _ProgressBar:
 def fleet_factory(scenario: Scenario):
     """The fleet for the scenario's mode: a callable (paths, learning_speed, frame) -> Fleet."""
     if scenario.mode == "kinematic":
-        return lambda paths, speed, frame: KinematicFleet(paths, speed, frame)
+        return KinematicFleet
     from mjtestbed.physics import PhysicsFleet
 
     return lambda paths, speed, frame: PhysicsFleet(scenario, paths, speed, frame)

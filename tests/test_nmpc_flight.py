@@ -66,8 +66,8 @@ def _zigzag_speeds(path: np.ndarray, paths: list[np.ndarray]) -> tuple[np.ndarra
     grid = (np.arange(10) + 0.5) / 10
     cells = np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2)
     phi = phi_field(cells)
-    poi = field.points_of_interest(cells, phi)
-    profile = solve_speed_lp(paths, cells[poi], phi[poi], rho=0.12, consumption_rate=1200.0,
+    poi, poi_phi = field.points_of_interest(cells, phi)
+    profile = solve_speed_lp(paths, poi, poi_phi, rho=0.12, consumption_rate=1200.0,
                              v_min=0.05, v_max=0.5, gradients=False)
     if profile.ok:
         return profile.speeds(0), "LP"
