@@ -298,7 +298,7 @@ class Run:
     def _shaping(self) -> None:
         loop, snapshots = self.scenario.loop, self.scenario.render.snapshot_iterations
         last_snapshot = max(snapshots, default=0)
-        first_error, settle_until, iteration = None, None, 0
+        first_error, settle_until, settle_total, iteration = None, None, 0, 0
         budget = loop.shaping_iterations
         while True:
             phase = Phase.SHAPING if settle_until is None else Phase.SETTLING
@@ -318,13 +318,14 @@ class Run:
             first_error = metrics["mean_waypoint_error"] if first_error is None else first_error
             iteration += 1
             self.iterations["shaping"] = iteration
-            self._progress(phase, iteration, budget, metrics)
+            self._progress(phase, iteration, budget if settle_until is None else settle_total, metrics)
             if settle_until is None:
                 converged = metrics["mean_waypoint_error"] <= loop.convergence_tol * max(first_error, 1e-12)
                 if (converged and iteration > last_snapshot) or iteration >= budget:
                     slowest = float(self.metrics.true_profile.periods.max())  # set by this iteration's metrics
                     settle = min(loop.settle_periods * slowest, loop.max_settle_iterations / loop.outer_hz)
                     settle_until = self.sim_time + settle
+                    settle_total = iteration + int(round(settle * loop.outer_hz))  # for the progress bar
                     log.info("shaping %s after %d iterations; settling for %.1f s",
                              "converged" if converged else "reached its budget", iteration, settle)
             if settle_until is not None and self.sim_time >= settle_until - 1e-9:
