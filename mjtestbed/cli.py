@@ -138,7 +138,7 @@ def _cmd_bench(args) -> int:
     if args.name not in BENCHMARKS:
         raise UsageError(f"unknown benchmark {args.name!r}; choose one of: {', '.join(BENCHMARKS)}")
     result = run_benchmark(args.name, command=" ".join(["mjtestbed"] + sys.argv[1:]))
-    print(json.dumps(result, indent=None if args.json else 2) if args.json else format_table(result))
+    print(json.dumps(result) if args.json else format_table(result))
     return EXIT_OK
 
 
