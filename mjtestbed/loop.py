@@ -87,8 +87,8 @@ class Fleet(Protocol):
     def quaternions(self) -> np.ndarray: ...  # (N, 4) w, x, y, z body orientations
 
 
-class KinematicFleet:
-    """The paper's simulation: each robot is a point moving along its path exactly at the LP speed."""
+class FollowerFleet:
+    """What every fleet shares: one PathFollower per robot, the reference it is asked to be at."""
 
     def __init__(self, paths: list[np.ndarray], speed: float, frame: WorldFrame):
         self.frame = frame
@@ -99,14 +99,19 @@ class KinematicFleet:
             follower.set_path(path)
             follower.set_speeds(speed)
 
+    def references(self) -> np.ndarray:
+        return self.frame.to_world(np.stack([f.position for f in self.followers]))
+
+
+class KinematicFleet(FollowerFleet):
+    """The paper's simulation: each robot is a point moving along its path exactly at the LP speed."""
+
     def advance(self, dt: float) -> None:
         for follower in self.followers:
             follower.advance(dt)
 
-    def references(self) -> np.ndarray:
-        return self.frame.to_world(np.stack([f.position for f in self.followers]))
-
-    positions = references  # a kinematic robot is exactly where its reference is
+    def positions(self) -> np.ndarray:
+        return self.references()  # a kinematic robot is exactly where its reference is
 
     def quaternions(self) -> np.ndarray:
         return np.tile([1.0, 0.0, 0.0, 0.0], (len(self.followers), 1))
@@ -161,9 +166,10 @@ def versions() -> dict[str, str]:
     found = {"mjtestbed": __version__, "python": platform.python_version()}
     for package in ("mujoco", "casadi", "rerun-sdk", "numpy", "highspy"):
         try:
-            found[package.replace("-sdk", "")] = metadata.version(package)
+            version = metadata.version(package)
         except metadata.PackageNotFoundError:
-            found[package] = "absent"
+            version = "absent"
+        found[package.removesuffix("-sdk")] = version
     return found
 
 

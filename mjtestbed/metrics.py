@@ -8,7 +8,6 @@ import numpy as np
 
 from mjtestbed.coverage import cost
 from mjtestbed.planner import Planner, PlanStep
-from mjtestbed.speed_lp import SpeedLP
 
 METRIC_NAMES = (
     "coef_error",
@@ -66,8 +65,7 @@ class MetricsTracker:
         self.planner = planner
         self.truth = np.asarray(truth, dtype=float)
         self.poi, self.phi = np.asarray(poi, dtype=float), np.asarray(phi, dtype=float)
-        s = planner.settings
-        self._true_lp = SpeedLP(rho=s.rho, consumption_rate=s.consumption_rate, v_min=s.v_min, v_max=s.v_max)
+        self._true_lp = planner.new_speed_lp()  # the same LP as the robots', on the true phi
         self._gain_inverse = 1.0 / np.asarray(planner.estimator.gains.adaptation_gain, dtype=float)
         self.true_profile = None
 

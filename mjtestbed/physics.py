@@ -17,7 +17,7 @@ import numpy as np
 import controllers
 from controllers.base import check_rates, reference_from_path
 from mjtestbed.frames import WorldFrame
-from mjtestbed.paths import PathFollower
+from mjtestbed.loop import FollowerFleet
 from mjtestbed.scenario import Scenario
 from mjtestbed.world import Arena, WindParams
 
@@ -36,16 +36,15 @@ def controller_config(scenario: Scenario) -> dict:
     return options
 
 
-class PhysicsFleet:
+class PhysicsFleet(FollowerFleet):
     """Robots as rigid bodies in one MuJoCo arena, satisfying `mjtestbed.loop.Fleet`."""
 
     def __init__(self, scenario: Scenario, paths: list[np.ndarray], speed: float, frame: WorldFrame):
-        self.frame = frame
+        super().__init__(paths, speed, frame)
         world = scenario.world
         wind = None
         if world.wind_speed > 0 or world.gust_intensity > 0:
             wind = WindParams(mean=np.array([world.wind_speed, 0.0, 0.0]), gust_std=world.gust_intensity)
-        self.followers = [PathFollower(p, speed) for p in paths]
         starts = frame.to_world(np.stack([f.position for f in self.followers]))
         self.arena = Arena(len(paths), physics_dt=world.physics_dt, initial_positions=starts, wind=wind,
                            rng=np.random.default_rng(scenario.seed), arena_size=2 * frame.scale)
@@ -56,11 +55,6 @@ class PhysicsFleet:
         self.arena.reset()
         for r, controller in enumerate(self.controllers):
             controller.reset(self.arena.state(r))
-
-    def set_paths(self, paths, speeds) -> None:
-        for follower, path, speed in zip(self.followers, paths, speeds):
-            follower.set_path(path)
-            follower.set_speeds(speed)
 
     def advance(self, dt: float) -> None:
         """Fly one control period of dt seconds (an integer number of physics steps)."""
@@ -95,9 +89,6 @@ class PhysicsFleet:
 
     def positions(self) -> np.ndarray:
         return self.arena.positions()
-
-    def references(self) -> np.ndarray:
-        return self.frame.to_world(np.stack([f.position for f in self.followers]))
 
     def quaternions(self) -> np.ndarray:
         return np.stack([s.quaternion for s in self.arena.states()])

@@ -86,12 +86,13 @@ class Planner:
         self.grid = QuadratureGrid.build(basis, settings.quadrature)
         self.estimator = ParameterEstimator(len(self.paths), basis.size, adaptation)
         self.gates = [WaypointGate(len(p), dwell=settings.dwell) for p in self.paths]
-        self._lps = [self._new_lp() for _ in self.paths]
+        self._lps = [self.new_speed_lp() for _ in self.paths]
         self._profiles: list[SpeedProfile | None] = [None] * len(self.paths)
         self.time = 0.0
         self.iteration = 0
 
-    def _new_lp(self) -> SpeedLP:
+    def new_speed_lp(self) -> SpeedLP:
+        """A speed LP with the planner's footprint, consumption rate and speed bounds."""
         s = self.settings
         return SpeedLP(rho=s.rho, consumption_rate=s.consumption_rate, v_min=s.v_min, v_max=s.v_max)
 

@@ -338,15 +338,20 @@ def from_dict(table: Mapping[str, Any]) -> Scenario:
     return scenario
 
 
-def load(path: str | Path, *, overrides: Sequence[str] = ()) -> Scenario:
-    """Load and validate a scenario file, then apply ``section.key=value`` overrides (validated alike)."""
+def read_toml(path: str | Path, *, what: str, error: type[ValueError]) -> dict:
+    """The table of a TOML file; a missing or malformed file raises ``error`` naming ``what`` and the path."""
     path = Path(path)
     if not path.is_file():
-        raise ScenarioError(f"scenario file {str(path)!r} does not exist")
+        raise error(f"{what} {str(path)!r} does not exist")
     try:
-        table = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
-        raise ScenarioError(f"scenario file {str(path)!r} is not valid TOML: {error}") from None
+        return tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as problem:
+        raise error(f"{what} {str(path)!r} is not valid TOML: {problem}") from None
+
+
+def load(path: str | Path, *, overrides: Sequence[str] = ()) -> Scenario:
+    """Load and validate a scenario file, then apply ``section.key=value`` overrides (validated alike)."""
+    table = read_toml(path, what="scenario file", error=ScenarioError)
     for override in overrides:
         apply_override(table, override)
     return from_dict(table)

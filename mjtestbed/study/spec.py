@@ -28,7 +28,6 @@ import dataclasses
 import hashlib
 import math
 import re
-import tomllib
 import types
 from dataclasses import dataclass
 from pathlib import Path
@@ -232,12 +231,7 @@ def _winds(value: Any) -> tuple:
 def load_spec(path: str | Path) -> StudySpec:
     """Read and validate a study spec file."""
     path = Path(path)
-    if not path.is_file():
-        raise StudyError(f"study spec {str(path)!r} does not exist")
-    try:
-        table = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
-        raise StudyError(f"study spec {str(path)!r} is not valid TOML: {error}") from None
+    table = scenarios.read_toml(path, what="study spec", error=StudyError)
     return spec_from_table(table, base_dir=path.parent)
 
 
