@@ -11,9 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse
-from scipy.spatial import cKDTree
 
+from mjtestbed.cells import SparseBasis, assign
 from mjtestbed.field import Basis, grid_centres
 
 
@@ -24,7 +23,7 @@ class QuadratureGrid:
     points: np.ndarray  # (G, 2)
     cell_area: float
     basis_values: np.ndarray  # (G, m)
-    first_moments: np.ndarray  # (G, 3m): [K, K x, K y], fixed with the grid, so computed once
+    sparse_basis: SparseBasis  # the same values without their zeros, for the per-cell sums
 
     @classmethod
     def build(cls, basis: Basis, resolution: int) -> "QuadratureGrid":
@@ -32,8 +31,7 @@ class QuadratureGrid:
             raise ValueError(f"planner.quadrature must be >= 2, got {resolution}")
         points = grid_centres(resolution)
         values = basis(points)
-        first = np.concatenate([values, values * points[:, [0]], values * points[:, [1]]], axis=1)
-        return cls(points=points, cell_area=1.0 / resolution**2, basis_values=values, first_moments=first)
+        return cls(points=points, cell_area=1.0 / resolution**2, basis_values=values, sparse_basis=SparseBasis(values))
 
 
 @dataclass(frozen=True)
@@ -81,16 +79,9 @@ def basis_moments(grid: QuadratureGrid, waypoints: np.ndarray, *, sensing_weight
       sensing_weight: W_s, integrated inside the moments as in the paper.
     """
     waypoints = np.asarray(waypoints, dtype=float)
-    n_waypoints = len(waypoints)
-    distance, labels = cKDTree(waypoints).query(grid.points)
-    # A sparse (W, G) assignment matrix turns every per-cell sum into one product.
-    assign = scipy.sparse.csr_matrix(
-        (np.full(len(labels), sensing_weight * grid.cell_area), (labels, np.arange(len(labels)))),
-        shape=(n_waypoints, len(labels)),
-    )
-    mass, first_x, first_y = np.split(assign @ grid.first_moments, 3, axis=1)
-    second_about = assign @ (grid.basis_values * (distance**2)[:, None])
-    first = np.stack([first_x, first_y], axis=-1)
+    labels, squared = assign(grid.points, waypoints)
+    mass, first, second_about = grid.sparse_basis.cell_sums(grid.points, labels, squared, len(waypoints),
+                                                            weight=sensing_weight * grid.cell_area)
     return BasisMoments(waypoints=waypoints, labels=labels, mass=mass, first=first, second_about=second_about)
 
 

@@ -83,6 +83,7 @@ class PathFollower:
         """waypoints (n, 2); speeds (n,) per segment (> 0) or one speed for all."""
         self._waypoints = np.array(waypoints, dtype=float)
         self._lengths = segment_lengths(self._waypoints)  # cached: sample() runs at the control rate
+        self._path_length = float(self._lengths.sum())
         self.segment = int(segment)
         self.fraction = float(fraction)
         self.distance_travelled = 0.0
@@ -104,6 +105,7 @@ class PathFollower:
             raise ValueError(f"path shape changed from {self._waypoints.shape} to {waypoints.shape}")
         self._waypoints = waypoints.copy()
         self._lengths = segment_lengths(self._waypoints)
+        self._path_length = float(self._lengths.sum())
 
     def set_speeds(self, speeds: np.ndarray | float) -> None:
         speeds = np.broadcast_to(np.asarray(speeds, dtype=float), (self.n_segments,)).copy()
@@ -148,28 +150,35 @@ class PathFollower:
         return segment, np.minimum(fraction, 1.0), passed
 
     def advance(self, dt: float) -> None:
-        """Move the point forward by dt seconds (dt >= 0)."""
-        segment, fraction, passed = self._locate(np.array([float(dt)]))
-        lengths = self._lengths
-        start_distance = self.fraction * lengths[self.segment]
-        if passed[0] == 0:
-            self.distance_travelled += (fraction[0] - self.fraction) * lengths[self.segment]
-        else:
-            order = (self.segment + np.arange(int(passed[0]))) % self.n_segments
-            self.distance_travelled += lengths[order].sum() - start_distance + fraction[0] * lengths[segment[0]]
-        self.segment, self.fraction = int(segment[0]), float(fraction[0])
-        self.segments_completed += int(passed[0])
+        """Move the point forward by dt seconds (dt >= 0).
 
-    def _point(self, segment: int, fraction: float) -> tuple[np.ndarray, np.ndarray]:
-        start = self._waypoints[segment]
-        vector = self._waypoints[(segment + 1) % self.n_segments] - start
-        length = np.linalg.norm(vector)
-        direction = vector / length if length > 0 else np.zeros(2)
-        return start + fraction * vector, direction * self._speeds[segment]
+        A walk segment by segment in plain floats: it runs at the controller rate and usually stays
+        on its segment or crosses one waypoint, where the vectorised `_locate` lays out whole laps.
+        """
+        dt = float(dt)
+        if not dt >= 0.0:
+            raise ValueError(f"advance: dt must be >= 0, got {dt}")
+        lengths, speeds, n = self._lengths, self._speeds, self.n_segments
+        if not self._path_length > 0.0:
+            return  # a path of zero length: the point stays where it is
+        segment, fraction, remaining = self.segment, self.fraction, dt
+        while True:
+            length, speed = float(lengths[segment]), float(speeds[segment])
+            left = (1.0 - fraction) * length / speed  # time to the end of this segment
+            if remaining < left:  # stays on this segment (a segment ending exactly at dt is passed)
+                self.distance_travelled += remaining * speed
+                fraction = min(fraction + remaining * speed / length, 1.0)
+                break
+            remaining -= left
+            self.distance_travelled += (1.0 - fraction) * length
+            segment, fraction = (segment + 1) % n, 0.0
+            self.segments_completed += 1
+        self.segment, self.fraction = segment, fraction
 
     @property
     def position(self) -> np.ndarray:
-        return self._point(self.segment, self.fraction)[0]
+        start = self._waypoints[self.segment]
+        return start + self.fraction * (self._waypoints[(self.segment + 1) % self.n_segments] - start)
 
     def sample(self, times: np.ndarray) -> ReferenceSample:
         """The reference at ``times`` (H,) seconds ahead (>= 0), without moving the point."""

@@ -86,7 +86,10 @@ class Planner:
         self.grid = QuadratureGrid.build(basis, settings.quadrature)
         self.estimator = ParameterEstimator(len(self.paths), basis.size, adaptation)
         self.gates = [WaypointGate(len(p), dwell=settings.dwell) for p in self.paths]
-        self._lps = [self.new_speed_lp() for _ in self.paths]
+        # One LP for all robots' estimates (the chord lengths and the matrix depend only on the
+        # paths, so they are built once per iteration) and one for margins asked for outside step.
+        self._lp = self.new_speed_lp()
+        self._monitor_lp = self.new_speed_lp()
         self._profiles: list[SpeedProfile | None] = [None] * len(self.paths)
         self.time = 0.0
         self.iteration = 0
@@ -107,8 +110,9 @@ class Planner:
 
     def observe(self, positions: np.ndarray, phi_measured: np.ndarray, dt: float, *, learning: bool) -> None:
         """Feed the measurements phi(p_r) taken at positions (N, 2) over dt seconds of flight."""
-        weight = self.estimator.gains.learning_weight if learning else 0.0
-        self.estimator.observe(self.basis(positions), phi_measured, dt, weight=weight)
+        if learning:  # the measurement term (17)-(18) is off after the learning phase (w_r = 0)
+            self.estimator.observe(self.basis(positions), phi_measured, dt,
+                                   weight=self.estimator.gains.learning_weight)
 
     def interest(self, a: np.ndarray) -> np.ndarray:
         """phi = K^T a on the candidate grid (k,), zeroed where it does not exceed the threshold.
@@ -120,11 +124,22 @@ class Planner:
         return np.where(phi > self.settings.poi_threshold, phi, 0.0)
 
     def solve_speeds(self, robot: int, *, gradients: bool = True) -> SpeedProfile | None:
-        """Robot ``robot``'s speed LP on its own estimate (None while it knows no point of interest)."""
+        """Robot ``robot``'s speed LP on its own estimate (None while it knows no point of interest).
+
+        For monitoring (e.g. the estimated margin while the learning phase holds the paths): it has
+        its own LP, so it leaves the warm starts of the robots' LPs in `step` alone.
+        """
         phi = self.interest(self.estimator.estimates[robot])
         if not np.any(phi > 0):
             return None
-        return self._lps[robot].solve(self.paths, self.poi_candidates, phi, gradients=gradients)
+        return self._monitor_lp.solve(self.paths, self.poi_candidates, phi, gradients=gradients)
+
+    def _solve_all_speeds(self, estimates: np.ndarray) -> list[SpeedProfile | None]:
+        """Every robot's speed LP on its own estimate (N, m), in one build; None where a robot
+        knows no point of interest."""
+        phis = np.stack([self.interest(a) for a in estimates])  # field r warm-starts from robot r's basis
+        profiles = self._lp.solve_fields(self.paths, self.poi_candidates, phis)
+        return [p if np.any(phi > 0) else None for p, phi in zip(profiles, phis)]
 
     def step(self, robot_positions: np.ndarray, *, shaping: bool) -> PlanStep:
         """One iteration. robot_positions (N, 2) in environment units (for the consensus weights)."""
@@ -134,13 +149,14 @@ class Planner:
         estimates = self.estimator.estimates.copy()
         controls, gates, norms, velocities = [], [], [], []
         lp_failures = 0
+        profiles = self._solve_all_speeds(estimates) if shaping else [None] * self.n_robots
         for r, (path, cells) in enumerate(zip(self.paths, self.robot_slices())):
             mass, centroid = moments.centroids(estimates[r])
             mass, centroid = mass[cells], centroid[cells]
             u = waypoint_control(path, mass, centroid, gain=s.gain, neighbour_weight=s.neighbour_weight)
             norms.append(np.linalg.norm(mass[:, None] * (centroid - path) + neighbour_pull(path, s.neighbour_weight), axis=1))
             if shaping:
-                profile = self.solve_speeds(r)
+                profile = profiles[r]
                 if profile is None or not profile.ok:
                     lp_failures += 1
                     log.warning("speed LP of robot %d failed at iteration %d: %s", r, self.iteration,

@@ -392,6 +392,9 @@ class SpeedLP:
         self._bases: dict[int, object] = {}  # field slot -> its last optimal HiGHS basis
         self._shape: tuple | None = None  # (m, n_r per robot) the stored bases belong to
         self._bounds: tuple[np.ndarray, np.ndarray] | None = None  # column then row bounds, loaded LP
+        # The last call's inputs and answer: a call with identical inputs (paths held still, as in
+        # the learning phase) returns it without a solve; HiGHS would find the same basis again.
+        self._last: tuple | None = None
 
     # -- public ----------------------------------------------------------------------------------
     def solve(
@@ -427,6 +430,16 @@ class SpeedLP:
         return self._solve(prob, phis, gradients)
 
     def _solve(self, prob: _Problem, phis: np.ndarray, gradients: bool) -> tuple[SpeedProfile, ...]:
+        inputs = (prob.sizes, gradients, prob.starts, prob.poi, phis)
+        last = self._last
+        if last is not None and last[0][:2] == inputs[:2] and all(
+                a.shape == b.shape and np.array_equal(a, b) for a, b in zip(last[0][2:], inputs[2:])):
+            return last[1]
+        profiles = self._solve_new(prob, phis, gradients)
+        self._last = (inputs[:2] + tuple(a.copy() for a in inputs[2:]), profiles)
+        return profiles
+
+    def _solve_new(self, prob: _Problem, phis: np.ndarray, gradients: bool) -> tuple[SpeedProfile, ...]:
         c_robot = self._robot_consumption(prob)
         c_seg = np.repeat(c_robot, prob.sizes)
         geo = _chord_geometry(prob.starts, prob.ends, prob.poi, self.rho)

@@ -59,3 +59,24 @@ def test_moving_the_path_moves_the_reference_continuously():
     assert follower.position == pytest.approx(before + shift)  # moves with its segment, no jump
     with pytest.raises(ValueError, match="shape"):
         follower.set_path(path[:-1])
+
+
+def test_stepwise_advance_agrees_with_one_vectorised_sample():
+    """advance() walks segment by segment; sample() lays out whole laps: two independent ways."""
+    rng = np.random.default_rng(5)
+    path = rng.uniform(0, 1, size=(9, 2))
+    path[4] = path[3]  # a zero-length segment is passed in no time
+    speeds = rng.uniform(0.05, 0.5, size=9)
+    follower, reference = PathFollower(path, speeds), PathFollower(path, speeds)
+    steps = rng.uniform(0.0, 0.3, size=400)
+    for dt in steps:
+        follower.advance(dt)
+    sample = reference.sample(np.array([steps.sum()]))
+    assert follower.position == pytest.approx(sample.position[0], abs=1e-9)
+    lengths = segment_lengths(path)
+    laps, remainder = divmod(follower.segments_completed, len(path))
+    travelled = laps * lengths.sum() + lengths[:remainder].sum() + follower.fraction * lengths[follower.segment]
+    assert follower.distance_travelled == pytest.approx(travelled, rel=1e-9)
+    assert follower.segments_completed > 2 * len(path)  # the walk went round more than twice
+    with pytest.raises(ValueError, match="dt"):
+        follower.advance(-0.1)

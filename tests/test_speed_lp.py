@@ -430,9 +430,10 @@ def test_solve_fields_matches_separate_solves_and_keeps_a_basis_per_field():
     phis = np.vstack([phi, phi * np.linspace(0.5, 1.5, len(phi)), np.zeros_like(phi), phi[::-1]])
     lp = SpeedLP(**KW)
     for call in range(2):
-        out = lp.solve_fields(paths, poi, phis)
+        fields = phis * (1.0 + 1e-9 * call)  # not the same inputs twice: that would be answered from the cache
+        out = lp.solve_fields(paths, poi, fields)
         assert len(out) == len(phis)
-        for prof, field in zip(out, phis):
+        for prof, field in zip(out, fields):
             ref = solve_speed_lp(paths, poi, field, **KW)
             assert prof.status == ref.status
             assert prof.margin == pytest.approx(ref.margin, rel=1e-10)
@@ -441,6 +442,20 @@ def test_solve_fields_matches_separate_solves_and_keeps_a_basis_per_field():
     assert out[2].status == SpeedLPStatus.NO_POINTS_OF_INTEREST
     with pytest.raises(ValueError, match="phis"):
         lp.solve_fields(paths, poi, phi)
+
+
+def test_identical_inputs_are_answered_without_a_solve_and_any_change_solves_again():
+    paths, poi, phi = random_instance(5, n_waypoints=10, n_poi=10)
+    lp = SpeedLP(**KW)
+    first = lp.solve(paths, poi, phi)
+    assert lp.solve([p.copy() for p in paths], poi.copy(), phi.copy()) is first
+    assert lp.solve(paths, poi, phi, gradients=False) is not first  # other outputs asked for
+    moved = [p.copy() for p in paths]
+    moved[1][3, 0] += 1e-12
+    again = lp.solve(moved, poi, phi)
+    assert again is not first and again.simplex_iterations == 0  # solved, from the optimal basis
+    assert again.margin == pytest.approx(first.margin, abs=1e-9)
+    assert lp.solve(paths, poi, phi * (1 + 1e-12)) is not first
 
 
 def test_failed_solve_is_reported_not_hidden():

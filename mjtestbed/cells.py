@@ -1,0 +1,151 @@
+"""Nearest-waypoint assignment of the quadrature grid and the per-cell sums, compiled with numba.
+
+The Voronoi moments are the planner's largest cost: every iteration assigns each of the G grid points
+to the nearest of W waypoints and sums the basis functions over each cell. In numpy that is a k-d tree
+query plus sparse products (~3.5 ms on the paper scenario); here it is two passes over the grid
+(~0.25 ms, BENCHMARKS.md).
+
+The assignment sorts the points into square buckets. For each bucket's bounding box, the smallest
+farthest-corner distance to any waypoint bounds every point's nearest distance, so only waypoints
+no farther than that from the box are candidates; each point then scans its bucket's few candidates
+in index order. Ties go to the lower waypoint index, as in the brute-force scan `assign_plain` (the
+reference in tests), so the answer does not depend on the buckets.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def _buckets(points: np.ndarray, size: int):
+    """Point indices sorted by bucket of a size x size grid over Q (CSR): (starts (size^2 + 1,), members (G,))."""
+    count = np.zeros(size * size + 1, dtype=np.int64)
+    bucket = np.empty(len(points), dtype=np.int64)
+    for g in range(len(points)):
+        bx = min(max(int(points[g, 0] * size), 0), size - 1)
+        by = min(max(int(points[g, 1] * size), 0), size - 1)
+        bucket[g] = by * size + bx
+        count[bucket[g] + 1] += 1
+    starts = np.cumsum(count)
+    fill = starts[:-1].copy()
+    members = np.empty(len(points), dtype=np.int64)
+    for g in range(len(points)):
+        members[fill[bucket[g]]] = g
+        fill[bucket[g]] += 1
+    return starts, members
+
+
+@numba.njit(cache=True)
+def _assign(points, waypoints, size):
+    starts, members = _buckets(points, size)
+    labels = np.empty(len(points), dtype=np.int64)
+    squared = np.empty(len(points))
+    candidates = np.empty(len(waypoints), dtype=np.int64)
+    for b in range(size * size):
+        if starts[b] == starts[b + 1]:
+            continue
+        x0 = y0 = np.inf
+        x1 = y1 = -np.inf
+        for k in range(starts[b], starts[b + 1]):  # the bounding box of the bucket's points
+            g = members[k]
+            x0, x1 = min(x0, points[g, 0]), max(x1, points[g, 0])
+            y0, y1 = min(y0, points[g, 1]), max(y1, points[g, 1])
+        # every point of the box is within `bound` of some waypoint: the nearest waypoint of any of
+        # them is no farther than `bound` from the box, so those are the only candidates
+        bound = np.inf
+        for i in range(len(waypoints)):
+            fx = max(waypoints[i, 0] - x0, x1 - waypoints[i, 0])
+            fy = max(waypoints[i, 1] - y0, y1 - waypoints[i, 1])
+            bound = min(bound, fx * fx + fy * fy)
+        n_candidates = 0
+        for i in range(len(waypoints)):  # ascending: the scan below keeps the lower index on ties
+            gx = max(x0 - waypoints[i, 0], waypoints[i, 0] - x1, 0.0)
+            gy = max(y0 - waypoints[i, 1], waypoints[i, 1] - y1, 0.0)
+            if gx * gx + gy * gy <= bound:
+                candidates[n_candidates] = i
+                n_candidates += 1
+        for k in range(starts[b], starts[b + 1]):
+            g = members[k]
+            x, y = points[g, 0], points[g, 1]
+            best, best_d2 = -1, np.inf
+            for c in range(n_candidates):
+                i = candidates[c]
+                dx, dy = x - waypoints[i, 0], y - waypoints[i, 1]
+                d2 = dx * dx + dy * dy
+                if d2 < best_d2:
+                    best, best_d2 = i, d2
+            labels[g], squared[g] = best, best_d2
+    return labels, squared
+
+
+@numba.njit(cache=True)
+def _cell_sums(points, labels, squared, n_waypoints, basis_starts, basis_index, basis_value, n_basis, weight):
+    mass = np.zeros((n_waypoints, n_basis))
+    first = np.zeros((n_waypoints, n_basis, 2))
+    second = np.zeros((n_waypoints, n_basis))
+    for g in range(len(points)):
+        i = labels[g]
+        x, y, d2 = points[g, 0], points[g, 1], squared[g]
+        for k in range(basis_starts[g], basis_starts[g + 1]):
+            j = basis_index[k]
+            v = weight * basis_value[k]
+            mass[i, j] += v
+            first[i, j, 0] += v * x
+            first[i, j, 1] += v * y
+            second[i, j] += v * d2
+    return mass, first, second
+
+
+def bucket_count(n_points: int) -> int:
+    """Buckets per side: about 64 points per bucket (a few candidate waypoints each)."""
+    return max(1, int(math.sqrt(n_points / 64.0)))
+
+
+def assign(points: np.ndarray, waypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest waypoint of each point: (labels (G,), squared distances (G,)).
+
+    Args:
+      points: (G, 2) query points in Q = [0, 1]^2.
+      waypoints: (W, 2) waypoints in Q, W >= 1.
+    """
+    points = np.ascontiguousarray(points, dtype=float)
+    waypoints = np.ascontiguousarray(waypoints, dtype=float)
+    return _assign(points, waypoints, bucket_count(len(points)))
+
+
+def assign_plain(points: np.ndarray, waypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The brute-force reference of `assign`: all G x W distances, the first minimum."""
+    squared = np.sum((np.asarray(points)[:, None, :] - np.asarray(waypoints)[None]) ** 2, axis=-1)
+    labels = np.argmin(squared, axis=1)
+    return labels, squared[np.arange(len(labels)), labels]
+
+
+class SparseBasis:
+    """The basis values on the grid points, kept row by row without the zeros (CSR).
+
+    Args:
+      values: (G, m) K_j at each grid point; truncated Gaussians are zero at most of them.
+    """
+
+    def __init__(self, values: np.ndarray):
+        values = np.asarray(values, dtype=float)
+        nonzero = values != 0.0
+        self.n_basis = values.shape[1]
+        self.starts = np.concatenate([[0], np.cumsum(nonzero.sum(axis=1))]).astype(np.int64)
+        rows, cols = np.nonzero(nonzero)
+        self.index = cols.astype(np.int64)
+        self.value = values[rows, cols]
+
+    def cell_sums(self, points: np.ndarray, labels: np.ndarray, squared: np.ndarray, n_waypoints: int,
+                  weight: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-cell sums: (mass (W, m), first (W, m, 2), second_about (W, m)), each times ``weight``.
+
+        mass[i, j] = weight sum_{g in V_i} K_j(q_g); first adds a factor q_g, second_about a factor
+        |q_g - p_i|^2 (``squared``). points (G, 2), labels (G,), squared (G,).
+        """
+        return _cell_sums(np.ascontiguousarray(points, dtype=float), labels, squared, n_waypoints,
+                          self.starts, self.index, self.value, self.n_basis, float(weight))
