@@ -66,6 +66,8 @@ class MetricsTracker:
         self.truth = np.asarray(truth, dtype=float)
         self.poi, self.phi = np.asarray(poi, dtype=float), np.asarray(phi, dtype=float)
         self._true_lp = planner.new_speed_lp()  # the same LP as the robots', on the true phi
+        # while the paths are shaped, the planner solves the true LP in the same build as the robots'
+        self._monitor_slot = planner.monitor(self.truth)
         self._gain_inverse = 1.0 / np.asarray(planner.estimator.gains.adaptation_gain, dtype=float)
         self.true_profile = None
 
@@ -74,6 +76,12 @@ class MetricsTracker:
         kept in ``true_profile`` (the loop reads the path periods from it)."""
         self.true_profile = self._true_lp.solve(list(paths), self.poi, self.phi, gradients=False)
         return float(self.true_profile.margin)
+
+    def _true_margin_of(self, step: PlanStep, paths: Sequence[np.ndarray]) -> float:
+        if step.monitored:
+            self.true_profile = step.monitored[self._monitor_slot]
+            return float(self.true_profile.margin)
+        return self.true_margin(paths)
 
     def row(self, step: PlanStep, *, accumulation: np.ndarray, tracking_error: float) -> dict[str, float]:
         """The metrics of one iteration, keyed by METRIC_NAMES."""
@@ -91,7 +99,7 @@ class MetricsTracker:
             "integral_param_error": integral_parameter_error(step.estimates, self.truth, planner.estimator.information),
             "lyapunov": lyapunov,
             "mean_waypoint_error": float(np.mean(step.waypoint_errors)),
-            "stability_margin": self.true_margin(paths),
+            "stability_margin": self._true_margin_of(step, paths),
             "stability_margin_est": float("nan") if estimated is None else float(estimated.margin),
             "mean_accumulation": float(np.mean(accumulation)),
             "max_accumulation": float(np.max(accumulation)),

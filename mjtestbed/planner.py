@@ -51,6 +51,9 @@ class PlanStep:
     gradient_norms: tuple  # (n_r,) |M_hat e_hat + alpha|
     profiles: tuple  # SpeedProfile of each robot's estimate, or None in the learning phase
     lp_failures: int  # LPs that did not solve this iteration (their previous profile was reused)
+    # SpeedProfile of each monitored field (Planner.monitor) over the same paths, without margin
+    # gradients; empty in the learning phase
+    monitored: tuple = ()
 
     @property
     def waypoint_errors(self) -> np.ndarray:
@@ -90,6 +93,7 @@ class Planner:
         # paths, so they are built once per iteration) and one for margins asked for outside step.
         self._lp = self.new_speed_lp()
         self._monitor_lp = self.new_speed_lp()
+        self._monitored = np.zeros((0, len(self.poi_candidates)))  # (K, k) phi of fields to monitor
         self._profiles: list[SpeedProfile | None] = [None] * len(self.paths)
         self.time = 0.0
         self.iteration = 0
@@ -134,12 +138,26 @@ class Planner:
             return None
         return self._monitor_lp.solve(self.paths, self.poi_candidates, phi, gradients=gradients)
 
-    def _solve_all_speeds(self, estimates: np.ndarray) -> list[SpeedProfile | None]:
-        """Every robot's speed LP on its own estimate (N, m), in one build; None where a robot
-        knows no point of interest."""
-        phis = np.stack([self.interest(a) for a in estimates])  # field r warm-starts from robot r's basis
-        profiles = self._lp.solve_fields(self.paths, self.poi_candidates, phis)
-        return [p if np.any(phi > 0) else None for p, phi in zip(profiles, phis)]
+    def monitor(self, a: np.ndarray) -> int:
+        """Also solve the speed LP of the field K^T a (m,) at every shaping step, over the same paths
+        and candidate points, in the same build as the robots' LPs; its profile (no gradients) comes
+        back in PlanStep.monitored[index]. For the testbed's view of the truth: the robots never see it.
+
+        Points where K^T a <= 0 are left out (free rows), so the field's points of interest are the
+        candidates with phi > 0.
+        """
+        phi = np.maximum(self._poi_basis @ np.asarray(a, dtype=float), 0.0)
+        self._monitored = np.vstack([self._monitored, phi])
+        return len(self._monitored) - 1
+
+    def _solve_all_speeds(self, estimates: np.ndarray) -> tuple[list[SpeedProfile | None], tuple]:
+        """Every robot's speed LP on its own estimate (N, m), and every monitored field's, in one build:
+        (robot profiles, None where a robot knows no point of interest; monitored profiles)."""
+        phis = np.vstack([np.stack([self.interest(a) for a in estimates]), self._monitored])
+        gradients = np.arange(len(phis)) < self.n_robots  # field r warm-starts from robot r's basis
+        profiles = self._lp.solve_fields(self.paths, self.poi_candidates, phis, gradients=gradients)
+        robots = [p if np.any(phi > 0) else None for p, phi in zip(profiles, phis)]
+        return robots, tuple(profiles[self.n_robots:])
 
     def step(self, robot_positions: np.ndarray, *, shaping: bool) -> PlanStep:
         """One iteration. robot_positions (N, 2) in environment units (for the consensus weights)."""
@@ -149,7 +167,7 @@ class Planner:
         estimates = self.estimator.estimates.copy()
         controls, gates, norms, velocities = [], [], [], []
         lp_failures = 0
-        profiles = self._solve_all_speeds(estimates) if shaping else [None] * self.n_robots
+        profiles, monitored = self._solve_all_speeds(estimates) if shaping else ([None] * self.n_robots, ())
         for r, (path, cells) in enumerate(zip(self.paths, self.robot_slices())):
             mass, centroid = moments.centroids(estimates[r])
             mass, centroid = mass[cells], centroid[cells]
@@ -186,6 +204,7 @@ class Planner:
             gradient_norms=tuple(norms),
             profiles=tuple(self._profiles) if shaping else (None,) * self.n_robots,
             lp_failures=lp_failures,
+            monitored=monitored,
         )
 
     def current_speeds(self, robot: int) -> np.ndarray | None:

@@ -411,11 +411,12 @@ class SpeedLP:
         """
         prob = _problem(waypoints, poi)
         phi = _as_finite_array("phi", phi, (prob.poi.shape[0],))
-        return self._solve(prob, phi[None, :], gradients)[0]
+        return self._solve(prob, phi[None, :], (bool(gradients),))[0]
 
     def solve_fields(
-        self, waypoints: Sequence[np.ndarray], poi: np.ndarray, phis: np.ndarray, *, gradients: bool = True
-    ) -> tuple[SpeedProfile, ...]:
+        self, waypoints: Sequence[np.ndarray], poi: np.ndarray, phis: np.ndarray, *,
+        gradients: bool | Sequence[bool] = True,
+    ) -> tuple[SpeedProfile, ...]:  # fmt: skip
         """One profile per field over the same paths and points (e.g. each robot's estimate and
         the truth): chord lengths and the LP matrix are built once, and field k warm-starts from
         field k's optimal basis of the previous call.
@@ -423,13 +424,14 @@ class SpeedLP:
         Args:
             waypoints, poi: as in :meth:`solve`.
             phis: (K, m) growth rates, one row per field.
-            gradients: as in :meth:`solve`.
+            gradients: as in :meth:`solve`, for all fields or (K,) one flag per field.
         """
         prob = _problem(waypoints, poi)
         phis = _as_finite_array("phis", phis, (None, prob.poi.shape[0]))
-        return self._solve(prob, phis, gradients)
+        flags = np.broadcast_to(np.asarray(gradients, dtype=bool), (phis.shape[0],))
+        return self._solve(prob, phis, tuple(bool(f) for f in flags))
 
-    def _solve(self, prob: _Problem, phis: np.ndarray, gradients: bool) -> tuple[SpeedProfile, ...]:
+    def _solve(self, prob: _Problem, phis: np.ndarray, gradients: tuple[bool, ...]) -> tuple[SpeedProfile, ...]:
         inputs = (prob.sizes, gradients, prob.starts, prob.poi, phis)
         last = self._last
         if last is not None and last[0][:2] == inputs[:2] and all(
@@ -439,7 +441,7 @@ class SpeedLP:
         self._last = (inputs[:2] + tuple(a.copy() for a in inputs[2:]), profiles)
         return profiles
 
-    def _solve_new(self, prob: _Problem, phis: np.ndarray, gradients: bool) -> tuple[SpeedProfile, ...]:
+    def _solve_new(self, prob: _Problem, phis: np.ndarray, gradients: tuple[bool, ...]) -> tuple[SpeedProfile, ...]:
         c_robot = self._robot_consumption(prob)
         c_seg = np.repeat(c_robot, prob.sizes)
         geo = _chord_geometry(prob.starts, prob.ends, prob.poi, self.rho)
@@ -465,7 +467,7 @@ class SpeedLP:
             ratio = tau / periods[:, None]  # tau_r / T_r, invariant to the choice of period
             slack = c_robot @ ratio - phi
             margin = float(slack[active].min())  # the margin of the speeds returned, = s* to round-off
-            if gradients:
+            if gradients[slot]:
                 grads = self._margin_gradients(prob, geo, c_seg, y, row_dual)
             else:
                 grads = [np.full((n, 2), np.nan) for n in prob.sizes]  # not computed: no silent zeros
