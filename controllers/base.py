@@ -9,7 +9,11 @@ Every controller in this folder satisfies `FlightController`. The loop drives it
   the NMPC's inner body-rate loop. Called after `update` within the same step.
 
 `compute(state, reference)` is `update` followed by `actuate`, for a loop that runs everything at
-one rate. Units are SI and world metres throughout (DESIGN.md section 1: only `mjtestbed/world` and
+one rate. A controller class may also offer `actuate_many(controllers, states)`: the `actuate` of
+several of its instances at once on a `FleetStateLike` (the NMPC batches its rate loops so); the
+physics fleet uses it at the physics rate when all its controllers are of that class.
+
+Units are SI and world metres throughout (DESIGN.md section 1: only `mjtestbed/world` and
 `controllers/` see metres); quaternions are MuJoCo's (w, x, y, z), body -> world.
 """
 
@@ -23,7 +27,9 @@ import numpy as np
 
 __all__ = [
     "ControllerStats",
+    "FleetStateLike",
     "FlightController",
+    "OneRobotFleet",
     "RobotStateLike",
     "SolverStatus",
     "TrackingReference",
@@ -50,11 +56,50 @@ class RobotStateLike(Protocol):
     rotor_thrusts: np.ndarray
 
 
+@runtime_checkable
+class FleetStateLike(Protocol):
+    """n robots' states at one instant (mjtestbed.world.state.FleetState satisfies it).
+
+    RobotStateLike's fields stacked on a leading robot axis: position, velocity, body_rates (n, 3);
+    quaternion, rotor_thrusts (n, 4). `robot(r)` is robot r's RobotStateLike.
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    quaternion: np.ndarray
+    body_rates: np.ndarray
+    rotor_thrusts: np.ndarray
+
+    def __len__(self) -> int: ...
+
+    def robot(self, r: int) -> RobotStateLike: ...
+
+
+class OneRobotFleet:
+    """One RobotStateLike as a FleetStateLike of n = 1: a batched actuate run for a single robot."""
+
+    def __init__(self, state: RobotStateLike):
+        self._state = state
+        self.position = np.reshape(state.position, (1, 3))
+        self.velocity = np.reshape(state.velocity, (1, 3))
+        self.quaternion = np.reshape(state.quaternion, (1, 4))
+        self.body_rates = np.reshape(state.body_rates, (1, 3))
+        self.rotor_thrusts = np.reshape(state.rotor_thrusts, (1, 4))
+
+    def __len__(self) -> int:
+        return 1
+
+    def robot(self, r: int) -> RobotStateLike:
+        if r != 0:
+            raise IndexError(f"robot {r} of a fleet of one")
+        return self._state
+
+
 def _as_array(value, shape: tuple[int, ...], name: str) -> np.ndarray:
     a = np.array(value, dtype=float)
     if a.shape != shape:
         raise ValueError(f"TrackingReference.{name} must have shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():  # (the method: np.all costs twice as much on arrays this small)
         raise ValueError(f"TrackingReference.{name} must be finite")
     a.setflags(write=False)
     return a
@@ -84,7 +129,7 @@ class TrackingReference:
         n = len(times)
         if n < 1:
             raise ValueError("TrackingReference.times must hold at least one sample time")
-        if not (np.all(np.isfinite(times)) and np.all(np.diff(times) >= 0) and times[0] >= 0):
+        if not (np.isfinite(times).all() and (times[1:] >= times[:-1]).all() and times[0] >= 0):
             raise ValueError("TrackingReference.times must be finite, >= 0 and non-decreasing")
         times.setflags(write=False)
         object.__setattr__(self, "times", times)

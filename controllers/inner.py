@@ -7,13 +7,15 @@ then the shared mixer. The rotors follow their commands with a first-order lag (
 (phase margin), and the lag is partly pre-compensated: the command is the wanted thrust plus
 `lag_compensation` times the difference between it and the thrust the rotor produces now
 (RobotState.rotor_thrusts), which speeds the rotor up without the noise of a derivative.
+
+Every method has a `_many` form over n robots with the same loop (arrays with a leading robot
+axis), which is what the fleet runs at the physics rate; the one-robot forms call it with n = 1.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from controllers.base import cross3
 from controllers.mixer import Mixer
 
 __all__ = ["BodyRateLoop"]
@@ -34,21 +36,59 @@ class BodyRateLoop:
         self.gains = np.asarray(gains, dtype=float)
         self.lag_compensation = float(lag_compensation)
         self.mixer = Mixer(params) if mixer is None else mixer
+        self._inertia_gains = self.inertia * self.gains
+        # omega x J omega for a diagonal J: (J_z - J_y) w_y w_z, (J_x - J_z) w_z w_x, (J_y - J_x) w_x w_y
+        j = self.inertia
+        self._gyroscopic = np.array([j[2] - j[1], j[0] - j[2], j[1] - j[0]])
+        self._next, self._after = np.array([1, 2, 0]), np.array([2, 0, 1])  # (take: 3x faster than [:, [1, 2, 0]])
+        m = self.mixer
+        # loops with equal keys compute the same thrusts from the same inputs (see `thrusts_many`)
+        self.key = (tuple(j), tuple(self.gains), self.lag_compensation, m.thrust_min, m.thrust_max,
+                    m.allocation.tobytes())
 
     def torque(self, rates_des: np.ndarray, rates: np.ndarray) -> np.ndarray:
         """Body torque (3,) N m for desired and measured body rates (3,) rad/s."""
-        j_omega = self.inertia * rates
-        return self.inertia * self.gains * (rates_des - rates) + cross3(rates, j_omega)
+        return self.torques_many(np.reshape(rates_des, (1, 3)), np.reshape(rates, (1, 3)))[0]
+
+    def torques_many(self, rates_des: np.ndarray, rates: np.ndarray) -> np.ndarray:
+        """Body torques (n, 3) N m for desired and measured body rates (n, 3) rad/s."""
+        cyclic = rates.take(self._next, axis=1) * rates.take(self._after, axis=1)  # (w_y w_z, w_z w_x, w_x w_y)
+        return self._inertia_gains * (rates_des - rates) + self._gyroscopic * cyclic
 
     def thrusts(self, collective: float, rates_des: np.ndarray, state) -> np.ndarray:
-        """Rotor thrust commands (4,) N for a collective thrust (N) and desired body rates (3,) rad/s."""
-        torque = self.torque(np.asarray(rates_des), state.body_rates)
-        wanted = self.mixer.thrusts(np.array([collective, torque[0], torque[1], torque[2]]))
-        return self.compensate(wanted, state)
+        """Rotor thrust commands (4,) N for a collective thrust (N) and desired body rates (3,) rad/s.
+
+        NaN where the state's rates or rotor thrusts are not finite (the mixer cannot mix those).
+        """
+        setpoint = np.empty((1, 4))
+        setpoint[0, 0] = collective
+        setpoint[0, 1:] = rates_des
+        return self.thrusts_many(setpoint, np.reshape(state.body_rates, (1, 3)),
+                                 np.reshape(state.rotor_thrusts, (1, 4)))[0]
+
+    def thrusts_many(self, setpoints: np.ndarray, rates: np.ndarray, rotor_thrusts: np.ndarray) -> np.ndarray:
+        """Rotor thrust commands (n, 4) N for n robots.
+
+        Args:
+          setpoints: (n, 4) [collective thrust N, desired body rates (3,) rad/s].
+          rates: (n, 3) measured body rates, rad/s.
+          rotor_thrusts: (n, 4) thrusts the rotors produce now, N.
+        Returns NaN rows where a robot's inputs are not finite.
+        """
+        wrenches = np.empty((len(setpoints), 4))
+        wrenches[:, 0] = setpoints[:, 0]
+        wrenches[:, 1:] = self.torques_many(setpoints[:, 1:], rates)
+        return self.compensate_many(self.mixer.thrusts_many(wrenches), rotor_thrusts)
 
     def compensate(self, wanted: np.ndarray, state) -> np.ndarray:
         """Motor-lag lead: wanted (4,) + c (wanted - produced), clipped to the rotor limits."""
         if self.lag_compensation == 0.0:
             return wanted
-        command = wanted + self.lag_compensation * (wanted - np.asarray(state.rotor_thrusts, dtype=float))
-        return np.clip(command, self.mixer.thrust_min, self.mixer.thrust_max)
+        return self.compensate_many(np.reshape(wanted, (1, 4)), np.reshape(state.rotor_thrusts, (1, 4)))[0]
+
+    def compensate_many(self, wanted: np.ndarray, produced: np.ndarray) -> np.ndarray:
+        """`compensate` for n robots: wanted and produced thrusts (n, 4) -> commands (n, 4)."""
+        if self.lag_compensation == 0.0:
+            return wanted
+        command = wanted + self.lag_compensation * (wanted - produced)
+        return np.minimum(np.maximum(command, self.mixer.thrust_min, out=command), self.mixer.thrust_max, out=command)

@@ -37,10 +37,21 @@ class Mixer:
         wrench = np.asarray(wrench, dtype=float)
         if not np.isfinite(wrench).all():
             raise ValueError(f"mixer got a non-finite wrench {wrench}")
+        return self.thrusts_many(wrench[None])[0]
+
+    def thrusts_many(self, wrenches: np.ndarray) -> np.ndarray:
+        """Rotor thrusts (n, 4) for n wrenches (n, 4) at once; a row whose wrench is not finite is NaN."""
         lo, hi = self.thrust_min, self.thrust_max
-        exact = self.inverse @ wrench
-        if lo <= exact.min() and exact.max() <= hi:  # the common case: nothing to give up
+        exact = wrenches @ self.inverse.T
+        if lo <= exact.min() and exact.max() <= hi:  # the common case: nothing to give up (False for NaN)
             return exact
+        for i in np.flatnonzero(~((exact.min(axis=1) >= lo) & (exact.max(axis=1) <= hi))):
+            exact[i] = self._saturated(wrenches[i]) if np.isfinite(wrenches[i]).all() else np.nan
+        return exact
+
+    def _saturated(self, wrench: np.ndarray) -> np.ndarray:
+        """Rotor thrusts (4,) for a finite wrench (4,) that the rotors cannot produce exactly."""
+        lo, hi = self.thrust_min, self.thrust_max
         collective = self.inverse[:, 0] * wrench[0]
         roll_pitch = self.inverse[:, 1:3] @ wrench[1:3]
         yaw = self.inverse[:, 3] * wrench[3]

@@ -26,13 +26,14 @@ from __future__ import annotations
 
 import collections
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import casadi as ca
 import numpy as np
 
-from controllers.base import (ControllerStats, RobotStateLike, SolverStatus, TrackingReference, as_triple,
-                              check_rates)
+from controllers.base import (ControllerStats, FleetStateLike, OneRobotFleet, RobotStateLike, SolverStatus,
+                              TrackingReference, as_triple, check_rates)
 from controllers.geometric import SE3Config, SE3Controller
 from controllers.inner import BodyRateLoop
 from controllers.mixer import Mixer
@@ -166,26 +167,21 @@ def build_problem(params, config: NMPCConfig) -> OcpProblem:
     return OcpProblem(key, c.horizon, step, stage, terminal, stage_w, terminal_w, lbu, ubu)
 
 
-def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products of quaternions (n, 4) w, x, y, z."""
-    aw, av, bw, bv = a[:, :1], a[:, 1:], b[:, :1], b[:, 1:]
-    return np.concatenate([aw * bw - np.sum(av * bv, axis=1, keepdims=True),
-                           aw * bv + bw * av + np.cross(av, bv)], axis=1)
-
-
 def flat_attitudes(thrust_vectors: np.ndarray, yaws: np.ndarray) -> np.ndarray:
     """Quaternions (n, 4) with body z along thrust_vectors (n, 3) and heading yaws (n,) rad.
 
     q = q_yaw (x) q_tilt, q_tilt the shortest rotation taking e3 to R_z(yaw)^T b3: exact for the
     thrust direction, and the heading of body x is yaw up to the tilt's second-order twist.
     """
-    b3 = thrust_vectors / np.linalg.norm(thrust_vectors, axis=1, keepdims=True)
+    b3 = thrust_vectors / np.sqrt(np.einsum("ij,ij->i", thrust_vectors, thrust_vectors))[:, None]
     c, s = np.cos(yaws), np.sin(yaws)
-    local = np.stack([c * b3[:, 0] + s * b3[:, 1], -s * b3[:, 0] + c * b3[:, 1], b3[:, 2]], axis=1)
-    tilt = np.stack([1.0 + local[:, 2], -local[:, 1], local[:, 0], np.zeros(len(yaws))], axis=1)
-    tilt /= np.linalg.norm(tilt, axis=1, keepdims=True)  # thrust straight down is excluded upstream
-    yaw_q = np.stack([np.cos(yaws / 2), np.zeros_like(yaws), np.zeros_like(yaws), np.sin(yaws / 2)], axis=1)
-    return _quat_multiply(yaw_q, tilt)
+    # tilt = (1 + l_z, -l_y, l_x, 0) / norm with l = R_z(yaw)^T b3; thrust straight down is excluded upstream
+    tilt_w, tilt_x, tilt_y = 1.0 + b3[:, 2], s * b3[:, 0] - c * b3[:, 1], c * b3[:, 0] + s * b3[:, 1]
+    scale = 1.0 / np.sqrt(tilt_w * tilt_w + tilt_x * tilt_x + tilt_y * tilt_y)
+    # the Hamilton product (cos(yaw/2), 0, 0, sin(yaw/2)) (x) tilt, written out (tilt has no z part)
+    yaw_w, yaw_z = np.cos(yaws / 2) * scale, np.sin(yaws / 2) * scale
+    return np.stack([yaw_w * tilt_w, yaw_w * tilt_x - yaw_z * tilt_y, yaw_w * tilt_y + yaw_z * tilt_x,
+                     yaw_z * tilt_w], axis=1)
 
 
 def stage_references(params, reference: TrackingReference) -> np.ndarray:
@@ -194,15 +190,16 @@ def stage_references(params, reference: TrackingReference) -> np.ndarray:
     T_ref and q_ref by differential flatness from the acceleration (zero if absent), with the
     drag of the reference velocity (body ~ world near hover) included; omega_ref = 0.
     """
-    gravity = np.array([0.0, 0.0, params.gravity])
-    force = (params.mass * (reference.acceleration_or_zero() + gravity)
-             + np.asarray(params.linear_drag, dtype=float) * reference.velocity)
-    force[:, 2] = np.maximum(force[:, 2], 0.1 * params.mass * params.gravity)  # never ask for thrust down
     out = np.zeros((len(reference), NY))
     out[:, 0:3] = reference.position
     out[:, 3:6] = reference.velocity
+    force = np.asarray(params.linear_drag, dtype=float) * reference.velocity
+    if reference.acceleration is not None:
+        force += params.mass * reference.acceleration
+    force[:, 2] = np.maximum(force[:, 2] + params.mass * params.gravity,
+                             0.1 * params.mass * params.gravity)  # never ask for thrust down
     out[:, 6:10] = flat_attitudes(force, reference.yaw_or_zero())
-    out[:, 10] = np.linalg.norm(force, axis=1)
+    out[:, 10] = np.sqrt(np.einsum("ij,ij->i", force, force))
     return out
 
 
@@ -227,6 +224,7 @@ class NMPCController:
         self._node_times = np.arange(c.horizon + 1) * c.dt
         self._node_times.setflags(write=False)
         self._hover_u = np.r_[params.mass * params.gravity, 0.0, 0.0, 0.0]
+        self._shift_tables: dict[float, tuple] = {}
         self._plan: OcpSolution | None = None
         self._reset_counters()
 
@@ -275,8 +273,10 @@ class NMPCController:
         self._updates += 1
         self.fallback.update(state, reference)
         x0 = self._state_vector(state)
-        y_ref = stage_references(self.params, reference.resample(self._node_times))
-        if not np.all(np.isfinite(x0)):
+        if not np.array_equal(reference.times, self._node_times):  # the fleet samples at the nodes already
+            reference = reference.resample(self._node_times)
+        y_ref = stage_references(self.params, reference)
+        if not np.isfinite(x0).all():
             self._fail(SolverStatus.NOT_FINITE, "the measured state is not finite")
             return
         X_guess, U_guess, lam_g, lam_x = self._warm_start(x0)
@@ -296,16 +296,32 @@ class NMPCController:
                        + f" ({solution.return_status})")
 
     def actuate(self, state: RobotStateLike) -> np.ndarray:
-        if self._mode == "se3":
-            thrusts = self.fallback.actuate(state)
-        else:
-            try:
-                thrusts = self.rate_loop.thrusts(self._command[0], self._command[1:4], state)
-            except ValueError:  # the mixer refuses a non-finite wrench (e.g. NaN body rates)
-                thrusts = np.full(4, np.nan)
-        if not np.all(np.isfinite(thrusts)):  # last line of defence: never command NaN
-            self._non_finite += 1
-            thrusts = np.full(4, self.params.hover_thrust)
+        return self.actuate_many([self], OneRobotFleet(state))[0]
+
+    @staticmethod
+    def actuate_many(controllers: Sequence["NMPCController"], states: FleetStateLike) -> np.ndarray:
+        """`actuate` of n NMPC controllers at once, robot i's state being states.robot(i): (n, 4) N.
+
+        The inner rate loops of the robots that fly their plan run as one batch per rate-loop key
+        (controllers built from the same params and config share one); robots on the SE(3)
+        fallback run it one by one. A non-finite command is replaced by hover thrust and counted.
+        """
+        thrusts = np.empty((len(controllers), 4))
+        batches: dict[tuple, list[int]] = {}
+        for i, controller in enumerate(controllers):
+            if controller._mode == "se3":
+                thrusts[i] = controller.fallback.actuate(states.robot(i))
+            else:
+                batches.setdefault(controller.rate_loop.key, []).append(i)
+        for rows in batches.values():
+            setpoints = np.array([controllers[i]._command for i in rows])
+            select = slice(None) if len(rows) == len(controllers) else rows  # (a slice does not copy)
+            thrusts[select] = controllers[rows[0]].rate_loop.thrusts_many(setpoints, states.body_rates[select],
+                                                                          states.rotor_thrusts[select])
+        if not np.isfinite(thrusts).all():  # last line of defence: never command NaN
+            for i in np.flatnonzero(~np.isfinite(thrusts).all(axis=1)):
+                controllers[i]._non_finite += 1
+                thrusts[i] = controllers[i].params.hover_thrust
         return thrusts
 
     def compute(self, state: RobotStateLike, reference: TrackingReference) -> np.ndarray:
@@ -328,19 +344,37 @@ class NMPCController:
         self._command = self._hover_u.copy()
 
     def _state_vector(self, state: RobotStateLike) -> np.ndarray:
-        q = np.asarray(state.quaternion, dtype=float)
-        q = q / np.linalg.norm(q)
-        if q[0] < 0:  # q and -q are the same attitude; the cost's error term wants the w > 0 one
-            q = -q
-        return np.r_[np.asarray(state.position, dtype=float), np.asarray(state.velocity, dtype=float), q]
+        x = np.empty(NX)
+        x[0:3] = state.position
+        x[3:6] = state.velocity
+        q = x[6:10]
+        q[:] = state.quaternion
+        # q and -q are the same attitude; the cost's error term wants the w > 0 one
+        q *= (1.0 if q[0] >= 0 else -1.0) / np.sqrt(q @ q)
+        return x
 
     def _shifted(self, solution: OcpSolution, shift: float) -> tuple[np.ndarray, np.ndarray]:
         """The solution's X (N+1, 10), U (N, 4) advanced by `shift` seconds, the end held."""
-        t = np.minimum(self._node_times + shift, self._node_times[-1])
-        X = np.stack([np.interp(t, self._node_times, solution.X[:, i]) for i in range(NX)], axis=1)
-        X[:, 6:10] /= np.linalg.norm(X[:, 6:10], axis=1, keepdims=True)
-        idx = np.minimum((t[:-1] / self.config.dt + 1e-9).astype(int), self.config.horizon - 1)
-        return X, solution.U[idx]
+        below, above, weight, u_index = self._shift_table(shift)
+        X = solution.X[below] + weight * (solution.X[above] - solution.X[below])  # linear interpolation
+        X[:, 6:10] /= np.sqrt(np.einsum("ij,ij->i", X[:, 6:10], X[:, 6:10]))[:, None]
+        return X, solution.U[u_index]
+
+    def _shift_table(self, shift: float):
+        """Node indices and weights of `_shifted` for one shift, computed once per shift (a few exist).
+
+        Returns (below (N+1,), above (N+1,), weight (N+1, 1), u_index (N,)): X(t_k + shift) =
+        X[below] + weight (X[above] - X[below]), and the input interval that holds at t_k + shift.
+        """
+        table = self._shift_tables.get(shift)
+        if table is None:
+            c = self.config
+            t = np.minimum(self._node_times + shift, self._node_times[-1])
+            below = np.minimum(np.floor(t / c.dt + 1e-9).astype(int), c.horizon - 1)
+            weight = np.clip((t - self._node_times[below]) / c.dt, 0.0, 1.0)[:, None]
+            u_index = np.minimum((t[:-1] / c.dt + 1e-9).astype(int), c.horizon - 1)
+            table = self._shift_tables[shift] = (below, below + 1, weight, u_index)
+        return table
 
     def _warm_start(self, x0: np.ndarray):
         """Initial guess: the current plan shifted to now, else hover at the measured state."""

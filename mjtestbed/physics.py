@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import asdict
+from typing import Callable
 
 import numpy as np
 
@@ -19,7 +20,7 @@ from controllers.base import check_rates, reference_from_path
 from mjtestbed.frames import WorldFrame
 from mjtestbed.loop import FollowerFleet
 from mjtestbed.scenario import Scenario
-from mjtestbed.world import Arena, WindParams
+from mjtestbed.world import Arena, FleetState, WindParams
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +35,16 @@ def controller_config(scenario: Scenario) -> dict:
     options["control_dt"] = 1.0 / scenario.loop.control_hz
     options["physics_dt"] = scenario.world.physics_dt
     return options
+
+
+def _fleet_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
+    """One physics step's rotor commands (N, 4) from the fleet's state: one batched call when every
+    controller is of one class that has `actuate_many` (NMPCController), else each one's `actuate`."""
+    kinds = {type(controller) for controller in fleet}
+    batched = getattr(kinds.pop(), "actuate_many", None) if len(kinds) == 1 else None
+    if batched is not None:
+        return lambda states: batched(fleet, states)
+    return lambda states: np.stack([c.actuate(states.robot(r)) for r, c in enumerate(fleet)])
 
 
 class PhysicsFleet(FollowerFleet):
@@ -51,10 +62,12 @@ class PhysicsFleet(FollowerFleet):
         self.controllers = [controllers.make(scenario.controller.kind, self.arena.params, controller_config(scenario))
                             for _ in paths]
         self.steps_per_control = check_rates(1.0 / scenario.loop.control_hz, world.physics_dt, owner="loop")
+        self._actuate = _fleet_actuate(self.controllers)
         self._timing = {"flight.controller_update": 0.0, "flight.inner_loop": 0.0, "flight.physics": 0.0}
         self.arena.reset()
+        states = self.arena.fleet_state()
         for r, controller in enumerate(self.controllers):
-            controller.reset(self.arena.state(r))
+            controller.reset(states.robot(r))
 
     def advance(self, dt: float) -> None:
         """Fly one control period of dt seconds (an integer number of physics steps)."""
@@ -63,16 +76,15 @@ class PhysicsFleet(FollowerFleet):
             raise ValueError(f"advance({dt}) must be one control period ({self.steps_per_control} physics steps)")
         clock = time.perf_counter
         t0 = clock()
+        states = self.arena.fleet_state()
         for r, (controller, follower) in enumerate(zip(self.controllers, self.followers)):
-            controller.update(self.arena.state(r), reference_from_path(follower, controller.reference_times,
-                                                                       frame=self.frame))
+            controller.update(states.robot(r), reference_from_path(follower, controller.reference_times,
+                                                                   frame=self.frame))
         t1 = clock()
-        commands = np.empty((self.arena.n_robots, 4))
         inner = 0.0
         for _ in range(steps):
             start = clock()
-            for r, controller in enumerate(self.controllers):
-                commands[r] = controller.actuate(self.arena.state(r))
+            commands = self._actuate(self.arena.fleet_state())
             inner += clock() - start
             self.arena.apply_rotor_thrusts(commands)
             self.arena.step(1)
@@ -91,7 +103,7 @@ class PhysicsFleet(FollowerFleet):
         return self.arena.positions()
 
     def quaternions(self) -> np.ndarray:
-        return np.stack([s.quaternion for s in self.arena.states()])
+        return self.arena.fleet_state().quaternion
 
     def timing(self) -> dict[str, float]:
         """Wall seconds in the controllers' update (NMPC solves), their inner loops, and MuJoCo."""

@@ -165,3 +165,42 @@ def test_tracking_reference_validates_and_interpolates():
         TrackingReference(times[::-1], pos, np.zeros((3, 3)))
     with pytest.raises(ValueError, match="finite"):
         TrackingReference(times, pos * np.nan, np.zeros((3, 3)))
+
+
+def test_mixer_batch_matches_one_at_a_time(params):
+    mixer = Mixer(params)
+    rng = np.random.default_rng(1)
+    hover = 4 * params.hover_thrust
+    # feasible, saturating (thrust and torques) and non-finite wrenches in one batch
+    wrenches = np.column_stack([hover * rng.uniform(0.2, 2.5, 40), rng.normal(size=(40, 3)) * 3e-3])
+    wrenches[7, 2] = np.nan
+    batch = mixer.thrusts_many(wrenches.copy())
+    assert np.isnan(batch[7]).all()
+    for i in np.flatnonzero(np.isfinite(wrenches).all(axis=1)):
+        np.testing.assert_allclose(batch[i], mixer.thrusts(wrenches[i]), atol=1e-15)
+
+
+def test_batched_nmpc_actuate_matches_each_robots_own(params):
+    """NMPCController.actuate_many (the fleet's path) = each controller's actuate, fallbacks included."""
+    arena = Arena(3, initial_positions=[[0.5, 0.5, 1.0], [1.5, 0.5, 1.0], [1.0, 1.5, 1.0]])
+    states = arena.fleet_state()
+    fleets = []
+    for _ in range(2):  # two identical fleets: actuate moves the SE(3) fallback's clock
+        fleet = [controllers.NMPCController(params) for _ in range(3)]
+        for r, controller in enumerate(fleet):
+            controller.reset(states.robot(r))
+            measured = states.robot(r)
+            if r == 2:  # a non-finite measurement before any plan: robot 2 flies the SE(3) fallback
+                measured = dataclasses.replace(measured, position=np.full(3, np.nan))
+            controller.update(measured, TrackingReference.hover(states.position[r] + [0.05, 0.0, 0.02],
+                                                                controller.reference_times))
+        fleets.append(fleet)
+    assert [c.command is None for c in fleets[0]] == [False, False, True]
+    rates = states.body_rates.copy()
+    rates[1] = np.nan  # robot 1's measurement is corrupted: hover thrust, counted
+    corrupted = dataclasses.replace(states, body_rates=rates)
+    batched = controllers.NMPCController.actuate_many(fleets[0], corrupted)
+    for r, controller in enumerate(fleets[1]):
+        np.testing.assert_allclose(batched[r], controller.actuate(corrupted.robot(r)), atol=1e-15)
+    assert np.isfinite(batched).all()
+    assert [c.stats.non_finite_commands for c in fleets[0]] == [0, 1, 0]

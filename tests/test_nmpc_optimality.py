@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from controllers.hpipm import StageQP
 from controllers.model import discrete_step, hover_linearisation
 from controllers.nmpc import NMPCConfig, build_problem, stage_references
 from controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem
@@ -113,3 +114,57 @@ def test_forced_iteration_limit_is_reported_as_failure(nonlinear_case):
         sol = _solve(problem, solver, x0, y, X, U, max_iter=0)
         assert not sol.status.ok
         assert sol.status.code == "max_iter"
+
+
+def _random_stage_qp(rng, qp: StageQP, bound: float):
+    """Fill qp with a random convex OCP QP; returns it dense (h, g, a, b, is_input) in the variables
+    z = (u_0, x_1, u_1, ..., x_N) (x_0 = 0 is eliminated), with the index of each u_k and x_k."""
+    n, nx, nu = qp.horizon, qp.nx, qp.nu
+    u_at = [np.arange(nu)] + [nu + (k - 1) * (nx + nu) + nx + np.arange(nu) for k in range(1, n)]
+    x_at = [None] + [nu + (k - 1) * (nx + nu) + np.arange(nx) for k in range(1, n + 1)]
+    size = n * (nx + nu)
+    h, g, a, b = np.zeros((size, size)), np.zeros(size), np.zeros((n * nx, size)), np.zeros(n * nx)
+    for k in range(n + 1):
+        m = rng.normal(size=(nu + nx, nu + nx))
+        hessian = m @ m.T + 0.1 * np.eye(nu + nx)  # [R S; S^T Q], S (nu, nx)
+        R, S, Q = hessian[:nu, :nu], hessian[:nu, nu:], hessian[nu:, nu:]
+        r, q = rng.normal(size=nu), rng.normal(size=nx)
+        qp.R[k], qp.S[k], qp.Q[k], qp.r[k], qp.q[k] = R, S.T, Q, r, q  # column-major: the transposes
+        if k < n:
+            h[np.ix_(u_at[k], u_at[k])], g[u_at[k]] = R, r
+        if k > 0:
+            h[np.ix_(x_at[k], x_at[k])], g[x_at[k]] = Q, q
+        if 0 < k < n:
+            h[np.ix_(u_at[k], x_at[k])], h[np.ix_(x_at[k], u_at[k])] = S, S.T
+    for k in range(n):
+        A, B, gap = 0.5 * rng.normal(size=(nx, nx)), rng.normal(size=(nx, nu)), rng.normal(size=nx)
+        qp.A[k], qp.B[k], qp.b[k] = A.T, B.T, gap
+        rows = slice(k * nx, (k + 1) * nx)
+        a[rows, x_at[k + 1]], a[rows, u_at[k]], b[rows] = np.eye(nx), -B, gap
+        if k > 0:
+            a[rows, x_at[k]] = -A
+    qp.lbu[:], qp.ubu[:] = -bound, bound
+    solution = lambda: np.concatenate([qp.step[0, nx:]] + [qp.step[k] for k in range(1, n + 1)])[:size]  # noqa: E731
+    is_input = np.zeros(size, dtype=bool)
+    is_input[np.concatenate(u_at)] = True
+    return h, g, a, b, is_input, solution
+
+
+def test_stage_qp_solves_the_ocp_qp_exactly_or_by_interior_point():
+    rng = np.random.default_rng(3)
+    qp = StageQP(4, 3, 2)
+    # Wide bounds: the unbounded minimiser (one Riccati recursion, no iteration) is the solution.
+    h, g, a, b, _, solution = _random_stage_qp(rng, qp, bound=1e3)
+    assert qp.solve() == ("success", 0)
+    kkt = np.block([[h, a.T], [a, np.zeros((len(a), len(a)))]])
+    np.testing.assert_allclose(solution(), np.linalg.solve(kkt, np.r_[-g, b])[: len(g)], atol=1e-9)
+    # Tight bounds: the interior-point solve, checked against casadi's active-set qrqp.
+    h, g, a, b, is_input, solution = _random_stage_qp(rng, qp, bound=0.2)
+    status, iterations = qp.solve()
+    assert status == "success" and iterations > 0
+    reference = ca.conic("reference", "qrqp", {"h": ca.Sparsity.dense(*h.shape), "a": ca.Sparsity.dense(*a.shape)},
+                         {"print_iter": False, "print_header": False, "print_info": False})
+    expected = np.array(reference(h=h, g=g, a=a, lba=b, uba=b, lbx=np.where(is_input, -0.2, -np.inf),
+                                  ubx=np.where(is_input, 0.2, np.inf))["x"]).reshape(-1)
+    assert np.abs(expected[is_input]).max() == pytest.approx(0.2)  # some bound is active
+    np.testing.assert_allclose(solution(), expected, atol=1e-6)

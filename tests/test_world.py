@@ -118,6 +118,19 @@ def test_state_frames_world_velocity_and_body_rates():
     np.testing.assert_array_equal(s.velocity, arena.data.qvel[:3])
 
 
+def test_fleet_state_is_every_robots_state():
+    arena = Arena(3)
+    thrusts = arena.params.hover_thrust + 0.002 * np.array([[-1, -1, 1, 1], [1, -1, 1, -1], [0, 0, 0, 0]])
+    arena.apply_rotor_thrusts(thrusts)
+    arena.step(30)
+    fleet = arena.fleet_state()
+    assert len(fleet) == 3
+    for r in range(3):
+        for name in ("position", "velocity", "quaternion", "body_rates", "rotor_thrusts"):
+            np.testing.assert_array_equal(getattr(fleet.robot(r), name), getattr(arena.state(r), name))
+            np.testing.assert_array_equal(getattr(fleet, name)[r], getattr(arena.state(r), name))
+
+
 def test_commands_are_clipped_and_checked():
     arena = Arena(2)
     p = arena.params

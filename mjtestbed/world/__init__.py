@@ -9,8 +9,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from mjtestbed.world.arena import Arena  # noqa: E402
 from mjtestbed.world.errors import ModelError  # noqa: E402
 from mjtestbed.world.quadrotor import QUADROTOR_XML, SCENE_XML, QuadrotorParams  # noqa: E402
-from mjtestbed.world.state import RobotState  # noqa: E402
+from mjtestbed.world.state import FleetState, RobotState  # noqa: E402
 from mjtestbed.world.wind import WindParams  # noqa: E402
 
-__all__ = ["Arena", "ModelError", "QUADROTOR_XML", "SCENE_XML", "QuadrotorParams", "RobotState",
+__all__ = ["Arena", "FleetState", "ModelError", "QUADROTOR_XML", "SCENE_XML", "QuadrotorParams", "RobotState",
            "WindParams"]

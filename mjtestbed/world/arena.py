@@ -14,13 +14,14 @@ from mjtestbed.world import quadrotor
 from mjtestbed.world.compose import compose, robot_prefix
 from mjtestbed.world.loading import compile_mjcf
 from mjtestbed.world.quadrotor import QuadrotorParams
-from mjtestbed.world.state import RobotState
+from mjtestbed.world.state import FleetState, RobotState
 from mjtestbed.world.wind import Gusts, WindParams
 
 DEFAULT_ALTITUDE = 1.0  # m
-# Warnings after which MuJoCo has reset mjData to qpos0: the flight is lost for every robot.
-_DIVERGED = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
-             mujoco.mjtWarning.mjWARN_BADQACC)
+# Warnings after which MuJoCo has reset mjData to qpos0: the flight is lost for every robot. Their
+# counters only ever grow until `reset` (mj_resetData) clears them.
+_DIVERGED = [int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
+             int(mujoco.mjtWarning.mjWARN_BADQACC)]
 
 
 def _yaw_quaternions(yaws: np.ndarray) -> np.ndarray:
@@ -154,7 +155,6 @@ class Arena:
         if self._gusts is not None:
             self._gusts.reset()
         self._set_air_velocity()
-        self._diverged = False
         mujoco.mj_forward(self.model, self.data)
 
     def apply_rotor_thrusts(self, thrusts: np.ndarray) -> None:
@@ -167,9 +167,11 @@ class Arena:
         thrusts = np.asarray(thrusts, dtype=float)
         if thrusts.shape != (self.n_robots, 4):
             raise ValueError(f"thrusts: expected shape ({self.n_robots}, 4), got {thrusts.shape}")
-        if not np.all(np.isfinite(thrusts)):
+        if not np.isfinite(thrusts).all():
             raise ValueError("thrusts: expected finite numbers, got NaN or inf")
-        self.data.ctrl[self._thrust_idx] = np.clip(thrusts, self.params.thrust_min, self.params.thrust_max)
+        # (np.clip costs twice as much on arrays this small; this runs at the physics rate)
+        self.data.ctrl[self._thrust_idx] = np.minimum(np.maximum(thrusts, self.params.thrust_min),
+                                                      self.params.thrust_max)
 
     def step(self, n_steps: int = 1) -> None:
         """Advances the physics by `n_steps` time steps of `physics_dt`."""
@@ -182,8 +184,6 @@ class Arena:
                 self._gusts.advance()
                 self._set_air_velocity()
                 mujoco.mj_step(self.model, self.data)
-        if any(self.data.warning[w].number for w in _DIVERGED):
-            self._diverged = True  # MuJoCo found a NaN/inf state and reset the simulation.
 
     def _set_air_velocity(self) -> None:
         """Writes each robot's air velocity, in its body frame, to its drag actuators' ctrl."""
@@ -214,6 +214,12 @@ class Arena:
     def states(self) -> list[RobotState]:
         return [self.state(r) for r in range(self.n_robots)]
 
+    def fleet_state(self) -> FleetState:
+        """Every robot's state at once (copies), for what runs per physics step."""
+        d = self.data
+        return FleetState(d.qpos[self._pos_idx], d.qvel[self._vel_idx], d.qpos[self._quat_idx],
+                          d.qvel[self._rate_idx], d.act[self._act_idx])
+
     def crashed(self) -> np.ndarray:
         """(N,) bool: robot r has a non-finite state, is upside down, or touches anything.
 
@@ -221,14 +227,13 @@ class Arena:
         the current state, except that after MuJoCo had to reset a diverged simulation (a NaN/inf
         position, velocity or acceleration) every robot counts as crashed until `reset`.
         """
-        if self._diverged:
-            return np.ones(self.n_robots, dtype=bool)
         d = self.data
-        finite = (np.all(np.isfinite(d.qpos[self._pos_idx]), axis=1)
-                  & np.all(np.isfinite(d.qpos[self._quat_idx]), axis=1)
-                  & np.all(np.isfinite(d.qvel[self._vel_idx]), axis=1))
-        # Body z axis in the world: R[2, 2] = 1 - 2 (x^2 + y^2) for the quaternion (w, x, y, z).
+        if d.warning.number[_DIVERGED].any():  # MuJoCo found a NaN/inf state and reset the simulation
+            return np.ones(self.n_robots, dtype=bool)
         q = d.qpos[self._quat_idx]
+        finite = (np.isfinite(d.qpos[self._pos_idx]).all(axis=1) & np.isfinite(q).all(axis=1)
+                  & np.isfinite(d.qvel[self._vel_idx]).all(axis=1))
+        # Body z axis in the world: R[2, 2] = 1 - 2 (x^2 + y^2) for the quaternion (w, x, y, z).
         upside_down = 1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2) < 0
         touching = np.zeros(self.n_robots, dtype=bool)
         if d.ncon:

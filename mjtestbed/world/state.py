@@ -1,4 +1,4 @@
-"""The state of one quadrotor as the controllers see it."""
+"""The state of one quadrotor, and of the whole fleet, as the controllers see them."""
 
 from __future__ import annotations
 
@@ -33,3 +33,26 @@ class RobotState:
             [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
         ])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FleetState:
+    """The states of all N robots at one instant, read from MuJoCo at once (one read per step).
+
+    Attributes: RobotState's, stacked on a leading robot axis: position, velocity, body_rates
+    (N, 3); quaternion, rotor_thrusts (N, 4).
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    quaternion: np.ndarray
+    body_rates: np.ndarray
+    rotor_thrusts: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.position)
+
+    def robot(self, r: int) -> RobotState:
+        """Robot r's state (its arrays are views of this one's rows)."""
+        return RobotState(self.position[r], self.velocity[r], self.quaternion[r], self.body_rates[r],
+                          self.rotor_thrusts[r])

@@ -1,0 +1,212 @@
+"""The "rti" solver of controllers/ocp.py: one Gauss-Newton SQP step per call, its QP solved by HPIPM.
+
+Per call: one evaluation of a casadi function that writes the QP's stage blocks straight into the
+arrays HPIPM reads (small per-stage SX functions mapped over the horizon; generated as C and
+compiled with gcc -O3 when `jit`), one HPIPM solve (controllers/hpipm.py), and one evaluation of
+the step's primal residual. The casadi functions are called through casadi's buffer API, bound once
+to numpy arrays: an ordinary casadi call from Python converts each argument (~20 us apiece here).
+
+Compiled code lives in a user cache directory (`$MJTESTBED_CACHE_DIR/casadi`, else
+`$XDG_CACHE_HOME/mjtestbed/casadi`, else `~/.cache/mjtestbed/casadi`, never the repository), named
+by a hash of the problem, so later processes load it without compiling (a few seconds the first
+time). Without gcc, or if compiling fails, the un-jitted functions run instead.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pathlib
+import shutil
+import subprocess
+import warnings
+from typing import TYPE_CHECKING
+
+import casadi as ca
+import numpy as np
+
+from controllers.hpipm import StageQP
+
+if TYPE_CHECKING:
+    from controllers.ocp import OcpProblem
+
+__all__ = ["RealTimeIteration", "cache_dir", "compiler_available"]
+
+# Bump when the generated functions change: it is part of the compiled library's name.
+_CODE_VERSION = "rti-hpipm-2"
+# HPIPM's settings (the ones the NMPC used through casadi's interface): "speed_abs" was the fastest
+# mode that converged (~3 iterations); the QP changes too much between calls for a warm start.
+_QP_ITER_MAX = 30
+_QP_MODE = "speed_abs"
+
+
+def cache_dir() -> pathlib.Path:
+    """Where compiled solver artifacts live (never the repository)."""
+    root = os.environ.get("MJTESTBED_CACHE_DIR")
+    if root:
+        return pathlib.Path(root) / "casadi"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = pathlib.Path(xdg) if xdg else pathlib.Path.home() / ".cache"
+    return base / "mjtestbed" / "casadi"
+
+
+def compiler_available() -> bool:
+    return shutil.which("gcc") is not None
+
+
+def _compiled(functions: list[ca.Function], name: str) -> list[ca.Function]:
+    """The functions compiled by gcc -O3 into one shared library in cache_dir(), loaded as externals.
+
+    The library is built once (named by `name`, a hash of the problem) and reused by later
+    processes. Without a compiler, or if compiling fails, the functions are returned unchanged.
+    """
+    directory = cache_dir()
+    library = directory / f"{name}.so"
+    if not library.exists():
+        if not compiler_available():
+            return functions
+        directory.mkdir(parents=True, exist_ok=True)
+        stem = f"{name}_{os.getpid()}"
+        generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
+        for f in functions:
+            generator.add(f)
+        generator.generate(str(directory) + os.sep)
+        tmp = directory / f"{stem}.so"
+        try:
+            subprocess.run(["gcc", "-O3", "-fPIC", "-shared", str(directory / f"{stem}.c"), "-o", str(tmp), "-lm"],
+                           check=True, capture_output=True, text=True)
+        except (OSError, subprocess.CalledProcessError) as error:
+            warnings.warn(f"compiling the NMPC stage functions failed ({error}); running them un-jitted",
+                          RuntimeWarning)
+            return functions
+        finally:
+            (directory / f"{stem}.c").unlink(missing_ok=True)
+        os.replace(tmp, library)  # atomic: a concurrent process sees the whole library or none
+    return [ca.external(f.name(), str(library)) for f in functions]
+
+
+def _bind(function: ca.Function, inputs: list[np.ndarray], outputs: list[np.ndarray]):
+    """`function` with its inputs and outputs bound to C-contiguous float arrays: returns a callable.
+
+    Each array holds its argument's nonzeros in casadi's (column-major) order.
+    """
+    buffer, evaluate = function.buffer()
+    for bind, arrays, sizes in ((buffer.set_arg, inputs, function.nnz_in), (buffer.set_res, outputs, function.nnz_out)):
+        for i, array in enumerate(arrays):
+            if array.dtype != np.float64 or not array.flags.c_contiguous or array.size != sizes(i):
+                raise ValueError(f"{function.name()}: argument {i} needs {sizes(i)} contiguous doubles")
+            bind(i, memoryview(array.reshape(-1)))
+
+    def call(_buffer=buffer):  # holds the buffer, and so the bindings, for as long as the callable lives
+        evaluate()
+
+    return call
+
+
+def _stage_functions(problem: OcpProblem) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """The per-stage pieces of the Gauss-Newton QP, as HPIPM's blocks (small SX functions).
+
+    stage_lin(x, u) -> F, dF/dx, dF/du;
+    stage_qp(x, u, y) -> Q, S, R, q, r, 1/2 r^T W r with [Q S^T; S R] = J^T W J, [q; r] = J^T W r
+      (J = dr/d(x, u), the Gauss-Newton Hessian and the gradient);
+    terminal_qp(x, y) -> Q, q, 1/2 r_N^T W_N r_N for r_N in x.
+    """
+    nx, nu, ny = problem.nx, problem.nu, problem.ny
+    x, u, y = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("y", ny)
+    x_next = problem.step(x, u)
+    lin = ca.Function("stage_lin", [x, u], [x_next, ca.jacobian(x_next, x), ca.jacobian(x_next, u)])
+    r = problem.stage_residual(x, u, y)
+    jac = ca.jacobian(r, ca.vertcat(x, u))
+    w = ca.sparsify(ca.DM(problem.stage_weight))
+    hessian, gradient = ca.mtimes([jac.T, w, jac]), ca.mtimes([jac.T, w, r])
+    qp = ca.Function("stage_qp", [x, u, y], [hessian[:nx, :nx], hessian[nx:, :nx], hessian[nx:, nx:],
+                                             gradient[:nx], gradient[nx:], 0.5 * ca.dot(r, ca.mtimes(w, r))])
+    r_n = problem.terminal_residual(x, y)
+    jac_n = ca.jacobian(r_n, x)
+    w_n = ca.sparsify(ca.DM(problem.terminal_weight))
+    terminal = ca.Function("terminal_qp", [x, y], [ca.mtimes([jac_n.T, w_n, jac_n]), ca.mtimes([jac_n.T, w_n, r_n]),
+                                                   0.5 * ca.dot(r_n, ca.mtimes(w_n, r_n))])
+    return lin, qp, terminal
+
+
+def _dense(*blocks) -> ca.MX:
+    return ca.densify(ca.horzcat(*blocks))
+
+
+class RealTimeIteration:
+    """One Gauss-Newton SQP step per call, the QP solved by HPIPM on the stage structure.
+
+    With the iterate w = (x_0, u_0, ..., x_N) (x_0 the measured state) the QP in the step is
+        min 1/2 dw^T H dw + g^T dw   s.t.  dx_{k+1} = A_k dx_k + B_k du_k + F(x_k, u_k) - x_{k+1},
+                                          dx_0 = 0,  lbu - u_k <= du_k <= ubu - u_k
+    and the new iterate is w + dw (full step, no line search: the RTI scheme of Diehl et al.).
+    The states are unbounded (HPIPM is given no state bounds at all).
+    """
+
+    def __init__(self, problem: OcpProblem, *, jit: bool):
+        n, nx, nu, ny = problem.horizon, problem.nx, problem.nu, problem.ny
+        self.nw = (n + 1) * nx + n * nu
+        self.qp = StageQP(n, nx, nu, iter_max=_QP_ITER_MAX, mode=_QP_MODE)
+        data, check = self._stage_data(problem), self._primal_residual(problem)
+        if jit:  # one C library for both: no MX interpreter overhead per call
+            digest = hashlib.sha1(f"{problem.key}|{_CODE_VERSION}|casadi={ca.__version__}".encode()).hexdigest()[:16]
+            data, check = _compiled([data, check], f"rti_{digest}")
+        qp = self.qp
+        self._w, self._y = np.zeros(self.nw), np.zeros(ny * (n + 1))
+        self._cost, self._primal = np.zeros(1), np.zeros(2)
+        self._evaluate_data = _bind(data, [self._w, self._y],
+                                    [qp.A, qp.B, qp.b, qp.Q, qp.S, qp.R, qp.q, qp.r, qp.lbu, qp.ubu, self._cost])
+        self._evaluate_check = _bind(check, [qp.step, qp.A, qp.B, qp.b, qp.lbu, qp.ubu], [self._primal])
+
+    @staticmethod
+    def _stage_data(problem: OcpProblem) -> ca.Function:
+        """rti_stage_data(w, y) -> A, B, b, Q, S, R, q, r, lbu, ubu, cost: StageQP's arrays, and the cost at w."""
+        n, nx, nu, ny = problem.horizon, problem.nx, problem.nu, problem.ny
+        lin, qp, terminal = _stage_functions(problem)
+        w, y = ca.MX.sym("w", (n + 1) * nx + n * nu), ca.MX.sym("y", ny * (n + 1))
+        grid = ca.reshape(ca.vertcat(w, ca.MX(nu, 1)), nx + nu, n + 1)
+        X, U, Y = grid[:nx, :], grid[nx:, :n], ca.reshape(y, ny, n + 1)
+        F, A, B = lin.map(n, "serial")(X[:, :n], U)
+        Q, S, R, q, r, c = qp.map(n, "serial")(X[:, :n], U, Y[:, :n])
+        Q_n, q_n, c_n = terminal(X[:, n], Y[:, n])
+        # stage N has no input: its S, R, r, lbu, ubu columns are zeros that HPIPM does not read
+        no_u = ca.MX(nu, 1)
+        lbu, ubu = ca.DM(problem.lbu), ca.DM(problem.ubu)
+        outputs = [_dense(A), _dense(B), _dense(F - X[:, 1:]), _dense(Q, Q_n), _dense(S, ca.MX(nu, nx)),
+                   _dense(R, ca.MX(nu, nu)), _dense(q, q_n), _dense(r, no_u), _dense(lbu - U, no_u),
+                   _dense(ubu - U, no_u), ca.sum2(c) + c_n]
+        return ca.Function("rti_stage_data", [w, y], outputs)
+
+    @staticmethod
+    def _primal_residual(problem: OcpProblem) -> ca.Function:
+        """rti_primal(step, A, B, b, lbu, ubu) -> [primal residual of the step, |b|_inf] (inf-norms)."""
+        n, nx, nu = problem.horizon, problem.nx, problem.nu
+        step = ca.MX.sym("step", nx + nu, n + 1)
+        A, B, b = ca.MX.sym("A", nx, n * nx), ca.MX.sym("B", nx, n * nu), ca.MX.sym("b", nx, n)
+        lbu, ubu = ca.MX.sym("lbu", nu, n + 1), ca.MX.sym("ubu", nu, n + 1)
+        dx, du, dx_next = ca.SX.sym("dx", nx), ca.SX.sym("du", nu), ca.SX.sym("dx_next", nx)
+        a, bb, gap = ca.SX.sym("A", nx, nx), ca.SX.sym("B", nx, nu), ca.SX.sym("b", nx)
+        lo, hi = ca.SX.sym("lo", nu), ca.SX.sym("hi", nu)
+        violation = ca.fmax(ca.norm_inf(dx_next - ca.mtimes(a, dx) - ca.mtimes(bb, du) - gap),
+                            ca.fmax(ca.norm_inf(ca.fmax(lo - du, 0)), ca.norm_inf(ca.fmax(du - hi, 0))))
+        stage = ca.Function("stage_primal", [dx, du, dx_next, a, bb, gap, lo, hi], [violation])
+        dX, dU = step[:nx, :], step[nx:, :n]
+        per_stage = stage.map(n, "serial")(dX[:, :n], dU, dX[:, 1:], A, B, b, lbu[:, :n], ubu[:, :n])
+        return ca.Function("rti_primal", [step, A, B, b, lbu, ubu],
+                           [ca.vertcat(ca.mmax(per_stage), ca.norm_inf(ca.vec(b)))])
+
+    def __call__(self, w: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float, bool, str]:
+        """One step from w (nw,) (its x_0 the measured state) for the stage references y ((N+1) ny,).
+
+        Returns (w_new, cost at w, whether the QP step is usable, HPIPM's status): usable means
+        finite and feasible for the linearised dynamics and bounds (primal residual <= 1e-6 (1 + |b|)),
+        which a step at HPIPM's iteration limit may still be.
+        """
+        self._w[:] = w
+        self._y[:] = y
+        self._evaluate_data()
+        status, _ = self.qp.solve()
+        self._evaluate_check()
+        primal, scale = self._primal
+        ok = status != "nan_sol" and bool(np.isfinite(primal) and primal <= 1e-6 * (1.0 + scale))
+        return self._w + self.qp.step.reshape(-1)[: self.nw], float(self._cost[0]), ok, status
