@@ -106,12 +106,14 @@ class PathFollower:
         self._waypoints = waypoints.copy()
         self._lengths = segment_lengths(self._waypoints)
         self._path_length = float(self._lengths.sum())
+        self._timetable()
 
     def set_speeds(self, speeds: np.ndarray | float) -> None:
         speeds = np.broadcast_to(np.asarray(speeds, dtype=float), (self.n_segments,)).copy()
         if not np.all(np.isfinite(speeds) & (speeds > 0)):
             raise ValueError("segment speeds must be finite and positive")
         self._speeds = speeds
+        self._timetable()
 
     @property
     def speeds(self) -> np.ndarray:
@@ -122,32 +124,30 @@ class PathFollower:
         """Segments completed so far divided by the number of segments."""
         return (self.segments_completed + self.fraction) / self.n_segments
 
-    def _locate(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Where the point is after each of ``times`` (k,) seconds: (segment, fraction, segments passed).
+    def _timetable(self) -> None:
+        """Each segment's duration (n,), the path time at which it begins (n + 1,), its vector and
+        velocity (n, 2): sample() runs at the control rate, paths and speeds change at the outer-loop rate."""
+        self._durations = self._lengths / self._speeds
+        self._clock = np.concatenate([[0.0], np.cumsum(self._durations)])
+        self._vectors = segment_vectors(self._waypoints)
+        lengths = np.where(self._lengths > 0, self._lengths, 1.0)[:, None]  # a zero-length segment: velocity 0
+        self._velocities = self._vectors / lengths * self._speeds[:, None]
 
-        Vectorised over the times: the segments ahead are laid out, lap after lap, with the time
-        each one takes; a search in their cumulative times finds the segment of each query.
+    def _locate(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where the point is after each of ``times`` (k,) seconds: (segment, fraction), each (k,).
+
+        The point's own time along the path, plus each query, modulo the period, found in the
+        segments' start times (a zero-length segment is never the answer: it lasts no time).
         """
-        n = self.n_segments
-        lengths = self._lengths
-        durations = lengths / self._speeds
-        period = float(durations.sum())
-        if period <= 0:  # a path of zero length: the point stays where it is
-            zeros = np.zeros(len(times), dtype=int)
-            return zeros + self.segment, np.full(len(times), self.fraction), zeros
-        laps = int(np.ceil(float(np.max(times, initial=0.0)) / period)) + 1
-        order = (self.segment + np.arange(n * laps + 1)) % n  # segments ahead, the current one first
-        ahead = durations[order]
-        ahead[0] *= 1.0 - self.fraction
-        ends = np.cumsum(ahead)  # the time at which each segment ahead is finished
-        passed = np.searchsorted(ends, times, side="right")  # whole segments finished by each time
-        starts = np.concatenate([[0.0], ends])[passed]
-        segment = order[passed]
-        first = passed == 0
-        covered = np.where(lengths[segment] > 0, (times - starts) * self._speeds[segment] / np.where(
-            lengths[segment] > 0, lengths[segment], 1.0), 0.0)
-        fraction = np.where(first, self.fraction + covered, covered)
-        return segment, np.minimum(fraction, 1.0), passed
+        period = self._clock[-1]
+        if not period > 0.0:  # a path of zero length: the point stays where it is
+            return np.full(len(times), self.segment), np.full(len(times), self.fraction)
+        now = self._clock[self.segment] + self.fraction * self._durations[self.segment]
+        path_time = np.mod(now + times, period)
+        segment = np.minimum(np.searchsorted(self._clock, path_time, side="right") - 1, self.n_segments - 1)
+        duration = self._durations[segment]
+        fraction = np.where(duration > 0, (path_time - self._clock[segment]) / np.where(duration > 0, duration, 1.0), 0.0)
+        return segment, np.clip(fraction, 0.0, 1.0)
 
     def advance(self, dt: float) -> None:
         """Move the point forward by dt seconds (dt >= 0).
@@ -183,10 +183,6 @@ class PathFollower:
     def sample(self, times: np.ndarray) -> ReferenceSample:
         """The reference at ``times`` (H,) seconds ahead (>= 0), without moving the point."""
         times = np.asarray(times, dtype=float)
-        segment, fraction, _ = self._locate(times)
-        start = self._waypoints[segment]
-        vector = self._waypoints[(segment + 1) % self.n_segments] - start
-        length = np.linalg.norm(vector, axis=1)
-        direction = vector / np.where(length > 0, length, 1.0)[:, None]
-        return ReferenceSample(times=times, position=start + fraction[:, None] * vector,
-                               velocity=direction * self._speeds[segment][:, None])
+        segment, fraction = self._locate(times)
+        return ReferenceSample(times=times, position=self._waypoints[segment] + fraction[:, None] * self._vectors[segment],
+                               velocity=self._velocities[segment])

@@ -103,9 +103,10 @@ def test_iterated_gauss_newton_rti_converges_to_the_same_optimum(nonlinear_case)
     ipopt = _solve(problem, "ipopt", x0, y, X, U)
     rti = _solve(problem, "rti", x0, y, X, U, max_iter=40)  # 40 RTI steps = Gauss-Newton SQP
     assert rti.status.ok
-    # to HPIPM's accuracy in its fastest mode (the rates sit on their bounds here: |u| up to 6)
-    np.testing.assert_allclose(rti.U, ipopt.U, atol=2e-3)
-    assert rti.cost == pytest.approx(ipopt.cost, rel=1e-4)
+    # to HPIPM's accuracy in its fastest mode (the rates sit on their bounds here: |u| up to 6);
+    # measured 5e-6 since the QP has no artificial state bounds (it was 7e-5 through casadi's interface)
+    np.testing.assert_allclose(rti.U, ipopt.U, atol=5e-5)
+    assert rti.cost == pytest.approx(ipopt.cost, rel=1e-6)
 
 
 def test_forced_iteration_limit_is_reported_as_failure(nonlinear_case):
