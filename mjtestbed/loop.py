@@ -13,6 +13,8 @@ import enum
 import logging
 import math
 import platform
+import signal
+import threading
 import time as wallclock
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -69,6 +71,41 @@ class Stopwatch:
             yield
         finally:
             self.totals[part] = self.totals.get(part, 0.0) + wallclock.perf_counter() - start
+
+
+class DeferredInterrupt:
+    """Ctrl-C (SIGINT) taken at the next iteration boundary instead of wherever it lands.
+
+    A KeyboardInterrupt raised inside compiled code that calls back into Python (numba, casadi,
+    HiGHS) can surface as another error (a SystemError from numba's unpickler was seen), and a run
+    stopped mid-iteration leaves its parts out of step. So the first SIGINT only sets a flag, which
+    the loop checks between iterations (`check`); a second one interrupts at once. Only the main
+    thread can own signal handlers: elsewhere (e.g. a Ray worker thread) this does nothing.
+    """
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self) -> "DeferredInterrupt":
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt  # asked twice: stop now
+        self.requested = True
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt here if an interrupt was asked for."""
+        if self.requested:
+            raise KeyboardInterrupt
 
 
 class Fleet(Protocol):
@@ -205,6 +242,7 @@ class Run:
         self.warnings: list[str] = []
         self.last_metrics: dict[str, float] = {}
         self.stopwatch = Stopwatch()
+        self.interrupt = DeferredInterrupt()
 
     # -- one iteration -------------------------------------------------------------------------------
     def _fly(self, duration: float, *, learning: bool) -> float:
@@ -264,6 +302,7 @@ class Run:
         self.wall_start = wallclock.perf_counter()
         status, error = Status.COMPLETED, None
         with contextlib.ExitStack() as stack:
+            stack.enter_context(self.interrupt)
             self.rundir = stack.enter_context(RunDirectory(self.out, scenario_toml=to_toml(scenario)))
             self.rundir.set_points_of_interest(self.poi, self.phi)
             self._write_summary(Status.COMPLETED, None, running=True)
@@ -284,8 +323,10 @@ class Run:
         return summary
 
     def _progress(self, phase: Phase, iteration: int, total: int, metrics: dict) -> None:
+        """After each iteration: the progress callback, then a requested interrupt is taken."""
         self.last_metrics = metrics
         self.on_progress(Progress(phase, iteration, total, self.sim_time, wallclock.perf_counter() - self.wall_start, metrics))
+        self.interrupt.check()
 
     def _learning(self) -> None:
         """Fly the initial paths ``learning_laps`` times at the learning speed, waypoints fixed.
