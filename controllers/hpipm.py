@@ -42,7 +42,9 @@ def _library() -> ctypes.CDLL:
             lib = ctypes.CDLL(str(folder / name))
             break
     else:
-        raise RuntimeError(f"HPIPM's library was not found next to casadi in {folder}")
+        raise RuntimeError(f"HPIPM's library was not found next to casadi in {folder} (casadi's wheels ship it): "
+                           "the NMPC's 'rti' solver needs it; set controller.options.solver to 'sqpmethod' "
+                           "or 'fatrop' instead")
     for name in ("d_ocp_qp_dim_strsize", "d_ocp_qp_dim_memsize", "d_ocp_qp_strsize", "d_ocp_qp_memsize",
                  "d_ocp_qp_sol_strsize", "d_ocp_qp_sol_memsize", "d_ocp_qp_ipm_arg_strsize",
                  "d_ocp_qp_ipm_arg_memsize", "d_ocp_qp_ipm_ws_strsize", "d_ocp_qp_ipm_ws_memsize"):
