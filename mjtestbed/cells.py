@@ -61,6 +61,7 @@ def _assign(points, waypoints, size):
             fx = max(waypoints[i, 0] - x0, x1 - waypoints[i, 0])
             fy = max(waypoints[i, 1] - y0, y1 - waypoints[i, 1])
             bound = min(bound, fx * fx + fy * fy)
+        bound *= 1.0 + 1e-9  # a candidate too many costs nothing; one lost to rounding would be wrong
         n_candidates = 0
         for i in range(len(waypoints)):  # ascending: the scan below keeps the lower index on ties
             gx = max(x0 - waypoints[i, 0], waypoints[i, 0] - x1, 0.0)
@@ -114,6 +115,8 @@ def assign(points: np.ndarray, waypoints: np.ndarray) -> tuple[np.ndarray, np.nd
     """
     points = np.ascontiguousarray(points, dtype=float)
     waypoints = np.ascontiguousarray(waypoints, dtype=float)
+    if len(waypoints) == 0 or not (np.isfinite(waypoints).all() and np.isfinite(points).all()):
+        raise ValueError("assign needs at least one waypoint, and finite points and waypoints")
     return _assign(points, waypoints, bucket_count(len(points)))
 
 

@@ -66,3 +66,23 @@ def test_sparse_basis_keeps_every_nonzero_value():
         dense[g, sparse.index[span]] = sparse.value[span]
     assert np.array_equal(dense, values)
     assert len(sparse.value) < values.size / 4  # truncation makes it worth it
+
+
+def test_non_finite_or_missing_waypoints_are_refused():
+    points = grid_centres(10)
+    for bad in (np.zeros((0, 2)), np.array([[0.5, np.nan]])):
+        with pytest.raises(ValueError, match="waypoint"):
+            assign(points, bad)
+
+
+def test_assignment_equals_brute_force_on_many_random_layouts():
+    rng = np.random.default_rng(11)
+    for trial in range(150):
+        n = int(rng.integers(1, 150))
+        centre, spread = rng.uniform(0, 1, 2), rng.choice([0.01, 0.1, 1.0])
+        waypoints = np.clip(centre + spread * rng.standard_normal((n, 2)), 0, 1)
+        points = rng.uniform(0, 1, size=(int(rng.integers(1, 3000)), 2))
+        labels, squared = assign(points, waypoints)
+        plain_labels, plain_squared = assign_plain(points, waypoints)
+        assert np.array_equal(labels, plain_labels), trial
+        assert np.array_equal(squared, plain_squared), trial
