@@ -190,9 +190,6 @@ class TrackingReference:
         yaw = 0.0 if self.yaw is None else float(lerp(self.yaw))
         return lerp(self.position), lerp(self.velocity), acc, yaw
 
-    def acceleration_or_zero(self) -> np.ndarray:
-        return np.zeros_like(self.position) if self.acceleration is None else self.acceleration
-
     def yaw_or_zero(self) -> np.ndarray:
         return np.zeros(len(self.times)) if self.yaw is None else self.yaw
 

@@ -83,7 +83,6 @@ class PathFollower:
         """waypoints (n, 2); speeds (n,) per segment (> 0) or one speed for all."""
         self._waypoints = np.array(waypoints, dtype=float)
         self._lengths = segment_lengths(self._waypoints)  # cached: sample() runs at the control rate
-        self._path_length = float(self._lengths.sum())
         self.segment = int(segment)
         self.fraction = float(fraction)
         self.distance_travelled = 0.0
@@ -105,7 +104,6 @@ class PathFollower:
             raise ValueError(f"path shape changed from {self._waypoints.shape} to {waypoints.shape}")
         self._waypoints = waypoints.copy()
         self._lengths = segment_lengths(self._waypoints)
-        self._path_length = float(self._lengths.sum())
         self._timetable()
 
     def set_speeds(self, speeds: np.ndarray | float) -> None:
@@ -152,15 +150,15 @@ class PathFollower:
     def advance(self, dt: float) -> None:
         """Move the point forward by dt seconds (dt >= 0).
 
-        A walk segment by segment in plain floats: it runs at the controller rate and usually stays
-        on its segment or crosses one waypoint, where the vectorised `_locate` lays out whole laps.
+        A walk segment by segment in plain floats, which also counts the segments completed: it
+        runs at the controller rate and usually stays on its segment or crosses one waypoint.
         """
         dt = float(dt)
         if not dt >= 0.0:
             raise ValueError(f"advance: dt must be >= 0, got {dt}")
         lengths, speeds, n = self._lengths, self._speeds, self.n_segments
-        if not self._path_length > 0.0:
-            return  # a path of zero length: the point stays where it is
+        if not self._clock[-1] > 0.0:
+            return  # a path of zero length (no period): the point stays where it is
         segment, fraction, remaining = self.segment, self.fraction, dt
         while True:
             length, speed = float(lengths[segment]), float(speeds[segment])

@@ -156,8 +156,9 @@ class Planner:
         phis = np.vstack([np.stack([self.interest(a) for a in estimates]), self._monitored])
         gradients = np.arange(len(phis)) < self.n_robots  # field r warm-starts from robot r's basis
         profiles = self._lp.solve_fields(self.paths, self.poi_candidates, phis, gradients=gradients)
-        robots = [p if np.any(phi > 0) else None for p, phi in zip(profiles, phis)]
-        return robots, tuple(profiles[self.n_robots:])
+        n = self.n_robots
+        robots = [p if np.any(phi > 0) else None for p, phi in zip(profiles[:n], phis[:n])]
+        return robots, tuple(profiles[n:])
 
     def step(self, robot_positions: np.ndarray, *, shaping: bool) -> PlanStep:
         """One iteration. robot_positions (N, 2) in environment units (for the consensus weights)."""
