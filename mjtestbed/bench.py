@@ -50,12 +50,44 @@ def _planner_iteration_ms(n_robots: int, n_waypoints: int, quadrature: int, *, i
     return {"planner_step_ms": median(step_ms), "iteration_ms": median(total_ms)}
 
 
+def _median_ms(call: Callable[[], object], repeats: int) -> float:
+    call()  # warm: numba's first call compiles or loads its cache
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * median(times)
+
+
+def _moments_split_ms(*, repeats: int = 200) -> dict:
+    """The Voronoi part of a paper step: the grid's assignment (compiled, and scipy's cKDTree for
+    comparison) and the whole moments, on the paper's initial waypoints."""
+    from scipy.spatial import cKDTree
+
+    from mjtestbed import scenario as scenarios
+    from mjtestbed.cells import assign
+    from mjtestbed.coverage import QuadratureGrid, basis_moments
+    from mjtestbed.loop import initial_paths, true_field
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=["mode=kinematic"])
+    grid = QuadratureGrid.build(true_field(scenario).basis, scenario.planner.quadrature)
+    waypoints = np.concatenate(initial_paths(scenario))
+    return {
+        "paper_assign_ms": _median_ms(lambda: assign(grid.points, waypoints), repeats),
+        "paper_assign_kdtree_ms": _median_ms(lambda: cKDTree(waypoints).query(grid.points), repeats),
+        "paper_moments_ms": _median_ms(lambda: basis_moments(grid, waypoints, sensing_weight=scenario.planner.sensing_weight), repeats),
+    }
+
+
 def bench_planner(*, iterations: int = 40) -> dict:
-    """One outer-loop iteration of the paper scenario, and how it grows with N, n and the grid."""
+    """One outer-loop iteration of the paper scenario, its Voronoi part, and how it grows with N, n
+    and the grid."""
     figures = {}
     base = _planner_iteration_ms(2, 44, 100, iterations=iterations)
     figures["paper_planner_step_ms"] = base["planner_step_ms"]
     figures["paper_iteration_ms"] = base["iteration_ms"]
+    figures.update(_moments_split_ms())
     for n_robots in (4, 8):
         figures[f"iteration_ms_N{n_robots}_n44_q100"] = _planner_iteration_ms(n_robots, 44, 100, iterations=iterations // 2)["iteration_ms"]
     for n_waypoints in (22, 88):
