@@ -43,7 +43,7 @@ __all__ = [
 
 @runtime_checkable
 class RobotStateLike(Protocol):
-    """What a controller reads of a robot (mjtestbed.world.arena.RobotState satisfies it).
+    """What a controller reads of a robot (mjtestbed.flight.world.arena.RobotState satisfies it).
 
     position (3,) world m; velocity (3,) world m/s; quaternion (4,) w,x,y,z body -> world;
     body_rates (3,) rad/s in the body frame; rotor_thrusts (4,) the current (lagged) thrusts, N.
@@ -58,7 +58,7 @@ class RobotStateLike(Protocol):
 
 @runtime_checkable
 class FleetStateLike(Protocol):
-    """n robots' states at one instant (mjtestbed.world.state.FleetState satisfies it).
+    """n robots' states at one instant (mjtestbed.flight.world.state.FleetState satisfies it).
 
     RobotStateLike's fields stacked on a leading robot axis: position, velocity, body_rates (n, 3);
     quaternion, rotor_thrusts (n, 4). `robot(r)` is robot r's RobotStateLike.
@@ -195,14 +195,14 @@ class TrackingReference:
 
 
 def reference_from_path(follower, times: np.ndarray, *, frame=None) -> TrackingReference:
-    """Sample a `mjtestbed.paths.PathFollower` (environment units) as a TrackingReference in metres.
+    """Sample a `mjtestbed.planning.paths.PathFollower` (environment units) as a TrackingReference in metres.
 
     Args:
       follower: the PathFollower; it is not moved.
       times: (H+1,) seconds ahead, e.g. a controller's `reference_times`.
-      frame: a `mjtestbed.frames.WorldFrame` (default: scale 2 m/unit, altitude 1 m).
+      frame: a `mjtestbed.flight.frames.WorldFrame` (default: scale 2 m/unit, altitude 1 m).
     """
-    from mjtestbed.frames import WorldFrame  # local: keeps `controllers` importable without it
+    from mjtestbed.flight.frames import WorldFrame  # local: keeps `controllers` importable without it
 
     frame = WorldFrame() if frame is None else frame
     sample = follower.sample(np.asarray(times, dtype=float))

@@ -430,7 +430,7 @@ def benchmark_nmpc(*, solver: str = "rti", repeats: int = 200, config: NMPCConfi
       dt, jit, build_s (first construction in this process, including any compilation).
     """
     if params is None:
-        from mjtestbed.world.quadrotor import QuadrotorParams
+        from mjtestbed.flight.world.quadrotor import QuadrotorParams
 
         params = QuadrotorParams.default()
     base = NMPCConfig() if config is None else config

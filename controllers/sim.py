@@ -1,7 +1,7 @@
 """A minimal closed loop for tests and studies: one robot, physics at its rate, controller at its rate.
 
 The lead's multi-rate loop (mjtestbed/loop.py) is the real one; this helper only drives one
-controller in an `mjtestbed.world.Arena` against a reference source, and logs what happened.
+controller in an `mjtestbed.flight.world.Arena` against a reference source, and logs what happened.
 """
 
 from __future__ import annotations
@@ -64,13 +64,13 @@ def circle_reference(*, center=(1.0, 1.0, 1.0), radius: float = 0.5, speed: floa
 
 
 class PathReference:
-    """A `mjtestbed.paths.PathFollower` (environment units) as a reference source in metres.
+    """A `mjtestbed.planning.paths.PathFollower` (environment units) as a reference source in metres.
 
     Advances the follower to each call's t (calls must come with non-decreasing t).
     """
 
     def __init__(self, follower, frame=None):
-        from mjtestbed.frames import WorldFrame
+        from mjtestbed.flight.frames import WorldFrame
 
         self.follower = follower
         self.frame = WorldFrame() if frame is None else frame

@@ -102,7 +102,7 @@ def _cmd_run(args) -> int:
     out = args.out or Path("runs") / f"{scenario.name}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     check_new_run_dir(out)
 
-    from mjtestbed.runner import run_scenario
+    from mjtestbed.runtime.runner import run_scenario
 
     summary = run_scenario(scenario, out, progress=not args.quiet, render=not args.no_render)
     status = summary["status"]
@@ -122,7 +122,7 @@ def _cmd_scenarios(args) -> int:
 
 
 def _cmd_render(args) -> int:
-    from mjtestbed.runner import render_run
+    from mjtestbed.runtime.runner import render_run
 
     render_run(args.run_dir, iterations=args.iterations)
     return EXIT_OK
@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         print("mjtestbed: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except RuntimeError as error:
-        from mjtestbed.render import RenderError
+        from mjtestbed.output.render import RenderError
 
         if not isinstance(error, RenderError):
             raise

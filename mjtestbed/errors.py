@@ -3,6 +3,6 @@
 from mjtestbed.rundir import RunDirectoryError
 from mjtestbed.scenario import ScenarioError
 from mjtestbed.study.spec import StudyError
-from mjtestbed.world.errors import ModelError
+from mjtestbed.flight.world.errors import ModelError
 
 INPUT_ERRORS: tuple[type[Exception], ...] = (ScenarioError, RunDirectoryError, ModelError, StudyError)

@@ -16,7 +16,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from mjtestbed.metrics import METRIC_NAMES
+from mjtestbed.runtime.metrics import METRIC_NAMES
 
 METRICS_COLUMNS = ("iteration", "time", "phase") + METRIC_NAMES
 RUN_MARKER = "summary.json"

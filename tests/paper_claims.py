@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mjtestbed.metrics import path_distances
+from mjtestbed.runtime.metrics import path_distances
 from mjtestbed.rundir import read_metrics
 
 A_NORM = 60.0 * 3  # |a| of the paper's field: nine parameters of 60

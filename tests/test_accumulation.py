@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mjtestbed.accumulation import AccumulationField, covering_counts
+from mjtestbed.planning.accumulation import AccumulationField, covering_counts
 
 
 def closed_form(phi, c, schedule):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mjtestbed.adaptation import AdaptationGains, ParameterEstimator
+from mjtestbed.planning.adaptation import AdaptationGains, ParameterEstimator
 
 
 def learned(n_robots, gains, *, samples=200, seed=0):
@@ -70,7 +70,7 @@ def test_lyapunov_part_does_not_rise_with_consensus_and_projection():
 
 
 def test_distance_limited_consensus_weights():
-    from mjtestbed.adaptation import consensus_weights
+    from mjtestbed.planning.adaptation import consensus_weights
 
     gains = AdaptationGains(consensus=20.0, max_distance=0.5)
     w = consensus_weights(np.array([[0.0, 0.0], [0.25, 0.0], [1.0, 0.0]]), gains)

@@ -5,10 +5,10 @@ import pytest
 import scipy.sparse
 from scipy.spatial import cKDTree
 
-from mjtestbed.cells import SparseBasis, assign, assign_plain
-from mjtestbed.coverage import QuadratureGrid, basis_moments
-from mjtestbed.field import grid_centres, paper_basis
-from mjtestbed.paths import zigzag_paths
+from mjtestbed.planning.cells import SparseBasis, assign, assign_plain
+from mjtestbed.planning.coverage import QuadratureGrid, basis_moments
+from mjtestbed.planning.field import grid_centres, paper_basis
+from mjtestbed.planning.paths import zigzag_paths
 
 
 def waypoint_sets():

@@ -13,7 +13,7 @@ import pytest
 import controllers
 from controllers.base import FlightController, SolverStatus, TrackingReference
 from controllers.mixer import Mixer
-from mjtestbed.world import Arena, QuadrotorParams
+from mjtestbed.flight.world import Arena, QuadrotorParams
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from mjtestbed.coverage import QuadratureGrid, basis_moments, cost
-from mjtestbed.field import Basis
+from mjtestbed.planning.coverage import QuadratureGrid, basis_moments, cost
+from mjtestbed.planning.field import Basis
 
 
 def clip_half_plane(polygon, normal, offset):

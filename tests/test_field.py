@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from mjtestbed.field import (
+from mjtestbed.planning.field import (
     PAPER_ACTIVE,
     PAPER_VALUE,
     Basis,

@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjtestbed.frames import WorldFrame, wxyz_to_xyzw, xyzw_to_wxyz
+from mjtestbed.flight.frames import WorldFrame, wxyz_to_xyzw, xyzw_to_wxyz
 
 
 def test_world_frame_round_trip_and_altitude():

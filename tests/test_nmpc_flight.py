@@ -11,11 +11,11 @@ import controllers
 from controllers.base import TrackingReference
 from controllers.nmpc import NMPCConfig, NMPCController, benchmark_nmpc
 from controllers.sim import PathReference, circle_reference, fly
-from mjtestbed import field
-from mjtestbed.frames import WorldFrame
-from mjtestbed.paths import PathFollower, zigzag_paths
-from mjtestbed.speed_lp import solve_speed_lp
-from mjtestbed.world import Arena, QuadrotorParams
+from mjtestbed.planning import field
+from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.planning.paths import PathFollower, zigzag_paths
+from mjtestbed.planning.speed_lp import solve_speed_lp
+from mjtestbed.flight.world import Arena, QuadrotorParams
 
 CENTER = np.array([1.0, 1.0, 1.0])
 RADIUS, SPEED = 0.5, 1.0

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from mjtestbed import scenario as scenarios
-from mjtestbed.field import grid_centres, points_of_interest
-from mjtestbed.loop import build_planner, true_field
+from mjtestbed.planning.field import grid_centres, points_of_interest
+from mjtestbed.runtime.loop import build_planner, true_field
 
 
 def test_monitored_truth_equals_a_separate_lp_on_the_true_points_of_interest():

@@ -10,9 +10,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjtestbed.world import ModelError, QuadrotorParams
-from mjtestbed.world.loading import compile_xml
-from mjtestbed.world.quadrotor import QUADROTOR_XML, SCENE_XML
+from mjtestbed.flight.world import ModelError, QuadrotorParams
+from mjtestbed.flight.world.loading import compile_xml
+from mjtestbed.flight.world.quadrotor import QUADROTOR_XML, SCENE_XML
 
 # Published constants (README.md): Foerster 2015, Bitcraze data sheet.
 MASS = 0.027

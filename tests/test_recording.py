@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from mjtestbed.frames import WorldFrame
-from mjtestbed.recording import (
+from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.output.recording import (
     ROBOT_COLORS,
     RecordingReadError,
     RunRecorder,

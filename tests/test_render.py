@@ -19,9 +19,10 @@ from matplotlib.path import Path as MplPath
 from PIL import Image
 from scipy import ndimage
 
-from mjtestbed import cli, render
-from mjtestbed.recording import POI_COLOR, ROBOT_COLORS, poi_radii
-from mjtestbed.render import CAMERAS, SnapshotRenderer, SnapshotState
+from mjtestbed import cli
+from mjtestbed.output import render
+from mjtestbed.output.recording import POI_COLOR, ROBOT_COLORS, poi_radii
+from mjtestbed.output.render import CAMERAS, SnapshotRenderer, SnapshotState
 from mjtestbed.rundir import RunDirectoryError
 
 SIZE = (320, 240)  # the run fixture's render.width, render.height
@@ -448,7 +449,7 @@ def test_render_rejects_bad_state(run, renderer):
 
 @pytest.mark.slow
 def test_render_command_writes_the_snapshots_and_logs_the_gl_renderer(run_dir, renderer, rendered, caplog):
-    with caplog.at_level(logging.INFO, logger="mjtestbed.render"):
+    with caplog.at_level(logging.INFO, logger="mjtestbed.output.render"):
         assert cli.main(["render", str(run_dir)]) == 0
     # one renderer for all four snapshots, its GL_RENDERER logged once
     logged = [record.getMessage() for record in caplog.records if "GL_RENDERER" in record.getMessage()]

@@ -1,4 +1,4 @@
-"""Tests of mjtestbed.speed_lp against hand-solved LPs, dense sampling, finite differences and an
+"""Tests of mjtestbed.planning.speed_lp against hand-solved LPs, dense sampling, finite differences and an
 independent scipy.optimize.linprog formulation of the same LP."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from mjtestbed.speed_lp import (
+from mjtestbed.planning.speed_lp import (
     DEFAULT_HALF_CHORD_FLOOR,
     SpeedLP,
     SpeedLPStatus,

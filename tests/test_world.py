@@ -6,11 +6,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjtestbed.world import Arena, ModelError, QuadrotorParams, WindParams
-from mjtestbed.world.compose import compose
-from mjtestbed.world.loading import compile_mjcf
-from mjtestbed.world.quadrotor import QUADROTOR_XML, SCENE_XML
-from mjtestbed.world.wind import Gusts
+from mjtestbed.flight.world import Arena, ModelError, QuadrotorParams, WindParams
+from mjtestbed.flight.world.compose import compose
+from mjtestbed.flight.world.loading import compile_mjcf
+from mjtestbed.flight.world.quadrotor import QUADROTOR_XML, SCENE_XML
+from mjtestbed.flight.world.wind import Gusts
 
 MASS = 0.027  # kg, README.md
 DRAG = np.array([5.565e-3, 5.565e-3, 6.252e-3])  # N/(m/s), README.md

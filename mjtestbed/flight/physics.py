@@ -17,10 +17,10 @@ import numpy as np
 
 import controllers
 from controllers.base import check_rates, reference_from_path
-from mjtestbed.frames import WorldFrame
-from mjtestbed.loop import FollowerFleet
+from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.runtime.loop import FollowerFleet
 from mjtestbed.scenario import Scenario
-from mjtestbed.world import Arena, FleetState, WindParams
+from mjtestbed.flight.world import Arena, FleetState, WindParams
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ def _fleet_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
 
 
 class PhysicsFleet(FollowerFleet):
-    """Robots as rigid bodies in one MuJoCo arena, satisfying `mjtestbed.loop.Fleet`."""
+    """Robots as rigid bodies in one MuJoCo arena, satisfying `mjtestbed.runtime.loop.Fleet`."""
 
     def __init__(self, scenario: Scenario, paths: list[np.ndarray], speed: float, frame: WorldFrame):
         super().__init__(paths, speed, frame)

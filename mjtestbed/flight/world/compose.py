@@ -14,9 +14,9 @@ import pathlib
 from dm_control import mjcf
 from lxml import etree
 
-from mjtestbed.world import quadrotor
-from mjtestbed.world.errors import ModelError
-from mjtestbed.world.loading import load_mjcf
+from mjtestbed.flight.world import quadrotor
+from mjtestbed.flight.world.errors import ModelError
+from mjtestbed.flight.world.loading import load_mjcf
 
 SCENE_ARENA_SIZE = 2.0  # m, the arena scene.xml is drawn for.
 

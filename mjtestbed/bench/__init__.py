@@ -24,9 +24,9 @@ def _machine() -> dict:
 def _planner_iteration_ms(n_robots: int, n_waypoints: int, quadrature: int, *, iterations: int) -> dict:
     """Median ms of one path-shaping iteration (planner step + the iteration's metrics, with its true LP)."""
     from mjtestbed import scenario as scenarios
-    from mjtestbed.field import grid_centres, points_of_interest
-    from mjtestbed.loop import build_planner, true_field
-    from mjtestbed.metrics import MetricsTracker
+    from mjtestbed.planning.field import grid_centres, points_of_interest
+    from mjtestbed.runtime.loop import build_planner, true_field
+    from mjtestbed.runtime.metrics import MetricsTracker
 
     scenario = scenarios.load(scenarios.default_path(), overrides=[
         "mode=kinematic", f"robots.count={n_robots}", f"robots.waypoints={n_waypoints}", f"planner.quadrature={quadrature}"])
@@ -66,9 +66,9 @@ def _moments_split_ms(*, repeats: int = 200) -> dict:
     from scipy.spatial import cKDTree
 
     from mjtestbed import scenario as scenarios
-    from mjtestbed.cells import assign
-    from mjtestbed.coverage import QuadratureGrid, basis_moments
-    from mjtestbed.loop import initial_paths, true_field
+    from mjtestbed.planning.cells import assign
+    from mjtestbed.planning.coverage import QuadratureGrid, basis_moments
+    from mjtestbed.runtime.loop import initial_paths, true_field
 
     scenario = scenarios.load(scenarios.default_path(), overrides=["mode=kinematic"])
     grid = QuadratureGrid.build(true_field(scenario).basis, scenario.planner.quadrature)
@@ -100,7 +100,7 @@ def bench_planner(*, iterations: int = 40) -> dict:
 def bench_kinematic() -> dict:
     """Wall time of the whole kinematic paper run (no recording, no pictures)."""
     from mjtestbed import scenario as scenarios
-    from mjtestbed.runner import run_scenario
+    from mjtestbed.runtime.runner import run_scenario
 
     scenario = scenarios.load(scenarios.default_path(), overrides=["mode=kinematic"])
     with tempfile.TemporaryDirectory() as tmp:
@@ -118,7 +118,7 @@ SHORT_RUN = ["loop.shaping_iterations=150", "loop.settle_periods=0", "render.sna
 def _physics_run(overrides: list[str]) -> dict:
     """Real-time factor of a physics run of the paper scenario, with recording, and its wall-time split."""
     from mjtestbed import scenario as scenarios
-    from mjtestbed.runner import run_scenario
+    from mjtestbed.runtime.runner import run_scenario
 
     scenario = scenarios.load(scenarios.default_path(), overrides=overrides)
     with tempfile.TemporaryDirectory() as tmp:
@@ -143,13 +143,13 @@ def bench_run_full() -> dict:
 
 
 def bench_lp() -> dict:
-    from mjtestbed.speed_lp import benchmark_speed_lp
+    from mjtestbed.planning.speed_lp import benchmark_speed_lp
 
     return benchmark_speed_lp()
 
 
 def bench_physics() -> dict:
-    from mjtestbed.world.bench import benchmark_physics
+    from mjtestbed.bench.physics import benchmark_physics
 
     figures = {}
     for n in (2, 8):
@@ -159,7 +159,7 @@ def bench_physics() -> dict:
 
 
 def bench_recording() -> dict:
-    from mjtestbed.recording import benchmark_recording
+    from mjtestbed.output.recording import benchmark_recording
 
     with tempfile.TemporaryDirectory() as tmp:
         return benchmark_recording(os.path.join(tmp, "bench.rrd"))
@@ -180,7 +180,7 @@ def bench_nmpc() -> dict:
 
 
 def bench_render() -> dict:
-    from mjtestbed.render import benchmark_render
+    from mjtestbed.output.render import benchmark_render
 
     return benchmark_render()
 

@@ -14,10 +14,10 @@ import pathlib
 import mujoco
 import numpy as np
 
-from mjtestbed.world.errors import ModelError
-from mjtestbed.world.loading import compile_xml
+from mjtestbed.flight.world.errors import ModelError
+from mjtestbed.flight.world.loading import compile_xml
 
-ASSETS_DIR = pathlib.Path(__file__).resolve().parents[2] / "assets" / "quadrotor"
+ASSETS_DIR = pathlib.Path(__file__).resolve().parents[3] / "assets" / "quadrotor"
 QUADROTOR_XML = ASSETS_DIR / "quadrotor.xml"
 SCENE_XML = ASSETS_DIR / "scene.xml"
 

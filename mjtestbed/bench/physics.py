@@ -8,8 +8,8 @@ import time
 import mujoco
 import numpy as np
 
-from mjtestbed.world.arena import Arena
-from mjtestbed.world.wind import WindParams
+from mjtestbed.flight.world.arena import Arena
+from mjtestbed.flight.world.wind import WindParams
 
 
 def benchmark_physics(n_robots: int, *, seconds: float = 5.0, physics_dt: float = 0.002,
@@ -63,7 +63,7 @@ def benchmark_physics(n_robots: int, *, seconds: float = 5.0, physics_dt: float 
     }
 
 
-if __name__ == "__main__":  # python -m mjtestbed.world.bench
+if __name__ == "__main__":  # python -m mjtestbed.bench.physics
     import json
 
     for n in (2, 8):

@@ -689,7 +689,7 @@ def solve_speed_lp(
 # --------------------------------------------------------------------------------------------------
 def _banded_zigzags(n_robots: int, n_waypoints: int) -> list[np.ndarray]:
     """Closed zig-zags, one horizontal band of Q per robot, that pass near every cell of the 10 x 10
-    grid (unlike mjtestbed.paths.zigzag_paths, whose misses would pin S and leave the LP trivial)."""
+    grid (unlike mjtestbed.planning.paths.zigzag_paths, whose misses would pin S and leave the LP trivial)."""
     paths = []
     half = n_waypoints // 2
     for r in range(n_robots):

@@ -10,12 +10,12 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from mjtestbed.world import quadrotor
-from mjtestbed.world.compose import compose, robot_prefix
-from mjtestbed.world.loading import compile_mjcf
-from mjtestbed.world.quadrotor import QuadrotorParams
-from mjtestbed.world.state import FleetState, RobotState
-from mjtestbed.world.wind import Gusts, WindParams
+from mjtestbed.flight.world import quadrotor
+from mjtestbed.flight.world.compose import compose, robot_prefix
+from mjtestbed.flight.world.loading import compile_mjcf
+from mjtestbed.flight.world.quadrotor import QuadrotorParams
+from mjtestbed.flight.world.state import FleetState, RobotState
+from mjtestbed.flight.world.wind import Gusts, WindParams
 
 DEFAULT_ALTITUDE = 1.0  # m
 # Warnings after which MuJoCo has reset mjData to qpos0: the flight is lost for every robot. Their

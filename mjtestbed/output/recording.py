@@ -41,7 +41,7 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
-from mjtestbed.frames import WorldFrame, wxyz_to_xyzw
+from mjtestbed.flight.frames import WorldFrame, wxyz_to_xyzw
 
 __all__ = [
     "POI_COLOR",

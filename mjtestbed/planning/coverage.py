@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mjtestbed.cells import SparseBasis, assign
-from mjtestbed.field import Basis, grid_centres
+from mjtestbed.planning.cells import SparseBasis, assign
+from mjtestbed.planning.field import Basis, grid_centres
 
 
 @dataclass(frozen=True)

@@ -23,13 +23,13 @@ from typing import Callable, Protocol
 import numpy as np
 
 from mjtestbed import __version__
-from mjtestbed.accumulation import AccumulationField
-from mjtestbed.adaptation import AdaptationGains
-from mjtestbed.field import SensoryField, grid_centres, paper_basis, parameters_from_active, points_of_interest
-from mjtestbed.frames import WorldFrame
-from mjtestbed.metrics import METRIC_NAMES, MetricsTracker
-from mjtestbed.paths import PathFollower, zigzag_paths
-from mjtestbed.planner import Planner, PlannerSettings
+from mjtestbed.planning.accumulation import AccumulationField
+from mjtestbed.planning.adaptation import AdaptationGains
+from mjtestbed.planning.field import SensoryField, grid_centres, paper_basis, parameters_from_active, points_of_interest
+from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.runtime.metrics import METRIC_NAMES, MetricsTracker
+from mjtestbed.planning.paths import PathFollower, zigzag_paths
+from mjtestbed.planning.planner import Planner, PlannerSettings
 from mjtestbed.rundir import RunDirectory
 from mjtestbed.scenario import Scenario, to_toml
 
@@ -221,7 +221,7 @@ class Run:
         # of render.snapshot_iterations, with what paths.npz and trajectory.npz keep of that iteration;
         # it returns a warning for summary.json, or None
         self.on_snapshot = on_snapshot
-        # recorder_factory(run) -> a context-managed mjtestbed.recording.RunRecorder, opened inside the run dir
+        # recorder_factory(run) -> a context-managed mjtestbed.output.recording.RunRecorder, opened inside the run dir
         self._recorder_factory = recorder_factory
         self.recorder = None
         self.out = Path(out)

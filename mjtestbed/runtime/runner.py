@@ -7,8 +7,8 @@ import os
 import sys
 from pathlib import Path
 
-from mjtestbed.loop import KinematicFleet, Progress, Run
-from mjtestbed.metrics import METRIC_NAMES
+from mjtestbed.runtime.loop import KinematicFleet, Progress, Run
+from mjtestbed.runtime.metrics import METRIC_NAMES
 from mjtestbed.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -49,7 +49,7 @@ def fleet_factory(scenario: Scenario):
     """The fleet for the scenario's mode: a callable (paths, learning_speed, frame) -> Fleet."""
     if scenario.mode == "kinematic":
         return KinematicFleet
-    from mjtestbed.physics import PhysicsFleet
+    from mjtestbed.flight.physics import PhysicsFleet
 
     return lambda paths, speed, frame: PhysicsFleet(scenario, paths, speed, frame)
 
@@ -57,7 +57,7 @@ def fleet_factory(scenario: Scenario):
 def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool = True, render: bool = True,
                  record: bool = True) -> dict:
     """Run ``scenario`` into the new run directory ``out``; returns summary.json's content."""
-    from mjtestbed.recording import RunRecorder
+    from mjtestbed.output.recording import RunRecorder
 
     out = Path(out)
     bar = _ProgressBar(progress)
@@ -76,7 +76,7 @@ def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool = True,
         if snapshots is not None:
             snapshots.close()
     if render and summary["status"] != "failed":
-        from mjtestbed.figures import plot_figures
+        from mjtestbed.output.figures import plot_figures
 
         plot_figures(out)  # the snapshots were rendered live, as the run reached them
     return summary
@@ -92,7 +92,7 @@ class _LiveSnapshots:
 
     def __call__(self, iteration: int, **state) -> str | None:
         """Render and write one snapshot; returns a warning the first time rendering is impossible."""
-        from mjtestbed.render import RenderError, SnapshotRenderer, SnapshotState, write_state_snapshots
+        from mjtestbed.output.render import RenderError, SnapshotRenderer, SnapshotState, write_state_snapshots
 
         if self.error:
             return None
@@ -118,8 +118,8 @@ def render_run(run_dir: os.PathLike, *, iterations=None) -> list[Path]:
     that paths.npz holds. The whole directory is checked before anything is written: a missing or
     broken run directory, or an iteration it does not hold, raises RunDirectoryError naming the file.
     """
-    from mjtestbed.figures import FIGURES, plot_figures
-    from mjtestbed.render import load_run, select_iterations, write_run_snapshots
+    from mjtestbed.output.figures import FIGURES, plot_figures
+    from mjtestbed.output.render import load_run, select_iterations, write_run_snapshots
     from mjtestbed.rundir import METRICS_COLUMNS, RunDirectoryError, read_metrics
 
     run = load_run(run_dir)

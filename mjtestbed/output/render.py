@@ -32,15 +32,15 @@ from typing import Sequence
 
 import numpy as np
 
-import mjtestbed.world  # noqa: F401  (sets MUJOCO_GL=egl before mujoco is first imported)
+import mjtestbed.flight.world  # noqa: F401  (sets MUJOCO_GL=egl before mujoco is first imported)
 import mujoco
-from mjtestbed.frames import WorldFrame
-from mjtestbed.recording import POI_COLOR, WAYPOINT_COLOR, poi_radii, robot_colors
+from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.output.recording import POI_COLOR, WAYPOINT_COLOR, poi_radii, robot_colors
 from mjtestbed.rundir import RunDirectoryError, _atomic_write
 from mjtestbed.scenario import Scenario
-from mjtestbed.world import quadrotor
-from mjtestbed.world.compose import compose, robot_prefix
-from mjtestbed.world.loading import compile_mjcf
+from mjtestbed.flight.world import quadrotor
+from mjtestbed.flight.world.compose import compose, robot_prefix
+from mjtestbed.flight.world.loading import compile_mjcf
 
 __all__ = [
     "CAMERAS",

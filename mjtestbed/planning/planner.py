@@ -14,11 +14,11 @@ from typing import Sequence
 
 import numpy as np
 
-from mjtestbed.adaptation import AdaptationGains, ParameterEstimator
-from mjtestbed.coverage import BasisMoments, QuadratureGrid, basis_moments
-from mjtestbed.field import Basis
-from mjtestbed.informative import WaypointGate, neighbour_pull, waypoint_control
-from mjtestbed.speed_lp import SpeedLP, SpeedProfile
+from mjtestbed.planning.adaptation import AdaptationGains, ParameterEstimator
+from mjtestbed.planning.coverage import BasisMoments, QuadratureGrid, basis_moments
+from mjtestbed.planning.field import Basis
+from mjtestbed.planning.informative import WaypointGate, neighbour_pull, waypoint_control
+from mjtestbed.planning.speed_lp import SpeedLP, SpeedProfile
 
 log = logging.getLogger(__name__)
 

@@ -6,8 +6,8 @@ from typing import Sequence
 
 import numpy as np
 
-from mjtestbed.coverage import cost
-from mjtestbed.planner import Planner, PlanStep
+from mjtestbed.planning.coverage import cost
+from mjtestbed.planning.planner import Planner, PlanStep
 
 METRIC_NAMES = (
     "coef_error",
