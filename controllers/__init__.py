@@ -7,16 +7,20 @@ frozen config dataclass whose fields a scenario's [controller] section maps onto
 
 from __future__ import annotations
 
-from controllers.base import (ControllerStats, FlightController, SolverStatus, TrackingReference,
-                              reference_from_path)
+from controllers.base import (
+    ControllerStats,
+    FlightController,
+    SolverStatus,
+    TrackingReference,
+)
 from controllers.geometric import SE3Config, SE3Controller
 from controllers.mixer import Mixer
-from controllers.nmpc import NMPCConfig, NMPCController, benchmark_nmpc
+from controllers.nmpc import NMPCConfig, NMPCController
 
 __all__ = [
     "CONTROLLERS", "ControllerStats", "FlightController", "Mixer", "NMPCConfig", "NMPCController",
-    "SE3Config", "SE3Controller", "SolverStatus", "TrackingReference", "benchmark_nmpc", "config_class",
-    "make", "reference_from_path",
+    "SE3Config", "SE3Controller", "SolverStatus", "TrackingReference", "config_class",
+    "make",
 ]
 
 # kind -> (controller class, config class)

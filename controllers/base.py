@@ -37,7 +37,6 @@ __all__ = [
     "check_rates",
     "cross3",
     "quat_to_rotation",
-    "reference_from_path",
 ]
 
 
@@ -192,23 +191,6 @@ class TrackingReference:
 
     def yaw_or_zero(self) -> np.ndarray:
         return np.zeros(len(self.times)) if self.yaw is None else self.yaw
-
-
-def reference_from_path(follower, times: np.ndarray, *, frame=None) -> TrackingReference:
-    """Sample a `mjtestbed.planning.paths.PathFollower` (environment units) as a TrackingReference in metres.
-
-    Args:
-      follower: the PathFollower; it is not moved.
-      times: (H+1,) seconds ahead, e.g. a controller's `reference_times`.
-      frame: a `mjtestbed.flight.frames.WorldFrame` (default: scale 2 m/unit, altitude 1 m).
-    """
-    from mjtestbed.flight.frames import WorldFrame  # local: keeps `controllers` importable without it
-
-    frame = WorldFrame() if frame is None else frame
-    sample = follower.sample(np.asarray(times, dtype=float))
-    n = len(sample.times)
-    velocity = np.concatenate([frame.scale * sample.velocity, np.zeros((n, 1))], axis=1)
-    return TrackingReference(sample.times, frame.to_world(sample.position), velocity)
 
 
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:

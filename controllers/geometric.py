@@ -22,8 +22,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.base import (ControllerStats, RobotStateLike, TrackingReference, as_triple, check_rates, cross3,
-                              quat_to_rotation)
+from controllers.base import (
+    ControllerStats,
+    RobotStateLike,
+    TrackingReference,
+    as_triple,
+    check_rates,
+    cross3,
+    quat_to_rotation,
+)
 from controllers.inner import BodyRateLoop
 from controllers.mixer import Mixer
 

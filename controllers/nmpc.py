@@ -25,23 +25,29 @@ a solve succeeds again; each case is counted in `stats`, and `actuate` never ret
 from __future__ import annotations
 
 import collections
-import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import casadi as ca
 import numpy as np
 
-from controllers.base import (ControllerStats, FleetStateLike, OneRobotFleet, RobotStateLike, SolverStatus,
-                              TrackingReference, as_triple, check_rates)
+from controllers.base import (
+    ControllerStats,
+    FleetStateLike,
+    OneRobotFleet,
+    RobotStateLike,
+    SolverStatus,
+    TrackingReference,
+    as_triple,
+    check_rates,
+)
 from controllers.geometric import SE3Config, SE3Controller
 from controllers.inner import BodyRateLoop
 from controllers.mixer import Mixer
 from controllers.model import NU, NX, continuous_dynamics, discrete_step
 from controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem, OcpSolution
-from controllers.sim import circle_reference
 
-__all__ = ["NMPCConfig", "NMPCController", "benchmark_nmpc", "build_problem", "stage_references"]
+__all__ = ["NMPCConfig", "NMPCController", "build_problem", "stage_references"]
 
 NY = 14  # per-stage reference: p (3), v (3), q (4), T (1), omega (3)
 
@@ -407,57 +413,3 @@ class NMPCController:
             self._mode = "se3"
             self._plan = None  # stale: the next solve starts again from the measured state
             self._last_message = f"{message}: SE(3) fallback"
-
-
-@dataclass(frozen=True)
-class _BenchState:
-    position: np.ndarray
-    velocity: np.ndarray
-    quaternion: np.ndarray
-    body_rates: np.ndarray
-    rotor_thrusts: np.ndarray
-
-
-def benchmark_nmpc(*, solver: str = "rti", repeats: int = 200, config: NMPCConfig | None = None,
-                   params=None, warmup: int = 20, radius: float = 0.5, speed: float = 1.0) -> dict:
-    """Per-call solve time of the NMPC, warm-started, on a closed loop round a circle.
-
-    The plant is the NMPC's own RK4 model stepped at control_dt (so the figures do not depend on
-    MuJoCo); the robot starts on the circle. `warmup` solves are not timed.
-
-    Returns:
-      dict with solver, median_ms, p99_ms, mean_ms, iterations_mean, repeats, failures, horizon,
-      dt, jit, build_s (first construction in this process, including any compilation).
-    """
-    if params is None:
-        from mjtestbed.flight.world.quadrotor import QuadrotorParams
-
-        params = QuadrotorParams.default()
-    base = NMPCConfig() if config is None else config
-    config = NMPCConfig(**(asdict(base) | {"solver": solver}))
-    start = time.perf_counter()
-    controller = NMPCController(params, config)
-    build_s = time.perf_counter() - start
-    plant = discrete_step(continuous_dynamics(params), config.control_dt)
-    circle = circle_reference(center=(0.0, 0.0, 1.0), radius=radius, speed=speed)
-    x = np.r_[radius, 0.0, 1.0, 0.0, speed, 0.0, 1.0, 0.0, 0.0, 0.0]
-
-    times, iterations, failures = [], [], 0
-    for i in range(warmup + repeats):
-        ref = circle(i * config.control_dt, controller.reference_times)
-        state = _BenchState(x[0:3], x[3:6], x[6:10], np.zeros(3), np.full(4, params.hover_thrust))
-        controller.update(state, ref)
-        solve = controller.last_solve
-        if i >= warmup:
-            times.append(solve.solve_time * 1e3)
-            iterations.append(solve.iterations)
-            failures += int(not solve.status.ok)
-        u = controller.command
-        u = np.array([params.mass * params.gravity, 0.0, 0.0, 0.0]) if u is None else u
-        x = np.array(plant(x, u)).reshape(-1)
-        x[6:10] /= np.linalg.norm(x[6:10])
-    times = np.array(times)
-    return {"solver": solver, "median_ms": float(np.median(times)), "p99_ms": float(np.percentile(times, 99)),
-            "mean_ms": float(np.mean(times)), "iterations_mean": float(np.mean(iterations)),
-            "repeats": int(repeats), "failures": int(failures), "horizon": config.horizon, "dt": config.dt,
-            "jit": bool(config.jit and solver != "sqpmethod"), "build_s": build_s}

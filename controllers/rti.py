@@ -20,15 +20,12 @@ import pathlib
 import shutil
 import subprocess
 import warnings
-from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 
 from controllers.hpipm import StageQP
-
-if TYPE_CHECKING:
-    from controllers.ocp import OcpProblem
+from controllers.problem import OcpProblem
 
 __all__ = ["RealTimeIteration", "cache_dir", "compiler_available"]
 

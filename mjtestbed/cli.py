@@ -14,11 +14,9 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
+from mjtestbed.errors import InputError, RenderError, UsageError
+
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
-
-
-class UsageError(ValueError):
-    """A command-line argument that is not valid."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -73,26 +71,11 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def resolve_scenario_path(name: str | None) -> Path:
-    from mjtestbed import scenario
-
-    if name is None:
-        return scenario.default_path()
-    path = Path(name)
-    if path.is_file():
-        return path
-    shipped = scenario.SCENARIO_DIR / f"{name}.toml"
-    if shipped.is_file():
-        return shipped
-    names = ", ".join(p.stem for p in scenario.shipped())
-    raise UsageError(f"scenario {name!r} is neither a file nor a shipped scenario ({names})")
-
-
 def _cmd_run(args) -> int:
     from mjtestbed import scenario as scenarios
     from mjtestbed.rundir import check_new_run_dir
 
-    path = resolve_scenario_path(args.scenario)
+    path = scenarios.resolve_path(args.scenario)
     overrides = list(args.overrides)
     if args.mode:
         overrides.append(f"mode={args.mode}")
@@ -167,26 +150,20 @@ def _cmd_study(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mjtestbed.errors import INPUT_ERRORS
-
     logging.basicConfig(level=os.environ.get("MJTESTBED_LOG", "WARNING"), format="%(levelname)s %(name)s: %(message)s")
     try:
         args = _parser().parse_args(argv)
         handler = {"run": _cmd_run, "scenarios": _cmd_scenarios, "render": _cmd_render, "bench": _cmd_bench,
                    "study": _cmd_study}[args.command]
         return handler(args)
-    except (UsageError, *INPUT_ERRORS) as error:
+    except InputError as error:
         print(f"mjtestbed: error: {error}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("mjtestbed: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except RuntimeError as error:
-        from mjtestbed.output.render import RenderError
-
-        if not isinstance(error, RenderError):
-            raise
-        print(f"mjtestbed: error: {error}", file=sys.stderr)  # no GL on this machine: one line, no traceback
+    except RenderError as error:  # no GL on this machine: one line, no traceback
+        print(f"mjtestbed: error: {error}", file=sys.stderr)
         return EXIT_FAILED
 
 

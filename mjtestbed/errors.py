@@ -1,8 +1,62 @@
-"""The exceptions that mean "bad input" (exit status 2, one line, no traceback) gathered in one place."""
+"""Every exception mjtestbed raises on purpose, in one hierarchy that imports nothing of the project.
 
-from mjtestbed.rundir import RunDirectoryError
-from mjtestbed.scenario import ScenarioError
-from mjtestbed.study.spec import StudyError
-from mjtestbed.flight.world.errors import ModelError
+    MjtestbedError
+      InputError (ValueError)        bad input: the CLI prints one line and exits 2, nothing written
+        ScenarioError                a scenario file, a --set override or a scenario flag
+        UsageError                   a command-line argument
+        RunDirectoryError            a run directory that is missing, not new, or damaged
+        ModelError                   an MJCF file that is missing, malformed, or not flyable
+        StudyError                   a study spec or a study directory
+        RecordingReadError           a .rrd file that cannot be read back
+      RenderError (RuntimeError)     offscreen rendering impossible here (no GL)
+      FlightFault (RuntimeError)     a physics run cannot go on (crash, non-finite state)
 
-INPUT_ERRORS: tuple[type[Exception], ...] = (ScenarioError, RunDirectoryError, ModelError, StudyError)
+The modules that raise them import them from here, so a caller can catch a whole class of fault
+without importing numba, MuJoCo or casadi (the CLI's error path stays fast).
+"""
+
+
+class MjtestbedError(Exception):
+    """Base of every exception mjtestbed raises on purpose."""
+
+
+class InputError(MjtestbedError, ValueError):
+    """Bad input: the message names what is wrong and what is allowed, in one line."""
+
+
+class ScenarioError(InputError):
+    """A scenario (file, --set override or CLI flag) that is not valid; the message names the field."""
+
+
+class UsageError(InputError):
+    """A command-line argument that is not valid."""
+
+
+class RunDirectoryError(InputError):
+    """A run directory that cannot be used: an --out that would overwrite an earlier run or is not a
+    directory, or a run directory given to read (render) that is missing, broken or lacks what is asked."""
+
+
+class ModelError(InputError):
+    """An MJCF file is missing, malformed, or not a model mjtestbed can fly.
+
+    The message names the file (or the model element) and, where MuJoCo produced one, MuJoCo's own
+    message, so a user can fix the file without a traceback.
+    """
+
+
+class StudyError(InputError):
+    """A study spec or study directory that is not valid; the message names the field."""
+
+
+class RecordingReadError(InputError):
+    """An ``.rrd`` file that cannot be read: missing, not an RRD, truncated, or without a recording."""
+
+
+class RenderError(MjtestbedError, RuntimeError):
+    """The offscreen GL context could not be created (an environment problem, not bad input)."""
+
+
+class FlightFault(MjtestbedError, RuntimeError):
+    """A robot crashed or its state stopped being finite: the physics run cannot go on."""
+

@@ -16,15 +16,11 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from mjtestbed.errors import RunDirectoryError
 from mjtestbed.runtime.metrics import METRIC_NAMES
 
 METRICS_COLUMNS = ("iteration", "time", "phase") + METRIC_NAMES
 RUN_MARKER = "summary.json"
-
-
-class RunDirectoryError(ValueError):
-    """A run directory that cannot be used: an --out that would overwrite an earlier run or is not a
-    directory, or a run directory given to read (render) that is missing, broken or lacks what is asked."""
 
 
 def _atomic_write(path: Path, write) -> None:

@@ -10,19 +10,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import types
 import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import tomllib
+
+from mjtestbed.errors import ScenarioError
+
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 MODES = ("physics", "kinematic")
-
-
-class ScenarioError(ValueError):
-    """A scenario (file, --set override or CLI flag) that is not valid; the message names the field."""
 
 
 def _check(condition: bool, name: str, message: str, value: Any) -> None:
@@ -203,7 +202,9 @@ class ControllerSection:
 
     def validate(self, prefix: str) -> None:
         _check(self.kind in ("nmpc", "se3"), f"{prefix}.kind", "must be one of 'nmpc', 'se3'", self.kind)
-        from controllers import config_class  # the controller's own config dataclass validates its options
+        from controllers import (
+            config_class,  # the controller's own config dataclass validates its options
+        )
 
         config = config_class(self.kind)
         rates = {"control_dt", "physics_dt"}  # set from loop.control_hz and world.physics_dt
@@ -384,6 +385,22 @@ def shipped() -> list[Path]:
 
 def default_path() -> Path:
     return SCENARIO_DIR / "paper.toml"
+
+
+def resolve_path(name: str | None) -> Path:
+    """The scenario file named by ``name``: a path to a file, or the name of a shipped scenario
+    (``paper``, ``four_robots``); None is the default (paper). Anything else raises ScenarioError
+    listing the shipped names."""
+    if name is None:
+        return default_path()
+    path = Path(name)
+    if path.is_file():
+        return path
+    shipped_file = SCENARIO_DIR / f"{name}.toml"
+    if shipped_file.is_file():
+        return shipped_file
+    names = ", ".join(p.stem for p in shipped())
+    raise ScenarioError(f"scenario {name!r} is neither a file nor a shipped scenario ({names})")
 
 
 def to_dict(scenario: Scenario) -> dict:

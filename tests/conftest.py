@@ -4,9 +4,9 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-import mjtestbed  # noqa: E402,F401  (first, so its thread settings precede numpy's import)
-
 import pytest  # noqa: E402
+
+import mjtestbed  # noqa: E402,F401  (first, so its thread settings precede numpy's import)
 
 
 @pytest.fixture(scope="session")

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mjtestbed.runtime.metrics import path_distances
 from mjtestbed.rundir import read_metrics
+from mjtestbed.runtime.metrics import path_distances
 
 A_NORM = 60.0 * 3  # |a| of the paper's field: nine parameters of 60
 RHO = 0.12

@@ -3,7 +3,11 @@
 import numpy as np
 import pytest
 
-from mjtestbed.planning.informative import WaypointGate, neighbour_pull, waypoint_control
+from mjtestbed.planning.informative import (
+    WaypointGate,
+    neighbour_pull,
+    waypoint_control,
+)
 
 
 def test_law_in_a_static_region_is_pure_neighbour_averaging():

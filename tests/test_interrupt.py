@@ -5,7 +5,7 @@ import signal
 
 import pytest
 
-from mjtestbed.runtime.loop import DeferredInterrupt
+from mjtestbed.runtime.clock import DeferredInterrupt
 
 
 def test_first_sigint_is_deferred_to_check_and_a_second_interrupts_at_once():

@@ -9,13 +9,14 @@ import pytest
 
 import controllers
 from controllers.base import TrackingReference
-from controllers.nmpc import NMPCConfig, NMPCController, benchmark_nmpc
-from controllers.sim import PathReference, circle_reference, fly
-from mjtestbed.planning import field
+from controllers.nmpc import NMPCConfig, NMPCController
+from mjtestbed.bench.flight import benchmark_nmpc
 from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.flight.sim import PathReference, circle_reference, fly
+from mjtestbed.flight.world import Arena, QuadrotorParams
+from mjtestbed.planning import field
 from mjtestbed.planning.paths import PathFollower, zigzag_paths
 from mjtestbed.planning.speed_lp import solve_speed_lp
-from mjtestbed.flight.world import Arena, QuadrotorParams
 
 CENTER = np.array([1.0, 1.0, 1.0])
 RADIUS, SPEED = 0.5, 1.0

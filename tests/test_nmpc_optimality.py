@@ -11,7 +11,7 @@ from controllers.hpipm import StageQP
 from controllers.model import discrete_step, hover_linearisation
 from controllers.nmpc import NMPCConfig, build_problem, stage_references
 from controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem
-from controllers.sim import circle_reference
+from mjtestbed.flight.sim import circle_reference
 from mjtestbed.flight.world import QuadrotorParams
 
 CONFIG = NMPCConfig(jit=False)

@@ -4,8 +4,13 @@ import numpy as np
 import pytest
 
 from mjtestbed.planning.field import grid_centres
+from mjtestbed.planning.paths import (
+    PathFollower,
+    resample_closed,
+    segment_lengths,
+    zigzag_paths,
+)
 from mjtestbed.runtime.metrics import path_distances
-from mjtestbed.planning.paths import PathFollower, resample_closed, segment_lengths, zigzag_paths
 
 
 @pytest.mark.parametrize("n_robots", [1, 2, 4])

@@ -20,6 +20,7 @@ from PIL import Image
 from scipy import ndimage
 
 from mjtestbed import cli
+from mjtestbed.bench.output import benchmark_render
 from mjtestbed.output import render
 from mjtestbed.output.recording import POI_COLOR, ROBOT_COLORS, poi_radii
 from mjtestbed.output.render import CAMERAS, SnapshotRenderer, SnapshotState
@@ -555,7 +556,7 @@ def test_run_stopped_before_path_shaping_has_no_snapshots(run_dir, tmp_path):
 
 @pytest.mark.slow
 def test_benchmark_render_reports_times():
-    figures = render.benchmark_render(sizes=((64, 48),), repeats=1)
+    figures = benchmark_render(sizes=((64, 48),), repeats=1)
     assert figures["gl_renderer"]
     for key in ("init_ms_64x48", "snapshot_ms_64x48_top", "snapshot_ms_64x48_perspective", "png_ms_64x48",
                 "snapshot_ms_64x48_top_no_shadows"):

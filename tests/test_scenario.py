@@ -2,9 +2,9 @@
 
 import subprocess
 import sys
-import tomllib
 
 import pytest
+import tomllib
 
 from mjtestbed import scenario as scenarios
 from mjtestbed.cli import main

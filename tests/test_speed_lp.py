@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
+from mjtestbed.bench.planning import benchmark_speed_lp
 from mjtestbed.planning.speed_lp import (
     DEFAULT_HALF_CHORD_FLOOR,
     SpeedLP,
     SpeedLPStatus,
-    benchmark_speed_lp,
     chord_length_gradients,
     chord_lengths,
     solve_speed_lp,

@@ -10,16 +10,30 @@ import json
 import math
 import shutil
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
+import tomllib
 
 from mjtestbed import scenario as scenarios
 from mjtestbed.cli import main
 from mjtestbed.scenario import ScenarioError
-from mjtestbed.study import (DEFAULT_SPEC, QUICK_SPEC, StudyError, StudySpec, Sweep, Wind, case_dir, expand_cases,
-                             is_finished, load_spec, override_spec, run_study, spec_from_table, spec_to_toml)
+from mjtestbed.study import (
+    DEFAULT_SPEC,
+    QUICK_SPEC,
+    StudyError,
+    StudySpec,
+    Sweep,
+    Wind,
+    case_dir,
+    expand_cases,
+    is_finished,
+    load_spec,
+    override_spec,
+    run_study,
+    spec_from_table,
+    spec_to_toml,
+)
 from mjtestbed.study.spec import case_key
 
 REPO = Path(__file__).resolve().parent.parent

@@ -16,17 +16,14 @@ from typing import Callable
 import numpy as np
 
 import controllers
-from controllers.base import check_rates, reference_from_path
+from controllers.base import check_rates
+from mjtestbed.errors import FlightFault
+from mjtestbed.flight.fleet import FollowerFleet, reference_from_path
 from mjtestbed.flight.frames import WorldFrame
-from mjtestbed.runtime.loop import FollowerFleet
-from mjtestbed.scenario import Scenario
 from mjtestbed.flight.world import Arena, FleetState, WindParams
+from mjtestbed.scenario import Scenario
 
 log = logging.getLogger(__name__)
-
-
-class FlightFault(RuntimeError):
-    """A robot crashed or its state stopped being finite: the physics run cannot go on."""
 
 
 def controller_config(scenario: Scenario) -> dict:
@@ -48,7 +45,7 @@ def _fleet_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
 
 
 class PhysicsFleet(FollowerFleet):
-    """Robots as rigid bodies in one MuJoCo arena, satisfying `mjtestbed.runtime.loop.Fleet`."""
+    """Robots as rigid bodies in one MuJoCo arena, satisfying `mjtestbed.flight.fleet.Fleet`."""
 
     def __init__(self, scenario: Scenario, paths: list[np.ndarray], speed: float, frame: WorldFrame):
         super().__init__(paths, speed, frame)

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import os
 import re
-import time
 import uuid
 import warnings
 from collections.abc import Mapping, Sequence
@@ -41,6 +40,7 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
+from mjtestbed.errors import RecordingReadError
 from mjtestbed.flight.frames import WorldFrame, wxyz_to_xyzw
 
 __all__ = [
@@ -49,7 +49,6 @@ __all__ = [
     "RecordingContents",
     "RecordingReadError",
     "RunRecorder",
-    "benchmark_recording",
     "poi_radii",
     "read_recording",
     "robot_colors",
@@ -506,70 +505,8 @@ def _shaped(array: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
     return array
 
 
-def benchmark_recording(
-    path: os.PathLike | str,
-    *,
-    iterations: int = 1000,
-    n_robots: int = 2,
-    samples_per_iteration: int = 5,
-    n_waypoints: int = 44,
-    n_poi: int = 52,
-    n_metrics: int = 13,
-    flush_rows: int = 5000,
-    seed: int = 0,
-) -> dict[str, float]:
-    """Write a synthetic run of the paper's size to ``path`` (a new file) and time the recorder.
-
-    The run logs ``samples_per_iteration`` robot samples (50 Hz control under a 10 Hz outer loop by
-    default) and one plan per iteration. Returns figures: ``log_robots_per_s`` (calls per second of
-    wall time spent in log_robots, flushes it triggers included), ``log_plan_us`` (mean per call),
-    ``logging_ms_per_iteration`` (every logging call and close, per outer iteration), ``close_ms``
-    and ``file_mb``.
-    """
-    rng = np.random.default_rng(seed)
-    frame = WorldFrame()
-    poi = rng.uniform(0.05, 0.95, size=(n_poi, 2))
-    names = [f"metric_{i}" for i in range(n_metrics)]
-    base = [0.5 + 0.3 * rng.uniform(-1, 1, size=(n_waypoints, 2)) for _ in range(n_robots)]
-    # inputs made beforehand, so only the recorder is timed
-    times = np.arange(iterations * samples_per_iteration) * (0.1 / samples_per_iteration)
-    angles = times[:, None] + np.arange(n_robots)
-    positions = np.stack([1 + np.cos(angles), 1 + np.sin(angles), np.ones_like(angles)], axis=-1)
-    quaternions = np.stack([np.cos(angles / 2), 0 * angles, 0 * angles, np.sin(angles / 2)], axis=-1)
-    references = positions + 0.01
-    accumulation = np.cumsum(rng.uniform(0, 1, size=(iterations, n_poi)), axis=0)
-    plans = [[w + 1e-4 * k for w in base] for k in range(iterations)]
-    metrics = [{name: float(k) for name in names} for k in range(iterations)]
-    robot_s = plan_s = 0.0
-    clock = time.perf_counter
-    with RunRecorder(
-        path, n_robots=n_robots, frame=frame, poi=poi, footprint_radius=0.12, metric_names=names, flush_rows=flush_rows
-    ) as rec:
-        for k in range(iterations):
-            start = clock()
-            for j in range(k * samples_per_iteration, (k + 1) * samples_per_iteration):
-                rec.log_robots(times[j], positions=positions[j], quaternions=quaternions[j], references=references[j])
-            middle = clock()
-            rec.log_plan(k, k * 0.1, waypoints=plans[k], accumulation=accumulation[k], metrics=metrics[k])
-            robot_s += middle - start
-            plan_s += clock() - middle
-        closing = clock()
-    close_s = clock() - closing
-    return {
-        "log_robots_per_s": iterations * samples_per_iteration / robot_s,
-        "log_plan_us": 1e6 * plan_s / iterations,
-        "logging_ms_per_iteration": 1e3 * (robot_s + plan_s + close_s) / iterations,
-        "close_ms": 1e3 * close_s,
-        "file_mb": Path(path).stat().st_size / 1e6,
-    }
-
-
 # ---------------------------------------------------------------------------------------------------
 # Reading
-
-
-class RecordingReadError(ValueError):
-    """An ``.rrd`` file that cannot be read: missing, not an RRD, truncated, or without a recording."""
 
 
 @dataclass(frozen=True)

@@ -24,23 +24,27 @@ from __future__ import annotations
 import logging
 import math
 import os
-import time
 from dataclasses import dataclass
 from pathlib import Path
-from statistics import median
 from typing import Sequence
 
+import mujoco
 import numpy as np
 
 import mjtestbed.flight.world  # noqa: F401  (sets MUJOCO_GL=egl before mujoco is first imported)
-import mujoco
+from mjtestbed.errors import RenderError
 from mjtestbed.flight.frames import WorldFrame
-from mjtestbed.output.recording import POI_COLOR, WAYPOINT_COLOR, poi_radii, robot_colors
-from mjtestbed.rundir import RunDirectoryError, _atomic_write
-from mjtestbed.scenario import Scenario
 from mjtestbed.flight.world import quadrotor
 from mjtestbed.flight.world.compose import compose, robot_prefix
 from mjtestbed.flight.world.loading import compile_mjcf
+from mjtestbed.output.recording import (
+    POI_COLOR,
+    WAYPOINT_COLOR,
+    poi_radii,
+    robot_colors,
+)
+from mjtestbed.rundir import RunDirectoryError, _atomic_write
+from mjtestbed.scenario import Scenario
 
 __all__ = [
     "CAMERAS",
@@ -49,7 +53,6 @@ __all__ = [
     "SnapshotRenderer",
     "SnapshotState",
     "SnapshotStyle",
-    "benchmark_render",
     "load_run",
     "render_snapshots",
     "select_iterations",
@@ -134,10 +137,6 @@ class SnapshotState:
     robot_quaternions: np.ndarray
 
 
-class RenderError(RuntimeError):
-    """The offscreen GL context could not be created (an environment problem, not bad input)."""
-
-
 def _rgba(color: np.ndarray, alpha: float = 1.0) -> np.ndarray:
     return np.append(np.asarray(color, dtype=np.float32) / 255.0, np.float32(alpha)).astype(np.float32)
 
@@ -154,7 +153,9 @@ def _array(value, shape: tuple, name: str) -> np.ndarray:
 
 def _gl_renderer_string() -> str:
     """GL_RENDERER of the current context (e.g. 'llvmpipe (LLVM 15.0.6, 256 bits)' for Mesa on CPU)."""
-    from OpenGL import GL  # after the context exists: PyOpenGL binds to the platform MuJoCo chose
+    from OpenGL import (
+        GL,  # after the context exists: PyOpenGL binds to the platform MuJoCo chose
+    )
 
     value = GL.glGetString(GL.GL_RENDERER)
     return value.decode(errors="replace") if isinstance(value, bytes) else str(value or "")
@@ -607,63 +608,3 @@ def render_snapshots(run_dir: os.PathLike, *, iterations: Sequence[int] | None =
       RunDirectoryError: the run directory is missing or broken, or an iteration is not in it.
     """
     return write_run_snapshots(load_run(run_dir), iterations=iterations, cameras=cameras)
-
-
-# -- benchmark ---------------------------------------------------------------------------------
-
-def _benchmark_state(n_robots: int = 2, n_waypoints: int = 44, grid: int = 10) -> SnapshotState:
-    """A paper-sized state: N closed paths of n waypoints, a grid x grid POI lattice cut to 52 points."""
-    rng = np.random.default_rng(0)
-    angles = 2 * np.pi * np.arange(n_waypoints) / n_waypoints
-    centres = np.array([[0.3 + 0.4 * r / max(n_robots - 1, 1), 0.5] for r in range(n_robots)])
-    waypoints = centres[:, None, :] + 0.25 * np.stack([np.cos(angles), np.sin(angles)], axis=1)[None]
-    waypoints = np.clip(waypoints + 0.01 * rng.standard_normal(waypoints.shape), 0.0, 1.0)
-    ticks = (np.arange(grid) + 0.5) / grid
-    poi = np.stack(np.meshgrid(ticks, ticks), axis=-1).reshape(-1, 2)[:52]
-    positions = WorldFrame().to_world(waypoints[:, 0])
-    quaternions = np.tile([1.0, 0.0, 0.0, 0.0], (n_robots, 1))
-    return SnapshotState(waypoints=waypoints, poi=poi, accumulation=rng.uniform(0, 800, len(poi)),
-                         robot_positions=positions, robot_quaternions=quaternions)
-
-
-def _median_ms(function, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        function()
-        times.append(1e3 * (time.perf_counter() - t0))
-    return median(times)
-
-
-def benchmark_render(*, sizes: Sequence[tuple[int, int]] = ((640, 480), (1280, 960)), repeats: int = 10) -> dict:
-    """Time per snapshot (median over ``repeats`` renders per camera) at each (width, height) in ``sizes``.
-
-    Figures: ``init_ms_WxH`` (model, GL context), ``snapshot_ms_WxH_<camera>`` (scene update,
-    decorations, render and read-back of one image), ``snapshot_ms_WxH_top_no_shadows`` (the same with
-    ``SnapshotStyle(shadows=False)``), ``png_ms_WxH`` (PNG encoding and atomic write), and
-    ``gl_renderer``. A paper-sized state: 2 robots x 44 waypoints, 52 points of interest.
-    """
-    import tempfile
-
-    state = _benchmark_state()
-    figures: dict = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for width, height in sizes:
-            tag = f"{width}x{height}"
-            t0 = time.perf_counter()
-            renderer = SnapshotRenderer(2, footprint_radius=0.126, width=width, height=height)
-            figures[f"init_ms_{tag}"] = 1e3 * (time.perf_counter() - t0)
-            with renderer:
-                figures["gl_renderer"] = renderer.gl_renderer
-                for camera in CAMERAS:
-                    renderer.render_state(state, camera=camera)  # warm-up: the first frame sets GL state up
-                    figures[f"snapshot_ms_{tag}_{camera}"] = _median_ms(
-                        lambda: renderer.render_state(state, camera=camera), repeats)
-                image = renderer.render_state(state)
-                figures[f"png_ms_{tag}"] = _median_ms(lambda: write_png(Path(tmp) / f"{tag}.png", image),
-                                                      max(3, repeats // 2))
-            with SnapshotRenderer(2, footprint_radius=0.126, width=width, height=height,
-                                  style=SnapshotStyle(shadows=False)) as plain:
-                plain.render_state(state)
-                figures[f"snapshot_ms_{tag}_top_no_shadows"] = _median_ms(lambda: plain.render_state(state), repeats)
-    return figures

@@ -17,7 +17,11 @@ import numpy as np
 from mjtestbed.planning.adaptation import AdaptationGains, ParameterEstimator
 from mjtestbed.planning.coverage import BasisMoments, QuadratureGrid, basis_moments
 from mjtestbed.planning.field import Basis
-from mjtestbed.planning.informative import WaypointGate, neighbour_pull, waypoint_control
+from mjtestbed.planning.informative import (
+    WaypointGate,
+    neighbour_pull,
+    waypoint_control,
+)
 from mjtestbed.planning.speed_lp import SpeedLP, SpeedProfile
 
 log = logging.getLogger(__name__)

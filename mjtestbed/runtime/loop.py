@@ -13,24 +13,30 @@ import enum
 import logging
 import math
 import platform
-import signal
-import threading
 import time as wallclock
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Callable
 
 import numpy as np
 
 from mjtestbed import __version__
+from mjtestbed.flight.fleet import Fleet, KinematicFleet
+from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.planning.accumulation import AccumulationField
 from mjtestbed.planning.adaptation import AdaptationGains
-from mjtestbed.planning.field import SensoryField, grid_centres, paper_basis, parameters_from_active, points_of_interest
-from mjtestbed.flight.frames import WorldFrame
-from mjtestbed.runtime.metrics import METRIC_NAMES, MetricsTracker
-from mjtestbed.planning.paths import PathFollower, zigzag_paths
+from mjtestbed.planning.field import (
+    SensoryField,
+    grid_centres,
+    paper_basis,
+    parameters_from_active,
+    points_of_interest,
+)
+from mjtestbed.planning.paths import zigzag_paths
 from mjtestbed.planning.planner import Planner, PlannerSettings
 from mjtestbed.rundir import RunDirectory
+from mjtestbed.runtime.clock import DeferredInterrupt, Stopwatch
+from mjtestbed.runtime.metrics import METRIC_NAMES, MetricsTracker
 from mjtestbed.scenario import Scenario, to_toml
 
 log = logging.getLogger(__name__)
@@ -56,102 +62,6 @@ class Status(str, enum.Enum):
             Status.INTERRUPTED: "the run was interrupted; the files hold everything up to the interruption",
             Status.FAILED: "the run stopped on an error; see summary.json 'error'",
         }[self]
-
-
-class Stopwatch:
-    """Wall time per named part of the run, for summary.json's `timing` and `mjtestbed bench run`."""
-
-    def __init__(self):
-        self.totals: dict[str, float] = {}
-
-    @contextlib.contextmanager
-    def __call__(self, part: str):
-        start = wallclock.perf_counter()
-        try:
-            yield
-        finally:
-            self.totals[part] = self.totals.get(part, 0.0) + wallclock.perf_counter() - start
-
-
-class DeferredInterrupt:
-    """Ctrl-C (SIGINT) taken at the next iteration boundary instead of wherever it lands.
-
-    A KeyboardInterrupt raised inside compiled code that calls back into Python (numba, casadi,
-    HiGHS) can surface as another error (a SystemError from numba's unpickler was seen), and a run
-    stopped mid-iteration leaves its parts out of step. So the first SIGINT only sets a flag, which
-    the loop checks between iterations (`check`); a second one interrupts at once. Only the main
-    thread can own signal handlers: elsewhere (e.g. a Ray worker thread) this does nothing.
-    """
-
-    def __init__(self):
-        self.requested = False
-        self._previous = None
-
-    def __enter__(self) -> "DeferredInterrupt":
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def __exit__(self, *exc_info) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
-
-    def _handle(self, signum, frame) -> None:
-        if self.requested:
-            raise KeyboardInterrupt  # asked twice: stop now
-        self.requested = True
-
-    def check(self) -> None:
-        """Raise KeyboardInterrupt here if an interrupt was asked for."""
-        if self.requested:
-            raise KeyboardInterrupt
-
-
-class Fleet(Protocol):
-    """What the loop needs of the robots, kinematic or physical."""
-
-    frame: WorldFrame
-
-    def set_paths(self, paths: list[np.ndarray], speeds: list[np.ndarray | float]) -> None: ...
-
-    def advance(self, dt: float) -> None: ...
-
-    def positions(self) -> np.ndarray: ...  # (N, 3) metres, true positions
-
-    def references(self) -> np.ndarray: ...  # (N, 3) metres, what each robot is asked to be at
-
-    def quaternions(self) -> np.ndarray: ...  # (N, 4) w, x, y, z body orientations
-
-
-class FollowerFleet:
-    """What every fleet shares: one PathFollower per robot, the reference it is asked to be at."""
-
-    def __init__(self, paths: list[np.ndarray], speed: float, frame: WorldFrame):
-        self.frame = frame
-        self.followers = [PathFollower(p, speed) for p in paths]
-
-    def set_paths(self, paths, speeds) -> None:
-        for follower, path, speed in zip(self.followers, paths, speeds):
-            follower.set_path(path)
-            follower.set_speeds(speed)
-
-    def references(self) -> np.ndarray:
-        return self.frame.to_world(np.stack([f.position for f in self.followers]))
-
-
-class KinematicFleet(FollowerFleet):
-    """The paper's simulation: each robot is a point moving along its path exactly at the LP speed."""
-
-    def advance(self, dt: float) -> None:
-        for follower in self.followers:
-            follower.advance(dt)
-
-    def positions(self) -> np.ndarray:
-        return self.references()  # a kinematic robot is exactly where its reference is
-
-    def quaternions(self) -> np.ndarray:
-        return np.tile([1.0, 0.0, 0.0, 0.0], (len(self.followers), 1))
 
 
 @dataclass
@@ -392,9 +302,9 @@ class Run:
             "final": {name: self.last_metrics.get(name) for name in METRIC_NAMES},
             # the path periods T_r (s) of the true speed LP at the last iteration
             "periods": None if self.metrics.true_profile is None else self.metrics.true_profile.periods.tolist(),
-            "fleet": self.fleet.report() if hasattr(self.fleet, "report") else {},
+            "fleet": self.fleet.report(),
             # wall seconds per part; the fleet splits "flight" into its own parts where it can
-            "timing": {**self.stopwatch.totals, **(self.fleet.timing() if hasattr(self.fleet, "timing") else {})},
+            "timing": {**self.stopwatch.totals, **self.fleet.timing()},
             "warnings": self.warnings[-50:],
             "warning_count": len(self.warnings),
             "versions": versions(),

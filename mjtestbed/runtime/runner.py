@@ -7,7 +7,8 @@ import os
 import sys
 from pathlib import Path
 
-from mjtestbed.runtime.loop import KinematicFleet, Progress, Run
+from mjtestbed.flight.fleet import KinematicFleet
+from mjtestbed.runtime.loop import Progress, Run
 from mjtestbed.runtime.metrics import METRIC_NAMES
 from mjtestbed.scenario import Scenario
 
@@ -92,7 +93,12 @@ class _LiveSnapshots:
 
     def __call__(self, iteration: int, **state) -> str | None:
         """Render and write one snapshot; returns a warning the first time rendering is impossible."""
-        from mjtestbed.output.render import RenderError, SnapshotRenderer, SnapshotState, write_state_snapshots
+        from mjtestbed.output.render import (
+            RenderError,
+            SnapshotRenderer,
+            SnapshotState,
+            write_state_snapshots,
+        )
 
         if self.error:
             return None

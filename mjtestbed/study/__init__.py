@@ -5,11 +5,36 @@
     result.results, result.recommendations                   # frozen dataclasses; the report is written too
 """
 
-from mjtestbed.study.analysis import (PAPER_INFLATION, CaseResult, Measurement, Recommendation, measure_run,
-                                      recommend)
-from mjtestbed.study.execute import BACKENDS, StudyResult, case_dir, is_finished, run_case, run_study
-from mjtestbed.study.spec import (DEFAULT_SPEC, QUICK_SPEC, Case, StudyError, StudySpec, Sweep, Wind, expand_cases,
-                                  load_spec, override_spec, spec_from_table, spec_to_toml)
+from mjtestbed.study.analysis import (
+                                      PAPER_INFLATION,
+                                      CaseResult,
+                                      Measurement,
+                                      Recommendation,
+                                      measure_run,
+                                      recommend,
+)
+from mjtestbed.study.execute import (
+                                      BACKENDS,
+                                      StudyResult,
+                                      case_dir,
+                                      is_finished,
+                                      run_case,
+                                      run_study,
+)
+from mjtestbed.study.spec import (
+                                      DEFAULT_SPEC,
+                                      QUICK_SPEC,
+                                      Case,
+                                      StudyError,
+                                      StudySpec,
+                                      Sweep,
+                                      Wind,
+                                      expand_cases,
+                                      load_spec,
+                                      override_spec,
+                                      spec_from_table,
+                                      spec_to_toml,
+)
 
 __all__ = [
     "BACKENDS", "DEFAULT_SPEC", "PAPER_INFLATION", "QUICK_SPEC", "Case", "CaseResult", "Measurement",

@@ -25,12 +25,12 @@ from __future__ import annotations
 
 import json
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import tomllib
 
 from mjtestbed.rundir import read_metrics
 from mjtestbed.scenario import from_dict

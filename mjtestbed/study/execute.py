@@ -16,11 +16,12 @@ import os
 import shutil
 import socket
 import sys
-import tomllib
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
+
+import tomllib
 
 from mjtestbed.study.analysis import CaseResult, Recommendation, measure_run, recommend
 from mjtestbed.study.spec import Case, StudyError, StudySpec, expand_cases, spec_to_toml

@@ -34,12 +34,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from mjtestbed import scenario as scenarios
+from mjtestbed.errors import ScenarioError, StudyError
 from mjtestbed.scenario import ControllerSection, Scenario
-
-
-class StudyError(ValueError):
-    """A study spec (file or command-line flag) that is not valid; the message names the field."""
-
 
 CONTROLLER_KINDS = ("nmpc", "se3")
 PHASES = ("learning", "shaping", "settling")
@@ -258,7 +254,9 @@ def override_spec(spec: StudySpec, *, overrides: tuple | list = (), wind: tuple 
 
 def spec_to_toml(spec: StudySpec) -> str:
     """The spec as a TOML study file; `load_spec` reads it back to an equal spec."""
-    from mjtestbed.scenario import _toml_value  # the scenario writer's value syntax, one implementation
+    from mjtestbed.scenario import (
+        _toml_value,  # the scenario writer's value syntax, one implementation
+    )
 
     lines = [f"name = {_toml_value(spec.name)}", f"scenario = {_toml_value(spec.scenario)}"]
     if spec.seed is not None:
@@ -314,11 +312,9 @@ def case_key(toml: str) -> str:
 
 def scenario_path(spec: StudySpec) -> Path:
     """The spec's base scenario file (a shipped name or a path)."""
-    from mjtestbed.cli import UsageError, resolve_scenario_path  # the `run` command's lookup, reused
-
     try:
-        return resolve_scenario_path(spec.scenario)
-    except UsageError as error:
+        return scenarios.resolve_path(spec.scenario)  # the `run` command's lookup
+    except ScenarioError as error:
         raise StudyError(f"scenario: {error}") from None
 
 

@@ -6,8 +6,8 @@ import os
 # software EGL), not a display for GLFW. setdefault: a user's MUJOCO_GL still wins.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from mjtestbed.errors import ModelError  # noqa: E402
 from mjtestbed.flight.world.arena import Arena  # noqa: E402
-from mjtestbed.flight.world.errors import ModelError  # noqa: E402
 from mjtestbed.flight.world.quadrotor import QUADROTOR_XML, SCENE_XML, QuadrotorParams  # noqa: E402
 from mjtestbed.flight.world.state import FleetState, RobotState  # noqa: E402
 from mjtestbed.flight.world.wind import WindParams  # noqa: E402

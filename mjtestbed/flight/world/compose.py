@@ -14,8 +14,8 @@ import pathlib
 from dm_control import mjcf
 from lxml import etree
 
+from mjtestbed.errors import ModelError
 from mjtestbed.flight.world import quadrotor
-from mjtestbed.flight.world.errors import ModelError
 from mjtestbed.flight.world.loading import load_mjcf
 
 SCENE_ARENA_SIZE = 2.0  # m, the arena scene.xml is drawn for.

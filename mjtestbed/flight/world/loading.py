@@ -8,7 +8,7 @@ import pathlib
 import mujoco
 from dm_control import mjcf
 
-from mjtestbed.flight.world.errors import ModelError
+from mjtestbed.errors import ModelError
 
 
 def _check_exists(path: pathlib.Path) -> None:

@@ -14,7 +14,7 @@ import pathlib
 import mujoco
 import numpy as np
 
-from mjtestbed.flight.world.errors import ModelError
+from mjtestbed.errors import ModelError
 from mjtestbed.flight.world.loading import compile_xml
 
 ASSETS_DIR = pathlib.Path(__file__).resolve().parents[3] / "assets" / "quadrotor"

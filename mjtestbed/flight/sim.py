@@ -11,7 +11,14 @@ from typing import Callable
 
 import numpy as np
 
-from controllers.base import ControllerStats, FlightController, TrackingReference, check_rates
+from controllers.base import (
+    ControllerStats,
+    FlightController,
+    TrackingReference,
+    check_rates,
+)
+from mjtestbed.flight.fleet import reference_from_path
+from mjtestbed.flight.frames import WorldFrame
 
 __all__ = ["FlightLog", "PathReference", "circle_reference", "fly"]
 
@@ -70,15 +77,11 @@ class PathReference:
     """
 
     def __init__(self, follower, frame=None):
-        from mjtestbed.flight.frames import WorldFrame
-
         self.follower = follower
         self.frame = WorldFrame() if frame is None else frame
         self._t = 0.0
 
     def __call__(self, t: float, times: np.ndarray) -> TrackingReference:
-        from controllers.base import reference_from_path
-
         if t > self._t:
             self.follower.advance(t - self._t)
             self._t = t

@@ -1,0 +1,140 @@
+"""Benchmarks of the flight layer: MuJoCo steps per second for N quadrotors, and the NMPC per call."""
+
+from __future__ import annotations
+
+import platform
+import time
+from dataclasses import asdict, dataclass
+
+import mujoco
+import numpy as np
+
+from controllers.model import continuous_dynamics, discrete_step
+from controllers.nmpc import NMPCConfig, NMPCController
+from mjtestbed.flight.sim import circle_reference
+from mjtestbed.flight.world.arena import Arena
+from mjtestbed.flight.world.quadrotor import QuadrotorParams
+from mjtestbed.flight.world.wind import WindParams
+
+
+def benchmark_physics(n_robots: int, *, seconds: float = 5.0, physics_dt: float = 0.002,
+                      wind: bool = False, seed: int = 0) -> dict:
+    """Times `seconds` of simulated flight of `n_robots` hovering quadrotors.
+
+    Three figures, each in physics steps per second (wall clock): `steps_per_second_single`
+    calls `Arena.step(1)` with fresh noisy thrust commands every step (the cost seen by an inner
+    loop at the physics rate); `steps_per_second_batched` calls `Arena.step(n)` once per 10 ms
+    control period; `realtime_factor` is simulated over wall time in the single-step mode.
+
+    Args:
+        n_robots: number of quadrotors.
+        seconds: simulated time per mode, s.
+        physics_dt: physics step, s.
+        wind: fly in a gusty wind (per-step Python work for the gusts).
+        seed: seed of the commands' noise and of the gusts.
+    """
+    rng = np.random.default_rng(seed)
+    wind_params = WindParams(mean=np.array([0.5, 0.0, 0.0]), gust_std=0.3) if wind else None
+    arena = Arena(n_robots, physics_dt=physics_dt, wind=wind_params, rng=rng)
+    n_steps = max(1, int(round(seconds / physics_dt)))
+    hover = arena.params.hover_thrust
+    noise = 0.002 * rng.standard_normal((n_steps, n_robots, 4))
+
+    start = time.perf_counter()
+    for k in range(n_steps):
+        arena.apply_rotor_thrusts(hover + noise[k])
+        arena.step(1)
+    single = time.perf_counter() - start
+
+    arena.reset()
+    per_period = max(1, int(round(0.01 / physics_dt)))
+    n_periods = max(1, n_steps // per_period)
+    start = time.perf_counter()
+    for k in range(n_periods):
+        arena.apply_rotor_thrusts(hover + noise[k])
+        arena.step(per_period)
+    batched = time.perf_counter() - start
+
+    return {
+        "n_robots": n_robots,
+        "physics_dt": physics_dt,
+        "wind": wind,
+        "steps": n_steps,
+        "steps_per_second_single": n_steps / single,
+        "steps_per_second_batched": n_periods * per_period / batched,
+        "realtime_factor": n_steps * physics_dt / single,
+        "mujoco": mujoco.__version__,
+        "machine": f"{platform.machine()}, {platform.processor() or platform.system()}",
+    }
+
+
+@dataclass(frozen=True)
+class _BenchState:
+    position: np.ndarray
+    velocity: np.ndarray
+    quaternion: np.ndarray
+    body_rates: np.ndarray
+    rotor_thrusts: np.ndarray
+
+
+def benchmark_nmpc(*, solver: str = "rti", repeats: int = 200, config: NMPCConfig | None = None,
+                   params=None, warmup: int = 20, radius: float = 0.5, speed: float = 1.0) -> dict:
+    """Per-call solve time of the NMPC, warm-started, on a closed loop round a circle.
+
+    The plant is the NMPC's own RK4 model stepped at control_dt (so the figures do not depend on
+    MuJoCo); the robot starts on the circle. `warmup` solves are not timed.
+
+    Returns:
+      dict with solver, median_ms, p99_ms, mean_ms, iterations_mean, repeats, failures, horizon,
+      dt, jit, build_s (first construction in this process, including any compilation).
+    """
+    if params is None:
+        params = QuadrotorParams.default()
+    base = NMPCConfig() if config is None else config
+    config = NMPCConfig(**(asdict(base) | {"solver": solver}))
+    start = time.perf_counter()
+    controller = NMPCController(params, config)
+    build_s = time.perf_counter() - start
+    plant = discrete_step(continuous_dynamics(params), config.control_dt)
+    circle = circle_reference(center=(0.0, 0.0, 1.0), radius=radius, speed=speed)
+    x = np.r_[radius, 0.0, 1.0, 0.0, speed, 0.0, 1.0, 0.0, 0.0, 0.0]
+
+    times, iterations, failures = [], [], 0
+    for i in range(warmup + repeats):
+        ref = circle(i * config.control_dt, controller.reference_times)
+        state = _BenchState(x[0:3], x[3:6], x[6:10], np.zeros(3), np.full(4, params.hover_thrust))
+        controller.update(state, ref)
+        solve = controller.last_solve
+        if i >= warmup:
+            times.append(solve.solve_time * 1e3)
+            iterations.append(solve.iterations)
+            failures += int(not solve.status.ok)
+        u = controller.command
+        u = np.array([params.mass * params.gravity, 0.0, 0.0, 0.0]) if u is None else u
+        x = np.array(plant(x, u)).reshape(-1)
+        x[6:10] /= np.linalg.norm(x[6:10])
+    times = np.array(times)
+    return {"solver": solver, "median_ms": float(np.median(times)), "p99_ms": float(np.percentile(times, 99)),
+            "mean_ms": float(np.mean(times)), "iterations_mean": float(np.mean(iterations)),
+            "repeats": int(repeats), "failures": int(failures), "horizon": config.horizon, "dt": config.dt,
+            "jit": bool(config.jit and solver != "sqpmethod"), "build_s": build_s}
+
+
+def bench_physics() -> dict:
+    figures = {}
+    for n in (2, 8):
+        for key, value in benchmark_physics(n).items():
+            figures[f"N{n}_{key}"] = value
+    return figures
+
+
+def bench_nmpc() -> dict:
+    """Per-call solve time of the NMPC for each solver, on the closed-loop circle of benchmark_nmpc."""
+    figures = {}
+    for solver, jit, repeats in (("rti", True, 300), ("rti", False, 300), ("sqpmethod", False, 200),
+                                 ("fatrop", False, 60), ("ipopt", False, 60)):
+        name = solver + ("_jit" if jit else "")
+        result = benchmark_nmpc(solver=solver, repeats=repeats, config=NMPCConfig(solver=solver, jit=jit))
+        for key in ("median_ms", "p99_ms", "iterations_mean", "failures"):
+            figures[f"{name}_{key}"] = result[key]
+    return figures

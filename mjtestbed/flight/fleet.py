@@ -1,0 +1,88 @@
+"""What the run loop flies: the Fleet protocol, the reference every fleet follows, the kinematic fleet.
+
+Every fleet keeps one `PathFollower` per robot (planning/paths.py): the point that advances along the
+robot's current path at its LP speeds. The kinematic fleet *is* that point (the paper's simulation);
+the physics fleet (flight/physics.py) samples it over the controller's horizon as the reference a
+MuJoCo quadrotor tracks.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from controllers.base import TrackingReference
+from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.planning.paths import PathFollower
+
+
+class Fleet(Protocol):
+    """What the loop needs of the robots, kinematic or physical."""
+
+    frame: WorldFrame
+
+    def set_paths(self, paths: list[np.ndarray], speeds: list[np.ndarray | float]) -> None: ...
+
+    def advance(self, dt: float) -> None: ...
+
+    def positions(self) -> np.ndarray: ...  # (N, 3) metres, true positions
+
+    def references(self) -> np.ndarray: ...  # (N, 3) metres, what each robot is asked to be at
+
+    def quaternions(self) -> np.ndarray: ...  # (N, 4) w, x, y, z body orientations
+
+    def report(self) -> dict: ...  # counters for summary.json `fleet` (e.g. each controller's solves)
+
+    def timing(self) -> dict[str, float]: ...  # wall seconds of the fleet's own parts of `flight`
+
+
+class FollowerFleet:
+    """What every fleet shares: one PathFollower per robot, the reference it is asked to be at."""
+
+    def __init__(self, paths: list[np.ndarray], speed: float, frame: WorldFrame):
+        self.frame = frame
+        self.followers = [PathFollower(p, speed) for p in paths]
+
+    def set_paths(self, paths, speeds) -> None:
+        for follower, path, speed in zip(self.followers, paths, speeds):
+            follower.set_path(path)
+            follower.set_speeds(speed)
+
+    def references(self) -> np.ndarray:
+        return self.frame.to_world(np.stack([f.position for f in self.followers]))
+
+    def report(self) -> dict:
+        return {}
+
+    def timing(self) -> dict[str, float]:
+        return {}
+
+
+class KinematicFleet(FollowerFleet):
+    """The paper's simulation: each robot is a point moving along its path exactly at the LP speed."""
+
+    def advance(self, dt: float) -> None:
+        for follower in self.followers:
+            follower.advance(dt)
+
+    def positions(self) -> np.ndarray:
+        return self.references()  # a kinematic robot is exactly where its reference is
+
+    def quaternions(self) -> np.ndarray:
+        return np.tile([1.0, 0.0, 0.0, 0.0], (len(self.followers), 1))
+
+
+def reference_from_path(follower, times: np.ndarray, *, frame=None) -> TrackingReference:
+    """Sample a `PathFollower` (environment units) as a TrackingReference in metres.
+
+    Args:
+      follower: the PathFollower; it is not moved.
+      times: (H+1,) seconds ahead, e.g. a controller's `reference_times`.
+      frame: a `WorldFrame` (default: scale 2 m/unit, altitude 1 m).
+    """
+    frame = WorldFrame() if frame is None else frame
+    sample = follower.sample(np.asarray(times, dtype=float))
+    n = len(sample.times)
+    velocity = np.concatenate([frame.scale * sample.velocity, np.zeros((n, 1))], axis=1)
+    return TrackingReference(sample.times, frame.to_world(sample.position), velocity)
