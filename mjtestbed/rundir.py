@@ -17,13 +17,26 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from mjtestbed.errors import RunDirectoryError
-from mjtestbed.runtime.metrics import METRIC_NAMES
+
+# metrics.csv's columns after iteration, time, phase (DESIGN.md section 5); runtime/metrics.py computes them
+METRIC_NAMES = (
+    "coef_error",
+    "consensus_error",
+    "integral_param_error",
+    "lyapunov",
+    "mean_waypoint_error",
+    "stability_margin",
+    "stability_margin_est",
+    "mean_accumulation",
+    "max_accumulation",
+    "tracking_error",
+)
 
 METRICS_COLUMNS = ("iteration", "time", "phase") + METRIC_NAMES
 RUN_MARKER = "summary.json"
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write) -> None:
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(handle, "wb") as stream:
@@ -52,7 +65,7 @@ class RunDirectory:
         self.path.mkdir(parents=True, exist_ok=True)
         (self.path / "snapshots").mkdir(exist_ok=True)
         (self.path / "figures").mkdir(exist_ok=True)
-        _atomic_write(self.path / "scenario.toml", lambda f: f.write(scenario_toml.encode()))
+        atomic_write(self.path / "scenario.toml", lambda f: f.write(scenario_toml.encode()))
         self._metrics_file = open(self.path / "metrics.csv", "w", newline="")
         self._metrics = csv.writer(self._metrics_file)
         self._metrics.writerow(METRICS_COLUMNS)
@@ -73,7 +86,7 @@ class RunDirectory:
 
     def write_summary(self, summary: Mapping[str, Any]) -> None:
         text = json.dumps(summary, indent=2, sort_keys=False, allow_nan=True, default=_json_default)
-        _atomic_write(self.path / "summary.json", lambda f: f.write(text.encode() + b"\n"))
+        atomic_write(self.path / "summary.json", lambda f: f.write(text.encode() + b"\n"))
 
     def append_metrics(self, iteration: int, time: float, phase: str, metrics: Mapping[str, float]) -> None:
         self._metrics.writerow([iteration, repr(float(time)), phase] + [repr(float(metrics[n])) for n in METRIC_NAMES])
@@ -103,7 +116,7 @@ class RunDirectory:
             "accumulation": np.asarray(self._paths["accumulation"], dtype=float),
             **self._static,
         }
-        _atomic_write(self.path / "paths.npz", lambda f: np.savez(f, **arrays))
+        atomic_write(self.path / "paths.npz", lambda f: np.savez(f, **arrays))
 
     def add_trajectory(self, time: float, positions: np.ndarray, references: np.ndarray,
                        quaternions: np.ndarray) -> None:
@@ -115,7 +128,7 @@ class RunDirectory:
 
     def flush_trajectory(self) -> None:
         arrays = {key: np.asarray(values, dtype=float) for key, values in self._trajectory.items()}
-        _atomic_write(self.path / "trajectory.npz", lambda f: np.savez(f, **arrays))
+        atomic_write(self.path / "trajectory.npz", lambda f: np.savez(f, **arrays))
 
 
 def _json_default(value: Any) -> Any:

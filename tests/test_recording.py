@@ -7,14 +7,13 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from mjtestbed.errors import RecordingReadError
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.output.recording import (
-    ROBOT_COLORS,
-    RecordingReadError,
     RunRecorder,
-    read_recording,
-    robot_colors,
 )
+from mjtestbed.output.recording_read import read_recording
+from mjtestbed.output.style import ROBOT_COLORS, robot_colors
 
 N_ROBOTS = 3
 N_ITERATIONS = 20

@@ -22,8 +22,8 @@ from scipy import ndimage
 from mjtestbed import cli
 from mjtestbed.bench.output import benchmark_render
 from mjtestbed.output import render
-from mjtestbed.output.recording import POI_COLOR, ROBOT_COLORS, poi_radii
 from mjtestbed.output.render import CAMERAS, SnapshotRenderer, SnapshotState
+from mjtestbed.output.style import POI_COLOR, ROBOT_COLORS, poi_radii
 from mjtestbed.rundir import RunDirectoryError
 
 SIZE = (320, 240)  # the run fixture's render.width, render.height

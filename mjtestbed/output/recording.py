@@ -1,4 +1,4 @@
-"""The rerun recording of a run (``recording.rrd``), and the one read-back helper for ``.rrd`` files.
+"""The rerun recording of a run (``recording.rrd``); output/recording_read.py reads it back.
 
 Layout (DESIGN.md section 6), every position in world metres:
 
@@ -28,54 +28,23 @@ from __future__ import annotations
 import os
 import re
 import uuid
-import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
-from mjtestbed.errors import RecordingReadError
 from mjtestbed.flight.frames import WorldFrame, wxyz_to_xyzw
+from mjtestbed.output.style import POI_COLOR, POI_RADIUS_RANGE, WAYPOINT_COLOR, poi_radii, robot_colors
 
-__all__ = [
-    "POI_COLOR",
-    "ROBOT_COLORS",
-    "RecordingContents",
-    "RecordingReadError",
-    "RunRecorder",
-    "poi_radii",
-    "read_recording",
-    "robot_colors",
-]
+__all__ = ["RunRecorder"]
 
 SIM_TIME = "sim_time"
 ITERATION = "iteration"
 
-# Robot r's colour: blue and red as in the paper's figures, then tab10 without its greens (green is the
-# points of interest). Shape (8, 3), uint8; more robots cycle (see robot_colors).
-ROBOT_COLORS = np.array(
-    [
-        [31, 119, 180],  # blue
-        [214, 39, 40],  # red
-        [255, 127, 14],  # orange
-        [148, 103, 189],  # purple
-        [140, 86, 75],  # brown
-        [227, 119, 194],  # pink
-        [127, 127, 127],  # grey
-        [23, 190, 207],  # cyan
-    ],
-    dtype=np.uint8,
-)
-ROBOT_COLORS.setflags(write=False)
-POI_COLOR = np.array([44, 160, 44], dtype=np.uint8)
-POI_COLOR.setflags(write=False)
-WAYPOINT_COLOR = np.array([20, 20, 20], dtype=np.uint8)  # the paper draws waypoints as black circles
 
 # Marker sizes in metres (a Crazyflie-class quadrotor is ~0.1 m across).
 BODY_HALF_SIZE = (0.05, 0.05, 0.015)
@@ -84,29 +53,9 @@ PATH_LINE_RADIUS = 0.006
 FOOTPRINT_LINE_RADIUS = 0.004
 WAYPOINT_RADIUS = 0.012
 REFERENCE_RADIUS = 0.015
-POI_RADIUS_RANGE = (0.01, 0.05)  # radius at Z = 0 and at the frame's largest Z
 FOOTPRINT_SEGMENTS = 64
 
 _METRIC_NAME = re.compile(r"^[A-Za-z0-9_]+$")
-
-
-def robot_colors(n_robots: int) -> np.ndarray:
-    """Colours of robots 0 .. n_robots-1, shape (n_robots, 3) uint8, cycling ROBOT_COLORS past 8 robots."""
-    return ROBOT_COLORS[np.arange(n_robots) % len(ROBOT_COLORS)]
-
-
-def poi_radii(accumulation: np.ndarray, *, radius_range: tuple[float, float] = POI_RADIUS_RANGE) -> np.ndarray:
-    """Marker radii in metres for points of interest with accumulation Z, shape (m,) -> (m,).
-
-    Linear in Z from ``radius_range[0]`` at Z = 0 to ``radius_range[1]`` at this frame's largest Z, so
-    sizes compare points within one frame (Fig. 12); the values of Z are in the ``metrics/`` plots.
-    Negative or non-finite Z counts as 0.
-    """
-    z = np.asarray(accumulation, dtype=float)
-    z = np.where(np.isfinite(z) & (z > 0), z, 0.0)
-    r_min, r_max = radius_range
-    top = z.max(initial=0.0)
-    return r_min + (r_max - r_min) * (z / top if top > 0 else z)
 
 
 def _durations(seconds: Sequence[float]) -> np.ndarray:
@@ -503,216 +452,3 @@ def _shaped(array: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
     if array.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
     return array
-
-
-# ---------------------------------------------------------------------------------------------------
-# Reading
-
-
-@dataclass(frozen=True)
-class RecordingContents:
-    """What ``read_recording`` found in an ``.rrd`` file.
-
-    Entity paths are written without the leading slash (``world/poi``); rerun's own entities
-    (``__properties``) are left out. Components are named as rerun names them, ``Archetype:field``
-    (``Transform3D:translation``, ``Points3D:positions``, ``Points3D:radii``, ``LineStrips3D:strips``).
-    Times come back as seconds (float) on ``sim_time`` and integers on ``iteration``. Positions were
-    stored as float32 by rerun: compare with a float32 tolerance.
-
-    Attributes:
-      path: the file read.
-      application_id: the recording's application id.
-      entity_paths: every entity with data.
-      timelines: every timeline in the recording.
-      views: the default blueprint's views as (kind, origin) pairs, e.g. ("3D", "world") and
-        ("TimeSeries", "metrics/lyapunov"); empty without a blueprint.
-      complete: False when read with ``allow_partial`` from a file without its footer.
-    """
-
-    path: Path
-    application_id: str
-    entity_paths: frozenset[str]
-    timelines: frozenset[str]
-    views: frozenset[tuple[str, str]]
-    complete: bool
-    _chunks: Mapping[str, tuple[pa.RecordBatch, ...]] = field(repr=False, compare=False)
-
-    def components(self, entity: str) -> frozenset[str]:
-        """Component names logged on ``entity`` (static or temporal)."""
-        return frozenset(
-            f.name for batch in self._entity(entity) for f in batch.schema if _kind(f) == "data"
-        )
-
-    def static(self, entity: str, component: str) -> np.ndarray | list:
-        """The static value of ``component`` on ``entity``: its instances, e.g. (k, 3) positions."""
-        rows = [
-            (_row_ids(batch)[i], value)
-            for batch in self._entity(entity)
-            if component in batch.schema.names and not _index_names(batch)
-            for i, value in _rows(batch.column(component))
-        ]
-        if not rows:
-            raise KeyError(f"{self.path}: no static {component} on {entity}")
-        return max(rows, key=lambda row: row[0])[1]  # the last one written wins
-
-    def series(self, entity: str, component: str, *, timeline: str) -> tuple[np.ndarray, list]:
-        """All temporal values of ``component`` on ``entity`` along ``timeline``, sorted by time.
-
-        Returns (times (t,), values): values[i] holds row i's instances, an array such as (1, 3) for a
-        translation or (n, 3) for n points, or a list of (n_j, 3) arrays for line strips.
-        """
-        rows = []
-        for batch in self._entity(entity):
-            if component not in batch.schema.names or timeline not in _index_names(batch):
-                continue
-            times, row_ids = _times(batch.column(timeline)), _row_ids(batch)
-            rows += [(times[i], row_ids[i], value) for i, value in _rows(batch.column(component))]
-        if not rows:
-            raise KeyError(f"{self.path}: no {component} on {entity} along timeline {timeline!r}")
-        rows.sort(key=lambda row: (row[0], row[1]))  # ties keep logging order (row ids grow)
-        return np.array([row[0] for row in rows]), [row[2] for row in rows]
-
-    def latest_at(self, entity: str, component: str, *, timeline: str, time: float) -> np.ndarray | list:
-        """The value of ``component`` on ``entity`` shown at ``time``: the last row at or before it."""
-        times, values = self.series(entity, component, timeline=timeline)
-        i = np.searchsorted(times, time, side="right") - 1
-        if i < 0:
-            raise KeyError(f"{self.path}: no {component} on {entity} at or before {timeline}={time}")
-        return values[i]
-
-    def scalars(self, name: str, *, timeline: str = ITERATION) -> tuple[np.ndarray, np.ndarray]:
-        """Metric ``metrics/<name>``: (times (t,), values (t,))."""
-        times, values = self.series(f"metrics/{name}", "Scalars:scalars", timeline=timeline)
-        return times, np.array([value[0] for value in values], dtype=float)
-
-    def translations(self, entity: str, *, timeline: str = SIM_TIME) -> tuple[np.ndarray, np.ndarray]:
-        """Transform3D translations of ``entity``: (times (t,), translations (t, 3)) in metres."""
-        times, translations = self.series(entity, "Transform3D:translation", timeline=timeline)
-        return times, np.concatenate(translations)
-
-    def poses(self, entity: str, *, timeline: str = SIM_TIME) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Transform3D of ``entity``: (times (t,), translations (t, 3), quaternions (t, 4) x, y, z, w)."""
-        times, translations = self.translations(entity, timeline=timeline)
-        quat_times, quaternions = self.series(entity, "Transform3D:quaternion", timeline=timeline)
-        if not np.array_equal(times, quat_times):
-            raise RecordingReadError(f"{self.path}: {entity} has translations and rotations at different times")
-        return times, translations, np.concatenate(quaternions)
-
-    def _entity(self, entity: str) -> tuple[pa.RecordBatch, ...]:
-        try:
-            return self._chunks[entity.lstrip("/")]
-        except KeyError:
-            raise KeyError(f"{self.path}: no entity {entity!r}") from None
-
-
-def read_recording(path: os.PathLike | str, *, allow_partial: bool = False) -> RecordingContents:
-    """Read an ``.rrd`` file with rerun's own reader (``rerun.chunk.RrdReader``).
-
-    Args:
-      path: the file.
-      allow_partial: also read a file without its footer (a writer that was killed before closing);
-        by default such a file is refused as truncated.
-
-    Raises:
-      RecordingReadError (a ValueError) naming the file when it is missing, not an RRD file,
-      truncated, or holds no recording.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise RecordingReadError(f"{path}: no such recording file")
-    try:
-        with warnings.catch_warnings():
-            # rerun warns about footer-less files; that case is decided below
-            warnings.simplefilter("ignore")
-            reader = rr.chunk.RrdReader(path)
-            entries = reader.recordings()
-            if not entries:
-                raise RecordingReadError(f"{path}: holds no recording")
-            complete = True
-            try:
-                chunks = reader.store(store=entries[0]).stream()
-            except (RuntimeError, ValueError) as error:
-                if not allow_partial:
-                    raise RecordingReadError(
-                        f"{path}: truncated or not closed by its writer ({error}); "
-                        "pass allow_partial=True to read what is there"
-                    ) from error
-                complete = False
-                chunks = reader.stream(store=entries[0])
-            batches = [chunk.to_record_batch() for chunk in chunks]
-            views = _blueprint_views(reader)
-    except RecordingReadError:
-        raise
-    except (RuntimeError, ValueError, OSError) as error:
-        raise RecordingReadError(f"{path}: cannot read as a rerun recording ({error})") from error
-
-    by_entity: dict[str, list[pa.RecordBatch]] = {}
-    timelines: set[str] = set()
-    for batch in batches:
-        entity = batch.schema.metadata[b"rerun:entity_path"].decode().lstrip("/")
-        if entity.startswith("__"):  # rerun's recording properties
-            continue
-        by_entity.setdefault(entity, []).append(batch)
-        timelines.update(_index_names(batch))
-    return RecordingContents(
-        path=path,
-        application_id=entries[0].application_id,
-        entity_paths=frozenset(by_entity),
-        timelines=frozenset(timelines),
-        views=views,
-        complete=complete,
-        _chunks=MappingProxyType({entity: tuple(chunks) for entity, chunks in by_entity.items()}),
-    )
-
-
-def _blueprint_views(reader: rr.chunk.RrdReader) -> frozenset[tuple[str, str]]:
-    views = set()
-    for entry in reader.blueprints():
-        for chunk in reader.stream(store=entry):
-            batch = chunk.to_record_batch()
-            if {"ViewBlueprint:class_identifier", "ViewBlueprint:space_origin"} <= set(batch.schema.names):
-                kinds = batch.column("ViewBlueprint:class_identifier").to_pylist()
-                origins = batch.column("ViewBlueprint:space_origin").to_pylist()
-                views.update((kind[0], origin[0]) for kind, origin in zip(kinds, origins) if kind and origin)
-    return frozenset(views)
-
-
-def _kind(field_: pa.Field) -> str:
-    return (field_.metadata or {}).get(b"rerun:kind", b"").decode()
-
-
-def _index_names(batch: pa.RecordBatch) -> list[str]:
-    return [f.name for f in batch.schema if _kind(f) == "index"]
-
-
-def _row_ids(batch: pa.RecordBatch) -> list[bytes]:
-    (control,) = [f.name for f in batch.schema if _kind(f) == "control"]
-    return batch.column(control).to_pylist()
-
-
-def _times(column: pa.Array) -> np.ndarray:
-    if pa.types.is_duration(column.type):
-        return column.cast(pa.duration("ns")).cast(pa.int64()).to_numpy() / 1e9
-    return column.to_numpy()
-
-
-def _rows(column: pa.ListArray) -> list[tuple[int, Any]]:
-    """(row index, instances) of each non-null row of a component column (null: not logged in that row)."""
-    return [(i, value) for i, value in enumerate(_split(column)) if value is not None]
-
-
-def _split(column: pa.ListArray) -> list[Any]:
-    """Each row's instances (an array, or a list for nested lists such as line strips); None if null."""
-    lengths = column.value_lengths().fill_null(0).to_numpy()
-    valid = column.is_valid().to_numpy(zero_copy_only=False)
-    instances = _instances(column.flatten())  # flatten() honours slicing and skips null rows
-    ends = np.cumsum(lengths)
-    return [instances[end - n : end] if ok else None for n, end, ok in zip(lengths, ends, valid)]
-
-
-def _instances(array: pa.Array) -> np.ndarray | list:
-    if pa.types.is_fixed_size_list(array.type):
-        return array.flatten().to_numpy(zero_copy_only=False).reshape(len(array), array.type.list_size)
-    if pa.types.is_list(array.type) or pa.types.is_large_list(array.type):
-        return _split(array)  # e.g. line strips: one (n, 3) array each
-    return array.to_numpy(zero_copy_only=False)

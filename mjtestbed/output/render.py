@@ -31,19 +31,13 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
-import mjtestbed.flight.world  # noqa: F401  (sets MUJOCO_GL=egl before mujoco is first imported)
 from mjtestbed.errors import RenderError
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.world import quadrotor
 from mjtestbed.flight.world.compose import compose, robot_prefix
 from mjtestbed.flight.world.loading import compile_mjcf
-from mjtestbed.output.recording import (
-    POI_COLOR,
-    WAYPOINT_COLOR,
-    poi_radii,
-    robot_colors,
-)
-from mjtestbed.rundir import RunDirectoryError, _atomic_write
+from mjtestbed.output.style import POI_COLOR, WAYPOINT_COLOR, poi_radii, robot_colors
+from mjtestbed.rundir import RunDirectoryError, atomic_write
 from mjtestbed.scenario import Scenario
 
 __all__ = [
@@ -396,7 +390,7 @@ def write_png(path: os.PathLike, image: np.ndarray) -> Path:
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image: expected an (H, W, 3) uint8 array, got {image.dtype} of shape {image.shape}")
-    _atomic_write(path, lambda stream: Image.fromarray(image).save(stream, format="PNG"))
+    atomic_write(path, lambda stream: Image.fromarray(image).save(stream, format="PNG"))
     return path
 
 

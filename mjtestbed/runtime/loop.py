@@ -34,9 +34,9 @@ from mjtestbed.planning.field import (
 )
 from mjtestbed.planning.paths import zigzag_paths
 from mjtestbed.planning.planner import Planner, PlannerSettings
-from mjtestbed.rundir import RunDirectory
+from mjtestbed.rundir import METRIC_NAMES, RunDirectory
 from mjtestbed.runtime.clock import DeferredInterrupt, Stopwatch
-from mjtestbed.runtime.metrics import METRIC_NAMES, MetricsTracker
+from mjtestbed.runtime.metrics import MetricsTracker
 from mjtestbed.scenario import Scenario, to_toml
 
 log = logging.getLogger(__name__)

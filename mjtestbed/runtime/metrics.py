@@ -9,19 +9,6 @@ import numpy as np
 from mjtestbed.planning.coverage import cost
 from mjtestbed.planning.planner import Planner, PlanStep
 
-METRIC_NAMES = (
-    "coef_error",
-    "consensus_error",
-    "integral_param_error",
-    "lyapunov",
-    "mean_waypoint_error",
-    "stability_margin",
-    "stability_margin_est",
-    "mean_accumulation",
-    "max_accumulation",
-    "tracking_error",
-)
-
 
 def coefficient_error(estimates: np.ndarray, truth: np.ndarray) -> float:
     """Mean over robots of |a_hat_r - a| (Fig. 4); estimates (N, m), truth (m,)."""

@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from mjtestbed.flight.fleet import KinematicFleet
+from mjtestbed.rundir import METRIC_NAMES
 from mjtestbed.runtime.loop import Progress, Run
-from mjtestbed.runtime.metrics import METRIC_NAMES
 from mjtestbed.scenario import Scenario
 
 log = logging.getLogger(__name__)
