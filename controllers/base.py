@@ -10,7 +10,7 @@ Every controller in this folder satisfies `FlightController`. The loop drives it
 
 `compute(state, reference)` is `update` followed by `actuate`, for a loop that runs everything at
 one rate. A controller class may also offer `actuate_many(controllers, states)`: the `actuate` of
-several of its instances at once on a `FleetStateLike` (the NMPC batches its rate loops so); the
+several of its instances at once on a `FleetState` (the NMPC batches its rate loops so); the
 physics fleet uses it at the physics rate when all its controllers are of that class.
 
 Units are SI and world metres throughout (DESIGN.md section 1: only `mjtestbed/world` and
@@ -25,73 +25,17 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from controllers.state import RobotState
+
 __all__ = [
     "ControllerStats",
-    "FleetStateLike",
     "FlightController",
-    "OneRobotFleet",
-    "RobotStateLike",
     "SolverStatus",
     "TrackingReference",
     "as_triple",
     "check_rates",
     "cross3",
-    "quat_to_rotation",
 ]
-
-
-@runtime_checkable
-class RobotStateLike(Protocol):
-    """What a controller reads of a robot (mjtestbed.flight.world.arena.RobotState satisfies it).
-
-    position (3,) world m; velocity (3,) world m/s; quaternion (4,) w,x,y,z body -> world;
-    body_rates (3,) rad/s in the body frame; rotor_thrusts (4,) the current (lagged) thrusts, N.
-    """
-
-    position: np.ndarray
-    velocity: np.ndarray
-    quaternion: np.ndarray
-    body_rates: np.ndarray
-    rotor_thrusts: np.ndarray
-
-
-@runtime_checkable
-class FleetStateLike(Protocol):
-    """n robots' states at one instant (mjtestbed.flight.world.state.FleetState satisfies it).
-
-    RobotStateLike's fields stacked on a leading robot axis: position, velocity, body_rates (n, 3);
-    quaternion, rotor_thrusts (n, 4). `robot(r)` is robot r's RobotStateLike.
-    """
-
-    position: np.ndarray
-    velocity: np.ndarray
-    quaternion: np.ndarray
-    body_rates: np.ndarray
-    rotor_thrusts: np.ndarray
-
-    def __len__(self) -> int: ...
-
-    def robot(self, r: int) -> RobotStateLike: ...
-
-
-class OneRobotFleet:
-    """One RobotStateLike as a FleetStateLike of n = 1: a batched actuate run for a single robot."""
-
-    def __init__(self, state: RobotStateLike):
-        self._state = state
-        self.position = np.reshape(state.position, (1, 3))
-        self.velocity = np.reshape(state.velocity, (1, 3))
-        self.quaternion = np.reshape(state.quaternion, (1, 4))
-        self.body_rates = np.reshape(state.body_rates, (1, 3))
-        self.rotor_thrusts = np.reshape(state.rotor_thrusts, (1, 4))
-
-    def __len__(self) -> int:
-        return 1
-
-    def robot(self, r: int) -> RobotStateLike:
-        if r != 0:
-            raise IndexError(f"robot {r} of a fleet of one")
-        return self._state
 
 
 def _as_array(value, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -191,16 +135,6 @@ class TrackingReference:
 
     def yaw_or_zero(self) -> np.ndarray:
         return np.zeros(len(self.times)) if self.yaw is None else self.yaw
-
-
-def quat_to_rotation(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3), body -> world, of a unit quaternion (4,) w, x, y, z."""
-    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 def as_triple(value, field: str, *, allow_zero: bool = False) -> tuple[float, float, float]:
@@ -317,14 +251,14 @@ class FlightController(Protocol):
     @property
     def stats(self) -> ControllerStats: ...
 
-    def reset(self, state: RobotStateLike) -> None:
+    def reset(self, state: RobotState) -> None:
         """Forget plans and counters; the next `update` starts from `state`."""
 
-    def update(self, state: RobotStateLike, reference: TrackingReference) -> None:
+    def update(self, state: RobotState, reference: TrackingReference) -> None:
         """Plan from `state` towards `reference`; call every `control_dt`."""
 
-    def actuate(self, state: RobotStateLike) -> np.ndarray:
+    def actuate(self, state: RobotState) -> np.ndarray:
         """Rotor thrust commands (4,) N, finite and within the rotor limits; call every `physics_dt`."""
 
-    def compute(self, state: RobotStateLike, reference: TrackingReference) -> np.ndarray:
+    def compute(self, state: RobotState, reference: TrackingReference) -> np.ndarray:
         """`update` then `actuate`: rotor thrust commands (4,) N."""

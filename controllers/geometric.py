@@ -24,15 +24,14 @@ import numpy as np
 
 from controllers.base import (
     ControllerStats,
-    RobotStateLike,
     TrackingReference,
     as_triple,
     check_rates,
     cross3,
-    quat_to_rotation,
 )
 from controllers.inner import BodyRateLoop
 from controllers.mixer import Mixer
+from controllers.state import RobotState, quat_to_rotation
 
 __all__ = ["SE3Config", "SE3Controller"]
 
@@ -109,18 +108,18 @@ class SE3Controller:
     def stats(self) -> ControllerStats:
         return ControllerStats(updates=self._updates, non_finite_commands=self._non_finite)
 
-    def reset(self, state: RobotStateLike) -> None:
+    def reset(self, state: RobotState) -> None:
         self._reference = TrackingReference.hover(state.position, self.reference_times)
         self._elapsed = 0.0
         self._updates = 0
         self._non_finite = 0
 
-    def update(self, state: RobotStateLike, reference: TrackingReference) -> None:
+    def update(self, state: RobotState, reference: TrackingReference) -> None:
         self._reference = reference
         self._elapsed = 0.0
         self._updates += 1
 
-    def actuate(self, state: RobotStateLike) -> np.ndarray:
+    def actuate(self, state: RobotState) -> np.ndarray:
         if self._reference is None:
             self.reset(state)
         position, velocity, acceleration, yaw = self._reference.at(self._elapsed)
@@ -135,11 +134,11 @@ class SE3Controller:
             return np.full(4, self.params.hover_thrust)
         return thrusts
 
-    def compute(self, state: RobotStateLike, reference: TrackingReference) -> np.ndarray:
+    def compute(self, state: RobotState, reference: TrackingReference) -> np.ndarray:
         self.update(state, reference)
         return self.actuate(state)
 
-    def wrench(self, state: RobotStateLike, position: np.ndarray, velocity: np.ndarray,
+    def wrench(self, state: RobotState, position: np.ndarray, velocity: np.ndarray,
                acceleration: np.ndarray, yaw: float) -> np.ndarray:
         """[f, M] (4,) for the desired position, velocity, acceleration (3,) world and yaw (rad)."""
         m, g = self.params.mass, self.params.gravity

@@ -33,9 +33,6 @@ import numpy as np
 
 from controllers.base import (
     ControllerStats,
-    FleetStateLike,
-    OneRobotFleet,
-    RobotStateLike,
     SolverStatus,
     TrackingReference,
     as_triple,
@@ -46,6 +43,7 @@ from controllers.inner import BodyRateLoop
 from controllers.mixer import Mixer
 from controllers.model import NU, NX, continuous_dynamics, discrete_step
 from controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem, OcpSolution
+from controllers.state import FleetState, RobotState
 
 __all__ = ["NMPCConfig", "NMPCController", "build_problem", "stage_references"]
 
@@ -269,13 +267,13 @@ class NMPCController:
             iterations_mean=float(np.mean(self._iterations)) if have else float("nan"),
             last_message=self._last_message)
 
-    def reset(self, state: RobotStateLike) -> None:
+    def reset(self, state: RobotState) -> None:
         self._plan = None
         self._reset_counters()
         self.fallback.reset(state)
         self._command = self._hover_u.copy()
 
-    def update(self, state: RobotStateLike, reference: TrackingReference) -> None:
+    def update(self, state: RobotState, reference: TrackingReference) -> None:
         self._updates += 1
         self.fallback.update(state, reference)
         x0 = self._state_vector(state)
@@ -301,11 +299,11 @@ class NMPCController:
             self._fail(solution.status, solution.status.describe(self.config.solver)
                        + f" ({solution.return_status})")
 
-    def actuate(self, state: RobotStateLike) -> np.ndarray:
-        return self.actuate_many([self], OneRobotFleet(state))[0]
+    def actuate(self, state: RobotState) -> np.ndarray:
+        return self.actuate_many([self], FleetState.of_robot(state))[0]
 
     @staticmethod
-    def actuate_many(controllers: Sequence["NMPCController"], states: FleetStateLike) -> np.ndarray:
+    def actuate_many(controllers: Sequence["NMPCController"], states: FleetState) -> np.ndarray:
         """`actuate` of n NMPC controllers at once, robot i's state being states.robot(i): (n, 4) N.
 
         The inner rate loops of the robots that fly their plan run as one batch per rate-loop key
@@ -330,7 +328,7 @@ class NMPCController:
                 thrusts[i] = controllers[i].params.hover_thrust
         return thrusts
 
-    def compute(self, state: RobotStateLike, reference: TrackingReference) -> np.ndarray:
+    def compute(self, state: RobotState, reference: TrackingReference) -> np.ndarray:
         self.update(state, reference)
         return self.actuate(state)
 
@@ -349,7 +347,7 @@ class NMPCController:
         self._mode = "nmpc"
         self._command = self._hover_u.copy()
 
-    def _state_vector(self, state: RobotStateLike) -> np.ndarray:
+    def _state_vector(self, state: RobotState) -> np.ndarray:
         x = np.empty(NX)
         x[0:3] = state.position
         x[3:6] = state.velocity

@@ -13,12 +13,12 @@ import pytest
 import controllers
 from controllers.base import FlightController, SolverStatus, TrackingReference
 from controllers.mixer import Mixer
-from mjtestbed.flight.world import Arena, QuadrotorParams
+from mjtestbed.flight.world import Arena, quadrotor
 
 
 @pytest.fixture(scope="module")
 def params():
-    return QuadrotorParams.default()
+    return quadrotor.default_params()
 
 
 def _controller_classes():

@@ -13,7 +13,7 @@ from controllers.nmpc import NMPCConfig, NMPCController
 from mjtestbed.bench.flight import benchmark_nmpc
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.sim import PathReference, circle_reference, fly
-from mjtestbed.flight.world import Arena, QuadrotorParams
+from mjtestbed.flight.world import Arena, quadrotor
 from mjtestbed.planning import field
 from mjtestbed.planning.paths import PathFollower, zigzag_paths
 from mjtestbed.planning.speed_lp import solve_speed_lp
@@ -25,7 +25,7 @@ LAP = 2 * np.pi * RADIUS / SPEED
 
 @pytest.fixture(scope="module")
 def params():
-    return QuadrotorParams.default()
+    return quadrotor.default_params()
 
 
 def _hold(position):

@@ -12,14 +12,14 @@ from controllers.model import discrete_step, hover_linearisation
 from controllers.nmpc import NMPCConfig, build_problem, stage_references
 from controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem
 from mjtestbed.flight.sim import circle_reference
-from mjtestbed.flight.world import QuadrotorParams
+from mjtestbed.flight.world import quadrotor
 
 CONFIG = NMPCConfig(jit=False)
 
 
 @pytest.fixture(scope="module")
 def params():
-    return QuadrotorParams.default()
+    return quadrotor.default_params()
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjtestbed.flight.world import ModelError, QuadrotorParams
+from mjtestbed.flight.world import ModelError, quadrotor
 from mjtestbed.flight.world.loading import compile_xml
 from mjtestbed.flight.world.quadrotor import QUADROTOR_XML, SCENE_XML
 
@@ -61,7 +61,7 @@ def test_compiles_and_steps_2s_with_noisy_controls_without_warnings(path):
 
 
 def test_params_are_the_published_constants():
-    p = QuadrotorParams.default()
+    p = quadrotor.default_params()
     assert p.mass == pytest.approx(MASS, rel=1e-12)
     np.testing.assert_allclose(p.inertia, INERTIA, rtol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(p.rotor_positions[:, :2], axis=1), ARM, rtol=1e-5)
@@ -165,7 +165,7 @@ def test_motor_lag_reaches_63_percent_at_tau(dt):
 def test_thrust_command_is_clamped_to_limits(model):
     data = at_rest(model, np.full(4, 10.0), produced=False)
     mujoco.mj_step(model, data, nstep=200)  # 0.4 s = 13 tau: settled
-    p = QuadrotorParams.default()
+    p = quadrotor.default_params()
     np.testing.assert_allclose(data.act[:4], p.thrust_max, rtol=1e-5)
 
 
@@ -222,4 +222,4 @@ def test_params_reject_a_model_without_rotors():
         '<mujoco><worldbody><body name="quadrotor"><freejoint/><geom size="0.05"/>'
         '</body></worldbody></mujoco>')
     with pytest.raises(ModelError, match="rotor1"):
-        QuadrotorParams.from_model(model)
+        quadrotor.read_params(model)

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjtestbed.flight.world import Arena, ModelError, QuadrotorParams, WindParams
+from mjtestbed.flight.world import Arena, ModelError, WindParams, quadrotor
 from mjtestbed.flight.world.compose import compose
 from mjtestbed.flight.world.loading import compile_mjcf
 from mjtestbed.flight.world.quadrotor import QUADROTOR_XML, SCENE_XML
@@ -34,7 +34,7 @@ def noisy_flight(arena, seconds, rng, *, noise=0.004, period=5):
 @pytest.mark.parametrize("n", range(1, 9))
 def test_composition_names_and_independent_bodies(n):
     model = compile_mjcf(compose(n), origin="test")
-    p = QuadrotorParams.default()
+    p = quadrotor.default_params()
     assert model.nbody == 1 + 2 * n  # world + (attachment frame, quadrotor) per robot
     assert model.nu == 7 * n and model.na == 4 * n and model.nkey == 0
     assert model.njnt == n and np.all(model.jnt_type == mujoco.mjtJoint.mjJNT_FREE)
@@ -45,7 +45,7 @@ def test_composition_names_and_independent_bodies(n):
         for k in range(1, 5):
             assert model.actuator(f"robot_{r}/thrust{k}").trnid[0] == model.site(f"robot_{r}/rotor{k}").id
         assert model.sensor(f"robot_{r}/body_gyro").objid[0] == model.site(f"robot_{r}/imu").id
-        q = QuadrotorParams.from_model(model, prefix=f"robot_{r}/")
+        q = quadrotor.read_params(model, prefix=f"robot_{r}/")
         np.testing.assert_array_equal(q.rotor_positions, p.rotor_positions)
         assert q.mass == p.mass
     # Each robot is its own tree: no body of one robot is in another's subtree.

@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import platform
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 
 import mujoco
 import numpy as np
 
 from controllers.model import continuous_dynamics, discrete_step
 from controllers.nmpc import NMPCConfig, NMPCController
+from controllers.state import RobotState
 from mjtestbed.flight.sim import circle_reference
+from mjtestbed.flight.world import quadrotor
 from mjtestbed.flight.world.arena import Arena
-from mjtestbed.flight.world.quadrotor import QuadrotorParams
 from mjtestbed.flight.world.wind import WindParams
 
 
@@ -68,15 +69,6 @@ def benchmark_physics(n_robots: int, *, seconds: float = 5.0, physics_dt: float 
     }
 
 
-@dataclass(frozen=True)
-class _BenchState:
-    position: np.ndarray
-    velocity: np.ndarray
-    quaternion: np.ndarray
-    body_rates: np.ndarray
-    rotor_thrusts: np.ndarray
-
-
 def benchmark_nmpc(*, solver: str = "rti", repeats: int = 200, config: NMPCConfig | None = None,
                    params=None, warmup: int = 20, radius: float = 0.5, speed: float = 1.0) -> dict:
     """Per-call solve time of the NMPC, warm-started, on a closed loop round a circle.
@@ -89,7 +81,7 @@ def benchmark_nmpc(*, solver: str = "rti", repeats: int = 200, config: NMPCConfi
       dt, jit, build_s (first construction in this process, including any compilation).
     """
     if params is None:
-        params = QuadrotorParams.default()
+        params = quadrotor.default_params()
     base = NMPCConfig() if config is None else config
     config = NMPCConfig(**(asdict(base) | {"solver": solver}))
     start = time.perf_counter()
@@ -102,7 +94,7 @@ def benchmark_nmpc(*, solver: str = "rti", repeats: int = 200, config: NMPCConfi
     times, iterations, failures = [], [], 0
     for i in range(warmup + repeats):
         ref = circle(i * config.control_dt, controller.reference_times)
-        state = _BenchState(x[0:3], x[3:6], x[6:10], np.zeros(3), np.full(4, params.hover_thrust))
+        state = RobotState(x[0:3], x[3:6], x[6:10], np.zeros(3), np.full(4, params.hover_thrust))
         controller.update(state, ref)
         solve = controller.last_solve
         if i >= warmup:

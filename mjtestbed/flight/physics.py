@@ -17,10 +17,11 @@ import numpy as np
 
 import controllers
 from controllers.base import check_rates
+from controllers.state import FleetState
 from mjtestbed.errors import FlightFault
 from mjtestbed.flight.fleet import FollowerFleet, reference_from_path
 from mjtestbed.flight.frames import WorldFrame
-from mjtestbed.flight.world import Arena, FleetState, WindParams
+from mjtestbed.flight.world import Arena, WindParams
 from mjtestbed.scenario import Scenario
 
 log = logging.getLogger(__name__)

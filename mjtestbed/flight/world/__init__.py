@@ -3,8 +3,6 @@
 from mjtestbed.errors import ModelError
 from mjtestbed.flight.world.arena import Arena
 from mjtestbed.flight.world.quadrotor import QUADROTOR_XML, SCENE_XML, QuadrotorParams
-from mjtestbed.flight.world.state import FleetState, RobotState
 from mjtestbed.flight.world.wind import WindParams
 
-__all__ = ["Arena", "FleetState", "ModelError", "QUADROTOR_XML", "SCENE_XML", "QuadrotorParams", "RobotState",
-           "WindParams"]
+__all__ = ["Arena", "ModelError", "QUADROTOR_XML", "SCENE_XML", "QuadrotorParams", "WindParams"]

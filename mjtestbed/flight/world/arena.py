@@ -10,11 +10,10 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from controllers.state import FleetState, RobotState
 from mjtestbed.flight.world import quadrotor
 from mjtestbed.flight.world.compose import compose, robot_prefix
 from mjtestbed.flight.world.loading import compile_mjcf
-from mjtestbed.flight.world.quadrotor import QuadrotorParams
-from mjtestbed.flight.world.state import FleetState, RobotState
 from mjtestbed.flight.world.wind import Gusts, WindParams
 
 DEFAULT_ALTITUDE = 1.0  # m
@@ -92,9 +91,9 @@ class Arena:
                                                f"{quadrotor.QUADROTOR_XML}")
         self.data = mujoco.MjData(self.model)
 
-        self.params = QuadrotorParams.from_model(self.model, prefix=robot_prefix(0))
+        self.params = quadrotor.read_params(self.model, prefix=robot_prefix(0))
         for r in range(1, self.n_robots):  # all robots are the same model: one params.
-            QuadrotorParams.from_model(self.model, prefix=robot_prefix(r))
+            quadrotor.read_params(self.model, prefix=robot_prefix(r))
         self._index_robots()
 
         self.wind = wind

@@ -1,19 +1,19 @@
-"""The quadrotor model: file locations, element names and its physical constants.
+"""The quadrotor model: file locations, element names, and its physical constants read off the model.
 
-`QuadrotorParams` is the single source of the physical constants used outside MuJoCo (the
-controllers' models): it is read off a compiled `MjModel`, so the MJCF file stays the one place
-where a constant is written down.
+`read_params` fills a `controllers.params.QuadrotorParams` (the single source of the physical
+constants used outside MuJoCo, by the controllers' models) from a compiled `MjModel`, so the MJCF
+file stays the one place where a constant is written down.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import pathlib
 
 import mujoco
 import numpy as np
 
+from controllers.params import QuadrotorParams
 from mjtestbed.errors import ModelError
 from mjtestbed.flight.world.loading import compile_xml
 
@@ -47,134 +47,75 @@ def _frozen(a) -> np.ndarray:
     return a
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class QuadrotorParams:
-    """Physical constants of one quadrotor, in SI units, read off a compiled MJCF model.
+def read_params(model: mujoco.MjModel, *, prefix: str = "") -> QuadrotorParams:
+    """The constants of the robot whose element names start with `prefix`.
 
-    Frames: body x forward, y left, z up; the body origin is the centre of mass and the body
-    axes are its principal axes.
+    Args:
+        model: a compiled model holding the quadrotor, alone or attached (e.g. `robot_0/`).
+        prefix: the robot's name prefix, e.g. "robot_3/"; "" for quadrotor.xml itself.
 
-    Attributes:
-        mass: total mass of the robot (all of its bodies), kg.
-        inertia: (3,) principal moments of inertia about the CoM, kg m^2.
-        rotor_positions: (4, 3) rotor sites (thrust application points) in the body frame, m.
-        rotor_spin: (4,) +1/-1, the sign of rotor k's reaction torque: the yaw torque about body z
-            is rotor_spin[k] * yaw_torque_coef * thrust_k. +1 is a rotor spinning clockwise seen from
-            above (its angular velocity points along -z).
-        yaw_torque_coef: reaction torque per newton of thrust, m.
-        thrust_min: lowest thrust of one rotor, N.
-        thrust_max: highest thrust of one rotor, N.
-        motor_time_constant: first-order lag from commanded to produced thrust, s.
-        linear_drag: (3,) body-frame linear drag coefficients, N/(m/s): the drag force along body
-            axis i is -linear_drag[i] * (v_body[i] - w_body[i]), v the velocity of the CoM and w the
-            wind, both expressed in the body frame.
-        gravity: magnitude of gravitational acceleration, m/s^2.
+    Raises:
+        ModelError: an element is missing or the model breaks an assumption the controllers
+            rely on (CoM at the body origin, principal axes = body axes, filter motor dynamics,
+            equal rotors).
     """
+    body = _id(model, mujoco.mjtObj.mjOBJ_BODY, prefix + BODY)
+    if not np.allclose(model.body_ipos[body], 0.0, atol=1e-9):
+        raise ModelError(f"body {prefix + BODY!r}: the centre of mass must be at the body origin")
+    if not np.allclose(np.abs(model.body_iquat[body]), [1, 0, 0, 0], atol=1e-9):
+        raise ModelError(f"body {prefix + BODY!r}: the body axes must be the principal axes")
 
-    mass: float
-    inertia: np.ndarray
-    rotor_positions: np.ndarray
-    rotor_spin: np.ndarray
-    yaw_torque_coef: float
-    thrust_min: float
-    thrust_max: float
-    motor_time_constant: float
-    linear_drag: np.ndarray
-    gravity: float
+    sites = [_id(model, mujoco.mjtObj.mjOBJ_SITE, prefix + s) for s in ROTOR_SITES]
+    for s in sites:
+        if model.site_bodyid[s] != body:
+            raise ModelError(f"site {model.site(s).name!r} is not on body {prefix + BODY!r}")
+    acts = [_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, prefix + a) for a in THRUST_ACTUATORS]
+    for a, s in zip(acts, sites):
+        name = model.actuator(a).name
+        if model.actuator_trntype[a] != int(mujoco.mjtTrn.mjTRN_SITE) or model.actuator_trnid[a, 0] != s:
+            raise ModelError(f"actuator {name!r} must act on site {model.site(s).name!r}")
+        if model.actuator_dyntype[a] not in _FILTER_DYNTYPES:
+            raise ModelError(f"actuator {name!r}: dyntype must be filter or filterexact")
+        if not np.allclose(model.actuator_gear[a, :5], [0, 0, 1, 0, 0]):
+            raise ModelError(f"actuator {name!r}: gear must be [0 0 1 0 0 +-k]")
 
-    @classmethod
-    def from_model(cls, model: mujoco.MjModel, *, prefix: str = "") -> "QuadrotorParams":
-        """Reads the constants of the robot whose element names start with `prefix`.
+    yaw = model.actuator_gear[acts, 5]
+    taus = model.actuator_dynprm[acts, 0]
+    ranges = model.actuator_ctrlrange[acts]
+    if not (np.allclose(np.abs(yaw), abs(yaw[0])) and np.allclose(taus, taus[0])
+            and np.allclose(ranges, ranges[0])):
+        raise ModelError(f"robot {prefix!r}: the four rotors must share k, tau and ctrlrange")
+    if not np.all(model.actuator_ctrllimited[acts]):
+        raise ModelError(f"robot {prefix!r}: rotor actuators need a ctrlrange (thrust limits)")
 
-        Args:
-            model: a compiled model holding the quadrotor, alone or attached (e.g. `robot_0/`).
-            prefix: the robot's name prefix, e.g. "robot_3/"; "" for quadrotor.xml itself.
+    drag = []
+    for axis, name in enumerate(DRAG_ACTUATORS):
+        a = _id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, prefix + name)
+        gear = np.zeros(6)
+        gear[axis] = 1.0
+        b = model.actuator_gainprm[a, 0]
+        if (model.actuator_trnid[a, 0] != _id(model, mujoco.mjtObj.mjOBJ_SITE, prefix + IMU_SITE)
+            or not np.allclose(model.actuator_gear[a], gear)
+            or not np.isclose(model.actuator_biasprm[a, 2], -b)):
+            raise ModelError(f"actuator {prefix + name!r}: must be gain b, bias -b*velocity on "
+                             f"site {prefix + IMU_SITE!r} along body axis {axis}")
+        drag.append(b)
 
-        Raises:
-            ModelError: an element is missing or the model breaks an assumption the controllers
-                rely on (CoM at the body origin, principal axes = body axes, filter motor dynamics,
-                equal rotors).
-        """
-        body = _id(model, mujoco.mjtObj.mjOBJ_BODY, prefix + BODY)
-        if not np.allclose(model.body_ipos[body], 0.0, atol=1e-9):
-            raise ModelError(f"body {prefix + BODY!r}: the centre of mass must be at the body origin")
-        if not np.allclose(np.abs(model.body_iquat[body]), [1, 0, 0, 0], atol=1e-9):
-            raise ModelError(f"body {prefix + BODY!r}: the body axes must be the principal axes")
-
-        sites = [_id(model, mujoco.mjtObj.mjOBJ_SITE, prefix + s) for s in ROTOR_SITES]
-        for s in sites:
-            if model.site_bodyid[s] != body:
-                raise ModelError(f"site {model.site(s).name!r} is not on body {prefix + BODY!r}")
-        acts = [_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, prefix + a) for a in THRUST_ACTUATORS]
-        for a, s in zip(acts, sites):
-            name = model.actuator(a).name
-            if model.actuator_trntype[a] != int(mujoco.mjtTrn.mjTRN_SITE) or model.actuator_trnid[a, 0] != s:
-                raise ModelError(f"actuator {name!r} must act on site {model.site(s).name!r}")
-            if model.actuator_dyntype[a] not in _FILTER_DYNTYPES:
-                raise ModelError(f"actuator {name!r}: dyntype must be filter or filterexact")
-            if not np.allclose(model.actuator_gear[a, :5], [0, 0, 1, 0, 0]):
-                raise ModelError(f"actuator {name!r}: gear must be [0 0 1 0 0 +-k]")
-
-        yaw = model.actuator_gear[acts, 5]
-        taus = model.actuator_dynprm[acts, 0]
-        ranges = model.actuator_ctrlrange[acts]
-        if not (np.allclose(np.abs(yaw), abs(yaw[0])) and np.allclose(taus, taus[0])
-                and np.allclose(ranges, ranges[0])):
-            raise ModelError(f"robot {prefix!r}: the four rotors must share k, tau and ctrlrange")
-        if not np.all(model.actuator_ctrllimited[acts]):
-            raise ModelError(f"robot {prefix!r}: rotor actuators need a ctrlrange (thrust limits)")
-
-        drag = []
-        for axis, name in enumerate(DRAG_ACTUATORS):
-            a = _id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, prefix + name)
-            gear = np.zeros(6)
-            gear[axis] = 1.0
-            b = model.actuator_gainprm[a, 0]
-            if (model.actuator_trnid[a, 0] != _id(model, mujoco.mjtObj.mjOBJ_SITE, prefix + IMU_SITE)
-                or not np.allclose(model.actuator_gear[a], gear)
-                or not np.isclose(model.actuator_biasprm[a, 2], -b)):
-                raise ModelError(f"actuator {prefix + name!r}: must be gain b, bias -b*velocity on "
-                                 f"site {prefix + IMU_SITE!r} along body axis {axis}")
-            drag.append(b)
-
-        return cls(
-            mass=float(model.body_subtreemass[body]),
-            inertia=_frozen(model.body_inertia[body]),
-            rotor_positions=_frozen(model.site_pos[sites]),
-            rotor_spin=_frozen(np.sign(yaw)),
-            yaw_torque_coef=float(abs(yaw[0])),
-            thrust_min=float(ranges[0, 0]),
-            thrust_max=float(ranges[0, 1]),
-            motor_time_constant=float(taus[0]),
-            linear_drag=_frozen(drag),
-            gravity=float(np.linalg.norm(model.opt.gravity)),
-        )
-
-    @classmethod
-    def default(cls) -> "QuadrotorParams":
-        """The constants of `QUADROTOR_XML` (compiled once per process)."""
-        return _default_params()
-
-    @property
-    def hover_thrust(self) -> float:
-        """Thrust per rotor that balances gravity, m g / 4, N."""
-        return self.mass * self.gravity / 4.0
-
-    @property
-    def arm_length(self) -> float:
-        """Distance from the CoM to a rotor axis in the body xy plane, m."""
-        return float(np.mean(np.linalg.norm(self.rotor_positions[:, :2], axis=1)))
-
-    def allocation_matrix(self) -> np.ndarray:
-        """(4, 4) matrix A with [T, tau_x, tau_y, tau_z] = A @ thrusts (N, N m), body frame.
-
-        Row 0 is the collective thrust along body z; rows 1-2 are r_k x (0, 0, f_k) (roll torque
-        y_k f_k, pitch torque -x_k f_k); row 3 the rotors' reaction torques.
-        """
-        x, y = self.rotor_positions[:, 0], self.rotor_positions[:, 1]
-        return np.stack([np.ones(4), y, -x, self.rotor_spin * self.yaw_torque_coef])
+    return QuadrotorParams(
+        mass=float(model.body_subtreemass[body]),
+        inertia=_frozen(model.body_inertia[body]),
+        rotor_positions=_frozen(model.site_pos[sites]),
+        rotor_spin=_frozen(np.sign(yaw)),
+        yaw_torque_coef=float(abs(yaw[0])),
+        thrust_min=float(ranges[0, 0]),
+        thrust_max=float(ranges[0, 1]),
+        motor_time_constant=float(taus[0]),
+        linear_drag=_frozen(drag),
+        gravity=float(np.linalg.norm(model.opt.gravity)),
+    )
 
 
 @functools.lru_cache(maxsize=1)
-def _default_params() -> QuadrotorParams:
-    return QuadrotorParams.from_model(compile_xml(QUADROTOR_XML))
+def default_params() -> QuadrotorParams:
+    """The constants of `QUADROTOR_XML` (compiled once per process)."""
+    return read_params(compile_xml(QUADROTOR_XML))
