@@ -9,7 +9,6 @@ whose message names the field and what it allows, in one line.
 from __future__ import annotations
 
 import dataclasses
-import math
 import types
 import typing
 from dataclasses import dataclass
@@ -18,6 +17,7 @@ from typing import Any, Mapping, Sequence
 
 import tomllib
 
+from mjtestbed import checks
 from mjtestbed.errors import ScenarioError
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
@@ -25,16 +25,15 @@ MODES = ("physics", "kinematic")
 
 
 def _check(condition: bool, name: str, message: str, value: Any) -> None:
-    if not condition:
-        raise ScenarioError(f"{name} {message}, got {value!r}")
+    checks.require(condition, name, message, value, error=ScenarioError)
 
 
 def _positive(name: str, value: float) -> None:
-    _check(math.isfinite(value) and value > 0, name, "must be a positive number", value)
+    checks.positive(name, value, error=ScenarioError)
 
 
 def _non_negative(name: str, value: float) -> None:
-    _check(math.isfinite(value) and value >= 0, name, "must be a number >= 0", value)
+    checks.non_negative(name, value, error=ScenarioError)
 
 
 @dataclass(frozen=True)

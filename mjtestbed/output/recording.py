@@ -37,6 +37,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from mjtestbed.checks import finite_array
 from mjtestbed.flight.frames import WorldFrame, wxyz_to_xyzw
 from mjtestbed.output.style import POI_COLOR, POI_RADIUS_RANGE, WAYPOINT_COLOR, poi_radii, robot_colors
 
@@ -299,10 +300,10 @@ class RunRecorder:
           references: the references the controllers track, shape (N, 3), metres; None to skip.
         """
         self._check_open()
-        positions = _shaped(positions, (self.n_robots, 3), "positions")
-        quaternions = _shaped(quaternions, (self.n_robots, 4), "quaternions")
+        positions = finite_array("positions", positions, (self.n_robots, 3), finite=False, copy=True)
+        quaternions = finite_array("quaternions", quaternions, (self.n_robots, 4), finite=False, copy=True)
         if references is not None:
-            references = _shaped(references, (self.n_robots, 3), "references")
+            references = finite_array("references", references, (self.n_robots, 3), finite=False, copy=True)
         floor = positions * np.array([1.0, 1.0, 0.0])  # the footprint's centre, under the robot
         times = (float(sim_time),)
         self._robots.append(times, translation=positions, quaternion=quaternions)
@@ -335,7 +336,7 @@ class RunRecorder:
         if len(waypoints) != self.n_robots:
             raise ValueError(f"waypoints must hold {self.n_robots} arrays (one per robot), got {len(waypoints)}")
         world = [self.frame.to_world(_polygon(points, f"waypoints[{r}]")) for r, points in enumerate(waypoints)]
-        radii = poi_radii(_shaped(accumulation, (self.n_poi,), "accumulation"), radius_range=self._poi_radius_range)
+        radii = poi_radii(finite_array("accumulation", accumulation, (self.n_poi,), finite=False, copy=True), radius_range=self._poi_radius_range)
         metrics = {name: np.array([float(value)]) for name, value in (metrics or {}).items()}
         buffers = [self._metric(name) for name in metrics]
         times = (int(iteration), float(sim_time))
@@ -444,11 +445,3 @@ def _polygon(points: np.ndarray, name: str) -> np.ndarray:
     if points.ndim != 2 or points.shape[1] != 2 or len(points) < 2:
         raise ValueError(f"{name} must have shape (n, 2) with n >= 2, got {points.shape}")
     return points
-
-
-def _shaped(array: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
-    # a copy: rows are buffered, and callers pass views of MuJoCo's state that the next step overwrites
-    array = np.array(array, dtype=float)
-    if array.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
-    return array

@@ -31,6 +31,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
+from mjtestbed.checks import finite_array
 from mjtestbed.errors import RenderError
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.world import quadrotor
@@ -133,16 +134,6 @@ class SnapshotState:
 
 def _rgba(color: np.ndarray, alpha: float = 1.0) -> np.ndarray:
     return np.append(np.asarray(color, dtype=np.float32) / 255.0, np.float32(alpha)).astype(np.float32)
-
-
-def _array(value, shape: tuple, name: str) -> np.ndarray:
-    """``value`` as finite floats of ``shape`` (None in ``shape``: any length), else ValueError naming it."""
-    array = np.asarray(value, dtype=float)
-    ok = array.ndim == len(shape) and all(s is None or a == s for a, s in zip(array.shape, shape))
-    if not ok or not np.all(np.isfinite(array)):
-        wanted = "(" + ", ".join("k" if s is None else str(s) for s in shape) + ")"
-        raise ValueError(f"{name}: expected finite numbers of shape {wanted}, got shape {array.shape}")
-    return array
 
 
 def _gl_renderer_string() -> str:
@@ -265,15 +256,15 @@ class SnapshotRenderer:
             raise RuntimeError("SnapshotRenderer.render called after close")
         camera_id = self._camera(camera)
         n = self.n_robots
-        waypoints = _array(waypoints, (n, None, 2), "waypoints")
+        waypoints = finite_array("waypoints", waypoints, (n, None, 2))
         if waypoints.shape[1] < 1:
             raise ValueError(f"waypoints: expected at least 1 waypoint per robot, got shape {waypoints.shape}")
-        poi = _array(poi, (None, 2), "poi")
+        poi = finite_array("poi", poi, (None, 2))
         accumulation = np.asarray(accumulation, dtype=float)  # non-finite Z is drawn as 0 (poi_radii)
         if accumulation.shape != (len(poi),):
             raise ValueError(f"accumulation: expected shape ({len(poi)},) like poi, got {accumulation.shape}")
-        positions = _array(robot_positions, (n, 3), "robot_positions")
-        quaternions = _array(robot_quaternions, (n, 4), "robot_quaternions")
+        positions = finite_array("robot_positions", robot_positions, (n, 3))
+        quaternions = finite_array("robot_quaternions", robot_quaternions, (n, 4))
         norms = np.linalg.norm(quaternions, axis=1, keepdims=True)
         if np.any(norms < 1e-9):
             raise ValueError("robot_quaternions: expected non-zero quaternions (w, x, y, z)")

@@ -29,19 +29,23 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class PlannerSettings:
-    """The gains of the waypoint law and of the speed LP (paper units)."""
+    """The gains of the waypoint law and of the speed LP (paper units).
 
-    gain: float = 90.0  # K
-    neighbour_weight: float = 6.0  # W_n
-    sensing_weight: float = 150.0  # W_s
-    dt: float = 0.01  # planner time per iteration
-    dwell: float = 0.009  # tau_dwell
-    quadrature: int = 100
-    rho: float = 0.12  # planning footprint radius
-    consumption_rate: float = 400.0  # c
-    v_min: float = 0.05
-    v_max: float = 0.5
-    poi_threshold: float = 1.0  # a grid point is of interest to robot r where phi_hat_r exceeds this
+    No defaults here: every value comes from the scenario (mjtestbed/scenario.py holds the one
+    default of each, with the paper's values), through `runtime.loop.planner_settings`.
+    """
+
+    gain: float  # K
+    neighbour_weight: float  # W_n
+    sensing_weight: float  # W_s
+    dt: float  # planner time per iteration
+    dwell: float  # tau_dwell
+    quadrature: int  # quadrature grid resolution of the Voronoi integrals
+    rho: float  # planning footprint radius
+    consumption_rate: float  # c
+    v_min: float
+    v_max: float
+    poi_threshold: float  # a grid point is of interest to robot r where phi_hat_r exceeds this
 
 
 @dataclass(frozen=True)
@@ -50,7 +54,6 @@ class PlanStep:
 
     moments: BasisMoments  # of the waypoints before the update
     estimates: np.ndarray  # (N, m) a_hat before the update
-    controls: tuple  # (n_r, 2) u_i^r
     gates: tuple  # (n_r,) I_i^r
     gradient_norms: tuple  # (n_r,) |M_hat e_hat + alpha|
     profiles: tuple  # SpeedProfile of each robot's estimate, or None in the learning phase
@@ -170,7 +173,7 @@ class Planner:
         stacked = np.concatenate(self.paths)
         moments = basis_moments(self.grid, stacked, sensing_weight=s.sensing_weight)
         estimates = self.estimator.estimates.copy()
-        controls, gates, norms, velocities = [], [], [], []
+        gates, norms, velocities = [], [], []
         lp_failures = 0
         profiles, monitored = self._solve_all_speeds(estimates) if shaping else ([None] * self.n_robots, ())
         for r, (path, cells) in enumerate(zip(self.paths, self.robot_slices())):
@@ -190,7 +193,6 @@ class Planner:
                     gate = self.gates[r].update(self.time, profile.margin_gradients[r], u)
             else:
                 gate = np.ones(len(path))  # I = 1, but the learning phase holds the waypoints still
-            controls.append(u)
             gates.append(gate)
             velocities.append(gate[:, None] * u if shaping else np.zeros_like(u))
         velocity = np.concatenate(velocities)  # (W, 2) p_dot
@@ -204,7 +206,6 @@ class Planner:
         return PlanStep(
             moments=moments,
             estimates=estimates,
-            controls=tuple(controls),
             gates=tuple(gates),
             gradient_norms=tuple(norms),
             profiles=tuple(self._profiles) if shaping else (None,) * self.n_robots,

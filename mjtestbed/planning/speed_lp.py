@@ -43,6 +43,8 @@ from typing import Sequence
 import highspy
 import numpy as np
 
+from mjtestbed.checks import finite_array, positive
+
 __all__ = [
     "DEFAULT_HALF_CHORD_FLOOR",
     "SpeedLP",
@@ -107,10 +109,10 @@ def _chord_geometry(starts: np.ndarray, ends: np.ndarray, points: np.ndarray, rh
 
 
 def _check_segments(starts, ends, points, rho) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    starts = _as_finite_array("starts", starts, (None, 2))
-    ends = _as_finite_array("ends", ends, (starts.shape[0], 2))
-    points = _as_finite_array("points", points, (None, 2))
-    return starts, ends, points, _positive("rho", rho)
+    starts = finite_array("starts", starts, (None, 2))
+    ends = finite_array("ends", ends, (starts.shape[0], 2))
+    points = finite_array("points", points, (None, 2))
+    return starts, ends, points, positive("rho", rho)
 
 
 def chord_lengths(starts: np.ndarray, ends: np.ndarray, points: np.ndarray, rho: float) -> np.ndarray:
@@ -173,7 +175,7 @@ def chord_length_gradients(
         the "endpoint inside" branch where an endpoint lies exactly on the circle.
     """
     starts, ends, points, rho = _check_segments(starts, ends, points, rho)
-    floor = _positive("half_chord_floor", half_chord_floor)
+    floor = positive("half_chord_floor", half_chord_floor)
     geo = _chord_geometry(starts, ends, points, rho)
     point, seg = np.nonzero(geo.chord > 0.0)  # elsewhere l = 0 on an open set (or tangent): 0
     d_start = np.zeros(geo.chord.shape + (2,))
@@ -244,32 +246,6 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
-# --------------------------------------------------------------------------------------------------
-# Input checks
-# --------------------------------------------------------------------------------------------------
-def _as_finite_array(name: str, value, shape: tuple) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a numeric array: {exc}") from None
-    if a.ndim != len(shape) or any(want is not None and got != want for got, want in zip(a.shape, shape)):
-        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
-        raise ValueError(f"{name} must have shape {want}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite (no NaN or inf)")
-    return a
-
-
-def _positive(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
-    if not (math.isfinite(v) and v > 0.0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return v
-
-
 @dataclass(frozen=True)
 class _Problem:
     """Validated inputs, flattened: segments of all robots one after another."""
@@ -293,7 +269,7 @@ def _problem(waypoints: Sequence[np.ndarray], poi) -> _Problem:
         raise ValueError("waypoints must hold at least one robot's path")
     arrays = []
     for r, p in enumerate(paths):
-        a = _as_finite_array(f"waypoints[{r}]", p, (None, 2))
+        a = finite_array(f"waypoints[{r}]", p, (None, 2))
         if a.shape[0] < 2:
             raise ValueError(f"waypoints[{r}] needs at least 2 waypoints for a closed path, got {a.shape[0]}")
         arrays.append(a)
@@ -309,7 +285,7 @@ def _problem(waypoints: Sequence[np.ndarray], poi) -> _Problem:
     if not np.all(path_length > 0.0):
         r = int(np.flatnonzero(~(path_length > 0.0))[0])
         raise ValueError(f"waypoints[{r}] is a path of zero length: its period is undefined")
-    poi = _as_finite_array("poi", poi, (None, 2))
+    poi = finite_array("poi", poi, (None, 2))
     return _Problem(starts, ends, sizes, offsets, next_waypoint, poi)
 
 
@@ -367,16 +343,16 @@ class SpeedLP:
             iteration_limit: optional cap on simplex iterations (a real-time guard); a solve that
                 hits it is reported as FAILED.
         """
-        self.rho = _positive("rho", rho)
+        self.rho = positive("rho", rho)
         c = np.asarray(consumption_rate, dtype=float)
         if c.ndim > 1 or not np.all(np.isfinite(c)) or not np.all(c > 0.0):
             raise ValueError(f"consumption_rate must be a positive scalar or (N,) array, got {consumption_rate!r}")
         self.consumption_rate = c
-        self.v_min = _positive("v_min", v_min)
-        self.v_max = _positive("v_max", v_max)
+        self.v_min = positive("v_min", v_min)
+        self.v_max = positive("v_max", v_max)
         if not self.v_min < self.v_max:
             raise ValueError(f"v_min must be below v_max, got v_min={v_min}, v_max={v_max}")
-        self.half_chord_floor = _positive("half_chord_floor", half_chord_floor)
+        self.half_chord_floor = positive("half_chord_floor", half_chord_floor)
         if iteration_limit is not None and (int(iteration_limit) != iteration_limit or iteration_limit < 0):
             raise ValueError(f"iteration_limit must be a non-negative integer or None, got {iteration_limit!r}")
         self.warm_start = bool(warm_start)
@@ -408,7 +384,7 @@ class SpeedLP:
             gradients: also compute dS/dp for every waypoint (the envelope theorem, no extra solve).
         """
         prob = _problem(waypoints, poi)
-        phi = _as_finite_array("phi", phi, (prob.poi.shape[0],))
+        phi = finite_array("phi", phi, (prob.poi.shape[0],))
         return self._solve(prob, phi[None, :], (bool(gradients),))[0]
 
     def solve_fields(
@@ -425,7 +401,7 @@ class SpeedLP:
             gradients: as in :meth:`solve`, for all fields or (K,) one flag per field.
         """
         prob = _problem(waypoints, poi)
-        phis = _as_finite_array("phis", phis, (None, prob.poi.shape[0]))
+        phis = finite_array("phis", phis, (None, prob.poi.shape[0]))
         flags = np.broadcast_to(np.asarray(gradients, dtype=bool), (phis.shape[0],))
         return self._solve(prob, phis, tuple(bool(f) for f in flags))
 

@@ -93,18 +93,24 @@ def true_field(scenario: Scenario) -> SensoryField:
     return SensoryField(basis, parameters_from_active(basis.size, f.active, f.value))
 
 
-def build_planner(scenario: Scenario, basis) -> Planner:
-    p, s, v, a = scenario.planner, scenario.sensor, scenario.speeds, scenario.adaptation
-    settings = PlannerSettings(
+def planner_settings(scenario: Scenario) -> PlannerSettings:
+    """The planner's gains, footprint and speed bounds, all from the scenario."""
+    p, s, v = scenario.planner, scenario.sensor, scenario.speeds
+    return PlannerSettings(
         gain=p.gain, neighbour_weight=p.neighbour_weight, sensing_weight=p.sensing_weight, dt=p.dt, dwell=p.dwell,
         quadrature=p.quadrature, rho=s.rho, consumption_rate=s.consumption_rate, v_min=v.v_min, v_max=v.v_max,
         poi_threshold=p.poi_threshold,
     )
+
+
+def build_planner(scenario: Scenario, basis) -> Planner:
+    a = scenario.adaptation
+    settings = planner_settings(scenario)
     gains = AdaptationGains(
         gamma=a.gamma, adaptation_gain=a.adaptation_gain, consensus=a.consensus, learning_weight=a.learning_weight,
         max_distance=a.max_distance or None,
     )
-    return Planner(settings, basis, initial_paths(scenario), grid_centres(p.poi_grid), adaptation=gains)
+    return Planner(settings, basis, initial_paths(scenario), grid_centres(scenario.planner.poi_grid), adaptation=gains)
 
 
 def versions() -> dict[str, str]:

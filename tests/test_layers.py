@@ -1,0 +1,133 @@
+"""The house's import rules (DESIGN.md section 2): imports run one way, and there is no cycle.
+
+Every import of every module of mjtestbed/ and controllers/ is read with `ast` (module-level and the
+lazy ones inside functions alike: a lazy import is still a dependency), without importing anything.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import graphlib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("mjtestbed", "controllers")
+
+# Lowest first: a module may import its own layer and those below it, never one above.
+LAYERS = (
+    ("mjtestbed.errors",),
+    ("controllers",),
+    ("mjtestbed.checks", "mjtestbed.scenario", "mjtestbed.rundir"),
+    ("mjtestbed.planning",),
+    ("mjtestbed.flight",),
+    ("mjtestbed.output",),
+    ("mjtestbed.runtime",),
+    ("mjtestbed.study", "mjtestbed.bench"),
+    ("mjtestbed.cli", "mjtestbed"),  # the command and the front door
+)
+# Third-party packages a layer must not import (planning/ is the paper's math alone).
+FORBIDDEN_THIRD_PARTY = {
+    "mjtestbed.planning": ("mujoco", "dm_control", "casadi", "rerun", "matplotlib"),
+    "controllers": ("mujoco", "dm_control", "rerun", "matplotlib"),
+    "mjtestbed.errors": ("numpy", "mujoco", "casadi", "numba"),
+}
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _modules() -> dict[str, Path]:
+    return {_module_name(p): p for package in PACKAGES for p in (ROOT / package).rglob("*.py")}
+
+
+def _imports(name: str, path: Path) -> set[str]:
+    """Every module `name` imports (absolute names; `from a import b` counts b when b is a module)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join(up + ([base] if base else []))
+            found.add(base)
+            found.update(f"{base}.{alias.name}" for alias in node.names)
+    return found
+
+
+MODULES = _modules()
+PROJECT_IMPORTS = {
+    name: {m for m in _imports(name, path) if m in MODULES and m != name} for name, path in MODULES.items()
+}
+
+
+def _layer(name: str) -> int:
+    best, rank = -1, None
+    for i, layer in enumerate(LAYERS):
+        for prefix in layer:
+            if (name == prefix or name.startswith(prefix + ".")) and len(prefix) > best:
+                best, rank = len(prefix), i
+    assert rank is not None, f"{name} is in no layer: add it to LAYERS"
+    return rank
+
+
+def test_every_module_has_a_layer():
+    for name in MODULES:
+        _layer(name)
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+def test_imports_run_downward(name):
+    upward = sorted(m for m in PROJECT_IMPORTS[name]
+                    if _layer(m) > _layer(name) and not name.startswith(m + "."))  # a package's own __init__
+    assert not upward, f"{name} (layer {_layer(name)}) imports {upward} from higher layers"
+
+
+@pytest.mark.parametrize("prefix", sorted(FORBIDDEN_THIRD_PARTY))
+def test_third_party_kept_out(prefix):
+    for name, path in MODULES.items():
+        if name == prefix or name.startswith(prefix + "."):
+            bad = sorted(m for m in _imports(name, path) if m.split(".")[0] in FORBIDDEN_THIRD_PARTY[prefix])
+            assert not bad, f"{name} imports {bad}"
+
+
+def test_no_import_cycle():
+    # a package imports its own submodules through __init__; the edge parent -> child is not a cycle's
+    graph = {name: {m for m in deps if not m.startswith(name + ".")} for name, deps in PROJECT_IMPORTS.items()}
+    try:
+        graphlib.TopologicalSorter(graph).prepare()
+    except graphlib.CycleError as error:
+        pytest.fail(f"import cycle: {' -> '.join(error.args[1])}")
+
+
+def test_the_checker_sees_a_cycle_and_an_upward_import(tmp_path):
+    """The rules above can fail: a two-module cycle and a planning -> flight import are caught."""
+    graph = {"a": {"b"}, "b": {"a"}}
+    with pytest.raises(graphlib.CycleError):
+        graphlib.TopologicalSorter(graph).prepare()
+    assert _layer("mjtestbed.flight.physics") > _layer("mjtestbed.planning.planner")
+    source = tmp_path / "x.py"
+    source.write_text("from mjtestbed.flight import physics\nimport controllers.nmpc as n\n")
+    assert {"mjtestbed.flight", "mjtestbed.flight.physics", "controllers.nmpc"} <= _imports("mjtestbed.planning.x", source)
+
+
+def test_planner_settings_come_from_the_scenario_only():
+    """PlannerSettings has no defaults of its own: every value is the scenario's (one default each)."""
+    from mjtestbed import scenario as scenarios
+    from mjtestbed.planning.planner import PlannerSettings
+    from mjtestbed.runtime.loop import planner_settings
+
+    assert all(f.default is dataclasses.MISSING for f in dataclasses.fields(PlannerSettings))
+    scenario = scenarios.load(scenarios.default_path(), overrides=[
+        "sensor.consumption_rate=777", "planner.gain=12", "speeds.v_max=0.4", "sensor.rho=0.1"])
+    settings = planner_settings(scenario)
+    assert (settings.consumption_rate, settings.gain, settings.v_max, settings.rho) == (777.0, 12.0, 0.4, 0.1)
