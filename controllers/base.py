@@ -9,9 +9,10 @@ Every controller in this folder satisfies `FlightController`. The loop drives it
   the NMPC's inner body-rate loop. Called after `update` within the same step.
 
 `compute(state, reference)` is `update` followed by `actuate`, for a loop that runs everything at
-one rate. A controller class may also offer `actuate_many(controllers, states)`: the `actuate` of
-several of its instances at once on a `FleetState` (the NMPC batches its rate loops so); the
-physics fleet uses it at the physics rate when all its controllers are of that class.
+one rate. Every controller class also has `actuate_many(controllers, states)`: the `actuate` of
+several of its instances at once on a `FleetState` (the NMPC batches its rate loops so; the SE(3)
+controller calls each one's `actuate`); the physics fleet calls it at the physics rate when all its
+controllers are of that class.
 
 Units are SI and world metres throughout (DESIGN.md section 1: only `mjtestbed/world` and
 `controllers/` see metres); quaternions are MuJoCo's (w, x, y, z), body -> world.
@@ -21,11 +22,11 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from controllers.state import RobotState
+from controllers.state import FleetState, RobotState
 
 __all__ = [
     "ControllerStats",
@@ -262,3 +263,7 @@ class FlightController(Protocol):
 
     def compute(self, state: RobotState, reference: TrackingReference) -> np.ndarray:
         """`update` then `actuate`: rotor thrust commands (4,) N."""
+
+    @staticmethod
+    def actuate_many(controllers: Sequence["FlightController"], states: FleetState) -> np.ndarray:
+        """`actuate` of several instances of this class, robot i's state being states.robot(i): (n, 4) N."""

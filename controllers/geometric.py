@@ -18,6 +18,7 @@ total thrust so that saturation tilts less instead of flipping.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +32,7 @@ from controllers.base import (
 )
 from controllers.inner import BodyRateLoop
 from controllers.mixer import Mixer
-from controllers.state import RobotState, quat_to_rotation
+from controllers.state import FleetState, RobotState, quat_to_rotation
 
 __all__ = ["SE3Config", "SE3Controller"]
 
@@ -137,6 +138,11 @@ class SE3Controller:
     def compute(self, state: RobotState, reference: TrackingReference) -> np.ndarray:
         self.update(state, reference)
         return self.actuate(state)
+
+    @staticmethod
+    def actuate_many(controllers: Sequence["SE3Controller"], states: FleetState) -> np.ndarray:
+        """Each controller's `actuate` on its robot's state, stacked (n, 4) N (not batched yet)."""
+        return np.stack([c.actuate(states.robot(i)) for i, c in enumerate(controllers)])
 
     def wrench(self, state: RobotState, position: np.ndarray, velocity: np.ndarray,
                acceleration: np.ndarray, yaw: float) -> np.ndarray:

@@ -13,3 +13,29 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"
+
+# The front door, imported on first use (PEP 562) so that `import mjtestbed` and the CLI's start-up
+# stay light: name -> the module that defines it.
+_EXPORTS = {
+    "load_scenario": "mjtestbed.scenario",
+    "Scenario": "mjtestbed.scenario",
+    "run_scenario": "mjtestbed.runtime.assembly",
+    "render_run": "mjtestbed.output.redraw",
+    "run_study": "mjtestbed.study",
+    "MjtestbedError": "mjtestbed.errors",
+    "InputError": "mjtestbed.errors",
+    "ScenarioError": "mjtestbed.errors",
+}
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'mjtestbed' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

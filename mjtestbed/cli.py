@@ -85,7 +85,7 @@ def _cmd_run(args) -> int:
     out = args.out or Path("runs") / f"{scenario.name}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     check_new_run_dir(out)
 
-    from mjtestbed.runtime.runner import run_scenario
+    from mjtestbed.runtime.assembly import run_scenario
 
     summary = run_scenario(scenario, out, progress=not args.quiet, render=not args.no_render)
     status = summary["status"]
@@ -105,7 +105,7 @@ def _cmd_scenarios(args) -> int:
 
 
 def _cmd_render(args) -> int:
-    from mjtestbed.runtime.runner import render_run
+    from mjtestbed.output.redraw import render_run
 
     render_run(args.run_dir, iterations=args.iterations)
     return EXIT_OK

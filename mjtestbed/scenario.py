@@ -273,8 +273,30 @@ class Scenario:
         ratio = self.loop.control_hz / self.loop.outer_hz
         _check(_is_integer(ratio) and ratio >= 1, "loop.control_hz", f"must be an integer multiple of loop.outer_hz = {self.loop.outer_hz}", self.loop.control_hz)
         if self.mode == "physics":
-            steps = 1.0 / (self.world.physics_dt * self.loop.control_hz)
-            _check(_is_integer(steps) and steps >= 1, "world.physics_dt", f"must divide the control period 1/loop.control_hz = {1 / self.loop.control_hz}", self.world.physics_dt)
+            steps = self.control_dt / self.world.physics_dt
+            _check(_is_integer(steps) and steps >= 1, "world.physics_dt", f"must divide the control period 1/loop.control_hz = {self.control_dt}", self.world.physics_dt)
+
+    # The run's rates, derived here once (validate checked that they divide): the fleet, the loop and
+    # the controllers' configs all read them from these.
+    @property
+    def control_dt(self) -> float:
+        """The control period, s (1 / loop.control_hz)."""
+        return 1.0 / self.loop.control_hz
+
+    @property
+    def outer_dt(self) -> float:
+        """The flight time of one outer-loop iteration, s (1 / loop.outer_hz)."""
+        return 1.0 / self.loop.outer_hz
+
+    @property
+    def control_steps_per_iteration(self) -> int:
+        """Control periods per outer-loop iteration."""
+        return int(round(self.loop.control_hz / self.loop.outer_hz))
+
+    @property
+    def physics_steps_per_control(self) -> int:
+        """MuJoCo steps per control period (physics mode)."""
+        return int(round(self.control_dt / self.world.physics_dt))
 
     def replace(self, **changes) -> "Scenario":
         scenario = dataclasses.replace(self, **changes)
@@ -355,6 +377,12 @@ def load(path: str | Path, *, overrides: Sequence[str] = ()) -> Scenario:
     for override in overrides:
         apply_override(table, override)
     return from_dict(table)
+
+
+def load_scenario(name: str | Path | None = None, *, overrides: Sequence[str] = ()) -> Scenario:
+    """A shipped scenario by name (``"paper"``, ``"four_robots"``) or a scenario file by path (None: the
+    paper's), with ``section.key=value`` overrides applied and validated like the file."""
+    return load(resolve_path(None if name is None else str(name)), overrides=overrides)
 
 
 def apply_override(table: dict, override: str) -> None:

@@ -13,7 +13,7 @@ import mjtestbed  # noqa: E402,F401  (first, so its thread settings precede nump
 def kinematic_paper_run(tmp_path_factory):
     """scenarios/paper.toml in kinematic mode, run once for every test that reads it: (run dir, summary)."""
     from mjtestbed import scenario as scenarios
-    from mjtestbed.runtime.runner import run_scenario
+    from mjtestbed.runtime.assembly import run_scenario
 
     out = tmp_path_factory.mktemp("kinematic") / "run"
     scenario = scenarios.load(scenarios.default_path(), overrides=["mode=kinematic"])
@@ -24,7 +24,7 @@ def kinematic_paper_run(tmp_path_factory):
 def physics_paper_run(tmp_path_factory):
     """The default run: scenarios/paper.toml in physics mode, with its recording: (run dir, summary)."""
     from mjtestbed import scenario as scenarios
-    from mjtestbed.runtime.runner import run_scenario
+    from mjtestbed.runtime.assembly import run_scenario
 
     out = tmp_path_factory.mktemp("physics") / "run"
     scenario = scenarios.load(scenarios.default_path())

@@ -204,3 +204,23 @@ def test_batched_nmpc_actuate_matches_each_robots_own(params):
         np.testing.assert_allclose(batched[r], controller.actuate(corrupted.robot(r)), atol=1e-15)
     assert np.isfinite(batched).all()
     assert [c.stats.non_finite_commands for c in fleets[0]] == [0, 1, 0]
+
+
+@pytest.mark.parametrize("kind", sorted(controllers.CONTROLLERS))
+def test_every_controllers_actuate_many_matches_each_robots_own(kind, params):
+    """Every plug-in's actuate_many (what the physics fleet calls) = each instance's own actuate."""
+    arena = Arena(2, initial_positions=[[0.5, 0.5, 1.0], [1.5, 0.5, 1.0]])
+    states = arena.fleet_state()
+    fleets = []
+    for _ in range(2):  # two identical fleets, one flown batched, one robot by robot
+        fleet = [controllers.make(kind, params) for _ in range(2)]
+        for r, controller in enumerate(fleet):
+            controller.reset(states.robot(r))
+            controller.update(states.robot(r), TrackingReference.hover(states.position[r] + [0.05, -0.03, 0.02],
+                                                                       controller.reference_times))
+        fleets.append(fleet)
+    batched = type(fleets[0][0]).actuate_many(fleets[0], states)
+    assert batched.shape == (2, 4)
+    single = np.stack([c.actuate(states.robot(r)) for r, c in enumerate(fleets[1])])
+    np.testing.assert_allclose(batched, single, atol=1e-15)
+    assert not np.allclose(batched, params.hover_thrust)  # asked to move: not merely hovering

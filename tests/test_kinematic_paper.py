@@ -8,7 +8,7 @@ from paper_claims import check_learning, check_shaping
 
 from mjtestbed import scenario as scenarios
 from mjtestbed.rundir import read_metrics
-from mjtestbed.runtime.runner import run_scenario
+from mjtestbed.runtime.assembly import run_scenario
 
 
 @pytest.mark.slow

@@ -131,3 +131,20 @@ def test_planner_settings_come_from_the_scenario_only():
         "sensor.consumption_rate=777", "planner.gain=12", "speeds.v_max=0.4", "sensor.rho=0.1"])
     settings = planner_settings(scenario)
     assert (settings.consumption_rate, settings.gain, settings.v_max, settings.rho) == (777.0, 12.0, 0.4, 0.1)
+
+
+def test_front_door_exports_resolve_and_import_nothing_heavy():
+    """`import mjtestbed` pulls in neither numpy nor MuJoCo; each exported name resolves to its object."""
+    import subprocess
+    import sys
+
+    code = ("import sys, mjtestbed; heavy = [m for m in ('numpy', 'mujoco', 'numba', 'casadi') if m in sys.modules];"
+            "print(heavy); s = mjtestbed.load_scenario('paper', overrides=['mode=kinematic']); print(s.mode)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    assert out.split("\n")[:2] == ["[]", "kinematic"]
+    import mjtestbed
+
+    for name in mjtestbed.__all__:
+        assert getattr(mjtestbed, name) is not None
+    with pytest.raises(AttributeError):
+        mjtestbed.no_such_thing  # noqa: B018

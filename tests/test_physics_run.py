@@ -19,7 +19,7 @@ from paper_claims import check_learning, check_shaping
 from mjtestbed import scenario as scenarios
 from mjtestbed.output.recording_read import read_recording
 from mjtestbed.rundir import METRIC_NAMES, read_metrics
-from mjtestbed.runtime.runner import run_scenario
+from mjtestbed.runtime.assembly import run_scenario
 
 SHORT = ["loop.learning_laps=0.2", "loop.shaping_iterations=8", "loop.settle_periods=0",
          "render.snapshot_iterations=[0]"]

@@ -13,7 +13,7 @@ def test_monitored_truth_equals_a_separate_lp_on_the_true_points_of_interest():
     field = true_field(scenario)
     planner = build_planner(scenario, field.basis)
     planner.estimator.estimates[:] = field.a * np.linspace(0.8, 1.2, field.basis.size)  # not the truth
-    slot = planner.monitor(field.a)
+    slot = planner.add_monitored_field(field.a)
     candidates = grid_centres(scenario.planner.poi_grid)
     poi, phi = points_of_interest(candidates, field(candidates))
     reference_lp = planner.new_speed_lp()
@@ -28,6 +28,6 @@ def test_monitored_truth_equals_a_separate_lp_on_the_true_points_of_interest():
         assert all(np.isnan(g).all() for g in truth.margin_gradients)  # not asked for
         for r, profile in enumerate(step.profiles):  # the robots' fields do carry their gradients
             assert np.all(np.isfinite(profile.margin_gradients[r]))
-            separate = planner.new_speed_lp().solve(paths, planner.poi_candidates, planner.interest(step.estimates[r]))
+            separate = planner.new_speed_lp().solve(paths, planner.poi_candidates, planner.phi_of_interest(step.estimates[r]))
             assert profile.margin == pytest.approx(separate.margin, abs=1e-9)
     assert not planner.step(positions, shaping=False).monitored  # no LP while learning

@@ -10,7 +10,7 @@ import time
 def bench_kinematic() -> dict:
     """Wall time of the whole kinematic paper run (no recording, no pictures)."""
     from mjtestbed import scenario as scenarios
-    from mjtestbed.runtime.runner import run_scenario
+    from mjtestbed.runtime.assembly import run_scenario
 
     scenario = scenarios.load(scenarios.default_path(), overrides=["mode=kinematic"])
     with tempfile.TemporaryDirectory() as tmp:
@@ -28,7 +28,7 @@ SHORT_RUN = ["loop.shaping_iterations=150", "loop.settle_periods=0", "render.sna
 def _physics_run(overrides: list[str]) -> dict:
     """Real-time factor of a physics run of the paper scenario, with recording, and its wall-time split."""
     from mjtestbed import scenario as scenarios
-    from mjtestbed.runtime.runner import run_scenario
+    from mjtestbed.runtime.assembly import run_scenario
 
     scenario = scenarios.load(scenarios.default_path(), overrides=overrides)
     with tempfile.TemporaryDirectory() as tmp:

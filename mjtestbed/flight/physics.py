@@ -16,7 +16,6 @@ from typing import Callable
 import numpy as np
 
 import controllers
-from controllers.base import check_rates
 from controllers.state import FleetState
 from mjtestbed.errors import FlightFault
 from mjtestbed.flight.fleet import FollowerFleet, reference_from_path
@@ -30,17 +29,17 @@ log = logging.getLogger(__name__)
 def controller_config(scenario: Scenario) -> dict:
     """The controller's options with the scenario's rates filled in."""
     options = dict(scenario.controller.options)
-    options["control_dt"] = 1.0 / scenario.loop.control_hz
+    options["control_dt"] = scenario.control_dt
     options["physics_dt"] = scenario.world.physics_dt
     return options
 
 
-def _fleet_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
-    """One physics step's rotor commands (N, 4) from the fleet's state: one batched call when every
-    controller is of one class that has `actuate_many` (NMPCController), else each one's `actuate`."""
+def batched_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
+    """One physics step's rotor commands (N, 4) from the fleet's state: one `actuate_many` call when
+    every controller is of one class (the NMPC batches its rate loops), else each one's `actuate`."""
     kinds = {type(controller) for controller in fleet}
-    batched = getattr(kinds.pop(), "actuate_many", None) if len(kinds) == 1 else None
-    if batched is not None:
+    if len(kinds) == 1:
+        batched = kinds.pop().actuate_many
         return lambda states: batched(fleet, states)
     return lambda states: np.stack([c.actuate(states.robot(r)) for r, c in enumerate(fleet)])
 
@@ -59,8 +58,8 @@ class PhysicsFleet(FollowerFleet):
                            rng=np.random.default_rng(scenario.seed), arena_size=2 * frame.scale)
         self.controllers = [controllers.make(scenario.controller.kind, self.arena.params, controller_config(scenario))
                             for _ in paths]
-        self.steps_per_control = check_rates(1.0 / scenario.loop.control_hz, world.physics_dt, owner="loop")
-        self._actuate = _fleet_actuate(self.controllers)
+        self.steps_per_control = scenario.physics_steps_per_control
+        self._actuate = batched_actuate(self.controllers)
         self._timing = {"flight.controller_update": 0.0, "flight.inner_loop": 0.0, "flight.physics": 0.0}
         self.arena.reset()
         states = self.arena.fleet_state()

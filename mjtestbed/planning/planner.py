@@ -58,7 +58,7 @@ class PlanStep:
     gradient_norms: tuple  # (n_r,) |M_hat e_hat + alpha|
     profiles: tuple  # SpeedProfile of each robot's estimate, or None in the learning phase
     lp_failures: int  # LPs that did not solve this iteration (their previous profile was reused)
-    # SpeedProfile of each monitored field (Planner.monitor) over the same paths, without margin
+    # SpeedProfile of each monitored field (Planner.add_monitored_field) over the same paths, without margin
     # gradients; empty in the learning phase
     monitored: tuple = ()
 
@@ -125,7 +125,7 @@ class Planner:
             self.estimator.observe(self.basis(positions), phi_measured, dt,
                                    weight=self.estimator.gains.learning_weight)
 
-    def interest(self, a: np.ndarray) -> np.ndarray:
+    def phi_of_interest(self, a: np.ndarray) -> np.ndarray:
         """phi = K^T a on the candidate grid (k,), zeroed where it does not exceed the threshold.
 
         The speed LP leaves points with phi <= 0 unconstrained, so every candidate can always be
@@ -140,12 +140,12 @@ class Planner:
         For monitoring (e.g. the estimated margin while the learning phase holds the paths): it has
         its own LP, so it leaves the warm starts of the robots' LPs in `step` alone.
         """
-        phi = self.interest(self.estimator.estimates[robot])
+        phi = self.phi_of_interest(self.estimator.estimates[robot])
         if not np.any(phi > 0):
             return None
         return self._monitor_lp.solve(self.paths, self.poi_candidates, phi, gradients=gradients)
 
-    def monitor(self, a: np.ndarray) -> int:
+    def add_monitored_field(self, a: np.ndarray) -> int:
         """Also solve the speed LP of the field K^T a (m,) at every shaping step, over the same paths
         and candidate points, in the same build as the robots' LPs; its profile (no gradients) comes
         back in PlanStep.monitored[index]. For the testbed's view of the truth: the robots never see it.
@@ -160,7 +160,7 @@ class Planner:
     def _solve_all_speeds(self, estimates: np.ndarray) -> tuple[list[SpeedProfile | None], tuple]:
         """Every robot's speed LP on its own estimate (N, m), and every monitored field's, in one build:
         (robot profiles, None where a robot knows no point of interest; monitored profiles)."""
-        phis = np.vstack([np.stack([self.interest(a) for a in estimates]), self._monitored])
+        phis = np.vstack([np.stack([self.phi_of_interest(a) for a in estimates]), self._monitored])
         gradients = np.arange(len(phis)) < self.n_robots  # field r warm-starts from robot r's basis
         profiles = self._lp.solve_fields(self.paths, self.poi_candidates, phis, gradients=gradients)
         n = self.n_robots

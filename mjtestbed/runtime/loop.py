@@ -163,8 +163,7 @@ class Run:
     # -- one iteration -------------------------------------------------------------------------------
     def _fly(self, duration: float, *, learning: bool) -> float:
         """Fly ``duration`` seconds in control substeps; returns the RMS tracking error in metres."""
-        loop = self.scenario.loop
-        substeps = int(round(loop.control_hz / loop.outer_hz))
+        substeps = self.scenario.control_steps_per_iteration
         dt = duration / substeps
         squared = []
         watch = self.stopwatch
@@ -199,7 +198,7 @@ class Run:
             speeds = [self.scenario.speeds.learning if s is None else s for s in speeds]
             self.fleet.set_paths(self.planner.paths, speeds)
         start_time = self.sim_time
-        tracking = self._fly(1.0 / self.scenario.loop.outer_hz, learning=not shaping)
+        tracking = self._fly(self.scenario.outer_dt, learning=not shaping)
         with self.stopwatch("metrics"):
             metrics = self.metrics.row(step, accumulation=self.accumulation.values, tracking_error=tracking)
         with self.stopwatch("logging"):
@@ -285,7 +284,7 @@ class Run:
             if settle_until is None:
                 converged = metrics["mean_waypoint_error"] <= loop.convergence_tol * max(first_error, 1e-12)
                 if (converged and iteration > last_snapshot) or iteration >= budget:
-                    slowest = float(self.metrics.true_profile.periods.max())  # set by this iteration's metrics
+                    slowest = float(self.metrics.true_periods.max())  # of this iteration's row
                     settle = min(loop.settle_periods * slowest, loop.max_settle_iterations / loop.outer_hz)
                     settle_until = self.sim_time + settle
                     settle_total = iteration + int(round(settle * loop.outer_hz))  # for the progress bar
@@ -307,7 +306,7 @@ class Run:
             "iterations": dict(self.iterations),
             "final": {name: self.last_metrics.get(name) for name in METRIC_NAMES},
             # the path periods T_r (s) of the true speed LP at the last iteration
-            "periods": None if self.metrics.true_profile is None else self.metrics.true_profile.periods.tolist(),
+            "periods": None if self.metrics.true_periods is None else self.metrics.true_periods.tolist(),
             "fleet": self.fleet.report(),
             # wall seconds per part; the fleet splits "flight" into its own parts where it can
             "timing": {**self.stopwatch.totals, **self.fleet.timing()},

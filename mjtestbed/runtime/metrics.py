@@ -54,9 +54,14 @@ class MetricsTracker:
         self.poi, self.phi = np.asarray(poi, dtype=float), np.asarray(phi, dtype=float)
         self._true_lp = planner.new_speed_lp()  # the same LP as the robots', on the true phi
         # while the paths are shaped, the planner solves the true LP in the same build as the robots'
-        self._monitor_slot = planner.monitor(self.truth)
+        self._monitor_slot = planner.add_monitored_field(self.truth)
         self._gain_inverse = 1.0 / np.asarray(planner.estimator.gains.adaptation_gain, dtype=float)
-        self.true_profile = None
+        self.true_profile = None  # the true LP's whole answer at the latest row
+
+    @property
+    def true_periods(self) -> np.ndarray | None:
+        """The path periods T_r (s) of the true speed LP at the latest row (None before the first)."""
+        return None if self.true_profile is None else self.true_profile.periods
 
     def true_margin(self, paths: Sequence[np.ndarray]) -> float:
         """The stability margin S under the true phi for the given paths; the LP's whole answer is

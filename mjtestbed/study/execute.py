@@ -70,7 +70,7 @@ def run_case(toml: str, run_dir: str) -> str | None:
     """Fly one case (a resolved scenario's TOML) into ``run_dir``; returns the error, None when completed."""
     try:
         from mjtestbed import scenario as scenarios
-        from mjtestbed.runtime.runner import run_scenario
+        from mjtestbed.runtime.assembly import run_scenario
 
         summary = run_scenario(scenarios.from_dict(tomllib.loads(toml)), run_dir, progress=False, render=False,
                                record=False)
