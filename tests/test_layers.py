@@ -47,11 +47,25 @@ def _modules() -> dict[str, Path]:
     return {_module_name(p): p for package in PACKAGES for p in (ROOT / package).rglob("*.py")}
 
 
-def _imports(name: str, path: Path) -> set[str]:
-    """Every module `name` imports (absolute names; `from a import b` counts b when b is a module)."""
+def _type_checking_only(tree: ast.AST) -> set[int]:
+    """ids of the import nodes under `if TYPE_CHECKING:` (annotations only: never executed)."""
+    skipped = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and getattr(node.test, "id", getattr(node.test, "attr", None)) == "TYPE_CHECKING":
+            skipped.update(id(child) for stmt in node.body for child in ast.walk(stmt))
+    return skipped
+
+
+def _imports(name: str, path: Path, *, runtime_only: bool = False) -> set[str]:
+    """Every module `name` imports (absolute names; `from a import b` counts b when b is a module);
+    ``runtime_only`` leaves out the imports under `if TYPE_CHECKING:`."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    tree = ast.parse(path.read_text())
+    skipped = _type_checking_only(tree) if runtime_only else set()
+    for node in ast.walk(tree):
+        if id(node) in skipped:
+            continue
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -67,6 +81,10 @@ def _imports(name: str, path: Path) -> set[str]:
 MODULES = _modules()
 PROJECT_IMPORTS = {
     name: {m for m in _imports(name, path) if m in MODULES and m != name} for name, path in MODULES.items()
+}
+RUNTIME_IMPORTS = {
+    name: {m for m in _imports(name, path, runtime_only=True) if m in MODULES and m != name}
+    for name, path in MODULES.items()
 }
 
 
@@ -101,8 +119,9 @@ def test_third_party_kept_out(prefix):
 
 
 def test_no_import_cycle():
-    # a package imports its own submodules through __init__; the edge parent -> child is not a cycle's
-    graph = {name: {m for m in deps if not m.startswith(name + ".")} for name, deps in PROJECT_IMPORTS.items()}
+    # a package imports its own submodules through __init__; the edge parent -> child is not a cycle's.
+    # Imports for annotations only (under TYPE_CHECKING) never run, so they close no cycle.
+    graph = {name: {m for m in deps if not m.startswith(name + ".")} for name, deps in RUNTIME_IMPORTS.items()}
     try:
         graphlib.TopologicalSorter(graph).prepare()
     except graphlib.CycleError as error:

@@ -10,27 +10,26 @@ from pathlib import Path
 
 from mjtestbed.flight.fleet import KinematicFleet
 from mjtestbed.rundir import METRIC_NAMES
-from mjtestbed.runtime.loop import Progress, Run
+from mjtestbed.runtime.hooks import ControlStep, IterationEnd, RunHooks, Snapshot
+from mjtestbed.runtime.loop import Run
 from mjtestbed.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
 
-class _ProgressBar:
-    """A tqdm bar per phase showing iteration, sim time and real-time factor."""
+class ProgressBar(RunHooks):
+    """A tqdm bar per phase showing iteration, sim time, real-time factor and the margin."""
 
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
+    def __init__(self):
         self._bar = None
         self._phase = None
 
-    def __call__(self, progress: Progress) -> None:
-        if not self.enabled:
-            return
+    def after_iteration(self, run: Run, end: IterationEnd) -> None:
         from tqdm import tqdm
 
+        progress = end.progress
         if progress.phase != self._phase:
-            self.close()
+            self.close(run)
             self._phase = progress.phase
             # disable=None: no bar when stderr is not a terminal (CI logs, pipes)
             self._bar = tqdm(total=progress.total_iterations or None, desc=progress.phase.value, unit="it",
@@ -41,10 +40,70 @@ class _ProgressBar:
                                   refresh=False)
         self._bar.refresh()
 
-    def close(self) -> None:
+    def close(self, run: Run | None = None) -> None:
         if self._bar is not None:
             self._bar.close()
             self._bar = None
+
+
+class Recording(RunHooks):
+    """The run's rerun recording (recording.rrd): robots every control period, the plan every iteration."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.recorder = None
+
+    def before_run(self, run: Run) -> None:
+        from mjtestbed.output.recording import RunRecorder
+
+        scenario = run.scenario
+        self.recorder = RunRecorder(self.path, n_robots=scenario.robots.count, frame=run.frame, poi=run.poi,
+                                    footprint_radius=scenario.sensor.consume_radius, metric_names=METRIC_NAMES)
+
+    def after_control_step(self, run: Run, step: ControlStep) -> None:
+        self.recorder.log_robots(step.time, positions=step.positions, quaternions=step.quaternions,
+                                 references=step.references)
+
+    def after_iteration(self, run: Run, end: IterationEnd) -> None:
+        self.recorder.log_plan(end.iteration, end.start_time, waypoints=list(end.waypoints),
+                               accumulation=end.accumulation, metrics=end.metrics)
+
+    def close(self, run: Run) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+
+
+class LiveSnapshots(RunHooks):
+    """Renders the Fig. 12 snapshots while the run goes, with one renderer kept open for the run."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.renderer = None
+        self.error: str | None = None
+
+    def at_snapshot(self, run: Run, snapshot: Snapshot) -> str | None:
+        """Render and write one snapshot; returns a warning the first time rendering is impossible."""
+        from mjtestbed.errors import RenderError
+        from mjtestbed.output.render import SnapshotRenderer, SnapshotState, write_state_snapshots
+
+        if self.error:
+            return None
+        try:
+            if self.renderer is None:
+                self.renderer = SnapshotRenderer.for_scenario(run.scenario)
+            state = SnapshotState(waypoints=snapshot.waypoints, poi=snapshot.poi, accumulation=snapshot.accumulation,
+                                  robot_positions=snapshot.robot_positions, robot_quaternions=snapshot.robot_quaternions)
+            write_state_snapshots(self.renderer, self.out, snapshot.iteration, state)
+        except RenderError as error:  # no GL here: say so once, keep flying
+            self.error = f"snapshots not rendered: {error}"
+            log.warning(self.error)
+            return self.error
+        return None
+
+    def close(self, run: Run) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
 
 
 def fleet_factory(scenario: Scenario):
@@ -58,61 +117,22 @@ def fleet_factory(scenario: Scenario):
 
 def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool = True, render: bool = True,
                  record: bool = True) -> dict:
-    """Run ``scenario`` into the new run directory ``out``; returns summary.json's content."""
-    from mjtestbed.output.recording import RunRecorder
+    """Run ``scenario`` into the new run directory ``out``; returns summary.json's content.
 
+    The run is the loop (runtime/loop.py) with these hooks: the progress bar, the rerun recording and
+    the live Fig. 12 snapshots, each switched off by its flag; Figs. 4-11 are drawn at the end.
+    """
     out = Path(out)
-    bar = _ProgressBar(progress)
-
-    def recorder(run: Run) -> RunRecorder:
-        return RunRecorder(out / "recording.rrd", n_robots=scenario.robots.count, frame=run.frame, poi=run.poi,
-                           footprint_radius=scenario.sensor.consume_radius, metric_names=METRIC_NAMES)
-
-    snapshots = _LiveSnapshots(scenario, out) if render else None
-    run = Run(scenario, out, fleet_factory=fleet_factory(scenario), on_progress=bar,
-              recorder_factory=recorder if record else None, on_snapshot=snapshots)
-    try:
-        summary = run.execute()
-    finally:
-        bar.close()
-        if snapshots is not None:
-            snapshots.close()
+    hooks: list[RunHooks] = []
+    if progress:
+        hooks.append(ProgressBar())
+    if record:
+        hooks.append(Recording(out / "recording.rrd"))
+    if render:
+        hooks.append(LiveSnapshots(out))
+    summary = Run(scenario, out, fleet_factory=fleet_factory(scenario), hooks=hooks).execute()
     if render and summary["status"] != "failed":
         from mjtestbed.output.figures import plot_figures
 
         plot_figures(out)  # the snapshots were rendered live, as the run reached them
     return summary
-
-
-class _LiveSnapshots:
-    """Renders the Fig. 12 snapshots while the run goes, with one renderer kept open for the run."""
-
-    def __init__(self, scenario: Scenario, out: Path):
-        self.scenario, self.out = scenario, out
-        self.renderer = None
-        self.error: str | None = None
-
-    def __call__(self, iteration: int, **state) -> str | None:
-        """Render and write one snapshot; returns a warning the first time rendering is impossible."""
-        from mjtestbed.output.render import (
-            RenderError,
-            SnapshotRenderer,
-            SnapshotState,
-            write_state_snapshots,
-        )
-
-        if self.error:
-            return None
-        try:
-            if self.renderer is None:
-                self.renderer = SnapshotRenderer.for_scenario(self.scenario)
-            write_state_snapshots(self.renderer, self.out, iteration, SnapshotState(**state))
-        except RenderError as error:  # no GL here: say so once, keep flying
-            self.error = f"snapshots not rendered: {error}"
-            log.warning(self.error)
-            return self.error
-        return None
-
-    def close(self) -> None:
-        if self.renderer is not None:
-            self.renderer.close()

@@ -9,14 +9,14 @@ metrics are written. ``KinematicFleet`` is the paper's simulation: points moving
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import enum
 import logging
 import math
 import platform
 import time as wallclock
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -36,16 +36,11 @@ from mjtestbed.planning.paths import zigzag_paths
 from mjtestbed.planning.planner import Planner, PlannerSettings
 from mjtestbed.rundir import METRIC_NAMES, RunDirectory
 from mjtestbed.runtime.clock import DeferredInterrupt, Stopwatch
+from mjtestbed.runtime.hooks import ControlStep, IterationEnd, Phase, Progress, RunHooks, Snapshot
 from mjtestbed.runtime.metrics import MetricsTracker
 from mjtestbed.scenario import Scenario, to_toml
 
 log = logging.getLogger(__name__)
-
-
-class Phase(str, enum.Enum):
-    LEARNING = "learning"
-    SHAPING = "shaping"
-    SETTLING = "settling"
 
 
 class Status(str, enum.Enum):
@@ -62,22 +57,6 @@ class Status(str, enum.Enum):
             Status.INTERRUPTED: "the run was interrupted; the files hold everything up to the interruption",
             Status.FAILED: "the run stopped on an error; see summary.json 'error'",
         }[self]
-
-
-@dataclass
-class Progress:
-    """What the progress bar shows after each iteration."""
-
-    phase: Phase
-    iteration: int  # iteration within the phase
-    total_iterations: int
-    sim_time: float
-    wall_time: float
-    metrics: dict = field(default_factory=dict)
-
-    @property
-    def real_time_factor(self) -> float:
-        return self.sim_time / self.wall_time if self.wall_time > 0 else math.inf
 
 
 def initial_paths(scenario: Scenario) -> list[np.ndarray]:
@@ -129,19 +108,20 @@ def versions() -> dict[str, str]:
 class Run:
     """One scenario run into one run directory."""
 
-    def __init__(self, scenario: Scenario, out: Path, *, fleet_factory: Callable | None = None,
-                 on_progress: Callable[[Progress], None] | None = None, recorder_factory: Callable | None = None,
-                 on_snapshot: Callable[..., None] | None = None):
+    """One scenario run into one run directory.
+
+    Args:
+      scenario: the validated scenario.
+      out: the new run directory.
+      fleet_factory: (paths, learning_speed, frame) -> Fleet; the kinematic fleet by default.
+      hooks: observers called at the run's named points (runtime/hooks.py), in this order.
+    """
+
+    def __init__(self, scenario: Scenario, out: Path, *, fleet_factory: Callable[..., Fleet] | None = None,
+                 hooks: Sequence[RunHooks] = ()):
         self.scenario = scenario
-        # on_snapshot(iteration, *, waypoints, poi, accumulation, robot_positions, robot_quaternions) at each
-        # of render.snapshot_iterations, with what paths.npz and trajectory.npz keep of that iteration;
-        # it returns a warning for summary.json, or None
-        self.on_snapshot = on_snapshot
-        # recorder_factory(run) -> a context-managed mjtestbed.output.recording.RunRecorder, opened inside the run dir
-        self._recorder_factory = recorder_factory
-        self.recorder = None
+        self.hooks = tuple(hooks)
         self.out = Path(out)
-        self.on_progress = on_progress or (lambda progress: None)
         self.field = true_field(scenario)
         self.planner = build_planner(scenario, self.field.basis)
         candidates = grid_centres(scenario.planner.poi_grid)
@@ -151,7 +131,6 @@ class Run:
         self.metrics = MetricsTracker(self.planner, self.field.a, self.poi, self.phi)
         self.frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
         paths = [p.copy() for p in self.planner.paths]
-        # fleet_factory(paths, learning_speed, frame) -> Fleet; the kinematic fleet by default
         self.fleet: Fleet = (fleet_factory or KinematicFleet)(paths, scenario.speeds.learning, self.frame)
         self.sim_time = 0.0
         self.iterations = {"learning": 0, "shaping": 0}
@@ -181,12 +160,14 @@ class Run:
             with watch("logging"):
                 quaternions = self.fleet.quaternions()
                 self.rundir.add_trajectory(self.sim_time, positions, references, quaternions)
-                if self.recorder is not None:
-                    self.recorder.log_robots(self.sim_time, positions=positions, quaternions=quaternions,
-                                             references=references)
+                if self.hooks:
+                    control_step = ControlStep(self.sim_time, positions, references, quaternions)
+                    for hook in self.hooks:
+                        hook.after_control_step(self, control_step)
         return float(np.sqrt(np.mean(squared)))
 
-    def _iterate(self, phase: Phase, iteration: int) -> dict[str, float]:
+    def _iterate(self, phase: Phase, iteration: int) -> tuple[dict[str, float], IterationEnd]:
+        """One outer-loop iteration; returns its metrics and, for the hooks, its record (without progress)."""
         shaping = phase is not Phase.LEARNING
         robot_positions = self.frame.to_env(self.fleet.positions())
         with self.stopwatch("planner"):
@@ -203,13 +184,10 @@ class Run:
             metrics = self.metrics.row(step, accumulation=self.accumulation.values, tracking_error=tracking)
         with self.stopwatch("logging"):
             self.rundir.append_metrics(iteration, start_time, phase.value, metrics)
-            if self.recorder is not None:
-                waypoints = [step.moments.waypoints[cells] for cells in self.planner.robot_slices()]
-                self.recorder.log_plan(iteration, start_time, waypoints=waypoints,
-                                       accumulation=self.accumulation.values, metrics=metrics)
             if iteration % 50 == 0:
                 self.rundir.flush_trajectory()
-        return metrics
+        waypoints = tuple(step.moments.waypoints[cells] for cells in self.planner.robot_slices())
+        return metrics, IterationEnd(iteration, start_time, waypoints, self.accumulation.values.copy(), metrics, None)
 
     # -- the whole run -------------------------------------------------------------------------------
     def execute(self) -> dict:
@@ -222,8 +200,8 @@ class Run:
             self.rundir.set_points_of_interest(self.poi, self.phi)
             self._write_summary(Status.COMPLETED, None, running=True)
             try:
-                if self._recorder_factory is not None:
-                    self.recorder = stack.enter_context(self._recorder_factory(self))
+                for hook in self.hooks:
+                    hook.before_run(self)
                 self._learning()
                 self._shaping()
             except KeyboardInterrupt:
@@ -234,13 +212,30 @@ class Run:
             finally:
                 self.rundir.flush_paths()
                 self.rundir.flush_trajectory()
+                status, error = self._close_hooks(status, error)
                 summary = self._write_summary(status, error)
         return summary
 
-    def _progress(self, phase: Phase, iteration: int, total: int, metrics: dict) -> None:
-        """After each iteration: the progress callback, then a requested interrupt is taken."""
-        self.last_metrics = metrics
-        self.on_progress(Progress(phase, iteration, total, self.sim_time, wallclock.perf_counter() - self.wall_start, metrics))
+    def _close_hooks(self, status: Status, error: str | None) -> tuple[Status, str | None]:
+        """Every hook's close, whatever happens to the others; a failing one fails a run that had not."""
+        for hook in self.hooks:
+            try:
+                hook.close(self)
+            except Exception as exc:  # e.g. the recording could not be finalized
+                log.exception("closing %s failed", type(hook).__name__)
+                if status is not Status.FAILED:
+                    status, error = Status.FAILED, f"{type(exc).__name__}: {exc}"
+        return status, error
+
+    def _progress(self, phase: Phase, iteration: int, total: int, end: IterationEnd) -> None:
+        """After each iteration: the hooks' after_iteration, then a requested interrupt is taken."""
+        self.last_metrics = end.metrics
+        progress = Progress(phase, iteration, total, self.sim_time, wallclock.perf_counter() - self.wall_start,
+                            end.metrics)
+        end = dataclasses.replace(end, progress=progress)
+        with self.stopwatch("logging"):
+            for hook in self.hooks:
+                hook.after_iteration(self, end)
         self.interrupt.check()
 
     def _learning(self) -> None:
@@ -253,9 +248,9 @@ class Run:
         longest = max(float(np.sum(np.linalg.norm(np.roll(p, -1, 0) - p, axis=1))) for p in self.planner.paths)
         total = int(math.ceil(laps * longest / self.scenario.speeds.learning * self.scenario.loop.outer_hz - 1e-9))
         for k in range(total):
-            metrics = self._iterate(Phase.LEARNING, k - total)
+            _, end = self._iterate(Phase.LEARNING, k - total)
             self.iterations["learning"] = k + 1
-            self._progress(Phase.LEARNING, k + 1, total, metrics)
+            self._progress(Phase.LEARNING, k + 1, total, end)
 
     def _shaping(self) -> None:
         loop, snapshots = self.scenario.loop, self.scenario.render.snapshot_iterations
@@ -267,20 +262,21 @@ class Run:
             paths_before = [p.copy() for p in self.planner.paths]
             time_before = self.sim_time
             poses_before = (self.fleet.positions(), self.fleet.quaternions())
-            metrics = self._iterate(phase, iteration)
+            metrics, end = self._iterate(phase, iteration)
             self.rundir.add_paths(iteration, time_before, paths_before, self.accumulation.values,
                                   write=iteration in snapshots or iteration % 200 == 0)
-            if iteration in snapshots and self.on_snapshot is not None:
+            if iteration in snapshots and self.hooks:
+                snapshot = Snapshot(iteration, np.stack(paths_before), self.poi, self.accumulation.values.copy(),
+                                    poses_before[0], poses_before[1])
                 with self.stopwatch("rendering"):
-                    problem = self.on_snapshot(iteration, waypoints=np.stack(paths_before), poi=self.poi,
-                                               accumulation=self.accumulation.values.copy(),
-                                               robot_positions=poses_before[0], robot_quaternions=poses_before[1])
-                if problem:  # e.g. no GL context: the run's numbers stand, its pictures are missing
-                    self.warnings.append(problem)
+                    for hook in self.hooks:
+                        problem = hook.at_snapshot(self, snapshot)
+                        if problem:  # e.g. no GL context: the run's numbers stand, its pictures are missing
+                            self.warnings.append(problem)
             first_error = metrics["mean_waypoint_error"] if first_error is None else first_error
             iteration += 1
             self.iterations["shaping"] = iteration
-            self._progress(phase, iteration, budget if settle_until is None else settle_total, metrics)
+            self._progress(phase, iteration, budget if settle_until is None else settle_total, end)
             if settle_until is None:
                 converged = metrics["mean_waypoint_error"] <= loop.convergence_tol * max(first_error, 1e-12)
                 if (converged and iteration > last_snapshot) or iteration >= budget:
