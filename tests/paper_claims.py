@@ -4,11 +4,23 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
 from mjtestbed.rundir import read_metrics
-from mjtestbed.runtime.metrics import path_distances
+
+
+def path_distances(points: np.ndarray, paths: Sequence[np.ndarray]) -> np.ndarray:
+    """Distance from each point (m, 2) to the nearest segment of any closed path: (m,)."""
+    best = np.full(len(points), np.inf)
+    for path in paths:
+        start, end = path, np.roll(path, -1, axis=0)
+        d = end - start
+        t = np.einsum("msk,sk->ms", points[:, None, :] - start[None], d) / np.maximum(np.sum(d * d, axis=1), 1e-300)
+        nearest = start[None] + np.clip(t, 0.0, 1.0)[..., None] * d[None]
+        best = np.minimum(best, np.min(np.linalg.norm(points[:, None, :] - nearest, axis=-1), axis=1))
+    return best
 
 A_NORM = 60.0 * 3  # |a| of the paper's field: nine parameters of 60
 RHO = 0.12

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from paper_claims import path_distances
 
 from mjtestbed.planning.field import grid_centres
 from mjtestbed.planning.paths import (
@@ -10,7 +11,6 @@ from mjtestbed.planning.paths import (
     segment_lengths,
     zigzag_paths,
 )
-from mjtestbed.runtime.metrics import path_distances
 
 
 @pytest.mark.parametrize("n_robots", [1, 2, 4])

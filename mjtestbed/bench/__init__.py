@@ -6,16 +6,10 @@ and unit, with the command and the machine that produced it.
 
 from __future__ import annotations
 
-import os
-import platform
 
 import numpy as np
 
-
-def _machine() -> dict:
-    return {"platform": platform.platform(), "processor": platform.machine(), "cpus": os.cpu_count(),
-            "python": platform.python_version()}
-
+from mjtestbed import provenance
 
 # name -> ("module:function", what it measures); imported only when run, so `bench list` stays light
 BENCHMARKS: dict[str, tuple[str, str]] = {
@@ -38,7 +32,7 @@ def run_benchmark(name: str, *, command: str) -> dict:
     module, function = target.split(":")
     figures = getattr(importlib.import_module(f"mjtestbed.bench.{module}"), function)()
     return {"figures": {k: float(v) if isinstance(v, (int, float, np.number)) else v for k, v in figures.items()},
-            "machine": _machine(), "command": command}
+            "machine": provenance.machine(), "command": command}
 
 
 def format_table(result: dict) -> str:

@@ -13,14 +13,13 @@ import dataclasses
 import enum
 import logging
 import math
-import platform
 import time as wallclock
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from mjtestbed import __version__
+from mjtestbed import provenance
 from mjtestbed.flight.fleet import Fleet, KinematicFleet
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.planning.accumulation import AccumulationField
@@ -90,19 +89,6 @@ def build_planner(scenario: Scenario, basis) -> Planner:
         max_distance=a.max_distance or None,
     )
     return Planner(settings, basis, initial_paths(scenario), grid_centres(scenario.planner.poi_grid), adaptation=gains)
-
-
-def versions() -> dict[str, str]:
-    import importlib.metadata as metadata
-
-    found = {"mjtestbed": __version__, "python": platform.python_version()}
-    for package in ("mujoco", "casadi", "rerun-sdk", "numpy", "highspy"):
-        try:
-            version = metadata.version(package)
-        except metadata.PackageNotFoundError:
-            version = "absent"
-        found[package.removesuffix("-sdk")] = version
-    return found
 
 
 class Run:
@@ -308,8 +294,8 @@ class Run:
             "timing": {**self.stopwatch.totals, **self.fleet.timing()},
             "warnings": self.warnings[-50:],
             "warning_count": len(self.warnings),
-            "versions": versions(),
-            "machine": {"platform": platform.platform(), "processor": platform.machine()},
+            "versions": provenance.versions(),
+            "machine": provenance.machine(),
         }
         self.rundir.write_summary(summary)
         return summary

@@ -28,18 +28,6 @@ def integral_parameter_error(estimates: np.ndarray, truth: np.ndarray, informati
     return float(np.mean(np.einsum("ri,rij,rj->r", errors, information, errors)))
 
 
-def path_distances(points: np.ndarray, paths: Sequence[np.ndarray]) -> np.ndarray:
-    """Distance from each point (m, 2) to the nearest segment of any closed path: (m,)."""
-    best = np.full(len(points), np.inf)
-    for path in paths:
-        start, end = path, np.roll(path, -1, axis=0)
-        d = end - start
-        t = np.einsum("msk,sk->ms", points[:, None, :] - start[None], d) / np.maximum(np.sum(d * d, axis=1), 1e-300)
-        nearest = start[None] + np.clip(t, 0.0, 1.0)[..., None] * d[None]
-        best = np.minimum(best, np.min(np.linalg.norm(points[:, None, :] - nearest, axis=-1), axis=1))
-    return best
-
-
 class MetricsTracker:
     """Computes every metric of an iteration from the planner's step and the true field.
 
