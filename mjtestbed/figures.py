@@ -34,6 +34,23 @@ FIGURES = (
 )
 
 
+FLOWN_MARGINS = (  # drawn beside the LP margin in Fig. 10: what the true flight achieved
+    ("flown_margin", "flown, consuming radius", "tab:orange"),
+    ("flown_margin_planning_radius", r"flown, planning radius $\rho$", "tab:green"),
+)
+
+
+def _draw_flown_margins(ax, x, metrics, rows) -> None:
+    """The flown margins (mjtestbed.flown) next to the LP's S, where the run has them (older runs do not)."""
+    drawn = False
+    for name, label, color in FLOWN_MARGINS:
+        if name in metrics:
+            ax.plot(x, metrics[name][rows], color=color, linewidth=0.9, label=label)
+            drawn = True
+    if drawn:
+        ax.legend(fontsize=7, loc="lower right")
+
+
 def plot_figures(run_dir: os.PathLike) -> list[Path]:
     """Write figures/fig04_coef_error.png ... fig11_mean_accumulation.png; returns the paths written."""
     import matplotlib
@@ -53,8 +70,10 @@ def plot_figures(run_dir: os.PathLike) -> list[Path]:
             x, xlabel = metrics["time"][rows], "time (s)"
         else:
             x, xlabel = metrics["iteration"][rows], "path shaping iteration"
-        ax.plot(x, metrics[spec.metric][rows], color="tab:blue", linewidth=1.2)
+        ax.plot(x, metrics[spec.metric][rows], color="tab:blue", linewidth=1.2,
+                label="LP margin S (planned)" if spec.metric == "stability_margin" else None)
         if spec.metric == "stability_margin":
+            _draw_flown_margins(ax, x, metrics, rows)
             ax.axhline(0.0, color="0.5", linewidth=0.8, linestyle="--")
         ax.set_title(f"Fig. {spec.number}: {spec.title}", fontsize=10)
         ax.set_xlabel(xlabel)

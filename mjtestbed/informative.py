@@ -57,3 +57,30 @@ class WaypointGate:
         # A gate that is up and harmful but still inside its dwell time stays up (the "otherwise" branch).
         self.open = ~close
         return self.open.astype(float)
+
+
+def limit_waypoint_steps(velocity: np.ndarray, dt: float, max_step: float) -> np.ndarray:
+    """One robot's p_dot (n, 2) with its gain scaled down so that no waypoint moves more than ``max_step``
+    in one iteration.
+
+    Why (the paper's footnote 2: the waypoints must never outrun the robots). The planner integrates
+    the law with its own step dt (0.01) but the robots fly 1 / outer_hz = T seconds (0.1) per
+    iteration, so a waypoint step dp_i = dt p_dot_i lands in T seconds of flight. The follower keeps
+    its segment j and fraction f and blends the waypoints linearly over those T seconds
+    (PathFollower.set_path), so its reference x = (1 - f) p_j + f p_{j+1} moves at
+        dx/dt = s t_j + ((1 - f) dp_j + f dp_{j+1}) / T,     |dx/dt| <= s + max_i |dp_i| / T,
+    with s its speed along the path. With max_step = eta v_max T the deformation adds at most
+    eta v_max, and the follower flies s <= v_max - max_i |dp_i| / T while it blends, so no reference
+    ever moves faster than v_max, whatever the LP speeds (which often sit at v_max themselves).
+
+    The scaling is one time-varying gain per robot, K^r = K min(1, max_step / max_i |dt u_i|) > 0,
+    which the paper allows (K_i^r uniformly positive definite, possibly time-varying): each term of
+    dV/dt keeps its sign, and the path's flow keeps its direction, only slower. Scaling each waypoint
+    on its own (K_i^r per waypoint) was tried: it also bounds the steps, but it bends the flow (a
+    waypoint slowed more than its neighbours), and on the paper's scenario the gated paths then kept
+    creeping for the whole budget of 1500 iterations (mean waypoint error 0.06-0.15, S = 28-39)
+    instead of stopping (error 0, S = +44.8). The b-term (19) must use the p_dot returned here.
+    """
+    steps = dt * np.linalg.norm(velocity, axis=1)
+    largest = float(np.max(steps, initial=0.0))
+    return velocity * (max_step / largest) if largest > max_step else velocity

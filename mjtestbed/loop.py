@@ -25,6 +25,7 @@ import numpy as np
 from mjtestbed import __version__
 from mjtestbed.accumulation import AccumulationField
 from mjtestbed.adaptation import AdaptationGains
+from mjtestbed.flown import FlownMargin, PeakGrowth
 from mjtestbed.field import SensoryField, grid_centres, paper_basis, parameters_from_active, points_of_interest
 from mjtestbed.frames import WorldFrame
 from mjtestbed.metrics import METRIC_NAMES, MetricsTracker
@@ -113,7 +114,8 @@ class Fleet(Protocol):
 
     frame: WorldFrame
 
-    def set_paths(self, paths: list[np.ndarray], speeds: list[np.ndarray | float]) -> None: ...
+    def set_paths(self, paths: list[np.ndarray], speeds: list[np.ndarray | float], *, blend: float = 0.0,
+                  speed_limit: float = math.inf) -> None: ...
 
     def advance(self, dt: float) -> None: ...
 
@@ -123,6 +125,8 @@ class Fleet(Protocol):
 
     def quaternions(self) -> np.ndarray: ...  # (N, 4) w, x, y, z body orientations
 
+    # optional: estimated_positions() -> (N, 3) metres, what the robots believe (see measurement_positions)
+
 
 class FollowerFleet:
     """What every fleet shares: one PathFollower per robot, the reference it is asked to be at."""
@@ -131,10 +135,17 @@ class FollowerFleet:
         self.frame = frame
         self.followers = [PathFollower(p, speed) for p in paths]
 
-    def set_paths(self, paths, speeds) -> None:
+    def set_paths(self, paths, speeds, *, blend: float = 0.0, speed_limit: float = math.inf) -> None:
+        """New paths and speeds; the paths are blended in over ``blend`` seconds of flight with no
+        reference faster than ``speed_limit`` (PathFollower.set_path), so the reference never jumps."""
         for follower, path, speed in zip(self.followers, paths, speeds):
-            follower.set_path(path)
+            follower.speed_limit = speed_limit
             follower.set_speeds(speed)
+            follower.set_path(path, blend=blend)
+
+    def estimated_positions(self) -> np.ndarray:
+        """Where the robots believe they are (N, 3) metres: here their true positions (no estimator)."""
+        return self.positions()
 
     def references(self) -> np.ndarray:
         return self.frame.to_world(np.stack([f.position for f in self.followers]))
@@ -183,18 +194,41 @@ def true_field(scenario: Scenario) -> SensoryField:
     return SensoryField(basis, parameters_from_active(basis.size, f.active, f.value))
 
 
+def waypoint_step_limit(scenario: Scenario) -> float:
+    """The most a waypoint may move per iteration: eta v_max times one iteration's flight time
+    (derivation in informative.limit_waypoint_steps)."""
+    return scenario.speeds.deformation_share * scenario.speeds.v_max / scenario.loop.outer_hz
+
+
 def build_planner(scenario: Scenario, basis) -> Planner:
     p, s, v, a = scenario.planner, scenario.sensor, scenario.speeds, scenario.adaptation
     settings = PlannerSettings(
         gain=p.gain, neighbour_weight=p.neighbour_weight, sensing_weight=p.sensing_weight, dt=p.dt, dwell=p.dwell,
         quadrature=p.quadrature, rho=s.rho, consumption_rate=s.consumption_rate, v_min=v.v_min, v_max=v.v_max,
-        poi_threshold=p.poi_threshold,
+        poi_threshold=p.poi_threshold, max_step=waypoint_step_limit(scenario),
     )
     gains = AdaptationGains(
         gamma=a.gamma, adaptation_gain=a.adaptation_gain, consensus=a.consensus, learning_weight=a.learning_weight,
         max_distance=a.max_distance or None,
     )
     return Planner(settings, basis, initial_paths(scenario), grid_centres(p.poi_grid), adaptation=gains)
+
+
+def has_state_estimator(fleet) -> bool:
+    """Whether the fleet estimates its state: it defines estimated_positions itself (FollowerFleet's
+    default, the true positions, means no estimator, and estimation_error is NaN)."""
+    method = getattr(type(fleet), "estimated_positions", None)
+    return method is not None and method is not FollowerFleet.estimated_positions
+
+
+def measurement_rng(scenario: Scenario) -> np.random.Generator:
+    """The generator of the phi measurement noise: from the scenario seed, apart from every other stream."""
+    return np.random.default_rng([scenario.seed, 0x5E5503])  # the second word keeps it off the arena's stream
+
+
+def lap_period(path: np.ndarray, speed: float) -> float:
+    """One lap of a closed path at a constant speed (s): the learning phase's period."""
+    return float(np.sum(np.linalg.norm(np.roll(path, -1, 0) - path, axis=1))) / speed
 
 
 def versions() -> dict[str, str]:
@@ -233,6 +267,15 @@ class Run:
         self.accumulation = AccumulationField(self.poi, self.phi, consumption_rate=scenario.sensor.consumption_rate,
                                               radius=scenario.sensor.consume_radius)
         self.metrics = MetricsTracker(self.planner, self.field.a, self.poi, self.phi)
+        control_dt = 1.0 / scenario.loop.control_hz
+        sensor = scenario.sensor
+        # the flown margins of the consuming footprint and of the planning one, from the true flight
+        self.flown = FlownMargin(self.poi, self.phi, consumption_rate=sensor.consumption_rate,
+                                 radii=(sensor.consume_radius, sensor.rho), n_robots=self.planner.n_robots,
+                                 sample_dt=control_dt)
+        self.peaks = PeakGrowth(control_dt)
+        self.flown_periods = np.full(self.planner.n_robots, np.nan)  # the T_r of the last flown margin
+        self._noise = measurement_rng(scenario)
         self.frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
         paths = [p.copy() for p in self.planner.paths]
         # fleet_factory(paths, learning_speed, frame) -> Fleet; the kinematic fleet by default
@@ -245,12 +288,24 @@ class Run:
         self.interrupt = DeferredInterrupt()
 
     # -- one iteration -------------------------------------------------------------------------------
-    def _fly(self, duration: float, *, learning: bool) -> float:
-        """Fly ``duration`` seconds in control substeps; returns the RMS tracking error in metres."""
+    def _measure(self, planar: np.ndarray) -> np.ndarray:
+        """phi at the true planar positions (N, 2), with the sensor's noise (sensor.measurement_noise)."""
+        phi = self.field(planar)
+        noise = self.scenario.sensor.measurement_noise
+        return phi + noise * self._noise.standard_normal(phi.shape) if noise > 0 else phi
+
+    def _fly(self, duration: float, *, learning: bool) -> tuple[float, float]:
+        """Fly ``duration`` seconds in control substeps; returns the RMS tracking error and the RMS
+        estimation error (NaN without a state estimator) in metres.
+
+        The robots learn from the sensor value taken at their true position paired with the position
+        they believe they are at (DESIGN.md section 4); Z is consumed at the true positions.
+        """
         loop = self.scenario.loop
         substeps = int(round(loop.control_hz / loop.outer_hz))
         dt = duration / substeps
-        squared = []
+        squared, estimation = [], []
+        estimating = has_state_estimator(self.fleet)
         watch = self.stopwatch
         for _ in range(substeps):
             with watch("flight"):
@@ -260,16 +315,38 @@ class Run:
                 positions = self.fleet.positions()
                 references = self.fleet.references()
                 planar = self.frame.to_env(positions)
-                self.planner.observe(planar, self.field(planar), dt, learning=learning)
+                believed = self.fleet.estimated_positions() if estimating else positions
+                self.planner.observe(self.frame.to_env(believed), self._measure(planar), dt, learning=learning)
                 self.accumulation.step(planar, dt)
+                self.flown.sample(planar)
+                self.peaks.sample(self.accumulation.max)
                 squared.append(np.sum((positions - references) ** 2, axis=1))
+                estimation.append(np.sum((believed - positions) ** 2, axis=1))
             with watch("logging"):
                 quaternions = self.fleet.quaternions()
                 self.rundir.add_trajectory(self.sim_time, positions, references, quaternions)
                 if self.recorder is not None:
                     self.recorder.log_robots(self.sim_time, positions=positions, quaternions=quaternions,
                                              references=references)
-        return float(np.sqrt(np.mean(squared)))
+        tracking = float(np.sqrt(np.mean(squared)))
+        return tracking, float(np.sqrt(np.mean(estimation))) if estimating else float("nan")
+
+    def _flight_periods(self, phase: Phase) -> np.ndarray:
+        """The T_r (N,) over which the flown margin looks back: in the learning phase the lap period the
+        robots fly (their constant learning speed; no LP sets it), afterwards the periods of the true
+        speed LP (MetricsTracker.true_profile, set by this iteration's metrics)."""
+        if phase is Phase.LEARNING:
+            return np.array([lap_period(p, self.scenario.speeds.learning) for p in self.planner.paths])
+        return np.asarray(self.metrics.true_profile.periods, dtype=float)
+
+    def _flight_metrics(self, phase: Phase, tracking: float, estimation: float) -> dict[str, float]:
+        """The metrics of the iteration's true flight (DESIGN.md section 5)."""
+        self.flown_periods = self._flight_periods(phase)
+        consuming, planning = self.flown.margins(self.flown_periods)
+        slowest = float(np.max(self.flown_periods)) if phase is Phase.SETTLING else float("nan")
+        return {"flown_margin": float(consuming), "flown_margin_planning_radius": float(planning),
+                "z_peak_growth": self.peaks.growth(slowest), "tracking_error": tracking,
+                "estimation_error": estimation}
 
     def _iterate(self, phase: Phase, iteration: int) -> dict[str, float]:
         shaping = phase is not Phase.LEARNING
@@ -281,11 +358,13 @@ class Run:
         if shaping:
             speeds = [self.planner.current_speeds(r) for r in range(self.planner.n_robots)]
             speeds = [self.scenario.speeds.learning if s is None else s for s in speeds]
-            self.fleet.set_paths(self.planner.paths, speeds)
+            self.fleet.set_paths(self.planner.paths, speeds, blend=1.0 / self.scenario.loop.outer_hz,
+                                 speed_limit=self.scenario.speeds.v_max)
         start_time = self.sim_time
-        tracking = self._fly(1.0 / self.scenario.loop.outer_hz, learning=not shaping)
+        tracking, estimation = self._fly(1.0 / self.scenario.loop.outer_hz, learning=not shaping)
         with self.stopwatch("metrics"):
             metrics = self.metrics.row(step, accumulation=self.accumulation.values, tracking_error=tracking)
+            metrics.update(self._flight_metrics(phase, tracking, estimation))
         with self.stopwatch("logging"):
             self.rundir.append_metrics(iteration, start_time, phase.value, metrics)
             if self.recorder is not None:
@@ -354,7 +433,7 @@ class Run:
             poses_before = (self.fleet.positions(), self.fleet.quaternions())
             metrics = self._iterate(phase, iteration)
             self.rundir.add_paths(iteration, time_before, paths_before, self.accumulation.values,
-                                  write=iteration in snapshots or iteration % 200 == 0)
+                                  periods=self.flown_periods, write=iteration in snapshots or iteration % 200 == 0)
             if iteration in snapshots and self.on_snapshot is not None:
                 with self.stopwatch("rendering"):
                     problem = self.on_snapshot(iteration, waypoints=np.stack(paths_before), poi=self.poi,

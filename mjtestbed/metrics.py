@@ -20,6 +20,11 @@ METRIC_NAMES = (
     "mean_accumulation",
     "max_accumulation",
     "tracking_error",
+    # from the true flight (loop.Run._flight_metrics, mjtestbed.flown)
+    "flown_margin",
+    "flown_margin_planning_radius",
+    "z_peak_growth",
+    "estimation_error",
 )
 
 

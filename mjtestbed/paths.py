@@ -76,35 +76,70 @@ class PathFollower:
     """A point that advances along a closed path at a per-segment speed.
 
     The point is held as (segment index, fraction along the segment), so when the outer loop moves
-    the waypoints the point moves with its segment and the reference does not jump.
+    the waypoints the point moves with its segment. A new path can be blended in over a time
+    (``set_path(..., blend=T)``): the waypoints then move linearly from the old to the new ones over
+    the next T seconds of ``advance``, so the reference never jumps, and while they move the point's
+    speed along the path is capped at ``speed_limit`` minus the fastest waypoint's speed, so the
+    reference's total speed (along the path plus the path's deformation under it) never exceeds
+    ``speed_limit`` (derivation in mjtestbed.informative.limit_waypoint_steps).
     """
 
-    def __init__(self, waypoints: np.ndarray, speeds: np.ndarray | float, *, segment: int = 0, fraction: float = 0.0):
-        """waypoints (n, 2); speeds (n,) per segment (> 0) or one speed for all."""
+    def __init__(self, waypoints: np.ndarray, speeds: np.ndarray | float, *, segment: int = 0, fraction: float = 0.0,
+                 speed_limit: float = np.inf):
+        """waypoints (n, 2); speeds (n,) per segment (> 0) or one speed for all; speed_limit: the most
+        the reference may move per second (path units), inf = no cap."""
         self._waypoints = np.array(waypoints, dtype=float)
         self._lengths = segment_lengths(self._waypoints)  # cached: sample() runs at the control rate
         self.segment = int(segment)
         self.fraction = float(fraction)
         self.distance_travelled = 0.0
         self.segments_completed = 0
+        self.speed_limit = float(speed_limit)
+        self._blend = None  # (start waypoints, waypoint velocities (n, 2), seconds elapsed, duration) or None
         self.set_speeds(speeds)
 
     @property
     def waypoints(self) -> np.ndarray:
+        """The waypoints in effect now (mid-blend: between the previous and the new path)."""
         return self._waypoints
 
     @property
     def n_segments(self) -> int:
         return len(self._waypoints)
 
-    def set_path(self, waypoints: np.ndarray) -> None:
-        """Replace the waypoints (same count); the point keeps its segment and fraction."""
+    def set_path(self, waypoints: np.ndarray, *, blend: float = 0.0) -> None:
+        """Replace the waypoints (same count); the point keeps its segment and fraction.
+
+        blend = 0: at once (the point moves with its segment: a jump of at most the largest waypoint
+        step). blend > 0: linearly over the next ``blend`` seconds of advance, from the waypoints in
+        effect now (a blend still under way is taken over from where it is). If that would move a
+        waypoint faster than half the speed limit, the blend is stretched to that speed: a residual
+        step is blended out, never jumped, and the point keeps at least half the limit along its path.
+        """
         waypoints = np.asarray(waypoints, dtype=float)
         if waypoints.shape != self._waypoints.shape:
             raise ValueError(f"path shape changed from {self._waypoints.shape} to {waypoints.shape}")
-        self._waypoints = waypoints.copy()
+        step = waypoints - self._waypoints
+        largest = float(np.max(np.linalg.norm(step, axis=1), initial=0.0))
+        if blend > 0.0 and largest > 0.0:
+            duration = max(float(blend), largest / (0.5 * self.speed_limit)) if np.isfinite(self.speed_limit) else float(blend)
+            self._blend = (self._waypoints.copy(), step / duration, 0.0, duration)
+            self._timetable()
+            return
+        self._blend = None
+        self._move_waypoints(waypoints)
+
+    def _move_waypoints(self, waypoints: np.ndarray) -> None:
+        self._waypoints = np.array(waypoints, dtype=float)
         self._lengths = segment_lengths(self._waypoints)
         self._timetable()
+
+    @property
+    def deformation_speed(self) -> float:
+        """The fastest waypoint's speed of the blend under way (path units / s); 0 when none is."""
+        if self._blend is None:
+            return 0.0
+        return float(np.max(np.linalg.norm(self._blend[1], axis=1)))
 
     def set_speeds(self, speeds: np.ndarray | float) -> None:
         speeds = np.broadcast_to(np.asarray(speeds, dtype=float), (self.n_segments,)).copy()
@@ -115,7 +150,14 @@ class PathFollower:
 
     @property
     def speeds(self) -> np.ndarray:
+        """The segment speeds asked for (the LP's); ``flown_speeds`` are what the point flies now."""
         return self._speeds
+
+    @property
+    def flown_speeds(self) -> np.ndarray:
+        """The segment speeds in effect: the speeds asked for, capped at speed_limit - deformation_speed
+        while a blend moves the waypoints (so the reference's total speed stays within the limit)."""
+        return self._flown
 
     @property
     def laps(self) -> float:
@@ -125,11 +167,14 @@ class PathFollower:
     def _timetable(self) -> None:
         """Each segment's duration (n,), the path time at which it begins (n + 1,), its vector and
         velocity (n, 2): sample() runs at the control rate, paths and speeds change at the outer-loop rate."""
-        self._durations = self._lengths / self._speeds
+        self._flown = self._speeds
+        if self._blend is not None and np.isfinite(self.speed_limit):
+            self._flown = np.minimum(self._speeds, self.speed_limit - self.deformation_speed)
+        self._durations = self._lengths / self._flown
         self._clock = np.concatenate([[0.0], np.cumsum(self._durations)])
         self._vectors = segment_vectors(self._waypoints)
         lengths = np.where(self._lengths > 0, self._lengths, 1.0)[:, None]  # a zero-length segment: velocity 0
-        self._velocities = self._vectors / lengths * self._speeds[:, None]
+        self._velocities = self._vectors / lengths * self._flown[:, None]
 
     def _locate(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Where the point is after each of ``times`` (k,) seconds: (segment, fraction), each (k,).
@@ -156,7 +201,9 @@ class PathFollower:
         dt = float(dt)
         if not dt >= 0.0:
             raise ValueError(f"advance: dt must be >= 0, got {dt}")
-        lengths, speeds, n = self._lengths, self._speeds, self.n_segments
+        if self._blend is not None:
+            self._deform(dt)
+        lengths, speeds, n = self._lengths, self._flown, self.n_segments
         if not self._clock[-1] > 0.0:
             return  # a path of zero length (no period): the point stays where it is
         segment, fraction, remaining = self.segment, self.fraction, dt
@@ -173,6 +220,20 @@ class PathFollower:
             self.segments_completed += 1
         self.segment, self.fraction = segment, fraction
 
+    def _deform(self, dt: float) -> None:
+        """The blend's share of dt: the waypoints move first (the point keeps its fraction), then the
+        point walks along the moved path at the capped speeds. Its displacement over dt is thus at most
+        deformation_speed * dt + flown speed * dt <= speed_limit * dt. The cap is lifted at the first
+        advance after the blend has reached its end, so the step that finishes it is still capped."""
+        start, rate, elapsed, duration = self._blend
+        if elapsed >= duration:
+            self._blend = None  # the blend is over: the speeds asked for are flown again
+            self._timetable()
+            return
+        elapsed = min(elapsed + dt, duration)
+        self._blend = (start, rate, elapsed, duration)
+        self._move_waypoints(start + elapsed * rate)
+
     @property
     def position(self) -> np.ndarray:
         start = self._waypoints[self.segment]
@@ -182,5 +243,12 @@ class PathFollower:
         """The reference at ``times`` (H,) seconds ahead (>= 0), without moving the point."""
         times = np.asarray(times, dtype=float)
         segment, fraction = self._locate(times)
-        return ReferenceSample(times=times, position=self._waypoints[segment] + fraction[:, None] * self._vectors[segment],
-                               velocity=self._velocities[segment])
+        position = self._waypoints[segment] + fraction[:, None] * self._vectors[segment]
+        velocity = self._velocities[segment]
+        if self._blend is not None:  # the rest of the blend moves the point with its segment's ends
+            _, rate, elapsed, duration = self._blend
+            under = (1.0 - fraction)[:, None] * rate[segment] + fraction[:, None] * rate[(segment + 1) % self.n_segments]
+            moving = np.clip(duration - elapsed, 0.0, times)
+            position = position + moving[:, None] * under
+            velocity = velocity + (times < duration - elapsed)[:, None] * under
+        return ReferenceSample(times=times, position=position, velocity=velocity)

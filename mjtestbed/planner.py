@@ -17,7 +17,7 @@ import numpy as np
 from mjtestbed.adaptation import AdaptationGains, ParameterEstimator
 from mjtestbed.coverage import BasisMoments, QuadratureGrid, basis_moments
 from mjtestbed.field import Basis
-from mjtestbed.informative import WaypointGate, neighbour_pull, waypoint_control
+from mjtestbed.informative import WaypointGate, limit_waypoint_steps, neighbour_pull, waypoint_control
 from mjtestbed.speed_lp import SpeedLP, SpeedProfile
 
 log = logging.getLogger(__name__)
@@ -38,6 +38,9 @@ class PlannerSettings:
     v_min: float = 0.05
     v_max: float = 0.5
     poi_threshold: float = 1.0  # a grid point is of interest to robot r where phi_hat_r exceeds this
+    # the most a waypoint moves in one iteration (environment units; inf = unlimited): the loop sets
+    # eta * v_max / outer_hz so that the waypoints never outrun the robots (limit_waypoint_steps)
+    max_step: float = float("inf")
 
 
 @dataclass(frozen=True)
@@ -188,7 +191,7 @@ class Planner:
                 gate = np.ones(len(path))  # I = 1, but the learning phase holds the waypoints still
             controls.append(u)
             gates.append(gate)
-            velocities.append(gate[:, None] * u if shaping else np.zeros_like(u))
+            velocities.append(limit_waypoint_steps(gate[:, None] * u, s.dt, s.max_step) if shaping else np.zeros_like(u))
         velocity = np.concatenate(velocities)  # (W, 2) p_dot
         b_per_waypoint = np.einsum("imk,ik->im", moments.b_matrices(), velocity)
         b_terms = np.stack([b_per_waypoint[cells].sum(axis=0) for cells in self.robot_slices()])

@@ -61,7 +61,8 @@ class RunDirectory:
         self._metrics = csv.writer(self._metrics_file)
         self._metrics.writerow(METRICS_COLUMNS)
         self._metrics_file.flush()
-        self._paths: dict[str, list] = {"iteration": [], "time": [], "waypoints": [], "accumulation": []}
+        self._paths: dict[str, list] = {"iteration": [], "time": [], "waypoints": [], "accumulation": [],
+                                        "periods": []}
         self._trajectory: dict[str, list] = {"time": [], "position": [], "reference": [], "quaternion": []}
         self._static: dict[str, np.ndarray] = {}
 
@@ -87,8 +88,9 @@ class RunDirectory:
         self._static = {"poi": np.asarray(poi, dtype=float), "phi": np.asarray(phi, dtype=float)}
 
     def add_paths(self, iteration: int, time: float, paths: Sequence[np.ndarray], accumulation: np.ndarray, *,
-                  write: bool = True) -> None:
-        """Keep the waypoints (N, n, 2) and Z at the points of interest (m,) of a shaping iteration.
+                  periods: np.ndarray | None = None, write: bool = True) -> None:
+        """Keep the waypoints (N, n, 2) and Z at the points of interest (m,) of a shaping iteration, and
+        the periods T_r (N,) its flown margin looked back over (NaN if not given).
 
         ``write`` rewrites paths.npz now (snapshot iterations); otherwise it is written at the end.
         """
@@ -96,6 +98,7 @@ class RunDirectory:
         self._paths["time"].append(time)
         self._paths["waypoints"].append(np.stack(paths))
         self._paths["accumulation"].append(np.array(accumulation, dtype=float))
+        self._paths["periods"].append(np.full(len(paths), np.nan) if periods is None else np.array(periods, dtype=float))
         if write:
             self.flush_paths()
 
@@ -105,6 +108,7 @@ class RunDirectory:
             "time": np.asarray(self._paths["time"], dtype=float),
             "waypoints": np.asarray(self._paths["waypoints"], dtype=float),
             "accumulation": np.asarray(self._paths["accumulation"], dtype=float),
+            "periods": np.asarray(self._paths["periods"], dtype=float),  # (k, N) seconds
             **self._static,
         }
         _atomic_write(self.path / "paths.npz", lambda f: np.savez(f, **arrays))

@@ -107,9 +107,13 @@ class SensorSection:
     rho: float = 0.12  # planning footprint radius, environment units
     consume_inflation: float = 0.05  # the consuming footprint is rho * (1 + consume_inflation)
     consumption_rate: float = 1200.0  # c, per second
+    # std of the noise on each phi measurement (phi units); 0 = exact. Drawn from a generator seeded
+    # by the scenario seed (loop.measurement_rng), never from numpy's global state.
+    measurement_noise: float = 0.0
 
     def validate(self, prefix: str) -> None:
         _positive(f"{prefix}.rho", self.rho)
+        _non_negative(f"{prefix}.measurement_noise", self.measurement_noise)
         _check(0 <= self.consume_inflation <= 1, f"{prefix}.consume_inflation", "must be a number in [0, 1]", self.consume_inflation)
         _positive(f"{prefix}.consumption_rate", self.consumption_rate)
 
@@ -125,12 +129,19 @@ class SpeedsSection:
     v_min: float = 0.05
     v_max: float = 0.5
     learning: float = 0.25
+    # the share eta of v_max that the path deformation may add to a reference's speed: each waypoint
+    # moves at most eta * v_max / outer_hz per iteration and the reference flies along its path at
+    # most (1 - eta) * v_max while its path deforms (informative.limit_waypoint_steps)
+    deformation_share: float = 0.25
 
     def validate(self, prefix: str) -> None:
         for name in ("v_min", "v_max", "learning"):
             _positive(f"{prefix}.{name}", getattr(self, name))
         _check(self.v_min < self.v_max, f"{prefix}.v_min", f"must be below speeds.v_max = {self.v_max}", self.v_min)
         _check(self.v_min <= self.learning <= self.v_max, f"{prefix}.learning", "must lie in [v_min, v_max]", self.learning)
+        top = 1.0 - self.v_min / self.v_max  # the slowed reference must not fall below v_min
+        _check(0 < self.deformation_share <= top, f"{prefix}.deformation_share",
+               f"must lie in (0, 1 - v_min / v_max = {top:g}]", self.deformation_share)
 
 
 @dataclass(frozen=True)

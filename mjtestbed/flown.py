@@ -1,0 +1,144 @@
+"""What the robots actually flew, measured against the persistent-sensing task (DESIGN.md section 5).
+
+The speed LP's margin S is a promise made on the planned paths and speeds: S = min_q c sum_r
+tau_r(q) / T_r - phi(q), with tau_r(q) / T_r the fraction of robot r's period its footprint covers q.
+The *flown* margin keeps the promise's form but takes the fractions from the true trajectory: the share
+of robot r's last T_r seconds of flight in which q lay inside its footprint. Physics robots lag their
+reference, and while the paths deform the references slow down (paths.PathFollower), so the flown
+margin is what Z actually sees; with the kinematic robots of a settled run it equals the LP margin up
+to the sampling of the window.
+
+``PeakGrowth`` is the settling check that Z stays bounded: how much higher Z's peak rose over the
+last period than over the period before.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+INITIAL_CAPACITY = 4096  # samples of history kept per robot to start with (82 s at 50 Hz); it grows
+
+
+def window_samples(period: float, sample_dt: float) -> int:
+    """The number of samples in a window of ``period`` seconds: round(period / sample_dt); 0 if not finite.
+
+    One definition for the tracker and for any check that recomputes it: the window is a whole number
+    of samples, so the fractions are exact counts and a recomputation agrees to the last bit.
+    """
+    if not (math.isfinite(period) and period > 0):
+        return 0
+    return int(round(period / sample_dt))
+
+
+class FlownMargin:
+    """The flown margin of every footprint radius, fed the true planar positions at the control rate.
+
+    Per robot and radius it keeps a ring buffer of running sums: the number of samples so far in which
+    each point of interest lay inside the footprint. The count over the last W samples is then one
+    subtraction, so a sample costs O(N m) and a query O(N m), whatever the window.
+
+    Args:
+      poi: (m, 2) the true points of interest, environment units; phi: (m,) their true growth rates.
+      consumption_rate: c.
+      radii: (R,) footprint radii, environment units (e.g. the consuming radius and the planning rho).
+      n_robots: N.
+      sample_dt: seconds between samples (the control period).
+    """
+
+    def __init__(self, poi: np.ndarray, phi: np.ndarray, *, consumption_rate: float, radii, n_robots: int,
+                 sample_dt: float):
+        self.poi = np.asarray(poi, dtype=float)
+        self.phi = np.asarray(phi, dtype=float)
+        self.consumption_rate = float(consumption_rate)
+        self._squared_radii = np.asarray(radii, dtype=float) ** 2  # (R,)
+        self.sample_dt = float(sample_dt)
+        self.n_robots = int(n_robots)
+        self.samples = 0  # samples taken so far
+        self._kept_from = 0  # the oldest sample count whose sums are kept (raised when the ring grows)
+        # sums[k % capacity] = covered-sample counts (R, N, m) after k samples; sums[0] = 0
+        self._sums = np.zeros((INITIAL_CAPACITY, len(self._squared_radii), self.n_robots, len(self.poi)), dtype=np.int64)
+
+    @property
+    def capacity(self) -> int:
+        return len(self._sums)
+
+    def sample(self, positions: np.ndarray) -> None:
+        """One sample: the robots' true planar positions (N, 2), held over the next sample_dt."""
+        squared = np.sum((np.asarray(positions, dtype=float)[:, None, :] - self.poi[None]) ** 2, axis=-1)  # (N, m)
+        inside = squared[None] <= self._squared_radii[:, None, None]  # (R, N, m)
+        previous = self._sums[self.samples % self.capacity]
+        self.samples += 1
+        self._sums[self.samples % self.capacity] = previous + inside
+
+    def _reserve(self, window: int) -> None:
+        """Keep at least twice the longest window asked for. History already overwritten stays lost:
+        a window longer than what is kept is cut to what is kept (see ``fractions``)."""
+        if window < self.capacity // 2:
+            return
+        capacity = self.capacity
+        while capacity <= 2 * window:
+            capacity *= 2
+        grown = np.zeros((capacity,) + self._sums.shape[1:], dtype=np.int64)
+        kept = min(self.samples, self.capacity - 1)
+        for k in range(self.samples - kept, self.samples + 1):
+            grown[k % capacity] = self._sums[k % self.capacity]
+        self._sums = grown
+        self._kept_from = max(self._kept_from, self.samples - kept)
+
+    def fractions(self, periods: np.ndarray) -> np.ndarray:
+        """(R, N, m) the fraction of robot r's last window of periods[r] seconds in which each point
+        lay inside its footprint of each radius; NaN for a robot whose period is not finite and positive.
+
+        The window of robot r is its last W_r = window_samples(T_r) samples; before W_r samples have
+        been taken (or kept), it is all the samples there are.
+        """
+        periods = np.asarray(periods, dtype=float)
+        out = np.full(self._sums.shape[1:], np.nan)
+        windows = [window_samples(float(t), self.sample_dt) for t in periods]
+        self._reserve(max(windows, default=0))
+        oldest = max(self.samples - self.capacity + 1, self._kept_from)
+        now = self._sums[self.samples % self.capacity]
+        for r, window in enumerate(windows):
+            start = max(self.samples - window, oldest)
+            if window == 0 or start >= self.samples:
+                continue
+            counts = now[:, r] - self._sums[start % self.capacity][:, r]
+            out[:, r] = counts / (self.samples - start)
+        return out
+
+    def margins(self, periods: np.ndarray) -> np.ndarray:
+        """(R,) min over the points of interest of c sum_r fraction_r(q) - phi(q), one per radius."""
+        fractions = self.fractions(periods)
+        if not len(self.poi) or np.isnan(fractions).any():
+            return np.full(len(self._squared_radii), np.nan)
+        return np.min(self.consumption_rate * fractions.sum(axis=1) - self.phi, axis=1)
+
+
+class PeakGrowth:
+    """The growth of Z's per-period peak: (max Z over the last P seconds) - (max Z over the P before).
+
+    Fed max_q Z(q) after every control step (kept whole: 8 bytes a sample). Bounded Z in its periodic steady state has the same peak
+    in every period, so the growth is ~0 there; a Z that grows without bound shows a positive growth
+    of about (phi - c * coverage) * P per period. NaN until 2P seconds of samples exist.
+    """
+
+    def __init__(self, sample_dt: float):
+        self.sample_dt = float(sample_dt)
+        self._peaks = np.zeros(INITIAL_CAPACITY)
+        self.samples = 0
+
+    def sample(self, peak: float) -> None:
+        if self.samples == len(self._peaks):
+            self._peaks = np.concatenate([self._peaks, np.zeros(len(self._peaks))])
+        self._peaks[self.samples] = peak
+        self.samples += 1
+
+    def growth(self, period: float) -> float:
+        window = window_samples(period, self.sample_dt)
+        if window == 0 or self.samples < 2 * window:
+            return float("nan")
+        last = self._peaks[self.samples - window : self.samples]
+        before = self._peaks[self.samples - 2 * window : self.samples - window]
+        return float(last.max() - before.max())

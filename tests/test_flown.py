@@ -1,0 +1,177 @@
+"""The flown margin, Z's peak growth, the waypoint step limit and the blended path updates.
+
+Fast tests against independent formulations (direct counts, closed forms); the whole default runs
+in both modes are checked at the end, from the session fixtures (tests/conftest.py).
+"""
+
+import numpy as np
+import pytest
+from flown_check import flown_margins_by_loops, horizontal_speeds
+
+from mjtestbed.flown import INITIAL_CAPACITY, FlownMargin, PeakGrowth, window_samples
+from mjtestbed.informative import limit_waypoint_steps
+from mjtestbed.paths import PathFollower, zigzag_paths
+from mjtestbed.rundir import read_metrics
+
+
+def direct_fractions(history, poi, radius, windows):
+    """(N, m) fraction of each robot's last window samples of history (t, N, 2) inside radius of each point."""
+    out = []
+    for r, window in enumerate(windows):
+        part = history[max(0, len(history) - window):, r]
+        inside = np.linalg.norm(part[:, None, :] - poi[None], axis=-1) <= radius
+        out.append(inside.mean(axis=0))
+    return np.array(out)
+
+
+def test_flown_fractions_equal_direct_counts_also_after_the_ring_wraps_and_grows():
+    rng = np.random.default_rng(3)
+    poi, phi = rng.uniform(0, 1, (7, 2)), rng.uniform(1, 50, 7)
+    radii = (0.3, 0.2)
+    tracker = FlownMargin(poi, phi, consumption_rate=100.0, radii=radii, n_robots=2, sample_dt=0.02)
+    history = []
+    for step in range(3 * INITIAL_CAPACITY):
+        positions = rng.uniform(0, 1, (2, 2))
+        tracker.sample(positions)
+        history.append(positions)
+        if step in (10, INITIAL_CAPACITY + 5, 3 * INITIAL_CAPACITY - 1):
+            periods = np.array([0.02 * 37, 0.02 * 1500.4])  # the second window is longer than the run at first
+            windows = [window_samples(t, 0.02) for t in periods]
+            got = tracker.fractions(periods)
+            for k, radius in enumerate(radii):
+                assert got[k] == pytest.approx(direct_fractions(np.array(history), poi, radius, windows), abs=1e-12)
+            expected = np.min(100.0 * direct_fractions(np.array(history), poi, radii[0], windows).sum(0) - phi)
+            assert tracker.margins(periods)[0] == pytest.approx(expected, abs=1e-9)
+    # a window longer than half the ring grows it; what was kept is still counted exactly
+    long = np.array([0.02 * 2500, 0.02 * 5])
+    windows = [window_samples(t, 0.02) for t in long]
+    assert tracker.fractions(long)[0] == pytest.approx(direct_fractions(np.array(history), poi, radii[0], windows))
+    assert tracker.capacity > 2 * 2500
+    assert np.all(np.isnan(tracker.margins(np.array([np.nan, 3.0]))))
+
+
+def test_peak_growth_is_zero_for_a_periodic_sawtooth_and_the_rise_per_period_for_a_growing_one():
+    dt, period = 0.02, 4.0
+    t = np.arange(0, 40, dt)
+    periodic, growing = PeakGrowth(dt), PeakGrowth(dt)
+    assert np.isnan(periodic.growth(period))
+    for time in t:
+        periodic.sample(100 * ((time % period) / period))
+        growing.sample(100 * ((time % period) / period) + 5 * time)
+    assert periodic.growth(period) == pytest.approx(0.0, abs=1e-9)
+    assert growing.growth(period) == pytest.approx(5 * period, rel=1e-6)
+    assert np.isnan(periodic.growth(float("nan")))
+
+
+def test_the_step_limit_scales_a_robots_whole_flow_and_only_when_needed():
+    rng = np.random.default_rng(0)
+    velocity = rng.normal(size=(44, 2)) * 10
+    limited = limit_waypoint_steps(velocity, 0.01, 0.0125)
+    steps = 0.01 * np.linalg.norm(limited, axis=1)
+    assert steps.max() == pytest.approx(0.0125)
+    scale = limited / velocity  # one positive gain for the whole path: the flow keeps its direction
+    assert np.allclose(scale, scale[0, 0]) and 0 < scale[0, 0] < 1
+    slow = velocity * 1e-3
+    assert np.array_equal(limit_waypoint_steps(slow, 0.01, 0.0125), slow)
+
+
+def test_a_blended_path_update_never_jumps_and_never_exceeds_the_speed_limit():
+    path = zigzag_paths(1, 20)[0]
+    follower = PathFollower(path, 0.5, speed_limit=0.5)
+    follower.advance(1.3)
+    rng = np.random.default_rng(1)
+    dt, blend = 0.02, 0.1
+    for _ in range(40):  # an update every 0.1 s, each waypoint moving up to 0.25 v_max * 0.1 s
+        step = rng.normal(size=path.shape)
+        step *= 0.0125 / np.linalg.norm(step, axis=1).max()
+        target = follower.waypoints + step
+        follower.set_path(target, blend=blend)
+        for _ in range(5):
+            before = follower.position.copy()
+            follower.advance(dt)
+            assert np.linalg.norm(follower.position - before) <= 0.5 * dt * (1 + 1e-12)
+        assert np.allclose(follower.waypoints, target)  # the blend arrived
+    # a step too large for the speed limit is blended out more slowly, never jumped
+    before = follower.position.copy()
+    follower.set_path(follower.waypoints + 0.2, blend=blend)
+    assert np.array_equal(follower.position, before)
+    travelled = 0.0
+    for _ in range(100):
+        start = follower.position.copy()
+        follower.advance(dt)
+        travelled = max(travelled, np.linalg.norm(follower.position - start))
+    assert travelled <= 0.5 * dt * (1 + 1e-12)
+
+
+def test_a_blend_is_sampled_ahead_where_the_point_will_be():
+    path = zigzag_paths(1, 20)[0]
+    follower = PathFollower(path, 0.3, speed_limit=0.5)
+    follower.advance(0.7)
+    follower.set_path(path + np.array([0.01, -0.005]), blend=0.1)
+    predicted = follower.sample(np.array([0.04])).position[0]
+    follower.advance(0.02)
+    follower.advance(0.02)
+    assert follower.position == pytest.approx(predicted, abs=1e-9)  # on one segment: exact
+
+
+# -- the whole default runs -------------------------------------------------------------------------
+
+def check_reference_speeds(run_dir, v_max):
+    """The horizontal reference speed never exceeds v_max by more than 2% (finite differences at 50 Hz)."""
+    speeds, _ = horizontal_speeds(run_dir, "reference")
+    print(f"max reference speed {speeds.max():.4f} m/s (v_max {v_max} m/s)")
+    assert speeds.max() <= 1.02 * v_max
+    return speeds.max()
+
+
+def check_flown_margin_column(run_dir):
+    """The columns equal a recount by plain loops, on a spread of rows: learning, shaping, settling, last."""
+    metrics = read_metrics(run_dir)
+    n = len(metrics["iteration"])
+    phases = metrics["phase"]
+    rows = sorted({*range(0, n, n // 12), int(np.argmax(phases == "shaping")), int(np.argmax(phases == "settling")), n - 1})
+    recount = flown_margins_by_loops(run_dir, rows)
+    for name, values in recount.items():
+        assert values == pytest.approx(metrics[name][rows], abs=1e-9), name
+    return metrics
+
+
+def check_bounded_z(metrics):
+    """z_peak_growth: NaN outside settling, ~0 in its last period (Z's peak no longer rises)."""
+    growth, phases = metrics["z_peak_growth"], metrics["phase"]
+    assert np.all(np.isnan(growth[phases != "settling"]))
+    settled = growth[phases == "settling"]
+    peak = metrics["max_accumulation"].max()
+    print(f"z_peak_growth over settling: max {np.nanmax(settled):.3f}, final {settled[-1]:.3f} (max Z {peak:.0f})")
+    assert abs(settled[-1]) <= 0.01 * peak and np.nanmax(settled) <= 0.05 * peak
+
+
+@pytest.mark.slow
+def test_kinematic_run_flies_within_v_max_and_its_flown_margin_is_recounted(kinematic_paper_run):
+    out, summary = kinematic_paper_run
+    v_max = 0.5 * 2.0  # speeds.v_max * world.scale of scenarios/paper.toml, m/s
+    check_reference_speeds(out, v_max)
+    speeds, steps = horizontal_speeds(out, "position")
+    assert np.all(speeds * steps[:, None] <= v_max * steps[:, None] * (1 + 1e-9))  # a kinematic robot never jumps
+    metrics = check_flown_margin_column(out)
+    final = summary["final"]
+    print(f"kinematic: S {final['stability_margin']:.2f}, flown {final['flown_margin']:.2f}, "
+          f"flown at rho {final['flown_margin_planning_radius']:.2f}")
+    # points flying the LP speeds: at rho, the flown margin is the LP's up to the sampling of the window
+    assert final["flown_margin_planning_radius"] == pytest.approx(final["stability_margin"], rel=0.1)
+    assert final["flown_margin"] >= final["flown_margin_planning_radius"] > 0
+    assert np.all(np.isnan(metrics["estimation_error"]))  # no state estimator
+    check_bounded_z(metrics)
+
+
+@pytest.mark.slow
+def test_physics_run_flies_within_v_max_and_keeps_a_positive_flown_margin(physics_paper_run, kinematic_paper_run):
+    out, summary = physics_paper_run
+    check_reference_speeds(out, 0.5 * 2.0)
+    metrics = check_flown_margin_column(out)
+    final, kinematic = summary["final"], kinematic_paper_run[1]["final"]
+    print(f"physics: S {final['stability_margin']:.2f}, flown {final['flown_margin']:.2f} "
+          f"(kinematic {kinematic['flown_margin']:.2f}), flown at rho {final['flown_margin_planning_radius']:.2f} "
+          f"(kinematic {kinematic['flown_margin_planning_radius']:.2f})")
+    assert final["flown_margin"] > 0
+    check_bounded_z(metrics)
