@@ -175,3 +175,49 @@ def test_physics_run_flies_within_v_max_and_keeps_a_positive_flown_margin(physic
           f"(kinematic {kinematic['flown_margin_planning_radius']:.2f})")
     assert final["flown_margin"] > 0
     check_bounded_z(metrics)
+
+
+# -- measurements: noise and the estimated position ------------------------------------------------
+
+SHORT = ["mode=kinematic", "loop.learning_laps=0.2", "loop.shaping_iterations=3", "loop.settle_periods=0",
+         "render.snapshot_iterations=[0]"]
+
+
+def short_run(tmp_path, name, overrides=(), fleet_factory=None):
+    from mjtestbed import scenario as scenarios
+    from mjtestbed.loop import Run
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=[*SHORT, *overrides])
+    summary = Run(scenario, tmp_path / name, fleet_factory=fleet_factory).execute()
+    assert summary["status"] == "completed", summary["error"]
+    return read_metrics(tmp_path / name)
+
+
+def test_measurement_noise_is_seeded_and_zero_noise_changes_nothing(tmp_path):
+    exact = short_run(tmp_path, "exact")
+    zero = short_run(tmp_path, "zero", ["sensor.measurement_noise=0"])
+    noisy = [short_run(tmp_path, f"noisy{k}", ["sensor.measurement_noise=5", f"seed={seed}"])
+             for k, seed in enumerate((0, 0, 1))]
+    assert np.array_equal(exact["coef_error"], zero["coef_error"])
+    assert np.array_equal(noisy[0]["coef_error"], noisy[1]["coef_error"])  # same seed, same noise
+    assert not np.array_equal(noisy[0]["coef_error"], noisy[2]["coef_error"])
+    assert not np.array_equal(noisy[0]["coef_error"], exact["coef_error"])
+    assert np.array_equal(noisy[0]["max_accumulation"], exact["max_accumulation"])  # Z never sees the sensor
+
+
+def test_robots_learn_at_their_estimated_position_and_consume_z_at_the_true_one(tmp_path):
+    from mjtestbed.loop import KinematicFleet
+
+    offset = np.array([0.02, 0.0, 0.0])  # metres: a robot that believes it is 2 cm east of where it is
+
+    class OffsetEstimate(KinematicFleet):
+        def estimated_positions(self):
+            return self.positions() + offset
+
+    truth = short_run(tmp_path, "truth")
+    believed = short_run(tmp_path, "believed", fleet_factory=OffsetEstimate)
+    assert np.all(np.isnan(truth["estimation_error"]))
+    assert believed["estimation_error"] == pytest.approx(0.02, rel=1e-9)
+    learning = truth["phase"] == "learning"
+    assert not np.allclose(truth["coef_error"][learning], believed["coef_error"][learning])
+    assert np.array_equal(truth["max_accumulation"][learning], believed["max_accumulation"][learning])
