@@ -15,7 +15,10 @@ import numpy as np
 def segment_vectors(waypoints: np.ndarray) -> np.ndarray:
     """Segment j's vector p_{j+1} - p_j of a closed path; waypoints (n, 2) -> (n, 2)."""
     waypoints = np.asarray(waypoints, dtype=float)
-    return np.roll(waypoints, -1, axis=0) - waypoints
+    vectors = np.empty_like(waypoints)  # np.roll, in two slices: this runs at the control rate mid-blend
+    np.subtract(waypoints[1:], waypoints[:-1], out=vectors[:-1])
+    np.subtract(waypoints[:1], waypoints[-1:], out=vectors[-1:])
+    return vectors
 
 
 def segment_lengths(waypoints: np.ndarray) -> np.ndarray:
@@ -89,13 +92,15 @@ class PathFollower:
         """waypoints (n, 2); speeds (n,) per segment (> 0) or one speed for all; speed_limit: the most
         the reference may move per second (path units), inf = no cap."""
         self._waypoints = np.array(waypoints, dtype=float)
-        self._lengths = segment_lengths(self._waypoints)  # cached: sample() runs at the control rate
+        self._vectors = segment_vectors(self._waypoints)  # cached: sample() runs at the control rate
+        self._lengths = np.hypot(self._vectors[:, 0], self._vectors[:, 1])
         self.segment = int(segment)
         self.fraction = float(fraction)
         self.distance_travelled = 0.0
         self.segments_completed = 0
         self.speed_limit = float(speed_limit)
         self._blend = None  # (start waypoints, waypoint velocities (n, 2), seconds elapsed, duration) or None
+        self._deformation_speed = 0.0  # the fastest waypoint's speed of the blend under way
         self.set_speeds(speeds)
 
     @property
@@ -124,22 +129,25 @@ class PathFollower:
         if blend > 0.0 and largest > 0.0:
             duration = max(float(blend), largest / (0.5 * self.speed_limit)) if np.isfinite(self.speed_limit) else float(blend)
             self._blend = (self._waypoints.copy(), step / duration, 0.0, duration)
+            self._deformation_speed = largest / duration
             self._timetable()
             return
-        self._blend = None
+        self._end_blend()
         self._move_waypoints(waypoints)
+
+    def _end_blend(self) -> None:
+        self._blend, self._deformation_speed = None, 0.0
 
     def _move_waypoints(self, waypoints: np.ndarray) -> None:
         self._waypoints = np.array(waypoints, dtype=float)
-        self._lengths = segment_lengths(self._waypoints)
+        self._vectors = segment_vectors(self._waypoints)
+        self._lengths = np.hypot(self._vectors[:, 0], self._vectors[:, 1])
         self._timetable()
 
     @property
     def deformation_speed(self) -> float:
         """The fastest waypoint's speed of the blend under way (path units / s); 0 when none is."""
-        if self._blend is None:
-            return 0.0
-        return float(np.max(np.linalg.norm(self._blend[1], axis=1)))
+        return self._deformation_speed
 
     def set_speeds(self, speeds: np.ndarray | float) -> None:
         speeds = np.broadcast_to(np.asarray(speeds, dtype=float), (self.n_segments,)).copy()
@@ -169,10 +177,10 @@ class PathFollower:
         velocity (n, 2): sample() runs at the control rate, paths and speeds change at the outer-loop rate."""
         self._flown = self._speeds
         if self._blend is not None and np.isfinite(self.speed_limit):
-            self._flown = np.minimum(self._speeds, self.speed_limit - self.deformation_speed)
+            self._flown = np.minimum(self._speeds, self.speed_limit - self._deformation_speed)
         self._durations = self._lengths / self._flown
-        self._clock = np.concatenate([[0.0], np.cumsum(self._durations)])
-        self._vectors = segment_vectors(self._waypoints)
+        self._clock = np.zeros(len(self._durations) + 1)
+        np.cumsum(self._durations, out=self._clock[1:])
         lengths = np.where(self._lengths > 0, self._lengths, 1.0)[:, None]  # a zero-length segment: velocity 0
         self._velocities = self._vectors / lengths * self._flown[:, None]
 
@@ -227,7 +235,7 @@ class PathFollower:
         advance after the blend has reached its end, so the step that finishes it is still capped."""
         start, rate, elapsed, duration = self._blend
         if elapsed >= duration:
-            self._blend = None  # the blend is over: the speeds asked for are flown again
+            self._end_blend()  # the blend is over: the speeds asked for are flown again
             self._timetable()
             return
         elapsed = min(elapsed + dt, duration)
