@@ -29,7 +29,7 @@ from mjtestbed.flown import FlownMargin, PeakGrowth
 from mjtestbed.field import SensoryField, grid_centres, paper_basis, parameters_from_active, points_of_interest
 from mjtestbed.frames import WorldFrame
 from mjtestbed.metrics import METRIC_NAMES, MetricsTracker
-from mjtestbed.paths import PathFollower, zigzag_paths
+from mjtestbed.paths import PathFollower, segment_lengths, zigzag_paths
 from mjtestbed.planner import Planner, PlannerSettings
 from mjtestbed.rundir import RunDirectory
 from mjtestbed.scenario import Scenario, to_toml
@@ -125,7 +125,7 @@ class Fleet(Protocol):
 
     def quaternions(self) -> np.ndarray: ...  # (N, 4) w, x, y, z body orientations
 
-    # optional: estimated_positions() -> (N, 3) metres, what the robots believe (see measurement_positions)
+    # optional: estimated_positions() -> (N, 3) metres, what the robots believe (see has_state_estimator)
 
 
 class FollowerFleet:
@@ -228,7 +228,7 @@ def measurement_rng(scenario: Scenario) -> np.random.Generator:
 
 def lap_period(path: np.ndarray, speed: float) -> float:
     """One lap of a closed path at a constant speed (s): the learning phase's period."""
-    return float(np.sum(np.linalg.norm(np.roll(path, -1, 0) - path, axis=1))) / speed
+    return float(np.sum(segment_lengths(path))) / speed
 
 
 def versions() -> dict[str, str]:
@@ -339,14 +339,13 @@ class Run:
             return np.array([lap_period(p, self.scenario.speeds.learning) for p in self.planner.paths])
         return np.asarray(self.metrics.true_profile.periods, dtype=float)
 
-    def _flight_metrics(self, phase: Phase, tracking: float, estimation: float) -> dict[str, float]:
+    def _flight_metrics(self, phase: Phase, estimation: float) -> dict[str, float]:
         """The metrics of the iteration's true flight (DESIGN.md section 5)."""
         self.flown_periods = self._flight_periods(phase)
         consuming, planning = self.flown.margins(self.flown_periods)
         slowest = float(np.max(self.flown_periods)) if phase is Phase.SETTLING else float("nan")
         return {"flown_margin": float(consuming), "flown_margin_planning_radius": float(planning),
-                "z_peak_growth": self.peaks.growth(slowest), "tracking_error": tracking,
-                "estimation_error": estimation}
+                "z_peak_growth": self.peaks.growth(slowest), "estimation_error": estimation}
 
     def _iterate(self, phase: Phase, iteration: int) -> dict[str, float]:
         shaping = phase is not Phase.LEARNING
@@ -364,7 +363,7 @@ class Run:
         tracking, estimation = self._fly(1.0 / self.scenario.loop.outer_hz, learning=not shaping)
         with self.stopwatch("metrics"):
             metrics = self.metrics.row(step, accumulation=self.accumulation.values, tracking_error=tracking)
-            metrics.update(self._flight_metrics(phase, tracking, estimation))
+            metrics.update(self._flight_metrics(phase, estimation))
         with self.stopwatch("logging"):
             self.rundir.append_metrics(iteration, start_time, phase.value, metrics)
             if self.recorder is not None:
@@ -414,8 +413,8 @@ class Run:
         iteration k (Fig. 12) and the iteration timeline still increases through the whole run.
         """
         laps = self.scenario.loop.learning_laps
-        longest = max(float(np.sum(np.linalg.norm(np.roll(p, -1, 0) - p, axis=1))) for p in self.planner.paths)
-        total = int(math.ceil(laps * longest / self.scenario.speeds.learning * self.scenario.loop.outer_hz - 1e-9))
+        longest = max(lap_period(p, self.scenario.speeds.learning) for p in self.planner.paths)
+        total = int(math.ceil(laps * longest * self.scenario.loop.outer_hz - 1e-9))
         for k in range(total):
             metrics = self._iterate(Phase.LEARNING, k - total)
             self.iterations["learning"] = k + 1
