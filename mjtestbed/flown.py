@@ -51,6 +51,7 @@ class FlownMargin:
                  sample_dt: float):
         self.poi = np.asarray(poi, dtype=float)
         self.phi = np.asarray(phi, dtype=float)
+        self._poi_x, self._poi_y = self.poi[:, 0].copy(), self.poi[:, 1].copy()  # contiguous, for sample()
         self.consumption_rate = float(consumption_rate)
         self._squared_radii = np.asarray(radii, dtype=float) ** 2  # (R,)
         self.sample_dt = float(sample_dt)
@@ -66,11 +67,12 @@ class FlownMargin:
 
     def sample(self, positions: np.ndarray) -> None:
         """One sample: the robots' true planar positions (N, 2), held over the next sample_dt."""
-        squared = np.sum((np.asarray(positions, dtype=float)[:, None, :] - self.poi[None]) ** 2, axis=-1)  # (N, m)
-        inside = squared[None] <= self._squared_radii[:, None, None]  # (R, N, m)
+        positions = np.asarray(positions, dtype=float)
+        dx, dy = positions[:, 0:1] - self._poi_x, positions[:, 1:2] - self._poi_y  # (N, m) each
+        inside = (dx * dx + dy * dy)[None] <= self._squared_radii[:, None, None]  # (R, N, m)
         previous = self._sums[self.samples % self.capacity]
         self.samples += 1
-        self._sums[self.samples % self.capacity] = previous + inside
+        np.add(previous, inside, out=self._sums[self.samples % self.capacity])
 
     def _reserve(self, window: int) -> None:
         """Keep at least twice the longest window asked for. History already overwritten stays lost:
