@@ -79,7 +79,7 @@ def limit_waypoint_steps(velocity: np.ndarray, dt: float, max_step: float) -> np
     on its own (K_i^r per waypoint) was tried: it also bounds the steps, but it bends the flow (a
     waypoint slowed more than its neighbours), and on the paper's scenario the gated paths then kept
     creeping for the whole budget of 1500 iterations (mean waypoint error 0.06-0.15, S = 28-39)
-    instead of stopping (error 0, S = +44.8). The b-term (19) must use the p_dot returned here.
+    instead of stopping (error 0, S = +43.5 to +44.8 kinematic). The b-term (19) must use the p_dot returned here.
     """
     steps = dt * np.linalg.norm(velocity, axis=1)
     largest = float(np.max(steps, initial=0.0))
