@@ -6,7 +6,6 @@ and unit, with the command and the machine that produced it.
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from mjtestbed import provenance

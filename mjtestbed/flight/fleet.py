@@ -8,6 +8,7 @@ MuJoCo quadrotor tracks.
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
 import numpy as np
@@ -22,13 +23,19 @@ class Fleet(Protocol):
 
     frame: WorldFrame
 
-    def set_paths(self, paths: list[np.ndarray], speeds: list[np.ndarray | float]) -> None: ...
+    # whether estimated_positions is a state estimator's (else it is the true positions: no estimator)
+    has_estimator: bool
+
+    def set_paths(self, paths: list[np.ndarray], speeds: list[np.ndarray | float], *, blend: float = 0.0,
+                  speed_limit: float = math.inf) -> None: ...
 
     def advance(self, dt: float) -> None: ...
 
     def positions(self) -> np.ndarray: ...  # (N, 3) metres, true positions
 
     def references(self) -> np.ndarray: ...  # (N, 3) metres, what each robot is asked to be at
+
+    def estimated_positions(self) -> np.ndarray: ...  # (N, 3) metres, where the robots believe they are
 
     def quaternions(self) -> np.ndarray: ...  # (N, 4) w, x, y, z body orientations
 
@@ -40,14 +47,23 @@ class Fleet(Protocol):
 class FollowerFleet:
     """What every fleet shares: one PathFollower per robot, the reference it is asked to be at."""
 
+    has_estimator = False
+
     def __init__(self, paths: list[np.ndarray], speed: float, frame: WorldFrame):
         self.frame = frame
         self.followers = [PathFollower(p, speed) for p in paths]
 
-    def set_paths(self, paths, speeds) -> None:
+    def set_paths(self, paths, speeds, *, blend: float = 0.0, speed_limit: float = math.inf) -> None:
+        """New paths and speeds; the paths are blended in over ``blend`` seconds of flight with no
+        reference faster than ``speed_limit`` (PathFollower.set_path), so the reference never jumps."""
         for follower, path, speed in zip(self.followers, paths, speeds):
-            follower.set_path(path)
+            follower.speed_limit = speed_limit
             follower.set_speeds(speed)
+            follower.set_path(path, blend=blend)
+
+    def estimated_positions(self) -> np.ndarray:
+        """Where the robots believe they are (N, 3) metres: here their true positions (no estimator)."""
+        return self.positions()
 
     def references(self) -> np.ndarray:
         return self.frame.to_world(np.stack([f.position for f in self.followers]))

@@ -19,6 +19,7 @@ from mjtestbed.planning.coverage import BasisMoments, QuadratureGrid, basis_mome
 from mjtestbed.planning.field import Basis
 from mjtestbed.planning.informative import (
     WaypointGate,
+    limit_waypoint_steps,
     neighbour_pull,
     waypoint_control,
 )
@@ -46,6 +47,9 @@ class PlannerSettings:
     v_min: float
     v_max: float
     poi_threshold: float  # a grid point is of interest to robot r where phi_hat_r exceeds this
+    # the most a waypoint moves in one iteration (environment units; inf = unlimited): eta * v_max /
+    # outer_hz, so that the waypoints never outrun the robots (limit_waypoint_steps)
+    max_step: float
 
 
 @dataclass(frozen=True)
@@ -194,7 +198,7 @@ class Planner:
             else:
                 gate = np.ones(len(path))  # I = 1, but the learning phase holds the waypoints still
             gates.append(gate)
-            velocities.append(gate[:, None] * u if shaping else np.zeros_like(u))
+            velocities.append(limit_waypoint_steps(gate[:, None] * u, s.dt, s.max_step) if shaping else np.zeros_like(u))
         velocity = np.concatenate(velocities)  # (W, 2) p_dot
         b_per_waypoint = np.einsum("imk,ik->im", moments.b_matrices(), velocity)
         b_terms = np.stack([b_per_waypoint[cells].sum(axis=0) for cells in self.robot_slices()])

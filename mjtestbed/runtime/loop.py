@@ -31,10 +31,11 @@ from mjtestbed.planning.field import (
     parameters_from_active,
     points_of_interest,
 )
-from mjtestbed.planning.paths import zigzag_paths
+from mjtestbed.planning.paths import segment_lengths, zigzag_paths
 from mjtestbed.planning.planner import Planner, PlannerSettings
 from mjtestbed.rundir import METRIC_NAMES, RunDirectory
 from mjtestbed.runtime.clock import DeferredInterrupt, Stopwatch
+from mjtestbed.runtime.flown import FlownMargin, PeakGrowth
 from mjtestbed.runtime.hooks import ControlStep, IterationEnd, Phase, Progress, RunHooks, Snapshot
 from mjtestbed.runtime.metrics import MetricsTracker
 from mjtestbed.scenario import Scenario, to_toml
@@ -71,13 +72,29 @@ def true_field(scenario: Scenario) -> SensoryField:
     return SensoryField(basis, parameters_from_active(basis.size, f.active, f.value))
 
 
+def waypoint_step_limit(scenario: Scenario) -> float:
+    """The most a waypoint may move per iteration: eta v_max times one iteration's flight time
+    (derivation in informative.limit_waypoint_steps)."""
+    return scenario.speeds.deformation_share * scenario.speeds.v_max * scenario.outer_dt
+
+
+def measurement_rng(scenario: Scenario) -> np.random.Generator:
+    """The generator of the phi measurement noise: from the scenario seed, apart from every other stream."""
+    return np.random.default_rng([scenario.seed, 0x5E5503])  # the second word keeps it off the arena's stream
+
+
+def lap_period(path: np.ndarray, speed: float) -> float:
+    """One lap of a closed path at a constant speed (s): the learning phase's period."""
+    return float(np.sum(segment_lengths(path))) / speed
+
+
 def planner_settings(scenario: Scenario) -> PlannerSettings:
     """The planner's gains, footprint and speed bounds, all from the scenario."""
     p, s, v = scenario.planner, scenario.sensor, scenario.speeds
     return PlannerSettings(
         gain=p.gain, neighbour_weight=p.neighbour_weight, sensing_weight=p.sensing_weight, dt=p.dt, dwell=p.dwell,
         quadrature=p.quadrature, rho=s.rho, consumption_rate=s.consumption_rate, v_min=v.v_min, v_max=v.v_max,
-        poi_threshold=p.poi_threshold,
+        poi_threshold=p.poi_threshold, max_step=waypoint_step_limit(scenario),
     )
 
 
@@ -115,6 +132,14 @@ class Run:
         self.accumulation = AccumulationField(self.poi, self.phi, consumption_rate=scenario.sensor.consumption_rate,
                                               radius=scenario.sensor.consume_radius)
         self.metrics = MetricsTracker(self.planner, self.field.a, self.poi, self.phi)
+        sensor = scenario.sensor
+        # the flown margins of the consuming footprint and of the planning one, from the true flight
+        self.flown = FlownMargin(self.poi, self.phi, consumption_rate=sensor.consumption_rate,
+                                 radii=(sensor.consume_radius, sensor.rho), n_robots=self.planner.n_robots,
+                                 sample_dt=scenario.control_dt)
+        self.peaks = PeakGrowth(scenario.control_dt)
+        self.flown_periods = np.full(self.planner.n_robots, np.nan)  # the T_r of the last flown margin
+        self._noise = measurement_rng(scenario)
         self.frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
         paths = [p.copy() for p in self.planner.paths]
         self.fleet: Fleet = (fleet_factory or KinematicFleet)(paths, scenario.speeds.learning, self.frame)
@@ -126,11 +151,23 @@ class Run:
         self.interrupt = DeferredInterrupt()
 
     # -- one iteration -------------------------------------------------------------------------------
-    def _fly(self, duration: float, *, learning: bool) -> float:
-        """Fly ``duration`` seconds in control substeps; returns the RMS tracking error in metres."""
+    def _measure(self, planar: np.ndarray) -> np.ndarray:
+        """phi at the true planar positions (N, 2), with the sensor's noise (sensor.measurement_noise)."""
+        phi = self.field(planar)
+        noise = self.scenario.sensor.measurement_noise
+        return phi + noise * self._noise.standard_normal(phi.shape) if noise > 0 else phi
+
+    def _fly(self, duration: float, *, learning: bool) -> tuple[float, float]:
+        """Fly ``duration`` seconds in control substeps; returns the RMS tracking error and the RMS
+        estimation error (NaN without a state estimator) in metres.
+
+        The robots learn from the sensor value taken at their true position paired with the position
+        they believe they are at (DESIGN.md section 4); Z is consumed at the true positions.
+        """
         substeps = self.scenario.control_steps_per_iteration
         dt = duration / substeps
-        squared = []
+        squared, estimation = [], []
+        estimating = self.fleet.has_estimator
         watch = self.stopwatch
         for _ in range(substeps):
             with watch("flight"):
@@ -140,9 +177,13 @@ class Run:
                 positions = self.fleet.positions()
                 references = self.fleet.references()
                 planar = self.frame.to_env(positions)
-                self.planner.observe(planar, self.field(planar), dt, learning=learning)
+                believed = self.fleet.estimated_positions() if estimating else positions
+                self.planner.observe(self.frame.to_env(believed), self._measure(planar), dt, learning=learning)
                 self.accumulation.step(planar, dt)
+                self.flown.sample(planar)
+                self.peaks.sample(self.accumulation.max)
                 squared.append(np.sum((positions - references) ** 2, axis=1))
+                estimation.append(np.sum((believed - positions) ** 2, axis=1))
             with watch("logging"):
                 quaternions = self.fleet.quaternions()
                 self.rundir.add_trajectory(self.sim_time, positions, references, quaternions)
@@ -150,7 +191,24 @@ class Run:
                     control_step = ControlStep(self.sim_time, positions, references, quaternions)
                     for hook in self.hooks:
                         hook.after_control_step(self, control_step)
-        return float(np.sqrt(np.mean(squared)))
+        tracking = float(np.sqrt(np.mean(squared)))
+        return tracking, float(np.sqrt(np.mean(estimation))) if estimating else float("nan")
+
+    def _flight_periods(self, phase: Phase) -> np.ndarray:
+        """The T_r (N,) over which the flown margin looks back: in the learning phase the lap period the
+        robots fly (their constant learning speed; no LP sets it), afterwards the periods of the true
+        speed LP (MetricsTracker.true_periods, of this iteration's row)."""
+        if phase is Phase.LEARNING:
+            return np.array([lap_period(p, self.scenario.speeds.learning) for p in self.planner.paths])
+        return np.asarray(self.metrics.true_periods, dtype=float)
+
+    def _flight_metrics(self, phase: Phase, estimation: float) -> dict[str, float]:
+        """The metrics of the iteration's true flight (DESIGN.md section 5)."""
+        self.flown_periods = self._flight_periods(phase)
+        consuming, planning = self.flown.margins(self.flown_periods)
+        slowest = float(np.max(self.flown_periods)) if phase is Phase.SETTLING else float("nan")
+        return {"flown_margin": float(consuming), "flown_margin_planning_radius": float(planning),
+                "z_peak_growth": self.peaks.growth(slowest), "estimation_error": estimation}
 
     def _iterate(self, phase: Phase, iteration: int) -> tuple[dict[str, float], IterationEnd]:
         """One outer-loop iteration; returns its metrics and, for the hooks, its record (without progress)."""
@@ -163,11 +221,13 @@ class Run:
         if shaping:
             speeds = [self.planner.current_speeds(r) for r in range(self.planner.n_robots)]
             speeds = [self.scenario.speeds.learning if s is None else s for s in speeds]
-            self.fleet.set_paths(self.planner.paths, speeds)
+            self.fleet.set_paths(self.planner.paths, speeds, blend=self.scenario.outer_dt,
+                                 speed_limit=self.scenario.speeds.v_max)
         start_time = self.sim_time
-        tracking = self._fly(self.scenario.outer_dt, learning=not shaping)
+        tracking, estimation = self._fly(self.scenario.outer_dt, learning=not shaping)
         with self.stopwatch("metrics"):
             metrics = self.metrics.row(step, accumulation=self.accumulation.values, tracking_error=tracking)
+            metrics.update(self._flight_metrics(phase, estimation))
         with self.stopwatch("logging"):
             self.rundir.append_metrics(iteration, start_time, phase.value, metrics)
             if iteration % 50 == 0:
@@ -231,8 +291,8 @@ class Run:
         iteration k (Fig. 12) and the iteration timeline still increases through the whole run.
         """
         laps = self.scenario.loop.learning_laps
-        longest = max(float(np.sum(np.linalg.norm(np.roll(p, -1, 0) - p, axis=1))) for p in self.planner.paths)
-        total = int(math.ceil(laps * longest / self.scenario.speeds.learning * self.scenario.loop.outer_hz - 1e-9))
+        longest = max(lap_period(p, self.scenario.speeds.learning) for p in self.planner.paths)
+        total = int(math.ceil(laps * longest * self.scenario.loop.outer_hz - 1e-9))
         for k in range(total):
             _, end = self._iterate(Phase.LEARNING, k - total)
             self.iterations["learning"] = k + 1
@@ -250,7 +310,7 @@ class Run:
             poses_before = (self.fleet.positions(), self.fleet.quaternions())
             metrics, end = self._iterate(phase, iteration)
             self.rundir.add_paths(iteration, time_before, paths_before, self.accumulation.values,
-                                  write=iteration in snapshots or iteration % 200 == 0)
+                                  periods=self.flown_periods, write=iteration in snapshots or iteration % 200 == 0)
             if iteration in snapshots and self.hooks:
                 snapshot = Snapshot(iteration, np.stack(paths_before), self.poi, self.accumulation.values.copy(),
                                     poses_before[0], poses_before[1])
