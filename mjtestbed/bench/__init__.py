@@ -20,6 +20,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "nmpc": ("flight:bench_nmpc", "NMPC solve time per call (ms) and iterations for rti, sqpmethod, fatrop, ipopt"),
     "render": ("output:bench_render", "offscreen EGL snapshot time (ms) at 640x480 and 1280x960"),
     "run": ("runs:bench_run", "physics run of the paper scenario, shortened: real-time factor and wall-time split"),
+    "cli": ("cli:bench_cli", "start-up of the mjtestbed command: --help, scenarios, a bad input, bench list (s)"),
     "run-full": ("runs:bench_run_full", "the whole default physics run: real-time factor and wall-time split"),
 }
 
