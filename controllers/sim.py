@@ -13,7 +13,7 @@ import numpy as np
 
 from controllers.base import ControllerStats, FlightController, TrackingReference, check_rates
 
-__all__ = ["FlightLog", "PathReference", "circle_reference", "fly"]
+__all__ = ["FlightLog", "PathReference", "circle_reference", "figure8_reference", "fly"]
 
 # A reference source: (t, times (H+1,) seconds ahead) -> TrackingReference. Called at the
 # control rate with non-decreasing t.
@@ -60,6 +60,32 @@ def circle_reference(*, center=(1.0, 1.0, 1.0), radius: float = 0.5, speed: floa
                                  speed * np.stack([-s, c, zero], 1),
                                  -speed * rate * np.stack([c, s, zero], 1))
 
+    return source
+
+
+def figure8_reference(*, center=(1.0, 1.0, 1.0), half_length: float = 0.8, mean_speed: float = 0.76) -> ReferenceSource:
+    """A horizontal figure 8, x = c_x + A sin(w t), y = c_y + (A / 2) sin(2 w t), with its exact
+    velocity and acceleration, w set so that the mean speed over a lap is `mean_speed`.
+
+    The manoeuvre of Crazyswarm (Preiss et al., ICRA 2017, figure-8 at 0.76 m/s mean, 1.5 m/s peak);
+    theirs is a polynomial from rest, this closed curve has the same mean speed and a peak of
+    sqrt(2) A w = 1.46 x mean (1.1 m/s at 0.76 m/s mean).
+    """
+    center = np.asarray(center, dtype=float)
+    theta = np.linspace(0.0, 2 * np.pi, 4001)[:-1]
+    mean_factor = float(np.mean(np.sqrt(np.cos(theta) ** 2 + np.cos(2 * theta) ** 2)))  # speed / (A w)
+    rate = mean_speed / (half_length * mean_factor)
+    a, b = half_length, half_length / 2
+
+    def source(t: float, times: np.ndarray) -> TrackingReference:
+        s = rate * (t + np.asarray(times))
+        zero = np.zeros_like(s)
+        position = center + np.stack([a * np.sin(s), b * np.sin(2 * s), zero], 1)
+        velocity = rate * np.stack([a * np.cos(s), 2 * b * np.cos(2 * s), zero], 1)
+        acceleration = -rate**2 * np.stack([a * np.sin(s), 4 * b * np.sin(2 * s), zero], 1)
+        return TrackingReference(times, position, velocity, acceleration)
+
+    source.period = 2 * np.pi / rate
     return source
 
 

@@ -119,6 +119,8 @@ class Fleet(Protocol):
 
     def positions(self) -> np.ndarray: ...  # (N, 3) metres, true positions
 
+    def estimated_positions(self) -> np.ndarray: ...  # (N, 3) metres, where the robots believe they are
+
     def references(self) -> np.ndarray: ...  # (N, 3) metres, what each robot is asked to be at
 
     def quaternions(self) -> np.ndarray: ...  # (N, 4) w, x, y, z body orientations
@@ -149,6 +151,9 @@ class KinematicFleet(FollowerFleet):
 
     def positions(self) -> np.ndarray:
         return self.references()  # a kinematic robot is exactly where its reference is
+
+    def estimated_positions(self) -> np.ndarray:
+        return self.positions()  # and knows it
 
     def quaternions(self) -> np.ndarray:
         return np.tile([1.0, 0.0, 0.0, 0.0], (len(self.followers), 1))
@@ -265,7 +270,8 @@ class Run:
                 squared.append(np.sum((positions - references) ** 2, axis=1))
             with watch("logging"):
                 quaternions = self.fleet.quaternions()
-                self.rundir.add_trajectory(self.sim_time, positions, references, quaternions)
+                self.rundir.add_trajectory(self.sim_time, positions, references, quaternions,
+                                           estimates=self.fleet.estimated_positions())
                 if self.recorder is not None:
                     self.recorder.log_robots(self.sim_time, positions=positions, quaternions=quaternions,
                                              references=references)
@@ -393,6 +399,9 @@ class Run:
             # the path periods T_r (s) of the true speed LP at the last iteration
             "periods": None if self.metrics.true_profile is None else self.metrics.true_profile.periods.tolist(),
             "fleet": self.fleet.report() if hasattr(self.fleet, "report") else {},
+            # the [flight] profile and its resolved constants (physics); kinematic runs fly no profile
+            "flight": (self.fleet.flight_report() if hasattr(self.fleet, "flight_report")
+                       else {"profile": None, "note": "kinematic mode ignores [flight]"}),
             # wall seconds per part; the fleet splits "flight" into its own parts where it can
             "timing": {**self.stopwatch.totals, **(self.fleet.timing() if hasattr(self.fleet, "timing") else {})},
             "warnings": self.warnings[-50:],

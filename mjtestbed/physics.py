@@ -4,10 +4,17 @@ Each robot's reference is a `PathFollower` advancing along its current path at i
 same follower the kinematic fleet uses as the robot itself). Per control period: every controller's
 `update` with the reference sampled over its horizon; per physics step: every controller's `actuate`
 (the inner rate loop), the rotor commands applied, one MuJoCo step.
+
+With `[flight] profile` other than ideal (mjtestbed/realism.py) the controllers see only the on-board
+estimate (position, velocity, attitude from the estimator; body rates from the noisy, biased gyro less
+its estimated bias; rotor thrusts from their own motor model), are built from a perturbed model, and
+their commands reach the rotors through the radio latency, the rotors' thrust scatter and the battery
+sag. `positions()` stays the truth (Z and the metrics use it); `estimated_positions()` is the estimate.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import asdict
@@ -17,10 +24,13 @@ import numpy as np
 
 import controllers
 from controllers.base import check_rates, reference_from_path
+from mjtestbed import realism
 from mjtestbed.frames import WorldFrame
 from mjtestbed.loop import FollowerFleet
 from mjtestbed.scenario import Scenario
 from mjtestbed.world import Arena, FleetState, WindParams
+from mjtestbed.world import quadrotor as quadrotor_model
+from mjtestbed.world.compose import robot_prefix
 
 log = logging.getLogger(__name__)
 
@@ -53,51 +63,181 @@ class PhysicsFleet(FollowerFleet):
     def __init__(self, scenario: Scenario, paths: list[np.ndarray], speed: float, frame: WorldFrame):
         super().__init__(paths, speed, frame)
         world = scenario.world
+        self.realism = scenario.flight.resolved()
+        wind_speed, gusts = world.wind_speed, world.gust_intensity
+        if wind_speed == 0 and gusts == 0:  # outdoor's default wind applies when the world sets none
+            wind_speed, gusts = self.realism.wind_speed, self.realism.gust_intensity
         wind = None
-        if world.wind_speed > 0 or world.gust_intensity > 0:
-            wind = WindParams(mean=np.array([world.wind_speed, 0.0, 0.0]), gust_std=world.gust_intensity)
+        if wind_speed > 0 or gusts > 0:
+            wind = WindParams(mean=np.array([wind_speed, 0.0, 0.0]), gust_std=gusts)
         starts = frame.to_world(np.stack([f.position for f in self.followers]))
         self.arena = Arena(len(paths), physics_dt=world.physics_dt, initial_positions=starts, wind=wind,
                            rng=np.random.default_rng(scenario.seed), arena_size=2 * frame.scale)
-        self.controllers = [controllers.make(scenario.controller.kind, self.arena.params, controller_config(scenario))
+        n = len(paths)
+        streams = realism.realism_streams(scenario.seed, n)
+        model = self.arena.params
+        if self.realism.estimated:
+            model = realism.perturbed_params(self.arena.params, self.realism, streams["mismatch"][0])
+        self.controller_params = model
+        self.controllers = [controllers.make(scenario.controller.kind, model, controller_config(scenario))
                             for _ in paths]
         self.steps_per_control = check_rates(1.0 / scenario.loop.control_hz, world.physics_dt, owner="loop")
         self._actuate = _fleet_actuate(self.controllers)
         self._timing = {"flight.controller_update": 0.0, "flight.inner_loop": 0.0, "flight.physics": 0.0}
         self.arena.reset()
         states = self.arena.fleet_state()
+        if self.realism.estimated:
+            self._setup_estimation(streams, states)
+            states = self._estimate
         for r, controller in enumerate(self.controllers):
             controller.reset(states.robot(r))
+
+    def _setup_estimation(self, streams: dict, truth: FleetState) -> None:
+        """The lab / outdoor pieces: IMU read-out, fix FIFO, estimator, motor model, radio FIFO, rotor gains."""
+        r, dt, n = self.realism, self.arena.physics_dt, self.arena.n_robots
+        m = self.arena.model
+        adr = lambda name: np.array([m.sensor_adr[m.sensor(robot_prefix(i) + name).id] for i in range(n)])  # noqa: E731
+        self._imu_idx = np.concatenate([adr("body_gyro")[:, None] + np.arange(3),
+                                        adr("body_linacc")[:, None] + np.arange(3)], axis=1)  # (N, 6)
+        self._streams = streams
+        self._gyro_bias = self._noise("imu_bias", (3,), r.imu_gyro_bias)
+        self._accel_bias = self._noise("imu_bias", (3,), r.imu_accel_bias)
+        rate, latency, self._fix_std = r.fix()
+        self._fix_every = int(round(1.0 / (rate * dt)))
+        self._fix_delay = r.steps(latency, dt)
+        self._fixes: list = []  # (step taken, true position (N, 3), true quaternion (N, 4)), in order
+        S = self.steps_per_control
+        self.estimator = realism.StateEstimator(
+            truth, physics_dt=dt, steps_per_control=S, fix_steps=self._fix_every,
+            max_age=self._fix_delay + self._fix_every, accel_std=r.imu_accel_std, gyro_std=r.imu_gyro_std,
+            position_std=self._fix_std, attitude_std=r.attitude_std, gravity=self.arena.params.gravity)
+        hover = np.full((n, 4), self.arena.params.hover_thrust)
+        self.motor_model = realism.MotorModel(self.controller_params.motor_time_constant, dt, hover)
+        self.radio = realism.LatencyBuffer(r.steps(r.radio_latency, dt), hover)
+        self.battery = realism.BatterySag(r.battery_sag, r.battery_sag_duration)
+        self.rotor_gains = realism.rotor_gains(r, streams["scatter"])
+        self._imu_batch = np.zeros((S, n, 6))  # this period's raw IMU samples: gyro, accel
+        self._rates_batch = np.zeros((S, n, 3))  # the body rates the inner loop flew on
+        self._step = 0
+        # the state the controllers see: arrays owned here, updated in place
+        self._estimate = FleetState(self.estimator.position.copy(), self.estimator.velocity.copy(),
+                                    self.estimator.quaternion.copy(), np.zeros((n, 3)), self.motor_model.thrusts)
+
+    def _noise(self, effect: str, shape: tuple, std: float) -> np.ndarray:
+        """(N, *shape) white noise of one effect, each robot's row from its own stream."""
+        out = np.empty((self.arena.n_robots, *shape))
+        for row, rng in zip(out, self._streams[effect]):
+            rng.standard_normal(out=row)
+        out *= std
+        return out
 
     def advance(self, dt: float) -> None:
         """Fly one control period of dt seconds (an integer number of physics steps)."""
         steps = int(round(dt / self.arena.physics_dt))
         if steps != self.steps_per_control:
             raise ValueError(f"advance({dt}) must be one control period ({self.steps_per_control} physics steps)")
+        references = [reference_from_path(follower, controller.reference_times, frame=self.frame)
+                      for controller, follower in zip(self.controllers, self.followers)]
+        self.fly_period(references)
+        for follower in self.followers:
+            follower.advance(dt)
+
+    def fly_period(self, references: list) -> None:
+        """One control period: each controller's update towards its TrackingReference, then the physics steps."""
         clock = time.perf_counter
         t0 = clock()
-        states = self.arena.fleet_state()
-        for r, (controller, follower) in enumerate(zip(self.controllers, self.followers)):
-            controller.update(states.robot(r), reference_from_path(follower, controller.reference_times,
-                                                                   frame=self.frame))
+        states = self._estimate if self.realism.estimated else self.arena.fleet_state()
+        for r, controller in enumerate(self.controllers):
+            controller.update(states.robot(r), references[r])
         t1 = clock()
+        inner = self._steps_estimated() if self.realism.estimated else self._steps_true()
+        t2 = clock()
+        self._timing["flight.controller_update"] += t1 - t0
+        self._timing["flight.inner_loop"] += inner
+        self._timing["flight.physics"] += t2 - t1 - inner
+        crashed = self.arena.crashed()
+        if np.any(crashed):
+            robots = ", ".join(f"robot_{r}" for r in np.flatnonzero(crashed))
+            raise FlightFault(f"{robots} crashed at t = {self.arena.time:.2f} s (contact, upside down or NaN state)")
+
+    def _steps_true(self) -> float:
+        """The ideal profile: the controllers read the true state every step. Returns the inner-loop seconds."""
+        clock = time.perf_counter
         inner = 0.0
-        for _ in range(steps):
+        for _ in range(self.steps_per_control):
             start = clock()
             commands = self._actuate(self.arena.fleet_state())
             inner += clock() - start
             self.arena.apply_rotor_thrusts(commands)
             self.arena.step(1)
-        t2 = clock()
-        self._timing["flight.controller_update"] += t1 - t0
-        self._timing["flight.inner_loop"] += inner
-        self._timing["flight.physics"] += t2 - t1 - inner
-        for follower in self.followers:
-            follower.advance(dt)
-        crashed = self.arena.crashed()
-        if np.any(crashed):
-            robots = ", ".join(f"robot_{r}" for r in np.flatnonzero(crashed))
-            raise FlightFault(f"{robots} crashed at t = {self.arena.time:.2f} s (contact, upside down or NaN state)")
+        return inner
+
+    def _steps_estimated(self) -> float:
+        """lab / outdoor: one control period of physics steps on estimates, then the estimator's update.
+
+        Per step: the last gyro sample (noise, bias, less the estimated bias; MuJoCo's sensors after a
+        step hold the rates at its start) is the body rate the inner loop sees; its command goes into
+        the controller's motor model (its thrust estimate) and, late by the radio latency and scaled by the rotors' gains and the battery, to MuJoCo. A fix of
+        the true pose is taken every fix period and delivered after its latency. After the period the
+        estimator integrates the period's IMU samples and applies the fixes that arrived. Noise is
+        drawn once per period; nothing is allocated per step but the command arrays.
+        """
+        clock = time.perf_counter
+        r, S, arena = self.realism, self.steps_per_control, self.arena
+        sensordata, imu_idx, imu_batch = arena.data.sensordata, self._imu_idx, self._imu_batch
+        est = self.estimator
+        # gyro noise + bias - estimated bias for each step of the period: (S, N, 3)
+        rate_offsets = self._noise("imu", (S, 3), r.imu_gyro_std).swapaxes(0, 1) + (self._gyro_bias - est.gyro_bias)
+        gains = self.rotor_gains * self.battery.gain(arena.time)
+        estimate, rates, rates_batch = self._estimate, self._estimate.body_rates, self._rates_batch
+        inner = 0.0
+        for k in range(S):
+            start = clock()
+            commands = self._actuate(estimate)  # on the rates of the last gyro sample
+            self.motor_model.step(commands)
+            inner += clock() - start
+            arena.apply_rotor_thrusts(self.radio.push(commands) * gains)
+            arena.step(1)
+            sample = imu_batch[k]
+            np.take(sensordata, imu_idx, out=sample)  # the step's gyro (at its start) and specific force
+            np.add(sample[:, :3], rate_offsets[k], out=rates_batch[k])
+            rates[:] = rates_batch[k]
+            self._step += 1
+            if self._step % self._fix_every == 0:
+                self._fixes.append((self._step, arena.positions(), arena.quaternions()))
+        accel = imu_batch[:, :, 3:] + self._accel_bias + self._noise("imu", (S, 3), r.imu_accel_std).swapaxes(0, 1)
+        est.predict(rates_batch, accel)
+        arrived = 0
+        while arrived < len(self._fixes) and self._fixes[arrived][0] + self._fix_delay <= self._step:
+            arrived += 1
+        if arrived:
+            noise = self._noise("mocap", (arrived, 6), 1.0)
+            for j in range(arrived):
+                taken, position, quaternion = self._fixes[j]
+                est.correct(self._step - taken, position + self._fix_std * noise[:, j, :3], quaternion,
+                            r.attitude_std * noise[:, j, 3:])
+            del self._fixes[:arrived]
+        estimate.position[:] = est.position
+        estimate.velocity[:] = est.velocity
+        estimate.quaternion[:] = est.quaternion
+        return inner
+
+    def estimated_positions(self) -> np.ndarray:
+        """(N, 3) where the robots believe they are, m (the truth under the ideal profile)."""
+        return self._estimate.position.copy() if self.realism.estimated else self.positions()
+
+    def flight_report(self) -> dict:
+        """summary.json `flight`: the profile's resolved constants, and the controller's model against the truth."""
+        true, model = self.arena.params, self.controller_params
+        report = self.realism.as_dict()
+        report["controller_model"] = {"mass": model.mass, "true_mass": true.mass,
+                                      "inertia": np.asarray(model.inertia).tolist(),
+                                      "true_inertia": np.asarray(true.inertia).tolist(),
+                                      "motor_time_constant": model.motor_time_constant,
+                                      "true_motor_time_constant": true.motor_time_constant}
+        if self.realism.estimated:
+            report["rotor_gains"] = self.rotor_gains.tolist()
+        return report
 
     def positions(self) -> np.ndarray:
         return self.arena.positions()
@@ -116,3 +256,36 @@ class PhysicsFleet(FollowerFleet):
             stats = controller.stats
             report[f"robot_{r}"] = {**asdict(stats), "last_status": stats.last_status.code}
         return report
+
+
+def fly_manoeuvre(scenario: Scenario, reference, duration: float, *, after: float = 0.0) -> dict:
+    """Fly one robot of `scenario` (its [flight] profile and controller) along a reference source
+    (`controllers.sim`-style: (t, times ahead) -> TrackingReference, in world metres) with the physics
+    fleet, starting at rest at the reference's start; returns the tracking error of the true position
+    against the reference at every control tick from `after` seconds on: mean_m, rms_m, max_m, and
+    the estimation error rms_estimate_m (estimate against truth), plus time, position, reference arrays.
+    """
+    start = reference(0.0, np.zeros(1)).position[0]
+    frame = WorldFrame(scenario.world.scale, float(start[2]))
+    # the fleet starts its robot at its path's first waypoint; the path is never followed (the
+    # references come from `reference`), so a minimal closed path at the start does
+    start_env = frame.to_env(start)
+    unused_path = start_env + np.array([[0.0, 0.0], [1e-3, 0.0], [0.0, 1e-3]])
+    one_robot = scenario.replace(robots=dataclasses.replace(scenario.robots, count=1, initial_paths=()))
+    fleet = PhysicsFleet(one_robot, [unused_path], scenario.speeds.learning, frame)
+    control_dt = 1.0 / scenario.loop.control_hz
+    ticks = int(round(duration / control_dt))
+    times, positions, references, estimates = np.zeros(ticks), np.zeros((ticks, 3)), np.zeros((ticks, 3)), np.zeros((ticks, 3))
+    for k in range(ticks):
+        t = k * control_dt
+        fleet.fly_period([reference(t, fleet.controllers[0].reference_times)])
+        times[k] = t + control_dt
+        positions[k] = fleet.positions()[0]
+        estimates[k] = fleet.estimated_positions()[0]
+        references[k] = reference(t + control_dt, np.zeros(1)).position[0]
+    keep = times >= after
+    error = np.linalg.norm(positions[keep] - references[keep], axis=1)
+    estimate_error = np.linalg.norm(estimates[keep] - positions[keep], axis=1)
+    return {"mean_m": float(error.mean()), "rms_m": float(np.sqrt(np.mean(error**2))), "max_m": float(error.max()),
+            "rms_estimate_m": float(np.sqrt(np.mean(estimate_error**2))), "time": times, "position": positions,
+            "reference": references, "estimate": estimates}

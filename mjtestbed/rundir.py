@@ -62,7 +62,8 @@ class RunDirectory:
         self._metrics.writerow(METRICS_COLUMNS)
         self._metrics_file.flush()
         self._paths: dict[str, list] = {"iteration": [], "time": [], "waypoints": [], "accumulation": []}
-        self._trajectory: dict[str, list] = {"time": [], "position": [], "reference": [], "quaternion": []}
+        self._trajectory: dict[str, list] = {"time": [], "position": [], "reference": [], "quaternion": [],
+                                             "estimate": []}
         self._static: dict[str, np.ndarray] = {}
 
     def __enter__(self) -> "RunDirectory":
@@ -110,9 +111,11 @@ class RunDirectory:
         _atomic_write(self.path / "paths.npz", lambda f: np.savez(f, **arrays))
 
     def add_trajectory(self, time: float, positions: np.ndarray, references: np.ndarray,
-                       quaternions: np.ndarray) -> None:
-        """One sample: positions and references (N, 3) in metres, body quaternions (N, 4) w, x, y, z."""
+                       quaternions: np.ndarray, *, estimates: np.ndarray | None = None) -> None:
+        """One sample: positions and references (N, 3) in metres, body quaternions (N, 4) w, x, y, z,
+        and the robots' estimated positions (N, 3) m (default: the true positions)."""
         self._trajectory["time"].append(time)
+        self._trajectory["estimate"].append(np.array(positions if estimates is None else estimates, dtype=float))
         self._trajectory["position"].append(np.array(positions, dtype=float))
         self._trajectory["reference"].append(np.array(references, dtype=float))
         self._trajectory["quaternion"].append(np.array(quaternions, dtype=float))

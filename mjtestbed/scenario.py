@@ -234,6 +234,48 @@ class RenderSection:
         _check(16 <= self.height <= 4096, f"{prefix}.height", "must be an integer in 16..4096", self.height)
 
 
+@dataclass(frozen=True)
+class FlightSection:
+    """How real the flight is (physics mode; kinematic runs ignore it): a profile (mjtestbed/realism.py:
+    ideal, lab, outdoor) and any of its constants overridden one by one, e.g. ``flight.mocap_latency``.
+
+    Only the overrides given are held (``overrides``), so scenario.toml writes ``profile`` and exactly
+    those, and reads back equal; ``resolved()`` is the profile's constants with the overrides put over
+    them, which summary.json records under ``flight``. In the TOML the overrides sit flat in [flight].
+    """
+
+    profile: str = "lab"
+    overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def from_table(cls, table: Mapping[str, Any], prefix: str) -> "FlightSection":
+        overrides = {}
+        for key, value in table.items():
+            if key == "profile":
+                continue
+            _check(isinstance(value, (int, float)) and not isinstance(value, bool), f"{prefix}.{key}",
+                   "must be a number", value)
+            overrides[key] = float(value)
+        profile = table.get("profile", cls.profile)
+        _check(isinstance(profile, str), f"{prefix}.profile", "must be a string", profile)
+        return cls(profile=profile, overrides=types.MappingProxyType(overrides))
+
+    def as_table(self) -> dict:
+        return {"profile": self.profile, **self.overrides}
+
+    def resolved(self):
+        """The profile's constants with the overrides: a ``mjtestbed.realism.FlightRealism``."""
+        from mjtestbed.realism import FlightRealism
+
+        try:
+            return FlightRealism.resolve(self.profile, self.overrides)
+        except ValueError as error:
+            raise ScenarioError(str(error)) from None
+
+    def validate(self, prefix: str) -> None:
+        self.resolved()
+
+
 SECTIONS = {
     "world": WorldSection,
     "robots": RobotsSection,
@@ -245,6 +287,7 @@ SECTIONS = {
     "loop": LoopSection,
     "controller": ControllerSection,
     "render": RenderSection,
+    "flight": FlightSection,
 }
 
 
@@ -264,6 +307,7 @@ class Scenario:
     loop: LoopSection = dataclasses.field(default_factory=LoopSection)
     controller: ControllerSection = dataclasses.field(default_factory=ControllerSection)
     render: RenderSection = dataclasses.field(default_factory=RenderSection)
+    flight: FlightSection = dataclasses.field(default_factory=FlightSection)
 
     def validate(self) -> None:
         _check(self.mode in MODES, "mode", "must be one of 'physics', 'kinematic'", self.mode)
@@ -275,6 +319,10 @@ class Scenario:
         if self.mode == "physics":
             steps = 1.0 / (self.world.physics_dt * self.loop.control_hz)
             _check(_is_integer(steps) and steps >= 1, "world.physics_dt", f"must divide the control period 1/loop.control_hz = {1 / self.loop.control_hz}", self.world.physics_dt)
+            try:
+                self.flight.resolved().check_rates(self.world.physics_dt)
+            except ValueError as error:
+                raise ScenarioError(str(error)) from None
 
     def replace(self, **changes) -> "Scenario":
         scenario = dataclasses.replace(self, **changes)
@@ -325,7 +373,9 @@ def _build(cls: type, table: Mapping[str, Any], prefix: str) -> Any:
         name = f"{prefix}.{f.name}" if prefix else f.name
         if f.name in SECTIONS and not prefix:
             _check(isinstance(table[f.name], Mapping), name, "must be a table", table[f.name])
-            values[f.name] = _build(SECTIONS[f.name], table[f.name], f.name)
+            section = SECTIONS[f.name]
+            values[f.name] = (section.from_table(table[f.name], f.name) if hasattr(section, "from_table")
+                              else _build(section, table[f.name], f.name))
         else:
             values[f.name] = _coerce(name, table[f.name], hints[f.name])
     return cls(**values)
@@ -388,6 +438,8 @@ def default_path() -> Path:
 
 def to_dict(scenario: Scenario) -> dict:
     def plain(value):
+        if hasattr(value, "as_table"):  # a section that writes itself (FlightSection: only its overrides)
+            return plain(value.as_table())
         if dataclasses.is_dataclass(value):
             return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
         if isinstance(value, tuple):

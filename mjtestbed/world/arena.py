@@ -198,6 +198,10 @@ class Arena:
         """(N, 3) CoM positions in the world frame, m."""
         return self.data.qpos[self._pos_idx]
 
+    def quaternions(self) -> np.ndarray:
+        """(N, 4) body orientations w, x, y, z (body -> world)."""
+        return self.data.qpos[self._quat_idx]
+
     def state(self, robot: int) -> RobotState:
         """The state of robot `robot` (0-based)."""
         if not 0 <= robot < self.n_robots:

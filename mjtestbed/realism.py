@@ -1,0 +1,416 @@
+"""Real flight: what the controller sees and flies with when it is not handed the simulator's truth.
+
+Profiles (DESIGN.md section 4, `[flight] profile`; every constant's source is in
+assets/quadrotor/README.md, "Flight profiles"):
+
+* `ideal`: the controller reads the true MuJoCo state (rotor thrusts included) and is built from the
+  simulated QuadrotorParams; nothing here runs.
+* `lab`: motion capture (position + attitude) at its own rate, with noise and latency; a noisy, biased
+  IMU (the MJCF's `body_gyro` / `body_linacc` sensors); an on-board estimator fusing both
+  (`StateEstimator`); rotor commands reach the motors late (`LatencyBuffer`); the controller's model is
+  off from the simulated one (`perturbed_params`) and the real rotors scatter around it per rotor;
+  no rotor-thrust measurement (`MotorModel` is the controller's own guess); battery sag (`BatterySag`).
+* `outdoor`: lab with a GNSS-class (RTK) position fix at a lower rate and larger latency instead of
+  motion capture, an AHRS-class attitude measurement, and a default wind.
+
+All randomness comes from numpy Generators spawned from the scenario seed, one stream per effect
+and robot (`realism_streams`). This module imports numpy, the world's state type and controllers.base
+only: no loop, no planner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mjtestbed.world.state import FleetState
+
+PROFILES = ("ideal", "lab", "outdoor")
+
+# name -> (low, high, unit, meaning); the bounds are what the estimator, the buffers and the
+# physics can hold (a 1 m noise or a 0.5 s latency flies nowhere on a 2 m arena).
+LIMITS = {
+    "mocap_rate": (1.0, 1000.0, "Hz", "motion-capture (or GNSS) fix rate"),
+    "mocap_latency": (0.0, 0.5, "s", "motion capture to the estimator"),
+    "mocap_position_std": (0.0, 0.1, "m", "motion-capture position noise per axis"),
+    "attitude_std": (0.0, 0.5, "rad", "attitude measurement noise per axis"),
+    "gnss_rate": (1.0, 1000.0, "Hz", "GNSS fix rate (outdoor)"),
+    "gnss_latency": (0.0, 0.5, "s", "GNSS fix latency (outdoor)"),
+    "gnss_position_std": (0.0, 1.0, "m", "GNSS position noise per axis (outdoor)"),
+    "imu_accel_std": (0.0, 10.0, "m/s^2", "accelerometer white noise per sample"),
+    "imu_gyro_std": (0.0, 1.0, "rad/s", "gyro white noise per sample"),
+    "imu_accel_bias": (0.0, 2.0, "m/s^2", "accelerometer bias std per axis (constant per robot)"),
+    "imu_gyro_bias": (0.0, 0.5, "rad/s", "gyro bias std per axis (constant per robot)"),
+    "radio_latency": (0.0, 0.5, "s", "rotor commands to the motors"),
+    "mass_error": (0.0, 0.5, "1", "relative error of the controller's mass"),
+    "inertia_error": (0.0, 0.5, "1", "relative error of the controller's inertia, per axis"),
+    "thrust_coef_scatter": (0.0, 0.3, "1", "relative std of each real rotor's thrust per command"),
+    "motor_time_constant_error": (0.0, 0.9, "1", "relative error of the controller's motor lag"),
+    "battery_sag": (0.0, 0.5, "1", "fraction of thrust per command lost over battery_sag_duration"),
+    "battery_sag_duration": (1.0, 1e5, "s", "flight time over which battery_sag is lost"),
+    "wind_speed": (0.0, 20.0, "m/s", "mean wind along +x when world.wind_speed and gust_intensity are 0"),
+    "gust_intensity": (0.0, 10.0, "m/s", "gust std when world.wind_speed and gust_intensity are 0"),
+}
+CONSTANTS = tuple(LIMITS)
+
+_NO_EFFECTS = {name: 0.0 for name in CONSTANTS} | {
+    "mocap_rate": 100.0, "gnss_rate": 10.0, "battery_sag_duration": 420.0}
+_LAB = _NO_EFFECTS | {
+    "mocap_rate": 100.0, "mocap_latency": 0.010, "mocap_position_std": 0.0005, "attitude_std": 0.005,
+    "imu_accel_std": 0.1, "imu_gyro_std": 0.005, "imu_accel_bias": 0.05, "imu_gyro_bias": 0.005,
+    "radio_latency": 0.004, "mass_error": 0.03, "inertia_error": 0.1, "thrust_coef_scatter": 0.01,
+    "motor_time_constant_error": 0.2, "battery_sag": 0.05, "battery_sag_duration": 420.0,
+    "gnss_rate": 10.0, "gnss_latency": 0.05, "gnss_position_std": 0.015,
+}
+PROFILE_CONSTANTS = {
+    "ideal": _NO_EFFECTS,
+    "lab": _LAB,
+    "outdoor": _LAB | {"attitude_std": 0.02, "wind_speed": 1.0, "gust_intensity": 0.3},
+}
+
+
+@dataclass(frozen=True)
+class FlightRealism:
+    """A profile's resolved constants (SI units; `LIMITS` gives each one's meaning and bounds).
+
+    `positioning` follows from the profile: "truth" (ideal), "mocap" (lab), "gnss" (outdoor: position
+    at gnss_rate / gnss_latency / gnss_position_std, attitude at the same rate with attitude_std).
+    """
+
+    profile: str = "ideal"
+    mocap_rate: float = 100.0
+    mocap_latency: float = 0.0
+    mocap_position_std: float = 0.0
+    attitude_std: float = 0.0
+    gnss_rate: float = 10.0
+    gnss_latency: float = 0.0
+    gnss_position_std: float = 0.0
+    imu_accel_std: float = 0.0
+    imu_gyro_std: float = 0.0
+    imu_accel_bias: float = 0.0
+    imu_gyro_bias: float = 0.0
+    radio_latency: float = 0.0
+    mass_error: float = 0.0
+    inertia_error: float = 0.0
+    thrust_coef_scatter: float = 0.0
+    motor_time_constant_error: float = 0.0
+    battery_sag: float = 0.0
+    battery_sag_duration: float = 420.0
+    wind_speed: float = 0.0
+    gust_intensity: float = 0.0
+
+    def __post_init__(self):
+        if self.profile not in PROFILES:
+            raise ValueError(f"flight.profile must be one of {', '.join(PROFILES)}, got {self.profile!r}")
+        for name, (low, high, unit, _) in LIMITS.items():
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and low <= value <= high):
+                raise ValueError(f"flight.{name} must be a number in [{low:g}, {high:g}] {unit}, got {value!r}")
+
+    @classmethod
+    def resolve(cls, profile: str, overrides=None) -> "FlightRealism":
+        """The profile's constants with `overrides` (name -> value) put over them."""
+        if profile not in PROFILES:
+            raise ValueError(f"flight.profile must be one of {', '.join(PROFILES)}, got {profile!r}")
+        overrides = dict(overrides or {})
+        for name in overrides:
+            if name not in LIMITS:
+                raise ValueError(f"flight.{name} is not a known setting; allowed: profile, {', '.join(sorted(LIMITS))}")
+        return cls(profile=profile, **(PROFILE_CONSTANTS[profile] | overrides))
+
+    @property
+    def estimated(self) -> bool:
+        """Whether the controller flies on estimates (every profile but ideal)."""
+        return self.profile != "ideal"
+
+    @property
+    def positioning(self) -> str:
+        return {"ideal": "truth", "lab": "mocap", "outdoor": "gnss"}[self.profile]
+
+    def fix(self) -> tuple[float, float, float]:
+        """(rate Hz, latency s, position std m) of the position fix the estimator corrects with."""
+        if self.positioning == "gnss":
+            return self.gnss_rate, self.gnss_latency, self.gnss_position_std
+        return self.mocap_rate, self.mocap_latency, self.mocap_position_std
+
+    def steps(self, seconds: float, physics_dt: float) -> int:
+        """A latency in whole physics steps (rounded to the nearest)."""
+        return int(round(seconds / physics_dt))
+
+    def check_rates(self, physics_dt: float) -> None:
+        """The fix period must be a whole number of physics steps (ValueError naming the field)."""
+        if not self.estimated:
+            return
+        rate = self.fix()[0]
+        name = "gnss_rate" if self.positioning == "gnss" else "mocap_rate"
+        ratio = 1.0 / (rate * physics_dt)
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ValueError(f"flight.{name} must divide the physics rate 1/world.physics_dt = "
+                             f"{1 / physics_dt:g} Hz, got {rate!r}")
+
+    def as_dict(self) -> dict:
+        """For summary.json `flight`: the profile, how position is measured, every constant."""
+        return {"profile": self.profile, "positioning": self.positioning,
+                **{name: getattr(self, name) for name in CONSTANTS}}
+
+
+EFFECTS = ("mismatch", "scatter", "mocap", "imu", "imu_bias")
+
+
+def realism_streams(seed: int, n_robots: int) -> dict[str, list[np.random.Generator]]:
+    """One Generator per effect and robot, spawned from the scenario seed (the arena's gusts use
+    `default_rng(seed)`, the root of the same SeedSequence; spawned children are independent of it)."""
+    root = np.random.SeedSequence(seed)
+    return {effect: [np.random.default_rng(s) for s in child.spawn(n_robots)]
+            for effect, child in zip(EFFECTS, root.spawn(len(EFFECTS)))}
+
+
+def perturbed_params(params, realism: FlightRealism, rng: np.random.Generator):
+    """The controller's QuadrotorParams: the simulated one with mass, inertia and motor lag off.
+
+    Each is off by exactly its configured fraction with a random sign (inertia: a sign per axis), so
+    that the size of the error is what the profile says and only its direction is drawn. One model
+    for the whole fleet: a lab identifies one vehicle and flies every vehicle with it; the vehicles
+    then differ from it through their rotors (`rotor_gains`).
+    """
+    signs = rng.choice([-1.0, 1.0], size=5)
+    inertia = np.asarray(params.inertia) * (1.0 + realism.inertia_error * signs[1:4])
+    inertia.setflags(write=False)
+    return dataclasses.replace(params, mass=params.mass * (1.0 + realism.mass_error * signs[0]), inertia=inertia,
+                               motor_time_constant=params.motor_time_constant
+                               * (1.0 + realism.motor_time_constant_error * signs[4]))
+
+
+def rotor_gains(realism: FlightRealism, rngs: list[np.random.Generator]) -> np.ndarray:
+    """(N, 4) thrust each real rotor produces per newton commanded: 1 + scatter * N(0, 1), the draw
+    truncated at 3 sigma (a rotor does not push backwards)."""
+    draws = np.stack([np.clip(rng.standard_normal(4), -3.0, 3.0) for rng in rngs])
+    return 1.0 + realism.thrust_coef_scatter * draws
+
+
+class BatterySag:
+    """Thrust per command falling linearly with flight time: gain(t) = 1 - sag * min(t / duration, 1).
+
+    Why linear: a LiPo's voltage under constant load falls roughly linearly over the middle of its
+    discharge, where a flight spends its time; the thrust at a fixed motor PWM falls with it.
+    """
+
+    def __init__(self, sag: float, duration: float):
+        self.sag, self.duration = float(sag), float(duration)
+
+    def gain(self, t: float) -> float:
+        return 1.0 - self.sag * min(t / self.duration, 1.0)
+
+
+class LatencyBuffer:
+    """A FIFO of `delay` physics steps: `push(x)` returns what was pushed `delay` calls ago (the
+    initial value before that). delay = 0 returns x itself. One preallocated ring, no allocation."""
+
+    def __init__(self, delay: int, initial: np.ndarray):
+        self.delay = int(delay)
+        self._ring = np.repeat(np.asarray(initial, dtype=float)[None], self.delay + 1, axis=0)
+        self._i = 0
+
+    def push(self, x: np.ndarray) -> np.ndarray:
+        if self.delay == 0:
+            return x
+        ring = self._ring
+        ring[self._i] = x
+        self._i = (self._i + 1) % len(ring)
+        return ring[self._i]  # the oldest: written `delay` pushes ago
+
+
+class MotorModel:
+    """The controller's guess of the rotor thrusts (no thrust is measured): its own commands through
+    its nominal first-order motor lag, exact for a command held over one physics step."""
+
+    def __init__(self, time_constant: float, physics_dt: float, initial: np.ndarray):
+        self.alpha = 1.0 - math.exp(-physics_dt / time_constant)
+        self.thrusts = np.array(initial, dtype=float)
+        self._scratch = np.empty_like(self.thrusts)
+
+    def step(self, commands: np.ndarray) -> None:
+        """thrusts += alpha (commands - thrusts), in place (it runs every physics step)."""
+        np.subtract(commands, self.thrusts, out=self._scratch)
+        self._scratch *= self.alpha
+        self.thrusts += self._scratch
+
+
+def steady_state_gain(F: np.ndarray, Q: np.ndarray, H: np.ndarray, R: float) -> np.ndarray:
+    """The steady-state Kalman gain K (n,) of x' = F x + w (cov Q), z = H x + v (var R), by iterating
+    the Riccati recursion to convergence. Computed once: all robots and axes share it."""
+    P = np.eye(len(F)) * 1e-2
+    K = np.zeros(len(F))
+    for _ in range(20000):
+        P_pred = F @ P @ F.T + Q
+        S = float(H @ P_pred @ H) + R
+        K_new = P_pred @ H / S
+        P = P_pred - np.outer(K_new, H @ P_pred)
+        if np.max(np.abs(K_new - K)) < 1e-12:
+            return K_new
+        K = K_new
+    return K
+
+
+def _hamilton_tensor() -> np.ndarray:
+    """E (4, 4, 4) with (a (x) b)_c = sum_ab a_a b_b E[a, b, c]: the Hamilton product as one einsum."""
+    E = np.zeros((4, 4, 4))
+    basis = np.eye(4)
+    for i in range(4):
+        for j in range(4):
+            a, b = basis[i], basis[j]
+            E[i, j] = [a[0] * b[0] - a[1:] @ b[1:], *(a[0] * b[1:] + b[0] * a[1:] + np.cross(a[1:], b[1:]))]
+    return E
+
+
+def _rotation_tensor() -> np.ndarray:
+    """T (4, 4, 3, 3) with R(q)_ij = sum_ab q_a q_b T[a, b, i, j] for a unit quaternion q (w, x, y, z)."""
+    T = np.zeros((4, 4, 3, 3))
+    for i in range(3):
+        v = np.zeros((4,))
+        v[1 + i] = 1.0
+        # R e_i = q (x) (0, e_i) (x) q^*, bilinear in q
+        for a in range(4):
+            for b in range(4):
+                qa, qb = np.eye(4)[a], np.eye(4)[b] * np.array([1.0, -1.0, -1.0, -1.0])
+                T[a, b, :, i] = np.einsum("a,b,abc->c", np.einsum("a,b,abc->c", qa, v, _HAMILTON), qb, _HAMILTON)[1:]
+    return T
+
+
+_HAMILTON = _hamilton_tensor()
+_ROTATION = _rotation_tensor()
+_CONJUGATE = np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a (x) b over the last axis (w, x, y, z), broadcasting."""
+    return np.einsum("...b,...bc->...c", b, np.einsum("...a,abc->...bc", a, _HAMILTON))
+
+
+def _small_rotation(theta: np.ndarray) -> np.ndarray:
+    """Unit quaternions of small rotation vectors theta (..., 3): (1, theta / 2) normalised."""
+    q = np.empty(theta.shape[:-1] + (4,))
+    q[..., 0] = 1.0
+    q[..., 1:] = 0.5 * theta
+    q /= np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+    return q
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (np.cross costs several times more on arrays this small)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def _rotations(q: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) body-to-world matrices of unit quaternions (N, 4) w, x, y, z."""
+    return np.einsum("na,nb,abij->nij", q, q, _ROTATION, optimize=False)
+
+
+class StateEstimator:
+    """On-board estimate of position, velocity and attitude of N robots: IMU prediction, delayed fix correction.
+
+    Prediction (batched once per control period over its S physics-step IMU samples, all robots at
+    once): the gyro, less its estimated bias, is integrated to per-step rotation vectors theta_k
+    (small over 20 ms, so the rotation is first order: coning is negligible); the accelerometer's
+    specific force is rotated into the world frame, gravity and the estimated accelerometer bias
+    (held in the world frame, which near hover is the body frame up to the yaw) are removed, and
+    v, p are integrated step by step with cumulative sums. This keeps a per-physics-step history of
+    estimates long enough to reach back over the fix latency.
+
+    Correction with a delayed fix (why not rewinding): a fix taken at step s arrives `latency` later.
+    Rewinding would restore the estimate at s, correct it and re-integrate the IMU since; because the
+    prediction is linear in the state (given the IMU), the same result is obtained by correcting the
+    history entry at s and adding Phi(t - s) K y to every later entry, Phi the transition matrix over
+    the elapsed time (Larsen, Andersen, Thomsen, Poulsen, "Incorporation of time delayed measurements
+    in a discrete-time Kalman filter", CDC 1998). K is the steady-state Kalman gain of the per-axis
+    model [p, v, b_a] at the fix period (white accelerometer noise, slow bias random walk, fix noise),
+    identical for every axis and robot, so no covariance is carried per robot. Attitude: the same for
+    the per-axis model [theta, b_g] (gyro noise drives theta; the fix's attitude error in the body
+    frame is the innovation), which is a complementary filter with an integral (gyro-bias) term whose
+    gains are the Kalman ones.
+    """
+
+    def __init__(self, state: FleetState, *, physics_dt: float, steps_per_control: int, fix_steps: int,
+                 max_age: int, accel_std: float, gyro_std: float, position_std: float, attitude_std: float,
+                 gravity: float):
+        n = len(state)
+        self.dt, self.S, self.g = physics_dt, steps_per_control, gravity
+        self.L = max_age + steps_per_control + 1
+        self.p = np.repeat(np.array(state.position, dtype=float)[None], self.L, axis=0)
+        self.v = np.repeat(np.array(state.velocity, dtype=float)[None], self.L, axis=0)
+        self.q = np.repeat(np.array(state.quaternion, dtype=float)[None], self.L, axis=0)
+        self.accel_bias = np.zeros((n, 3))
+        self.gyro_bias = np.zeros((n, 3))
+        T = fix_steps * physics_dt
+        # noise floors keep the gains finite when a profile sets a std to 0 (an exact sensor)
+        sa, sg = max(accel_std, 1e-3), max(gyro_std, 1e-4)
+        sp, sq = max(position_std, 1e-5), max(attitude_std, 1e-5)
+        qa = sa**2 * physics_dt  # continuous accel-noise PSD of per-sample white noise
+        Fp = np.array([[1, T, -T * T / 2], [0, 1, -T], [0, 0, 1]])
+        Qp = qa * np.array([[T**3 / 3, T**2 / 2, 0], [T**2 / 2, T, 0], [0, 0, 0]]) + np.diag([0, 0, 1e-4 * T])
+        self.Kp = steady_state_gain(Fp, Qp, np.array([1.0, 0, 0]), sp**2)
+        Fq = np.array([[1, -T], [0, 1]])
+        Qq = np.diag([sg**2 * physics_dt * T, 1e-6 * T])
+        self.Kq = steady_state_gain(Fq, Qq, np.array([1.0, 0]), sq**2)
+        e = np.arange(self.L) * physics_dt  # elapsed time since the fix, per history entry
+        k = self.Kp
+        self._cp = (k[0] + e * k[1] - 0.5 * e * e * k[2])[:, None, None]
+        self._cv = (k[1] - e * k[2])[:, None, None]
+        self._cq = (self.Kq[0] - e * self.Kq[1])[:, None, None]
+        self._weights = np.arange(1, steps_per_control + 1)
+
+    def predict(self, rates: np.ndarray, accel: np.ndarray) -> None:
+        """Integrate one control period's IMU samples (S, N, 3) and append the S per-step estimates to
+        the history. Step k: `rates` the gyro at its start less the estimated gyro bias (what the inner
+        loop flew on), `accel` the measured specific force over it."""
+        S, dt = self.S, self.dt
+        dtheta = rates * dt
+        theta = np.cumsum(dtheta, axis=0)  # rotation from the start-of-period body frame, after step k
+        mid = theta - 0.5 * dtheta
+        force0 = accel + _cross(mid, accel)  # specific force in the start-of-period body frame
+        acc = np.einsum("nij,snj->sni", _rotations(self.q[-1]), force0) - self.accel_bias
+        acc[..., 2] -= self.g
+        v0, p0 = self.v[-1], self.p[-1]
+        v = v0 + np.cumsum(acc, axis=0) * dt
+        p = p0 + np.cumsum(v - 0.5 * acc * dt, axis=0) * dt  # (v_{k-1} + a_k dt / 2) dt per step
+        q = _quat_multiply(self.q[-1], _small_rotation(theta))
+        for history, new in ((self.p, p), (self.v, v), (self.q, q)):
+            history[:-S] = history[S:]
+            history[-S:] = new
+
+    def correct(self, age: int, position: np.ndarray, attitude: np.ndarray, attitude_noise: np.ndarray) -> None:
+        """Apply a fix taken `age` physics steps ago to that history entry and, through the transition
+        over the elapsed time, to every later one (the current estimate included).
+
+        position (N, 3) m is the measured position; attitude (N, 4) the true attitude and
+        attitude_noise (N, 3) rad the measurement's small rotation error in the body frame, added to
+        the innovation (to first order the same as measuring attitude (x) exp(noise), at a fraction of
+        the cost)."""
+        i = self.L - 1 - age
+        y = position - self.p[i]
+        self.p[i:] += self._cp[: age + 1] * y
+        self.v[i:] += self._cv[: age + 1] * y
+        self.accel_bias += self.Kp[2] * y  # (K[2] < 0: the bias enters the prediction with a minus sign)
+        error = _quat_multiply(self.q[i] * _CONJUGATE, attitude)
+        error = 2.0 * error[:, 1:] * np.where(error[:, :1] < 0, -1.0, 1.0) + attitude_noise  # body frame, estimate -> fix
+        self.q[i:] = _quat_multiply(self.q[i:], _small_rotation(self._cq[: age + 1] * error))
+        self.gyro_bias += self.Kq[1] * error  # (K[1] < 0, likewise)
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.p[-1]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.v[-1]
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        return self.q[-1]
