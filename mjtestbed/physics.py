@@ -102,15 +102,14 @@ class PhysicsFleet(FollowerFleet):
         self._streams = streams
         self._gyro_bias = self._noise("imu_bias", (3,), r.imu_gyro_bias)
         self._accel_bias = self._noise("imu_bias", (3,), r.imu_accel_bias)
-        rate, latency, self._fix_std = r.fix()
-        self._fix_every = int(round(1.0 / (rate * dt)))
-        self._fix_delay = r.steps(latency, dt)
-        self._fixes: list = []  # (step taken, true position (N, 3), true quaternion (N, 4)), in order
+        rate, latency, position_std = r.fix()
+        self.mocap = realism.MotionCapture(int(round(1.0 / (rate * dt))), r.steps(latency, dt), position_std,
+                                           r.attitude_std, streams["mocap"])
         S = self.steps_per_control
         self.estimator = realism.StateEstimator(
-            truth, physics_dt=dt, steps_per_control=S, fix_steps=self._fix_every,
-            max_age=self._fix_delay + self._fix_every, accel_std=r.imu_accel_std, gyro_std=r.imu_gyro_std,
-            position_std=self._fix_std, attitude_std=r.attitude_std, gravity=self.arena.params.gravity)
+            truth, physics_dt=dt, steps_per_control=S, fix_steps=self.mocap.every,
+            max_age=self.mocap.delay + self.mocap.every, accel_std=r.imu_accel_std, gyro_std=r.imu_gyro_std,
+            position_std=position_std, attitude_std=r.attitude_std, gravity=self.arena.params.gravity)
         hover = np.full((n, 4), self.arena.params.hover_thrust)
         self.motor_model = realism.MotorModel(self.controller_params.motor_time_constant, dt, hover)
         self.radio = realism.LatencyBuffer(r.steps(r.radio_latency, dt), hover)
@@ -185,7 +184,7 @@ class PhysicsFleet(FollowerFleet):
         clock = time.perf_counter
         r, S, arena = self.realism, self.steps_per_control, self.arena
         sensordata, imu_idx, imu_batch = arena.data.sensordata, self._imu_idx, self._imu_batch
-        est = self.estimator
+        est, mocap = self.estimator, self.mocap
         # gyro noise + bias - estimated bias for each step of the period: (S, N, 3)
         rate_offsets = self._noise("imu", (S, 3), r.imu_gyro_std).swapaxes(0, 1) + (self._gyro_bias - est.gyro_bias)
         gains = self.rotor_gains * self.battery.gain(arena.time)
@@ -203,20 +202,12 @@ class PhysicsFleet(FollowerFleet):
             np.add(sample[:, :3], rate_offsets[k], out=rates_batch[k])
             rates[:] = rates_batch[k]
             self._step += 1
-            if self._step % self._fix_every == 0:
-                self._fixes.append((self._step, arena.positions(), arena.quaternions()))
+            if self._step % mocap.every == 0:
+                mocap.sample(self._step, arena.positions(), arena.quaternions())
         accel = imu_batch[:, :, 3:] + self._accel_bias + self._noise("imu", (S, 3), r.imu_accel_std).swapaxes(0, 1)
         est.predict(rates_batch, accel)
-        arrived = 0
-        while arrived < len(self._fixes) and self._fixes[arrived][0] + self._fix_delay <= self._step:
-            arrived += 1
-        if arrived:
-            noise = self._noise("mocap", (arrived, 6), 1.0)
-            for j in range(arrived):
-                taken, position, quaternion = self._fixes[j]
-                est.correct(self._step - taken, position + self._fix_std * noise[:, j, :3], quaternion,
-                            r.attitude_std * noise[:, j, 3:])
-            del self._fixes[:arrived]
+        for fix in mocap.arrived(self._step):
+            est.correct(*fix)
         estimate.position[:] = est.position
         estimate.velocity[:] = est.velocity
         estimate.quaternion[:] = est.quaternion
@@ -258,6 +249,18 @@ class PhysicsFleet(FollowerFleet):
         return report
 
 
+def one_robot_fleet(scenario: Scenario, start: np.ndarray) -> PhysicsFleet:
+    """A PhysicsFleet of one robot of `scenario` at rest at `start` (3,) m, to be flown with `fly_period`.
+
+    The fleet starts its robot at its path's first waypoint; the path is never followed (the
+    references are passed to `fly_period`), so a minimal closed path at the start does.
+    """
+    frame = WorldFrame(scenario.world.scale, float(start[2]))
+    unused_path = frame.to_env(np.asarray(start, dtype=float)) + np.array([[0.0, 0.0], [1e-3, 0.0], [0.0, 1e-3]])
+    one_robot = scenario.replace(robots=dataclasses.replace(scenario.robots, count=1, initial_paths=()))
+    return PhysicsFleet(one_robot, [unused_path], scenario.speeds.learning, frame)
+
+
 def fly_manoeuvre(scenario: Scenario, reference, duration: float, *, after: float = 0.0) -> dict:
     """Fly one robot of `scenario` (its [flight] profile and controller) along a reference source
     (`controllers.sim`-style: (t, times ahead) -> TrackingReference, in world metres) with the physics
@@ -265,24 +268,16 @@ def fly_manoeuvre(scenario: Scenario, reference, duration: float, *, after: floa
     against the reference at every control tick from `after` seconds on: mean_m, rms_m, max_m, and
     the estimation error rms_estimate_m (estimate against truth), plus time, position, reference arrays.
     """
-    start = reference(0.0, np.zeros(1)).position[0]
-    frame = WorldFrame(scenario.world.scale, float(start[2]))
-    # the fleet starts its robot at its path's first waypoint; the path is never followed (the
-    # references come from `reference`), so a minimal closed path at the start does
-    start_env = frame.to_env(start)
-    unused_path = start_env + np.array([[0.0, 0.0], [1e-3, 0.0], [0.0, 1e-3]])
-    one_robot = scenario.replace(robots=dataclasses.replace(scenario.robots, count=1, initial_paths=()))
-    fleet = PhysicsFleet(one_robot, [unused_path], scenario.speeds.learning, frame)
+    fleet = one_robot_fleet(scenario, reference(0.0, np.zeros(1)).position[0])
     control_dt = 1.0 / scenario.loop.control_hz
     ticks = int(round(duration / control_dt))
     times, positions, references, estimates = np.zeros(ticks), np.zeros((ticks, 3)), np.zeros((ticks, 3)), np.zeros((ticks, 3))
     for k in range(ticks):
-        t = k * control_dt
-        fleet.fly_period([reference(t, fleet.controllers[0].reference_times)])
-        times[k] = t + control_dt
+        fleet.fly_period([reference(fleet.arena.time, fleet.controllers[0].reference_times)])
+        times[k] = fleet.arena.time  # MuJoCo's clock, as controllers.sim.fly keeps it
         positions[k] = fleet.positions()[0]
         estimates[k] = fleet.estimated_positions()[0]
-        references[k] = reference(t + control_dt, np.zeros(1)).position[0]
+        references[k] = reference(times[k], np.zeros(1)).position[0]
     keep = times >= after
     error = np.linalg.norm(positions[keep] - references[keep], axis=1)
     estimate_error = np.linalg.norm(estimates[keep] - positions[keep], axis=1)

@@ -223,6 +223,43 @@ class LatencyBuffer:
         return ring[self._i]  # the oldest: written `delay` pushes ago
 
 
+class MotionCapture:
+    """Pose fixes (motion capture, or GNSS + AHRS outdoors) of N robots: every `every` physics steps the
+    true pose is sampled; it is delivered `delay` steps later with white noise added (position std
+    `position_std` m per axis, attitude a small body-frame rotation of std `attitude_std` rad per axis),
+    each robot's noise from its own stream. Noise is drawn at delivery, all arrived fixes at once.
+    """
+
+    def __init__(self, every: int, delay: int, position_std: float, attitude_std: float,
+                 rngs: list[np.random.Generator]):
+        self.every, self.delay = int(every), int(delay)
+        self.position_std, self.attitude_std = float(position_std), float(attitude_std)
+        self._rngs = rngs
+        self._pending: list = []  # (step taken, true position (N, 3), true quaternion (N, 4)), oldest first
+
+    def sample(self, step: int, positions: np.ndarray, quaternions: np.ndarray) -> None:
+        """Called after physics step `step` (1, 2, ...) with the true poses (copies): samples on its period."""
+        if step % self.every == 0:
+            self._pending.append((step, positions, quaternions))
+
+    def arrived(self, step: int) -> list:
+        """The fixes delivered by step `step`, oldest first: (age in steps, measured positions (N, 3),
+        true quaternions (N, 4), attitude noise (N, 3) rad)."""
+        count = 0
+        while count < len(self._pending) and self._pending[count][0] + self.delay <= step:
+            count += 1
+        if not count:
+            return []
+        noise = np.empty((len(self._rngs), count, 6))
+        for row, rng in zip(noise, self._rngs):
+            rng.standard_normal(out=row)
+        fixes = [(step - taken, position + self.position_std * noise[:, j, :3], quaternion,
+                  self.attitude_std * noise[:, j, 3:])
+                 for j, (taken, position, quaternion) in enumerate(self._pending[:count])]
+        del self._pending[:count]
+        return fixes
+
+
 class MotorModel:
     """The controller's guess of the rotor thrusts (no thrust is measured): its own commands through
     its nominal first-order motor lag, exact for a command held over one physics step."""
@@ -285,9 +322,15 @@ _ROTATION = _rotation_tensor()
 _CONJUGATE = np.array([1.0, -1.0, -1.0, -1.0])
 
 
+_HAMILTON_16 = _HAMILTON.reshape(16, 4)
+_ROTATION_16 = _ROTATION.reshape(16, 9)
+
+
 def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a (x) b over the last axis (w, x, y, z), broadcasting."""
-    return np.einsum("...b,...bc->...c", b, np.einsum("...a,abc->...bc", a, _HAMILTON))
+    """Hamilton product a (x) b over the last axis (w, x, y, z), broadcasting: the outer product of
+    the two times the structure tensor, two numpy calls whatever the batch (it runs per period)."""
+    outer = a[..., :, None] * b[..., None, :]
+    return (outer.reshape(outer.shape[:-2] + (16,)) @ _HAMILTON_16)
 
 
 def _small_rotation(theta: np.ndarray) -> np.ndarray:
@@ -308,9 +351,11 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _rotations(q: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) body-to-world matrices of unit quaternions (N, 4) w, x, y, z."""
-    return np.einsum("na,nb,abij->nij", q, q, _ROTATION, optimize=False)
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """R(q) v over the last axes for unit quaternions q (..., 4) and vectors v (..., 3)."""
+    outer = q[..., :, None] * q[..., None, :]
+    R = (outer.reshape(outer.shape[:-2] + (16,)) @ _ROTATION_16).reshape(q.shape[:-1] + (3, 3))
+    return (R @ v[..., None])[..., 0]
 
 
 class StateEstimator:
@@ -342,12 +387,17 @@ class StateEstimator:
                  gravity: float):
         n = len(state)
         self.dt, self.S, self.g = physics_dt, steps_per_control, gravity
+        # the history: the last L per-step estimates are rows [end - L, end) of arrays with room for 64
+        # periods more, moved back to the front when full (one copy per 64 periods, not one per period)
         self.L = max_age + steps_per_control + 1
-        self.p = np.repeat(np.array(state.position, dtype=float)[None], self.L, axis=0)
-        self.v = np.repeat(np.array(state.velocity, dtype=float)[None], self.L, axis=0)
-        self.q = np.repeat(np.array(state.quaternion, dtype=float)[None], self.L, axis=0)
+        rows = self.L + 64 * steps_per_control
+        self.p = np.repeat(np.array(state.position, dtype=float)[None], rows, axis=0)
+        self.v = np.repeat(np.array(state.velocity, dtype=float)[None], rows, axis=0)
+        self.q = np.repeat(np.array(state.quaternion, dtype=float)[None], rows, axis=0)
+        self.end = self.L
         self.accel_bias = np.zeros((n, 3))
         self.gyro_bias = np.zeros((n, 3))
+        self._gravity = np.array([0.0, 0.0, gravity])
         T = fix_steps * physics_dt
         # noise floors keep the gains finite when a profile sets a std to 0 (an exact sensor)
         sa, sg = max(accel_std, 1e-3), max(gyro_std, 1e-4)
@@ -371,19 +421,25 @@ class StateEstimator:
         the history. Step k: `rates` the gyro at its start less the estimated gyro bias (what the inner
         loop flew on), `accel` the measured specific force over it."""
         S, dt = self.S, self.dt
+        end = self.end
+        if end + S > len(self.p):
+            for history in (self.p, self.v, self.q):
+                history[: self.L] = history[end - self.L : end]
+            end = self.L
         dtheta = rates * dt
         theta = np.cumsum(dtheta, axis=0)  # rotation from the start-of-period body frame, after step k
-        mid = theta - 0.5 * dtheta
-        force0 = accel + _cross(mid, accel)  # specific force in the start-of-period body frame
-        acc = np.einsum("nij,snj->sni", _rotations(self.q[-1]), force0) - self.accel_bias
-        acc[..., 2] -= self.g
-        v0, p0 = self.v[-1], self.p[-1]
-        v = v0 + np.cumsum(acc, axis=0) * dt
-        p = p0 + np.cumsum(v - 0.5 * acc * dt, axis=0) * dt  # (v_{k-1} + a_k dt / 2) dt per step
-        q = _quat_multiply(self.q[-1], _small_rotation(theta))
-        for history, new in ((self.p, p), (self.v, v), (self.q, q)):
-            history[:-S] = history[S:]
-            history[-S:] = new
+        # attitudes at the middle of each step (to rotate its specific force) and at its end (history)
+        q = _quat_multiply(self.q[end - 1], _small_rotation(np.concatenate([theta - 0.5 * dtheta, theta])))
+        acc = _rotate(q[:S], accel)
+        acc -= self.accel_bias + self._gravity
+        acc *= dt
+        v = np.cumsum(acc, axis=0)
+        v += self.v[end - 1]
+        self.v[end : end + S] = v
+        v -= 0.5 * acc  # the mean velocity over each step
+        self.p[end : end + S] = np.cumsum(v, axis=0) * dt + self.p[end - 1]
+        self.q[end : end + S] = q[S:]
+        self.end = end + S
 
     def correct(self, age: int, position: np.ndarray, attitude: np.ndarray, attitude_noise: np.ndarray) -> None:
         """Apply a fix taken `age` physics steps ago to that history entry and, through the transition
@@ -393,24 +449,25 @@ class StateEstimator:
         attitude_noise (N, 3) rad the measurement's small rotation error in the body frame, added to
         the innovation (to first order the same as measuring attitude (x) exp(noise), at a fraction of
         the cost)."""
-        i = self.L - 1 - age
+        end = self.end
+        i = end - 1 - age
         y = position - self.p[i]
-        self.p[i:] += self._cp[: age + 1] * y
-        self.v[i:] += self._cv[: age + 1] * y
+        self.p[i:end] += self._cp[: age + 1] * y
+        self.v[i:end] += self._cv[: age + 1] * y
         self.accel_bias += self.Kp[2] * y  # (K[2] < 0: the bias enters the prediction with a minus sign)
         error = _quat_multiply(self.q[i] * _CONJUGATE, attitude)
         error = 2.0 * error[:, 1:] * np.where(error[:, :1] < 0, -1.0, 1.0) + attitude_noise  # body frame, estimate -> fix
-        self.q[i:] = _quat_multiply(self.q[i:], _small_rotation(self._cq[: age + 1] * error))
+        self.q[i:end] = _quat_multiply(self.q[i:end], _small_rotation(self._cq[: age + 1] * error))
         self.gyro_bias += self.Kq[1] * error  # (K[1] < 0, likewise)
 
     @property
     def position(self) -> np.ndarray:
-        return self.p[-1]
+        return self.p[self.end - 1]
 
     @property
     def velocity(self) -> np.ndarray:
-        return self.v[-1]
+        return self.v[self.end - 1]
 
     @property
     def quaternion(self) -> np.ndarray:
-        return self.q[-1]
+        return self.q[self.end - 1]

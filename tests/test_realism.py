@@ -1,0 +1,245 @@
+"""Real flight (mjtestbed/realism.py, [flight]): each effect measured on its own against an independent
+reference, the estimator in hover, seeding, the ideal profile against the plain loop, bad input, and the
+lab profile calibrated on the Crazyswarm figure 8 (Preiss et al., ICRA 2017: < 2 cm mean error)."""
+
+import json
+import tomllib
+
+import numpy as np
+import pytest
+
+from controllers.base import TrackingReference
+from controllers.sim import figure8_reference, fly
+from mjtestbed import realism
+from mjtestbed import scenario as scenarios
+from mjtestbed.cli import main
+from mjtestbed.physics import controller_config, fly_manoeuvre, one_robot_fleet
+from mjtestbed.world import Arena
+
+EFFECTS = ["mocap_latency", "mocap_position_std", "attitude_std", "imu_accel_std", "imu_gyro_std",
+           "imu_accel_bias", "imu_gyro_bias", "radio_latency", "mass_error", "inertia_error",
+           "thrust_coef_scatter", "motor_time_constant_error", "battery_sag"]
+# the lab profile with every effect off: each test switches on only the one it measures
+NO_EFFECTS = [f"flight.{name}=0.0" for name in EFFECTS]
+HOVER = np.array([1.0, 1.0, 1.0])
+
+
+def lab(*overrides, seed=None):
+    extra = [] if seed is None else [f"seed={seed}"]
+    return scenarios.load(scenarios.default_path(), overrides=["flight.profile=lab", *NO_EFFECTS, *overrides, *extra])
+
+
+def hover(fleet, seconds, at=HOVER):
+    reference = TrackingReference.hover(at, fleet.controllers[0].reference_times)
+    for _ in range(int(round(seconds * 50))):
+        fleet.fly_period([reference])
+        yield fleet
+
+
+# -- the sensors and buffers, alone -------------------------------------------------------------
+
+def test_motion_capture_noise_std_and_latency_are_as_configured():
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(7).spawn(2)]
+    mocap = realism.MotionCapture(every=5, delay=6, position_std=0.003, attitude_std=0.01, rngs=rngs)
+    quaternions = np.tile([1.0, 0, 0, 0], (2, 1))
+    delivered = {}  # step taken -> (age, measured position)
+    for step in range(1, 20001):
+        truth = np.full((2, 3), 0.0 if step < 10000 else 1.0)  # a 1 m step at step 10000
+        mocap.sample(step, truth, quaternions)
+        for age, position, _, attitude_noise in mocap.arrived(step):
+            assert age == 6  # every fix arrives exactly `delay` steps after it was taken
+            delivered[step - age] = (position, attitude_noise)
+    taken = np.array(sorted(delivered))
+    assert np.all(np.diff(taken) == 5)  # one fix per period
+    positions = np.stack([delivered[s][0] for s in taken])
+    before = positions[taken < 10000]
+    std = before.std(axis=0)
+    n = len(before)
+    assert np.all(np.abs(std - 0.003) < 4 * 0.003 / np.sqrt(2 * n))  # sample std within 4 of its standard errors
+    assert np.all(np.abs(before.mean(axis=0)) < 4 * 0.003 / np.sqrt(n))
+    assert np.std(np.stack([delivered[s][1] for s in taken])) == pytest.approx(0.01, rel=0.03)
+    # the step shows up in the fix taken at step 10000, delivered at 10006, and not before
+    jumped = taken[np.mean(positions, axis=(1, 2)) > 0.5]
+    assert jumped[0] == 10000
+
+
+def test_radio_latency_delays_commands_by_its_steps():
+    buffer = realism.LatencyBuffer(3, np.zeros(4))
+    out = [buffer.push(np.full(4, float(k)))[0] for k in range(10)]
+    assert out == [0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0]  # k - 3, the initial value before
+    scenario = lab("flight.radio_latency=0.006")
+    assert one_robot_fleet(scenario, HOVER).radio.delay == 3  # 6 ms at the 2 ms physics step
+
+
+def test_radio_latency_in_flight_applies_the_command_of_delay_steps_ago():
+    """Records what the controller sends (the radio's input) and what MuJoCo is given (the arena's
+    input) while the robot climbs 5 cm, so that the commands change from step to step."""
+    fleet = one_robot_fleet(lab("flight.radio_latency=0.01"), HOVER)
+    sent, applied = [], []
+    push, apply = fleet.radio.push, fleet.arena.apply_rotor_thrusts
+    fleet.radio.push = lambda commands: (sent.append(commands.copy()), push(commands))[1]
+    fleet.arena.apply_rotor_thrusts = lambda thrusts: (applied.append(np.array(thrusts)), apply(thrusts))[1]
+    for _ in hover(fleet, 0.4, at=HOVER + [0, 0, 0.05]):
+        pass
+    sent, applied = np.array(sent), np.array(applied)
+    assert np.allclose(applied[5:], sent[:-5] * fleet.rotor_gains * fleet.battery.gain(0.0), rtol=1e-3)
+    assert not np.allclose(applied[5:], sent[5:], rtol=1e-6)  # it is really late, not on time
+
+
+def test_battery_sag_lowers_the_thrust_per_command_over_time():
+    assert realism.BatterySag(0.1, 10.0).gain(5.0) == pytest.approx(0.95)
+    assert realism.BatterySag(0.1, 10.0).gain(50.0) == pytest.approx(0.9)  # the whole sag, then flat
+    fleet = one_robot_fleet(lab("flight.battery_sag=0.1", "flight.battery_sag_duration=10"), HOVER)
+    act = fleet.arena._act_idx
+    ratios, times = [], []
+    for f in hover(fleet, 6.0):
+        ratios.append(f.arena.data.act[act].sum() / f.motor_model.thrusts.sum())  # produced / commanded
+        times.append(f.arena.time - 0.02)  # the gain of a period is the one at its start
+    ratios, times = np.array(ratios), np.array(times)
+    late = times > 1.0  # past the first second's transient
+    assert np.allclose(ratios[late], 1 - 0.1 * times[late] / 10.0, atol=2e-3)
+    assert np.linalg.norm(fleet.positions()[0] - HOVER) < 0.03  # the controller still holds the hover, a little low
+
+
+def test_mass_mismatch_changes_the_hover_thrust_the_controller_commands():
+    fleet = one_robot_fleet(lab("flight.mass_error=0.1"), HOVER)
+    true_mass, model_mass = fleet.arena.params.mass, fleet.controller_params.mass
+    assert abs(model_mass / true_mass - 1) == pytest.approx(0.1)
+    next(hover(fleet, 0.02))  # one solve from rest at the reference
+    collective = fleet.controllers[0].command[0]
+    weight = true_mass * fleet.arena.params.gravity
+    assert collective / weight == pytest.approx(model_mass / true_mass, abs=0.01)
+    for _ in hover(fleet, 3.0):
+        pass
+    # without integral action the rotors end up carrying the true weight, paid for by a height error:
+    # a controller that thinks the robot lighter than it is hangs below the reference
+    offset = fleet.positions()[0, 2] - HOVER[2]
+    assert np.sign(offset) == np.sign(model_mass - true_mass) and abs(offset) > 0.005
+
+
+# -- the estimator -------------------------------------------------------------------------------
+
+def test_estimator_in_hover_is_unbiased_and_better_than_the_fix():
+    std = 0.002
+    scenario = scenarios.load(scenarios.default_path(), overrides=[f"flight.mocap_position_std={std}"])
+    source = lambda t, times: TrackingReference.hover(HOVER, times)  # noqa: E731
+    flight = fly_manoeuvre(scenario, source, 6.0, after=1.0)
+    error = (flight["estimate"] - flight["position"])[flight["time"] >= 1.0]
+    n_independent = len(error) / 5  # 50 Hz samples, correlated over ~0.1 s
+    assert np.all(np.abs(error.mean(axis=0)) < 4 * std / np.sqrt(n_independent))
+    assert np.all(error.std(axis=0) < std)
+    assert np.all(error.std(axis=0) > 0)
+
+
+def test_outdoor_flies_on_gnss_with_a_bounded_estimate():
+    scenario = scenarios.load(scenarios.default_path(), overrides=["flight.profile=outdoor"])
+    resolved = scenario.flight.resolved()
+    assert resolved.positioning == "gnss" and resolved.wind_speed > 0
+    source = lambda t, times: TrackingReference.hover(HOVER, times)  # noqa: E731
+    flight = fly_manoeuvre(scenario, source, 4.0, after=1.0)
+    assert flight["rms_estimate_m"] < 2 * resolved.gnss_position_std
+    assert 0.002 < flight["rms_m"] < 0.1
+
+
+# -- seeding and the ideal profile ---------------------------------------------------------------
+
+def test_same_seed_same_lab_flight_bit_for_bit_and_another_seed_differs():
+    reference = figure8_reference()
+    runs = [fly_manoeuvre(scenarios.load(scenarios.default_path(), overrides=[f"seed={seed}"]), reference, 1.0)
+            for seed in (0, 0, 1)]
+    for key in ("position", "estimate"):
+        assert np.array_equal(runs[0][key], runs[1][key])
+        assert not np.array_equal(runs[0][key], runs[2][key])
+
+
+def test_ideal_profile_is_the_plain_loop_on_the_true_state():
+    """The fleet on `ideal` against controllers/sim.fly, the plain loop that reads the truth: bit for bit."""
+    import controllers
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=["flight.profile=ideal"])
+    reference = figure8_reference()
+    flight = fly_manoeuvre(scenario, reference, 2.0)
+    arena = Arena(1, physics_dt=scenario.world.physics_dt, initial_positions=reference(0.0, np.zeros(1)).position)
+    controller = controllers.make("nmpc", arena.params, controller_config(scenario))
+    log = fly(arena, controller, reference, 2.0)
+    after_periods = log.position[10::10]  # sim.fly logs before each step; the fleet after each period
+    assert len(after_periods) == len(flight["position"]) - 1
+    assert np.array_equal(flight["position"][:-1], after_periods)
+    assert np.array_equal(flight["estimate"], flight["position"])
+
+
+def test_kinematic_mode_ignores_flight_and_estimates_are_the_truth(tmp_path):
+    from mjtestbed.runner import run_scenario
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=[
+        "mode=kinematic", "loop.learning_laps=0.1", "loop.shaping_iterations=2", "loop.settle_periods=0"])
+    summary = run_scenario(scenario, tmp_path / "run", progress=False, render=False, record=False)
+    assert summary["flight"]["profile"] is None
+    trajectory = np.load(tmp_path / "run" / "trajectory.npz")
+    assert np.array_equal(trajectory["estimate"], trajectory["position"])
+
+
+# -- scenario and CLI ----------------------------------------------------------------------------
+
+def test_flight_overrides_resolve_and_round_trip():
+    s = scenarios.load(scenarios.default_path(), overrides=["flight.mocap_latency=0.02"])
+    resolved = s.flight.resolved()
+    assert resolved.profile == "lab" and resolved.mocap_latency == 0.02
+    assert resolved.mass_error == realism.PROFILE_CONSTANTS["lab"]["mass_error"]  # unset: the profile's
+    assert scenarios.from_dict(tomllib.loads(scenarios.to_toml(s))) == s
+    assert "mocap_latency = 0.02" in scenarios.to_toml(s) and "mass_error" not in scenarios.to_toml(s)
+    ideal = scenarios.load(scenarios.default_path(), overrides=["flight.profile=ideal"]).flight.resolved()
+    assert not ideal.estimated and all(getattr(ideal, name) == 0 for name in EFFECTS)
+
+
+BAD = {
+    "unknown profile": ("flight.profile=space", "flight.profile must be one of ideal, lab, outdoor"),
+    "negative std": ("flight.mocap_position_std=-0.001", "flight.mocap_position_std must be a number in [0, 0.1] m"),
+    "huge latency": ("flight.radio_latency=2", "flight.radio_latency must be a number in [0, 0.5] s"),
+    "unknown key": ("flight.mocap_jitter=1", "flight.mocap_jitter is not a known setting"),
+    "not a number": ("flight.mass_error='big'", "flight.mass_error must be a number"),
+    "rate": ("flight.mocap_rate=120", "flight.mocap_rate must divide the physics rate"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_flight_setting_gives_one_line_exit_2_and_no_files(case, tmp_path, capsys):
+    override, message = BAD[case]
+    out = tmp_path / "run"
+    assert main(["run", "--set", override, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not out.exists()
+
+
+# -- calibration and the default run ---------------------------------------------------------------
+
+def crazyswarm_figure8(profile: str) -> dict:
+    """The figure-8 of `controllers.sim.figure8_reference` (Crazyswarm's 0.76 m/s mean speed) flown for
+    three laps by one robot with the NMPC on `profile`; errors over laps 2 and 3."""
+    reference = figure8_reference()
+    scenario = scenarios.load(scenarios.default_path(), overrides=[f"flight.profile={profile}"])
+    return fly_manoeuvre(scenario, reference, 3 * reference.period, after=reference.period)
+
+
+@pytest.mark.slow
+def test_lab_tracks_the_crazyswarm_figure8_in_the_published_range():
+    """Preiss et al. 2017: < 2 cm mean position error on this figure 8 under Vicon; a lab profile that
+    does much better (below 0.5 cm) flatters itself; the ideal profile must do better than the lab."""
+    lab_flight, ideal_flight = crazyswarm_figure8("lab"), crazyswarm_figure8("ideal")
+    print(f"figure 8: lab mean {lab_flight['mean_m'] * 1e3:.1f} mm, RMS {lab_flight['rms_m'] * 1e3:.1f} mm, "
+          f"estimate RMS {lab_flight['rms_estimate_m'] * 1e3:.2f} mm; ideal mean {ideal_flight['mean_m'] * 1e3:.2f} mm")
+    assert 0.005 < lab_flight["mean_m"] < 0.02
+    assert ideal_flight["mean_m"] < 0.005 and ideal_flight["mean_m"] < lab_flight["mean_m"] / 3
+
+
+@pytest.mark.slow
+def test_default_run_flies_lab_and_records_flight_and_estimates(physics_paper_run):
+    out, summary = physics_paper_run
+    assert summary["flight"]["profile"] == "lab" and summary["flight"]["positioning"] == "mocap"
+    assert summary["flight"]["mocap_latency"] == realism.PROFILE_CONSTANTS["lab"]["mocap_latency"]
+    assert json.loads((out / "summary.json").read_text())["flight"] == summary["flight"]
+    trajectory = np.load(out / "trajectory.npz")
+    assert trajectory["estimate"].shape == trajectory["position"].shape
+    gap = np.linalg.norm(trajectory["estimate"] - trajectory["position"], axis=-1)
+    assert 0 < np.median(gap) < 0.005  # estimates, not the truth, and close to it
