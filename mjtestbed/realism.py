@@ -373,7 +373,7 @@ class StateEstimator:
     Rewinding would restore the estimate at s, correct it and re-integrate the IMU since; because the
     prediction is linear in the state (given the IMU), the same result is obtained by correcting the
     history entry at s and adding Phi(t - s) K y to every later entry, Phi the transition matrix over
-    the elapsed time (Larsen, Andersen, Thomsen, Poulsen, "Incorporation of time delayed measurements
+    the elapsed time (Larsen, Andersen, Ravn, Poulsen, "Incorporation of time delayed measurements
     in a discrete-time Kalman filter", CDC 1998). K is the steady-state Kalman gain of the per-axis
     model [p, v, b_a] at the fix period (white accelerometer noise, slow bias random walk, fix noise),
     identical for every axis and robot, so no covariance is carried per robot. Attitude: the same for
