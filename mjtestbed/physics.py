@@ -189,21 +189,25 @@ class PhysicsFleet(FollowerFleet):
         rate_offsets = self._noise("imu", (S, 3), r.imu_gyro_std).swapaxes(0, 1) + (self._gyro_bias - est.gyro_bias)
         gains = self.rotor_gains * self.battery.gain(arena.time)
         estimate, rates, rates_batch = self._estimate, self._estimate.body_rates, self._rates_batch
+        actuate, motor_model, radio_push = self._actuate, self.motor_model.step, self.radio.push
+        apply, physics_step, take, add = arena.apply_rotor_thrusts, arena.step, np.take, np.add
+        step, every = self._step, mocap.every
         inner = 0.0
         for k in range(S):
             start = clock()
-            commands = self._actuate(estimate)  # on the rates of the last gyro sample
-            self.motor_model.step(commands)
+            commands = actuate(estimate)  # on the rates of the last gyro sample
+            motor_model(commands)
             inner += clock() - start
-            arena.apply_rotor_thrusts(self.radio.push(commands) * gains)
-            arena.step(1)
+            apply(radio_push(commands) * gains)
+            physics_step(1)
             sample = imu_batch[k]
-            np.take(sensordata, imu_idx, out=sample)  # the step's gyro (at its start) and specific force
-            np.add(sample[:, :3], rate_offsets[k], out=rates_batch[k])
-            rates[:] = rates_batch[k]
-            self._step += 1
-            if self._step % mocap.every == 0:
-                mocap.sample(self._step, arena.positions(), arena.quaternions())
+            take(sensordata, imu_idx, out=sample)  # the step's gyro (at its start) and specific force
+            add(sample[:, :3], rate_offsets[k], out=rates)
+            rates_batch[k] = rates
+            step += 1
+            if step % every == 0:
+                mocap.sample(step, arena.positions(), arena.quaternions())
+        self._step = step
         accel = imu_batch[:, :, 3:] + self._accel_bias + self._noise("imu", (S, 3), r.imu_accel_std).swapaxes(0, 1)
         est.predict(rates_batch, accel)
         for fix in mocap.arrived(self._step):
