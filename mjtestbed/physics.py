@@ -29,7 +29,6 @@ from mjtestbed.frames import WorldFrame
 from mjtestbed.loop import FollowerFleet
 from mjtestbed.scenario import Scenario
 from mjtestbed.world import Arena, FleetState, WindParams
-from mjtestbed.world import quadrotor as quadrotor_model
 from mjtestbed.world.compose import robot_prefix
 
 log = logging.getLogger(__name__)
