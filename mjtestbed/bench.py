@@ -185,6 +185,23 @@ def bench_render() -> dict:
     return benchmark_render()
 
 
+def bench_figure8() -> dict:
+    """Tracking of the Crazyswarm figure 8 on each [flight] profile (mm), and its wall time (s)."""
+    import time
+
+    from mjtestbed.physics import crazyswarm_figure8
+
+    figures = {}
+    for profile in ("ideal", "lab", "outdoor"):
+        start = time.perf_counter()
+        flight = crazyswarm_figure8(profile)
+        figures[f"{profile}_mean_mm"] = 1e3 * flight["mean_m"]
+        figures[f"{profile}_rms_mm"] = 1e3 * flight["rms_m"]
+        figures[f"{profile}_estimate_rms_mm"] = 1e3 * flight["rms_estimate_m"]
+        figures[f"{profile}_wall_s"] = time.perf_counter() - start
+    return figures
+
+
 BENCHMARKS: dict[str, tuple[Callable[[], dict], str]] = {
     "planner": (bench_planner, "one outer-loop iteration (ms) for the paper scenario and its scaling"),
     "kinematic": (bench_kinematic, "the whole kinematic paper run (s)"),
@@ -195,6 +212,7 @@ BENCHMARKS: dict[str, tuple[Callable[[], dict], str]] = {
     "render": (bench_render, "offscreen EGL snapshot time (ms) at 640x480 and 1280x960"),
     "run": (bench_run, "physics run of the paper scenario, shortened: real-time factor and wall-time split"),
     "run-full": (bench_run_full, "the whole default physics run: real-time factor and wall-time split"),
+    "figure8": (bench_figure8, "Crazyswarm figure-8 tracking error (mm) on the ideal, lab and outdoor profiles"),
 }
 
 

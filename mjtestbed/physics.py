@@ -287,3 +287,16 @@ def fly_manoeuvre(scenario: Scenario, reference, duration: float, *, after: floa
     return {"mean_m": float(error.mean()), "rms_m": float(np.sqrt(np.mean(error**2))), "max_m": float(error.max()),
             "rms_estimate_m": float(np.sqrt(np.mean(estimate_error**2))), "time": times, "position": positions,
             "reference": references, "estimate": estimates}
+
+
+def crazyswarm_figure8(profile: str, *, overrides=()) -> dict:
+    """The Crazyswarm figure 8 (`controllers.sim.figure8_reference`: 0.76 m/s mean speed, the manoeuvre
+    of Preiss et al., ICRA 2017, flown there under Vicon with < 2 cm mean position error) flown for three
+    laps by one robot of the default scenario with the NMPC on `profile` (plus `--set`-style
+    `overrides`); the errors of `fly_manoeuvre` over laps 2 and 3."""
+    from controllers.sim import figure8_reference
+    from mjtestbed import scenario as scenarios
+
+    reference = figure8_reference()
+    scenario = scenarios.load(scenarios.default_path(), overrides=[f"flight.profile={profile}", *overrides])
+    return fly_manoeuvre(scenario, reference, 3 * reference.period, after=reference.period)

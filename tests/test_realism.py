@@ -13,7 +13,7 @@ from controllers.sim import figure8_reference, fly
 from mjtestbed import realism
 from mjtestbed import scenario as scenarios
 from mjtestbed.cli import main
-from mjtestbed.physics import controller_config, fly_manoeuvre, one_robot_fleet
+from mjtestbed.physics import controller_config, crazyswarm_figure8, fly_manoeuvre, one_robot_fleet
 from mjtestbed.world import Arena
 
 EFFECTS = ["mocap_latency", "mocap_position_std", "attitude_std", "imu_accel_std", "imu_gyro_std",
@@ -213,14 +213,6 @@ def test_bad_flight_setting_gives_one_line_exit_2_and_no_files(case, tmp_path, c
 
 
 # -- calibration and the default run ---------------------------------------------------------------
-
-def crazyswarm_figure8(profile: str) -> dict:
-    """The figure-8 of `controllers.sim.figure8_reference` (Crazyswarm's 0.76 m/s mean speed) flown for
-    three laps by one robot with the NMPC on `profile`; errors over laps 2 and 3."""
-    reference = figure8_reference()
-    scenario = scenarios.load(scenarios.default_path(), overrides=[f"flight.profile={profile}"])
-    return fly_manoeuvre(scenario, reference, 3 * reference.period, after=reference.period)
-
 
 @pytest.mark.slow
 def test_lab_tracks_the_crazyswarm_figure8_in_the_published_range():
