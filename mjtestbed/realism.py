@@ -430,14 +430,18 @@ class StateEstimator:
         theta = np.cumsum(dtheta, axis=0)  # rotation from the start-of-period body frame, after step k
         # attitudes at the middle of each step (to rotate its specific force) and at its end (history)
         q = _quat_multiply(self.q[end - 1], _small_rotation(np.concatenate([theta - 0.5 * dtheta, theta])))
-        acc = _rotate(q[:S], accel)
-        acc -= self.accel_bias + self._gravity
-        acc *= dt
-        v = np.cumsum(acc, axis=0)
+        dv = _rotate(q[:S], accel)
+        dv -= self.accel_bias + self._gravity
+        dv *= dt  # each step's velocity change
+        v = self.v[end : end + S]
+        np.cumsum(dv, axis=0, out=v)
         v += self.v[end - 1]
-        self.v[end : end + S] = v
-        v -= 0.5 * acc  # the mean velocity over each step
-        self.p[end : end + S] = np.cumsum(v, axis=0) * dt + self.p[end - 1]
+        dv *= -0.5
+        dv += v  # the mean velocity over each step
+        dv *= dt
+        p = self.p[end : end + S]
+        np.cumsum(dv, axis=0, out=p)
+        p += self.p[end - 1]
         self.q[end : end + S] = q[S:]
         self.end = end + S
 
