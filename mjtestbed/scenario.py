@@ -19,6 +19,7 @@ import tomllib
 
 from mjtestbed import checks
 from mjtestbed.errors import ScenarioError
+from mjtestbed.profiles import FlightRealism
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 MODES = ("physics", "kinematic")
@@ -245,6 +246,46 @@ class RenderSection:
         _check(16 <= self.height <= 4096, f"{prefix}.height", "must be an integer in 16..4096", self.height)
 
 
+@dataclass(frozen=True)
+class FlightSection:
+    """How real the flight is (physics mode; kinematic runs ignore it): a profile (mjtestbed/profiles.py:
+    ideal, lab, outdoor) and any of its constants overridden one by one, e.g. ``flight.mocap_latency``.
+
+    Only the overrides given are held (``overrides``), so scenario.toml writes ``profile`` and exactly
+    those, and reads back equal; ``resolved()`` is the profile's constants with the overrides put over
+    them, which summary.json records under ``flight``. In the TOML the overrides sit flat in [flight].
+    """
+
+    profile: str = "lab"
+    overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def from_table(cls, table: Mapping[str, Any], prefix: str) -> "FlightSection":
+        overrides = {}
+        for key, value in table.items():
+            if key == "profile":
+                continue
+            _check(isinstance(value, (int, float)) and not isinstance(value, bool), f"{prefix}.{key}",
+                   "must be a number", value)
+            overrides[key] = float(value)
+        profile = table.get("profile", cls.profile)
+        _check(isinstance(profile, str), f"{prefix}.profile", "must be a string", profile)
+        return cls(profile=profile, overrides=types.MappingProxyType(overrides))
+
+    def as_table(self) -> dict:
+        return {"profile": self.profile, **self.overrides}
+
+    def resolved(self):
+        """The profile's constants with the overrides: a ``mjtestbed.profiles.FlightRealism``."""
+        try:
+            return FlightRealism.resolve(self.profile, self.overrides)
+        except ValueError as error:
+            raise ScenarioError(str(error)) from None
+
+    def validate(self, prefix: str) -> None:
+        self.resolved()
+
+
 SECTIONS = {
     "world": WorldSection,
     "robots": RobotsSection,
@@ -256,6 +297,7 @@ SECTIONS = {
     "loop": LoopSection,
     "controller": ControllerSection,
     "render": RenderSection,
+    "flight": FlightSection,
 }
 
 
@@ -275,6 +317,7 @@ class Scenario:
     loop: LoopSection = dataclasses.field(default_factory=LoopSection)
     controller: ControllerSection = dataclasses.field(default_factory=ControllerSection)
     render: RenderSection = dataclasses.field(default_factory=RenderSection)
+    flight: FlightSection = dataclasses.field(default_factory=FlightSection)
 
     def validate(self) -> None:
         _check(self.mode in MODES, "mode", "must be one of 'physics', 'kinematic'", self.mode)
@@ -286,6 +329,10 @@ class Scenario:
         if self.mode == "physics":
             steps = self.control_dt / self.world.physics_dt
             _check(_is_integer(steps) and steps >= 1, "world.physics_dt", f"must divide the control period 1/loop.control_hz = {self.control_dt}", self.world.physics_dt)
+            try:
+                self.flight.resolved().check_rates(self.world.physics_dt)
+            except ValueError as error:
+                raise ScenarioError(str(error)) from None
 
     # The run's rates, derived here once (validate checked that they divide): the fleet, the loop and
     # the controllers' configs all read them from these.
@@ -358,7 +405,9 @@ def _build(cls: type, table: Mapping[str, Any], prefix: str) -> Any:
         name = f"{prefix}.{f.name}" if prefix else f.name
         if f.name in SECTIONS and not prefix:
             _check(isinstance(table[f.name], Mapping), name, "must be a table", table[f.name])
-            values[f.name] = _build(SECTIONS[f.name], table[f.name], f.name)
+            section = SECTIONS[f.name]
+            values[f.name] = (section.from_table(table[f.name], f.name) if hasattr(section, "from_table")
+                              else _build(section, table[f.name], f.name))
         else:
             values[f.name] = _coerce(name, table[f.name], hints[f.name])
     return cls(**values)
@@ -443,6 +492,8 @@ def resolve_path(name: str | None) -> Path:
 
 def to_dict(scenario: Scenario) -> dict:
     def plain(value):
+        if hasattr(value, "as_table"):  # a section that writes itself (FlightSection: only its overrides)
+            return plain(value.as_table())
         if dataclasses.is_dataclass(value):
             return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
         if isinstance(value, tuple):

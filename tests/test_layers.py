@@ -20,7 +20,7 @@ PACKAGES = ("mjtestbed", "controllers")
 LAYERS = (
     ("mjtestbed.errors",),
     ("controllers",),
-    ("mjtestbed.checks", "mjtestbed.scenario", "mjtestbed.rundir", "mjtestbed.provenance"),
+    ("mjtestbed.checks", "mjtestbed.profiles", "mjtestbed.scenario", "mjtestbed.rundir", "mjtestbed.provenance"),
     ("mjtestbed.planning",),
     ("mjtestbed.flight",),
     ("mjtestbed.output",),
@@ -89,10 +89,13 @@ RUNTIME_IMPORTS = {
 
 
 def _layer(name: str) -> int:
+    """The layer of a module: of the longest prefix in LAYERS that is a package it sits in, except
+    that the front door `mjtestbed` covers itself only (a new module must be given a layer)."""
     best, rank = -1, None
     for i, layer in enumerate(LAYERS):
         for prefix in layer:
-            if (name == prefix or name.startswith(prefix + ".")) and len(prefix) > best:
+            inside = name == prefix or (name.startswith(prefix + ".") and prefix != "mjtestbed")
+            if inside and len(prefix) > best:
                 best, rank = len(prefix), i
     assert rank is not None, f"{name} is in no layer: add it to LAYERS"
     return rank

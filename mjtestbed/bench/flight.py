@@ -130,3 +130,18 @@ def bench_nmpc() -> dict:
         for key in ("median_ms", "p99_ms", "iterations_mean", "failures"):
             figures[f"{name}_{key}"] = result[key]
     return figures
+
+
+def bench_figure8() -> dict:
+    """Tracking of the Crazyswarm figure 8 on each [flight] profile (mm), and its wall time (s)."""
+    from mjtestbed.flight.physics import crazyswarm_figure8
+
+    figures = {}
+    for profile in ("ideal", "lab", "outdoor"):
+        start = time.perf_counter()
+        flight = crazyswarm_figure8(profile)
+        figures[f"{profile}_mean_mm"] = 1e3 * flight["mean_m"]
+        figures[f"{profile}_rms_mm"] = 1e3 * flight["rms_m"]
+        figures[f"{profile}_estimate_rms_mm"] = 1e3 * flight["rms_estimate_m"]
+        figures[f"{profile}_wall_s"] = time.perf_counter() - start
+    return figures

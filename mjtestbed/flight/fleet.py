@@ -41,6 +41,8 @@ class Fleet(Protocol):
 
     def report(self) -> dict: ...  # counters for summary.json `fleet` (e.g. each controller's solves)
 
+    def flight_report(self) -> dict: ...  # summary.json `flight`: the [flight] profile as flown
+
     def timing(self) -> dict[str, float]: ...  # wall seconds of the fleet's own parts of `flight`
 
 
@@ -70,6 +72,9 @@ class FollowerFleet:
 
     def report(self) -> dict:
         return {}
+
+    def flight_report(self) -> dict:
+        return {"profile": None, "note": "kinematic mode ignores [flight]"}
 
     def timing(self) -> dict[str, float]:
         return {}

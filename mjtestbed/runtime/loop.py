@@ -186,7 +186,8 @@ class Run:
                 estimation.append(np.sum((believed - positions) ** 2, axis=1))
             with watch("logging"):
                 quaternions = self.fleet.quaternions()
-                self.rundir.add_trajectory(self.sim_time, positions, references, quaternions)
+                self.rundir.add_trajectory(self.sim_time, positions, references, quaternions,
+                                           estimates=believed)
                 if self.hooks:
                     control_step = ControlStep(self.sim_time, positions, references, quaternions)
                     for hook in self.hooks:
@@ -350,6 +351,8 @@ class Run:
             # the path periods T_r (s) of the true speed LP at the last iteration
             "periods": None if self.metrics.true_periods is None else self.metrics.true_periods.tolist(),
             "fleet": self.fleet.report(),
+            # the [flight] profile and its resolved constants (physics); kinematic runs fly no profile
+            "flight": self.fleet.flight_report(),
             # wall seconds per part; the fleet splits "flight" into its own parts where it can
             "timing": {**self.stopwatch.totals, **self.fleet.timing()},
             "warnings": self.warnings[-50:],

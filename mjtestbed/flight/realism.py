@@ -1,0 +1,348 @@
+"""Real flight: what the controller sees and flies with when it is not handed the simulator's truth.
+
+Profiles (DESIGN.md section 4, `[flight] profile`; every constant's source is in
+assets/quadrotor/README.md, "Flight profiles"):
+
+* `ideal`: the controller reads the true MuJoCo state (rotor thrusts included) and is built from the
+  simulated QuadrotorParams; nothing here runs.
+* `lab`: motion capture (position + attitude) at its own rate, with noise and latency; a noisy, biased
+  IMU (the MJCF's `body_gyro` / `body_linacc` sensors); an on-board estimator fusing both
+  (`StateEstimator`); rotor commands reach the motors late (`LatencyBuffer`); the controller's model is
+  off from the simulated one (`perturbed_params`) and the real rotors scatter around it per rotor;
+  no rotor-thrust measurement (`MotorModel` is the controller's own guess); battery sag (`BatterySag`).
+* `outdoor`: lab with a GNSS-class (RTK) position fix at a lower rate and larger latency instead of
+  motion capture, an AHRS-class attitude measurement, and a default wind.
+
+All randomness comes from numpy Generators spawned from the scenario seed, one stream per effect
+and robot (`realism_streams`). The profiles' constants are data in mjtestbed/profiles.py; this module
+holds the models that fly them and imports numpy and the controllers' state type only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from controllers.state import FleetState
+from mjtestbed.profiles import FlightRealism
+
+EFFECTS = ("mismatch", "scatter", "mocap", "imu", "imu_bias")
+
+
+def realism_streams(seed: int, n_robots: int) -> dict[str, list[np.random.Generator]]:
+    """One Generator per effect and robot, spawned from the scenario seed (the arena's gusts use
+    `default_rng(seed)`, the root of the same SeedSequence; spawned children are independent of it)."""
+    root = np.random.SeedSequence(seed)
+    return {effect: [np.random.default_rng(s) for s in child.spawn(n_robots)]
+            for effect, child in zip(EFFECTS, root.spawn(len(EFFECTS)))}
+
+
+def perturbed_params(params, realism: FlightRealism, rng: np.random.Generator):
+    """The controller's QuadrotorParams: the simulated one with mass, inertia and motor lag off.
+
+    Each is off by exactly its configured fraction with a random sign (inertia: a sign per axis), so
+    that the size of the error is what the profile says and only its direction is drawn. One model
+    for the whole fleet: a lab identifies one vehicle and flies every vehicle with it; the vehicles
+    then differ from it through their rotors (`rotor_gains`).
+    """
+    signs = rng.choice([-1.0, 1.0], size=5)
+    inertia = np.asarray(params.inertia) * (1.0 + realism.inertia_error * signs[1:4])
+    inertia.setflags(write=False)
+    return dataclasses.replace(params, mass=params.mass * (1.0 + realism.mass_error * signs[0]), inertia=inertia,
+                               motor_time_constant=params.motor_time_constant
+                               * (1.0 + realism.motor_time_constant_error * signs[4]))
+
+
+def rotor_gains(realism: FlightRealism, rngs: list[np.random.Generator]) -> np.ndarray:
+    """(N, 4) thrust each real rotor produces per newton commanded: 1 + scatter * N(0, 1), the draw
+    truncated at 3 sigma (a rotor does not push backwards)."""
+    draws = np.stack([np.clip(rng.standard_normal(4), -3.0, 3.0) for rng in rngs])
+    return 1.0 + realism.thrust_coef_scatter * draws
+
+
+class BatterySag:
+    """Thrust per command falling linearly with flight time: gain(t) = 1 - sag * min(t / duration, 1).
+
+    Why linear: a LiPo's voltage under constant load falls roughly linearly over the middle of its
+    discharge, where a flight spends its time; the thrust at a fixed motor PWM falls with it.
+    """
+
+    def __init__(self, sag: float, duration: float):
+        self.sag, self.duration = float(sag), float(duration)
+
+    def gain(self, t: float) -> float:
+        return 1.0 - self.sag * min(t / self.duration, 1.0)
+
+
+class LatencyBuffer:
+    """A FIFO of `delay` physics steps: `push(x)` returns what was pushed `delay` calls ago (the
+    initial value before that). delay = 0 returns x itself. One preallocated ring, no allocation."""
+
+    def __init__(self, delay: int, initial: np.ndarray):
+        self.delay = int(delay)
+        self._ring = np.repeat(np.asarray(initial, dtype=float)[None], self.delay + 1, axis=0)
+        self._i = 0
+
+    def push(self, x: np.ndarray) -> np.ndarray:
+        if self.delay == 0:
+            return x
+        ring = self._ring
+        ring[self._i] = x
+        self._i = (self._i + 1) % len(ring)
+        return ring[self._i]  # the oldest: written `delay` pushes ago
+
+
+class MotionCapture:
+    """Pose fixes (motion capture, or GNSS + AHRS outdoors) of N robots: every `every` physics steps the
+    true pose is sampled; it is delivered `delay` steps later with white noise added (position std
+    `position_std` m per axis, attitude a small body-frame rotation of std `attitude_std` rad per axis),
+    each robot's noise from its own stream. Noise is drawn at delivery, all arrived fixes at once.
+    """
+
+    def __init__(self, every: int, delay: int, position_std: float, attitude_std: float,
+                 rngs: list[np.random.Generator]):
+        self.every, self.delay = int(every), int(delay)
+        self.position_std, self.attitude_std = float(position_std), float(attitude_std)
+        self._rngs = rngs
+        self._pending: list = []  # (step taken, true position (N, 3), true quaternion (N, 4)), oldest first
+
+    def sample(self, step: int, positions: np.ndarray, quaternions: np.ndarray) -> None:
+        """Called after physics step `step` (1, 2, ...) with the true poses (copies): samples on its period."""
+        if step % self.every == 0:
+            self._pending.append((step, positions, quaternions))
+
+    def arrived(self, step: int) -> list:
+        """The fixes delivered by step `step`, oldest first: (age in steps, measured positions (N, 3),
+        true quaternions (N, 4), attitude noise (N, 3) rad)."""
+        count = 0
+        while count < len(self._pending) and self._pending[count][0] + self.delay <= step:
+            count += 1
+        if not count:
+            return []
+        noise = np.empty((len(self._rngs), count, 6))
+        for row, rng in zip(noise, self._rngs):
+            rng.standard_normal(out=row)
+        fixes = [(step - taken, position + self.position_std * noise[:, j, :3], quaternion,
+                  self.attitude_std * noise[:, j, 3:])
+                 for j, (taken, position, quaternion) in enumerate(self._pending[:count])]
+        del self._pending[:count]
+        return fixes
+
+
+class MotorModel:
+    """The controller's guess of the rotor thrusts (no thrust is measured): its own commands through
+    its nominal first-order motor lag, exact for a command held over one physics step."""
+
+    def __init__(self, time_constant: float, physics_dt: float, initial: np.ndarray):
+        self.alpha = 1.0 - math.exp(-physics_dt / time_constant)
+        self.thrusts = np.array(initial, dtype=float)
+        self._scratch = np.empty_like(self.thrusts)
+
+    def step(self, commands: np.ndarray) -> None:
+        """thrusts += alpha (commands - thrusts), in place (it runs every physics step)."""
+        np.subtract(commands, self.thrusts, out=self._scratch)
+        self._scratch *= self.alpha
+        self.thrusts += self._scratch
+
+
+def steady_state_gain(F: np.ndarray, Q: np.ndarray, H: np.ndarray, R: float) -> np.ndarray:
+    """The steady-state Kalman gain K (n,) of x' = F x + w (cov Q), z = H x + v (var R), by iterating
+    the Riccati recursion to convergence. Computed once: all robots and axes share it."""
+    P = np.eye(len(F)) * 1e-2
+    K = np.zeros(len(F))
+    for _ in range(20000):
+        P_pred = F @ P @ F.T + Q
+        S = float(H @ P_pred @ H) + R
+        K_new = P_pred @ H / S
+        P = P_pred - np.outer(K_new, H @ P_pred)
+        if np.max(np.abs(K_new - K)) < 1e-12:
+            return K_new
+        K = K_new
+    return K
+
+
+def _hamilton_tensor() -> np.ndarray:
+    """E (4, 4, 4) with (a (x) b)_c = sum_ab a_a b_b E[a, b, c]: the Hamilton product as one einsum."""
+    E = np.zeros((4, 4, 4))
+    basis = np.eye(4)
+    for i in range(4):
+        for j in range(4):
+            a, b = basis[i], basis[j]
+            E[i, j] = [a[0] * b[0] - a[1:] @ b[1:], *(a[0] * b[1:] + b[0] * a[1:] + np.cross(a[1:], b[1:]))]
+    return E
+
+
+def _rotation_tensor() -> np.ndarray:
+    """T (4, 4, 3, 3) with R(q)_ij = sum_ab q_a q_b T[a, b, i, j] for a unit quaternion q (w, x, y, z)."""
+    T = np.zeros((4, 4, 3, 3))
+    for i in range(3):
+        v = np.zeros((4,))
+        v[1 + i] = 1.0
+        # R e_i = q (x) (0, e_i) (x) q^*, bilinear in q
+        for a in range(4):
+            for b in range(4):
+                qa, qb = np.eye(4)[a], np.eye(4)[b] * np.array([1.0, -1.0, -1.0, -1.0])
+                T[a, b, :, i] = np.einsum("a,b,abc->c", np.einsum("a,b,abc->c", qa, v, _HAMILTON), qb, _HAMILTON)[1:]
+    return T
+
+
+_HAMILTON = _hamilton_tensor()
+_ROTATION = _rotation_tensor()
+_CONJUGATE = np.array([1.0, -1.0, -1.0, -1.0])
+
+
+_HAMILTON_16 = _HAMILTON.reshape(16, 4)
+_ROTATION_16 = _ROTATION.reshape(16, 9)
+
+
+def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a (x) b over the last axis (w, x, y, z), broadcasting: the outer product of
+    the two times the structure tensor, two numpy calls whatever the batch (it runs per period)."""
+    outer = a[..., :, None] * b[..., None, :]
+    return (outer.reshape(outer.shape[:-2] + (16,)) @ _HAMILTON_16)
+
+
+def _small_rotation(theta: np.ndarray) -> np.ndarray:
+    """Unit quaternions of small rotation vectors theta (..., 3): (1, theta / 2) normalised."""
+    q = np.empty(theta.shape[:-1] + (4,))
+    q[..., 0] = 1.0
+    q[..., 1:] = 0.5 * theta
+    q /= np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+    return q
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (np.cross costs several times more on arrays this small)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """R(q) v over the last axes for unit quaternions q (..., 4) and vectors v (..., 3)."""
+    outer = q[..., :, None] * q[..., None, :]
+    R = (outer.reshape(outer.shape[:-2] + (16,)) @ _ROTATION_16).reshape(q.shape[:-1] + (3, 3))
+    return (R @ v[..., None])[..., 0]
+
+
+class StateEstimator:
+    """On-board estimate of position, velocity and attitude of N robots: IMU prediction, delayed fix correction.
+
+    Prediction (batched once per control period over its S physics-step IMU samples, all robots at
+    once): the gyro, less its estimated bias, is integrated to per-step rotation vectors theta_k
+    (small over 20 ms, so the rotation is first order: coning is negligible); the accelerometer's
+    specific force is rotated into the world frame, gravity and the estimated accelerometer bias
+    (held in the world frame, which near hover is the body frame up to the yaw) are removed, and
+    v, p are integrated step by step with cumulative sums. This keeps a per-physics-step history of
+    estimates long enough to reach back over the fix latency.
+
+    Correction with a delayed fix (why not rewinding): a fix taken at step s arrives `latency` later.
+    Rewinding would restore the estimate at s, correct it and re-integrate the IMU since; because the
+    prediction is linear in the state (given the IMU), the same result is obtained by correcting the
+    history entry at s and adding Phi(t - s) K y to every later entry, Phi the transition matrix over
+    the elapsed time (Larsen, Andersen, Ravn, Poulsen, "Incorporation of time delayed measurements
+    in a discrete-time Kalman filter", CDC 1998). K is the steady-state Kalman gain of the per-axis
+    model [p, v, b_a] at the fix period (white accelerometer noise, slow bias random walk, fix noise),
+    identical for every axis and robot, so no covariance is carried per robot. Attitude: the same for
+    the per-axis model [theta, b_g] (gyro noise drives theta; the fix's attitude error in the body
+    frame is the innovation), which is a complementary filter with an integral (gyro-bias) term whose
+    gains are the Kalman ones.
+    """
+
+    def __init__(self, state: FleetState, *, physics_dt: float, steps_per_control: int, fix_steps: int,
+                 max_age: int, accel_std: float, gyro_std: float, position_std: float, attitude_std: float,
+                 gravity: float):
+        n = len(state)
+        self.dt, self.S, self.g = physics_dt, steps_per_control, gravity
+        # the history: the last L per-step estimates are rows [end - L, end) of arrays with room for 64
+        # periods more, moved back to the front when full (one copy per 64 periods, not one per period)
+        self.L = max_age + steps_per_control + 1
+        rows = self.L + 64 * steps_per_control
+        self.p = np.repeat(np.array(state.position, dtype=float)[None], rows, axis=0)
+        self.v = np.repeat(np.array(state.velocity, dtype=float)[None], rows, axis=0)
+        self.q = np.repeat(np.array(state.quaternion, dtype=float)[None], rows, axis=0)
+        self.end = self.L
+        self.accel_bias = np.zeros((n, 3))
+        self.gyro_bias = np.zeros((n, 3))
+        self._gravity = np.array([0.0, 0.0, gravity])
+        T = fix_steps * physics_dt
+        # noise floors keep the gains finite when a profile sets a std to 0 (an exact sensor)
+        sa, sg = max(accel_std, 1e-3), max(gyro_std, 1e-4)
+        sp, sq = max(position_std, 1e-5), max(attitude_std, 1e-5)
+        qa = sa**2 * physics_dt  # continuous accel-noise PSD of per-sample white noise
+        Fp = np.array([[1, T, -T * T / 2], [0, 1, -T], [0, 0, 1]])
+        Qp = qa * np.array([[T**3 / 3, T**2 / 2, 0], [T**2 / 2, T, 0], [0, 0, 0]]) + np.diag([0, 0, 1e-4 * T])
+        self.Kp = steady_state_gain(Fp, Qp, np.array([1.0, 0, 0]), sp**2)
+        Fq = np.array([[1, -T], [0, 1]])
+        Qq = np.diag([sg**2 * physics_dt * T, 1e-6 * T])
+        self.Kq = steady_state_gain(Fq, Qq, np.array([1.0, 0]), sq**2)
+        e = np.arange(self.L) * physics_dt  # elapsed time since the fix, per history entry
+        k = self.Kp
+        self._cp = (k[0] + e * k[1] - 0.5 * e * e * k[2])[:, None, None]
+        self._cv = (k[1] - e * k[2])[:, None, None]
+        self._cq = (self.Kq[0] - e * self.Kq[1])[:, None, None]
+        self._weights = np.arange(1, steps_per_control + 1)
+
+    def predict(self, rates: np.ndarray, accel: np.ndarray) -> None:
+        """Integrate one control period's IMU samples (S, N, 3) and append the S per-step estimates to
+        the history. Step k: `rates` the gyro at its start less the estimated gyro bias (what the inner
+        loop flew on), `accel` the measured specific force over it."""
+        S, dt = self.S, self.dt
+        end = self.end
+        if end + S > len(self.p):
+            for history in (self.p, self.v, self.q):
+                history[: self.L] = history[end - self.L : end]
+            end = self.L
+        dtheta = rates * dt
+        theta = np.cumsum(dtheta, axis=0)  # rotation from the start-of-period body frame, after step k
+        # attitudes at the middle of each step (to rotate its specific force) and at its end (history)
+        q = _quat_multiply(self.q[end - 1], _small_rotation(np.concatenate([theta - 0.5 * dtheta, theta])))
+        dv = _rotate(q[:S], accel)
+        dv -= self.accel_bias + self._gravity
+        dv *= dt  # each step's velocity change
+        v = self.v[end : end + S]
+        np.cumsum(dv, axis=0, out=v)
+        v += self.v[end - 1]
+        dv *= -0.5
+        dv += v  # the mean velocity over each step
+        dv *= dt
+        p = self.p[end : end + S]
+        np.cumsum(dv, axis=0, out=p)
+        p += self.p[end - 1]
+        self.q[end : end + S] = q[S:]
+        self.end = end + S
+
+    def correct(self, age: int, position: np.ndarray, attitude: np.ndarray, attitude_noise: np.ndarray) -> None:
+        """Apply a fix taken `age` physics steps ago to that history entry and, through the transition
+        over the elapsed time, to every later one (the current estimate included).
+
+        position (N, 3) m is the measured position; attitude (N, 4) the true attitude and
+        attitude_noise (N, 3) rad the measurement's small rotation error in the body frame, added to
+        the innovation (to first order the same as measuring attitude (x) exp(noise), at a fraction of
+        the cost)."""
+        end = self.end
+        i = end - 1 - age
+        y = position - self.p[i]
+        self.p[i:end] += self._cp[: age + 1] * y
+        self.v[i:end] += self._cv[: age + 1] * y
+        self.accel_bias += self.Kp[2] * y  # (K[2] < 0: the bias enters the prediction with a minus sign)
+        error = _quat_multiply(self.q[i] * _CONJUGATE, attitude)
+        error = 2.0 * error[:, 1:] * np.where(error[:, :1] < 0, -1.0, 1.0) + attitude_noise  # body frame, estimate -> fix
+        self.q[i:end] = _quat_multiply(self.q[i:end], _small_rotation(self._cq[: age + 1] * error))
+        self.gyro_bias += self.Kq[1] * error  # (K[1] < 0, likewise)
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.p[self.end - 1]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.v[self.end - 1]
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        return self.q[self.end - 1]
