@@ -40,14 +40,21 @@ FLOWN_MARGINS = (  # drawn beside the LP margin in Fig. 10: what the true flight
 )
 
 
+def flown_margin_gaps(metrics: dict) -> dict[str, float]:
+    """At the run's last row: each flown margin minus the LP margin S (what the flight cost, or won)."""
+    planned = float(metrics["stability_margin"][-1])
+    return {name: float(metrics[name][-1]) - planned for name, _, _ in FLOWN_MARGINS if name in metrics}
+
+
 def _draw_flown_margins(ax, x, metrics, rows) -> None:
-    """The flown margins (mjtestbed.runtime.flown) next to the LP's S, where the run has them (older runs do not)."""
-    drawn = False
+    """The flown margins (mjtestbed.runtime.flown) next to the LP's S, where the run has them (older runs
+    do not), each labelled with its distance from S at the end of the run."""
+    gaps = flown_margin_gaps(metrics) if len(metrics["stability_margin"]) else {}
     for name, label, color in FLOWN_MARGINS:
-        if name in metrics:
-            ax.plot(x, metrics[name][rows], color=color, linewidth=0.9, label=label)
-            drawn = True
-    if drawn:
+        if name in gaps:
+            ax.plot(x, metrics[name][rows], color=color, linewidth=0.9,
+                    label=f"{label}: {metrics[name][-1]:+.1f} at the end, {gaps[name]:+.1f} from S")
+    if gaps:
         ax.legend(fontsize=7, loc="lower right")
 
 
@@ -70,8 +77,9 @@ def plot_figures(run_dir: os.PathLike) -> list[Path]:
             x, xlabel = metrics["time"][rows], "time (s)"
         else:
             x, xlabel = metrics["iteration"][rows], "path shaping iteration"
+        planned = f"LP margin S (planned): {metrics[spec.metric][-1]:+.1f} at the end" if len(x) else "LP margin S"
         ax.plot(x, metrics[spec.metric][rows], color="tab:blue", linewidth=1.2,
-                label="LP margin S (planned)" if spec.metric == "stability_margin" else None)
+                label=planned if spec.metric == "stability_margin" else None)
         if spec.metric == "stability_margin":
             _draw_flown_margins(ax, x, metrics, rows)
             ax.axhline(0.0, color="0.5", linewidth=0.8, linestyle="--")
