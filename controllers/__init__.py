@@ -1,4 +1,5 @@
-"""Flight controllers behind one interface (controllers.base.FlightController).
+"""Flight controllers behind one interface (mjtestbed.controllers.base.FlightController), installed as
+mjtestbed.controllers from the top-level controllers/ folder.
 
 `make(kind, params, config=None)` builds one by its registry name: "nmpc" (the casadi NMPC, the
 default) or "se3" (the Lee-Leok-McClamroch geometric baseline). `config_class(kind)` gives the
@@ -7,15 +8,15 @@ frozen config dataclass whose fields a scenario's [controller] section maps onto
 
 from __future__ import annotations
 
-from controllers.base import (
+from mjtestbed.controllers.base import (
     ControllerStats,
     FlightController,
     SolverStatus,
     TrackingReference,
 )
-from controllers.geometric import SE3Config, SE3Controller
-from controllers.mixer import Mixer
-from controllers.nmpc import NMPCConfig, NMPCController
+from mjtestbed.controllers.geometric import SE3Config, SE3Controller
+from mjtestbed.controllers.mixer import Mixer
+from mjtestbed.controllers.nmpc import NMPCConfig, NMPCController
 
 __all__ = [
     "CONTROLLERS", "ControllerStats", "FlightController", "Mixer", "NMPCConfig", "NMPCController",

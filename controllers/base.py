@@ -25,8 +25,7 @@ from dataclasses import dataclass, field
 from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
-
-from controllers.state import FleetState, RobotState
+from mjtestbed.controllers.state import FleetState, RobotState
 
 __all__ = [
     "ControllerStats",

@@ -22,17 +22,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from controllers.base import (
+from mjtestbed.controllers.base import (
     ControllerStats,
     TrackingReference,
     as_triple,
     check_rates,
     cross3,
 )
-from controllers.inner import BodyRateLoop
-from controllers.mixer import Mixer
-from controllers.state import FleetState, RobotState, quat_to_rotation
+from mjtestbed.controllers.inner import BodyRateLoop
+from mjtestbed.controllers.mixer import Mixer
+from mjtestbed.controllers.state import FleetState, RobotState, quat_to_rotation
 
 __all__ = ["SE3Config", "SE3Controller"]
 

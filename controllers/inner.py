@@ -15,8 +15,7 @@ axis), which is what the fleet runs at the physics rate; the one-robot forms cal
 from __future__ import annotations
 
 import numpy as np
-
-from controllers.mixer import Mixer
+from mjtestbed.controllers.mixer import Mixer
 
 __all__ = ["BodyRateLoop"]
 

@@ -30,20 +30,19 @@ from dataclasses import asdict, dataclass
 
 import casadi as ca
 import numpy as np
-
-from controllers.base import (
+from mjtestbed.controllers.base import (
     ControllerStats,
     SolverStatus,
     TrackingReference,
     as_triple,
     check_rates,
 )
-from controllers.geometric import SE3Config, SE3Controller
-from controllers.inner import BodyRateLoop
-from controllers.mixer import Mixer
-from controllers.model import NU, NX, continuous_dynamics, discrete_step
-from controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem, OcpSolution
-from controllers.state import FleetState, RobotState
+from mjtestbed.controllers.geometric import SE3Config, SE3Controller
+from mjtestbed.controllers.inner import BodyRateLoop
+from mjtestbed.controllers.mixer import Mixer
+from mjtestbed.controllers.model import NU, NX, continuous_dynamics, discrete_step
+from mjtestbed.controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem, OcpSolution
+from mjtestbed.controllers.state import FleetState, RobotState
 
 __all__ = ["NMPCConfig", "NMPCController", "build_problem", "stage_references"]
 

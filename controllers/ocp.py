@@ -33,10 +33,9 @@ import time
 
 import casadi as ca
 import numpy as np
-
-from controllers.base import SolverStatus
-from controllers.problem import OcpProblem, OcpSolution
-from controllers.rti import RealTimeIteration, cache_dir, compiler_available
+from mjtestbed.controllers.base import SolverStatus
+from mjtestbed.controllers.problem import OcpProblem, OcpSolution
+from mjtestbed.controllers.rti import RealTimeIteration, cache_dir, compiler_available
 
 __all__ = ["SOLVERS", "OcpProblem", "OcpSolution", "MultipleShootingOCP", "cache_dir", "compiler_available"]
 

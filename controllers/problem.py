@@ -12,8 +12,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-
-from controllers.base import SolverStatus
+from mjtestbed.controllers.base import SolverStatus
 
 __all__ = ["OcpProblem", "OcpSolution"]
 

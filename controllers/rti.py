@@ -23,9 +23,8 @@ import warnings
 
 import casadi as ca
 import numpy as np
-
-from controllers.hpipm import StageQP
-from controllers.problem import OcpProblem
+from mjtestbed.controllers.hpipm import StageQP
+from mjtestbed.controllers.problem import OcpProblem
 
 __all__ = ["RealTimeIteration", "cache_dir", "compiler_available"]
 

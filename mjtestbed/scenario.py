@@ -9,6 +9,7 @@ whose message names the field and what it allows, in one line.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import types
 import typing
 from dataclasses import dataclass
@@ -21,7 +22,8 @@ from mjtestbed import checks
 from mjtestbed.errors import ScenarioError
 from mjtestbed.profiles import FlightRealism
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+# the shipped scenarios: package data (the top-level scenarios/ folder, installed as mjtestbed.scenarios)
+SCENARIO_DIR = Path(str(importlib.resources.files("mjtestbed.scenarios")))
 MODES = ("physics", "kinematic")
 
 
@@ -213,7 +215,7 @@ class ControllerSection:
 
     def validate(self, prefix: str) -> None:
         _check(self.kind in ("nmpc", "se3"), f"{prefix}.kind", "must be one of 'nmpc', 'se3'", self.kind)
-        from controllers import (
+        from mjtestbed.controllers import (
             config_class,  # the controller's own config dataclass validates its options
         )
 

@@ -9,10 +9,10 @@ import pkgutil
 
 import numpy as np
 import pytest
+from mjtestbed.controllers.base import FlightController, SolverStatus, TrackingReference
+from mjtestbed.controllers.mixer import Mixer
 
-import controllers
-from controllers.base import FlightController, SolverStatus, TrackingReference
-from controllers.mixer import Mixer
+from mjtestbed import controllers
 from mjtestbed.flight.world import Arena, quadrotor
 
 
@@ -25,7 +25,7 @@ def _controller_classes():
     """Every class in controllers/ that declares a registry `kind` (so a new one cannot hide)."""
     found = {}
     for info in pkgutil.iter_modules(controllers.__path__):
-        module = importlib.import_module(f"controllers.{info.name}")
+        module = importlib.import_module(f"{controllers.__name__}.{info.name}")
         for _, cls in inspect.getmembers(module, inspect.isclass):
             if cls.__module__ == module.__name__ and isinstance(getattr(cls, "kind", None), str):
                 found[cls.kind] = cls

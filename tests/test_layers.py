@@ -14,12 +14,13 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("mjtestbed", "controllers")
+# folder -> the package it installs as (pyproject.toml's package-dir)
+PACKAGES = {"mjtestbed": "mjtestbed", "controllers": "mjtestbed.controllers"}
 
 # Lowest first: a module may import its own layer and those below it, never one above.
 LAYERS = (
     ("mjtestbed.errors",),
-    ("controllers",),
+    ("mjtestbed.controllers",),
     ("mjtestbed.checks", "mjtestbed.profiles", "mjtestbed.scenario", "mjtestbed.rundir", "mjtestbed.provenance"),
     ("mjtestbed.planning",),
     ("mjtestbed.flight",),
@@ -31,20 +32,20 @@ LAYERS = (
 # Third-party packages a layer must not import (planning/ is the paper's math alone).
 FORBIDDEN_THIRD_PARTY = {
     "mjtestbed.planning": ("mujoco", "dm_control", "casadi", "rerun", "matplotlib"),
-    "controllers": ("mujoco", "dm_control", "rerun", "matplotlib"),
+    "mjtestbed.controllers": ("mujoco", "dm_control", "rerun", "matplotlib"),
     "mjtestbed.errors": ("numpy", "mujoco", "casadi", "numba"),
 }
 
 
 def _module_name(path: Path) -> str:
-    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    folder, *parts = path.relative_to(ROOT).with_suffix("").parts
     if parts[-1] == "__init__":
         parts.pop()
-    return ".".join(parts)
+    return ".".join([PACKAGES[folder], *parts])
 
 
 def _modules() -> dict[str, Path]:
-    return {_module_name(p): p for package in PACKAGES for p in (ROOT / package).rglob("*.py")}
+    return {_module_name(p): p for folder in PACKAGES for p in (ROOT / folder).rglob("*.py")}
 
 
 def _type_checking_only(tree: ast.AST) -> set[int]:
@@ -101,6 +102,14 @@ def _layer(name: str) -> int:
     return rank
 
 
+def test_controllers_import_nothing_of_mjtestbed():
+    """controllers/ stands alone (the model constants come in as its own QuadrotorParams)."""
+    for name, deps in PROJECT_IMPORTS.items():
+        if name.startswith("mjtestbed.controllers"):
+            outside = sorted(m for m in deps if not m.startswith("mjtestbed.controllers") and m != "mjtestbed")
+            assert not outside, f"{name} imports {outside}"
+
+
 def test_every_module_has_a_layer():
     for name in MODULES:
         _layer(name)
@@ -138,8 +147,8 @@ def test_the_checker_sees_a_cycle_and_an_upward_import(tmp_path):
         graphlib.TopologicalSorter(graph).prepare()
     assert _layer("mjtestbed.flight.physics") > _layer("mjtestbed.planning.planner")
     source = tmp_path / "x.py"
-    source.write_text("from mjtestbed.flight import physics\nimport controllers.nmpc as n\n")
-    assert {"mjtestbed.flight", "mjtestbed.flight.physics", "controllers.nmpc"} <= _imports("mjtestbed.planning.x", source)
+    source.write_text("from mjtestbed.flight import physics\nimport mjtestbed.controllers.nmpc as n\n")
+    assert {"mjtestbed.flight", "mjtestbed.flight.physics", "mjtestbed.controllers.nmpc"} <= _imports("mjtestbed.planning.x", source)
 
 
 def test_planner_settings_come_from_the_scenario_only():

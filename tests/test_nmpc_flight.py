@@ -6,10 +6,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+from mjtestbed.controllers.base import TrackingReference
+from mjtestbed.controllers.nmpc import NMPCConfig, NMPCController
 
-import controllers
-from controllers.base import TrackingReference
-from controllers.nmpc import NMPCConfig, NMPCController
+from mjtestbed import controllers
 from mjtestbed.bench.flight import benchmark_nmpc
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.sim import PathReference, circle_reference, fly

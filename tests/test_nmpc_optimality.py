@@ -6,11 +6,11 @@ import casadi as ca
 import numpy as np
 import pytest
 import scipy.linalg
+from mjtestbed.controllers.hpipm import StageQP
+from mjtestbed.controllers.model import discrete_step, hover_linearisation
+from mjtestbed.controllers.nmpc import NMPCConfig, build_problem, stage_references
+from mjtestbed.controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem
 
-from controllers.hpipm import StageQP
-from controllers.model import discrete_step, hover_linearisation
-from controllers.nmpc import NMPCConfig, build_problem, stage_references
-from controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem
 from mjtestbed.flight.sim import circle_reference
 from mjtestbed.flight.world import quadrotor
 

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 import tomllib
+from mjtestbed.controllers.base import TrackingReference
 
-from controllers.base import TrackingReference
 from mjtestbed import profiles
 from mjtestbed import scenario as scenarios
 from mjtestbed.cli import main
@@ -155,8 +155,7 @@ def test_same_seed_same_lab_flight_bit_for_bit_and_another_seed_differs():
 
 def test_ideal_profile_is_the_plain_loop_on_the_true_state():
     """The fleet on `ideal` against controllers/sim.fly, the plain loop that reads the truth: bit for bit."""
-    import controllers
-
+    from mjtestbed import controllers
     scenario = scenarios.load(scenarios.default_path(), overrides=["flight.profile=ideal"])
     reference = figure8_reference()
     flight = fly_manoeuvre(scenario, reference, 2.0)

@@ -9,9 +9,9 @@ from dataclasses import asdict
 import mujoco
 import numpy as np
 
-from controllers.model import continuous_dynamics, discrete_step
-from controllers.nmpc import NMPCConfig, NMPCController
-from controllers.state import RobotState
+from mjtestbed.controllers.model import continuous_dynamics, discrete_step
+from mjtestbed.controllers.nmpc import NMPCConfig, NMPCController
+from mjtestbed.controllers.state import RobotState
 from mjtestbed.flight.sim import circle_reference
 from mjtestbed.flight.world import quadrotor
 from mjtestbed.flight.world.arena import Arena

@@ -13,7 +13,7 @@ from typing import Protocol
 
 import numpy as np
 
-from controllers.base import TrackingReference
+from mjtestbed.controllers.base import TrackingReference
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.planning.paths import PathFollower
 

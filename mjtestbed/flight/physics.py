@@ -22,8 +22,8 @@ from typing import Callable
 
 import numpy as np
 
-import controllers
-from controllers.state import FleetState
+from mjtestbed import controllers
+from mjtestbed.controllers.state import FleetState
 from mjtestbed.errors import FlightFault
 from mjtestbed.flight import realism
 from mjtestbed.flight.fleet import FollowerFleet, reference_from_path
@@ -264,7 +264,7 @@ def one_robot_fleet(scenario: Scenario, start: np.ndarray) -> PhysicsFleet:
 
 def fly_manoeuvre(scenario: Scenario, reference, duration: float, *, after: float = 0.0) -> dict:
     """Fly one robot of `scenario` (its [flight] profile and controller) along a reference source
-    (`controllers.sim`-style: (t, times ahead) -> TrackingReference, in world metres) with the physics
+    (`mjtestbed.flight.sim`-style: (t, times ahead) -> TrackingReference, in world metres) with the physics
     fleet, starting at rest at the reference's start; returns the tracking error of the true position
     against the reference at every control tick from `after` seconds on: mean_m, rms_m, max_m, and
     the estimation error rms_estimate_m (estimate against truth), plus time, position, reference arrays.
@@ -274,7 +274,7 @@ def fly_manoeuvre(scenario: Scenario, reference, duration: float, *, after: floa
     times, positions, references, estimates = np.zeros(ticks), np.zeros((ticks, 3)), np.zeros((ticks, 3)), np.zeros((ticks, 3))
     for k in range(ticks):
         fleet.fly_period([reference(fleet.arena.time, fleet.controllers[0].reference_times)])
-        times[k] = fleet.arena.time  # MuJoCo's clock, as controllers.sim.fly keeps it
+        times[k] = fleet.arena.time  # MuJoCo's clock, as mjtestbed.flight.sim.fly keeps it
         positions[k] = fleet.positions()[0]
         estimates[k] = fleet.estimated_positions()[0]
         references[k] = reference(times[k], np.zeros(1)).position[0]
@@ -287,7 +287,7 @@ def fly_manoeuvre(scenario: Scenario, reference, duration: float, *, after: floa
 
 
 def crazyswarm_figure8(profile: str, *, overrides=()) -> dict:
-    """The Crazyswarm figure 8 (`controllers.sim.figure8_reference`: 0.76 m/s mean speed, the manoeuvre
+    """The Crazyswarm figure 8 (`mjtestbed.flight.sim.figure8_reference`: 0.76 m/s mean speed, the manoeuvre
     of Preiss et al., ICRA 2017, flown there under Vicon with < 2 cm mean position error) flown for three
     laps by one robot of the default scenario with the NMPC on `profile` (plus `--set`-style
     `overrides`); the errors of `fly_manoeuvre` over laps 2 and 3."""

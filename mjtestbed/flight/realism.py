@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from controllers.state import FleetState
+from mjtestbed.controllers.state import FleetState
 from mjtestbed.profiles import FlightRealism
 
 EFFECTS = ("mismatch", "scatter", "mocap", "imu", "imu_bias")

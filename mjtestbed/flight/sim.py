@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from controllers.base import (
+from mjtestbed.controllers.base import (
     ControllerStats,
     FlightController,
     TrackingReference,

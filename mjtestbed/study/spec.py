@@ -323,7 +323,7 @@ def expand_cases(spec: StudySpec) -> tuple[Case, ...]:
     base = scenarios.load(scenario_path(spec), overrides=spec.overrides)
     seed = base.seed if spec.seed is None else spec.seed
     sweep = spec.sweep
-    from controllers import config_class
+    from mjtestbed.controllers import config_class
 
     cases: dict[str, Case] = {}
     for kind in sweep.controller:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from controllers.state import FleetState, RobotState
+from mjtestbed.controllers.state import FleetState, RobotState
 from mjtestbed.flight.world import quadrotor
 from mjtestbed.flight.world.compose import compose, robot_prefix
 from mjtestbed.flight.world.loading import compile_mjcf

@@ -1,6 +1,6 @@
 """The quadrotor model: file locations, element names, and its physical constants read off the model.
 
-`read_params` fills a `controllers.params.QuadrotorParams` (the single source of the physical
+`read_params` fills a `mjtestbed.controllers.params.QuadrotorParams` (the single source of the physical
 constants used outside MuJoCo, by the controllers' models) from a compiled `MjModel`, so the MJCF
 file stays the one place where a constant is written down.
 """
@@ -8,16 +8,18 @@ file stays the one place where a constant is written down.
 from __future__ import annotations
 
 import functools
+import importlib.resources
 import pathlib
 
 import mujoco
 import numpy as np
 
-from controllers.params import QuadrotorParams
+from mjtestbed.controllers.params import QuadrotorParams
 from mjtestbed.errors import ModelError
 from mjtestbed.flight.world.loading import compile_xml
 
-ASSETS_DIR = pathlib.Path(__file__).resolve().parents[3] / "assets" / "quadrotor"
+# package data: the top-level assets/ folder, installed as mjtestbed.assets
+ASSETS_DIR = pathlib.Path(str(importlib.resources.files("mjtestbed.assets"))) / "quadrotor"
 QUADROTOR_XML = ASSETS_DIR / "quadrotor.xml"
 SCENE_XML = ASSETS_DIR / "scene.xml"
 

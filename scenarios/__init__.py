@@ -1,0 +1,1 @@
+"""The scenario files (TOML), installed as package data: `mjtestbed.scenario.shipped()` lists them."""
