@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["finite_array", "non_negative", "positive", "require"]
+__all__ = ["byte_size", "finite_array", "in_range", "integer_in", "non_negative", "positive", "require"]
 
 
 def require(condition: bool, name: str, message: str, value: Any, *, error: type[Exception] = ValueError) -> None:
@@ -59,3 +59,32 @@ def finite_array(name: str, value: Any, shape: tuple, *, finite: bool = True, co
     if finite and not np.isfinite(a).all():
         raise error(f"{name} must be finite (no NaN or inf)")
     return a
+
+
+def in_range(name: str, value: Any, low: float, high: float, *, low_open: bool = False, why: str = "",
+             error: type[Exception] = ValueError) -> float:
+    """``value`` as a float in [low, high] ((low, high] with ``low_open``); ``why`` says where the
+    bounds come from, in the message (the bounds are what the machine and the physics can hold)."""
+    left = "(" if low_open else "["
+    what = f"a number in {left}{low:g}, {high:g}]" + (f" ({why})" if why else "")
+    v = _number(name, value, what, error)
+    ok = math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
+    require(ok, name, f"must be {what}", value, error=error)
+    return v
+
+
+def integer_in(name: str, value: Any, low: int, high: int, *, why: str = "",
+               error: type[Exception] = ValueError) -> int:
+    """``value`` as an int in low..high (bools refused)."""
+    what = f"an integer in {low}..{high}" + (f" ({why})" if why else "")
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool) and low <= value <= high
+    require(ok, name, f"must be {what}", value, error=error)
+    return int(value)
+
+
+def byte_size(n_bytes: float) -> str:
+    """A memory size for a message: '4.0 MB', '80 GB'."""
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n_bytes >= size:
+            return f"{n_bytes / size:.2g} {unit}"
+    return f"{n_bytes:.0f} B"

@@ -1,7 +1,9 @@
 """The `mjtestbed` command: run | render | study | bench | scenarios.
 
-Bad input (a scenario file, a --set override, a flag) ends with one line on stderr naming what is
-wrong and exit status 2; an interrupted run exits 130, a failed run 1.
+Bad input (a scenario file, a --set override, a flag, an --out that cannot hold a run) ends with one
+line on stderr naming what is wrong and exit status 2; a failed run (or a disk that refused the run's
+files) exits 1; a run stopped by SIGINT, SIGTERM or SIGHUP exits 128 + the signal's number (130, 143,
+129).
 """
 
 from __future__ import annotations
@@ -11,10 +13,10 @@ import json
 import logging
 import os
 import sys
-from datetime import datetime
+import signal
 from pathlib import Path
 
-from mjtestbed.errors import InputError, RenderError, UsageError
+from mjtestbed.errors import InputError, Interrupted, RenderError, StorageError, UsageError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -71,9 +73,15 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def interrupted_exit(signal_name: str | None) -> int:
+    """128 + the number of the signal that stopped a run (SIGINT when unknown)."""
+    number = getattr(signal, signal_name or "SIGINT", signal.SIGINT)
+    return 128 + int(number)
+
+
 def _cmd_run(args) -> int:
     from mjtestbed import scenario as scenarios
-    from mjtestbed.rundir import check_new_run_dir
+    from mjtestbed.rundir import check_new_run_dir, default_run_dir
 
     path = scenarios.resolve_path(args.scenario)
     overrides = list(args.overrides)
@@ -82,15 +90,28 @@ def _cmd_run(args) -> int:
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
     scenario = scenarios.load(path, overrides=overrides)
-    out = args.out or Path("runs") / f"{scenario.name}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
-    check_new_run_dir(out)
+    if args.out is not None:
+        out, claimed = args.out, False
+        check_new_run_dir(out)
+    else:  # runs/<slug of the name>-<time>[-k], created here so that no other run takes it
+        out, claimed = default_run_dir("runs", scenario.name), True
+    try:
+        from mjtestbed.runtime.assembly import run_scenario
 
-    from mjtestbed.runtime.assembly import run_scenario
-
-    summary = run_scenario(scenario, out, progress=not args.quiet, render=not args.no_render)
+        summary = run_scenario(scenario, out, progress=not args.quiet, render=not args.no_render)
+    except BaseException:
+        if claimed:  # the run could not start: leave no empty folder behind
+            try:
+                out.rmdir()
+            except OSError:
+                pass
+        raise
     status = summary["status"]
-    print(f"{status}: {out} ({summary['message']})", file=sys.stderr)
-    return {"completed": EXIT_OK, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
+    detail = f": {summary['error']}" if summary.get("error") else ""
+    print(f"{status}: {out} ({summary['message']}){detail}", file=sys.stderr)
+    if status == "interrupted":
+        return interrupted_exit(summary.get("signal"))
+    return EXIT_OK if status == "completed" else EXIT_FAILED
 
 
 def _cmd_scenarios(args) -> int:
@@ -159,13 +180,23 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as error:
         print(f"mjtestbed: error: {error}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as interrupt:  # e.g. Ctrl-C while the heavy modules are imported
         print("mjtestbed: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except RenderError as error:  # no GL on this machine: one line, no traceback
+        return interrupted_exit(interrupt.name if isinstance(interrupt, Interrupted) else None)
+    except (RenderError, StorageError) as error:  # no GL here, a full disk: one line, no traceback
         print(f"mjtestbed: error: {error}", file=sys.stderr)
         return EXIT_FAILED
 
 
+def _console() -> None:
+    """`python -m mjtestbed.cli`: main, with Ctrl-C before main's own handling still one line."""
+    try:
+        status = main()
+    except KeyboardInterrupt:
+        print("mjtestbed: interrupted", file=sys.stderr)
+        status = EXIT_INTERRUPTED
+    sys.exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    _console()

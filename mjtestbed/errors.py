@@ -10,6 +10,9 @@
         RecordingReadError           a .rrd file that cannot be read back
       RenderError (RuntimeError)     offscreen rendering impossible here (no GL)
       FlightFault (RuntimeError)     a physics run cannot go on (crash, non-finite state)
+      HealthFault (RuntimeError)     a run broke a health check (runtime/stops.py): it ends failed
+      StorageError (OSError)         the disk refused a run's files (full, I/O error): exit 1, one line
+    Interrupted (KeyboardInterrupt)  SIGINT, SIGTERM or SIGHUP stopped a run; carries the signal
 
 The modules that raise them import them from here, so a caller can catch a whole class of fault
 without importing numba, MuJoCo or casadi (the CLI's error path stays fast).
@@ -60,3 +63,31 @@ class RenderError(MjtestbedError, RuntimeError):
 class FlightFault(MjtestbedError, RuntimeError):
     """A robot crashed or its state stopped being finite: the physics run cannot go on."""
 
+
+
+class HealthFault(MjtestbedError, RuntimeError):
+    """A run that kept flying but stopped meaning anything (runtime/stops.py): a robot far beyond its
+    reference, a non-finite metric, a controller that let its fallback fly. Such a run ends ``failed``,
+    never ``completed``: a number from it must not be mistaken for a result."""
+
+
+class StorageError(MjtestbedError, OSError):
+    """The disk refused a run's files (no space, an I/O error) before the run could start.
+
+    Not bad input (exit 1, not 2): the same command succeeds once there is room. An OSError so that
+    code catching the original class still does.
+    """
+
+
+class Interrupted(KeyboardInterrupt):
+    """A signal that asks a run to stop (SIGINT, SIGTERM, SIGHUP), raised at an iteration boundary.
+
+    A KeyboardInterrupt, so everything that already treats Ctrl-C as "stop, keep the files" treats a
+    scheduler's SIGTERM or a closed terminal's SIGHUP the same way; ``signal_number`` decides the exit
+    status (128 + the signal's number: 130, 143, 129).
+    """
+
+    def __init__(self, signal_number: int = 2, name: str = "SIGINT"):
+        super().__init__(name)
+        self.signal_number = signal_number
+        self.name = name

@@ -1,22 +1,28 @@
 """The run directory (DESIGN.md section 5): plain files written as the run goes.
 
-Every file is replaced atomically (write to a temporary file, then rename) or appended line by line
-and flushed, so a run that is interrupted at any point leaves readable files behind. A directory that
-already holds a run is never written into: the caller must choose another ``--out``.
+Every file is replaced atomically (write to a temporary file, then rename) or appended a whole line
+at a time, so a run that is interrupted at any point, or whose disk fills, leaves readable files
+behind. Every file follows the umask. A directory that already holds a run is never written into: the
+caller must choose another ``--out``; a directory that could not be set up is removed again, so the
+same ``--out`` works once the cause is gone.
 """
 
 from __future__ import annotations
 
 import csv
+import errno
+import io
 import json
 import os
+import re
 import tempfile
+import time as wallclock
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from mjtestbed.errors import RunDirectoryError
+from mjtestbed.errors import RunDirectoryError, StorageError
 
 # metrics.csv's columns after iteration, time, phase (DESIGN.md section 5); runtime/metrics.py computes them
 METRIC_NAMES = (
@@ -39,46 +45,147 @@ METRIC_NAMES = (
 
 METRICS_COLUMNS = ("iteration", "time", "phase") + METRIC_NAMES
 RUN_MARKER = "summary.json"
+RESERVE = ".summary.reserve"  # room kept for the last summary.json on a disk that fills (RunDirectory)
+RESERVE_BYTES = 256 * 1024
+# errno values that mean "this place cannot hold a run" (the user's --out: exit 2), not "the disk is
+# full or failing now" (exit 1, StorageError)
+_BAD_PLACE = {errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOTDIR, errno.EEXIST, errno.ENAMETOOLONG,
+              errno.EISDIR, errno.ELOOP}
+
+
+def file_mode() -> int:
+    """The mode a new file gets under the current umask (0o666 & ~umask): what open() would give.
+
+    os.umask can only be read by setting it, so it is set back at once; called before each rename.
+    """
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 def atomic_write(path: Path, write) -> None:
+    """Write ``path`` through ``write(stream)`` into a temporary file, then rename it over ``path``.
+
+    A reader sees the old file or the new one, never half of one; on any error (a full disk) the old
+    file stays and the temporary one is removed. mkstemp creates 0600 files (it must, in shared /tmp):
+    the file is given the umask's mode before the rename, like every other file of a run.
+    """
+    path = Path(path)
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(handle, "wb") as stream:
             write(stream)
+            stream.flush()
+            os.fchmod(stream.fileno(), file_mode())
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
 
 
+def slug(name: str, *, fallback: str = "run") -> str:
+    """``name`` as one safe path part: letters, digits, ``-`` and ``_`` only, at most 64 characters.
+
+    A scenario name is free text (``../../x``, ``a/b``, a newline); used as it is in a default path it
+    would write outside runs/, make subfolders, or a folder name no shell handles. Every run of other
+    characters becomes one ``-``; an empty result is ``fallback``.
+    """
+    text = re.sub(r"[^A-Za-z0-9_-]+", "-", name).strip("-")[:64].strip("-")
+    return text or fallback
+
+
+def default_run_dir(root: os.PathLike, name: str) -> Path:
+    """A new, empty directory ``root/<slug(name)>-<YYYYmmdd-HHMMSS>[-k]``, created (claimed) here.
+
+    The directory is made with mkdir, which fails if it exists, so two runs started in the same second
+    (or racing) never get the same one: the second takes the next ``-k``.
+    """
+    root = Path(root)
+    stamp = f"{slug(name)}-{wallclock.strftime('%Y%m%d-%H%M%S')}"
+    for k in range(1, 10_000):
+        candidate = root / (stamp if k == 1 else f"{stamp}-{k}")
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+            candidate.mkdir()
+        except FileExistsError:
+            continue
+        except OSError as error:
+            raise storage_error(error, f"--out {str(candidate)!r}") from None
+        return candidate
+    raise RunDirectoryError(f"no free run directory under {str(root)!r} for {stamp!r}")
+
+
+def storage_error(error: OSError, what: str) -> Exception:
+    """The one-line error for an OSError met while setting up ``what``: a RunDirectoryError (bad input,
+    exit 2) when the place cannot hold a run (read-only, not a directory, no permission), else a
+    StorageError (exit 1: a full or failing disk)."""
+    reason = os.strerror(error.errno) if error.errno else str(error)
+    if error.errno in _BAD_PLACE:
+        return RunDirectoryError(f"{what} cannot hold a run: {reason}")
+    return StorageError(error.errno or errno.EIO, f"{what}: {reason}")
+
+
 def check_new_run_dir(path: Path) -> None:
     """Raise RunDirectoryError unless ``path`` can take a new run without overwriting anything."""
     path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise RunDirectoryError(f"--out {str(path)!r} exists and is not a directory")
-    if path.is_dir() and any(path.iterdir()):
-        raise RunDirectoryError(f"--out {str(path)!r} is not empty; choose a new directory (an earlier run is never overwritten)")
+    try:
+        if path.exists() and not path.is_dir():
+            raise RunDirectoryError(f"--out {str(path)!r} exists and is not a directory")
+        if path.is_dir() and any(path.iterdir()):
+            raise RunDirectoryError(f"--out {str(path)!r} is not empty; choose a new directory (an earlier run is never overwritten)")
+    except OSError as error:  # e.g. a parent that is a file, or no permission to look
+        raise storage_error(error, f"--out {str(path)!r}") from None
 
 
 class RunDirectory:
-    """Writes scenario.toml, summary.json, metrics.csv, paths.npz and trajectory.npz of one run."""
+    """Writes scenario.toml, summary.json, metrics.csv, paths.npz and trajectory.npz of one run.
 
-    def __init__(self, path: os.PathLike, *, scenario_toml: str):
+    Args:
+      path: the new run directory (missing or empty).
+      scenario_toml: scenario.toml's text.
+      n_robots, n_waypoints: the shapes of an empty paths.npz / trajectory.npz (an interrupt before
+        the first shaping iteration still writes ``waypoints`` as (0, N, n, 2)).
+
+    Setting up fails with one line (RunDirectoryError or StorageError, see `storage_error`) and removes
+    whatever it had created. It also writes a small reserve file (RESERVE) that `write_summary` frees
+    when the disk is full, so the last summary.json still gets written; the last summary removes it.
+    """
+
+    def __init__(self, path: os.PathLike, *, scenario_toml: str, n_robots: int = 0, n_waypoints: int = 0):
         self.path = Path(path)
+        self._shape = (int(n_robots), int(n_waypoints))
+        self._metrics_fd: int | None = None
         check_new_run_dir(self.path)
-        self.path.mkdir(parents=True, exist_ok=True)
-        (self.path / "snapshots").mkdir(exist_ok=True)
-        (self.path / "figures").mkdir(exist_ok=True)
-        atomic_write(self.path / "scenario.toml", lambda f: f.write(scenario_toml.encode()))
-        self._metrics_file = open(self.path / "metrics.csv", "w", newline="")
-        self._metrics = csv.writer(self._metrics_file)
-        self._metrics.writerow(METRICS_COLUMNS)
-        self._metrics_file.flush()
+        created: list[Path] = []
+        try:
+            for directory in (self.path, self.path / "snapshots", self.path / "figures"):
+                if not directory.is_dir():
+                    directory.mkdir(parents=True)
+                    created.append(directory)
+            atomic_write(self.path / RESERVE, lambda f: f.write(bytes(RESERVE_BYTES)))
+            atomic_write(self.path / "scenario.toml", lambda f: f.write(scenario_toml.encode()))
+            self._metrics_fd = os.open(self.path / "metrics.csv", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            self._write_row(METRICS_COLUMNS)
+        except OSError as error:
+            self._remove_created(created)
+            raise storage_error(error, f"--out {str(self.path)!r}") from None
         self._paths: dict[str, list] = {"iteration": [], "time": [], "waypoints": [], "accumulation": [],
                                         "periods": []}
         self._trajectory: dict[str, list] = {"time": [], "position": [], "reference": [], "quaternion": []}
         self._static: dict[str, np.ndarray] = {}
+
+    def _remove_created(self, created: list[Path]) -> None:
+        """Undo a failed set-up: the files written so far, then the directories made, innermost first."""
+        if getattr(self, "_metrics_fd", None) is not None:
+            os.close(self._metrics_fd)
+            self._metrics_fd = None
+        for name in ("metrics.csv", "scenario.toml", RESERVE):
+            (self.path / name).unlink(missing_ok=True)
+        for directory in reversed(created):
+            try:
+                directory.rmdir()
+            except OSError:
+                pass
 
     def __enter__(self) -> "RunDirectory":
         return self
@@ -87,16 +194,42 @@ class RunDirectory:
         self.close()
 
     def close(self) -> None:
-        if not self._metrics_file.closed:
-            self._metrics_file.close()
+        if self._metrics_fd is not None:
+            os.close(self._metrics_fd)
+            self._metrics_fd = None
 
-    def write_summary(self, summary: Mapping[str, Any]) -> None:
-        text = json.dumps(summary, indent=2, sort_keys=False, allow_nan=True, default=_json_default)
-        atomic_write(self.path / "summary.json", lambda f: f.write(text.encode() + b"\n"))
+    def write_summary(self, summary: Mapping[str, Any], *, final: bool = False) -> None:
+        """Replace summary.json. The ``final`` one is the run's last act: if the disk is full it frees
+        the reserve and tries again; once written, the reserve goes. Raises OSError if even that fails
+        (the caller reports it on stderr)."""
+        text = json.dumps(summary, indent=2, sort_keys=False, allow_nan=True, default=_json_default).encode() + b"\n"
+        target = self.path / "summary.json"
+        try:
+            atomic_write(target, lambda f: f.write(text))
+        except OSError:
+            if not final:
+                raise
+            (self.path / RESERVE).unlink(missing_ok=True)
+            atomic_write(target, lambda f: f.write(text))
+        if final:
+            (self.path / RESERVE).unlink(missing_ok=True)
+
+    def _write_row(self, row: Sequence[Any]) -> None:
+        """One whole CSV line or none: a write the disk refuses is cut back to the last whole line."""
+        buffer = io.StringIO()
+        csv.writer(buffer).writerow(row)
+        data = buffer.getvalue().encode()
+        good = os.lseek(self._metrics_fd, 0, os.SEEK_END)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(self._metrics_fd, view):]
+        except OSError:
+            os.ftruncate(self._metrics_fd, good)
+            raise
 
     def append_metrics(self, iteration: int, time: float, phase: str, metrics: Mapping[str, float]) -> None:
-        self._metrics.writerow([iteration, repr(float(time)), phase] + [repr(float(metrics[n])) for n in METRIC_NAMES])
-        self._metrics_file.flush()
+        self._write_row([iteration, repr(float(time)), phase] + [repr(float(metrics[n])) for n in METRIC_NAMES])
 
     def set_points_of_interest(self, poi: np.ndarray, phi: np.ndarray) -> None:
         self._static = {"poi": np.asarray(poi, dtype=float), "phi": np.asarray(phi, dtype=float)}
@@ -117,12 +250,19 @@ class RunDirectory:
             self.flush_paths()
 
     def flush_paths(self) -> None:
+        n_robots, n_waypoints = self._shape
+        m = len(self._static.get("poi", ()))
+
+        def stacked(key: str, empty: tuple, dtype=float) -> np.ndarray:
+            values = self._paths[key]
+            return np.asarray(values, dtype=dtype) if values else np.zeros(empty, dtype=dtype)
+
         arrays = {
-            "iteration": np.asarray(self._paths["iteration"], dtype=np.int64),
-            "time": np.asarray(self._paths["time"], dtype=float),
-            "waypoints": np.asarray(self._paths["waypoints"], dtype=float),
-            "accumulation": np.asarray(self._paths["accumulation"], dtype=float),
-            "periods": np.asarray(self._paths["periods"], dtype=float),  # (k, N) seconds
+            "iteration": stacked("iteration", (0,), np.int64),
+            "time": stacked("time", (0,)),
+            "waypoints": stacked("waypoints", (0, n_robots, n_waypoints, 2)),
+            "accumulation": stacked("accumulation", (0, m)),
+            "periods": stacked("periods", (0, n_robots)),  # (k, N) seconds
             **self._static,
         }
         atomic_write(self.path / "paths.npz", lambda f: np.savez(f, **arrays))
@@ -136,7 +276,11 @@ class RunDirectory:
         self._trajectory["quaternion"].append(np.array(quaternions, dtype=float))
 
     def flush_trajectory(self) -> None:
-        arrays = {key: np.asarray(values, dtype=float) for key, values in self._trajectory.items()}
+        n_robots = self._shape[0]
+        empty = {"time": (0,), "position": (0, n_robots, 3), "reference": (0, n_robots, 3),
+                 "quaternion": (0, n_robots, 4)}
+        arrays = {key: np.asarray(values, dtype=float) if values else np.zeros(empty[key])
+                  for key, values in self._trajectory.items()}
         atomic_write(self.path / "trajectory.npz", lambda f: np.savez(f, **arrays))
 
 

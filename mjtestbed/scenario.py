@@ -17,7 +17,7 @@ from typing import Any, Mapping, Sequence
 
 import tomllib
 
-from mjtestbed import checks
+from mjtestbed import checks, toml_writer
 from mjtestbed.errors import ScenarioError
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
@@ -36,6 +36,46 @@ def _non_negative(name: str, value: float) -> None:
     checks.non_negative(name, value, error=ScenarioError)
 
 
+def _range(name: str, value: float, low: float, high: float, *, low_open: bool = True, why: str = "") -> None:
+    checks.in_range(name, value, low, high, low_open=low_open, why=why, error=ScenarioError)
+
+
+def _integer(name: str, value: int, low: int, high: int, *, why: str = "") -> None:
+    checks.integer_in(name, value, low, high, why=why, error=ScenarioError)
+
+
+# Upper bounds (DESIGN.md section 7): what this machine and the physics can hold, far above any
+# meaningful setting, so that an absurd finite value (a gain of 1e308, a rate of 1e12) is refused
+# with one line instead of overflowing, eating the memory, or never finishing an iteration.
+GAIN_MAX = 1e6  # gains and weights: >= 300x the paper's largest (gamma = 3000)
+LENGTH_MAX = 100.0  # m: the arena's side and altitude (an indoor testbed is ~10 m)
+WIND_MAX = 30.0  # m/s mean wind (a gale; a 30 g quadrotor cannot hold position in a tenth of it)
+GUST_MAX = 15.0  # m/s gust standard deviation
+SPEED_MAX = 10.0  # environment units / s (Q is 1 across: a lap in a fraction of a second)
+CONTROL_HZ_MAX = 1000.0  # a quadrotor's position controller; above, the motors cannot follow
+OUTER_HZ_MAX = 100.0
+PHYSICS_DT_RANGE = (1e-5, 0.01)  # s: MuJoCo at <= 100 kHz; coarser than 10 ms is not a quadrotor
+ITERATIONS_MAX = 1_000_000  # ~28 h of flight at 10 Hz: longer runs are studies, not one run
+GRID_MEMORY_MAX = 2e9  # bytes a planner grid may take (this machine has a few GB for two engineers)
+
+
+def grid_bytes(points: int, basis: int) -> float:
+    """Memory (bytes) of the basis evaluated on ``points`` grid points: dense and sparse copies of a
+    (points, basis) float64 array (planning/coverage.QuadratureGrid), the bulk of a planner's memory."""
+    return 16.0 * points * (basis + 2)
+
+
+def _grid(name: str, value: int, low: int, high: int, points: int, basis: int) -> None:
+    """A grid size in low..high whose memory stays below GRID_MEMORY_MAX; the message gives the memory."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        _integer(name, value, low, high)
+    need = grid_bytes(points, basis)
+    why = f"{value} x {value} x {basis} basis functions would need {checks.byte_size(need)}"
+    _integer(name, value, low, high, why=why)
+    _check(need <= GRID_MEMORY_MAX, name, f"needs {checks.byte_size(need)} ({why}), more than the "
+           f"{checks.byte_size(GRID_MEMORY_MAX)} allowed", value)
+
+
 @dataclass(frozen=True)
 class WorldSection:
     """The MuJoCo world: Q scaled to metres and flown at a fixed altitude."""
@@ -47,10 +87,11 @@ class WorldSection:
     gust_intensity: float = 0.0  # m/s, standard deviation of the gusts
 
     def validate(self, prefix: str) -> None:
-        for name in ("scale", "altitude", "physics_dt"):
-            _positive(f"{prefix}.{name}", getattr(self, name))
-        _non_negative(f"{prefix}.wind_speed", self.wind_speed)
-        _non_negative(f"{prefix}.gust_intensity", self.gust_intensity)
+        for name in ("scale", "altitude"):
+            _range(f"{prefix}.{name}", getattr(self, name), 0, LENGTH_MAX, why="m")
+        _range(f"{prefix}.physics_dt", self.physics_dt, *PHYSICS_DT_RANGE, low_open=False, why="s, MuJoCo's step")
+        _range(f"{prefix}.wind_speed", self.wind_speed, 0, WIND_MAX, low_open=False, why="m/s")
+        _range(f"{prefix}.gust_intensity", self.gust_intensity, 0, GUST_MAX, low_open=False, why="m/s")
 
 
 @dataclass(frozen=True)
@@ -65,8 +106,8 @@ class RobotsSection:
 
     def validate(self, prefix: str) -> None:
         _check(1 <= self.count <= 16, f"{prefix}.count", "must be an integer in 1..16", self.count)
-        _check(self.waypoints >= 3, f"{prefix}.waypoints", "must be an integer >= 3", self.waypoints)
-        _check(self.zigzag_crossings >= 1, f"{prefix}.zigzag_crossings", "must be an integer >= 1", self.zigzag_crossings)
+        _integer(f"{prefix}.waypoints", self.waypoints, 3, 1000)
+        _integer(f"{prefix}.zigzag_crossings", self.zigzag_crossings, 1, 1000)
         if self.initial_paths:
             paths = self.initial_paths
             _check(len(paths) == self.count, f"{prefix}.initial_paths", f"must hold {self.count} paths (robots.count)", len(paths))
@@ -89,13 +130,15 @@ class FieldSection:
     value: float = 60.0
 
     def validate(self, prefix: str) -> None:
-        _positive(f"{prefix}.sigma", self.sigma)
-        _positive(f"{prefix}.rho_trunc", self.rho_trunc)
-        _check(self.basis_grid >= 1, f"{prefix}.basis_grid", "must be an integer >= 1", self.basis_grid)
+        # below 1e-3 a basis function is narrower than any quadrature cell (a delta); above 10 it is
+        # flat over Q = [0, 1]^2
+        _range(f"{prefix}.sigma", self.sigma, 1e-3, 10.0, low_open=False)
+        _range(f"{prefix}.rho_trunc", self.rho_trunc, 1e-3, 10.0, low_open=False)
+        _integer(f"{prefix}.basis_grid", self.basis_grid, 1, 30, why="30 x 30 = 900 basis functions")
         size = self.basis_grid**2
         ok = all(isinstance(j, int) and not isinstance(j, bool) and 1 <= j <= size for j in self.active)
         _check(ok and len(self.active) > 0, f"{prefix}.active", f"must be a non-empty list of integers in 1..{size}", list(self.active))
-        _positive(f"{prefix}.value", self.value)
+        _range(f"{prefix}.value", self.value, 0, GAIN_MAX)
 
 
 @dataclass(frozen=True)
@@ -110,10 +153,10 @@ class SensorSection:
     measurement_noise: float = 0.0
 
     def validate(self, prefix: str) -> None:
-        _positive(f"{prefix}.rho", self.rho)
-        _non_negative(f"{prefix}.measurement_noise", self.measurement_noise)
+        _range(f"{prefix}.rho", self.rho, 0, 1.5, why="environment units; Q is 1 across")
+        _range(f"{prefix}.measurement_noise", self.measurement_noise, 0, GAIN_MAX, low_open=False)
         _check(0 <= self.consume_inflation <= 1, f"{prefix}.consume_inflation", "must be a number in [0, 1]", self.consume_inflation)
-        _positive(f"{prefix}.consumption_rate", self.consumption_rate)
+        _range(f"{prefix}.consumption_rate", self.consumption_rate, 0, GAIN_MAX, why="per second")
 
     @property
     def consume_radius(self) -> float:
@@ -134,7 +177,7 @@ class SpeedsSection:
 
     def validate(self, prefix: str) -> None:
         for name in ("v_min", "v_max", "learning"):
-            _positive(f"{prefix}.{name}", getattr(self, name))
+            _range(f"{prefix}.{name}", getattr(self, name), 0, SPEED_MAX, why="environment units / s")
         _check(self.v_min < self.v_max, f"{prefix}.v_min", f"must be below speeds.v_max = {self.v_max}", self.v_min)
         _check(self.v_min <= self.learning <= self.v_max, f"{prefix}.learning", "must lie in [v_min, v_max]", self.learning)
         top = 1.0 - self.v_min / self.v_max  # the slowed reference must not fall below v_min
@@ -156,12 +199,20 @@ class PlannerSection:
     poi_threshold: float = 1.0  # ... whose (estimated) phi exceeds this
 
     def validate(self, prefix: str) -> None:
-        for name in ("dt", "gain", "neighbour_weight", "sensing_weight"):
-            _positive(f"{prefix}.{name}", getattr(self, name))
-        _non_negative(f"{prefix}.dwell", self.dwell)
-        _non_negative(f"{prefix}.poi_threshold", self.poi_threshold)
-        _check(self.quadrature >= 10, f"{prefix}.quadrature", "must be an integer >= 10", self.quadrature)
-        _check(self.poi_grid >= 1, f"{prefix}.poi_grid", "must be an integer >= 1", self.poi_grid)
+        _range(f"{prefix}.dt", self.dt, 0, 1.0)
+        for name in ("gain", "neighbour_weight", "sensing_weight"):
+            _range(f"{prefix}.{name}", getattr(self, name), 0, GAIN_MAX)
+        _range(f"{prefix}.dwell", self.dwell, 0, 1.0, low_open=False)
+        _range(f"{prefix}.poi_threshold", self.poi_threshold, 0, GAIN_MAX, low_open=False)
+
+    def validate_grids(self, prefix: str, basis_size: int) -> None:
+        """The grids against the memory they take with ``basis_size`` basis functions (field.basis_grid)."""
+        q = self.quadrature
+        points = q * q if isinstance(q, int) and not isinstance(q, bool) and 0 < q <= 10**6 else 0
+        _grid(f"{prefix}.quadrature", q, 10, 2000, points, basis_size)
+        # the accumulation Z at every point of interest is kept per shaping iteration (paths.npz)
+        g = self.poi_grid
+        _integer(f"{prefix}.poi_grid", g, 1, 100, why=f"{g} x {g} points of interest, each a speed-LP row")
 
 
 @dataclass(frozen=True)
@@ -175,10 +226,11 @@ class AdaptationSection:
     max_distance: float = 0.0  # D_max in environment units; 0 means unlimited (the paper's choice)
 
     def validate(self, prefix: str) -> None:
-        for name in ("gamma", "adaptation_gain", "learning_weight"):
-            _positive(f"{prefix}.{name}", getattr(self, name))
-        _non_negative(f"{prefix}.consensus", self.consensus)
-        _non_negative(f"{prefix}.max_distance", self.max_distance)
+        _range(f"{prefix}.gamma", self.gamma, 0, 1e3 * GAIN_MAX)
+        for name in ("adaptation_gain", "learning_weight"):
+            _range(f"{prefix}.{name}", getattr(self, name), 0, GAIN_MAX)
+        _range(f"{prefix}.consensus", self.consensus, 0, GAIN_MAX, low_open=False)
+        _range(f"{prefix}.max_distance", self.max_distance, 0, 10.0, low_open=False, why="environment units")
 
 
 @dataclass(frozen=True)
@@ -194,13 +246,13 @@ class LoopSection:
     max_settle_iterations: int = 5000
 
     def validate(self, prefix: str) -> None:
-        _positive(f"{prefix}.control_hz", self.control_hz)
-        _positive(f"{prefix}.outer_hz", self.outer_hz)
-        _positive(f"{prefix}.learning_laps", self.learning_laps)
-        _check(self.shaping_iterations >= 0, f"{prefix}.shaping_iterations", "must be an integer >= 0", self.shaping_iterations)
-        _non_negative(f"{prefix}.convergence_tol", self.convergence_tol)
-        _non_negative(f"{prefix}.settle_periods", self.settle_periods)
-        _check(self.max_settle_iterations >= 0, f"{prefix}.max_settle_iterations", "must be an integer >= 0", self.max_settle_iterations)
+        _range(f"{prefix}.control_hz", self.control_hz, 0, CONTROL_HZ_MAX, why="Hz")
+        _range(f"{prefix}.outer_hz", self.outer_hz, 0, OUTER_HZ_MAX, why="Hz")
+        _range(f"{prefix}.learning_laps", self.learning_laps, 0, 100.0)
+        _integer(f"{prefix}.shaping_iterations", self.shaping_iterations, 0, ITERATIONS_MAX)
+        _range(f"{prefix}.convergence_tol", self.convergence_tol, 0, 1.0, low_open=False)
+        _range(f"{prefix}.settle_periods", self.settle_periods, 0, 1000.0, low_open=False)
+        _integer(f"{prefix}.max_settle_iterations", self.max_settle_iterations, 0, ITERATIONS_MAX)
 
 
 @dataclass(frozen=True)
@@ -239,10 +291,32 @@ class RenderSection:
     height: int = 480
 
     def validate(self, prefix: str) -> None:
-        ok = all(isinstance(k, int) and not isinstance(k, bool) and k >= 0 for k in self.snapshot_iterations)
-        _check(ok, f"{prefix}.snapshot_iterations", "must be a list of integers >= 0", list(self.snapshot_iterations))
+        ok = all(isinstance(k, int) and not isinstance(k, bool) and 0 <= k <= ITERATIONS_MAX for k in self.snapshot_iterations)
+        _check(ok and len(self.snapshot_iterations) <= 100, f"{prefix}.snapshot_iterations",
+               f"must be a list of at most 100 integers in 0..{ITERATIONS_MAX}", list(self.snapshot_iterations))
         _check(16 <= self.width <= 4096, f"{prefix}.width", "must be an integer in 16..4096", self.width)
         _check(16 <= self.height <= 4096, f"{prefix}.height", "must be an integer in 16..4096", self.height)
+
+
+@dataclass(frozen=True)
+class HealthSection:
+    """When a run that keeps flying is a broken run (runtime/stops.py): it then ends ``failed``, exit 1."""
+
+    # m a robot may be from its reference; 0 = the arena's diagonal, sqrt(2 scale^2 + altitude^2)
+    max_reference_distance: float = 0.0
+    # a controller whose fallbacks (previous plan or SE(3)) flew more than this share of its updates
+    # fails the run (checked once it made fallback_min_updates updates) ...
+    fallback_fail_share: float = 0.5
+    # ... and one above this share is warned about at the run's end (stderr and summary.json)
+    fallback_warn_share: float = 0.05
+    fallback_min_updates: int = 50  # one second at 50 Hz: the first failed solves are not yet a share
+
+    def validate(self, prefix: str) -> None:
+        _range(f"{prefix}.max_reference_distance", self.max_reference_distance, 0, 1e4, low_open=False, why="m")
+        _range(f"{prefix}.fallback_fail_share", self.fallback_fail_share, 0, 1.0, low_open=False)
+        _range(f"{prefix}.fallback_warn_share", self.fallback_warn_share, 0, self.fallback_fail_share,
+               low_open=False, why="at most health.fallback_fail_share")
+        _integer(f"{prefix}.fallback_min_updates", self.fallback_min_updates, 1, ITERATIONS_MAX)
 
 
 SECTIONS = {
@@ -256,6 +330,7 @@ SECTIONS = {
     "loop": LoopSection,
     "controller": ControllerSection,
     "render": RenderSection,
+    "health": HealthSection,
 }
 
 
@@ -275,17 +350,23 @@ class Scenario:
     loop: LoopSection = dataclasses.field(default_factory=LoopSection)
     controller: ControllerSection = dataclasses.field(default_factory=ControllerSection)
     render: RenderSection = dataclasses.field(default_factory=RenderSection)
+    health: HealthSection = dataclasses.field(default_factory=HealthSection)
 
     def validate(self) -> None:
         _check(self.mode in MODES, "mode", "must be one of 'physics', 'kinematic'", self.mode)
         _check(0 <= self.seed < 2**63, "seed", "must be an integer in 0..2^63-1", self.seed)
         for name in SECTIONS:
             getattr(self, name).validate(name)
+        self.planner.validate_grids("planner", self.field.basis_grid**2)
         ratio = self.loop.control_hz / self.loop.outer_hz
         _check(_is_integer(ratio) and ratio >= 1, "loop.control_hz", f"must be an integer multiple of loop.outer_hz = {self.loop.outer_hz}", self.loop.control_hz)
         if self.mode == "physics":
             steps = self.control_dt / self.world.physics_dt
             _check(_is_integer(steps) and steps >= 1, "world.physics_dt", f"must divide the control period 1/loop.control_hz = {self.control_dt}", self.world.physics_dt)
+        for name in ("name", "description"):
+            text = getattr(self, name)
+            _check(len(text) <= 1000, name, "must be at most 1000 characters", text[:40] + "...")
+            _check(not any(0xD800 <= ord(c) <= 0xDFFF for c in text), name, "must be valid unicode (no lone surrogates)", text)
 
     # The run's rates, derived here once (validate checked that they divide): the fleet, the loop and
     # the controllers' configs all read them from these.
@@ -380,14 +461,21 @@ def read_toml(path: str | Path, *, what: str, error: type[ValueError]) -> dict:
         return tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as problem:
         raise error(f"{what} {str(path)!r} is not valid TOML: {problem}") from None
+    except RecursionError:  # tomllib parses nested arrays and inline tables recursively
+        raise error(f"{what} {str(path)!r} is nested too deeply to read") from None
+    except OSError as problem:
+        raise error(f"{what} {str(path)!r} cannot be read: {problem.strerror or problem}") from None
 
 
 def load(path: str | Path, *, overrides: Sequence[str] = ()) -> Scenario:
     """Load and validate a scenario file, then apply ``section.key=value`` overrides (validated alike)."""
     table = read_toml(path, what="scenario file", error=ScenarioError)
-    for override in overrides:
-        apply_override(table, override)
-    return from_dict(table)
+    try:
+        for override in overrides:
+            apply_override(table, override)
+        return from_dict(table)
+    except RecursionError:  # a value nested thousands deep (in the file or a --set)
+        raise ScenarioError(f"scenario {str(path)!r}: a value is nested too deeply") from None
 
 
 def load_scenario(name: str | Path | None = None, *, overrides: Sequence[str] = ()) -> Scenario:
@@ -455,29 +543,6 @@ def to_dict(scenario: Scenario) -> dict:
 
 
 def to_toml(scenario: Scenario) -> str:
-    """The scenario as TOML with every default filled in; ``from_dict(tomllib.loads(...))`` reads it back."""
-    table = to_dict(scenario)
-    lines = [f"{key} = {_toml_value(value)}" for key, value in table.items() if key not in SECTIONS]
-    for section in SECTIONS:
-        items = table[section]
-        nested = {k: v for k, v in items.items() if isinstance(v, dict)}
-        lines.append(f"\n[{section}]")
-        lines += [f"{key} = {_toml_value(value)}" for key, value in items.items() if key not in nested]
-        for key, value in nested.items():
-            lines.append(f"\n[{section}.{key}]")
-            lines += [f"{k} = {_toml_value(v)}" for k, v in value.items()]
-    return "\n".join(lines) + "\n"
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
-    raise TypeError(f"cannot write {value!r} as TOML")
+    """The scenario as TOML with every default filled in, every string escaped (toml_writer);
+    ``from_dict(tomllib.loads(...))`` reads it back equal."""
+    return toml_writer.dumps(to_dict(scenario))

@@ -20,7 +20,7 @@ PACKAGES = ("mjtestbed", "controllers")
 LAYERS = (
     ("mjtestbed.errors",),
     ("controllers",),
-    ("mjtestbed.checks", "mjtestbed.scenario", "mjtestbed.rundir", "mjtestbed.provenance"),
+    ("mjtestbed.checks", "mjtestbed.toml_writer", "mjtestbed.scenario", "mjtestbed.rundir", "mjtestbed.provenance"),
     ("mjtestbed.planning",),
     ("mjtestbed.flight",),
     ("mjtestbed.output",),

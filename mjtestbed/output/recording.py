@@ -21,12 +21,16 @@ and names are logged once as static components; the time-varying components are 
 Writing goes through one explicit ``rr.RecordingStream`` saved to a file; rows are buffered here and
 sent as columns (``send_columns``), which is what keeps ``log_robots`` cheap in the physics loop.
 ``RunRecorder.close`` (or leaving its ``with`` block) sends the buffers and finalizes the file.
+Buffers also go out, and the file is flushed, at least every ``flush_seconds`` of wall time: a run
+that is killed (SIGKILL) or whose disk fills keeps a recording readable up to that last flush
+(``read_recording(path, allow_partial=True)``).
 """
 
 from __future__ import annotations
 
 import os
 import re
+import time
 import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -203,7 +207,9 @@ class RunRecorder:
       overwrite: replace an existing file at ``path``.
       flush_rows: buffered rows (over all entities) that trigger a ``send_columns`` of every buffer.
         Larger batches mean fewer, bigger chunks: faster and smaller files; the file lags by at most
-        this many rows until ``flush`` or ``close``.
+        this many rows until ``flush`` or ``close`` ...
+      flush_seconds: ... or by this many seconds of wall time: then the buffers are sent and the file
+        flushed, so that a killed run loses at most this much.
       poi_radius_range: POI marker radius in metres at Z = 0 and at the frame's largest Z.
     """
 
@@ -219,6 +225,7 @@ class RunRecorder:
         application_id: str = "mjtestbed",
         overwrite: bool = False,
         flush_rows: int = 5000,
+        flush_seconds: float = 1.0,
         poi_radius_range: tuple[float, float] = POI_RADIUS_RANGE,
     ):
         if int(n_robots) != n_robots or n_robots < 1:
@@ -238,6 +245,10 @@ class RunRecorder:
         self.n_poi = len(poi)
         self._metric_names = tuple(metric_names)
         self._flush_rows = int(flush_rows)
+        if not flush_seconds > 0:
+            raise ValueError(f"flush_seconds must be > 0, got {flush_seconds!r}")
+        self._flush_seconds = float(flush_seconds)
+        self._last_flush = time.monotonic()
         self._poi_radius_range = poi_radius_range
         self._closed = False
 
@@ -245,7 +256,7 @@ class RunRecorder:
         # cannot both write, and an existing recording survives unless overwrite is asked for.
         flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
         try:
-            os.close(os.open(self.path, flags, 0o644))
+            os.close(os.open(self.path, flags, 0o666))  # the umask decides, like every file of a run
         except FileExistsError:
             raise FileExistsError(f"{self.path} exists; pass overwrite=True to replace it") from None
 
@@ -423,6 +434,10 @@ class RunRecorder:
     def _maybe_flush(self) -> None:
         if self._pending >= self._flush_rows:
             self._send_buffers()
+        if time.monotonic() - self._last_flush >= self._flush_seconds:
+            self._send_buffers()
+            self._stream.flush()  # on disk now, not only in rerun's batcher
+            self._last_flush = time.monotonic()
 
     def _send_buffers(self) -> None:
         buffers = [self._robots, self._footprints, self._references, *self._waypoints, *self._paths, self._poi]

@@ -106,6 +106,25 @@ class LiveSnapshots(RunHooks):
             self.renderer = None
 
 
+class Figures(RunHooks):
+    """Figs. 4-11, drawn from the run directory when the run is closed: part of the run, so its last
+    summary is written after them (a run whose figures failed is not `completed`, and a stop signal
+    while they are drawn ends the run `interrupted`). A failed run gets none (its numbers are not
+    a result)."""
+
+    def __init__(self, out: Path):
+        self.out = out
+
+    def close(self, run: Run) -> None:
+        from mjtestbed.runtime.stops import Status
+
+        if run.status is Status.FAILED:
+            return
+        from mjtestbed.output.figures import plot_figures
+
+        plot_figures(self.out)
+
+
 def fleet_factory(scenario: Scenario):
     """The fleet for the scenario's mode: a callable (paths, learning_speed, frame) -> Fleet."""
     if scenario.mode == "kinematic":
@@ -119,8 +138,8 @@ def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool = True,
                  record: bool = True) -> dict:
     """Run ``scenario`` into the new run directory ``out``; returns summary.json's content.
 
-    The run is the loop (runtime/loop.py) with these hooks: the progress bar, the rerun recording and
-    the live Fig. 12 snapshots, each switched off by its flag; Figs. 4-11 are drawn at the end.
+    The run is the loop (runtime/loop.py) with these hooks: the progress bar, the rerun recording, the
+    live Fig. 12 snapshots and Figs. 4-11 (drawn as the run closes), each switched off by its flag.
     """
     out = Path(out)
     hooks: list[RunHooks] = []
@@ -129,10 +148,5 @@ def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool = True,
     if record:
         hooks.append(Recording(out / "recording.rrd"))
     if render:
-        hooks.append(LiveSnapshots(out))
-    summary = Run(scenario, out, fleet_factory=fleet_factory(scenario), hooks=hooks).execute()
-    if render and summary["status"] != "failed":
-        from mjtestbed.output.figures import plot_figures
-
-        plot_figures(out)  # the snapshots were rendered live, as the run reached them
-    return summary
+        hooks += [LiveSnapshots(out), Figures(out)]  # the snapshots live, as the run reaches them
+    return Run(scenario, out, fleet_factory=fleet_factory(scenario), hooks=hooks).execute()

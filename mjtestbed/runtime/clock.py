@@ -1,4 +1,4 @@
-"""The run's clocks and its interrupt: wall time per named part, and Ctrl-C taken between iterations."""
+"""The run's clocks and its interrupt: wall time per named part, and stop signals taken between iterations."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ import contextlib
 import signal
 import threading
 import time as wallclock
+
+from mjtestbed.errors import Interrupted
 
 
 class Stopwatch:
@@ -24,35 +26,60 @@ class Stopwatch:
 
 
 class DeferredInterrupt:
-    """Ctrl-C (SIGINT) taken at the next iteration boundary instead of wherever it lands.
+    """SIGINT, SIGTERM and SIGHUP taken at the next iteration boundary instead of wherever they land.
 
     A KeyboardInterrupt raised inside compiled code that calls back into Python (numba, casadi,
     HiGHS) can surface as another error (a SystemError from numba's unpickler was seen), and a run
-    stopped mid-iteration leaves its parts out of step. So the first SIGINT only sets a flag, which
-    the loop checks between iterations (`check`); a second one interrupts at once. Only the main
-    thread can own signal handlers: elsewhere (e.g. a Ray worker thread) this does nothing.
+    stopped mid-iteration leaves its parts out of step. So the first of these signals only records
+    which one came, and the loop raises `Interrupted` between iterations (`check`); a second one
+    interrupts at once. SIGTERM (a scheduler, a container stop, a CI timeout) and SIGHUP (a closed
+    terminal) end a run exactly like Ctrl-C, with their own exit status. Only the main thread can
+    own signal handlers: elsewhere (e.g. a Ray worker thread) this does nothing.
     """
 
+    SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
+
     def __init__(self):
-        self.requested = False
-        self._previous = None
+        self.signal_number: int | None = None
+        self._previous: dict[int, object] = {}
+        self._shielded = False
+
+    @property
+    def requested(self) -> bool:
+        return self.signal_number is not None
 
     def __enter__(self) -> "DeferredInterrupt":
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            for number in self.SIGNALS:
+                self._previous[number] = signal.signal(number, self._handle)
         return self
 
     def __exit__(self, *exc_info) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
+        for number, previous in self._previous.items():
+            signal.signal(number, previous)
+        self._previous = {}
 
     def _handle(self, signum, frame) -> None:
-        if self.requested:
-            raise KeyboardInterrupt  # asked twice: stop now
-        self.requested = True
+        if self.requested and not self._shielded:
+            raise self.exception(signum)  # asked twice: stop now
+        if not self.requested:
+            self.signal_number = signum
+
+    @contextlib.contextmanager
+    def shield(self):
+        """Every signal only recorded, none raised, inside: for the run's last few milliseconds (the
+        final summary), which a second Ctrl-C must not cut in half."""
+        self._shielded = True
+        try:
+            yield
+        finally:
+            self._shielded = False
+
+    @staticmethod
+    def exception(signum: int) -> Interrupted:
+        return Interrupted(signum, signal.Signals(signum).name)
 
     def check(self) -> None:
-        """Raise KeyboardInterrupt here if an interrupt was asked for."""
+        """Raise Interrupted (a KeyboardInterrupt) here if a stop was asked for."""
         if self.requested:
-            raise KeyboardInterrupt
+            raise self.exception(self.signal_number)

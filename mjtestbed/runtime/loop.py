@@ -8,11 +8,11 @@ metrics are written. ``KinematicFleet`` is the paper's simulation: points moving
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import enum
+import json
 import logging
 import math
+import sys
 import time as wallclock
 from pathlib import Path
 from typing import Callable, Sequence
@@ -20,6 +20,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from mjtestbed import provenance
+from mjtestbed.errors import HealthFault
 from mjtestbed.flight.fleet import Fleet, KinematicFleet
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.planning.accumulation import AccumulationField
@@ -37,26 +38,12 @@ from mjtestbed.rundir import METRIC_NAMES, RunDirectory
 from mjtestbed.runtime.clock import DeferredInterrupt, Stopwatch
 from mjtestbed.runtime.flown import FlownMargin, PeakGrowth
 from mjtestbed.runtime.hooks import ControlStep, IterationEnd, Phase, Progress, RunHooks, Snapshot
+from mjtestbed.runtime import stops
 from mjtestbed.runtime.metrics import MetricsTracker
+from mjtestbed.runtime.stops import Status
 from mjtestbed.scenario import Scenario, to_toml
 
 log = logging.getLogger(__name__)
-
-
-class Status(str, enum.Enum):
-    """How a run ended, with a human message."""
-
-    COMPLETED = "completed"
-    INTERRUPTED = "interrupted"
-    FAILED = "failed"
-
-    @property
-    def message(self) -> str:
-        return {
-            Status.COMPLETED: "the run finished its learning, shaping and settling phases",
-            Status.INTERRUPTED: "the run was interrupted; the files hold everything up to the interruption",
-            Status.FAILED: "the run stopped on an error; see summary.json 'error'",
-        }[self]
 
 
 def initial_paths(scenario: Scenario) -> list[np.ndarray]:
@@ -108,9 +95,11 @@ def build_planner(scenario: Scenario, basis) -> Planner:
     return Planner(settings, basis, initial_paths(scenario), grid_centres(scenario.planner.poi_grid), adaptation=gains)
 
 
-class Run:
-    """One scenario run into one run directory."""
+# warnings also go to stderr, the first this many of them (every one is counted in summary.json)
+STDERR_WARNINGS = 10
 
+
+class Run:
     """One scenario run into one run directory.
 
     Args:
@@ -146,6 +135,9 @@ class Run:
         self.sim_time = 0.0
         self.iterations = {"learning": 0, "shaping": 0}
         self.warnings: list[str] = []
+        self.status, self.error, self.signal = Status.COMPLETED, None, None
+        self.reference_bound = stops.reference_bound(scenario.world.scale, scenario.world.altitude,
+                                                     scenario.health.max_reference_distance)
         self.last_metrics: dict[str, float] = {}
         self.stopwatch = Stopwatch()
         self.interrupt = DeferredInterrupt()
@@ -217,7 +209,7 @@ class Run:
         with self.stopwatch("planner"):
             step = self.planner.step(robot_positions, shaping=shaping)
         if step.lp_failures:
-            self.warnings.append(f"{phase.value} iteration {iteration}: {step.lp_failures} speed LP(s) failed")
+            self.warn(f"{phase.value} iteration {iteration}: {step.lp_failures} speed LP(s) failed")
         if shaping:
             speeds = [self.planner.current_speeds(r) for r in range(self.planner.n_robots)]
             speeds = [self.scenario.speeds.learning if s is None else s for s in speeds]
@@ -236,45 +228,105 @@ class Run:
         return metrics, IterationEnd(iteration, start_time, waypoints, self.accumulation.values.copy(), metrics, None)
 
     # -- the whole run -------------------------------------------------------------------------------
+    def warn(self, message: str) -> None:
+        """A fault the run survives: kept for summary.json (`warnings`, `warning_count`) and said on
+        stderr (the first STDERR_WARNINGS; the count is always in the summary)."""
+        self.warnings.append(message)
+        if len(self.warnings) <= STDERR_WARNINGS:
+            log.warning("%s", message)
+        elif len(self.warnings) == STDERR_WARNINGS + 1:
+            log.warning("further warnings are only in summary.json")
+
     def execute(self) -> dict:
-        scenario = self.scenario
+        """Fly the run; returns summary.json's content.
+
+        Every run ends through `_finish`, whatever stopped it: completion, a signal (SIGINT, SIGTERM,
+        SIGHUP: `interrupted`), a health check or any exception (`failed`), a full disk. Its last act is
+        the summary with the true status. Only a run directory that cannot be set up raises (one-line
+        RunDirectoryError or StorageError), and then nothing of it is left.
+        """
         self.wall_start = wallclock.perf_counter()
-        status, error = Status.COMPLETED, None
-        with contextlib.ExitStack() as stack:
-            stack.enter_context(self.interrupt)
-            self.rundir = stack.enter_context(RunDirectory(self.out, scenario_toml=to_toml(scenario)))
-            self.rundir.set_points_of_interest(self.poi, self.phi)
-            self._write_summary(Status.COMPLETED, None, running=True)
+        with self.interrupt:
+            robots = self.scenario.robots
+            self.rundir = RunDirectory(self.out, scenario_toml=to_toml(self.scenario), n_robots=robots.count,
+                                       n_waypoints=robots.waypoints)
             try:
+                self.rundir.set_points_of_interest(self.poi, self.phi)
+                self._write_summary(running=True)
                 for hook in self.hooks:
                     hook.before_run(self)
                 self._learning()
                 self._shaping()
-            except KeyboardInterrupt:
-                status = Status.INTERRUPTED
+            except KeyboardInterrupt as exc:
+                self._stopped(exc)
             except Exception as exc:  # a fault in the run is reported, never swallowed silently
-                log.exception("run failed")
-                status, error = Status.FAILED, f"{type(exc).__name__}: {exc}"
-            finally:
-                self.rundir.flush_paths()
-                self.rundir.flush_trajectory()
-                status, error = self._close_hooks(status, error)
-                summary = self._write_summary(status, error)
+                self._failed(exc)
+            return self._finish()
+
+    def _stopped(self, exc: KeyboardInterrupt) -> None:
+        """A stop signal: the run is interrupted (unless it had already failed)."""
+        if self.status is Status.FAILED:
+            return
+        self.status, self.error = Status.INTERRUPTED, None
+        self.signal = getattr(exc, "name", "SIGINT")
+
+    def _failed(self, exc: BaseException) -> None:
+        """The first error fails the run; later ones (e.g. the same full disk while finishing) are logged."""
+        if isinstance(exc, HealthFault):
+            log.error("run failed: %s", exc)
+        else:
+            log.error("run failed", exc_info=exc)
+        if self.status is not Status.FAILED:
+            self.status, self.error = Status.FAILED, f"{type(exc).__name__}: {exc}"
+
+    def _finish(self) -> dict:
+        """The one way a run ends: each part is finished whatever the others do, then the summary.
+
+        The npz files are flushed, metrics.csv closed, the hooks closed (the recording's footer, the
+        figures), the end-of-run warnings made; a part that fails fails the run (a completed run must
+        not miss a part), a signal meanwhile interrupts it. A stop signal that came while finishing
+        (the first one is only recorded) also ends the run `interrupted`.
+        """
+        steps = [self.rundir.flush_paths, self.rundir.flush_trajectory, self.rundir.close,
+                 *[lambda hook=hook: hook.close(self) for hook in self.hooks], self._end_warnings]
+        for step in steps:
+            try:
+                step()
+            except KeyboardInterrupt as exc:
+                self._stopped(exc)
+            except Exception as exc:
+                self._failed(exc)
+        if self.interrupt.requested and self.status is Status.COMPLETED:
+            self._stopped(self.interrupt.exception(self.interrupt.signal_number))
+        summary = self._summary()
+        try:
+            with self.interrupt.shield():
+                self.rundir.write_summary(summary, final=True)
+        except (OSError, TypeError, ValueError) as problem:  # even the reserve did not make room
+            line = json.dumps({"status": summary["status"], "error": summary["error"]}, default=str)
+            print(f"mjtestbed: error: summary.json of {self.out} could not be written ({problem}); "
+                  f"the run ended {line}", file=sys.stderr)
         return summary
 
-    def _close_hooks(self, status: Status, error: str | None) -> tuple[Status, str | None]:
-        """Every hook's close, whatever happens to the others; a failing one fails a run that had not."""
-        for hook in self.hooks:
-            try:
-                hook.close(self)
-            except Exception as exc:  # e.g. the recording could not be finalized
-                log.exception("closing %s failed", type(hook).__name__)
-                if status is not Status.FAILED:
-                    status, error = Status.FAILED, f"{type(exc).__name__}: {exc}"
-        return status, error
+    def _end_warnings(self) -> None:
+        """What the fleet's counters say about the whole run: failed solves, a fallback that flew much."""
+        report = self.fleet.report()
+        for problem in (stops.failed_solves(report),
+                        stops.fallback_warning(report, self.scenario.health.fallback_warn_share)):
+            if problem:
+                self.warn(problem)
+
+    def _health(self, end: IterationEnd) -> str | None:
+        """The first health check (runtime/stops.py) this iteration's end fails, or None."""
+        health = self.scenario.health
+        return (stops.non_finite_metric(end.metrics)
+                or stops.far_from_reference(self.fleet.positions(), self.fleet.references(), self.reference_bound)
+                or stops.fallback_flew(self.fleet.report(), health.fallback_fail_share,
+                                       min_updates=health.fallback_min_updates))
 
     def _progress(self, phase: Phase, iteration: int, total: int, end: IterationEnd) -> None:
-        """After each iteration: the hooks' after_iteration, then a requested interrupt is taken."""
+        """After each iteration: the hooks' after_iteration, the health checks (a failing one ends the
+        run `failed`), then a requested stop is taken."""
         self.last_metrics = end.metrics
         progress = Progress(phase, iteration, total, self.sim_time, wallclock.perf_counter() - self.wall_start,
                             end.metrics)
@@ -282,6 +334,9 @@ class Run:
         with self.stopwatch("logging"):
             for hook in self.hooks:
                 hook.after_iteration(self, end)
+        problem = self._health(end)
+        if problem:
+            raise HealthFault(problem)
         self.interrupt.check()
 
     def _learning(self) -> None:
@@ -318,7 +373,7 @@ class Run:
                     for hook in self.hooks:
                         problem = hook.at_snapshot(self, snapshot)
                         if problem:  # e.g. no GL context: the run's numbers stand, its pictures are missing
-                            self.warnings.append(problem)
+                            self.warn(problem)
             first_error = metrics["mean_waypoint_error"] if first_error is None else first_error
             iteration += 1
             self.iterations["shaping"] = iteration
@@ -335,11 +390,14 @@ class Run:
             if settle_until is not None and self.sim_time >= settle_until - 1e-9:
                 break
 
-    def _write_summary(self, status: Status, error: str | None, *, running: bool = False) -> dict:
-        summary = {
+    def _summary(self, *, running: bool = False) -> dict:
+        """summary.json's content, from memory (the run's state, nothing read back from disk)."""
+        status = self.status
+        return {
             "status": "running" if running else status.value,
             "message": "the run is in progress" if running else status.message,
-            "error": error,
+            "error": None if running else self.error,
+            "signal": None if running else self.signal,  # the stop signal of an interrupted run
             "mode": self.scenario.mode,
             "scenario": self.scenario.name,
             "seed": self.scenario.seed,
@@ -357,5 +415,8 @@ class Run:
             "versions": provenance.versions(),
             "machine": provenance.machine(),
         }
+
+    def _write_summary(self, *, running: bool = False) -> dict:
+        summary = self._summary(running=running)
         self.rundir.write_summary(summary)
         return summary
