@@ -179,12 +179,10 @@ class RunDirectory:
         if getattr(self, "_metrics_fd", None) is not None:
             os.close(self._metrics_fd)
             self._metrics_fd = None
-        for name in ("metrics.csv", "scenario.toml", RESERVE):
-            (self.path / name).unlink(missing_ok=True)
-        for directory in reversed(created):
+        for leftover in [self.path / n for n in ("metrics.csv", "scenario.toml", RESERVE)] + list(reversed(created)):
             try:
-                directory.rmdir()
-            except OSError:
+                leftover.rmdir() if leftover in created else leftover.unlink(missing_ok=True)
+            except OSError:  # e.g. a parent that is a file: nothing was made there
                 pass
 
     def __enter__(self) -> "RunDirectory":

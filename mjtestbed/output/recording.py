@@ -28,6 +28,7 @@ that is killed (SIGKILL) or whose disk fills keeps a recording readable up to th
 
 from __future__ import annotations
 
+import errno
 import os
 import re
 import time
@@ -365,7 +366,7 @@ class RunRecorder:
         """Send every buffered row to the stream and wait until rerun has written it to the file."""
         self._check_open()
         self._send_buffers()
-        self._stream.flush()
+        self._flush_stream()
 
     def close(self) -> None:
         """Send the buffers and finalize the file (footer included). Idempotent."""
@@ -374,7 +375,7 @@ class RunRecorder:
         self._closed = True
         try:
             self._send_buffers()
-            self._stream.flush()
+            self._flush_stream()
         finally:
             # disconnect() finalizes the file sink and writes the footer (chunk manifest) that
             # read_recording checks; a file without it is treated as truncated.
@@ -436,8 +437,23 @@ class RunRecorder:
             self._send_buffers()
         if time.monotonic() - self._last_flush >= self._flush_seconds:
             self._send_buffers()
-            self._stream.flush()  # on disk now, not only in rerun's batcher
+            self._flush_stream()  # on disk now, not only in rerun's batcher
             self._last_flush = time.monotonic()
+
+    def _flush_stream(self) -> None:
+        """rerun's blocking flush; its writer thread dying (it does on a full disk) becomes an OSError
+        naming the file and the space left, instead of rerun's "File-writer thread shut down"."""
+        try:
+            self._stream.flush()
+        except RuntimeError as error:
+            try:
+                stat = os.statvfs(self.path.parent)
+                free = stat.f_bavail * stat.f_frsize
+            except OSError:
+                free = None
+            code = errno.ENOSPC if free is not None and free < 1 << 20 else errno.EIO
+            left = "free space unknown" if free is None else f"{free} bytes free"
+            raise OSError(code, f"{self.path}: the recording's writer stopped ({error}; {left})") from None
 
     def _send_buffers(self) -> None:
         buffers = [self._robots, self._footprints, self._references, *self._waypoints, *self._paths, self._poi]

@@ -2,14 +2,19 @@
 
 rerun 0.41 has no ``rerun.dataframe``; the file is read chunk by chunk (``rerun.chunk.RrdReader``) and
 converted through pyarrow. Read only after the writing stream is closed (``RunRecorder.close``); with
-``allow_partial`` a file without its footer (a killed run) is read up to its last whole chunk.
+``allow_partial`` a file without its footer (a killed run, a full disk) is read up to its last whole
+chunk: a file cut inside a frame is first cut back to its last whole frame (`_whole_frames`).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
+import struct
+import tempfile
 import warnings
 from collections.abc import Mapping
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -119,7 +124,55 @@ class RecordingContents:
             raise KeyError(f"{self.path}: no entity {entity!r}") from None
 
 
+# The RRD framing (rerun 0.2x-0.41): a 12-byte file header ("RRF2", version, options), then frames of
+# a 16-byte header (kind: u64, payload length: u64, little-endian) and the payload; kind 0 ends the
+# stream and the footer follows.
+_FILE_HEADER = 12
+_FRAME_HEADER = struct.Struct("<QQ")
+
+
+def _whole_frames(path: Path) -> int | None:
+    """The length of the file's prefix of whole frames before any end marker, or None if it is not an
+    RRD file this framing describes."""
+    size = path.stat().st_size
+    with open(path, "rb") as stream:
+        if stream.read(4) != b"RRF2":
+            return None
+        offset = _FILE_HEADER
+        while offset + _FRAME_HEADER.size <= size:
+            stream.seek(offset)
+            kind, length = _FRAME_HEADER.unpack(stream.read(_FRAME_HEADER.size))
+            if kind == 0 or offset + _FRAME_HEADER.size + length > size:
+                break
+            offset += _FRAME_HEADER.size + length
+    return offset
+
+
 def read_recording(path: os.PathLike | str, *, allow_partial: bool = False) -> RecordingContents:
+    """Read an ``.rrd`` file (see `_read`); with ``allow_partial`` a file cut inside a frame (a killed
+    writer, a full disk) is read from a copy cut back to its last whole frame."""
+    path = Path(path)
+    try:
+        return _read(path, allow_partial=allow_partial)
+    except RecordingReadError:
+        if not allow_partial or not path.is_file():
+            raise
+        whole = _whole_frames(path)
+        if whole is None or whole >= path.stat().st_size or whole <= _FILE_HEADER:
+            raise
+        with tempfile.TemporaryDirectory() as folder:
+            cut = Path(folder) / path.name
+            with open(path, "rb") as source, open(cut, "wb") as target:
+                shutil.copyfileobj(source, target)
+            os.truncate(cut, whole)
+            try:
+                contents = _read(cut, allow_partial=True)
+            except RecordingReadError as error:  # name the user's file, not the copy
+                raise RecordingReadError(str(error).replace(str(cut), str(path))) from None
+        return dataclasses.replace(contents, path=path, complete=False)
+
+
+def _read(path: os.PathLike | str, *, allow_partial: bool = False) -> RecordingContents:
     """Read an ``.rrd`` file with rerun's own reader (``rerun.chunk.RrdReader``).
 
     Args:

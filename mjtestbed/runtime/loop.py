@@ -20,7 +20,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from mjtestbed import provenance
-from mjtestbed.errors import HealthFault
+from mjtestbed.errors import HealthFault, MjtestbedError
 from mjtestbed.flight.fleet import Fleet, KinematicFleet
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.planning.accumulation import AccumulationField
@@ -232,10 +232,10 @@ class Run:
         """A fault the run survives: kept for summary.json (`warnings`, `warning_count`) and said on
         stderr (the first STDERR_WARNINGS; the count is always in the summary)."""
         self.warnings.append(message)
-        if len(self.warnings) <= STDERR_WARNINGS:
-            log.warning("%s", message)
+        if len(self.warnings) <= STDERR_WARNINGS:  # printed, not logged: MJTESTBED_LOG cannot hide it
+            print(f"mjtestbed: warning: {message}", file=sys.stderr)
         elif len(self.warnings) == STDERR_WARNINGS + 1:
-            log.warning("further warnings are only in summary.json")
+            print("mjtestbed: warning: further warnings are only in summary.json", file=sys.stderr)
 
     def execute(self) -> dict:
         """Fly the run; returns summary.json's content.
@@ -253,6 +253,9 @@ class Run:
             try:
                 self.rundir.set_points_of_interest(self.poi, self.phi)
                 self._write_summary(running=True)
+                # empty but readable from the start: a disk that fills later leaves their last flush
+                self.rundir.flush_paths()
+                self.rundir.flush_trajectory()
                 for hook in self.hooks:
                     hook.before_run(self)
                 self._learning()
@@ -271,13 +274,15 @@ class Run:
         self.signal = getattr(exc, "name", "SIGINT")
 
     def _failed(self, exc: BaseException) -> None:
-        """The first error fails the run; later ones (e.g. the same full disk while finishing) are logged."""
-        if isinstance(exc, HealthFault):
-            log.error("run failed: %s", exc)
-        else:
-            log.error("run failed", exc_info=exc)
-        if self.status is not Status.FAILED:
+        """The first error fails the run; later ones (e.g. the same full disk while finishing) are only
+        logged. A fault mjtestbed knows (a health check, a crash, a refusing disk) is one line; anything
+        else also logs its traceback, the one clue to a bug."""
+        known = isinstance(exc, (MjtestbedError, OSError))
+        first = self.status is not Status.FAILED
+        if first:
             self.status, self.error = Status.FAILED, f"{type(exc).__name__}: {exc}"
+        log.error("run failed: %s: %s" if first else "while finishing: %s: %s", type(exc).__name__, exc,
+                  exc_info=None if known else exc)
 
     def _finish(self) -> dict:
         """The one way a run ends: each part is finished whatever the others do, then the summary.
