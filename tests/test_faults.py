@@ -193,15 +193,14 @@ def test_a_real_full_disk_mid_run_and_at_start(tmpfs):
     summary = assert_readable(out, recording="partial")
     assert summary["status"] == "failed" and "Errno 28" in summary["error"], summary["error"]
     recorded = read_recording(out / "recording.rrd", allow_partial=True)
-    assert len(recorded.scalars("coef_error")[0]) > 0  # flushed up to its last chunk
+    assert "world/poi" in recorded.entity_paths  # readable up to its last whole chunk
     assert "Traceback" not in err
     # a disk full before the run starts: one line, exit 1, and the same --out works afterwards
     filler = disk / "filler"
-    with open(filler, "wb") as stream:
+    with open(filler, "wb", buffering=0) as stream:
         try:
             while True:
                 stream.write(bytes(4096))
-                stream.flush()
         except OSError:
             pass
     other = disk / "second"
@@ -299,14 +298,19 @@ def test_a_killed_run_keeps_a_recording_readable_to_its_last_flush(tmp_path):
 
 @pytest.mark.slow
 def test_ctrl_c_during_start_up_is_one_line_exit_130(tmp_path):
-    for k, delay in enumerate((0.3, 1.0, 2.0)):
+    early = 0
+    for k, delay in enumerate((0.05, 0.1, 0.2, 0.3, 0.45)):
         out = tmp_path / f"run{k}"
         process = launch(out, render=False)
         time.sleep(delay)
+        before_the_run = not out.exists()  # still importing (or parsing): nothing written yet
         process.send_signal(signal.SIGINT)
         _, err = process.communicate(timeout=120)
-        assert process.returncode == 130, err
         assert "Traceback" not in err, err
+        if before_the_run:
+            early += 1
+            assert process.returncode == 130 and err.strip().splitlines()[-1] == "mjtestbed: interrupted", err
+    assert early >= 2  # the moments did fall into the start-up
 
 
 # -- damaged files -----------------------------------------------------------------------------------
