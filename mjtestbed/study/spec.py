@@ -254,9 +254,7 @@ def override_spec(spec: StudySpec, *, overrides: tuple | list = (), wind: tuple 
 
 def spec_to_toml(spec: StudySpec) -> str:
     """The spec as a TOML study file; `load_spec` reads it back to an equal spec."""
-    from mjtestbed.scenario import (
-        _toml_value,  # the scenario writer's value syntax, one implementation
-    )
+    from mjtestbed.toml_writer import value as _toml_value  # the one TOML writer (strings escaped)
 
     lines = [f"name = {_toml_value(spec.name)}", f"scenario = {_toml_value(spec.scenario)}"]
     if spec.seed is not None:
