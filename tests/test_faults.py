@@ -494,11 +494,12 @@ def test_a_name_becomes_a_safe_path_part(name, expected):
 
 def test_two_runs_in_the_same_second_get_their_own_default_folder(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(rundir_module.wallclock, "strftime", lambda fmt: "20260101-120000")  # one second
     nasty = ['--set', 'name="../../escape/a\\nb"']
     assert main(["run", *SHORT, "--no-render", *nasty]) == 0
     assert main(["run", *SHORT, "--no-render", *nasty]) == 0
     made = sorted(p.name for p in (tmp_path / "runs").iterdir())
-    assert len(made) == 2 and all(p.startswith("escape-a-b-") for p in made), made
+    assert made == ["escape-a-b-20260101-120000", "escape-a-b-20260101-120000-2"], made
     assert not (tmp_path / "escape").exists() and set(os.listdir(tmp_path)) == {"runs"}
     for folder in made:
         summary = assert_readable(tmp_path / "runs" / folder)
