@@ -429,6 +429,21 @@ def test_a_fallback_that_flew_the_run_fails_it_and_one_above_the_warning_share_w
     assert "fallback flew more than" in capsys.readouterr().err
 
 
+@pytest.mark.slow
+def test_an_nmpc_run_whose_every_solve_fails_is_failed_and_warned_about(tmp_path, capsys):
+    out = tmp_path / "run"  # ipopt stopped after one iteration never returns a solution: the SE(3) fallback flies
+    assert main(["run", "--set", 'controller.options.solver="ipopt"', "--set", "controller.options.max_iter=1",
+                 "--set", "loop.learning_laps=0.3", "--set", "loop.shaping_iterations=3", "--no-render", "--quiet",
+                 "--out", str(out)]) == 1
+    summary = assert_readable(out)
+    assert summary["status"] == "failed" and "fell back on 100% of its 50 updates" in summary["error"]
+    assert summary["warning_count"] >= 2
+    for stats in summary["fleet"].values():  # the counters agree with what happened
+        assert stats["solves"] == stats["failures"] == stats["fallback_se3"] == stats["updates"] == 50
+    err = capsys.readouterr().err
+    assert "mjtestbed: warning: controller solves failed" in err and "fallback flew more than" in err
+
+
 def test_the_health_predicates():
     positions = np.zeros((2, 3))
     assert stops.far_from_reference(positions, positions, 1.0) is None
