@@ -13,12 +13,20 @@ from __future__ import annotations
 
 import enum
 import math
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
-__all__ = ["Status", "fallback_share", "fallback_flew", "fallback_warning", "far_from_reference",
-           "non_finite_metric", "reference_bound", "EXIT_CODES"]
+__all__ = [
+    "EXIT_CODES",
+    "Status",
+    "fallback_flew",
+    "fallback_share",
+    "fallback_warning",
+    "far_from_reference",
+    "non_finite_metric",
+    "reference_bound",
+]
 
 
 class Status(str, enum.Enum):
