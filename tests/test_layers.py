@@ -21,7 +21,8 @@ PACKAGES = {"mjtestbed": "mjtestbed", "controllers": "mjtestbed.controllers"}
 LAYERS = (
     ("mjtestbed.errors",),
     ("mjtestbed.controllers",),
-    ("mjtestbed.checks", "mjtestbed.profiles", "mjtestbed.scenario", "mjtestbed.rundir", "mjtestbed.provenance"),
+    ("mjtestbed.checks", "mjtestbed.toml_writer", "mjtestbed.profiles", "mjtestbed.scenario", "mjtestbed.rundir",
+     "mjtestbed.provenance"),
     ("mjtestbed.planning",),
     ("mjtestbed.flight",),
     ("mjtestbed.output",),

@@ -21,12 +21,17 @@ and names are logged once as static components; the time-varying components are 
 Writing goes through one explicit ``rr.RecordingStream`` saved to a file; rows are buffered here and
 sent as columns (``send_columns``), which is what keeps ``log_robots`` cheap in the physics loop.
 ``RunRecorder.close`` (or leaving its ``with`` block) sends the buffers and finalizes the file.
+Buffers also go out, and the file is flushed, at least every ``flush_seconds`` of wall time: a run
+that is killed (SIGKILL) or whose disk fills keeps a recording readable up to that last flush
+(``read_recording(path, allow_partial=True)``).
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import re
+import time
 import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -203,7 +208,9 @@ class RunRecorder:
       overwrite: replace an existing file at ``path``.
       flush_rows: buffered rows (over all entities) that trigger a ``send_columns`` of every buffer.
         Larger batches mean fewer, bigger chunks: faster and smaller files; the file lags by at most
-        this many rows until ``flush`` or ``close``.
+        this many rows until ``flush`` or ``close`` ...
+      flush_seconds: ... or by this many seconds of wall time: then the buffers are sent and the file
+        flushed, so that a killed run loses at most this much.
       poi_radius_range: POI marker radius in metres at Z = 0 and at the frame's largest Z.
     """
 
@@ -219,6 +226,7 @@ class RunRecorder:
         application_id: str = "mjtestbed",
         overwrite: bool = False,
         flush_rows: int = 5000,
+        flush_seconds: float = 1.0,
         poi_radius_range: tuple[float, float] = POI_RADIUS_RANGE,
     ):
         if int(n_robots) != n_robots or n_robots < 1:
@@ -238,6 +246,10 @@ class RunRecorder:
         self.n_poi = len(poi)
         self._metric_names = tuple(metric_names)
         self._flush_rows = int(flush_rows)
+        if not flush_seconds > 0:
+            raise ValueError(f"flush_seconds must be > 0, got {flush_seconds!r}")
+        self._flush_seconds = float(flush_seconds)
+        self._last_flush = time.monotonic()
         self._poi_radius_range = poi_radius_range
         self._closed = False
 
@@ -245,7 +257,7 @@ class RunRecorder:
         # cannot both write, and an existing recording survives unless overwrite is asked for.
         flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
         try:
-            os.close(os.open(self.path, flags, 0o644))
+            os.close(os.open(self.path, flags, 0o666))  # the umask decides, like every file of a run
         except FileExistsError:
             raise FileExistsError(f"{self.path} exists; pass overwrite=True to replace it") from None
 
@@ -354,7 +366,7 @@ class RunRecorder:
         """Send every buffered row to the stream and wait until rerun has written it to the file."""
         self._check_open()
         self._send_buffers()
-        self._stream.flush()
+        self._flush_stream()
 
     def close(self) -> None:
         """Send the buffers and finalize the file (footer included). Idempotent."""
@@ -363,7 +375,7 @@ class RunRecorder:
         self._closed = True
         try:
             self._send_buffers()
-            self._stream.flush()
+            self._flush_stream()
         finally:
             # disconnect() finalizes the file sink and writes the footer (chunk manifest) that
             # read_recording checks; a file without it is treated as truncated.
@@ -423,6 +435,25 @@ class RunRecorder:
     def _maybe_flush(self) -> None:
         if self._pending >= self._flush_rows:
             self._send_buffers()
+        if time.monotonic() - self._last_flush >= self._flush_seconds:
+            self._send_buffers()
+            self._flush_stream()  # on disk now, not only in rerun's batcher
+            self._last_flush = time.monotonic()
+
+    def _flush_stream(self) -> None:
+        """rerun's blocking flush; its writer thread dying (it does on a full disk) becomes an OSError
+        naming the file and the space left, instead of rerun's "File-writer thread shut down"."""
+        try:
+            self._stream.flush()
+        except RuntimeError as error:
+            try:
+                stat = os.statvfs(self.path.parent)
+                free = stat.f_bavail * stat.f_frsize
+            except OSError:
+                free = None
+            code = errno.ENOSPC if free is not None and free < 1 << 20 else errno.EIO
+            left = "free space unknown" if free is None else f"{free} bytes free"
+            raise OSError(code, f"{self.path}: the recording's writer stopped ({error}; {left})") from None
 
     def _send_buffers(self) -> None:
         buffers = [self._robots, self._footprints, self._references, *self._waypoints, *self._paths, self._poi]
