@@ -51,7 +51,8 @@ def _parser() -> argparse.ArgumentParser:
     study = commands.add_parser("study", help="parameter studies (tracking): a sweep of physics runs, resumable")
     study.add_argument("name", choices=("tracking",))
     study.add_argument("spec", nargs="?", type=Path, help="study spec TOML (default: the built-in default study)")
-    study.add_argument("--quick", action="store_true", help="the tiny built-in study (4 short runs) instead")
+    study.add_argument("--quick", action="store_true",
+                       help="a smoke test instead: 2 short runs, too short for a verdict (the report says so)")
     study.add_argument("--out", type=Path, help="study directory (default: studies/<name>); rerun to resume")
     study.add_argument("--scenario", help="base scenario file or shipped name")
     study.add_argument("--seed", type=int, help="seed of every case (default: the scenario's)")
@@ -67,6 +68,9 @@ def _parser() -> argparse.ArgumentParser:
     study.add_argument("--address", help="ray: cluster address (default: a local instance)")
     study.add_argument("--workers", type=int, help="local: worker processes (default: all cores)")
     study.add_argument("--dry-run", action="store_true", help="list the cases and which are cached, run nothing")
+    study.add_argument("--reuse-stale", action="store_true",
+                       help="keep cached cases flown by other code (marked stale in the report) instead of re-flying")
+    study.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     study.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
@@ -107,7 +111,8 @@ def _cmd_scenarios(args) -> int:
 def _cmd_render(args) -> int:
     from mjtestbed.output.redraw import render_run
 
-    render_run(args.run_dir, iterations=args.iterations)
+    written = render_run(args.run_dir, iterations=args.iterations)
+    print(f"rendered: {len(written)} file(s) into {args.run_dir}")
     return EXIT_OK
 
 
@@ -115,6 +120,9 @@ def _cmd_bench(args) -> int:
     from mjtestbed.bench import BENCHMARKS, format_table, run_benchmark
 
     if args.name == "list":
+        if args.json:
+            print(json.dumps({name: text for name, (_, text) in BENCHMARKS.items()}))
+            return EXIT_OK
         for name, (_, text) in BENCHMARKS.items():
             print(f"{name:<10} {text}")
         return EXIT_OK
@@ -137,15 +145,28 @@ def _cmd_study(args) -> int:
     out = args.out or Path("studies") / spec.name
     if args.dry_run:
         for case in study.expand_cases(spec):
-            cached = study.is_finished(study.case_dir(out, case), case)
-            print(f"{case.key}  {'cached ' if cached else 'to run  '}{case.label}")
+            state = study.cached_state(study.case_dir(out, case), case)
+            word = {"current": "cached ", "stale": "stale  " if args.reuse_stale else "to run  "}.get(state, "to run  ")
+            print(f"{case.key}  {word}{case.label}")
         return EXIT_OK
     result = study.run_study(spec, out, backend=args.backend, workers=args.workers, address=args.address,
-                             progress=not args.quiet)
-    print((out / "results.md").read_text().split("## Cases")[0].rstrip())
+                             progress=not args.quiet, reuse_stale=args.reuse_stale)
+    from mjtestbed.study.report import summary_rows
+
+    rows = summary_rows(result)
     failed = [r for r in result.results if not r.completed]
-    print(f"{len(result.ran)} case(s) run, {len(result.results) - len(result.ran)} cached, {len(failed)} not "
-          f"completed: {out}", file=sys.stderr)
+    stale = sum(r.stale for r in result.results)
+    if args.json:
+        print(json.dumps({"study": str(out), "report": str(out / "results.md"), "ran": len(result.ran),
+                          "cached": len(result.results) - len(result.ran), "stale": stale,
+                          "not_completed": len(failed), "flights": rows}))
+    else:
+        for row in rows:
+            print(f"{row['flight']}{' (stale)' if row['stale'] else ''}: {row['verdict']}")
+        print(f"full table: {out / 'results.md'}")
+    print(f"{len(result.ran)} case(s) run, {len(result.results) - len(result.ran)} cached"
+          f"{f' ({stale} stale, kept with --reuse-stale)' if stale else ''}, {len(failed)} not completed: {out}",
+          file=sys.stderr)
     return EXIT_FAILED if failed else EXIT_OK
 
 

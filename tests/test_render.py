@@ -449,9 +449,12 @@ def test_render_rejects_bad_state(run, renderer):
 # -- run directories and the CLI -------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_render_command_writes_the_snapshots_and_logs_the_gl_renderer(run_dir, renderer, rendered, caplog):
+def test_render_command_writes_the_snapshots_and_logs_the_gl_renderer(run_dir, renderer, rendered, caplog, capsys):
     with caplog.at_level(logging.INFO, logger="mjtestbed.output.render"):
         assert cli.main(["render", str(run_dir)]) == 0
+    printed = capsys.readouterr().out.splitlines()  # one line that says what was written where
+    assert len(printed) == 1 and printed[0].startswith("rendered: ") and printed[0].endswith(f" file(s) into {run_dir}")
+    assert int(printed[0].split()[1]) >= 4 + 8, printed  # four snapshots and Figs. 4-11
     # one renderer for all four snapshots, its GL_RENDERER logged once
     logged = [record.getMessage() for record in caplog.records if "GL_RENDERER" in record.getMessage()]
     assert isinstance(renderer.gl_renderer, str) and renderer.gl_renderer.strip()

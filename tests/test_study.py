@@ -1,7 +1,8 @@
 """`mjtestbed study tracking`: the spec, the cache, the local and Ray backends, and what the runs show.
 
-The physics tests share one tiny local study (NMPC at two speed scales, no inflation, ~1-2 s of flight
-each) and extend, resume or repeat it; every case is a real MuJoCo run.
+The physics tests share one tiny local study (NMPC at two speed scales, ~1-2 s of flight each) and
+extend, resume, damage or repeat it; every case is a real MuJoCo run. Faults (a killed driver, a
+second study, a dead Ray address, a code change) are in tests/test_study_faults.py.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import tomllib
 
 from mjtestbed import scenario as scenarios
 from mjtestbed.cli import main
+from mjtestbed.rundir import read_metrics
 from mjtestbed.scenario import ScenarioError
 from mjtestbed.study import (
     DEFAULT_SPEC,
@@ -25,6 +27,7 @@ from mjtestbed.study import (
     StudySpec,
     Sweep,
     Wind,
+    cached_state,
     case_dir,
     expand_cases,
     is_finished,
@@ -55,7 +58,8 @@ TINY = StudySpec(name="tiny", overrides=("loop.learning_laps=0.1", "loop.shaping
     ({"warmup": -1}, "warmup"),
     ({"phases": ["cruise"]}, "phases"),
     ({"name": "a b"}, "name"),
-    ({"overrides": ["sensor.consume_inflation=0.1"]}, "overrides[0]"),
+    ({"overrides": ["controller.kind=se3"]}, "overrides[0]"),
+    ({"flight_profile": "a b"}, "flight_profile"),
     ({"budget": 3}, "budget"),
 ])
 def test_bad_spec_is_one_error_naming_the_field(table, field):
@@ -83,12 +87,13 @@ def test_ray_missing_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError
     with pytest.raises(StudyError, match=r"backend 'ray' needs Ray.*mjtestbed\[ray\]"):
         run_study(TINY, tmp_path / "study", backend="ray", progress=False)
-    assert not any((tmp_path / "study" / "cases").iterdir())  # nothing was flown
+    assert not (tmp_path / "study").exists()  # nothing was written
 
 
 def test_unreachable_ray_address_is_a_clear_error(tmp_path):
     with pytest.raises(StudyError, match=r"^address '127\.0\.0\.1:1': no Ray cluster answers there"):
         run_study(TINY, tmp_path / "study", backend="ray", address="127.0.0.1:1", progress=False)
+    assert not (tmp_path / "study").exists()  # checked before anything is written
     with pytest.raises(StudyError, match=r"^address applies to the ray backend only"):
         run_study(TINY, tmp_path / "other", address="127.0.0.1:1", progress=False)
     assert not (tmp_path / "other").exists()
@@ -99,18 +104,24 @@ def test_default_spec_file_and_cases():
     assert spec == DEFAULT_SPEC
     assert spec_from_table(tomllib.loads(spec_to_toml(spec))) == spec
     cases = expand_cases(spec)
-    # 2 speeds x 2 winds x 4 inflations x (nmpc at 2 horizons + se3, which has no horizon)
-    assert len(cases) == 48 == len({c.key for c in cases})
+    # 2 speeds x 2 winds x (nmpc at 2 horizons + se3, which has no horizon); the inflations are replayed, not flown
+    assert len(cases) == 12 == len({c.key for c in cases})
     assert {c.horizon for c in cases if c.controller == "se3"} == {None}
+    assert {c.inflation for c in cases} == {0.05}  # each flies at the scenario's own inflation
     fast = next(c for c in cases if c.controller == "nmpc" and c.horizon == 20 and c.speed_scale == 2.0
-                and c.wind == Wind(1.0, 0.3) and c.inflation == 0.025)
+                and c.wind == Wind(1.0, 0.3))
     resolved = scenarios.from_dict(tomllib.loads(fast.toml))
     base = scenarios.load(scenarios.default_path())
     assert resolved.mode == "physics" and resolved.controller.options["horizon"] == 20
     assert resolved.speeds.v_max == pytest.approx(2 * base.speeds.v_max)
     assert resolved.speeds.learning == pytest.approx(2 * base.speeds.learning)
-    assert (resolved.world.wind_speed, resolved.world.gust_intensity, resolved.sensor.consume_inflation) == (1.0, 0.3, 0.025)
+    assert (resolved.world.wind_speed, resolved.world.gust_intensity, resolved.sensor.consume_inflation) == (1.0, 0.3, 0.05)
     assert fast.key == case_key(scenarios.to_toml(resolved))  # the key is the hash of the resolved scenario
+    # the lab flight profile only where the scenario has one; before that the ideal flight, said so
+    if "flight" in scenarios.SECTIONS:
+        assert resolved.flight.profile == "lab" and fast.flight_profile == "lab"
+    else:
+        assert fast.flight_profile == "ideal" and "flight" not in fast.toml
 
 
 # -- physics: one tiny local study, then extended, resumed and repeated on Ray ---------------------------
@@ -145,20 +156,44 @@ def test_tiny_study_runs_and_tracking_error_grows_with_speed(tiny):
 
 
 @pytest.mark.slow
-def test_zero_inflation_accumulates_more_than_the_recommended(tiny, tmp_path):
+def test_the_inflation_axis_is_replayed_not_flown(tiny, tmp_path):
     result, out, _ = tiny
-    needed = result.recommendations[[r.speed_scale for r in result.recommendations].index(2.0)].required_inflation
-    recommended = math.ceil(needed * 200) / 200  # up to the next 0.5%
     study = tmp_path / "extended"
     shutil.copytree(out, study)
-    extended = run_study(override_spec(TINY, speed_scale=[2.0], inflation=[0.0, recommended]), study, progress=False)
-    zero, covered = sorted(extended.results, key=lambda r: r.case.inflation)
-    assert extended.ran == (covered.case.key,)  # the zero-inflation case came from the cache
-    assert zero.measurement.max_xy == covered.measurement.max_xy  # inflation does not change the (seeded) flight
-    assert covered.measurement.margin_loss == 0 and covered.measurement.missed_coverage == 0
-    assert zero.measurement.margin_loss > 0 and zero.measurement.missed_coverage > 0
-    assert zero.measurement.mean_accumulation > covered.measurement.mean_accumulation
-    assert extended.recommendations[0].consistent
+    grid = [0.0, 0.05, 0.2, 0.5]
+    extended = run_study(override_spec(TINY, inflation=grid), study, progress=False)
+    assert extended.ran == ()  # a new inflation axis flies nothing
+    for r in extended.results:
+        m = r.measurement
+        assert [x for x, _ in m.flown_at] == grid
+        margins = [v for _, v in m.flown_at]
+        assert all(b >= a for a, b in zip(margins, margins[1:]))  # never lower with a larger footprint
+        metrics = read_metrics(case_dir(study, r.case))
+        assert m.flown_margin == metrics["flown_margin"][-1] and m.flown_margin == dict(m.flown_at)[0.05]
+        assert m.flown_margin_rho == metrics["flown_margin_planning_radius"][-1] == dict(m.flown_at)[0.0]
+        # one shaping iteration and no settling: no verdict, whatever the numbers
+        assert m.insufficient.startswith("never reached settling")
+    assert all(rec.verdict.startswith("insufficient: ") for rec in extended.recommendations)
+    assert "reaches the LP margin" not in (study / "results.md").read_text()
+
+
+@pytest.mark.slow
+def test_damaged_cached_cases_are_flown_again(tiny, tmp_path):
+    result, out, tables = tiny
+    study = tmp_path / "damaged"
+    shutil.copytree(out, study)
+    slow, fast = _by_speed(result)[1.0].case, _by_speed(result)[2.0].case
+    (case_dir(study, slow) / "metrics.csv").write_text("garbage\n1,2\n")
+    trajectory = case_dir(study, fast) / "trajectory.npz"
+    trajectory.write_bytes(trajectory.read_bytes()[: trajectory.stat().st_size // 2])  # truncated
+    assert cached_state(case_dir(study, slow), slow) == cached_state(case_dir(study, fast), fast) == "missing"
+    resumed = run_study(TINY, study, progress=False)
+    assert set(resumed.ran) == {slow.key, fast.key} and resumed.completed
+    (case_dir(study, slow) / "paths.npz").unlink()
+    assert cached_state(case_dir(study, slow), slow) == "missing"
+    again = run_study(TINY, study, progress=False)
+    assert again.ran == (slow.key,)
+    assert (study / "results.csv").read_text() == tables["results.csv"]
 
 
 @pytest.mark.slow

@@ -3,6 +3,8 @@
     from mjtestbed.study import QUICK_SPEC, run_study
     result = run_study(QUICK_SPEC, "studies/quick")          # or backend="ray"
     result.results, result.recommendations                   # frozen dataclasses; the report is written too
+
+Each case is one flight; the inflation axis is replayed over its saved trajectory (runtime/replay.py).
 """
 
 from mjtestbed.study.analysis import (
@@ -16,6 +18,7 @@ from mjtestbed.study.analysis import (
 from mjtestbed.study.execute import (
                                       BACKENDS,
                                       StudyResult,
+                                      cached_state,
                                       case_dir,
                                       is_finished,
                                       run_case,
@@ -38,7 +41,7 @@ from mjtestbed.study.spec import (
 
 __all__ = [
     "BACKENDS", "DEFAULT_SPEC", "PAPER_INFLATION", "QUICK_SPEC", "Case", "CaseResult", "Measurement",
-    "Recommendation", "StudyError", "StudyResult", "StudySpec", "Sweep", "Wind", "case_dir", "expand_cases",
+    "Recommendation", "StudyError", "StudyResult", "StudySpec", "Sweep", "Wind", "cached_state", "case_dir", "expand_cases",
     "is_finished", "load_spec", "measure_run", "override_spec", "recommend", "run_case", "run_study",
     "spec_from_table", "spec_to_toml",
 ]

@@ -1,24 +1,35 @@
-"""What a case's run directory says about tracking and coverage, and the inflation each flight needs.
+"""What a case's run directory says about tracking and coverage, and the inflation its flight needs.
 
-The criterion. The speed LP plans with footprint radius rho around the *reference*; Z is consumed by
-the footprint of radius rho (1 + inflation) around the *true* position. If the horizontal tracking
-error e never exceeds rho * inflation, the true footprint contains the planned one at every instant
-(|q - p| <= |q - ref| + e <= rho (1 + inflation)), so every point gets at least the coverage the plan
-counted on, the true margin is at least the planned margin S, and Z stays bounded whenever S > 0.
-The inflation a flight needs is therefore
+The flown margin (runtime/flown.py) is the answer from the true flight: the margin min_q c sum_r
+(share of robot r's last period T_r with q inside its consuming footprint) - phi(q) that Z actually
+saw. Inflation scales only that footprint, so a case is flown once and its flown margin at any
+inflation is replayed over its saved trajectory (runtime/replay.py).
 
-    required_inflation = max_t,r e_xy / (rho * world.scale)      (over the analysis window)
+A physics flight is not exactly periodic with its LP period (the robots lag, two robots have two
+periods), so even in steady state the flown margin moves from row to row as its window slides over
+the flight. The study therefore takes the *worst* flown margin over the last slowest period P of
+settling (the rows whose window lies inside settling) and reports:
 
-set beside the paper's 5%. It is sufficient and geometry-free. Two figures measured on the same
-trajectory cross-check it: `coverage_inflation`, the smallest inflation at which the true footprint
-contained the planned one at every sample for the actual points of interest (never above
-`required_inflation`), and, per flown inflation, `margin_loss` D = c * max_q (planned - true mean
-footprint count at q): the margin the tracking error cost (true margin >= S - D over whole periods).
-D is 0 for every inflation >= coverage_inflation.
+    flown_margin_rho        the worst flown margin with the planning radius rho (no inflation)
+    flown_margin            ... with the inflation it flew (the scenario's, the paper's 5%)
+    flown_at                ... at each inflation of sweep.inflation (replayed)
+    inflation_to_lp         the smallest inflation whose flown margin reaches the plan's LP margin S
+                            at every row of that period
+    inflation_to_positive   the smallest that keeps it > 0 there (Z bounded along this flight)
 
-The analysis window is the samples after `warmup` seconds whose outer-loop iteration is in one of
-the spec's `phases`. Errors are horizontal (x, y): the footprint is a disc in the plane, altitude
-error does not move it (metrics.csv's tracking_error is 3-D).
+both by bisection on the replay (the flown margin never falls when the inflation grows).
+
+Verdicts only from enough data: a case gives a number only when it completed, reached settling, the
+plan's S is positive (shaping converged to paths that cover every point of interest), settling lasted
+three slowest periods (one to fill the flown margin's window, two to compare) and the flown margin has
+settled: its worst value over the last period differs from the period before by at most
+SETTLED_CHANGE. Otherwise the case is "insufficient: <why>" and no inflation is recommended from it.
+
+Two geometric figures cross-check it: `required_inflation` = max horizontal tracking error / (rho
+world.scale) over the analysis window (with it the true footprint contains the planned one at every
+instant: sufficient, geometry-free) and `coverage_inflation`, the smallest inflation at which that held
+for the actual points of interest. Tracking errors are horizontal (x, y) over the samples after
+`warmup` seconds whose iteration is in one of the spec's `phases`.
 """
 
 from __future__ import annotations
@@ -32,12 +43,15 @@ from typing import Sequence
 import numpy as np
 import tomllib
 
-from mjtestbed.rundir import read_metrics
-from mjtestbed.scenario import from_dict
+from mjtestbed.errors import RunDirectoryError
+from mjtestbed.runtime.replay import FlightRecord
 from mjtestbed.study.spec import Case
 
 PAPER_INFLATION = 0.05
 NAN = float("nan")
+# The flown margin has settled when its worst value over the last period differs from the worst over
+# the period before by at most this share of |S| (and at least 1, in the margin's units of Z per second).
+SETTLED_CHANGE = 0.1
 
 
 @dataclass(frozen=True)
@@ -61,15 +75,29 @@ class Measurement:
     p95_inflation: float  # p95_xy / rho_m
     coverage_inflation: float  # smallest inflation whose true footprint held the planned one at every sample
     error: str | None = None
+    profile: str = "ideal"  # the [flight] profile flown
+    shaping_iterations: int = 0  # path-shaping and settling iterations flown
+    settling_time: float = 0.0  # s of settling flown
+    slowest_period: float = NAN  # s, the longest T_r at the last iteration
+    flown_inflation: float = NAN  # the inflation the run flew (its metrics.csv flown_margin's)
+    flown_margin: float = NAN  # worst over the last period, at flown_inflation (metrics.csv flown_margin)
+    flown_margin_rho: float = NAN  # worst over the last period, planning radius (flown_margin_planning_radius)
+    flown_change: float = NAN  # worst flown margin of the last period minus that of the period before
+    flown_at: tuple = ()  # ((inflation, replayed worst flown margin over the last period), ...) over sweep.inflation
+    inflation_to_lp: float = NAN  # smallest inflation whose flown margin >= final_margin (replay); inf: > 100%
+    inflation_to_positive: float = NAN  # smallest inflation whose flown margin > 0 (replay); inf: > 100%
+    insufficient: str | None = "no run"  # why the case supports no verdict; None: it does
 
 
 @dataclass(frozen=True)
 class CaseResult:
-    """A case and what its run measured; ``ran`` is whether this invocation flew it (else: cached)."""
+    """A case and what its run measured; ``ran`` is whether this invocation flew it (else: cached);
+    ``stale``: cached from other code than this one's, kept on purpose (--reuse-stale)."""
 
     case: Case
     measurement: Measurement
     ran: bool
+    stale: bool = False
 
     @property
     def completed(self) -> bool:
@@ -77,20 +105,23 @@ class CaseResult:
 
 
 def _missing(status: str, error: str | None) -> Measurement:
-    return Measurement(status, NAN, NAN, 0, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, error)
+    return Measurement(status, NAN, NAN, 0, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, error,
+                       insufficient=f"no readable run ({error})" if error else "no readable run")
 
 
-def measure_run(run_dir: Path, *, warmup: float, phases: Sequence[str], error: str | None = None) -> Measurement:
-    """Measure one run directory (DESIGN.md section 5) over the analysis window."""
+def measure_run(run_dir: Path, *, warmup: float, phases: Sequence[str], error: str | None = None,
+                inflations: Sequence[float] = ()) -> Measurement:
+    """Measure one run directory (DESIGN.md section 5) over the analysis window, and replay its footprint
+    at each of ``inflations``."""
     run_dir = Path(run_dir)
     try:
         summary = json.loads((run_dir / "summary.json").read_text())
-        scenario = from_dict(tomllib.loads((run_dir / "scenario.toml").read_text()))
+        record = FlightRecord.load(run_dir)
         trajectory = np.load(run_dir / "trajectory.npz")
-        points = np.load(run_dir / "paths.npz")
-        metrics = read_metrics(run_dir)
-    except (OSError, ValueError, KeyError) as exc:  # a run that died before writing its files
+    except (OSError, ValueError, KeyError, RunDirectoryError) as exc:  # a run that died before writing its files
         return _missing("missing", error or f"{type(exc).__name__}: {exc}")
+    scenario, metrics = record.scenario, record.metrics
+    points = {"poi": record.poi}
     final = summary.get("final") or {}
     time = trajectory["time"]
     position, reference = trajectory["position"], trajectory["reference"]
@@ -116,6 +147,8 @@ def measure_run(run_dir: Path, *, warmup: float, phases: Sequence[str], error: s
         rms = p95 = largest = NAN
     coverage = _coverage(points["poi"], position[in_window] / world.scale, reference[in_window] / world.scale,
                          rho=sensor.rho, radius=sensor.consume_radius, consumption_rate=sensor.consumption_rate)
+    status = summary.get("status", "missing")
+    flown = _flown(record, status, inflations)
     return Measurement(
         status=summary.get("status", "missing"), sim_time=float(summary.get("sim_time", NAN)),
         wall_time=float(summary.get("wall_time", NAN)), samples=int(in_window.sum()), rms_xy=rms, p95_xy=p95,
@@ -124,7 +157,67 @@ def measure_run(run_dir: Path, *, warmup: float, phases: Sequence[str], error: s
         max_accumulation=_number(final.get("max_accumulation")), missed_coverage=coverage[0],
         margin_loss=coverage[1], required_inflation=largest / rho_m, p95_inflation=p95 / rho_m,
         coverage_inflation=coverage[2], error=error or summary.get("error"),
+        profile=_profile(run_dir), **flown,
     )
+
+
+def _profile(run_dir: Path) -> str:
+    """The [flight] profile of the run's scenario.toml; "ideal" when it has no [flight] section (today's flight)."""
+    table = tomllib.loads((Path(run_dir) / "scenario.toml").read_text())
+    return str(table.get("flight", {}).get("profile", "ideal"))
+
+
+def _flown(record: FlightRecord, status: str, inflations: Sequence[float]) -> dict:
+    """The flown-margin figures of the last period of settling, and why they support no verdict (or None)."""
+    metrics, loop = record.metrics, record.scenario.loop
+    phase = record.phase
+    settling = np.flatnonzero(phase == "settling")
+    shaping = int(np.sum(phase != "learning"))
+    figures: dict = {"shaping_iterations": shaping, "settling_time": len(settling) / loop.outer_hz,
+                     "flown_inflation": record.scenario.sensor.consume_inflation}
+    if not record.rows:
+        return {**figures, "insufficient": "no iteration flown"}
+    periods = record.periods[-1]
+    slowest = float(np.max(periods)) if np.all(np.isfinite(periods)) else NAN
+    figures["slowest_period"] = slowest
+    lp = float(metrics["stability_margin"][-1])
+    period_rows = max(1, math.ceil(slowest * loop.outer_hz - 1e-9)) if math.isfinite(slowest) else 0
+    # the settling rows whose window (the slowest period) lies inside settling
+    inside = settling[settling - settling[0] + 1 >= period_rows] if len(settling) and period_rows else settling[:0]
+    last = inside[-period_rows:] if len(inside) else np.array([record.rows - 1])
+    figures.update(flown_margin=float(np.min(metrics["flown_margin"][last])),
+                   flown_margin_rho=float(np.min(metrics["flown_margin_planning_radius"][last])))
+    if period_rows and len(inside) >= 2 * period_rows:
+        before = inside[-2 * period_rows:-period_rows]
+        figures["flown_change"] = figures["flown_margin"] - float(np.min(metrics["flown_margin"][before]))
+    if len(inflations):
+        grid = record.flown_margins(inflations, rows=last)[:-1]
+        figures["flown_at"] = tuple((float(x), float(np.min(m))) for x, m in zip(inflations, grid))
+    if math.isfinite(lp):
+        figures["inflation_to_lp"] = record.minimal_inflation(lp, rows=last)
+        figures["inflation_to_positive"] = record.minimal_inflation(0.0, strict=True, rows=last)
+    figures["insufficient"] = _insufficient(status, shaping, figures, lp)
+    return figures
+
+
+def _insufficient(status: str, shaping: int, figures: dict, lp: float) -> str | None:
+    if status != "completed":
+        return f"the run is {status}"
+    if shaping == 0:
+        return "never reached path shaping"
+    if figures["settling_time"] == 0:
+        return "never reached settling (raise loop.shaping_iterations / loop.settle_periods)"
+    if not lp > 0:
+        return f"the plan's LP margin S = {lp:.3g} <= 0: shaping has not converged (raise loop.shaping_iterations)"
+    slowest = figures["slowest_period"]
+    if not math.isfinite(figures.get("flown_change", NAN)):
+        return (f"settling lasted {figures['settling_time']:.1f} s, less than three slowest periods "
+                f"(3 x {slowest:.1f} s): one fills the flown margin's window, two compare (raise loop.settle_periods)")
+    tolerance = max(SETTLED_CHANGE * abs(lp), 1.0)
+    if abs(figures["flown_change"]) > tolerance:
+        return (f"the flown margin has not settled (its worst value moved by {figures['flown_change']:+.3g} from one "
+                f"period to the next; at most {tolerance:.3g})")
+    return None
 
 
 def _number(value) -> float:
@@ -149,9 +242,18 @@ def _coverage(poi: np.ndarray, position: np.ndarray, reference: np.ndarray, *, r
 
 # -- the inflation each flight needs -------------------------------------------------------------------
 
+def _pct(x: float) -> str:
+    if math.isinf(x):
+        return "> 100%"
+    return f"{100 * x:.1f}%"
+
+
 @dataclass(frozen=True)
 class Recommendation:
-    """The inflation one flight (controller, horizon, speed, wind) needs, from its cases' measurements."""
+    """The inflation one flight (controller, horizon, speed, wind) needs, from its flown margin replayed.
+
+    ``insufficient`` is why the flight supports no verdict (then no inflation is recommended from it).
+    """
 
     flight_label: str
     controller: str
@@ -160,55 +262,46 @@ class Recommendation:
     wind_speed: float
     gust_intensity: float
     v_max: float  # m/s
+    profile: str
+    rms_xy: float  # m
     max_xy: float  # m
-    p95_xy: float  # m
-    required_inflation: float  # the criterion: max_xy / rho_m
-    p95_inflation: float  # the same from the 95th percentile (not sufficient: for comparison)
-    coverage_inflation: float  # exact on this trajectory and these points of interest
-    flown: tuple  # the inflations flown for this flight
-    lossless: tuple  # the flown inflations whose true footprint lost no planned coverage (margin_loss == 0)
-    consistent: bool  # every flown inflation >= required_inflation was lossless, and Z fell with inflation
-    final_margin: float  # S of the plan: Z stays bounded with the required inflation only if S > 0
-    paper_enough: bool  # the paper's 5% >= required_inflation
+    final_margin: float  # the plan's LP margin S at the last iteration
+    flown_margin_rho: float  # flown margin without inflation (planning radius)
+    flown_inflation: float
+    flown_margin: float  # flown margin at flown_inflation
+    flown_at: tuple  # ((inflation, flown margin), ...) replayed
+    inflation_to_lp: float
+    inflation_to_positive: float
+    required_inflation: float  # the geometric bound max_xy / rho_m (sufficient, not necessary)
+    coverage_inflation: float
+    insufficient: str | None
+    stale: bool = False  # flown by other code than this one's (--reuse-stale)
+
+    @property
+    def paper_enough(self) -> bool:
+        """The paper's 5% brings the flown margin up to the plan's S."""
+        return self.insufficient is None and PAPER_INFLATION >= self.inflation_to_lp
 
     @property
     def verdict(self) -> str:
-        if not math.isfinite(self.required_inflation):
-            return "no tracking samples in the analysis window: lower warmup or widen phases"
-        need = f"{100 * self.required_inflation:.1f}%"
+        if self.insufficient is not None:
+            return f"insufficient: {self.insufficient}"
         paper = "5% is enough" if self.paper_enough else "5% is not enough"
-        if not self.final_margin > 0:
-            return (f"needs {need} ({paper}); the plan's own S = {self.final_margin:.3g} <= 0 (budget too short?), "
-                    "so no inflation carries the LP's guarantee yet")
-        return f"Z bounded from {need} ({paper})"
+        return (f"{_pct(self.inflation_to_lp)} reaches the LP margin ({paper}); {_pct(self.inflation_to_positive)} "
+                "keeps the flown margin > 0")
 
 
-def recommend(results: Sequence[CaseResult]) -> tuple[Recommendation, ...]:
-    """One recommendation per flight, from its completed cases (flights with none are left out)."""
-    flights: dict[tuple, list[CaseResult]] = {}
+def recommend(results: Sequence) -> tuple[Recommendation, ...]:
+    """One recommendation per case (each case is one flight), in the cases' order."""
+    out = []
     for result in results:
-        if result.completed:
-            flights.setdefault(result.case.flight, []).append(result)
-    recommendations = []
-    for group in flights.values():
-        group = sorted(group, key=lambda r: r.case.inflation)
-        case = group[0].case
-        # Inflation only scales the consuming footprint, so every case of a flight flew the same trajectory;
-        # the worst figure over them is taken in case they did not.
-        required = max(r.measurement.required_inflation for r in group)
-        lossless = tuple(r.case.inflation for r in group if r.measurement.margin_loss == 0.0)
-        covering = [r for r in group if r.case.inflation >= required]
-        z = [r.measurement.mean_accumulation for r in group]
-        consistent = all(r.measurement.margin_loss == 0.0 for r in covering) and all(
-            later <= earlier for earlier, later in zip(z, z[1:]))
-        recommendations.append(Recommendation(
+        case, m = result.case, result.measurement
+        out.append(Recommendation(
             flight_label=case.flight_label, controller=case.controller, horizon=case.horizon,
             speed_scale=case.speed_scale, wind_speed=case.wind.speed, gust_intensity=case.wind.gust, v_max=case.v_max,
-            max_xy=max(r.measurement.max_xy for r in group), p95_xy=max(r.measurement.p95_xy for r in group),
-            required_inflation=required, p95_inflation=max(r.measurement.p95_inflation for r in group),
-            coverage_inflation=max(r.measurement.coverage_inflation for r in group),
-            flown=tuple(r.case.inflation for r in group), lossless=lossless, consistent=consistent,
-            final_margin=min(r.measurement.final_margin for r in group),
-            paper_enough=bool(PAPER_INFLATION >= required) if math.isfinite(required) else False,
-        ))
-    return tuple(recommendations)
+            profile=m.profile, rms_xy=m.rms_xy, max_xy=m.max_xy, final_margin=m.final_margin,
+            flown_margin_rho=m.flown_margin_rho, flown_inflation=m.flown_inflation, flown_margin=m.flown_margin,
+            flown_at=m.flown_at, inflation_to_lp=m.inflation_to_lp, inflation_to_positive=m.inflation_to_positive,
+            required_inflation=m.required_inflation, coverage_inflation=m.coverage_inflation,
+            insufficient=m.insufficient, stale=getattr(result, "stale", False)))
+    return tuple(out)

@@ -1,10 +1,21 @@
 """Running a study: the case cache, the local process pool and the Ray backend.
 
 A study directory holds ``study.toml`` (the spec as run), ``cases/<key>/`` (one run directory per case,
-named by the hash of its resolved scenario) and the report (results.csv/.md, recommendations.csv,
-study.json, plots). A case is finished when its summary.json says ``completed`` and its scenario.toml is
-the case's own; every other case directory is a leftover of an interrupted or failed run and is flown
-again from the start, so rerunning a study resumes it and extending a sweep flies only the new cases.
+named by the hash of its resolved scenario, with ``code.txt``: the code fingerprint that flew it), the
+report (results.csv/.md, recommendations.csv, study.json, plots) and ``.lock``.
+
+A cached case is trusted only when (`cached_state`) its summary.json says ``completed``, its
+scenario.toml is the case's own, every file the analysis reads reads back (metrics.csv with its
+columns, paths.npz and trajectory.npz with their keys, read in full) and it was flown by this code
+(provenance.code_fingerprint: package version + hash of the installed source). A case flown by other
+code is flown again, unless ``reuse_stale`` keeps it on purpose (and the report says so); every other
+case directory is a leftover and is flown again from the start. So rerunning a study resumes it,
+extending a sweep flies only the new cases, and updating the package re-flies what it changed.
+
+Faults: one study per directory at a time (an flock on ``.lock``, released by the kernel when the
+driver dies); pool workers die with their driver (PR_SET_PDEATHSIG, and a watchdog on the parent's
+pid where prctl is missing), so a killed driver leaves no worker flying; a Ray address is checked
+before anything is written.
 """
 
 from __future__ import annotations
@@ -23,8 +34,13 @@ from typing import Callable, Sequence
 
 import tomllib
 
+from mjtestbed.errors import RunDirectoryError
+from mjtestbed import provenance
 from mjtestbed.study.analysis import CaseResult, Recommendation, measure_run, recommend
 from mjtestbed.study.spec import Case, StudyError, StudySpec, expand_cases, spec_to_toml
+
+CODE_FILE = "code.txt"  # in a case directory: the code fingerprint that flew it
+LOCK_FILE = ".lock"
 
 BACKENDS = ("local", "ray")
 # Nothing renders in a study; one BLAS thread per worker since each worker already has a core.
@@ -56,14 +72,35 @@ def case_dir(out: Path, case: Case) -> Path:
     return Path(out) / "cases" / case.key
 
 
-def is_finished(run_dir: Path, case: Case) -> bool:
-    """The case's run directory holds a completed run of exactly this case."""
+def cached_state(run_dir: Path, case: Case) -> str:
+    """"current": a completed, readable run of exactly this case by this code; "stale": the same, by
+    other code; "missing": anything else (absent, unfinished, failed, damaged), to be flown again."""
+    from mjtestbed.runtime.replay import FlightRecord
+
+    run_dir = Path(run_dir)
     try:
         status = json.loads((run_dir / "summary.json").read_text()).get("status")
         toml = (run_dir / "scenario.toml").read_text()
     except (OSError, ValueError, AttributeError):
-        return False
-    return status == "completed" and toml == case.toml
+        return "missing"
+    if status != "completed" or toml != case.toml:
+        return "missing"
+    try:
+        FlightRecord.load(run_dir)  # metrics.csv's columns, paths.npz's and trajectory.npz's keys, read whole
+    except RunDirectoryError:
+        return "missing"
+    try:
+        code = (run_dir / CODE_FILE).read_text().strip()
+    except OSError:
+        code = None
+    return "current" if code == provenance.code_fingerprint() else "stale"
+
+
+def is_finished(run_dir: Path, case: Case, *, reuse_stale: bool = False) -> bool:
+    """The case's run directory holds a completed, readable run of exactly this case (by this code,
+    unless ``reuse_stale``)."""
+    state = cached_state(run_dir, case)
+    return state == "current" or (reuse_stale and state == "stale")
 
 
 def run_case(toml: str, run_dir: str) -> str | None:
@@ -82,17 +119,45 @@ def run_case(toml: str, run_dir: str) -> str | None:
 def _check_study_dir(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise StudyError(f"--out {str(out)!r} exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not (out / "study.toml").is_file():
+    if out.is_dir() and any(p.name != LOCK_FILE for p in out.iterdir()) and not (out / "study.toml").is_file():
         raise StudyError(f"--out {str(out)!r} is not empty and holds no study (no study.toml); choose another directory")
 
 
+@contextlib.contextmanager
+def study_lock(out: Path):
+    """Hold the study directory's lock: a second study into it raises StudyError at once.
+
+    flock, not a pid file: the kernel drops it when the holder dies, however it dies, so a killed
+    driver never leaves the directory locked.
+    """
+    import fcntl
+
+    handle = open(out / LOCK_FILE, "a+")
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            raise StudyError(f"--out {str(out)!r} is in use by another study ({holder}); wait for it or choose "
+                             "another directory") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()}\n")
+        handle.flush()
+        yield
+    finally:
+        handle.close()  # releases the lock
+
+
 def run_study(spec: StudySpec, out: os.PathLike, *, backend: str = "local", workers: int | None = None,
-              address: str | None = None, progress: bool = True) -> StudyResult:
+              address: str | None = None, progress: bool = True, reuse_stale: bool = False) -> StudyResult:
     """Fly the spec's unfinished cases on ``backend``, then measure every case and write the report.
 
     Args:
       workers: local backend: processes (default: all cores).
       address: ray backend: the cluster to connect to (default: a new local instance, or RAY_ADDRESS).
+      reuse_stale: keep cached cases flown by other code (marked stale in the report) instead of re-flying.
     """
     if backend not in BACKENDS:
         raise StudyError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
@@ -105,11 +170,25 @@ def run_study(spec: StudySpec, out: os.PathLike, *, backend: str = "local", work
     cases = expand_cases(spec)  # every case validated before anything is written or flown
     out = Path(out)
     _check_study_dir(out)
-    (out / "cases").mkdir(parents=True, exist_ok=True)
+    if backend == "ray":
+        _check_ray(address)  # Ray present and its address answering, before anything is written
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise StudyError(f"--out {str(out)!r}: cannot create it ({error.strerror})") from None
+    with study_lock(out):
+        return _run_locked(spec, out, cases, backend=backend, workers=workers, address=address, progress=progress,
+                           reuse_stale=reuse_stale)
+
+
+def _run_locked(spec: StudySpec, out: Path, cases, *, backend, workers, address, progress, reuse_stale) -> StudyResult:
+    (out / "cases").mkdir(exist_ok=True)
     (out / "study.toml").write_text(spec_to_toml(spec))
-    pending = [case for case in cases if not is_finished(case_dir(out, case), case)]
+    states = {case.key: cached_state(case_dir(out, case), case) for case in cases}
+    kept = {"current", "stale"} if reuse_stale else {"current"}
+    pending = [case for case in cases if states[case.key] not in kept]
     for case in pending:
-        shutil.rmtree(case_dir(out, case), ignore_errors=True)  # a leftover: flown again from the start
+        shutil.rmtree(case_dir(out, case), ignore_errors=True)  # a leftover or stale: flown again from the start
     errors: dict[str, str | None] = {}
     labels = {case.key: case.label for case in cases}
     from tqdm import tqdm
@@ -118,8 +197,13 @@ def run_study(spec: StudySpec, out: os.PathLike, *, backend: str = "local", work
     bar = tqdm(total=len(cases), initial=len(cases) - len(pending), desc=f"study {spec.name}", unit="case",
                file=sys.stderr, dynamic_ncols=True, disable=None if progress else True)
 
+    fingerprint = provenance.code_fingerprint()
+
     def done(key: str, error: str | None) -> None:
         errors[key] = error
+        run_dir = out / "cases" / key
+        if error is None and run_dir.is_dir():
+            (run_dir / CODE_FILE).write_text(fingerprint + "\n")  # the code that flew it: the cache's second key
         bar.set_postfix_str(f"{labels[key]}: {'failed' if error else 'done'}", refresh=False)
         bar.update(1)
 
@@ -131,7 +215,8 @@ def run_study(spec: StudySpec, out: os.PathLike, *, backend: str = "local", work
         bar.close()
     results = tuple(
         CaseResult(case, measure_run(case_dir(out, case), warmup=spec.warmup, phases=spec.phases,
-                                     error=errors.get(case.key)), ran=case.key in errors)
+                                     error=errors.get(case.key), inflations=spec.sweep.inflation),
+                   ran=case.key in errors, stale=case.key not in errors and states[case.key] == "stale")
         for case in cases)
     study = StudyResult(spec, out, backend, results, recommend(results))
     from mjtestbed.study.report import write_report
@@ -161,12 +246,39 @@ def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+def _die_with_parent(parent: int) -> None:
+    """Pool worker initializer: end this worker when the driver ``parent`` dies, however it dies.
+
+    PR_SET_PDEATHSIG makes the kernel send SIGKILL when the parent goes (Linux); a daemon thread polling
+    the parent's pid covers the rest (and a parent that died before the prctl took effect).
+    """
+    import threading
+    import time
+
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent:
+                os._exit(1)
+            time.sleep(0.5)
+
+    threading.Thread(target=watch, name="die-with-driver", daemon=True).start()
+
+
 def _run_local(cases: Sequence[Case], out: Path, done: Callable, *, workers: int | None, address: str | None) -> None:
     # spawn: a fresh interpreter per worker (no forked MuJoCo/casadi state); the workers are started by
-    # the submits below, inside WORKER_ENV
+    # the submits below, inside WORKER_ENV, and die with this process (_die_with_parent)
     context = multiprocessing.get_context("spawn")
     with _environment(WORKER_ENV):
-        executor = ProcessPoolExecutor(max_workers=min(workers or _cores(), len(cases)), mp_context=context)
+        executor = ProcessPoolExecutor(max_workers=min(workers or _cores(), len(cases)), mp_context=context,
+                                       initializer=_die_with_parent, initargs=(os.getpid(),))
         futures = {executor.submit(run_case, case.toml, str(case_dir(out, case))): case for case in cases}
     try:
         for future in as_completed(futures):
@@ -219,15 +331,21 @@ def _check_reachable(address: str, *, timeout: float = 5.0) -> None:
         raise StudyError(f"address {address!r}: no Ray cluster answers there ({error})") from None
 
 
-def _run_ray(cases: Sequence[Case], out: Path, done: Callable, *, workers: int | None, address: str | None) -> None:
+def _check_ray(address: str | None) -> None:
+    """Ray importable and, for an address, something answering there (ray.init waits minutes otherwise)."""
     try:
-        import ray
+        import ray  # noqa: F401
     except ImportError:
         raise StudyError("backend 'ray' needs Ray, an optional extra: pip install 'mjtestbed[ray]'") from None
+    if address:
+        _check_reachable(address)
+
+
+def _run_ray(cases: Sequence[Case], out: Path, done: Callable, *, workers: int | None, address: str | None) -> None:
+    import ray
+
     started = not ray.is_initialized()
     if started:
-        if address:
-            _check_reachable(address)  # ray.init waits minutes on an address where nothing answers
         try:
             ray.init(address=address, runtime_env={"env_vars": WORKER_ENV}, include_dashboard=False,
                      log_to_driver=False)

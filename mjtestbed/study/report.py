@@ -1,7 +1,9 @@
 """A study's report: the case table and the recommendations (CSV and Markdown), study.json, two plots.
 
-The tables hold only what the runs measured (no wall times, no cache flags), so the same spec and seeds
-give byte-identical tables on either backend and after any resume; study.json keeps the rest.
+The CSV tables hold only what the runs measured (no wall times, no cache flags), so the same spec and
+seeds give byte-identical tables on either backend and after any resume; results.md adds the notes a
+reader needs (which flight profile flew, no verdict at all, stale cases kept with --reuse-stale) and
+study.json keeps the rest.
 """
 
 from __future__ import annotations
@@ -13,8 +15,28 @@ import math
 from pathlib import Path
 from typing import Any, Callable
 
+from mjtestbed import provenance
 from mjtestbed.study.analysis import PAPER_INFLATION, CaseResult, Recommendation
 from mjtestbed.study.spec import spec_to_toml
+
+
+def scenario_sections():
+    from mjtestbed.scenario import SECTIONS
+
+    return SECTIONS
+
+
+def summary_rows(study) -> list[dict]:
+    """The short summary the command prints (or --json): one entry per flight."""
+    rows = []
+    for r, rec in zip(study.results, study.recommendations):
+        rows.append({"key": r.case.key, "flight": rec.flight_label, "profile": rec.profile,
+                     "status": r.measurement.status, "cached": not r.ran, "stale": r.stale,
+                     "lp_margin": rec.final_margin, "flown_margin_rho": rec.flown_margin_rho,
+                     "inflation_to_lp": None if rec.insufficient else rec.inflation_to_lp,
+                     "inflation_to_positive": None if rec.insufficient else rec.inflation_to_positive,
+                     "verdict": rec.verdict})
+    return rows
 
 # (column, value of a CaseResult, Markdown format)
 CASE_COLUMNS: tuple[tuple[str, Callable[[CaseResult], Any], str], ...] = (
@@ -25,44 +47,58 @@ CASE_COLUMNS: tuple[tuple[str, Callable[[CaseResult], Any], str], ...] = (
     ("v_max_mps", lambda r: r.case.v_max, ".2f"),
     ("wind_mps", lambda r: r.case.wind.speed, "g"),
     ("gust_mps", lambda r: r.case.wind.gust, "g"),
-    ("inflation", lambda r: r.case.inflation, "pct"),
+    ("profile", lambda r: r.measurement.profile, "s"),
     ("status", lambda r: r.measurement.status, "s"),
     ("sim_time_s", lambda r: r.measurement.sim_time, ".1f"),
+    ("shaping_iterations", lambda r: r.measurement.shaping_iterations, "d"),
+    ("settling_time_s", lambda r: r.measurement.settling_time, ".1f"),
+    ("slowest_period_s", lambda r: r.measurement.slowest_period, ".1f"),
     ("samples", lambda r: r.measurement.samples, "d"),
     ("rms_xy_m", lambda r: r.measurement.rms_xy, ".4f"),
     ("p95_xy_m", lambda r: r.measurement.p95_xy, ".4f"),
     ("max_xy_m", lambda r: r.measurement.max_xy, ".4f"),
     ("mean_ref_speed_mps", lambda r: r.measurement.mean_ref_speed, ".2f"),
     ("final_margin", lambda r: r.measurement.final_margin, ".1f"),
-    ("margin_loss", lambda r: r.measurement.margin_loss, ".1f"),
+    ("flown_margin_rho", lambda r: r.measurement.flown_margin_rho, ".1f"),
+    ("flown_inflation", lambda r: r.measurement.flown_inflation, "pct"),
+    ("flown_margin", lambda r: r.measurement.flown_margin, ".1f"),
+    ("flown_change", lambda r: r.measurement.flown_change, ".2f"),
+    ("flown_at", lambda r: " ".join(f"{100 * x:g}%:{m:.2f}" for x, m in r.measurement.flown_at), "s"),
+    ("inflation_to_lp", lambda r: r.measurement.inflation_to_lp, "pct"),
+    ("inflation_to_positive", lambda r: r.measurement.inflation_to_positive, "pct"),
     ("mean_accumulation", lambda r: r.measurement.mean_accumulation, ".2f"),
     ("max_accumulation", lambda r: r.measurement.max_accumulation, ".2f"),
     ("missed_coverage", lambda r: r.measurement.missed_coverage, "pct"),
     ("required_inflation", lambda r: r.measurement.required_inflation, "pct"),
     ("coverage_inflation", lambda r: r.measurement.coverage_inflation, "pct"),
+    ("insufficient", lambda r: r.measurement.insufficient, "s"),
 )
 
 RECOMMENDATION_COLUMNS: tuple[tuple[str, Callable[[Recommendation], Any], str], ...] = (
-    ("flight", lambda r: r.flight_label, "s"),
-    ("max_xy_m", lambda r: r.max_xy, ".4f"),
-    ("p95_xy_m", lambda r: r.p95_xy, ".4f"),
-    ("required_inflation", lambda r: r.required_inflation, "pct"),
-    ("p95_inflation", lambda r: r.p95_inflation, "pct"),
-    ("coverage_inflation", lambda r: r.coverage_inflation, "pct"),
+    ("flight", lambda r: r.flight_label + (" (stale)" if r.stale else ""), "s"),
+    ("profile", lambda r: r.profile, "s"),
+    ("rms_xy_m", lambda r: r.rms_xy, ".4f"),
+    ("lp_margin", lambda r: r.final_margin, ".1f"),
+    ("flown_margin_rho", lambda r: r.flown_margin_rho, ".1f"),
+    ("flown_margin", lambda r: r.flown_margin, ".1f"),
+    ("flown_inflation", lambda r: r.flown_inflation, "pct"),
+    ("inflation_to_lp", lambda r: r.inflation_to_lp if r.insufficient is None else None, "pct"),
+    ("inflation_to_positive", lambda r: r.inflation_to_positive if r.insufficient is None else None, "pct"),
     ("paper_inflation", lambda r: PAPER_INFLATION, "pct"),
-    ("lossless_flown", lambda r: " ".join(f"{100 * x:g}%" for x in r.lossless), "s"),
-    ("consistent", lambda r: r.consistent, "s"),
-    ("final_margin", lambda r: r.final_margin, ".1f"),
+    ("required_inflation", lambda r: r.required_inflation, "pct"),
     ("verdict", lambda r: r.verdict, "s"),
 )
 
 CRITERION = (
-    "required_inflation = max horizontal tracking error / (rho x world.scale) over the analysis window: with "
-    "it the true consuming footprint contains the planned one at every instant, so the true margin is at least "
-    "the plan's S and Z stays bounded whenever S > 0. coverage_inflation is the smallest inflation at which that "
-    "held for these points of interest on this trajectory (<= required); margin_loss D = c max_q(planned - true "
-    "mean footprint count) is what the tracking error cost each flown inflation (0 from coverage_inflation on).")
-
+    "lp_margin is the plan's margin S (speed LP on the waypoints) at the last iteration; flown_margin_rho and "
+    "flown_margin are the margin Z actually saw along the true flight (its worst over the last slowest period of "
+    "settling), with the planning radius rho and with the flown inflation. inflation_to_lp is the smallest "
+    "footprint inflation whose flown margin reaches S over that period, inflation_to_positive the smallest that "
+    "keeps it > 0 (Z bounded along this flight); both by bisection on a replay of the footprint over the saved "
+    "trajectory (mjtestbed/runtime/replay.py). "
+    "required_inflation = max horizontal tracking error / (rho x world.scale) is the geometric bound (sufficient, "
+    "not necessary). A flight that did not complete, never settled for three periods, ended with S <= 0 or whose "
+    "worst flown margin still moved from one period to the next is 'insufficient' and recommends nothing.")
 
 def _csv_value(value: Any) -> str:
     if value is None:
@@ -75,6 +111,8 @@ def _csv_value(value: Any) -> str:
 def _md_value(value: Any, form: str) -> str:
     if value is None:
         return "-"
+    if isinstance(value, float) and math.isinf(value) and form == "pct":
+        return "> 100%"
     if isinstance(value, float) and not math.isfinite(value):
         return "nan"
     if form == "pct":
@@ -108,20 +146,38 @@ def write_report(study) -> list[Path]:
         "recommendations.csv": _csv(study.recommendations, RECOMMENDATION_COLUMNS),
     }
     budget = ", ".join(spec.overrides) or "the scenario's"
+    stale = [r for r in study.results if r.stale]
+    verdicts = [r for r in study.recommendations if r.insufficient is None]
+    profiles = sorted({r.measurement.profile for r in study.results if r.measurement.status != "missing"})
+    notes = []
+    if "ideal" in profiles:
+        notes.append("Flown on the ideal flight (true state, exact model): " + (
+            "this scenario has no [flight] section, so flight_profile was not applied; regenerate with the lab "
+            "profile once it exists." if "flight" not in scenario_sections() else "the spec asked for it."))
+    if not verdicts:
+        notes.append("**No verdict**: no case has enough data (see each verdict's reason); a study this short, "
+                     "such as `--quick`, is a smoke test of the machinery, not a measurement.")
+    if stale:
+        notes.append(f"**Stale cases**: {len(stale)} case(s) were flown by other code than this one's "
+                     f"({provenance.code_fingerprint()}) and kept on purpose (--reuse-stale): "
+                     + ", ".join(r.case.key for r in stale) + ".")
     files["results.md"] = "\n".join([
         f"# Tracking study `{spec.name}`", "",
-        f"Base scenario `{spec.scenario}`, settings {budget}; seed "
-        f"{'of the scenario' if spec.seed is None else spec.seed} in every case. Tracking statistics over "
-        f"{', '.join(spec.phases)} after {spec.warmup:g} s; errors horizontal (x, y).", "",
+        f"Base scenario `{spec.scenario}`, flight profile(s) {', '.join(profiles) or '-'}, settings {budget}; seed "
+        f"{'of the scenario' if spec.seed is None else spec.seed} in every case; code {provenance.code_fingerprint()}. "
+        f"Tracking statistics over {', '.join(spec.phases)} after {spec.warmup:g} s; errors horizontal (x, y).", "",
+        *[line for note in notes for line in (note, "")],
         "## Inflation each flight needs", "", _markdown(study.recommendations, RECOMMENDATION_COLUMNS), "",
         CRITERION, "", "## Cases", "", _markdown(study.results, CASE_COLUMNS), "",
-        "![tracking error against speed](tracking_vs_speed.png) ![final margin against inflation](margin_vs_inflation.png)",
+        "![tracking error against speed](tracking_vs_speed.png) ![flown margin against inflation](margin_vs_inflation.png)",
         "",
     ])
     files["study.json"] = json.dumps({
         "spec": spec_to_toml(spec), "backend": study.backend,
+        "code": provenance.code_fingerprint(),
         "cases": [{"key": r.case.key, "label": r.case.label, "status": r.measurement.status, "ran": r.ran,
-                   "wall_time": r.measurement.wall_time, "error": r.measurement.error} for r in study.results],
+                   "stale": r.stale, "wall_time": r.measurement.wall_time, "error": r.measurement.error,
+                   "verdict": rec.verdict} for r, rec in zip(study.results, study.recommendations)],
     }, indent=2, allow_nan=True) + "\n"
     written = []
     for name, text in files.items():
@@ -161,30 +217,23 @@ def _plots(study, out: Path) -> list[Path]:
     fig.savefig(written[-1])
     plt.close(fig)
 
-    # final margin against inflation: the plan's S, and S - D with what the tracking error cost
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2), dpi=110)
-    flights: dict[tuple, list[CaseResult]] = {}
-    for r in done:
-        flights.setdefault(r.case.flight, []).append(r)
+    # flown margin against inflation (replayed), with each flight's LP margin S dashed
+    fig, ax = plt.subplots(1, 1, figsize=(9, 4.2), dpi=110)
     colours = plt.get_cmap("tab20").colors  # a dozen flights stay distinguishable
-    for i, group in enumerate(flights.values()):
-        group.sort(key=lambda r: r.case.inflation)
-        x = [100 * r.case.inflation for r in group]
-        margin = [r.measurement.final_margin for r in group]
+    for i, r in enumerate(done):
+        if not r.measurement.flown_at:
+            continue
         colour = colours[i % len(colours)]
-        axes[0].plot(x, margin, marker="o", color=colour, label=group[0].case.flight_label)
-        axes[0].plot(x, [s - r.measurement.margin_loss for s, r in zip(margin, group)], marker=".", linestyle="--",
-                     color=colour)
-        axes[1].plot(x, [r.measurement.mean_accumulation for r in group], marker="o", color=colour)
-    for ax in axes:
-        ax.axvline(100 * PAPER_INFLATION, color="0.5", linestyle=":", linewidth=1)
-        ax.set_xlabel("consuming footprint inflation (%)")
-        ax.grid(True, alpha=0.3)
-    axes[0].axhline(0.0, color="0.5", linewidth=0.8)
-    axes[0].set_title("final true margin S (solid) and S - D (dashed)", fontsize=10)
-    axes[1].set_title("final mean accumulation Z", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 0.8, 1))
-    fig.legend(*axes[0].get_legend_handles_labels(), loc="center right", fontsize=7, frameon=False)
+        x, margin = zip(*r.measurement.flown_at)
+        ax.plot([100 * v for v in x], margin, marker="o", color=colour, label=r.case.flight_label)
+        ax.axhline(r.measurement.final_margin, color=colour, linestyle="--", linewidth=0.8)
+    ax.axvline(100 * PAPER_INFLATION, color="0.5", linestyle=":", linewidth=1)
+    ax.axhline(0.0, color="0.5", linewidth=0.8)
+    ax.set_xlabel("consuming footprint inflation (%)")
+    ax.set_title("flown margin at the end of settling (solid), LP margin S (dashed)", fontsize=10)
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout(rect=(0, 0, 0.72, 1))
+    fig.legend(*ax.get_legend_handles_labels(), loc="center right", fontsize=7, frameon=False)
     written.append(out / "margin_vs_inflation.png")
     fig.savefig(written[-1])
     plt.close(fig)

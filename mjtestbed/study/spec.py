@@ -5,7 +5,8 @@ A spec is a TOML file; every key is optional and defaults to DEFAULT_SPEC's valu
     name = "tracking"                  # default output directory: studies/<name>
     scenario = "paper"                 # base scenario: shipped name or file (relative to the spec file)
     seed = 0                           # optional: replaces the scenario's seed in every case
-    overrides = ["loop.learning_laps=0.15", "loop.shaping_iterations=1", "loop.settle_periods=0"]
+    flight_profile = "lab"             # [flight] profile of every case; "" = the scenario's (see below)
+    overrides = ["loop.learning_laps=1", "loop.shaping_iterations=200", "loop.settle_periods=3.5"]
     warmup = 0.5                       # s at the start of each run left out of the tracking statistics
     phases = ["learning", "settling"]  # run phases whose samples the tracking statistics use
 
@@ -14,12 +15,24 @@ A spec is a TOML file; every key is optional and defaults to DEFAULT_SPEC's valu
     wind = [[0.0, 0.0], [1.0, 0.3]]    # [world.wind_speed, world.gust_intensity], m/s
     controller = ["nmpc", "se3"]       # controller.kind
     horizon = [10, 20]                 # controller.options.horizon of the NMPC cases; [] = the scenario's
-    inflation = [0.0, 0.025, 0.05, 0.1]  # sensor.consume_inflation
+    inflation = [0.0, 0.025, 0.05, 0.1]  # footprint inflations the flown margin is replayed at (not flown)
+
+Every case is one flight (controller, horizon, speed, wind). The inflation axis is not flown: inflation
+only scales the footprint that consumes Z, never the flight, so the flown margin at each inflation is
+replayed over the case's saved trajectory (runtime/replay.py), and the smallest inflation that reaches
+the plan's margin is found by bisection on the replay. Each case flies at the scenario's own
+sensor.consume_inflation (the paper's 5%), which sets its metrics.csv `flown_margin`.
+
+`flight_profile` sets the override `flight.profile=<value>` ahead of `overrides`, but only when the
+scenario knows a [flight] section (`"flight" in mjtestbed.scenario.SECTIONS`): with a scenario that
+predates the flight profiles, the cases fly today's ideal flight (true state, exact model) and the
+report says which profile flew. "" keeps the scenario's own profile.
 
 `overrides` are the scenario's own `section.key=value` settings (validated like `mjtestbed run --set`),
 applied to every case: the place for the iteration budgets. Keys the sweep sets may not appear there.
 A case's identity is its resolved scenario: `Case.key` hashes its full TOML (every default filled in),
-which names its run directory, so a case is only ever flown once per study directory.
+which names its run directory; the code that flew it is checked separately (execute.py), so a case is
+flown once per study directory and code.
 """
 
 from __future__ import annotations
@@ -46,7 +59,6 @@ SWEPT_KEYS = {
     "world.gust_intensity": "sweep.wind",
     "controller.kind": "sweep.controller",
     "controller.options.horizon": "sweep.horizon",
-    "sensor.consume_inflation": "sweep.inflation",
 }
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 
@@ -124,9 +136,13 @@ class Sweep:
 
 
 # A short budget: 1-3 simulated seconds per case, mostly the learning lap the statistics read (0.15 of the
-# initial zig-zag at the learning speed, then one shaping iteration). Z's steady state and S > 0 need the
-# scenario's own budgets (hundreds of seconds per case).
+# initial zig-zag at the learning speed, then one shaping iteration). It never reaches settling, so it
+# gives no verdict: the quick study is a smoke test of the machinery.
 SHORT_BUDGET = ("loop.learning_laps=0.15", "loop.shaping_iterations=1", "loop.settle_periods=0")
+# Enough for a verdict: a learning lap, shaping until the paths converge (the plan's S settles within
+# ~100 iterations of the paper's scenario) and 3.5 periods of settling (3 with a margin: the period can lengthen during settling): one fills the flown margin's
+# window, the worst flown margins of the next two are compared (study/analysis.py).
+VERDICT_BUDGET = ("loop.learning_laps=1", "loop.shaping_iterations=200", "loop.settle_periods=3.5")
 
 
 @dataclass(frozen=True)
@@ -136,7 +152,9 @@ class StudySpec:
     name: str = "tracking"
     scenario: str = "paper"  # shipped scenario name or scenario file
     seed: int | None = None  # None: the scenario's seed; the same seed in every case (common random numbers)
-    overrides: tuple = SHORT_BUDGET  # scenario settings "section.key=value" applied to every case
+    # [flight] profile of every case, applied only if the scenario has a [flight] section; "" = the scenario's
+    flight_profile: str = "lab"
+    overrides: tuple = VERDICT_BUDGET  # scenario settings "section.key=value" applied to every case
     warmup: float = 0.5  # s: the take-off from hover onto a moving reference is not steady tracking
     # The reshaping transient (waypoints jumping while the estimate is poor) adds a finite amount to Z
     # but cannot make it grow without bound, so by default it does not count towards the inflation.
@@ -151,6 +169,8 @@ class StudySpec:
         if self.seed is not None and not (isinstance(self.seed, int) and not isinstance(self.seed, bool)
                                           and 0 <= self.seed < 2**63):
             _fail("seed", "must be an integer in 0..2^63-1", self.seed)
+        if not (isinstance(self.flight_profile, str) and (not self.flight_profile or _NAME.fullmatch(self.flight_profile))):
+            _fail("flight_profile", "must be a [flight] profile name or \"\" (the scenario's)", self.flight_profile)
         overrides = _as_tuple(self, "overrides", "overrides")
         for i, override in enumerate(overrides):
             if not (isinstance(override, str) and "=" in override):
@@ -167,8 +187,9 @@ class StudySpec:
 
 
 DEFAULT_SPEC = StudySpec()
-# Two speeds, the paper's 5% against none: four short NMPC runs (about a minute here).
-QUICK_SPEC = StudySpec(name="tracking-quick",
+# A smoke test, said so in its report: two short NMPC runs (under a minute here) that never reach
+# settling, so every verdict is "insufficient"; tools/inflation_study.toml is sized for verdicts.
+QUICK_SPEC = StudySpec(name="tracking-quick", overrides=SHORT_BUDGET,
                        sweep=Sweep(speed_scale=(1.0, 2.0), wind=(Wind(),), controller=("nmpc",), horizon=(),
                                    inflation=(0.0, 0.05)))
 
@@ -261,6 +282,7 @@ def spec_to_toml(spec: StudySpec) -> str:
     lines = [f"name = {_toml_value(spec.name)}", f"scenario = {_toml_value(spec.scenario)}"]
     if spec.seed is not None:
         lines.append(f"seed = {spec.seed}")
+    lines.append(f"flight_profile = {_toml_value(spec.flight_profile)}")
     lines += [f"overrides = {_toml_value(list(spec.overrides))}", f"warmup = {_toml_value(spec.warmup)}",
               f"phases = {_toml_value(list(spec.phases))}", "", "[sweep]"]
     for axis in _SWEEP_KEYS_ORDERED:
@@ -275,20 +297,20 @@ _SWEEP_KEYS_ORDERED = tuple(f.name for f in dataclasses.fields(Sweep))
 
 @dataclass(frozen=True)
 class Case:
-    """One physics run of the study: the sweep's values and the scenario they resolve to."""
+    """One physics run of the study (one flight): the sweep's values and the scenario they resolve to."""
 
     controller: str
     horizon: int | None  # NMPC shooting intervals in effect; None for se3
     speed_scale: float
     wind: Wind
-    inflation: float
+    inflation: float  # the consuming footprint's inflation it flew with (metrics.csv flown_margin's)
     scenario: Scenario
     toml: str  # the resolved scenario, every default filled in: what the run directory's scenario.toml holds
     key: str  # hash of `toml`: the case's run directory name and cache key
 
     @property
     def flight(self) -> tuple:
-        """Everything that shapes the flight; cases differing only in inflation fly the same (seeded) flight."""
+        """Everything that shapes the flight (inflation does not: it is replayed, never flown)."""
         return (self.controller, self.horizon, self.speed_scale, self.wind)
 
     @property
@@ -298,7 +320,13 @@ class Case:
 
     @property
     def label(self) -> str:
-        return f"{self.flight_label}, inflation {100 * self.inflation:g}%"
+        return self.flight_label
+
+    @property
+    def flight_profile(self) -> str:
+        """The [flight] profile the case flies: "ideal" for a scenario without a [flight] section (today's flight)."""
+        flight = getattr(self.scenario, "flight", None)
+        return str(getattr(flight, "profile", "ideal")) if flight is not None else "ideal"
 
     @property
     def v_max(self) -> float:
@@ -320,7 +348,8 @@ def scenario_path(spec: StudySpec) -> Path:
 
 def expand_cases(spec: StudySpec) -> tuple[Case, ...]:
     """Every case of the spec, each scenario validated, in sweep order; raises before anything runs."""
-    base = scenarios.load(scenario_path(spec), overrides=spec.overrides)
+    profile = (f"flight.profile={spec.flight_profile}",) if spec.flight_profile and "flight" in scenarios.SECTIONS else ()
+    base = scenarios.load(scenario_path(spec), overrides=profile + tuple(spec.overrides))
     seed = base.seed if spec.seed is None else spec.seed
     sweep = spec.sweep
     from controllers import config_class
@@ -344,11 +373,10 @@ def expand_cases(spec: StudySpec) -> tuple[Case, ...]:
                 for wind in sweep.wind:
                     world = dataclasses.replace(base.world, wind_speed=float(wind.speed),
                                                 gust_intensity=float(wind.gust))
-                    for inflation in sweep.inflation:
-                        sensor = dataclasses.replace(base.sensor, consume_inflation=float(inflation))
-                        scenario = base.replace(mode="physics", seed=seed, controller=controller, speeds=speeds,
-                                                world=world, sensor=sensor)
-                        toml = scenarios.to_toml(scenario)
-                        case = Case(kind, horizon, float(scale), wind, float(inflation), scenario, toml, case_key(toml))
-                        cases.setdefault(case.key, case)
+                    scenario = base.replace(mode="physics", seed=seed, controller=controller, speeds=speeds,
+                                            world=world)
+                    toml = scenarios.to_toml(scenario)
+                    case = Case(kind, horizon, float(scale), wind, float(base.sensor.consume_inflation), scenario,
+                                toml, case_key(toml))
+                    cases.setdefault(case.key, case)
     return tuple(cases.values())
