@@ -42,7 +42,8 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("run_dir", type=Path)
     render.add_argument("--iterations", type=int, nargs="+", help="path-shaping iterations to render")
 
-    commands.add_parser("scenarios", help="list the shipped scenarios")
+    scenarios = commands.add_parser("scenarios", help="list the shipped scenarios")
+    scenarios.add_argument("--json", action="store_true", help="print one JSON object {name: description}")
 
     bench = commands.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", help="benchmark name (see `mjtestbed bench list`)")
@@ -102,9 +103,12 @@ def _cmd_scenarios(args) -> int:
 
     from mjtestbed import scenario
 
-    for path in scenario.shipped():
-        table = tomllib.loads(path.read_text())
-        print(f"{path.stem:<16} {table.get('description', '')}")
+    described = {path.stem: tomllib.loads(path.read_text()).get("description", "") for path in scenario.shipped()}
+    if args.json:
+        print(json.dumps(described))
+        return EXIT_OK
+    for name, description in described.items():
+        print(f"{name:<16} {description}")
     return EXIT_OK
 
 

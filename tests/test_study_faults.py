@@ -172,3 +172,11 @@ def test_bench_list_json_is_one_object_naming_every_benchmark(capsys):
     assert main(["bench", "list", "--json"]) == 0
     listed = json.loads(capsys.readouterr().out)
     assert listed == {name: text for name, (_, text) in BENCHMARKS.items()} and listed
+
+
+def test_scenarios_json_lists_the_shipped_scenarios(capsys):
+    from mjtestbed import scenario
+
+    assert main(["scenarios", "--json"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert sorted(listed) == sorted(p.stem for p in scenario.shipped()) and "paper" in listed
