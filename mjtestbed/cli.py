@@ -1,4 +1,4 @@
-"""The `mjtestbed` command: run | render | study | bench | scenarios.
+"""The `mjtestbed` command: run | render | study | bench | scenarios | export | compare.
 
 Bad input (a scenario file, a --set override, a flag) ends with one line on stderr naming what is
 wrong and exit status 2; an interrupted run exits 130, a failed run 1.
@@ -43,6 +43,21 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--iterations", type=int, nargs="+", help="path-shaping iterations to render")
 
     commands.add_parser("scenarios", help="list the shipped scenarios")
+
+    export = commands.add_parser("export", help="a run's final paths as trajectory files for real robots")
+    export.add_argument("run_dir", type=Path)
+    export.add_argument("--format", choices=("crazyswarm2",), default="crazyswarm2",
+                        help="crazyswarm2: uav_trajectories polynomial CSVs for uploadTrajectory")
+    export.add_argument("--out", type=Path, required=True, help="new directory to write the files into")
+    export.add_argument("--offset", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("DX", "DY", "DZ"),
+                        help="metres added to every point (the arena's place in the lab frame)")
+
+    compare = commands.add_parser("compare", help="two runs' final metrics side by side, and one figure")
+    compare.add_argument("run_a", type=Path)
+    compare.add_argument("run_b", type=Path)
+    compare.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    compare.add_argument("--out", type=Path,
+                         help="the figure to write (default: RUN_B/compare_with_<name of RUN_A>.png); never overwritten")
 
     bench = commands.add_parser("bench", help="run a benchmark and print its figures")
     bench.add_argument("name", help="benchmark name (see `mjtestbed bench list`)")
@@ -111,6 +126,22 @@ def _cmd_render(args) -> int:
     return EXIT_OK
 
 
+def _cmd_export(args) -> int:
+    from mjtestbed.output.export import export_crazyswarm2
+
+    files = export_crazyswarm2(args.run_dir, args.out, offset=tuple(args.offset))
+    print(f"{len(files)} files: {args.out}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _cmd_compare(args) -> int:
+    from mjtestbed.output.compare import compare_runs, format_comparison
+
+    comparison = compare_runs(args.run_a, args.run_b, figure=args.out)
+    print(json.dumps(comparison, allow_nan=True) if args.json else format_comparison(comparison))
+    return EXIT_OK
+
+
 def _cmd_bench(args) -> int:
     from mjtestbed.bench import BENCHMARKS, format_table, run_benchmark
 
@@ -154,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         handler = {"run": _cmd_run, "scenarios": _cmd_scenarios, "render": _cmd_render, "bench": _cmd_bench,
-                   "study": _cmd_study}[args.command]
+                   "study": _cmd_study, "export": _cmd_export, "compare": _cmd_compare}[args.command]
         return handler(args)
     except InputError as error:
         print(f"mjtestbed: error: {error}", file=sys.stderr)

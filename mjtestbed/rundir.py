@@ -76,7 +76,7 @@ class RunDirectory:
         self._metrics.writerow(METRICS_COLUMNS)
         self._metrics_file.flush()
         self._paths: dict[str, list] = {"iteration": [], "time": [], "waypoints": [], "accumulation": [],
-                                        "periods": []}
+                                        "periods": [], "speeds": []}
         self._trajectory: dict[str, list] = {"time": [], "position": [], "reference": [], "quaternion": [],
                                              "estimate": []}
         self._static: dict[str, np.ndarray] = {}
@@ -103,9 +103,12 @@ class RunDirectory:
         self._static = {"poi": np.asarray(poi, dtype=float), "phi": np.asarray(phi, dtype=float)}
 
     def add_paths(self, iteration: int, time: float, paths: Sequence[np.ndarray], accumulation: np.ndarray, *,
-                  periods: np.ndarray | None = None, write: bool = True) -> None:
-        """Keep the waypoints (N, n, 2) and Z at the points of interest (m,) of a shaping iteration, and
-        the periods T_r (N,) its flown margin looked back over (NaN if not given).
+                  periods: np.ndarray | None = None, speeds: Sequence[np.ndarray] | None = None,
+                  write: bool = True) -> None:
+        """Keep the waypoints (N, n, 2) and Z at the points of interest (m,) of a shaping iteration, the
+        periods T_r (N,) its flown margin looked back over (NaN if not given), and the segment speeds
+        (N, n) of each robot's LP solved on these waypoints (NaN if not given): with them the path can
+        be flown elsewhere as it was planned (``mjtestbed export``).
 
         ``write`` rewrites paths.npz now (snapshot iterations); otherwise it is written at the end.
         """
@@ -114,6 +117,8 @@ class RunDirectory:
         self._paths["waypoints"].append(np.stack(paths))
         self._paths["accumulation"].append(np.array(accumulation, dtype=float))
         self._paths["periods"].append(np.full(len(paths), np.nan) if periods is None else np.array(periods, dtype=float))
+        shape = np.shape(np.stack(paths))[:2]
+        self._paths["speeds"].append(np.full(shape, np.nan) if speeds is None else np.stack(speeds).astype(float))
         if write:
             self.flush_paths()
 
@@ -124,6 +129,7 @@ class RunDirectory:
             "waypoints": np.asarray(self._paths["waypoints"], dtype=float),
             "accumulation": np.asarray(self._paths["accumulation"], dtype=float),
             "periods": np.asarray(self._paths["periods"], dtype=float),  # (k, N) seconds
+            "speeds": np.asarray(self._paths["speeds"], dtype=float),  # (k, N, n) environment units / s
             **self._static,
         }
         atomic_write(self.path / "paths.npz", lambda f: np.savez(f, **arrays))
@@ -164,3 +170,38 @@ def read_metrics(path: os.PathLike) -> dict[str, np.ndarray]:
         name: np.asarray(values) if name == "phase" else np.asarray(values, dtype=float)
         for name, values in columns.items()
     }
+
+
+def load_npz(path: Path, shapes: dict[str, str], dims: dict[str, int]) -> dict[str, np.ndarray]:
+    """The arrays ``shapes`` names from the .npz file ``path``, as floats.
+
+    ``shapes`` maps each key to its shape, e.g. "k,N,n,2": digits are sizes, names are sizes that must
+    agree across arrays (bound in ``dims`` by the first array that has them, or beforehand). An empty
+    array stands for "no rows yet" (a run stopped early) whatever its shape. Raises RunDirectoryError
+    naming the file and the key.
+    """
+    if not path.is_file():
+        raise RunDirectoryError(f"{path}: file not found (is this a run directory?)")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {key: np.asarray(npz[key]) for key in shapes if key in npz.files}
+    except Exception as error:  # truncated or garbage files: zipfile, pickle and format errors
+        raise RunDirectoryError(f"{path}: not a readable .npz file ({type(error).__name__}: {error})") from None
+    missing = [key for key in shapes if key not in arrays]
+    if missing:
+        raise RunDirectoryError(f"{path}: has no array {missing[0]!r}")
+    # arrays with rows first: they fix the sizes the empty ones are given
+    for key in sorted(shapes, key=lambda key: arrays[key].size == 0):
+        names, array = shapes[key].split(","), arrays[key]
+        if array.size == 0 and array.ndim != len(names):
+            array = array.reshape([0] + [int(d) if d.isdigit() else dims.get(d, 0) for d in names[1:]])
+        wanted = "(" + ", ".join(d if d.isdigit() or d not in dims else f"{d}={dims[d]}" for d in names) + ")"
+        if not (np.issubdtype(array.dtype, np.number) and array.ndim == len(names)):
+            raise RunDirectoryError(f"{path}: {key!r} has {array.dtype} of shape {array.shape}, expected numbers "
+                                    f"of shape {wanted}")
+        for size, d in zip(array.shape, names):
+            if size != (int(d) if d.isdigit() else dims.setdefault(d, size)):
+                raise RunDirectoryError(f"{path}: {key!r} has shape {array.shape}, expected {wanted} "
+                                        f"(N = robots.count of scenario.toml)")
+        arrays[key] = array.astype(float)
+    return arrays

@@ -38,7 +38,7 @@ from mjtestbed.flight.world import quadrotor
 from mjtestbed.flight.world.compose import compose, robot_prefix
 from mjtestbed.flight.world.loading import compile_mjcf
 from mjtestbed.output.style import POI_COLOR, WAYPOINT_COLOR, poi_radii, robot_colors
-from mjtestbed.rundir import RunDirectoryError, atomic_write
+from mjtestbed.rundir import RunDirectoryError, atomic_write, load_npz
 from mjtestbed.scenario import Scenario
 
 __all__ = [
@@ -465,41 +465,6 @@ class RunSnapshots:
         return state
 
 
-def _load_npz(path: Path, shapes: dict[str, str], dims: dict[str, int]) -> dict[str, np.ndarray]:
-    """The arrays ``shapes`` names from the .npz file ``path``, as floats.
-
-    ``shapes`` maps each key to its shape, e.g. "k,N,n,2": digits are sizes, names are sizes that must
-    agree across arrays (bound in ``dims`` by the first array that has them, or beforehand). An empty
-    array stands for "no rows yet" (a run stopped early) whatever its shape. Raises RunDirectoryError
-    naming the file and the key.
-    """
-    if not path.is_file():
-        raise RunDirectoryError(f"{path}: file not found (is this a run directory?)")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {key: np.asarray(npz[key]) for key in shapes if key in npz.files}
-    except Exception as error:  # truncated or garbage files: zipfile, pickle and format errors
-        raise RunDirectoryError(f"{path}: not a readable .npz file ({type(error).__name__}: {error})") from None
-    missing = [key for key in shapes if key not in arrays]
-    if missing:
-        raise RunDirectoryError(f"{path}: has no array {missing[0]!r}")
-    # arrays with rows first: they fix the sizes the empty ones are given
-    for key in sorted(shapes, key=lambda key: arrays[key].size == 0):
-        names, array = shapes[key].split(","), arrays[key]
-        if array.size == 0 and array.ndim != len(names):
-            array = array.reshape([0] + [int(d) if d.isdigit() else dims.get(d, 0) for d in names[1:]])
-        wanted = "(" + ", ".join(d if d.isdigit() or d not in dims else f"{d}={dims[d]}" for d in names) + ")"
-        if not (np.issubdtype(array.dtype, np.number) and array.ndim == len(names)):
-            raise RunDirectoryError(f"{path}: {key!r} has {array.dtype} of shape {array.shape}, expected numbers "
-                                    f"of shape {wanted}")
-        for size, d in zip(array.shape, names):
-            if size != (int(d) if d.isdigit() else dims.setdefault(d, size)):
-                raise RunDirectoryError(f"{path}: {key!r} has shape {array.shape}, expected {wanted} "
-                                        f"(N = robots.count of scenario.toml)")
-        arrays[key] = array.astype(float)
-    return arrays
-
-
 def load_run(run_dir: os.PathLike) -> RunSnapshots:
     """Reads and checks scenario.toml, paths.npz and trajectory.npz of a run directory.
 
@@ -521,9 +486,9 @@ def load_run(run_dir: os.PathLike) -> RunSnapshots:
         raise RunDirectoryError(f"{toml}: {error}") from None
 
     dims = {"N": scenario.robots.count}
-    paths = _load_npz(path / "paths.npz", {"iteration": "k", "time": "k", "waypoints": "k,N,n,2",
+    paths = load_npz(path / "paths.npz", {"iteration": "k", "time": "k", "waypoints": "k,N,n,2",
                                            "accumulation": "k,m", "poi": "m,2"}, dims)
-    trajectory = _load_npz(path / "trajectory.npz", {"time": "t", "position": "t,N,3", "quaternion": "t,N,4"}, dims)
+    trajectory = load_npz(path / "trajectory.npz", {"time": "t", "position": "t,N,3", "quaternion": "t,N,4"}, dims)
     if len(paths["iteration"]) and not len(trajectory["time"]):
         raise RunDirectoryError(f"{path / 'trajectory.npz'}: holds no samples, so the robots' poses are unknown")
     return RunSnapshots(path=path, scenario=scenario, iteration=paths["iteration"].astype(np.int64),

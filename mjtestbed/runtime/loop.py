@@ -139,6 +139,7 @@ class Run:
                                  sample_dt=scenario.control_dt)
         self.peaks = PeakGrowth(scenario.control_dt)
         self.flown_periods = np.full(self.planner.n_robots, np.nan)  # the T_r of the last flown margin
+        self.lp_speeds = None  # each robot's segment speeds (n,) of the last shaping step's LP
         self._noise = measurement_rng(scenario)
         self.frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
         paths = [p.copy() for p in self.planner.paths]
@@ -224,6 +225,9 @@ class Run:
             speeds = [self.scenario.speeds.learning if s is None else s for s in speeds]
             self.fleet.set_paths(self.planner.paths, speeds, blend=self.scenario.outer_dt,
                                  speed_limit=self.scenario.speeds.v_max)
+            # solved on the waypoints before this step's update: paths.npz keeps them with those waypoints
+            self.lp_speeds = [np.broadcast_to(np.asarray(s, dtype=float), (len(p),))
+                              for s, p in zip(speeds, self.planner.paths)]
         start_time = self.sim_time
         tracking, estimation = self._fly(self.scenario.outer_dt, learning=not shaping)
         with self.stopwatch("metrics"):
@@ -311,7 +315,7 @@ class Run:
             poses_before = (self.fleet.positions(), self.fleet.quaternions())
             metrics, end = self._iterate(phase, iteration)
             self.rundir.add_paths(iteration, time_before, paths_before, self.accumulation.values,
-                                  periods=self.flown_periods, write=iteration in snapshots or iteration % 200 == 0)
+                                  periods=self.flown_periods, speeds=self.lp_speeds, write=iteration in snapshots or iteration % 200 == 0)
             if iteration in snapshots and self.hooks:
                 snapshot = Snapshot(iteration, np.stack(paths_before), self.poi, self.accumulation.values.copy(),
                                     poses_before[0], poses_before[1])
