@@ -46,12 +46,18 @@ class WorldSection:
     physics_dt: float = 0.002  # s, the MuJoCo timestep
     wind_speed: float = 0.0  # m/s, mean wind along +x
     gust_intensity: float = 0.0  # m/s, standard deviation of the gusts
+    # the quadrotor MJCF ("" = assets/quadrotor/quadrotor.xml); a relative path is taken from the current
+    # directory. Any model of the contract (README "Other quadrotor models"), e.g. Menagerie's cf2.xml;
+    # whether it is flyable is checked when the physics fleet builds it, before anything is written.
+    model: str = ""
 
     def validate(self, prefix: str) -> None:
         for name in ("scale", "altitude", "physics_dt"):
             _positive(f"{prefix}.{name}", getattr(self, name))
         _non_negative(f"{prefix}.wind_speed", self.wind_speed)
         _non_negative(f"{prefix}.gust_intensity", self.gust_intensity)
+        _check(not self.model or Path(self.model).is_file(), f"{prefix}.model", "must be an MJCF file that exists",
+               self.model)
 
 
 @dataclass(frozen=True)
@@ -417,6 +423,9 @@ def from_dict(table: Mapping[str, Any]) -> Scenario:
     """A validated scenario from a parsed TOML table."""
     scenario = _build(Scenario, table, "")
     scenario.validate()
+    if scenario.world.model:  # absolute, so the run's scenario.toml reads back from any directory
+        scenario = dataclasses.replace(scenario, world=dataclasses.replace(
+            scenario.world, model=str(Path(scenario.world.model).resolve())))
     return scenario
 
 

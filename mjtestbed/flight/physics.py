@@ -68,7 +68,8 @@ class PhysicsFleet(FollowerFleet):
             wind = WindParams(mean=np.array([wind_speed, 0.0, 0.0]), gust_std=gusts)
         starts = frame.to_world(np.stack([f.position for f in self.followers]))
         self.arena = Arena(len(paths), physics_dt=world.physics_dt, initial_positions=starts, wind=wind,
-                           rng=np.random.default_rng(scenario.seed), arena_size=2 * frame.scale)
+                           rng=np.random.default_rng(scenario.seed), arena_size=2 * frame.scale,
+                           **({"model_xml": world.model} if world.model else {}))
         n = len(paths)
         streams = realism.realism_streams(scenario.seed, n)
         model = self.arena.params

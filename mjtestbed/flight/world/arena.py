@@ -11,6 +11,7 @@ import mujoco
 import numpy as np
 
 from controllers.state import FleetState, RobotState
+from mjtestbed.errors import ModelError
 from mjtestbed.flight.world import quadrotor
 from mjtestbed.flight.world.compose import compose, robot_prefix
 from mjtestbed.flight.world.loading import compile_mjcf
@@ -52,7 +53,8 @@ class Arena:
                  initial_yaws: np.ndarray | None = None,
                  wind: WindParams | None = None,
                  rng: np.random.Generator | None = None,
-                 arena_size: float = 2.0):
+                 arena_size: float = 2.0,
+                 model_xml=quadrotor.QUADROTOR_XML):
         """Builds the world and resets it to hover at the initial states.
 
         Args:
@@ -65,6 +67,7 @@ class Arena:
             rng: the source of the gusts' randomness; default `np.random.default_rng(0)`, so an
                 Arena is deterministic unless given another generator.
             arena_size: side of the square arena, m; floor and cameras are scaled to it.
+            model_xml: the quadrotor MJCF (quadrotor.xml, or another of the model contract's layouts).
 
         Raises:
             ValueError: an argument has the wrong shape or value (the message names it).
@@ -86,16 +89,21 @@ class Arena:
             initial_yaws = np.zeros(self.n_robots)
         self._initial_yaws = self._checked(initial_yaws, (self.n_robots,), "initial_yaws")
 
-        root = compose(self.n_robots, arena_size=self.arena_size, physics_dt=float(physics_dt))
-        self.model = compile_mjcf(root, origin=f"{quadrotor.SCENE_XML} + {self.n_robots} x "
-                                               f"{quadrotor.QUADROTOR_XML}")
+        root = compose(self.n_robots, arena_size=self.arena_size, physics_dt=float(physics_dt),
+                       quadrotor_xml=model_xml)
+        self.model = compile_mjcf(root, origin=f"{quadrotor.SCENE_XML} + {self.n_robots} x {model_xml}")
         self.data = mujoco.MjData(self.model)
 
-        self.params = quadrotor.read_params(self.model, prefix=robot_prefix(0))
-        for r in range(1, self.n_robots):  # all robots are the same model: one params.
-            quadrotor.read_params(self.model, prefix=robot_prefix(r))
-        self._index_robots()
+        try:
+            self.params = quadrotor.read_params(self.model, prefix=robot_prefix(0))
+            for r in range(1, self.n_robots):  # all robots are the same model: one params.
+                quadrotor.read_params(self.model, prefix=robot_prefix(r))
+            self._index_robots()
+        except ModelError as error:  # name the file the user gave
+            raise ModelError(f"{model_xml}: {error}") from None
 
+        if self.layout == "wrench" and wind is not None:
+            raise ModelError(f"{model_xml}: a wrench-actuated model has no drag actuators, so it cannot fly in wind")
         self.wind = wind
         self._rng = rng if rng is not None else np.random.default_rng(0)
         self._gusts = (Gusts(wind, self.n_robots, self.model.opt.timestep, self._rng)
@@ -110,7 +118,11 @@ class Arena:
         return array
 
     def _index_robots(self) -> None:
-        """Caches each robot's addresses in qpos, qvel, ctrl and act (arrays indexed [robot, k])."""
+        """Caches each robot's addresses in qpos, qvel, ctrl and act (arrays indexed [robot, k]).
+
+        A wrench model (quadrotor.layout) has no rotor actuators: its virtual rotors' thrusts live in
+        `_rotors` (N, 4), lagged in code at every step, and reach MuJoCo as the wrench A @ thrusts.
+        """
         m = self.model
         name2id = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
         joints = [name2id(mujoco.mjtObj.mjOBJ_JOINT, robot_prefix(r)) for r in range(self.n_robots)]
@@ -120,12 +132,23 @@ class Arena:
         self._quat_idx = qpos[:, None] + np.arange(3, 7)
         self._vel_idx = qvel[:, None] + np.arange(3)
         self._rate_idx = qvel[:, None] + np.arange(3, 6)
-        self._thrust_idx = np.array([[name2id(mujoco.mjtObj.mjOBJ_ACTUATOR, robot_prefix(r) + a)
-                                      for a in quadrotor.THRUST_ACTUATORS] for r in range(self.n_robots)])
-        self._act_idx = m.actuator_actadr[self._thrust_idx]
-        self._drag_idx = np.array([[name2id(mujoco.mjtObj.mjOBJ_ACTUATOR, robot_prefix(r) + a)
-                                    for a in quadrotor.DRAG_ACTUATORS] for r in range(self.n_robots)])
-        self._body_ids = np.array([name2id(mujoco.mjtObj.mjOBJ_BODY, robot_prefix(r) + quadrotor.BODY)
+        self.layout = quadrotor.layout(m, prefix=robot_prefix(0))
+        if self.layout == "rotors":
+            self._thrust_idx = np.array([[name2id(mujoco.mjtObj.mjOBJ_ACTUATOR, robot_prefix(r) + a)
+                                          for a in quadrotor.THRUST_ACTUATORS] for r in range(self.n_robots)])
+            self._act_idx = m.actuator_actadr[self._thrust_idx]
+            self._drag_idx = np.array([[name2id(mujoco.mjtObj.mjOBJ_ACTUATOR, robot_prefix(r) + a)
+                                        for a in quadrotor.DRAG_ACTUATORS] for r in range(self.n_robots)])
+        else:
+            wrenches = [quadrotor.wrench_actuators(m, prefix=robot_prefix(r)) for r in range(self.n_robots)]
+            self._wrench_idx = np.array([ids for ids, _, _ in wrenches])  # (N, 4)
+            self._wrench_sign = np.array([signs for _, signs, _ in wrenches])
+            self._wrench_range = np.array([ranges for _, _, ranges in wrenches])  # (N, 4, 2)
+            self._allocation = self.params.allocation_matrix()
+            self._rotors = np.zeros((self.n_robots, 4))  # the virtual rotors' thrusts (after the lag), N
+            self._rotor_commands = np.zeros((self.n_robots, 4))
+            self._lag = 1.0 - np.exp(-m.opt.timestep / self.params.motor_time_constant)  # filterexact, per step
+        self._body_ids = np.array([name2id(mujoco.mjtObj.mjOBJ_BODY, quadrotor.body_name(m, prefix=robot_prefix(r)))
                                    for r in range(self.n_robots)])
 
     @property
@@ -149,8 +172,12 @@ class Arena:
         self.data.qpos[self._pos_idx] = self._initial_positions
         self.data.qpos[self._quat_idx] = _yaw_quaternions(self._initial_yaws)
         hover = self.params.hover_thrust
-        self.data.ctrl[self._thrust_idx] = hover
-        self.data.act[self._act_idx] = hover  # motors already spun up: no start-up transient.
+        if self.layout == "rotors":
+            self.data.ctrl[self._thrust_idx] = hover
+            self.data.act[self._act_idx] = hover  # motors already spun up: no start-up transient.
+        else:
+            self._rotors[:], self._rotor_commands[:] = hover, hover
+            self._set_wrench()
         if self._gusts is not None:
             self._gusts.reset()
         self._set_air_velocity()
@@ -169,14 +196,29 @@ class Arena:
         if not np.isfinite(thrusts).all():
             raise ValueError("thrusts: expected finite numbers, got NaN or inf")
         # (np.clip costs twice as much on arrays this small; this runs at the physics rate)
-        self.data.ctrl[self._thrust_idx] = np.minimum(np.maximum(thrusts, self.params.thrust_min),
-                                                      self.params.thrust_max)
+        clipped = np.minimum(np.maximum(thrusts, self.params.thrust_min), self.params.thrust_max)
+        if self.layout == "rotors":
+            self.data.ctrl[self._thrust_idx] = clipped
+        else:
+            self._rotor_commands[:] = clipped
+
+    def _set_wrench(self) -> None:
+        """A wrench model's ctrl: the virtual rotors' wrench A @ thrusts, in each actuator's gear sign,
+        clipped to its ctrlrange (a model's moment range may be far smaller than four rotors give)."""
+        wrench = self._rotors @ self._allocation.T * self._wrench_sign  # (N, 4): T, tau_x, tau_y, tau_z
+        self.data.ctrl[self._wrench_idx] = np.minimum(np.maximum(wrench, self._wrench_range[..., 0]),
+                                                      self._wrench_range[..., 1])
 
     def step(self, n_steps: int = 1) -> None:
         """Advances the physics by `n_steps` time steps of `physics_dt`."""
         if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
             raise ValueError(f"n_steps: expected an integer >= 1, got {n_steps!r}")
-        if self._gusts is None:
+        if self.layout == "wrench":  # the lag in code: force from the thrusts at the step's start, as filterexact
+            for _ in range(n_steps):
+                self._set_wrench()
+                mujoco.mj_step(self.model, self.data)
+                self._rotors += self._lag * (self._rotor_commands - self._rotors)
+        elif self._gusts is None:
             mujoco.mj_step(self.model, self.data, nstep=n_steps)
         else:
             for _ in range(n_steps):  # the body-frame air velocity changes as the robots turn.
@@ -211,7 +253,7 @@ class Arena:
             velocity=d.qvel[self._vel_idx[robot]].copy(),
             quaternion=d.qpos[self._quat_idx[robot]].copy(),
             body_rates=d.qvel[self._rate_idx[robot]].copy(),
-            rotor_thrusts=d.act[self._act_idx[robot]].copy(),
+            rotor_thrusts=self._rotor_thrusts()[robot].copy(),
         )
 
     def states(self) -> list[RobotState]:
@@ -221,7 +263,11 @@ class Arena:
         """Every robot's state at once (copies), for what runs per physics step."""
         d = self.data
         return FleetState(d.qpos[self._pos_idx], d.qvel[self._vel_idx], d.qpos[self._quat_idx],
-                          d.qvel[self._rate_idx], d.act[self._act_idx])
+                          d.qvel[self._rate_idx], self._rotor_thrusts())
+
+    def _rotor_thrusts(self) -> np.ndarray:
+        """(N, 4) the thrust each rotor produces now (after the motor lag), N (a copy)."""
+        return self.data.act[self._act_idx] if self.layout == "rotors" else self._rotors.copy()
 
     def crashed(self) -> np.ndarray:
         """(N,) bool: robot r has a non-finite state, is upside down, or touches anything.

@@ -55,6 +55,28 @@ def load_arena(arena_size: float = SCENE_ARENA_SIZE, *,
     return arena
 
 
+def free_body(robot: mjcf.RootElement, origin) -> mjcf.Element:
+    """The robot's free body (the model contract): the one body of the worldbody with a free joint."""
+    bodies = [body for body in robot.worldbody.find_all("body", immediate_children_only=True)
+              if any(j.tag == "freejoint" or getattr(j, "type", None) == "free"
+                     for j in body.find_all("joint", immediate_children_only=True))]  # <joint> and <freejoint>
+    if len(bodies) != 1:
+        raise ModelError(f"{origin}: the model must have exactly one body with a free joint under the worldbody "
+                         f"(found {len(bodies)})")
+    return bodies[0]
+
+
+def add_missing_imu(robot: mjcf.RootElement, body: mjcf.Element) -> None:
+    """A model without the imu site (e.g. Menagerie's cf2.xml) gets it at the CoM, with the gyro and
+    accelerometer the lab / outdoor profiles read (quadrotor.IMU_SENSORS); a model with it is left alone."""
+    if robot.find("site", quadrotor.IMU_SITE) is not None:
+        return
+    site = body.add("site", name=quadrotor.IMU_SITE, pos=[0.0, 0.0, 0.0], size=[0.002], group=5)
+    for kind, name in quadrotor.IMU_SENSORS:
+        if robot.find("sensor", name) is None:
+            robot.sensor.add(kind, name=name, site=site)
+
+
 def compose(n_robots: int, *, arena_size: float = SCENE_ARENA_SIZE, physics_dt: float | None = None,
             quadrotor_xml: str | os.PathLike = quadrotor.QUADROTOR_XML,
             scene_xml: str | os.PathLike = quadrotor.SCENE_XML) -> mjcf.RootElement:
@@ -71,13 +93,17 @@ def compose(n_robots: int, *, arena_size: float = SCENE_ARENA_SIZE, physics_dt: 
     for i in range(n_robots):
         robot = load_mjcf(quadrotor_xml)
         robot.model = robot_prefix(i)[:-1]
-        body = robot.find("body", quadrotor.BODY)
-        if body is None:
-            raise ModelError(f"{quadrotor_xml}: no body named {quadrotor.BODY!r}")
+        body = free_body(robot, quadrotor_xml)
+        add_missing_imu(robot, body)
         body.pos = [0.0, 0.0, 0.0]
         for joint in body.find_all("joint", immediate_children_only=True):  # includes <freejoint>
             joint.remove()
         for key in robot.find_all("key"):
             key.remove()
+        # the world's <option> is the arena's (its timestep, integrator); a robot file's own (Menagerie's
+        # cf2.xml sets RK4 and air density) would conflict with it in the composed model
+        robot.option.set_attributes(**{name: None for name in robot.option.get_attributes()})
+        for child in list(robot.option.all_children()):
+            child.remove()
         arena.attach(robot).add("freejoint")
     return arena
