@@ -131,8 +131,13 @@ def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool = True,
     if render:
         hooks.append(LiveSnapshots(out))
     summary = Run(scenario, out, fleet_factory=fleet_factory(scenario), hooks=hooks).execute()
-    if render and summary["status"] != "failed":
+    if render:  # a failed or interrupted run too: its figures show what led up to the end
         from mjtestbed.output.figures import plot_figures
 
-        plot_figures(out)  # the snapshots were rendered live, as the run reached them
+        try:
+            plot_figures(out)  # the snapshots were rendered live, as the run reached them
+        except Exception:  # e.g. a run that failed before its first iteration: its numbers stand
+            if summary["status"] == "completed":
+                raise
+            log.exception("figures of the %s run not drawn", summary["status"])
     return summary
