@@ -312,7 +312,10 @@ def test_ctrl_c_during_start_up_is_one_line_exit_130(tmp_path):
         assert "Traceback" not in err, err
         if before_the_run:
             early += 1
-            assert process.returncode == 130 and err.strip().splitlines()[-1] == "mjtestbed: interrupted", err
+            last = err.strip().splitlines()[-1]
+            # the signal may land just after the run directory appeared: then the run itself says so
+            assert process.returncode == 130, err
+            assert last == "mjtestbed: interrupted" or (out.exists() and last.startswith("interrupted: ")), err
     assert early >= 1 and early + before_ours >= 2  # the moments did fall into the start-up
 
 

@@ -14,10 +14,10 @@ import shutil
 
 import numpy as np
 import pytest
+from flown_check import flown_margins_by_loops
 
 from mjtestbed.rundir import read_metrics
 from mjtestbed.runtime.replay import FlightRecord, replay_flown_margin
-from flown_check import flown_margins_by_loops
 
 GRID = (0.0, 0.01, 0.025, 0.05, 0.1, 0.2, 0.5)
 

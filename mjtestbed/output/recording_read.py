@@ -8,13 +8,13 @@ chunk: a file cut inside a frame is first cut back to its last whole frame (`_wh
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import struct
 import tempfile
 import warnings
 from collections.abc import Mapping
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType

@@ -109,20 +109,24 @@ class LiveSnapshots(RunHooks):
 class Figures(RunHooks):
     """Figs. 4-11, drawn from the run directory when the run is closed: part of the run, so its last
     summary is written after them (a run whose figures failed is not `completed`, and a stop signal
-    while they are drawn ends the run `interrupted`). A failed run gets none (its numbers are not
-    a result)."""
+    while they are drawn ends the run `interrupted`). A failed run gets them too, drawn from what it
+    recorded up to the fault (what led up to it is what a user wants to see); there, a plotting error
+    is logged and the run's own error stands."""
 
     def __init__(self, out: Path):
         self.out = out
 
     def close(self, run: Run) -> None:
+        from mjtestbed.output.figures import plot_figures
         from mjtestbed.runtime.stops import Status
 
-        if run.status is Status.FAILED:
+        if run.status is not Status.FAILED:
+            plot_figures(self.out)
             return
-        from mjtestbed.output.figures import plot_figures
-
-        plot_figures(self.out)
+        try:
+            plot_figures(self.out)
+        except Exception:  # e.g. a run that failed before its first iteration has nothing to plot
+            log.exception("figures of the failed run not drawn")
 
 
 def fleet_factory(scenario: Scenario):

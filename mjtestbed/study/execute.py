@@ -34,8 +34,8 @@ from typing import Callable, Sequence
 
 import tomllib
 
-from mjtestbed.errors import RunDirectoryError
 from mjtestbed import provenance
+from mjtestbed.errors import RunDirectoryError
 from mjtestbed.study.analysis import CaseResult, Recommendation, measure_run, recommend
 from mjtestbed.study.spec import Case, StudyError, StudySpec, expand_cases, spec_to_toml
 
