@@ -35,6 +35,10 @@ METRIC_NAMES = (
     "flown_margin_planning_radius",
     "z_peak_growth",
     "estimation_error",
+    # life-long (field events): the index of the last event started (-1 before any), and how many
+    # robots have their measurement weight w_r back on (re-learning after a detected change)
+    "event",
+    "relearning",
 )
 
 METRICS_COLUMNS = ("iteration", "time", "phase") + METRIC_NAMES

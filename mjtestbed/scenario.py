@@ -22,6 +22,8 @@ from mjtestbed import checks
 from mjtestbed.errors import ScenarioError
 from mjtestbed.profiles import FlightRealism
 
+FORGETTING = ("none", "exponential", "reset")  # adaptation.forgetting (planning/adaptation.py Relearning)
+
 # the shipped scenarios: package data (the top-level scenarios/ folder, installed as mjtestbed.scenarios)
 SCENARIO_DIR = Path(str(importlib.resources.files("mjtestbed.scenarios")))
 MODES = ("physics", "kinematic")
@@ -81,15 +83,87 @@ class RobotsSection:
                     _check(ok, name, "waypoints must be [x, y] inside Q = [0, 1]^2", list(point))
 
 
+EVENT_KINDS = ("set", "drift")
+MAX_EVENTS = 100
+
+
+@dataclass(frozen=True)
+class FieldEvent:
+    """One change of the true field during the run (``[[field.events]]``; planning/events.py has the math).
+
+    kind "set": the listed a_j (1-based ``indices``, like field.active) move linearly to ``values``
+    over ``ramp`` seconds (0 = at once): a hot spot appears, vanishes, changes strength; a move is
+    one event setting the old spot to 0 and the new one to a value. kind "drift": the hot spot at
+    basis centre ``source`` slides to centre ``target`` at ``speed`` (environment units / s).
+    """
+
+    time: float = 0.0  # flight time (s) at which the event starts
+    kind: str = "set"
+    indices: tuple = ()
+    values: tuple = ()
+    ramp: float = 0.0  # s
+    source: int = 0
+    target: int = 0
+    speed: float = 0.0
+
+    def duration(self, grid: int) -> float:
+        """Seconds the event lasts: its ramp, or a drift's distance between the centres over its speed
+        (centres numbered row by row on the grid x grid lattice of spacing 1 / grid, field.grid_centres)."""
+        if self.kind != "drift":
+            return self.ramp
+        (r0, c0), (r1, c1) = divmod(self.source - 1, grid), divmod(self.target - 1, grid)
+        return float(((r1 - r0) ** 2 + (c1 - c0) ** 2) ** 0.5 / grid / self.speed)
+
+    def validate(self, name: str, size: int) -> None:
+        def index(j):
+            return isinstance(j, int) and not isinstance(j, bool) and 1 <= j <= size
+
+        def number(x):
+            return isinstance(x, (int, float)) and not isinstance(x, bool) and x == x and abs(x) != float("inf")
+
+        _check(number(self.time) and self.time >= 0, f"{name}.time", "must be a flight time >= 0 (s)", self.time)
+        _check(self.kind in EVENT_KINDS, f"{name}.kind", "must be one of 'set', 'drift'", self.kind)
+        if self.kind == "set":
+            ok = len(self.indices) > 0 and all(index(j) for j in self.indices) and len(set(self.indices)) == len(self.indices)
+            _check(ok, f"{name}.indices", f"must be a non-empty list of distinct basis indices in 1..{size}", list(self.indices))
+            _check(len(self.values) == len(self.indices) and all(number(v) and v >= 0 for v in self.values),
+                   f"{name}.values", f"must be {len(self.indices)} numbers >= 0 (one per index)", list(self.values))
+            _check(number(self.ramp) and self.ramp >= 0, f"{name}.ramp", "must be a duration >= 0 (s)", self.ramp)
+            _check(self.source == 0 and self.target == 0 and self.speed == 0, name,
+                   "a 'set' event takes no source, target or speed", self.kind)
+        else:
+            _check(index(self.source), f"{name}.source", f"must be a basis index in 1..{size}", self.source)
+            _check(index(self.target) and self.target != self.source, f"{name}.target",
+                   f"must be a basis index in 1..{size} other than source", self.target)
+            _check(number(self.speed) and self.speed > 0, f"{name}.speed", "must be a speed > 0 (units / s)", self.speed)
+            _check(not self.indices and not self.values and self.ramp == 0, name,
+                   "a 'drift' event takes no indices, values or ramp", self.kind)
+
+
 @dataclass(frozen=True)
 class FieldSection:
-    """The true sensory field phi = K^T a (unknown to the robots)."""
+    """The true sensory field phi = K^T a (unknown to the robots), and how it changes in flight."""
 
     sigma: float = 0.4
     rho_trunc: float = 0.2
     basis_grid: int = 5  # basis centres on a basis_grid x basis_grid lattice
     active: tuple = (3, 4, 5, 10, 15, 20, 23, 24, 25)  # 1-based indices j with a_j = value
     value: float = 60.0
+    events: tuple = ()  # FieldEvent, in time order ([[field.events]])
+
+    @classmethod
+    def from_table(cls, table: Mapping[str, Any], prefix: str) -> "FieldSection":
+        table = dict(table)
+        raw = table.pop("events", [])
+        _check(isinstance(raw, (list, tuple)) and all(isinstance(e, Mapping) for e in raw), f"{prefix}.events",
+               "must be a list of tables ([[field.events]])", raw)
+        _check(len(raw) <= MAX_EVENTS, f"{prefix}.events", f"must hold at most {MAX_EVENTS} events", len(raw))
+        events = []
+        for k, event in enumerate(raw):
+            name = f"{prefix}.events[{k}]"
+            _check("time" in event, f"{name}.time", "is required (the flight time of the event, s)", dict(event))
+            events.append(_build(FieldEvent, event, name))
+        return dataclasses.replace(_build(cls, table, prefix), events=tuple(events))
 
     def validate(self, prefix: str) -> None:
         _positive(f"{prefix}.sigma", self.sigma)
@@ -99,6 +173,14 @@ class FieldSection:
         ok = all(isinstance(j, int) and not isinstance(j, bool) and 1 <= j <= size for j in self.active)
         _check(ok and len(self.active) > 0, f"{prefix}.active", f"must be a non-empty list of integers in 1..{size}", list(self.active))
         _positive(f"{prefix}.value", self.value)
+        ended = 0.0
+        for k, event in enumerate(self.events):
+            name = f"{prefix}.events[{k}]"
+            event.validate(name, size)
+            _check(event.time >= ended - 1e-9, f"{name}.time",
+                   f"must not be before the previous event has ended (t = {ended:g} s): events in time order, not overlapping",
+                   event.time)
+            ended = event.time + event.duration(self.basis_grid)
 
 
 @dataclass(frozen=True)
@@ -176,12 +258,27 @@ class AdaptationSection:
     consensus: float = 20.0  # zeta * l_rr' (the paper's D_max is large, so constant)
     learning_weight: float = 3.0  # w_r during the learning phase
     max_distance: float = 0.0  # D_max in environment units; 0 means unlimited (the paper's choice)
+    # life-long (planning/adaptation.py Relearning): after the learning phase the robots watch the
+    # residual phi_measured - K^T a_hat; an alarm turns w_r back on for relearn_time s and applies the
+    # forgetting to Lambda_r, lambda_r. Without a change nothing trips, so "none" is the paper's law.
+    forgetting: str = "none"  # none | exponential | reset
+    forgetting_time: float = 5.0  # tau (s) of the exponential forgetting
+    relearn_time: float = 30.0  # s of re-learning after an alarm; 0 = never (detection only reported)
+    detection_window: float = 1.0  # s of residuals averaged
+    detection_floor: float = 5.0  # phi units of residual a learned estimate may leave
 
     def validate(self, prefix: str) -> None:
         for name in ("gamma", "adaptation_gain", "learning_weight"):
             _positive(f"{prefix}.{name}", getattr(self, name))
         _non_negative(f"{prefix}.consensus", self.consensus)
         _non_negative(f"{prefix}.max_distance", self.max_distance)
+        _check(self.forgetting in FORGETTING, f"{prefix}.forgetting", f"must be one of {', '.join(map(repr, FORGETTING))}",
+               self.forgetting)
+        _check(0 < self.forgetting_time <= 1e6, f"{prefix}.forgetting_time", "must be a time in (0, 1e6] s", self.forgetting_time)
+        _check(0 <= self.relearn_time <= 1e6, f"{prefix}.relearn_time", "must be a time in [0, 1e6] s", self.relearn_time)
+        _check(0 < self.detection_window <= 100, f"{prefix}.detection_window", "must be a time in (0, 100] s",
+               self.detection_window)
+        _non_negative(f"{prefix}.detection_floor", self.detection_floor)
 
 
 @dataclass(frozen=True)
@@ -328,6 +425,14 @@ class Scenario:
             getattr(self, name).validate(name)
         ratio = self.loop.control_hz / self.loop.outer_hz
         _check(_is_integer(ratio) and ratio >= 1, "loop.control_hz", f"must be an integer multiple of loop.outer_hz = {self.loop.outer_hz}", self.loop.control_hz)
+        budget = self.time_budget
+        for k, event in enumerate(self.field.events):
+            end = event.time + event.duration(self.field.basis_grid)
+            _check(end <= budget, f"field.events[{k}]",
+                   f"must end within the run's budget of {budget:g} s of flight ((loop.shaping_iterations + "
+                   f"loop.max_settle_iterations) / loop.outer_hz); it ends at", end)
+        _check(self.adaptation.detection_window >= self.control_dt, "adaptation.detection_window",
+               f"must hold at least one control period ({self.control_dt:g} s)", self.adaptation.detection_window)
         if self.mode == "physics":
             steps = self.control_dt / self.world.physics_dt
             _check(_is_integer(steps) and steps >= 1, "world.physics_dt", f"must divide the control period 1/loop.control_hz = {self.control_dt}", self.world.physics_dt)
@@ -342,6 +447,12 @@ class Scenario:
     def control_dt(self) -> float:
         """The control period, s (1 / loop.control_hz)."""
         return 1.0 / self.loop.control_hz
+
+    @property
+    def time_budget(self) -> float:
+        """A sane bound (s) on a run's flight: its shaping and settling budgets at outer_hz. Field events
+        must end within it (an event or a ramp longer than any run is a mistake in the file)."""
+        return (self.loop.shaping_iterations + self.loop.max_settle_iterations) / self.loop.outer_hz
 
     @property
     def outer_dt(self) -> float:

@@ -17,9 +17,12 @@ estimate away from the true a >= 0.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from mjtestbed.scenario import FORGETTING  # the one list of the scenario's adaptation.forgetting choices
 
 
 @dataclass(frozen=True)
@@ -75,12 +78,20 @@ class ParameterEstimator:
     def observe(self, basis_values: np.ndarray, phi_values: np.ndarray, dt: float, *, weight: float) -> None:
         """Integrate eqs. (17)-(18) over dt for measurements at the robots' positions.
 
-        basis_values: (N, m) K(p_r); phi_values: (N,) the measured phi(p_r); weight: w_r (0 switches it off).
+        basis_values: (N, m) K(p_r); phi_values: (N,) the measured phi(p_r); weight: w_r (0 switches it
+        off), one for all robots or one per robot (N,).
         """
-        if weight == 0.0:
+        if np.ndim(weight) == 0:
+            if weight == 0.0:
+                return
+            self.information += weight * dt * np.einsum("ri,rj->rij", basis_values, basis_values)
+            self.measurements += weight * dt * basis_values * phi_values[:, None]
             return
-        self.information += weight * dt * np.einsum("ri,rj->rij", basis_values, basis_values)
-        self.measurements += weight * dt * basis_values * phi_values[:, None]
+        scale = np.asarray(weight, dtype=float) * dt  # (N,)
+        if not np.any(scale):
+            return
+        self.information += scale[:, None, None] * np.einsum("ri,rj->rij", basis_values, basis_values)
+        self.measurements += scale[:, None] * basis_values * phi_values[:, None]
 
     def step(self, dt: float, *, b_terms: np.ndarray, positions: np.ndarray) -> None:
         """Advance every a_hat_r by dt (backward Euler on the linear part, then projection).
@@ -104,3 +115,124 @@ class ParameterEstimator:
     def errors(self, truth: np.ndarray) -> np.ndarray:
         """a_tilde_r = a_hat_r - a for every robot: (N, m)."""
         return self.estimates - truth
+
+
+# -- life-long: noticing a change and learning again (issue "life-long") --------------------------------
+
+
+def detection_threshold(floor: float, noise: float, samples: int, false_alarm: float) -> float:
+    """The threshold on the windowed mean of |residual| that sensor noise alone crosses with
+    probability at most ``false_alarm`` per window.
+
+    Why this value. With an exact estimate the residual r = phi_measured - K^T a_hat is the sensor's
+    noise e ~ N(0, sigma^2), sigma = sensor.measurement_noise. E|e| = sigma sqrt(2 / pi), and the
+    window mean m = (1/n) sum |e_i| is a (sigma / sqrt(n))-Lipschitz function of n standard normals,
+    so by Gaussian concentration (Tsirelson-Ibragimov-Sudakov) P(m - E m > t) <= exp(-n t^2 / (2 sigma^2)).
+    Setting that to ``false_alarm`` gives t = sigma sqrt(2 ln(1 / false_alarm) / n). The estimate is
+    never exact: after learning, |K^T a_tilde| along the paths is small but not zero (and the b-term
+    moves a_hat while the paths shape), so ``floor`` (phi units) is added for that model error. With
+    false_alarm = 1e-12 a run of 10^6 windows trips on noise with probability <= 1e-6 (union bound);
+    a vanished hot spot of strength 60 leaves a residual of tens of phi units under the path, far above.
+    """
+    return float(floor + noise * (math.sqrt(2.0 / math.pi) + math.sqrt(2.0 * math.log(1.0 / false_alarm) / samples)))
+
+
+@dataclass(frozen=True)
+class RelearningSettings:
+    """How the robots notice a change of the field and learn it again, after the learning phase.
+
+    Attributes:
+      forgetting: what a detection does to Lambda_r, lambda_r besides turning w_r back on:
+        "none" keeps them (the old data outweigh the new by their integration time), "exponential"
+        fades them with time constant ``forgetting_time`` while w_r is on, "reset" zeroes them.
+      forgetting_time: tau (s) of the exponential forgetting.
+      relearn_time: s that w_r stays on after a detection; 0 never turns it on (the paper: detection
+        is then only reported, and nothing can change).
+      window: s of measurements the residual statistic averages.
+      floor: phi units of residual the learned estimate may leave (detection_threshold).
+      noise: the sensor's measurement noise std (sensor.measurement_noise).
+      false_alarm: probability per window that noise alone trips the detector.
+    """
+
+    forgetting: str = "none"
+    forgetting_time: float = 5.0
+    relearn_time: float = 30.0
+    window: float = 1.0
+    floor: float = 5.0
+    noise: float = 0.0
+    false_alarm: float = 1e-12
+
+
+class Relearning:
+    """Change detection from the measurement residual, and the re-learning it starts.
+
+    Fed every measurement after the learning phase (Planner.observe). Each robot keeps the mean of
+    |phi_measured(p_r) - K(p_r)^T a_hat_r| over its last ``window`` seconds; when any robot's mean
+    exceeds the threshold (detection_threshold) it raises an alarm to the team (one bit over the
+    network the consensus term already uses). Why the team: a robot that did not see the change still
+    holds its old Lambda_r, lambda_r, whose pull gamma (Lambda_r a_hat_r - lambda_r) towards the old a
+    would fight the consensus spreading the new one. On the alarm every robot applies the forgetting
+    and turns its measurement weight w_r back on for ``relearn_time`` seconds; the statistic restarts
+    once the re-learning ends (with the new estimate). Without an alarm nothing here touches the
+    estimator, so a run whose field never changes is the paper's run exactly.
+    """
+
+    def __init__(self, settings: RelearningSettings, n_robots: int, weight: float):
+        if settings.forgetting not in FORGETTING:
+            raise ValueError(f"adaptation.forgetting must be one of {FORGETTING}, got {settings.forgetting!r}")
+        self.settings = settings
+        self.weight = float(weight)
+        self.time = 0.0  # flight time since the learning phase ended
+        self.until = np.full(n_robots, -math.inf)  # re-learning runs while time < until
+        self.hold_until = -math.inf  # no new alarm before this
+        self.detections: list[tuple[float, tuple[int, ...], float]] = []  # (flight time, robots, statistic)
+        self.threshold = math.nan
+        self._buffer: np.ndarray | None = None
+        self._count = 0
+        self._n_robots = n_robots
+        self.statistic = np.zeros(n_robots)
+
+    def relearning(self) -> np.ndarray:
+        """(N,) bool: robots whose measurement weight is on now."""
+        return self.time < self.until
+
+    def _restart_window(self) -> None:
+        self._count = 0
+
+    def observe(self, estimator: ParameterEstimator, basis_values: np.ndarray, phi_values: np.ndarray,
+                dt: float, flight_time: float) -> None:
+        s = self.settings
+        self.time = float(flight_time)
+        if self._buffer is None:
+            samples = max(1, int(round(s.window / dt)))
+            self._buffer = np.zeros((samples, self._n_robots))
+            self.threshold = detection_threshold(s.floor, s.noise, samples, s.false_alarm)
+        active = self.relearning()
+        if active.any():
+            weights = np.where(active, self.weight, 0.0)
+            if s.forgetting == "exponential":
+                decay = math.exp(-dt / s.forgetting_time)
+                estimator.information[active] *= decay
+                estimator.measurements[active] *= decay
+            estimator.observe(basis_values, phi_values, dt, weight=weights)
+            self._restart_window()
+            return
+        residual = np.abs(phi_values - np.einsum("rm,rm->r", basis_values, estimator.estimates))
+        samples = len(self._buffer)
+        self._buffer[self._count % samples] = residual
+        self._count += 1
+        if self._count < samples or self.time < self.hold_until:
+            return
+        self.statistic = self._buffer.mean(axis=0)
+        tripped = self.statistic > self.threshold
+        if not tripped.any():
+            return
+        self.detections.append((self.time, tuple(int(r) for r in np.flatnonzero(tripped)), float(self.statistic.max())))
+        self._restart_window()
+        if s.relearn_time <= 0:  # report only (the paper's law cannot re-learn); do not re-report every window
+            self.hold_until = self.time + 10 * s.window
+            return
+        if s.forgetting == "reset":
+            estimator.information[:] = 0.0
+            estimator.measurements[:] = 0.0
+        self.until[:] = self.time + s.relearn_time

@@ -14,7 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
-from mjtestbed.planning.adaptation import AdaptationGains, ParameterEstimator
+from mjtestbed.planning.adaptation import AdaptationGains, ParameterEstimator, Relearning, RelearningSettings
 from mjtestbed.planning.coverage import BasisMoments, QuadratureGrid, basis_moments
 from mjtestbed.planning.field import Basis
 from mjtestbed.planning.informative import (
@@ -81,6 +81,8 @@ class Planner:
       initial_paths: N arrays (n_r, 2) of waypoints in Q.
       poi_candidates: (k, 2) the grid whose points become points of interest where phi_hat > threshold.
       adaptation: gains of the adaptation law.
+      relearning: change detection and forgetting after the learning phase (None: the paper's law
+        alone, w_r = 0 for good).
     """
 
     def __init__(
@@ -91,6 +93,7 @@ class Planner:
         poi_candidates: np.ndarray,
         *,
         adaptation: AdaptationGains,
+        relearning: RelearningSettings | None = None,
     ):
         self.settings = settings
         self.basis = basis
@@ -99,6 +102,8 @@ class Planner:
         self._poi_basis = basis(self.poi_candidates)
         self.grid = QuadratureGrid.build(basis, settings.quadrature)
         self.estimator = ParameterEstimator(len(self.paths), basis.size, adaptation)
+        self.relearning = (None if relearning is None
+                           else Relearning(relearning, len(self.paths), adaptation.learning_weight))
         self.gates = [WaypointGate(len(p), dwell=settings.dwell) for p in self.paths]
         # One LP for all robots' estimates (the chord lengths and the matrix depend only on the
         # paths, so they are built once per iteration) and one for margins asked for outside step.
@@ -123,11 +128,16 @@ class Planner:
         ends = np.cumsum([len(p) for p in self.paths])
         return [slice(int(end - len(p)), int(end)) for end, p in zip(ends, self.paths)]
 
-    def observe(self, positions: np.ndarray, phi_measured: np.ndarray, dt: float, *, learning: bool) -> None:
-        """Feed the measurements phi(p_r) taken at positions (N, 2) over dt seconds of flight."""
-        if learning:  # the measurement term (17)-(18) is off after the learning phase (w_r = 0)
+    def observe(self, positions: np.ndarray, phi_measured: np.ndarray, dt: float, *, learning: bool,
+                time: float = 0.0) -> None:
+        """Feed the measurements phi(p_r) taken at positions (N, 2) over dt seconds of flight, ending at
+        flight time ``time`` (s)."""
+        if learning:  # the measurement term (17)-(18) is off after the learning phase (w_r = 0) ...
             self.estimator.observe(self.basis(positions), phi_measured, dt,
                                    weight=self.estimator.gains.learning_weight)
+        elif self.relearning is not None:  # ... unless a detected change turns it back on
+            self.relearning.observe(self.estimator, self.basis(positions), np.asarray(phi_measured, dtype=float),
+                                    dt, time)
 
     def phi_of_interest(self, a: np.ndarray) -> np.ndarray:
         """phi = K^T a on the candidate grid (k,), zeroed where it does not exceed the threshold.
@@ -160,6 +170,10 @@ class Planner:
         phi = np.maximum(self._poi_basis @ np.asarray(a, dtype=float), 0.0)
         self._monitored = np.vstack([self._monitored, phi])
         return len(self._monitored) - 1
+
+    def set_monitored_field(self, index: int, a: np.ndarray) -> None:
+        """Replace monitored field ``index``'s parameters (the truth of a field that changes in flight)."""
+        self._monitored[index] = np.maximum(self._poi_basis @ np.asarray(a, dtype=float), 0.0)
 
     def _solve_all_speeds(self, estimates: np.ndarray) -> tuple[list[SpeedProfile | None], tuple]:
         """Every robot's speed LP on its own estimate (N, m), and every monitored field's, in one build:

@@ -111,11 +111,13 @@ class FlownMargin:
         return out
 
     def margins(self, periods: np.ndarray) -> np.ndarray:
-        """(R,) min over the points of interest of c sum_r fraction_r(q) - phi(q), one per radius."""
+        """(R,) min over the points of interest (phi > 0 now: a field that changes in flight leaves
+        points of no interest among ``poi``) of c sum_r fraction_r(q) - phi(q), one per radius."""
         fractions = self.fractions(periods)
-        if not len(self.poi) or np.isnan(fractions).any():
+        interest = self.phi > 0
+        if not interest.any() or np.isnan(fractions).any():
             return np.full(len(self._squared_radii), np.nan)
-        return np.min(self.consumption_rate * fractions.sum(axis=1) - self.phi, axis=1)
+        return np.min((self.consumption_rate * fractions.sum(axis=1) - self.phi)[:, interest], axis=1)
 
 
 class PeakGrowth:

@@ -23,7 +23,8 @@ from mjtestbed import provenance
 from mjtestbed.flight.fleet import Fleet, KinematicFleet
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.planning.accumulation import AccumulationField
-from mjtestbed.planning.adaptation import AdaptationGains
+from mjtestbed.planning.adaptation import AdaptationGains, RelearningSettings
+from mjtestbed.planning.events import FieldSchedule
 from mjtestbed.planning.field import (
     SensoryField,
     grid_centres,
@@ -105,7 +106,18 @@ def build_planner(scenario: Scenario, basis) -> Planner:
         gamma=a.gamma, adaptation_gain=a.adaptation_gain, consensus=a.consensus, learning_weight=a.learning_weight,
         max_distance=a.max_distance or None,
     )
-    return Planner(settings, basis, initial_paths(scenario), grid_centres(scenario.planner.poi_grid), adaptation=gains)
+    relearning = RelearningSettings(
+        forgetting=a.forgetting, forgetting_time=a.forgetting_time, relearn_time=a.relearn_time,
+        window=a.detection_window, floor=a.detection_floor, noise=scenario.sensor.measurement_noise,
+    )
+    return Planner(settings, basis, initial_paths(scenario), grid_centres(scenario.planner.poi_grid), adaptation=gains,
+                   relearning=relearning)
+
+
+def field_schedule(scenario: Scenario, field: SensoryField) -> FieldSchedule | None:
+    """The true field's schedule of ``[[field.events]]``, or None when the field never changes."""
+    events = scenario.field.events
+    return FieldSchedule(field.a, scenario.field.basis_grid, events) if events else None
 
 
 class Run:
@@ -128,7 +140,15 @@ class Run:
         self.field = true_field(scenario)
         self.planner = build_planner(scenario, self.field.basis)
         candidates = grid_centres(scenario.planner.poi_grid)
-        self.poi, self.phi = points_of_interest(candidates, self.field(candidates))
+        self.schedule = field_schedule(scenario, self.field)
+        if self.schedule is None:
+            self.poi, self.phi = points_of_interest(candidates, self.field(candidates))
+        else:  # Z, the flown margin and the truth live on every point that is of interest at some time
+            ever = SensoryField(self.field.basis, self.schedule.ever_active().astype(float))
+            self.poi = candidates[ever(candidates) > 0]
+            self.phi = self.field(self.poi)  # 0 where a point is not of interest yet
+        self.interest = self.phi > 0  # the points of interest now
+        self.event_log: list[tuple] = []  # (time, event, coef_error, margin, mean Z, max Z) per row, with events
         self.accumulation = AccumulationField(self.poi, self.phi, consumption_rate=scenario.sensor.consumption_rate,
                                               radius=scenario.sensor.consume_radius)
         self.metrics = MetricsTracker(self.planner, self.field.a, self.poi, self.phi)
@@ -149,6 +169,27 @@ class Run:
         self.last_metrics: dict[str, float] = {}
         self.stopwatch = Stopwatch()
         self.interrupt = DeferredInterrupt()
+
+    # -- the true field in time ---------------------------------------------------------------------
+    def _set_truth(self, time: float) -> None:
+        """Make the true field the schedule's at flight time ``time``: the measurements, Z's growth, the
+        flown margin and the metrics' truth (with its LP) all follow it."""
+        if self.schedule is None:
+            return
+        a = self.schedule.parameters(time)
+        if np.array_equal(a, self.field.a):
+            return
+        self.field = SensoryField(self.field.basis, a)
+        self.phi = self.field(self.poi)
+        self.interest = self.phi > 0
+        self.accumulation.growth = self.phi
+        self.flown.phi = self.phi
+        self.metrics.set_truth(a, self.phi)
+
+    def _event_columns(self, time: float) -> dict[str, float]:
+        relearning = self.planner.relearning
+        return {"event": float(-1 if self.schedule is None else self.schedule.last_started(time)),
+                "relearning": float(0 if relearning is None else np.count_nonzero(relearning.relearning()))}
 
     # -- one iteration -------------------------------------------------------------------------------
     def _measure(self, planar: np.ndarray) -> np.ndarray:
@@ -173,12 +214,14 @@ class Run:
             with watch("flight"):
                 self.fleet.advance(dt)
             self.sim_time += dt
+            self._set_truth(self.sim_time)
             with watch("sensing"):
                 positions = self.fleet.positions()
                 references = self.fleet.references()
                 planar = self.frame.to_env(positions)
                 believed = self.fleet.estimated_positions() if estimating else positions
-                self.planner.observe(self.frame.to_env(believed), self._measure(planar), dt, learning=learning)
+                self.planner.observe(self.frame.to_env(believed), self._measure(planar), dt, learning=learning,
+                                     time=self.sim_time)
                 self.accumulation.step(planar, dt)
                 self.flown.sample(planar)
                 self.peaks.sample(self.accumulation.max)
@@ -214,6 +257,7 @@ class Run:
     def _iterate(self, phase: Phase, iteration: int) -> tuple[dict[str, float], IterationEnd]:
         """One outer-loop iteration; returns its metrics and, for the hooks, its record (without progress)."""
         shaping = phase is not Phase.LEARNING
+        self._set_truth(self.sim_time)
         robot_positions = self.frame.to_env(self.fleet.positions())
         with self.stopwatch("planner"):
             step = self.planner.step(robot_positions, shaping=shaping)
@@ -227,8 +271,13 @@ class Run:
         start_time = self.sim_time
         tracking, estimation = self._fly(self.scenario.outer_dt, learning=not shaping)
         with self.stopwatch("metrics"):
-            metrics = self.metrics.row(step, accumulation=self.accumulation.values, tracking_error=tracking)
+            values = self.accumulation.values if self.schedule is None else self.accumulation.values[self.interest]
+            metrics = self.metrics.row(step, accumulation=values, tracking_error=tracking)
             metrics.update(self._flight_metrics(phase, estimation))
+            metrics.update(self._event_columns(start_time))
+            if self.schedule is not None:
+                self.event_log.append((start_time, metrics["event"], metrics["coef_error"], metrics["stability_margin"],
+                                       metrics["mean_accumulation"], metrics["max_accumulation"]))
         with self.stopwatch("logging"):
             self.rundir.append_metrics(iteration, start_time, phase.value, metrics)
             if iteration % 50 == 0:
@@ -300,10 +349,21 @@ class Run:
             self._progress(Phase.LEARNING, k + 1, total, end)
 
     def _shaping(self) -> None:
+        """Path shaping until the paths converge, then settling for ``loop.settle_periods`` periods.
+
+        With field events (life-long) the phases follow the disturbances: an event starting, or a
+        detection that turns re-learning on, sends a settling run back to shaping; shaping counts as
+        converged again only once no event is running, no robot is re-learning and the waypoint error
+        is back under the convergence level; the run ends ``settle_periods`` after the last recovery
+        with no event still to come, or at its budget (loop.shaping_iterations per shaping stint, and
+        overall Scenario.time_budget of flight after learning). Without events this is the paper's run.
+        """
         loop, snapshots = self.scenario.loop, self.scenario.render.snapshot_iterations
         last_snapshot = max(snapshots, default=0)
         first_error, settle_until, settle_total, iteration = None, None, 0, 0
         budget = loop.shaping_iterations
+        stint_start, settle_start = 0, -math.inf  # iteration the shaping stint began; time settling began
+        shaping_start_time = self.sim_time
         while True:
             phase = Phase.SHAPING if settle_until is None else Phase.SETTLING
             paths_before = [p.copy() for p in self.planner.paths]
@@ -324,17 +384,105 @@ class Run:
             iteration += 1
             self.iterations["shaping"] = iteration
             self._progress(phase, iteration, budget if settle_until is None else settle_total, end)
+            if settle_until is not None and self.schedule is not None and self._disturbed_since(settle_start):
+                log.info("a field change at t = %.1f s: back to shaping", self.sim_time)
+                settle_until, stint_start = None, iteration
             if settle_until is None:
                 converged = metrics["mean_waypoint_error"] <= loop.convergence_tol * max(first_error, 1e-12)
-                if (converged and iteration > last_snapshot) or iteration >= budget:
+                if self.schedule is not None:
+                    converged = converged and self._quiet()
+                if (converged and iteration > last_snapshot) or iteration - stint_start >= budget:
                     slowest = float(self.metrics.true_periods.max())  # of this iteration's row
                     settle = min(loop.settle_periods * slowest, loop.max_settle_iterations / loop.outer_hz)
-                    settle_until = self.sim_time + settle
+                    settle_until, settle_start = self.sim_time + settle, self.sim_time
                     settle_total = iteration + int(round(settle * loop.outer_hz))  # for the progress bar
                     log.info("shaping %s after %d iterations; settling for %.1f s",
                              "converged" if converged else "reached its budget", iteration, settle)
-            if settle_until is not None and self.sim_time >= settle_until - 1e-9:
+            if settle_until is not None and self.sim_time >= settle_until - 1e-9 and not self._event_ahead():
                 break
+            if self.schedule is not None and self.sim_time - shaping_start_time >= self.scenario.time_budget:
+                self.warnings.append(f"the run reached its budget of {self.scenario.time_budget:g} s of flight "
+                                     "after learning before it settled")
+                break
+
+    # -- life-long phase logic (field events) -----------------------------------------------------------
+    def _last_disturbance(self) -> float:
+        """The latest flight time at which an event started or a detection turned re-learning on."""
+        latest = -math.inf
+        k = self.schedule.last_started(self.sim_time)
+        if k >= 0:
+            latest = float(self.schedule.starts[k])
+        relearning = self.planner.relearning
+        if relearning is not None and relearning.settings.relearn_time > 0 and relearning.detections:
+            latest = max(latest, relearning.detections[-1][0])
+        return latest
+
+    def _disturbed_since(self, time: float) -> bool:
+        return self._last_disturbance() > time
+
+    def _event_ahead(self) -> bool:
+        """An event still to start or still running: the run must fly on through it."""
+        if self.schedule is None:
+            return False
+        return self.schedule.last_started(self.sim_time) < len(self.schedule.events) - 1 or \
+            self.schedule.in_transition(self.sim_time)
+
+    def _quiet(self) -> bool:
+        """No event running, no robot re-learning, and one slowest path period since the last
+        disturbance (time for a change to pass under a footprint and be detected)."""
+        relearning = self.planner.relearning
+        if self.schedule.in_transition(self.sim_time) or (relearning is not None and relearning.relearning().any()):
+            return False
+        periods = self.metrics.true_periods
+        wait = 0.0 if periods is None else float(np.max(periods))
+        return self.sim_time - self._last_disturbance() >= wait
+
+    def event_summary(self) -> list[dict]:
+        """summary.json ``events``: per field event, from the metrics rows and the robots' detections.
+
+        ``detected_after``: s from the event's start to the first alarm after it (None: none before the
+        next event or the end). ``coef_error_recovered_after``: s from the start until coef_error is
+        under ``coef_error_threshold`` (5% of |a| after the event, the learning claim of the paper's
+        Fig. 4) and stays there until the next event; ``margin_recovered_after`` likewise for the true
+        stability margin S > 0 (0 if it never fell to <= 0). ``peak_mean_z`` / ``peak_max_z``: the highest
+        mean and max Z from the event's start to the later of the two recoveries (or the next event).
+        """
+        if self.schedule is None:
+            return []
+        log_rows = np.array(self.event_log, dtype=float).reshape(-1, 6)
+        time, event, coef, margin, mean_z, max_z = log_rows.T
+        detections = [] if self.planner.relearning is None else self.planner.relearning.detections
+        out = []
+        for k, (start, stop) in enumerate(zip(self.schedule.starts, self.schedule.ends)):
+            start, stop = float(start), float(stop)
+            following = float(self.schedule.starts[k + 1]) if k + 1 < len(self.schedule.starts) else math.inf
+            rows = (time >= start - 1e-9) & (time < following)
+            threshold = 0.05 * float(np.linalg.norm(self.schedule.parameters(stop)))
+            detected = [t for t, _, _ in detections if start <= t < following]
+
+            def recovered(good: np.ndarray) -> float | None:
+                t, ok = time[rows], good[rows]
+                if not len(t) or not ok[-1]:
+                    return None
+                bad = np.flatnonzero(~ok)
+                return 0.0 if not len(bad) else float(t[bad[-1] + 1] - start)
+
+            coef_after = recovered(coef < threshold)
+            margin_after = recovered(margin > 0)
+            ends = [x for x in (coef_after, margin_after) if x is not None]
+            until = start + max(ends) if len(ends) == 2 else following
+            window = rows & (time <= until)
+            out.append({
+                "index": k, "time": start, "end": stop, "kind": self.schedule.events[k].kind,
+                "detected_after": float(detected[0] - start) if detected else None,
+                "detections": len(detected),
+                "coef_error_threshold": threshold,
+                "coef_error_recovered_after": coef_after,
+                "margin_recovered_after": margin_after,
+                "peak_mean_z": float(mean_z[window].max()) if window.any() else None,
+                "peak_max_z": float(max_z[window].max()) if window.any() else None,
+            })
+        return out
 
     def _write_summary(self, status: Status, error: str | None, *, running: bool = False) -> dict:
         summary = {
@@ -355,6 +503,8 @@ class Run:
             "flight": self.fleet.flight_report(),
             # wall seconds per part; the fleet splits "flight" into its own parts where it can
             "timing": {**self.stopwatch.totals, **self.fleet.timing()},
+            # life-long: per field event its detect / recover times and the peaks of Z (event_summary)
+            "events": self.event_summary(),
             "warnings": self.warnings[-50:],
             "warning_count": len(self.warnings),
             "versions": provenance.versions(),

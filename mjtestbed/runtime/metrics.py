@@ -46,6 +46,13 @@ class MetricsTracker:
         self._gain_inverse = 1.0 / np.asarray(planner.estimator.gains.adaptation_gain, dtype=float)
         self.true_profile = None  # the true LP's whole answer at the latest row
 
+    def set_truth(self, truth: np.ndarray, phi: np.ndarray) -> None:
+        """The true field changed (field events): new a (m,) and phi (k,) on the same points; the
+        planner's monitored true LP follows."""
+        self.truth = np.asarray(truth, dtype=float).copy()
+        self.phi = np.asarray(phi, dtype=float).copy()
+        self.planner.set_monitored_field(self._monitor_slot, self.truth)
+
     @property
     def true_periods(self) -> np.ndarray | None:
         """The path periods T_r (s) of the true speed LP at the latest row (None before the first)."""
