@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +33,68 @@ FIGURES = (
     FigureSpec(10, "stability_margin", "Persistent sensing task's stability margin", r"$S$", ("shaping", "settling")),
     FigureSpec(11, "mean_accumulation", "Mean accumulation function value", r"mean$_q Z(q)$", ("shaping", "settling")),
 )
+
+
+# Fig. 13 (life-long, field events): the transition, one panel per metric against flight time
+TRANSITION_PANELS = (
+    FigureSpec(13, "stability_margin", "true stability margin", r"$S$", ("learning", "shaping", "settling")),
+    FigureSpec(13, "coef_error", "basis coefficient error", r"mean$_r\ \|\hat a_r - a\|$", ("learning", "shaping", "settling")),
+    FigureSpec(13, "mean_accumulation", "mean accumulation", r"mean$_q Z(q)$", ("learning", "shaping", "settling")),
+)
+TRANSITION_FILE = "fig13_transition.png"
+
+
+def event_starts(metrics: dict) -> list[float]:
+    """The flight times at which each field event started: the first row of each new ``event`` index."""
+    if "event" not in metrics or not len(metrics["event"]):
+        return []
+    event = metrics["event"]
+    changed = np.flatnonzero(np.diff(np.concatenate([[-1.0], event])) > 0)
+    return [float(metrics["time"][i]) for i in changed if event[i] >= 0]
+
+
+def plot_transition(run_dir: os.PathLike) -> Path | None:
+    """figures/fig13_transition.png: margin, coef_error and mean Z against time with the field events
+    (solid) and the first detection after each (dotted) marked; None for a run without events."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run_dir = Path(run_dir)
+    metrics = read_metrics(run_dir)
+    starts = event_starts(metrics)
+    if not starts:
+        return None
+    summary_file = run_dir / "summary.json"
+    events = json.loads(summary_file.read_text()).get("events", []) if summary_file.is_file() else []
+    detections = [e["time"] + e["detected_after"] for e in events if e.get("detected_after") is not None]
+    fig, axes = plt.subplots(len(TRANSITION_PANELS), 1, figsize=(6.0, 6.4), dpi=110, sharex=True)
+    t = metrics["time"]
+    for ax, spec in zip(axes, TRANSITION_PANELS):
+        ax.plot(t, metrics[spec.metric], color="tab:blue", linewidth=1.0)
+        if spec.metric == "coef_error":
+            ax.set_yscale("symlog", linthresh=1e-2)
+        if spec.metric == "stability_margin":
+            ax.axhline(0.0, color="0.5", linewidth=0.8, linestyle="--")
+        for k, start in enumerate(starts):
+            ax.axvline(start, color="tab:red", linewidth=1.0, label="field event" if k == 0 else None)
+        for k, detected in enumerate(detections):
+            ax.axvline(detected, color="tab:purple", linewidth=1.0, linestyle=":",
+                       label="first detection" if k == 0 else None)
+        ax.set_ylabel(spec.ylabel)
+        ax.set_title(spec.title, fontsize=9)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=7, loc="lower right")
+    axes[-1].set_xlabel("flight time (s)")
+    fig.suptitle("Fig. 13: the field changes in flight", fontsize=10)
+    fig.tight_layout()
+    out = run_dir / "figures"
+    out.mkdir(exist_ok=True)
+    path = out / TRANSITION_FILE
+    fig.savefig(path)
+    plt.close(fig)
+    return path
 
 
 FLOWN_MARGINS = (  # drawn beside the LP margin in Fig. 10: what the true flight achieved
@@ -92,4 +155,7 @@ def plot_figures(run_dir: os.PathLike) -> list[Path]:
         fig.savefig(path)
         plt.close(fig)
         written.append(path)
+    transition = plot_transition(run_dir)
+    if transition is not None:
+        written.append(transition)
     return written
