@@ -255,7 +255,9 @@ def test_after_the_change_the_robots_relearn_and_reshape(changing):
     # the event column: -1 before the change, 0 from it on; the robots re-learned after it only
     assert np.all(metrics["event"][metrics["time"] < event_time] == -1)
     assert np.all(metrics["event"][metrics["time"] >= event_time] == 0)
-    assert np.all(metrics["relearning"][metrics["time"] < event_time] == 0) and metrics["relearning"].max() == 2
+    # (a row's relearning is the state at the end of its flight, one outer period after its time)
+    assert np.all(metrics["relearning"][metrics["time"] < event_time - 0.1 - 1e-9] == 0)
+    assert metrics["relearning"].max() == 2
     # the Lyapunov-like function is non-increasing again once re-learning has ended
     quiet = (metrics["time"] > event_time) & (metrics["relearning"] == 0)
     v = metrics["lyapunov"][quiet]
