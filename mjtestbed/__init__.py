@@ -19,6 +19,8 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "load_scenario": "mjtestbed.scenario",
     "Scenario": "mjtestbed.scenario",
+    "run": "mjtestbed.api",
+    "Result": "mjtestbed.api",
     "run_scenario": "mjtestbed.runtime.assembly",
     "render_run": "mjtestbed.output.redraw",
     "run_study": "mjtestbed.study",

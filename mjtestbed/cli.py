@@ -116,32 +116,17 @@ def interrupted_exit(signal_name: str | None) -> int:
 
 
 def _cmd_run(args) -> int:
+    from mjtestbed import api
     from mjtestbed import scenario as scenarios
-    from mjtestbed.rundir import check_new_run_dir, default_run_dir
 
-    path = scenarios.resolve_path(args.scenario)
     overrides = list(args.overrides)
     if args.mode:
         overrides.append(f"mode={args.mode}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
-    scenario = scenarios.load(path, overrides=overrides)
-    if args.out is not None:
-        out, claimed = args.out, False
-        check_new_run_dir(out)
-    else:  # runs/<slug of the name>-<time>[-k], created here so that no other run takes it
-        out, claimed = default_run_dir("runs", scenario.name), True
-    try:
-        from mjtestbed.runtime.assembly import run_scenario
-
-        summary = run_scenario(scenario, out, progress=not args.quiet, render=not args.no_render)
-    except BaseException:
-        if claimed:  # the run could not start: leave no empty folder behind
-            try:
-                out.rmdir()
-            except OSError:
-                pass
-        raise
+    scenario = scenarios.load(scenarios.resolve_path(args.scenario), overrides=overrides)
+    result = api.run(scenario, args.out, progress=not args.quiet, render=not args.no_render)
+    out, summary = result.run_dir, result.summary
     status = summary["status"]
     detail = f": {summary['error']}" if summary.get("error") else ""
     print(f"{status}: {out} ({summary['message']}){detail}", file=sys.stderr)

@@ -28,7 +28,7 @@ LAYERS = (
     ("mjtestbed.output",),
     ("mjtestbed.runtime",),
     ("mjtestbed.study", "mjtestbed.bench"),
-    ("mjtestbed.cli", "mjtestbed"),  # the command and the front door
+    ("mjtestbed.api", "mjtestbed.cli", "mjtestbed"),  # the Python run, the command and the front door
 )
 # Third-party packages a layer must not import (planning/ is the paper's math alone).
 FORBIDDEN_THIRD_PARTY = {

@@ -1,0 +1,98 @@
+"""Rewrite the figures the README quotes from the runs that make them (issue: no number without a command).
+
+Every quoted figure sits between markers, `<!-- figure:NAME -->VALUE<!-- /figure -->`; this script
+runs the default kinematic and physics runs (or reads run directories given with --kinematic and
+--physics), computes each NAME below from their summary.json, and writes the new values in place.
+tests/test_readme_figures.py holds the README to the suite's own fresh runs of the same scenarios.
+
+    python3 tools/readme_figures.py                      # runs both default runs (~40 s), rewrites README.md
+    python3 tools/readme_figures.py --check              # only says which figures differ (exit 1 if any)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+MARKER = re.compile(r"<!-- figure:(?P<name>[a-z0-9_]+) -->(?P<value>.*?)<!-- /figure -->")
+
+
+def _signed(value: float, digits: int = 1) -> str:
+    return f"{value:+.{digits}f}"
+
+
+# name -> (run, how it is computed from that run's summary.json, how it is written)
+FIGURES = {
+    "kinematic_final_margin": ("kinematic", lambda s: s["final"]["stability_margin"], _signed),
+    "physics_final_margin": ("physics", lambda s: s["final"]["stability_margin"], _signed),
+    "physics_flown_margin": ("physics", lambda s: s["final"]["flown_margin"], _signed),
+    "physics_tracking_rms_cm": ("physics", lambda s: 100 * s["final"]["tracking_error"], lambda v: f"{v:.1f}"),
+    "physics_flight_s": ("physics", lambda s: s["sim_time"], lambda v: f"{v:.0f}"),
+}
+
+
+def figures_from(summaries: dict[str, dict]) -> dict[str, str]:
+    """Each figure's text from the runs' summaries."""
+    return {name: write(compute(summaries[run])) for name, (run, compute, write) in FIGURES.items()}
+
+
+def quoted(text: str) -> dict[str, list[str]]:
+    """The README's quoted values by name (a name may be quoted more than once)."""
+    found: dict[str, list[str]] = {}
+    for match in MARKER.finditer(text):
+        found.setdefault(match["name"], []).append(match["value"])
+    return found
+
+
+def rewrite(text: str, values: dict[str, str]) -> str:
+    unknown = sorted(set(quoted(text)) - set(values))
+    if unknown:
+        raise SystemExit(f"readme_figures: README quotes figures no run makes: {', '.join(unknown)}")
+    return MARKER.sub(lambda m: f"<!-- figure:{m['name']} -->{values[m['name']]}<!-- /figure -->", text)
+
+
+def _default_runs(out: Path) -> dict[str, dict]:
+    from mjtestbed import scenario as scenarios
+    from mjtestbed.runtime.assembly import run_scenario
+
+    summaries = {}
+    for run, overrides in (("kinematic", ["mode=kinematic"]), ("physics", [])):
+        scenario = scenarios.load(scenarios.default_path(), overrides=overrides)
+        summaries[run] = run_scenario(scenario, out / run, progress=False, render=False, record=False)
+    return summaries
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--kinematic", type=Path, help="a finished kinematic run directory to read instead")
+    parser.add_argument("--physics", type=Path, help="a finished physics run directory to read instead")
+    parser.add_argument("--check", action="store_true", help="change nothing; exit 1 if a figure differs")
+    args = parser.parse_args(argv)
+    readme = ROOT / "README.md"
+    with tempfile.TemporaryDirectory() as tmp:
+        summaries = _default_runs(Path(tmp)) if not (args.kinematic and args.physics) else {}
+    for run in ("kinematic", "physics"):
+        given = getattr(args, run)
+        if given is not None:
+            summaries[run] = json.loads((given / "summary.json").read_text())
+    values = figures_from(summaries)
+    text = readme.read_text()
+    new = rewrite(text, values)
+    if args.check:
+        stale = {name: (was, values[name]) for name, quotes in quoted(text).items() for was in quotes
+                 if was != values[name]}
+        for name, (was, now) in stale.items():
+            print(f"{name}: README says {was}, the runs give {now}")
+        return 1 if stale else 0
+    readme.write_text(new)
+    print(json.dumps(values))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
