@@ -233,13 +233,21 @@ class ControllerSection:
 
 @dataclass(frozen=True)
 class RenderSection:
-    """Fig. 12 snapshots: which path-shaping iterations to render."""
+    """Fig. 12 snapshots: which path-shaping iterations to render, at which size, framed how.
+
+    ``top_margin``: the orthographic top view shows the arena and this fraction of its side beyond
+    each edge (0.05: 0.1 m round the 2 m arena). ``label``: write "iteration k" into each image.
+    """
 
     snapshot_iterations: tuple = (0, 20, 1130)
     width: int = 640
     height: int = 480
+    top_margin: float = 0.05
+    label: bool = True
 
     def validate(self, prefix: str) -> None:
+        _check(0 <= self.top_margin <= 1, f"{prefix}.top_margin", "must be a number in [0, 1] (fraction of the "
+               "arena side)", self.top_margin)
         ok = all(isinstance(k, int) and not isinstance(k, bool) and k >= 0 for k in self.snapshot_iterations)
         _check(ok, f"{prefix}.snapshot_iterations", "must be a list of integers >= 0", list(self.snapshot_iterations))
         _check(16 <= self.width <= 4096, f"{prefix}.width", "must be an integer in 16..4096", self.width)
@@ -377,6 +385,9 @@ def _coerce(name: str, value: Any, annotation: Any) -> Any:
         return value
     if kind is str:
         _check(isinstance(value, str), name, "must be a string", value)
+        return value
+    if kind is bool:
+        _check(isinstance(value, bool), name, "must be true or false", value)
         return value
     if kind is tuple:
         _check(isinstance(value, (list, tuple)), name, "must be a list", value)

@@ -252,11 +252,14 @@ def test_projection_matches_mujocos_camera_and_rendered_spheres(run, renderer, c
     points = np.random.default_rng(1).uniform([0, 0, 0], [2, 2, 1.2], size=(50, 3))
     relative = points - np.array(gl.pos, dtype=float)
     depth, x, y = relative @ forward, relative @ np.cross(forward, up), relative @ up
-    # glFrustum(center -+ half width, bottom, top, near), the half width matching the image's aspect
+    # glFrustum / glOrtho(center -+ half width, bottom, top, near), the half width matching the
+    # image's aspect; a perspective camera divides by depth at the near plane, an orthographic one not
     near, bottom, top = gl.frustum_near, gl.frustum_bottom, gl.frustum_top
+    assert gl.orthographic == (camera == "top")
+    along = np.ones_like(depth) if gl.orthographic else near / depth
     half_width = 0.5 * (top - bottom) * renderer.width / renderer.height
-    ndc_x = (near * x / depth - gl.frustum_center) / half_width
-    ndc_y = (2 * near * y / depth - (top + bottom)) / (top - bottom)
+    ndc_x = (along * x - gl.frustum_center) / half_width
+    ndc_y = (2 * along * y - (top + bottom)) / (top - bottom)
     expected = np.column_stack([(ndc_x + 1) / 2 * renderer.width - 0.5, (1 - ndc_y) / 2 * renderer.height - 0.5])
     np.testing.assert_allclose(renderer.project(points, camera=camera), expected, atol=1e-3)
 
@@ -446,6 +449,126 @@ def test_render_rejects_bad_state(run, renderer):
         renderer.render_state(good, camera="side")
 
 
+# -- the orthographic top view: one map ------------------------------------------------------------
+
+def ortho_pixels(run, size, points: np.ndarray) -> np.ndarray:
+    """(k, 2) (column, row) of world points (k, 3) in the top view, from the scenario alone: the view is
+    centred on the arena, render.top_margin of its side beyond each edge fills the shorter image side,
+    image right = +x, image up = +y, and height does not matter (orthographic). Independent of
+    SnapshotRenderer.project and of MuJoCo."""
+    width, height = size
+    side = run.scenario.world.scale
+    view_height = side * (1 + 2 * run.scenario.render.top_margin) * max(1.0, height / width)
+    per_metre = height / view_height
+    points = np.asarray(points, dtype=float)
+    return np.column_stack([(width - 1) / 2 + per_metre * (points[:, 0] - side / 2),
+                            (height - 1) / 2 - per_metre * (points[:, 1] - side / 2)])
+
+
+# decorations thin enough that every waypoint and point of interest is its own blob
+THIN = render.SnapshotStyle(path_radius=0.001, waypoint_radius=0.012, poi_radius_range=(0.012, 0.02),
+                            footprint_line_radius=0.006)
+
+
+@pytest.fixture(scope="module")
+def thin(run):
+    with SnapshotRenderer.for_scenario(run.scenario, width=640, height=480, style=THIN) as thin_renderer:
+        yield thin_renderer
+
+
+def test_top_view_frames_the_whole_arena_and_ignores_height(run, renderer):
+    side = run.scenario.world.scale
+    corners = np.array([[0, 0], [side, 0], [side, side], [0, side]], dtype=float)
+    for z in (0.0, run.scenario.world.altitude, 2.5):
+        points = np.column_stack([corners, np.full(4, z)])
+        np.testing.assert_allclose(renderer.project(points), ortho_pixels(run, SIZE, points), atol=1e-6)
+    pixels = ortho_pixels(run, SIZE, np.column_stack([corners, np.zeros(4)]))
+    margin = run.scenario.render.top_margin * side * SIZE[1] / (side * (1 + 2 * run.scenario.render.top_margin))
+    assert pixels[:, 1].min() == pytest.approx(margin - 0.5, abs=1e-6)  # the small margin, above and below
+    assert np.all((pixels >= 0) & (pixels <= np.array(SIZE) - 1))
+    # the label sits in the margin beside the arena, so it hides nothing of the map
+    left, top, right, bottom = render.label_box(render.snapshot_label(1130), SIZE[1])
+    assert right < pixels[:, 0].min()
+
+
+def test_top_snapshot_waypoints_and_points_of_interest_at_their_orthographic_pixels(run, thin):
+    """Every waypoint (dark, at flight altitude) and every point of interest (green, on the floor) is a
+    blob centred within 2 px of the orthographic projection of its world position; and each robot's
+    footprint ring is centred on the robot's projection."""
+    state = run.state(20)
+    image = thin.render_state(state)
+    hsv = hsv_of(image)
+    frame = thin.frame
+    robots = ortho_pixels(run, (640, 480), state.robot_positions)
+
+    waypoints = ortho_pixels(run, (640, 480), frame.to_world(np.concatenate(state.waypoints)))
+    labels, _ = ndimage.label(is_dark(hsv))
+    near_robot = np.linalg.norm(waypoints[:, None] - robots[None], axis=-1).min(axis=1) < 15  # its dark arms
+    others = np.linalg.norm(waypoints[:, None] - waypoints[None], axis=-1)
+    np.fill_diagonal(others, np.inf)
+    alone = ~near_robot & (others.min(axis=1) > 8)  # spheres ~7 px across: blobs of their own
+    assert alone.sum() > 0.4 * len(waypoints), alone.sum()
+    at = labels[pixel_index(waypoints[~near_robot])]
+    assert np.all(at > 0)  # every waypoint away from a robot is drawn where it projects
+    for point, label in zip(waypoints[alone], labels[pixel_index(waypoints[alone])]):
+        centre = np.array(ndimage.center_of_mass(labels == label))[::-1]
+        assert np.linalg.norm(centre - point) < 2.0, (point, centre)
+
+    poi = ortho_pixels(run, (640, 480), frame.to_world(state.poi, z=0.0))
+    green, _ = ndimage.label(is_green(hsv))
+    at = green[pixel_index(poi)]
+    assert np.all(at > 0)
+    whole = [label for label in at if np.sum(at == label) == 1]  # one point per blob (a path may cut one)
+    assert len(whole) > 0.8 * len(poi)
+    for label in whole:
+        centre = np.array(ndimage.center_of_mass(green == label))[::-1]
+        assert np.linalg.norm(centre - poi[list(at).index(label)]) < 2.0
+
+    ring_px = thin.footprint_radius_m * 480 / (run.scenario.world.scale * (1 + 2 * run.scenario.render.top_margin))
+    rows, columns = np.indices(hsv.shape[:2])
+    for r, centre in enumerate(robots):
+        radius = np.hypot(columns - centre[0], rows - centre[1])
+        ring = is_robot(hsv, r) & (np.abs(radius - ring_px) < 0.25 * ring_px)
+        assert ring.sum() > 50
+        # least-squares circle through the ring's pixels: x^2 + y^2 = 2 a x + 2 b y + c
+        x, y = columns[ring].astype(float), rows[ring].astype(float)
+        a, b, c = np.linalg.lstsq(np.column_stack([2 * x, 2 * y, np.ones_like(x)]), x**2 + y**2, rcond=None)[0]
+        assert np.hypot(a - centre[0], b - centre[1]) < 1.0, (r, (a, b), centre)
+        assert np.sqrt(c + a**2 + b**2) == pytest.approx(ring_px, abs=1.0)
+
+
+def test_iteration_label_in_the_image(run, renderer, rendered):
+    labelled = renderer.render_state(run.state(20), label=render.snapshot_label(20))
+    plain = rendered(20)
+    left, top, right, bottom = render.label_box(render.snapshot_label(20), SIZE[1])
+    inside = np.zeros(plain.shape[:2], dtype=bool)
+    inside[top:bottom + 1, left:right + 1] = True
+    changed = np.abs(labelled.astype(int) - plain.astype(int)).max(axis=-1) > 20
+    assert changed[inside].mean() > 0.5  # the dark box, and the text on it
+    assert not changed[~inside].any()
+    assert (labelled[inside].max(axis=-1) > 200).sum() > 20  # light text strokes
+    other = renderer.render_state(run.state(20), label=render.snapshot_label(1130))
+    assert not np.array_equal(other[inside], labelled[inside])  # it says which iteration
+
+
+def test_perspective_floor_lies_behind_every_path(run, renderers, rendered):
+    """Any path in the arena at flight altitude, and the paths the run drew (their coloured pixels), lie
+    over the floor in the perspective view."""
+    renderer = renderers((640, 480))
+    side, altitude = run.scenario.world.scale, run.scenario.world.altitude
+    edge = np.linspace(0, side, 21)
+    square = np.concatenate([np.column_stack([edge, np.zeros(21)]), np.column_stack([edge, np.full(21, side)]),
+                             np.column_stack([np.zeros(21), edge]), np.column_stack([np.full(21, side), edge])])
+    above = np.column_stack([square, np.full(len(square), altitude)])
+    pixels = renderer.project(above, camera="perspective")
+    assert np.all((pixels >= 0) & (pixels <= [639, 479]))  # in view
+    assert np.all(over_floor(renderer, pixels, "perspective"))
+    hsv = hsv_of(rendered(20, "perspective", (640, 480)))
+    rows, columns = np.nonzero(np.any([is_robot(hsv, r) for r in range(run.scenario.robots.count)], axis=0))
+    assert len(rows) > 500
+    assert np.all(over_floor(renderer, np.column_stack([columns, rows]).astype(float), "perspective"))
+
+
 # -- run directories and the CLI -------------------------------------------------------------------
 
 @pytest.mark.slow
@@ -463,7 +586,8 @@ def test_render_command_writes_the_snapshots_and_logs_the_gl_renderer(run_dir, r
     # another renderer (GL context) drew it
     written = np.asarray(Image.open(run_dir / "snapshots" / "shaping_iter_0020_top.png").convert("RGB"))
     assert written.shape == (SIZE[1], SIZE[0], 3)
-    assert np.array_equal(written, rendered(20))
+    # ... with its iteration label
+    assert np.array_equal(written, render.draw_label(rendered(20), render.snapshot_label(20)))
     assert len(list((run_dir / "figures").glob("fig*.png"))) == 8
 
 

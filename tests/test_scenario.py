@@ -44,6 +44,8 @@ BAD = {
     ),
     "bad TOML": ("[planner\n", "is not valid TOML"),
     "rates": ("[loop]\ncontrol_hz = 55\n", "loop.control_hz must be an integer multiple of loop.outer_hz"),
+    "top margin": ("[render]\ntop_margin = 1.5\n", "render.top_margin must be a number in [0, 1]"),
+    "label": ("[render]\nlabel = 1\n", "render.label must be true or false"),
 }
 
 

@@ -231,10 +231,10 @@ def test_arena_size_scales_floor_and_cameras():
         assert floor.size[0] >= size / 2 and floor.size[1] >= size / 2  # covers [0, size]^2
         top = model.cam("top")
         np.testing.assert_allclose(top.pos[:2], [size / 2, size / 2])
-        # The top camera sees the whole arena: half the vertical field of view covers half the side
-        # (at the floor, the farthest plane).
-        half_view = top.pos[2] * math.tan(math.radians(model.cam_fovy[top.id] / 2))
-        assert half_view >= size / 2
+        # The top camera is orthographic and sees the whole arena: its fovy (a height, m) covers the
+        # side, with a margin under 10 % either side.
+        assert model.cam_projection[top.id] == mujoco.mjtProjection.mjPROJ_ORTHOGRAPHIC
+        assert size <= model.cam_fovy[top.id] <= 1.2 * size
         assert model.cam("perspective").id >= 0
         assert model.vis.global_.offwidth >= 1280 and model.vis.global_.offheight >= 960
 

@@ -30,11 +30,17 @@
 
   <worldbody>
     <light name="sun" pos="1 1 5" dir="0 0 -1" directional="true" diffuse="0.6 0.6 0.6" castshadow="true"/>
-    <!-- Floor: the 2 m arena plus a 0.5 m margin on every side. -->
-    <geom name="floor" type="plane" pos="1 1 0" size="1.5 1.5 0.05" material="groundplane"
+    <!-- Floor: the 2 m arena plus a 1.5 m margin on every side. The margin is for the perspective
+         camera: a path at 1 m seen from it lands on the floor up to ~1.4 m beyond the arena's far
+         edge, and a path drawn against the sky reads as hanging off the floor. (A plane collides
+         everywhere whatever its size; the size is only what is drawn.) -->
+    <geom name="floor" type="plane" pos="1 1 0" size="2.5 2.5 0.05" material="groundplane"
           group="0" condim="3"/>
-    <!-- Top-down: looks along -z; image right = world +x, image up = world +y. -->
-    <camera name="top" pos="1 1 3.4" xyaxes="1 0 0 0 1 0" fovy="45"/>
+    <!-- Top-down, orthographic: looks along -z; image right = world +x, image up = world +y. fovy is
+         the view's height in metres (2.2: the arena and 0.1 m either side); the renderer reframes it
+         from the scenario's render.top_margin. Orthographic, so a waypoint at 1 m and the floor point
+         under it share one pixel: paths, footprints and points of interest read as one map. -->
+    <camera name="top" pos="1 1 3.4" xyaxes="1 0 0 0 1 0" projection="orthographic" fovy="2.2"/>
     <!-- Perspective from the -y side, aimed at (1, 1, 0.5). -->
     <camera name="perspective" pos="1 -1.0 3.2" xyaxes="1 0 0 0 0.803 0.595" fovy="50"/>
   </worldbody>

@@ -10,7 +10,14 @@ the MuJoCo scene after ``mjv_updateScene``:
   with the accumulation Z (see ``SnapshotStyle.poi_radius_range``);
 - each robot's consuming sensor footprint: a ring of its colour on the floor under it, radius
   ``sensor.consume_radius * world.scale`` m;
-- the quadrotors themselves, their frame and propellers tinted with their robot's colour.
+- the quadrotors themselves, their frame and propellers tinted with their robot's colour;
+- the iteration, as a label in the image's top-left corner (``style.LABEL_*``).
+
+The top camera is orthographic (scene.xml): every height maps to the same pixel, so a waypoint at flight
+altitude, the footprint ring on the floor under its robot and the points of interest it covers line
+up as in the world, and the renderer frames the view on the whole arena with ``top_margin`` around it.
+The perspective camera looks at the arena from one side over a floor wide enough to lie behind every
+path (scene.xml's floor margin).
 
 ``SnapshotRenderer`` owns the GL context (one per renderer, reused for every snapshot: building it
 costs more than a frame); ``render_snapshots`` re-renders a run directory's snapshots into
@@ -37,7 +44,16 @@ from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.world import quadrotor
 from mjtestbed.flight.world.compose import compose, robot_prefix
 from mjtestbed.flight.world.loading import compile_mjcf
-from mjtestbed.output.style import POI_COLOR, WAYPOINT_COLOR, poi_radii, robot_colors
+from mjtestbed.output.style import (
+    LABEL_BACKGROUND,
+    LABEL_TEXT_COLOR,
+    POI_COLOR,
+    WAYPOINT_COLOR,
+    label_box,
+    label_font,
+    poi_radii,
+    robot_colors,
+)
 from mjtestbed.rundir import RunDirectoryError, atomic_write
 from mjtestbed.scenario import Scenario
 
@@ -51,6 +67,7 @@ __all__ = [
     "load_run",
     "render_snapshots",
     "select_iterations",
+    "snapshot_label",
     "snapshot_path",
     "write_png",
     "write_run_snapshots",
@@ -160,10 +177,15 @@ class SnapshotRenderer:
       footprint_radius: consuming footprint radius, environment units (``sensor.consume_radius``).
       width, height: image size in pixels.
       style: decoration sizes.
+      label: ``write_state_snapshots`` writes "iteration k" into its images (``render`` draws the
+        label it is given either way).
+      top_margin: the top view shows the arena and this fraction of its side beyond each edge (the
+        shorter image side decides, so the whole arena shows whatever the aspect ratio).
     """
 
     def __init__(self, n_robots: int, *, frame: WorldFrame = WorldFrame(), footprint_radius: float,
-                 width: int = 640, height: int = 480, style: SnapshotStyle = SnapshotStyle()):
+                 width: int = 640, height: int = 480, style: SnapshotStyle = SnapshotStyle(),
+                 top_margin: float = 0.05, label: bool = True):
         if isinstance(n_robots, bool) or not isinstance(n_robots, (int, np.integer)) or n_robots < 1:
             raise ValueError(f"n_robots: expected an integer >= 1, got {n_robots!r}")
         if not (np.isfinite(footprint_radius) and footprint_radius > 0):
@@ -171,7 +193,10 @@ class SnapshotRenderer:
         for name, value in (("width", width), ("height", height)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 16 <= value <= 4096:
                 raise ValueError(f"{name}: expected an integer in 16..4096 (pixels), got {value!r}")
+        if not (np.isfinite(top_margin) and 0 <= top_margin <= 1):
+            raise ValueError(f"top_margin: expected a fraction of the arena side in [0, 1], got {top_margin!r}")
         self.n_robots = int(n_robots)
+        self.label = bool(label)  # write_state_snapshots labels each image with its iteration
         self.frame = frame
         self.footprint_radius_m = float(footprint_radius) * frame.scale
         self.width, self.height = int(width), int(height)
@@ -187,12 +212,13 @@ class SnapshotRenderer:
             for geom in TINTED_GEOMS:  # a geom rgba other than the default overrides its material
                 self.model.geom(robot_prefix(r) + geom).rgba = _rgba(self._colors[r])
         self.data = mujoco.MjData(self.model)
-        mujoco.mj_forward(self.model, self.data)  # camera poses, for `project` before any render
         self._camera_ids = {name: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, name)
                             for name in CAMERAS}
         missing = [name for name, i in self._camera_ids.items() if i < 0]
         if missing:
             raise ValueError(f"{quadrotor.SCENE_XML}: no camera named {missing[0]!r}")
+        self._frame_top(top_margin)
+        mujoco.mj_forward(self.model, self.data)  # camera poses, for `project` before any render
 
         self._option = mujoco.MjvOption()  # default groups: visual geoms, no collision boxes or sites
         # model geoms + room for the decorations of a paper-sized state and then some; render checks.
@@ -215,7 +241,18 @@ class SnapshotRenderer:
         return cls(scenario.robots.count, frame=WorldFrame(scenario.world.scale, scenario.world.altitude),
                    footprint_radius=scenario.sensor.consume_radius,
                    width=scenario.render.width if width is None else width,
-                   height=scenario.render.height if height is None else height, style=style)
+                   height=scenario.render.height if height is None else height, style=style,
+                   top_margin=scenario.render.top_margin, label=scenario.render.label)
+
+    def _frame_top(self, margin: float) -> None:
+        """Centres the orthographic top camera on the arena and sets its view height (fovy, m) so that
+        the arena and ``margin`` of its side beyond each edge fill the image's shorter side."""
+        top = self._camera_ids["top"]
+        if self.model.cam_projection[top] != mujoco.mjtProjection.mjPROJ_ORTHOGRAPHIC:
+            raise ValueError(f"{quadrotor.SCENE_XML}: the top camera must be orthographic (projection=...)")
+        side = self.frame.scale  # the unit square's side in metres
+        self.model.cam_pos[top][:2] = side / 2
+        self.model.cam_fovy[top] = side * (1 + 2 * margin) * max(1.0, self.height / self.width)
 
     # -- lifetime ----------------------------------------------------------------------------
 
@@ -241,7 +278,8 @@ class SnapshotRenderer:
     # -- rendering ---------------------------------------------------------------------------
 
     def render(self, *, waypoints: np.ndarray, poi: np.ndarray, accumulation: np.ndarray,
-               robot_positions: np.ndarray, robot_quaternions: np.ndarray, camera: str = "top") -> np.ndarray:
+               robot_positions: np.ndarray, robot_quaternions: np.ndarray, camera: str = "top",
+               label: str | None = None) -> np.ndarray:
         """One snapshot, shape (H, W, 3) uint8, row 0 at the top.
 
         Args:
@@ -251,6 +289,7 @@ class SnapshotRenderer:
           robot_positions: (N, 3) robot CoM positions, world metres.
           robot_quaternions: (N, 4) attitudes w, x, y, z (normalised here).
           camera: one of CAMERAS.
+          label: text drawn in the image's top-left corner (``style.label_box``), e.g. "iteration 20".
         """
         if self._renderer is None:
             raise RuntimeError("SnapshotRenderer.render called after close")
@@ -276,13 +315,14 @@ class SnapshotRenderer:
         scene = self._renderer.scene
         scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.style.shadows
         self._decorate(scene, waypoints, poi, accumulation, positions)
-        return self._renderer.render()
+        image = self._renderer.render()
+        return image if label is None else draw_label(image, label)
 
-    def render_state(self, state: SnapshotState, *, camera: str = "top") -> np.ndarray:
+    def render_state(self, state: SnapshotState, *, camera: str = "top", label: str | None = None) -> np.ndarray:
         """``render`` of a SnapshotState."""
         return self.render(waypoints=state.waypoints, poi=state.poi, accumulation=state.accumulation,
                            robot_positions=state.robot_positions, robot_quaternions=state.robot_quaternions,
-                           camera=camera)
+                           camera=camera, label=label)
 
     def _camera(self, name: str) -> int:
         if name not in self._camera_ids:
@@ -356,17 +396,46 @@ class SnapshotRenderer:
         rotation = self.data.cam_xmat[camera_id].reshape(3, 3)
         local = (points - self.data.cam_xpos[camera_id]) @ rotation
         depth = -local[..., 2]
-        # MuJoCo's fixed cameras: vertical field of view fovy, the image's aspect ratio horizontally.
-        focal = 0.5 * self.height / math.tan(math.radians(self.model.cam_fovy[camera_id]) / 2)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            column = 0.5 * self.width + focal * local[..., 0] / depth - 0.5
-            row = 0.5 * self.height - focal * local[..., 1] / depth - 0.5
+        fovy = self.model.cam_fovy[camera_id]
+        if self.model.cam_projection[camera_id] == mujoco.mjtProjection.mjPROJ_ORTHOGRAPHIC:
+            # fovy is the view's height in metres; depth does not matter
+            scale = np.full(depth.shape, self.height / fovy)
+        else:
+            # vertical field of view fovy (degrees), the image's aspect ratio horizontally
+            with np.errstate(divide="ignore", invalid="ignore"):
+                scale = 0.5 * self.height / math.tan(math.radians(fovy) / 2) / depth
+        with np.errstate(invalid="ignore"):
+            column = 0.5 * self.width + scale * local[..., 0] - 0.5
+            row = 0.5 * self.height - scale * local[..., 1] - 0.5
         pixels = np.stack([column, row], axis=-1)
         pixels[depth <= 0] = np.nan
         return pixels
 
 
 # -- run directories ---------------------------------------------------------------------------
+
+def draw_label(image: np.ndarray, text: str) -> np.ndarray:
+    """``image`` (H, W, 3) uint8 with ``text`` on a dark box in its top-left corner (``style.label_box``).
+
+    Drawn into the pixels rather than the 3D scene so it is the same size in every camera and never
+    hidden by a robot; the top view's margins beside the arena leave room for it.
+    """
+    from PIL import Image, ImageDraw
+
+    height = image.shape[0]
+    left, top, right, bottom = label_box(text, height)
+    picture = Image.fromarray(image)
+    draw = ImageDraw.Draw(picture, "RGBA")
+    draw.rectangle((left, top, right, bottom), fill=tuple(int(c) for c in LABEL_BACKGROUND))
+    draw.multiline_text((2 * left, 2 * top), text, font=label_font(height),
+                        fill=tuple(int(c) for c in LABEL_TEXT_COLOR))
+    return np.asarray(picture)
+
+
+def snapshot_label(iteration: int) -> str:
+    """The label of a snapshot of path-shaping iteration ``iteration``."""
+    return f"iteration\n{int(iteration)}"
+
 
 def snapshot_path(snapshots_dir: os.PathLike, iteration: int, camera: str) -> Path:
     """``snapshots_dir/shaping_iter_0020_top.png``: DESIGN.md's stem with the camera appended."""
@@ -399,7 +468,9 @@ def write_state_snapshots(renderer: SnapshotRenderer, run_dir: os.PathLike, iter
     What a running loop calls at a snapshot iteration, with its in-memory state and a renderer it
     keeps open for the run (``SnapshotRenderer.for_scenario``).
     """
-    return [write_snapshot(run_dir, iteration, renderer.render_state(state, camera=camera), camera=camera)
+    return [write_snapshot(run_dir, iteration, renderer.render_state(state, camera=camera,
+                                                                      label=snapshot_label(iteration) if renderer.label else None),
+                           camera=camera)
             for camera in cameras]
 
 

@@ -53,3 +53,32 @@ def poi_radii(accumulation: np.ndarray, *, radius_range: tuple[float, float] = P
     r_min, r_max = radius_range
     top = z.max(initial=0.0)
     return r_min + (r_max - r_min) * (z / top if top > 0 else z)
+
+
+
+# The iteration label of a Fig. 12 snapshot: light text on a dark, mostly opaque box in the top-left
+# corner, the text LABEL_HEIGHT_FRACTION of the image height (17 px at 480 px). Two short lines
+# ("iteration" / "20") so that at 4:3 the box fits in the margin the orthographic top view leaves
+# beside the (square) arena and hides nothing of it.
+LABEL_HEIGHT_FRACTION = 1 / 28
+LABEL_TEXT_COLOR = np.array([240, 240, 240], dtype=np.uint8)
+LABEL_BACKGROUND = np.array([0, 0, 0, 170], dtype=np.uint8)  # RGBA
+
+
+def label_font(image_height: int):
+    """The label's PIL font for an image ``image_height`` px high (Pillow's built-in scalable font)."""
+    from PIL import ImageFont
+
+    return ImageFont.load_default(size=max(8, round(LABEL_HEIGHT_FRACTION * image_height)))
+
+
+def label_box(text: str, image_height: int) -> tuple[int, int, int, int]:
+    """(left, top, right, bottom) pixels of the box behind ``text`` (lines split at newlines) in an image
+    ``image_height`` px high: the text's measured extent plus a padding, a padding from the corner. One
+    definition, used to draw the label and by the tests that look for it."""
+    from PIL import Image, ImageDraw
+
+    font = label_font(image_height)
+    pad = max(2, round(0.3 * font.size))
+    _, _, right, bottom = ImageDraw.Draw(Image.new("L", (1, 1))).multiline_textbbox((0, 0), text, font=font)
+    return pad, pad, 3 * pad + right, 3 * pad + bottom

@@ -50,6 +50,9 @@ def load_arena(arena_size: float = SCENE_ARENA_SIZE, *,
         floor.size = [floor.size[0] * factor, floor.size[1] * factor, floor.size[2]]
         for element in arena.find_all("camera") + arena.find_all("light"):
             element.pos = element.pos * factor
+        for camera in arena.find_all("camera"):  # an orthographic camera's fovy is a length, m
+            if camera.projection == "orthographic":
+                camera.fovy = camera.fovy * factor
         arena.statistic.center = arena.statistic.center * factor
         arena.statistic.extent = arena.statistic.extent * factor
     return arena
