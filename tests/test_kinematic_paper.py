@@ -23,7 +23,7 @@ def test_run_completes_and_writes_the_run_directory(kinematic_paper_run):
     assert paths["poi"].shape == (52, 2) and paths["accumulation"].shape == (len(paths["iteration"]), 52)
     trajectory = np.load(out / "trajectory.npz")
     assert trajectory["position"].shape[1:] == (2, 3) and len(trajectory["time"]) > 1000
-    assert len(list((out / "figures").glob("fig*.png"))) == 8
+    assert len(list((out / "figures").glob("fig*.png"))) == len(list((out / "figures").glob("fig*.pdf"))) == 8
     snapshots = sorted(p.name for p in (out / "snapshots").glob("*.png"))
     assert snapshots == sorted(f"shaping_iter_{k:04d}_{c}.png" for k in (0, 20, 1130) for c in ("top", "perspective"))
     assert np.all(read_metrics(out)["tracking_error"] == 0.0)  # kinematic robots are exactly on their reference

@@ -1,4 +1,15 @@
-"""The paper's Figs. 4-11 as PNG plots, drawn from a run's metrics.csv (matplotlib, Agg backend)."""
+"""The paper's Figs. 4-11 from a run's metrics.csv, and the same figure for any other metric column.
+
+A figure is data (``FigureSpec``): which column, over which phases, against time or iteration, on a
+log axis or not. ``build_figure`` draws one spec into a matplotlib Figure (returned, so tests and
+notebooks can read its artists back), ``plot_figures`` writes every spec as PNG at print resolution
+and PDF beside it (``style.save_figure``). A new metric in metrics.csv needs a FigureSpec, no code.
+
+Every figure shades the loop's phases behind its curve (learning, shaping, settling; ``style.
+PHASE_COLORS``) so a reader sees where the planner switched; quantities that converge by orders of
+magnitude are drawn on a log axis, and the path-shaping figures use a symmetric-log iteration axis so
+the first ~150 iterations, where everything happens, are not squeezed into the left edge.
+"""
 
 from __future__ import annotations
 
@@ -8,29 +19,67 @@ from pathlib import Path
 
 import numpy as np
 
+from mjtestbed.output import style
 from mjtestbed.rundir import read_metrics
+
+PHASES = ("learning", "shaping", "settling")
 
 
 @dataclass(frozen=True)
 class FigureSpec:
+    """One figure of one metric column.
+
+    Attributes:
+      number: figure number; the file is ``fig<NN>_<metric>.png`` (and .pdf).
+      metric: the metrics.csv column plotted.
+      title: the title, without "Fig. N".
+      ylabel: the y label, with units.
+      phases: the phases whose rows are plotted (and shaded).
+      x: "time" (flight time, s) or "iteration" (the loop's iteration index).
+      log: log y axis (the quantity converges over orders of magnitude); falls back to linear when a
+        value is <= 0.
+    """
+
     number: int
     metric: str
     title: str
     ylabel: str
-    phases: tuple[str, ...]  # the phases the paper plots
+    phases: tuple[str, ...] = PHASES
+    x: str = "time"
+    log: bool = False
+
+    def __post_init__(self):
+        if self.x not in ("time", "iteration"):
+            raise ValueError(f"FigureSpec.x: expected 'time' or 'iteration', got {self.x!r}")
+        unknown = [p for p in self.phases if p not in PHASES]
+        if unknown or not self.phases:
+            raise ValueError(f"FigureSpec.phases: expected some of {PHASES}, got {self.phases!r}")
+
+    @property
+    def stem(self) -> str:
+        return f"fig{self.number:02d}_{self.metric}"
 
 
+LEARN, SHAPE = ("learning",), ("shaping", "settling")
 FIGURES = (
-    FigureSpec(4, "coef_error", "Basis coefficient error", r"mean$_r\ \|\hat a_r - a\|$", ("learning",)),
-    FigureSpec(5, "consensus_error", "Consensus error", r"mean$_{r,r'}\ \|\hat a_r - \hat a_{r'}\|$", ("learning",)),
-    FigureSpec(6, "integral_param_error", "Integral parameter error",
-               r"mean$_r \int_0^t w_r (\tilde\phi_{p_r})^2 d\tau$", ("learning",)),
-    FigureSpec(7, "lyapunov", "Lyapunov-like function in learning phase", r"$\mathcal{V}$", ("learning",)),
+    FigureSpec(4, "coef_error", "Basis coefficient error",
+               r"mean$_r\ \|\hat a_r - a\|$ (units of $\phi$)", LEARN, log=True),
+    FigureSpec(5, "consensus_error", "Consensus error",
+               r"mean$_{r,r'}\ \|\hat a_r - \hat a_{r'}\|$ (units of $\phi$)", LEARN, log=True),
+    # the current error weighted by the information gathered so far: a~(t)^T Lambda(t) a~(t)
+    FigureSpec(6, "integral_param_error", "Parameter error weighted by the information gathered",
+               r"mean$_r\ \tilde a_r(t)^\top \Lambda_r(t)\, \tilde a_r(t)$ ($\phi^2$ s)", LEARN, log=True),
+    FigureSpec(7, "lyapunov", "Lyapunov-like function in the learning phase", r"$\mathcal{V}$ (-)", LEARN),
     FigureSpec(8, "mean_waypoint_error", "Mean waypoint position error",
-               r"mean $I_i^r\|\hat M_i^r \hat e_i^r + \alpha_i^r\|$", ("shaping", "settling")),
-    FigureSpec(9, "lyapunov", "Lyapunov-like function in path shaping phase", r"$\mathcal{V}$", ("shaping", "settling")),
-    FigureSpec(10, "stability_margin", "Persistent sensing task's stability margin", r"$S$", ("shaping", "settling")),
-    FigureSpec(11, "mean_accumulation", "Mean accumulation function value", r"mean$_q Z(q)$", ("shaping", "settling")),
+               r"mean $I_i^r\|\hat M_i^r \hat e_i^r + \alpha_i^r\|$ (environment units)", SHAPE,
+               x="iteration", log=True),
+    FigureSpec(9, "lyapunov", "Lyapunov-like function in the path shaping phase", r"$\mathcal{V}$ (-)", SHAPE,
+               x="iteration"),
+    FigureSpec(10, "stability_margin", "Stability margin of the persistent sensing task",
+               r"$S$ (units of $Z$ / s)", SHAPE, x="iteration"),
+    # over the whole run: Z rises while the robots learn (the paths are not yet shaped), then falls
+    FigureSpec(11, "mean_accumulation", "Mean accumulation function value", r"mean$_q\ Z(q)$ (units of $Z$)",
+               PHASES, x="time"),
 )
 
 
@@ -54,42 +103,70 @@ def _draw_flown_margins(ax, x, metrics, rows) -> None:
         if name in gaps:
             ax.plot(x, metrics[name][rows], color=color, linewidth=0.9,
                     label=f"{label}: {metrics[name][-1]:+.1f} at the end, {gaps[name]:+.1f} from S")
-    if gaps:
-        ax.legend(fontsize=7, loc="lower right")
 
 
-def plot_figures(run_dir: os.PathLike) -> list[Path]:
-    """Write figures/fig04_coef_error.png ... fig11_mean_accumulation.png; returns the paths written."""
+def shade_phases(ax, x: np.ndarray, phases: np.ndarray) -> list:
+    """An axvspan per contiguous run of one phase, from its first x to the next phase's first x (the
+    last to its own last x); gid ``phase:<name>``, labelled once per phase. Returns the patches."""
+    patches, labelled = [], set()
+    if not len(x):
+        return patches
+    starts = np.flatnonzero(np.r_[True, phases[1:] != phases[:-1]])
+    ends = np.r_[starts[1:], len(x) - 1]
+    for start, end in zip(starts, ends):
+        name = str(phases[start])
+        patch = ax.axvspan(x[start], x[end], color=style.PHASE_COLORS.get(name, "0.9"), alpha=style.PHASE_ALPHA,
+                           linewidth=0, zorder=0, label=None if name in labelled else name)
+        patch.set_gid(f"phase:{name}")
+        labelled.add(name)
+        patches.append(patch)
+    return patches
+
+
+def build_figure(metrics: dict, spec: FigureSpec):
+    """The matplotlib Figure of ``spec`` drawn from ``metrics`` (``rundir.read_metrics``'s columns).
+
+    Raises KeyError naming the column if metrics.csv has no ``spec.metric``.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.ticker import ScalarFormatter
 
+    if spec.metric not in metrics:
+        raise KeyError(f"metrics.csv has no column {spec.metric!r}")
+    rows = np.isin(metrics["phase"], spec.phases)
+    x = np.asarray(metrics[spec.x], dtype=float)[rows]
+    y = np.asarray(metrics[spec.metric], dtype=float)[rows]
+    with matplotlib.rc_context(style.plot_rc()):
+        fig, ax = style.new_figure()
+        shade_phases(ax, x, np.asarray(metrics["phase"])[rows])
+        is_margin = spec.metric == "stability_margin"
+        label = f"LP margin S (planned): {y[-1]:+.1f} at the end" if is_margin and len(y) else None
+        ax.plot(x, y, color="tab:blue", label=label, zorder=3)
+        if is_margin:
+            _draw_flown_margins(ax, x, metrics, rows)
+            ax.axhline(0.0, color="0.5", linewidth=0.8, linestyle="--")
+        finite = y[np.isfinite(y)]
+        if spec.log and len(finite) and np.all(finite > 0):
+            ax.set_yscale("log")
+        if spec.x == "iteration":
+            ax.set_xscale("symlog", linthresh=10.0)  # the transient gets room, the long tail still shows
+            ax.xaxis.set_major_formatter(ScalarFormatter())  # 0, 10, 100, 1000 rather than 10^k
+        if len(x):
+            ax.set_xlim(x[0], x[-1])
+        style.finish_axes(ax, title=spec.title, ylabel=spec.ylabel, legend=True,
+                          xlabel="flight time (s)" if spec.x == "time" else "iteration (path shaping from 0)")
+    return fig
+
+
+def plot_figures(run_dir: os.PathLike, specs=FIGURES) -> list[Path]:
+    """Writes figures/fig04_coef_error.png and .pdf ... for each spec; returns the paths written."""
     run_dir = Path(run_dir)
     metrics = read_metrics(run_dir)
     out = run_dir / "figures"
     out.mkdir(exist_ok=True)
     written = []
-    for spec in FIGURES:
-        rows = np.isin(metrics["phase"], spec.phases)
-        fig, ax = plt.subplots(figsize=(5.0, 3.4), dpi=110)
-        if spec.phases[0] == "learning":
-            x, xlabel = metrics["time"][rows], "time (s)"
-        else:
-            x, xlabel = metrics["iteration"][rows], "path shaping iteration"
-        planned = f"LP margin S (planned): {metrics[spec.metric][-1]:+.1f} at the end" if len(x) else "LP margin S"
-        ax.plot(x, metrics[spec.metric][rows], color="tab:blue", linewidth=1.2,
-                label=planned if spec.metric == "stability_margin" else None)
-        if spec.metric == "stability_margin":
-            _draw_flown_margins(ax, x, metrics, rows)
-            ax.axhline(0.0, color="0.5", linewidth=0.8, linestyle="--")
-        ax.set_title(f"Fig. {spec.number}: {spec.title}", fontsize=10)
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel(spec.ylabel)
-        ax.grid(True, alpha=0.3)
-        fig.tight_layout()
-        path = out / f"fig{spec.number:02d}_{spec.metric}.png"
-        fig.savefig(path)
-        plt.close(fig)
-        written.append(path)
+    for spec in specs:
+        written += style.save_figure(build_figure(metrics, spec), out / spec.stem)
     return written

@@ -82,3 +82,58 @@ def label_box(text: str, image_height: int) -> tuple[int, int, int, int]:
     pad = max(2, round(0.3 * font.size))
     _, _, right, bottom = ImageDraw.Draw(Image.new("L", (1, 1))).multiline_textbbox((0, 0), text, font=font)
     return pad, pad, 3 * pad + right, 3 * pad + bottom
+
+
+# -- plots: Figs. 4-11, the study's plots and any new metric's --------------------------------------
+# One size and resolution for every plot: 6.4 x 3.6 in at 300 dpi is 1920 x 1080 px, a column-wide
+# figure at print resolution; the PDF beside each PNG is the vector copy for the paper.
+FIGURE_SIZE = (6.4, 3.6)  # inches
+FIGURE_DPI = 300
+FIGURE_FORMATS = ("png", "pdf")
+FONT_SIZE = 9  # pt, the figures' body text; titles one larger
+LINE_WIDTH = 1.2
+# The loop's phases, shaded behind the curves (axvspan) in these light colours, labelled once.
+PHASE_COLORS = {"learning": "#fdd9a0", "shaping": "#c6dbef", "settling": "#d9d9d9"}
+PHASE_ALPHA = 0.45
+
+
+def plot_rc() -> dict:
+    """matplotlib rcParams of the one look (used as ``matplotlib.rc_context(plot_rc())``)."""
+    return {"font.size": FONT_SIZE, "axes.titlesize": FONT_SIZE + 1, "axes.labelsize": FONT_SIZE,
+            "legend.fontsize": FONT_SIZE - 2, "xtick.labelsize": FONT_SIZE - 1, "ytick.labelsize": FONT_SIZE - 1,
+            "lines.linewidth": LINE_WIDTH, "axes.grid": True, "grid.alpha": 0.3, "savefig.dpi": FIGURE_DPI,
+            "pdf.fonttype": 42}  # TrueType in the PDF: text stays text for the journal
+
+
+def new_figure(ncols: int = 1, *, width: float | None = None):
+    """(figure, axes) of the one look (one Axes, or an array of ``ncols``); side-by-side panels widen the figure proportionally
+    unless ``width`` (inches) is given. Call inside ``matplotlib.rc_context(plot_rc())``."""
+    import matplotlib.pyplot as plt
+
+    size = (width or FIGURE_SIZE[0] * (1 + 0.8 * (ncols - 1)), FIGURE_SIZE[1])
+    fig, axes = plt.subplots(1, ncols, figsize=size, dpi=FIGURE_DPI, layout="constrained")
+    return fig, axes
+
+
+def finish_axes(ax, *, title: str, xlabel: str, ylabel: str, legend: bool = False) -> None:
+    """Title (no figure number: the file name carries it), axis labels with units, the legend inside."""
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if legend and ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", framealpha=0.85)
+
+
+def save_figure(fig, stem) -> list:
+    """Writes ``stem``.png and ``stem``.pdf (FIGURE_FORMATS), closes the figure; returns the paths."""
+    from pathlib import Path
+
+    import matplotlib.pyplot as plt
+
+    stem = Path(stem)
+    written = []
+    for extension in FIGURE_FORMATS:
+        written.append(stem.with_name(f"{stem.name}.{extension}"))
+        fig.savefig(written[-1], dpi=FIGURE_DPI)
+    plt.close(fig)
+    return written

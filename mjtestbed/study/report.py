@@ -137,11 +137,18 @@ def _plots(study, out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from mjtestbed.output import style  # the one look of Figs. 4-11
+
+    with matplotlib.rc_context(style.plot_rc()):
+        return _draw_plots(study, out, plt, style)
+
+
+def _draw_plots(study, out: Path, plt, style) -> list[Path]:
     done = [r for r in study.results if r.completed]
     written = []
 
     # tracking error against speed: one line per controller (and wind level); inflation does not change a flight
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=110)
+    fig, axes = style.new_figure(2)
     lines: dict[tuple, dict[float, CaseResult]] = {}
     for r in done:
         lines.setdefault((r.case.controller, r.case.horizon, r.case.wind), {}).setdefault(r.case.v_max, r)
@@ -151,18 +158,12 @@ def _plots(study, out: Path) -> list[Path]:
         for ax, figure in zip(axes, ("rms_xy", "max_xy")):
             ax.plot(speeds, [getattr(points[v].measurement, figure) for v in speeds], marker="o", label=label)
     for ax, title in zip(axes, ("RMS horizontal tracking error", "max horizontal tracking error")):
-        ax.set_title(title, fontsize=10)
-        ax.set_xlabel("speed bound v_max (m/s)")
-        ax.set_ylabel("m")
-        ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    written.append(out / "tracking_vs_speed.png")
-    fig.savefig(written[-1])
-    plt.close(fig)
+        style.finish_axes(ax, title=title, xlabel="speed bound v_max (m/s)", ylabel=f"{title.split()[0]} error (m)",
+                          legend=ax is axes[0])
+    written += style.save_figure(fig, out / "tracking_vs_speed")
 
     # final margin against inflation: the plan's S, and S - D with what the tracking error cost
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2), dpi=110)
+    fig, axes = style.new_figure(2)
     flights: dict[tuple, list[CaseResult]] = {}
     for r in done:
         flights.setdefault(r.case.flight, []).append(r)
@@ -178,14 +179,10 @@ def _plots(study, out: Path) -> list[Path]:
         axes[1].plot(x, [r.measurement.mean_accumulation for r in group], marker="o", color=colour)
     for ax in axes:
         ax.axvline(100 * PAPER_INFLATION, color="0.5", linestyle=":", linewidth=1)
-        ax.set_xlabel("consuming footprint inflation (%)")
-        ax.grid(True, alpha=0.3)
     axes[0].axhline(0.0, color="0.5", linewidth=0.8)
-    axes[0].set_title("final true margin S (solid) and S - D (dashed)", fontsize=10)
-    axes[1].set_title("final mean accumulation Z", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 0.8, 1))
-    fig.legend(*axes[0].get_legend_handles_labels(), loc="center right", fontsize=7, frameon=False)
-    written.append(out / "margin_vs_inflation.png")
-    fig.savefig(written[-1])
-    plt.close(fig)
+    style.finish_axes(axes[0], title="final true margin S (solid) and S - D (dashed)", legend=True,
+                      xlabel="consuming footprint inflation (%)", ylabel="S, S - D (units of Z / s)")
+    style.finish_axes(axes[1], title="final mean accumulation Z", xlabel="consuming footprint inflation (%)",
+                      ylabel="mean Z (units of Z)")
+    written += style.save_figure(fig, out / "margin_vs_inflation")
     return written
