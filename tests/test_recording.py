@@ -13,7 +13,15 @@ from mjtestbed.output.recording import (
     RunRecorder,
 )
 from mjtestbed.output.recording_read import read_recording
-from mjtestbed.output.style import ROBOT_COLORS, robot_colors
+from mjtestbed.output.style import (
+    ARENA_COLOR,
+    POI_COLOR,
+    ROBOT_COLORS,
+    TINTED_GEOMS,
+    metric_title,
+    phi_colors,
+    robot_colors,
+)
 
 N_ROBOTS = 3
 N_ITERATIONS = 20
@@ -24,6 +32,9 @@ METRICS = ("lyapunov", "stability_margin")
 FRAME = WorldFrame(scale=2.0, altitude=1.0)
 # (w, x, y, z) with four distinct components: any reordering of the read-back is visible
 KNOWN_WXYZ = np.array([1.0, 2.0, 3.0, 4.0]) / np.sqrt(30.0)
+# the true phi on a 9 x 9 grid over Q: a bump towards (0.7, 0.3), distinct values
+_Y, _X = np.meshgrid(np.linspace(0, 1, 9), np.linspace(0, 1, 9), indexing="ij")
+PHI_GRID = 1.0 + 10.0 * np.exp(-((_X - 0.7) ** 2 + (_Y - 0.3) ** 2) / 0.1) + 0.01 * _X
 
 
 @dataclass(frozen=True)
@@ -55,7 +66,8 @@ def _write_run(path, *, flush_rows: int = 64) -> Logged:
     waypoints, accumulation = [], []
     metrics = {name: rng.normal(size=N_ITERATIONS) for name in METRICS}
     with RunRecorder(
-        path, n_robots=N_ROBOTS, frame=FRAME, poi=poi, footprint_radius=RHO, metric_names=METRICS, flush_rows=flush_rows
+        path, n_robots=N_ROBOTS, frame=FRAME, poi=poi, footprint_radius=RHO, metric_names=METRICS, flush_rows=flush_rows,
+        phi_grid=PHI_GRID,
     ) as recorder:
         for k in range(N_ITERATIONS):
             # n_r differs per robot; the iteration moves the paths
@@ -205,6 +217,91 @@ def test_default_blueprint_has_the_world_view_and_one_plot_per_metric(run):
     _, _, contents = run
     assert ("3D", "world") in contents.views
     assert {("TimeSeries", f"metrics/{name}") for name in METRICS} <= contents.views
+
+
+def test_blueprint_plots_open_on_the_whole_run_with_readable_titles(run):
+    """Every metric plot's visible range is -inf..+inf on both timelines (the whole run, not a window
+    round the cursor), and its title is the metric's readable title."""
+    _, _, contents = run
+    for name in METRICS:
+        view = ("TimeSeries", f"metrics/{name}")
+        ranges = {timeline: (start, end) for timeline, start, end in contents.time_ranges[view]}
+        assert ranges == {"sim_time": ("Infinite", "Infinite"), "iteration": ("Infinite", "Infinite")}
+        assert contents.view_names[view] == metric_title(name) and "_" not in contents.view_names[view]
+
+
+def test_time_ranges_read_back_tell_a_window_from_the_whole_run(tmp_path):
+    """The read-back decodes finite boundaries too, so the test above could fail."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    window = rrb.VisibleTimeRange("sim_time", start=rrb.TimeRangeBoundary.cursor_relative(seconds=-30),
+                                  end=rrb.TimeRangeBoundary.absolute(seconds=5.0))
+    stream = rr.RecordingStream("window-test")
+    stream.save(tmp_path / "w.rrd", default_blueprint=rrb.Blueprint(
+        rrb.TimeSeriesView(origin="metrics/a", name="a", time_ranges=window)))
+    stream.log("metrics/a", rr.Scalars(1.0))
+    stream.disconnect()
+    ((timeline, start, end),) = read_recording(tmp_path / "w.rrd").time_ranges[("TimeSeries", "metrics/a")]
+    assert timeline == "sim_time" and start == ("CursorRelative", -30 * 10**9) and end == ("Absolute", 5 * 10**9)
+
+
+def test_floor_arena_boundary_and_phi_map_on_the_floor(run):
+    _, _, contents = run
+    side = FRAME.scale
+    floor = contents.static("world/floor", "Mesh3D:vertex_positions")
+    assert floor[:, :2].min() < 0 and floor[:, :2].max() > side and np.all(floor[:, 2] == 0)  # wider than the arena
+    (boundary,) = contents.static("world/arena", "LineStrips3D:strips")
+    np.testing.assert_allclose(boundary, [[0, 0, 0], [side, 0, 0], [side, side, 0], [0, side, 0], [0, 0, 0]], atol=1e-6)
+    assert (_rgb(contents.static("world/arena", "LineStrips3D:colors")) == ARENA_COLOR).all()
+
+    vertices = contents.static("world/phi", "Mesh3D:vertex_positions")
+    colours = _rgb(contents.static("world/phi", "Mesh3D:vertex_colors"))
+    triangles = contents.static("world/phi", "Mesh3D:triangle_indices")
+    g = len(PHI_GRID)
+    assert vertices.shape == (g * g, 3) and len(triangles) == 2 * (g - 1) ** 2 and triangles.max() == g * g - 1
+    assert np.all((vertices[:, 2] > 0) & (vertices[:, 2] < 0.01))  # just above the floor
+    # vertex (j, i) sits at (i, j) / (g - 1) of the arena and has phi_grid[j, i]'s colour
+    j, i = 2, 6
+    np.testing.assert_allclose(vertices[j * g + i, :2], np.array([i, j]) / (g - 1) * side, atol=1e-6)
+    np.testing.assert_array_equal(colours, phi_colors(PHI_GRID.ravel()))
+    brightest = np.argmax(colours.astype(int).sum(axis=1))  # viridis: yellow at the top
+    assert np.unravel_index(brightest, PHI_GRID.shape) == np.unravel_index(np.argmax(PHI_GRID), PHI_GRID.shape)
+
+
+def test_robots_drawn_as_their_mjcf_geoms_tinted_like_fig12(run):
+    _, _, contents = run
+    for r in range(N_ROBOTS):
+        base = f"world/robots/robot_{r}/shape"
+        assert len(contents.static(f"{base}/boxes", "Boxes3D:half_sizes")) == 2  # PCB, battery
+        assert len(contents.static(f"{base}/capsules", "Capsules3D:lengths")) == 4  # arms
+        radii = contents.static(f"{base}/cylinders", "Cylinders3D:radii")
+        colours = _rgb(contents.static(f"{base}/cylinders", "Cylinders3D:colors"))
+        props = np.isclose(radii, 0.0225)
+        assert props.sum() == 4 and (~props).sum() == 4  # 45 mm propeller discs, motors
+        assert (colours[props] == ROBOT_COLORS[r]).all() and not (colours[~props] == ROBOT_COLORS[r]).all(axis=1).any()
+        assert "prop1" in TINTED_GEOMS
+        centres = contents.static(f"{base}/cylinders", "Cylinders3D:centers")
+        np.testing.assert_allclose(np.abs(centres[:, :2]), 0.032527, atol=1e-5)  # on the arms' ends
+        # each arm runs between the centre and a motor: one cap at each (rerun: translation + length * z)
+        from scipy.spatial.transform import Rotation
+
+        starts = contents.static(f"{base}/capsules", "Capsules3D:translations")
+        lengths = contents.static(f"{base}/capsules", "Capsules3D:lengths")
+        axes = Rotation.from_quat(contents.static(f"{base}/capsules", "Capsules3D:quaternions")).apply([0, 0, 1])
+        ends = starts + lengths[:, None] * axes
+        for a, b in zip(starts, ends):
+            near, far = sorted((a, b), key=np.linalg.norm)
+            np.testing.assert_allclose(near, 0.0, atol=1e-5)
+            np.testing.assert_allclose(np.abs(far), [0.032527, 0.032527, 0.0], atol=1e-5)
+
+
+def test_poi_labelled_with_their_z(run):
+    _, logged, contents = run
+    iterations, labels = contents.series("world/poi", "Points3D:labels", timeline="iteration")
+    assert len(iterations) == N_ITERATIONS
+    assert list(labels[3]) == [f"Z={value:.0f}" for value in logged.accumulation[3]]
+    assert (_rgb(contents.static("world/poi", "Points3D:colors")) == POI_COLOR).all()
 
 
 def test_existing_recording_is_not_overwritten_unless_asked(run, tmp_path):

@@ -12,7 +12,17 @@ Layout (DESIGN.md section 6), every position in world metres:
 - ``world/waypoints/robot_{r}``: Points3D of the waypoints, per iteration;
 - ``world/poi``: static Points3D of the points of interest (green, on the floor), radii growing with
   the accumulation Z, per iteration;
-- ``metrics/<name>``: Scalars, per iteration.
+- ``metrics/<name>``: Scalars, per iteration;
+- ``world/floor``: static Mesh3D, the floor round the arena (light grey); ``world/arena``: static
+  LineStrips3D, the arena's boundary; ``world/phi``: static Mesh3D on the floor coloured by the true
+  phi (``style.PHI_COLORMAP``), when the recorder is given ``phi_grid``;
+- ``world/poi`` also carries a label per point per iteration, ``Z=123``: the value behind its size;
+- ``world/robots/robot_{r}/shape``: the quadrotor's visual geoms from its MJCF (boxes, capsule arms,
+  cylinder motors and propeller discs, the LED), static, in the robot's frame, tinted like Fig. 12.
+
+The default blueprint opens on the whole run: the 3D view from above one corner of the arena, and
+one plot per metric over the full ``sim_time`` and ``iteration`` timelines (not a window round the
+cursor, which shows a converged metric as a flat line).
 
 Iteration data carries both timelines; the robots' fast streams carry ``sim_time`` only. Colours, radii
 and names are logged once as static components; the time-varying components are never logged static
@@ -25,6 +35,7 @@ sent as columns (``send_columns``), which is what keeps ``log_robots`` cheap in 
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 import uuid
@@ -39,7 +50,18 @@ import rerun.blueprint as rrb
 
 from mjtestbed.checks import finite_array
 from mjtestbed.flight.frames import WorldFrame, wxyz_to_xyzw
-from mjtestbed.output.style import POI_COLOR, POI_RADIUS_RANGE, WAYPOINT_COLOR, poi_radii, robot_colors
+from mjtestbed.output.style import (
+    ARENA_COLOR,
+    FLOOR_COLOR,
+    POI_COLOR,
+    POI_RADIUS_RANGE,
+    TINTED_GEOMS,
+    WAYPOINT_COLOR,
+    metric_title,
+    phi_colors,
+    poi_radii,
+    robot_colors,
+)
 
 __all__ = ["RunRecorder"]
 
@@ -48,7 +70,6 @@ ITERATION = "iteration"
 
 
 # Marker sizes in metres (a Crazyflie-class quadrotor is ~0.1 m across).
-BODY_HALF_SIZE = (0.05, 0.05, 0.015)
 BODY_AXIS_LENGTH = 0.1
 PATH_LINE_RADIUS = 0.006
 FOOTPRINT_LINE_RADIUS = 0.004
@@ -170,15 +191,30 @@ class _FanOutBuffer(_Buffer):
             stream.send_columns(entity, indexes=indexes, columns=columns)
 
 
-def _default_blueprint(metric_names: Sequence[str]) -> rrb.Blueprint:
-    plots = [rrb.TimeSeriesView(origin=f"metrics/{name}", name=name) for name in metric_names]
+FLOOR_MARGIN = 0.25  # the floor reaches this fraction of the arena side beyond each edge
+PHI_LIFT = 0.001  # m: the phi map sits this far above the floor (no z-fighting)
+
+
+def whole_run() -> list[rrb.VisibleTimeRange]:
+    """Visible time ranges from -inf to +inf on both timelines: a plot shows the whole run."""
+    infinite = rrb.TimeRangeBoundary.infinite()
+    return [rrb.VisibleTimeRange(timeline, start=infinite, end=infinite) for timeline in (SIM_TIME, ITERATION)]
+
+
+def _default_blueprint(metric_names: Sequence[str], arena_size: float = 2.0) -> rrb.Blueprint:
+    plots = [rrb.TimeSeriesView(origin=f"metrics/{name}", name=metric_title(name), time_ranges=whole_run())
+             for name in metric_names]
     if not plots:  # nothing declared: one plot of whatever is logged under metrics/
-        plots = [rrb.TimeSeriesView(origin="metrics", name="metrics")]
+        plots = [rrb.TimeSeriesView(origin="metrics", name="metrics", time_ranges=whole_run())]
+    centre = [arena_size / 2, arena_size / 2, 0.0]
+    eye = rrb.EyeControls3D(position=[arena_size * 0.5, -arena_size * 0.9, arena_size * 1.3], look_target=centre,
+                            eye_up=[0.0, 0.0, 1.0])
     return rrb.Blueprint(
         rrb.Horizontal(
             # a light background so the black waypoints and coloured paths read as in the paper's figures
-            rrb.Spatial3DView(origin="world", name="world", background=[255, 255, 255]),
-            rrb.Grid(*plots, name="metrics"),
+            rrb.Spatial3DView(origin="world", name="world", background=[255, 255, 255], eye_controls=eye),
+            # two columns: each plot wide enough for its title
+            rrb.Grid(*plots, name="metrics", grid_columns=2),
             column_shares=[3, 2],
         ),
         rrb.TimePanel(timeline=SIM_TIME),
@@ -205,6 +241,9 @@ class RunRecorder:
         Larger batches mean fewer, bigger chunks: faster and smaller files; the file lags by at most
         this many rows until ``flush`` or ``close``.
       poi_radius_range: POI marker radius in metres at Z = 0 and at the frame's largest Z.
+      phi_grid: the true phi at the vertices of a (g, g) grid over the unit square Q (row j at
+        y = j / (g - 1), column i at x = i / (g - 1)), drawn on the floor as ``world/phi``; None: no map.
+      body_shape: draw each robot as its MJCF's visual geoms (``world/robots/robot_r/shape``).
     """
 
     def __init__(
@@ -220,6 +259,8 @@ class RunRecorder:
         overwrite: bool = False,
         flush_rows: int = 5000,
         poi_radius_range: tuple[float, float] = POI_RADIUS_RANGE,
+        phi_grid: np.ndarray | None = None,
+        body_shape: bool = True,
     ):
         if int(n_robots) != n_robots or n_robots < 1:
             raise ValueError(f"n_robots must be a positive integer, got {n_robots!r}")
@@ -232,6 +273,10 @@ class RunRecorder:
             _check_metric_name(name)
         if flush_rows < 1:
             raise ValueError(f"flush_rows must be >= 1, got {flush_rows!r}")
+        if phi_grid is not None:
+            phi_grid = np.asarray(phi_grid, dtype=float)
+            if phi_grid.ndim != 2 or phi_grid.shape[0] != phi_grid.shape[1] or phi_grid.shape[0] < 2:
+                raise ValueError(f"phi_grid must have shape (g, g) with g >= 2, got {phi_grid.shape}")
         self.path = Path(path)
         self.n_robots = int(n_robots)
         self.frame = frame
@@ -254,7 +299,8 @@ class RunRecorder:
             # send_columns adds no wall-clock log_time; this keeps any row-wise log from adding one
             # (a third timeline, bytes, and run-to-run differences)
             self._stream.set_log_time_enabled(False)
-            self._stream.save(self.path, default_blueprint=_default_blueprint(self._metric_names))
+            arena_size = float(frame.to_world(np.array([[1.0, 0.0]]))[0, 0] - frame.to_world(np.zeros((1, 2)))[0, 0])
+            self._stream.save(self.path, default_blueprint=_default_blueprint(self._metric_names, arena_size))
         except BaseException:
             self.path.unlink(missing_ok=True)  # no empty placeholder left to look like a recording
             raise
@@ -275,6 +321,9 @@ class RunRecorder:
         self._metrics: dict[str, _ColumnBuffer] = {}
         self._pending = 0  # rows in all buffers
         self._log_static(poi_world=frame.to_world(poi, z=0.0), footprint_radius=footprint_radius)
+        self._log_ground(phi_grid)
+        if body_shape:
+            self._log_shapes()
 
     # -- context manager -------------------------------------------------------------------------
     def __enter__(self) -> RunRecorder:
@@ -336,7 +385,8 @@ class RunRecorder:
         if len(waypoints) != self.n_robots:
             raise ValueError(f"waypoints must hold {self.n_robots} arrays (one per robot), got {len(waypoints)}")
         world = [self.frame.to_world(_polygon(points, f"waypoints[{r}]")) for r, points in enumerate(waypoints)]
-        radii = poi_radii(finite_array("accumulation", accumulation, (self.n_poi,), finite=False, copy=True), radius_range=self._poi_radius_range)
+        z = finite_array("accumulation", accumulation, (self.n_poi,), finite=False, copy=True)
+        radii = poi_radii(z, radius_range=self._poi_radius_range)
         metrics = {name: np.array([float(value)]) for name, value in (metrics or {}).items()}
         buffers = [self._metric(name) for name in metrics]
         times = (int(iteration), float(sim_time))
@@ -344,7 +394,7 @@ class RunRecorder:
             self._waypoints[r].append(times, positions=points)
             # repeat the first waypoint: the path is closed
             self._paths[r].append(times, strips=[np.concatenate([points, points[:1]])])
-        self._poi.append(times, radii=radii)
+        self._poi.append(times, radii=radii, labels=np.array([f"Z={value:.0f}" for value in z]))
         for buffer, value in zip(buffers, metrics.values()):
             buffer.append(times, scalars=value)
         self._pending += 2 * self.n_robots + 1 + len(metrics)
@@ -382,12 +432,7 @@ class RunRecorder:
         circle = np.stack([rho_m * np.cos(angles), rho_m * np.sin(angles), np.zeros_like(angles)], axis=1)
         for r, color in enumerate(robot_colors(self.n_robots)):
             label = f"robot_{r}"
-            log(
-                f"world/robots/{label}",
-                rr.Boxes3D(half_sizes=[BODY_HALF_SIZE], colors=color, labels=label, fill_mode="solid"),
-                rr.TransformAxes3D(BODY_AXIS_LENGTH),
-                static=True,
-            )
+            log(f"world/robots/{label}", rr.TransformAxes3D(BODY_AXIS_LENGTH), static=True)
             log(
                 f"world/footprints/{label}",
                 rr.LineStrips3D([circle], colors=color, radii=FOOTPRINT_LINE_RADIUS),
@@ -406,6 +451,52 @@ class RunRecorder:
             )
         for name in self._metric_names:
             self._style_metric(name)
+
+    def _log_ground(self, phi_grid: np.ndarray | None) -> None:
+        """The floor (a little wider than the arena), the arena's boundary and the true phi map."""
+        log = self._stream.log
+        square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+        floor = self.frame.to_world((square - 0.5) * (1 + 2 * FLOOR_MARGIN) + 0.5, z=0.0)
+        log("world/floor", rr.Mesh3D(vertex_positions=floor, triangle_indices=[[0, 1, 2], [0, 2, 3]],
+                                     albedo_factor=FLOOR_COLOR), static=True)
+        boundary = self.frame.to_world(np.concatenate([square, square[:1]]), z=0.0)
+        log("world/arena", rr.LineStrips3D([boundary], colors=ARENA_COLOR, radii=FOOTPRINT_LINE_RADIUS,
+                                           labels="arena"), static=True)
+        if phi_grid is None:
+            return
+        g = len(phi_grid)
+        ys, xs = np.meshgrid(np.linspace(0.0, 1.0, g), np.linspace(0.0, 1.0, g), indexing="ij")
+        vertices = self.frame.to_world(np.column_stack([xs.ravel(), ys.ravel()]), z=PHI_LIFT)
+        corner = (np.arange(g - 1)[:, None] * g + np.arange(g - 1)[None, :]).ravel()  # each cell's (i, j)
+        triangles = np.concatenate([np.column_stack([corner, corner + 1, corner + g + 1]),
+                                    np.column_stack([corner, corner + g + 1, corner + g])])
+        log("world/phi", rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles,
+                                   vertex_colors=phi_colors(phi_grid.ravel())), static=True)
+
+    def _log_shapes(self) -> None:
+        """Each robot as its quadrotor.xml visual geoms, in its own frame (a child of its pose)."""
+        shapes = quadrotor_shape()
+        for r, color in enumerate(robot_colors(self.n_robots)):
+            for kind, geoms in shapes.items():
+                colors = [color if g["name"] in TINTED_GEOMS else g["rgb"] for g in geoms]
+                entity = f"world/robots/robot_{r}/shape/{kind}"
+                quaternions = [wxyz_to_xyzw(g["quat"]) for g in geoms]
+                if kind == "boxes":
+                    archetype = rr.Boxes3D(half_sizes=[g["size"] for g in geoms], centers=[g["pos"] for g in geoms],
+                                           quaternions=quaternions, colors=colors, fill_mode="solid")
+                elif kind == "spheres":
+                    archetype = rr.Ellipsoids3D(half_sizes=[[g["size"][0]] * 3 for g in geoms],
+                                                centers=[g["pos"] for g in geoms], colors=colors, fill_mode="solid")
+                elif kind == "cylinders":
+                    archetype = rr.Cylinders3D(lengths=[2 * g["size"][1] for g in geoms],
+                                               radii=[g["size"][0] for g in geoms], centers=[g["pos"] for g in geoms],
+                                               quaternions=quaternions, colors=colors, fill_mode="solid")
+                else:  # capsules: rerun's start at one end cap's centre and run along their +z
+                    archetype = rr.Capsules3D(lengths=[2 * g["size"][1] for g in geoms],
+                                              radii=[g["size"][0] for g in geoms],
+                                              translations=[g["pos"] - g["size"][1] * g["axis"] for g in geoms],
+                                              quaternions=quaternions, colors=colors)
+                self._stream.log(entity, archetype, static=True)
 
     def _style_metric(self, name: str) -> None:
         if name in self._metrics:
@@ -433,6 +524,41 @@ class RunRecorder:
     def _check_open(self) -> None:
         if self._closed:
             raise RuntimeError(f"recorder for {self.path} is closed")
+
+
+_SHAPE_KINDS = {"box": "boxes", "sphere": "spheres", "cylinder": "cylinders", "capsule": "capsules"}
+
+
+@functools.lru_cache(maxsize=1)
+def quadrotor_shape() -> dict[str, list[dict]]:
+    """The visual geoms of quadrotor.xml (group 2) in the robot body's frame, grouped by rerun kind:
+    name, pos (3,), quat (w, x, y, z), size (MuJoCo's), axis (the geom's z axis), rgb (its material's).
+
+    Read from the compiled MJCF, so the recording draws the robot that flies, not a hand-made copy.
+    """
+    import mujoco
+
+    from mjtestbed.flight.world.quadrotor import QUADROTOR_XML
+
+    model = mujoco.MjModel.from_xml_path(str(QUADROTOR_XML))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    body = 1  # the robot's root body
+    origin, rotation = data.xpos[body], data.xmat[body].reshape(3, 3)
+    shapes: dict[str, list[dict]] = {}
+    for g in range(model.ngeom):
+        kind = _SHAPE_KINDS.get(mujoco.mjtGeom(model.geom_type[g]).name.removeprefix("mjGEOM_").lower())
+        if model.geom_group[g] != 2 or kind is None:
+            continue
+        frame = rotation.T @ data.geom_xmat[g].reshape(3, 3)  # the geom's axes in the body frame
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, frame.ravel())
+        material = model.geom_matid[g]
+        rgba = model.mat_rgba[material] if material >= 0 else model.geom_rgba[g]
+        shapes.setdefault(kind, []).append({
+            "name": model.geom(g).name, "pos": rotation.T @ (data.geom_xpos[g] - origin), "quat": quat,
+            "size": model.geom_size[g].copy(), "axis": frame[:, 2], "rgb": (255 * rgba[:3]).round().astype(np.uint8)})
+    return shapes
 
 
 def _check_metric_name(name: str) -> None:

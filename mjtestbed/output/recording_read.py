@@ -41,6 +41,10 @@ class RecordingContents:
       views: the default blueprint's views as (kind, origin) pairs, e.g. ("3D", "world") and
         ("TimeSeries", "metrics/lyapunov"); empty without a blueprint.
       complete: False when read with ``allow_partial`` from a file without its footer.
+      view_names: per view of ``views``, its title in the viewer.
+      time_ranges: per view of ``views``, its visible time ranges as (timeline, start, end) triples,
+        each boundary ``"Infinite"``, ``("Absolute", t)`` or ``("CursorRelative", dt)`` (rerun's raw
+        integers: ns on ``sim_time``); a view without any shows rerun's default (not in the mapping).
     """
 
     path: Path
@@ -49,6 +53,8 @@ class RecordingContents:
     timelines: frozenset[str]
     views: frozenset[tuple[str, str]]
     complete: bool
+    view_names: Mapping[tuple[str, str], str]
+    time_ranges: Mapping[tuple[str, str], tuple]
     _chunks: Mapping[str, tuple[pa.RecordBatch, ...]] = field(repr=False, compare=False)
 
     def components(self, entity: str) -> frozenset[str]:
@@ -154,7 +160,7 @@ def read_recording(path: os.PathLike | str, *, allow_partial: bool = False) -> R
                 complete = False
                 chunks = reader.stream(store=entries[0])
             batches = [chunk.to_record_batch() for chunk in chunks]
-            views = _blueprint_views(reader)
+            views, view_names, time_ranges = _blueprint_views(reader)
     except RecordingReadError:
         raise
     except (RuntimeError, ValueError, OSError) as error:
@@ -175,20 +181,53 @@ def read_recording(path: os.PathLike | str, *, allow_partial: bool = False) -> R
         timelines=frozenset(timelines),
         views=views,
         complete=complete,
+        view_names=MappingProxyType(view_names),
+        time_ranges=MappingProxyType(time_ranges),
         _chunks=MappingProxyType({entity: tuple(chunks) for entity, chunks in by_entity.items()}),
     )
 
 
-def _blueprint_views(reader: rr.chunk.RrdReader) -> frozenset[tuple[str, str]]:
-    views = set()
+def _blueprint_views(reader: rr.chunk.RrdReader) -> tuple[frozenset[tuple[str, str]], dict, dict]:
+    """The default blueprint's views (kind, origin), their names and time ranges (see RecordingContents).
+
+    A view is the entity /view/<id>; its visible time ranges live on /view/<id>/VisibleTimeRanges."""
+    views, names_of, ranges_of = {}, {}, {}
     for entry in reader.blueprints():
         for chunk in reader.stream(store=entry):
             batch = chunk.to_record_batch()
-            if {"ViewBlueprint:class_identifier", "ViewBlueprint:space_origin"} <= set(batch.schema.names):
+            entity = batch.schema.metadata[b"rerun:entity_path"].decode()
+            names = set(batch.schema.names)
+            if {"ViewBlueprint:class_identifier", "ViewBlueprint:space_origin"} <= names:
                 kinds = batch.column("ViewBlueprint:class_identifier").to_pylist()
                 origins = batch.column("ViewBlueprint:space_origin").to_pylist()
-                views.update((kind[0], origin[0]) for kind, origin in zip(kinds, origins) if kind and origin)
-    return frozenset(views)
+                titles = (batch.column("ViewBlueprint:display_name").to_pylist()
+                          if "ViewBlueprint:display_name" in names else [None] * len(kinds))
+                for kind, origin, title in zip(kinds, origins, titles):
+                    if kind and origin:
+                        views[entity] = (kind[0], origin[0])
+                        if title:
+                            names_of[entity] = title[0]
+            if "VisibleTimeRanges:ranges" in names:
+                column = batch.column("VisibleTimeRanges:ranges")
+                for row in range(len(column)):
+                    if column[row].is_valid:
+                        ranges_of[entity.rsplit("/", 1)[0]] = _time_ranges(column.slice(row, 1).flatten())
+    time_ranges = {views[view]: ranges for view, ranges in ranges_of.items() if view in views}
+    view_names = {views[view]: name for view, name in names_of.items() if view in views}
+    return frozenset(views.values()), view_names, time_ranges
+
+
+def _time_ranges(items: pa.StructArray) -> tuple:
+    """(timeline, start, end) of each VisibleTimeRange in ``items``; boundaries decoded from the
+    dense union (its null arm is how rerun writes "Infinite", so the arm's name is what tells)."""
+    def boundary(union: pa.Array, i: int):
+        code = union.type_codes[i].as_py()
+        name = union.type[union.type.type_codes.index(code)].name
+        return name if name == "Infinite" else (name, union.field(code).to_pylist()[union.offsets[i].as_py()])
+
+    ranges = items.field("range")
+    start, end = ranges.field("start"), ranges.field("end")
+    return tuple((items.field("timeline")[i].as_py(), boundary(start, i), boundary(end, i)) for i in range(len(items)))
 
 
 def _kind(field_: pa.Field) -> str:

@@ -48,6 +48,7 @@ from mjtestbed.output.style import (
     LABEL_BACKGROUND,
     LABEL_TEXT_COLOR,
     POI_COLOR,
+    TINTED_GEOMS,
     WAYPOINT_COLOR,
     label_box,
     label_font,
@@ -78,9 +79,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 CAMERAS = ("top", "perspective")  # the cameras of scene.xml
-# Robot geoms drawn in the robot's colour: the PCB, the LED and the four propeller discs (the
-# paper's "blue-lit and red-lit quadrotors"); seen from above, the discs make most of the robot.
-TINTED_GEOMS = ("pcb", "led", "prop1", "prop2", "prop3", "prop4")
 _FLOOR_LIFT = 0.002  # m: floor decorations sit this far above the floor plane (no z-fighting)
 
 

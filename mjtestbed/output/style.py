@@ -35,6 +35,47 @@ WAYPOINT_COLOR = np.array([20, 20, 20], dtype=np.uint8)  # the paper draws waypo
 
 POI_RADIUS_RANGE = (0.01, 0.05)  # radius at Z = 0 and at the frame's largest Z
 
+# Robot geoms drawn in the robot's colour (Fig. 12 and the rerun recording): the PCB, the LED and the
+# four propeller discs (the paper's "blue-lit and red-lit quadrotors"); seen from above, the discs make
+# most of the robot. The other geoms keep their MJCF material's colour.
+TINTED_GEOMS = ("pcb", "led", "prop1", "prop2", "prop3", "prop4")
+
+FLOOR_COLOR = np.array([200, 200, 200], dtype=np.uint8)  # the rerun floor beyond the arena
+ARENA_COLOR = np.array([60, 60, 60], dtype=np.uint8)  # the arena's boundary line
+PHI_COLORMAP = "viridis"  # the true phi on the floor (rerun): low dark blue, high yellow
+
+# Short, readable titles of the metrics' plots (rerun); a metric not listed is titled by its name.
+METRIC_TITLES = {
+    "coef_error": "coefficient error |a_hat - a|",
+    "consensus_error": "consensus error",
+    "integral_param_error": "information-weighted parameter error",
+    "lyapunov": "Lyapunov-like function V",
+    "mean_waypoint_error": "mean waypoint error",
+    "stability_margin": "stability margin S (LP)",
+    "stability_margin_est": "stability margin S (estimated phi)",
+    "mean_accumulation": "mean Z",
+    "max_accumulation": "max Z",
+    "tracking_error": "tracking error (m)",
+    "flown_margin": "flown margin",
+    "flown_margin_planning_radius": "flown margin (planning radius)",
+    "z_peak_growth": "Z peak growth",
+    "estimation_error": "estimation error (m)",
+}
+
+
+def metric_title(name: str) -> str:
+    return METRIC_TITLES.get(name, name.replace("_", " "))
+
+
+def phi_colors(values: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 PHI_COLORMAP colours of phi values, scaled from their min to their max."""
+    from matplotlib import colormaps
+
+    values = np.asarray(values, dtype=float)
+    low, high = np.nanmin(values), np.nanmax(values)
+    unit = (values - low) / (high - low) if high > low else np.zeros_like(values)
+    return (255 * colormaps[PHI_COLORMAP](unit)[..., :3]).round().astype(np.uint8)
+
 
 def robot_colors(n_robots: int) -> np.ndarray:
     """Colours of robots 0 .. n_robots-1, shape (n_robots, 3) uint8, cycling ROBOT_COLORS past 8 robots."""

@@ -8,6 +8,8 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from mjtestbed.flight.fleet import KinematicFleet
 from mjtestbed.rundir import METRIC_NAMES
 from mjtestbed.runtime.hooks import ControlStep, IterationEnd, RunHooks, Snapshot
@@ -46,6 +48,16 @@ class ProgressBar(RunHooks):
             self._bar = None
 
 
+PHI_GRID = 41  # vertices a side of the true phi map in the recording (0.05 m cells on the 2 m arena)
+
+
+def phi_on_grid(field, size: int = PHI_GRID) -> np.ndarray:
+    """The true phi at the (size, size) grid vertices over Q, row j at y = j / (size - 1) (RunRecorder's
+    ``phi_grid``)."""
+    ys, xs = np.meshgrid(np.linspace(0.0, 1.0, size), np.linspace(0.0, 1.0, size), indexing="ij")
+    return np.asarray(field(np.column_stack([xs.ravel(), ys.ravel()])), dtype=float).reshape(size, size)
+
+
 class Recording(RunHooks):
     """The run's rerun recording (recording.rrd): robots every control period, the plan every iteration."""
 
@@ -58,7 +70,8 @@ class Recording(RunHooks):
 
         scenario = run.scenario
         self.recorder = RunRecorder(self.path, n_robots=scenario.robots.count, frame=run.frame, poi=run.poi,
-                                    footprint_radius=scenario.sensor.consume_radius, metric_names=METRIC_NAMES)
+                                    footprint_radius=scenario.sensor.consume_radius, metric_names=METRIC_NAMES,
+                                    phi_grid=phi_on_grid(run.field))
 
     def after_control_step(self, run: Run, step: ControlStep) -> None:
         self.recorder.log_robots(step.time, positions=step.positions, quaternions=step.quaternions,
