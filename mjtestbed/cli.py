@@ -36,7 +36,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                      help="override one scenario setting (repeatable), validated like the file")
     run.add_argument("--no-render", action="store_true", help="skip the Fig. 12 snapshots and Figs. 4-11")
-    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--quiet", action="store_true", help="no progress bar and no summary at the end")
 
     render = commands.add_parser("render", help="re-render Fig. 12 snapshots and Figs. 4-11 from a run directory")
     render.add_argument("run_dir", type=Path)
@@ -85,10 +85,12 @@ def _cmd_run(args) -> int:
     out = args.out or Path("runs") / f"{scenario.name}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     check_new_run_dir(out)
 
-    from mjtestbed.runtime.assembly import run_scenario
+    from mjtestbed.runtime.assembly import run_scenario, summary_text
 
     summary = run_scenario(scenario, out, progress=not args.quiet, render=not args.no_render)
     status = summary["status"]
+    if not args.quiet:  # the result on stdout; the one status line below goes to stderr either way
+        print(summary_text(out, summary))
     print(f"{status}: {out} ({summary['message']})", file=sys.stderr)
     return {"completed": EXIT_OK, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
 

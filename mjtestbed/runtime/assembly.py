@@ -20,32 +20,55 @@ log = logging.getLogger(__name__)
 
 
 class ProgressBar(RunHooks):
-    """A tqdm bar per phase showing iteration, sim time, real-time factor and the margin."""
+    """A tqdm bar per phase showing iteration, sim time, real-time factor and the margin.
 
-    def __init__(self):
+    Each bar counts its own phase's iterations from 0 to the phase's total. A phase can end before
+    its planned total (shaping converges) or a little after (settling ends on sim time): when the
+    phase ends, its bar's total becomes the count actually run, so every bar closes full, at the
+    phase's real end. A run stopped mid-phase (interrupt, failure) leaves its bar where it stopped.
+
+    Args:
+      file: the stream the bars are written to (default stderr).
+      disable: tqdm's flag; None (default) shows bars only when ``file`` is a terminal.
+    """
+
+    def __init__(self, file=None, *, disable: bool | None = None):
+        self._file = file
+        self._disable = disable
         self._bar = None
         self._phase = None
+        self.closed: list[tuple[str, int, int]] = []  # (phase, count, total) of each bar when it closed
 
     def after_iteration(self, run: Run, end: IterationEnd) -> None:
         from tqdm import tqdm
 
         progress = end.progress
         if progress.phase != self._phase:
-            self.close(run)
+            self._finish(ended=True)
             self._phase = progress.phase
-            # disable=None: no bar when stderr is not a terminal (CI logs, pipes)
             self._bar = tqdm(total=progress.total_iterations or None, desc=progress.phase.value, unit="it",
-                             file=sys.stderr, dynamic_ncols=True, leave=True, disable=None, mininterval=0.25)
+                             file=self._file or sys.stderr, dynamic_ncols=True, leave=True, disable=self._disable,
+                             mininterval=0.25, initial=0)
         self._bar.n = progress.iteration
+        if self._bar.total is not None and self._bar.n > self._bar.total:
+            self._bar.total = self._bar.n  # settling ran past its estimate: never show more than 100 %
         margin = progress.metrics.get("stability_margin", float("nan"))
         self._bar.set_postfix_str(f"t={progress.sim_time:7.1f}s rtf={progress.real_time_factor:5.1f}x S={margin:+.1f}",
                                   refresh=False)
         self._bar.refresh()
 
+    def _finish(self, *, ended: bool) -> None:
+        if self._bar is None:
+            return
+        if ended:  # the phase is over: it had exactly this many iterations
+            self._bar.total = self._bar.n
+            self._bar.refresh()
+        self.closed.append((self._phase.value, int(self._bar.n), int(self._bar.total or 0)))
+        self._bar.close()
+        self._bar = None
+
     def close(self, run: Run | None = None) -> None:
-        if self._bar is not None:
-            self._bar.close()
-            self._bar = None
+        self._finish(ended=run is not None and getattr(run, "finished", False))
 
 
 PHI_GRID = 41  # vertices a side of the true phi map in the recording (0.05 m cells on the 2 m arena)
@@ -128,16 +151,19 @@ def fleet_factory(scenario: Scenario):
     return lambda paths, speed, frame: PhysicsFleet(scenario, paths, speed, frame)
 
 
-def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool = True, render: bool = True,
+def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool | ProgressBar = True, render: bool = True,
                  record: bool = True) -> dict:
     """Run ``scenario`` into the new run directory ``out``; returns summary.json's content.
 
     The run is the loop (runtime/loop.py) with these hooks: the progress bar, the rerun recording and
     the live Fig. 12 snapshots, each switched off by its flag; Figs. 4-11 are drawn at the end.
+    ``progress`` may be a ProgressBar of one's own (e.g. writing to a StringIO).
     """
     out = Path(out)
     hooks: list[RunHooks] = []
-    if progress:
+    if isinstance(progress, ProgressBar):
+        hooks.append(progress)
+    elif progress:
         hooks.append(ProgressBar())
     if record:
         hooks.append(Recording(out / "recording.rrd"))
@@ -149,3 +175,64 @@ def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool = True,
 
         plot_figures(out)  # the snapshots were rendered live, as the run reached them
     return summary
+
+
+def summary_text(out: os.PathLike, summary: dict) -> str:
+    """The few lines a run ends with: status, S initial -> final, the flown margin (where flown),
+    tracking error, mean Z in the steady state, the run directory and its figures.
+
+    Read from summary.json's content and the run directory's metrics.csv, so the lines say what the
+    files say. "Initial S" is the LP margin of the first path-shaping iteration (the learnt initial
+    paths); the steady state is the settling phase (the last quarter of the rows without one).
+    """
+    import math
+
+    from mjtestbed.rundir import read_metrics
+
+    out = Path(out)
+    lines = [f"{summary['status']}: {summary['message']}"]
+    final = summary.get("final") or {}
+
+    def number(value) -> float:
+        return float("nan") if value is None else float(value)
+
+    try:
+        metrics = read_metrics(out)
+    except (OSError, ValueError, IndexError):
+        metrics = {}
+    rows = len(metrics.get("phase", ()))
+    if rows:
+        phase = metrics["phase"]
+        shaped = np.flatnonzero(phase != "learning")
+        initial = metrics["stability_margin"][shaped[0]] if len(shaped) else float("nan")
+        lines.append(f"  stability margin S (LP): {initial:+.1f} -> {number(final.get('stability_margin')):+.1f}"
+                     " (first path-shaping iteration -> end)")
+        flown = number(final.get("flown_margin"))
+        if math.isfinite(flown):
+            lines.append(f"  flown margin: {flown:+.1f} (consuming radius), "
+                         f"{number(final.get('flown_margin_planning_radius')):+.1f} (planning radius)")
+        tracking = metrics["tracking_error"][np.isfinite(metrics["tracking_error"])]
+        if len(tracking):
+            lines.append(f"  tracking error: {tracking.mean():.3f} m mean, {tracking.max():.3f} m max, "
+                         f"{tracking[-1]:.3f} m at the end")
+        steady = phase == "settling"
+        where = "settling"
+        if not steady.any():
+            steady = np.arange(rows) >= rows - max(1, rows // 4)
+            where = "last quarter of the run"
+        lines.append(f"  mean Z in the steady state: {np.mean(metrics['mean_accumulation'][steady]):.1f} ({where})")
+    iterations = summary.get("iterations") or {}
+    lines.append(f"  iterations: {iterations.get('learning', 0)} learning, {iterations.get('shaping', 0)} shaping "
+                 f"and settling; {number(summary.get('sim_time')):.1f} s of flight in "
+                 f"{number(summary.get('wall_time')):.1f} s")
+    lines.append(f"  run directory: {out}")
+    figures = sorted((out / "figures").glob("fig*.png")) if (out / "figures").is_dir() else []
+    snapshots = sorted((out / "snapshots").glob("*.png")) if (out / "snapshots").is_dir() else []
+    if figures:
+        lines.append(f"  figures: {out / 'figures'}/ ({len(figures)} PNG + PDF: "
+                     f"{figures[0].name} ... {figures[-1].name})")
+    if snapshots:
+        lines.append(f"  snapshots: {out / 'snapshots'}/ ({len(snapshots)} PNG)")
+    if (out / "recording.rrd").is_file():
+        lines.append(f"  recording: rerun {out / 'recording.rrd'}")
+    return "\n".join(lines)

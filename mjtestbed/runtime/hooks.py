@@ -37,8 +37,9 @@ class Progress:
     """Where the run stands after an iteration (what a progress bar shows)."""
 
     phase: Phase
-    iteration: int  # iteration within the phase
-    total_iterations: int
+    iteration: int  # iterations of this phase done so far, 1 after its first
+    total_iterations: int  # this phase's planned iterations: shaping's budget (it may converge before),
+    # settling's estimate from its sim-time length (it ends on sim time, within an iteration of it)
     sim_time: float
     wall_time: float
     metrics: dict = field(default_factory=dict)

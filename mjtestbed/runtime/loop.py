@@ -240,6 +240,7 @@ class Run:
     def execute(self) -> dict:
         scenario = self.scenario
         self.wall_start = wallclock.perf_counter()
+        self.finished = False
         status, error = Status.COMPLETED, None
         with contextlib.ExitStack() as stack:
             stack.enter_context(self.interrupt)
@@ -251,6 +252,7 @@ class Run:
                     hook.before_run(self)
                 self._learning()
                 self._shaping()
+                self.finished = True  # every phase ran to its end (what hooks' close may want to know)
             except KeyboardInterrupt:
                 status = Status.INTERRUPTED
             except Exception as exc:  # a fault in the run is reported, never swallowed silently
@@ -302,7 +304,8 @@ class Run:
     def _shaping(self) -> None:
         loop, snapshots = self.scenario.loop, self.scenario.render.snapshot_iterations
         last_snapshot = max(snapshots, default=0)
-        first_error, settle_until, settle_total, iteration = None, None, 0, 0
+        # settle_start: the iteration settling begins at; the bar counts each phase's own iterations
+        first_error, settle_until, settle_start, settle_total, iteration = None, None, 0, 0, 0
         budget = loop.shaping_iterations
         while True:
             phase = Phase.SHAPING if settle_until is None else Phase.SETTLING
@@ -323,14 +326,19 @@ class Run:
             first_error = metrics["mean_waypoint_error"] if first_error is None else first_error
             iteration += 1
             self.iterations["shaping"] = iteration
-            self._progress(phase, iteration, budget if settle_until is None else settle_total, end)
+            if settle_until is None:
+                self._progress(phase, iteration, budget, end)
+            else:
+                self._progress(phase, iteration - settle_start, settle_total, end)
             if settle_until is None:
                 converged = metrics["mean_waypoint_error"] <= loop.convergence_tol * max(first_error, 1e-12)
                 if (converged and iteration > last_snapshot) or iteration >= budget:
                     slowest = float(self.metrics.true_periods.max())  # of this iteration's row
                     settle = min(loop.settle_periods * slowest, loop.max_settle_iterations / loop.outer_hz)
                     settle_until = self.sim_time + settle
-                    settle_total = iteration + int(round(settle * loop.outer_hz))  # for the progress bar
+                    settle_start = iteration
+                    settle_total = max(1, int(round(settle * loop.outer_hz)))  # for the progress bar (an estimate:
+                    # settling ends on sim time, so the bar's hook closes it at the count actually run)
                     log.info("shaping %s after %d iterations; settling for %.1f s",
                              "converged" if converged else "reached its budget", iteration, settle)
             if settle_until is not None and self.sim_time >= settle_until - 1e-9:
