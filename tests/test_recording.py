@@ -227,6 +227,7 @@ def test_blueprint_plots_open_on_the_whole_run_with_readable_titles(run):
         view = ("TimeSeries", f"metrics/{name}")
         ranges = {timeline: (start, end) for timeline, start, end in contents.time_ranges[view]}
         assert ranges == {"sim_time": ("Infinite", "Infinite"), "iteration": ("Infinite", "Infinite")}
+        assert contents.x_ranges[view] == ("Infinite", "Infinite")  # the x axis opens on all of it
         assert contents.view_names[view] == metric_title(name) and "_" not in contents.view_names[view]
 
 

@@ -18,6 +18,7 @@ from mjtestbed.output.render import (
     SnapshotRenderer,
     SnapshotState,
     SnapshotStyle,
+    snapshot_label,
     write_png,
 )
 
@@ -99,7 +100,7 @@ def benchmark_render(*, sizes: Sequence[tuple[int, int]] = ((640, 480), (1280, 9
     """Time per snapshot (median over ``repeats`` renders per camera) at each (width, height) in ``sizes``.
 
     Figures: ``init_ms_WxH`` (model, GL context), ``snapshot_ms_WxH_<camera>`` (scene update,
-    decorations, render and read-back of one image), ``snapshot_ms_WxH_top_no_shadows`` (the same with
+    decorations, render and read-back of one image, and its iteration label), ``snapshot_ms_WxH_top_no_shadows`` (the same with
     ``SnapshotStyle(shadows=False)``), ``png_ms_WxH`` (PNG encoding and atomic write), and
     ``gl_renderer``. A paper-sized state: 2 robots x 44 waypoints, 52 points of interest.
     """
@@ -117,8 +118,9 @@ def benchmark_render(*, sizes: Sequence[tuple[int, int]] = ((640, 480), (1280, 9
                 figures["gl_renderer"] = renderer.gl_renderer
                 for camera in CAMERAS:
                     renderer.render_state(state, camera=camera)  # warm-up: the first frame sets GL state up
+                    # with the iteration label, as a run's snapshots are drawn
                     figures[f"snapshot_ms_{tag}_{camera}"] = median_ms(
-                        lambda: renderer.render_state(state, camera=camera), repeats)
+                        lambda: renderer.render_state(state, camera=camera, label=snapshot_label(20)), repeats)
                 image = renderer.render_state(state)
                 figures[f"png_ms_{tag}"] = median_ms(lambda: write_png(Path(tmp) / f"{tag}.png", image),
                                                       max(3, repeats // 2))

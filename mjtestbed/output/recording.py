@@ -196,16 +196,25 @@ PHI_LIFT = 0.001  # m: the phi map sits this far above the floor (no z-fighting)
 
 
 def whole_run() -> list[rrb.VisibleTimeRange]:
-    """Visible time ranges from -inf to +inf on both timelines: a plot shows the whole run."""
+    """Visible time ranges from -inf to +inf on both timelines: a plot queries the whole run."""
     infinite = rrb.TimeRangeBoundary.infinite()
     return [rrb.VisibleTimeRange(timeline, start=infinite, end=infinite) for timeline in (SIM_TIME, ITERATION)]
 
 
+def _plot(origin: str, name: str) -> rrb.TimeSeriesView:
+    """A metric's plot over the whole run: the data it queries (time_ranges) and its x axis (view_range)
+    both span -inf..+inf, so it opens on the run's first to last iteration rather than on a window
+    round the cursor; no legend (the title names the one series)."""
+    infinite = rrb.TimeRangeBoundary.infinite()
+    return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=whole_run(),
+                              axis_x=rrb.TimeAxis(view_range=rrb.TimeRange(start=infinite, end=infinite)),
+                              plot_legend=rrb.PlotLegend(visible=False))
+
+
 def _default_blueprint(metric_names: Sequence[str], arena_size: float = 2.0) -> rrb.Blueprint:
-    plots = [rrb.TimeSeriesView(origin=f"metrics/{name}", name=metric_title(name), time_ranges=whole_run())
-             for name in metric_names]
+    plots = [_plot(f"metrics/{name}", metric_title(name)) for name in metric_names]
     if not plots:  # nothing declared: one plot of whatever is logged under metrics/
-        plots = [rrb.TimeSeriesView(origin="metrics", name="metrics", time_ranges=whole_run())]
+        plots = [_plot("metrics", "metrics")]
     centre = [arena_size / 2, arena_size / 2, 0.0]
     eye = rrb.EyeControls3D(position=[arena_size * 0.5, -arena_size * 0.9, arena_size * 1.3], look_target=centre,
                             eye_up=[0.0, 0.0, 1.0])
@@ -217,7 +226,12 @@ def _default_blueprint(metric_names: Sequence[str], arena_size: float = 2.0) -> 
             rrb.Grid(*plots, name="metrics", grid_columns=2),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline=SIM_TIME),
+        # "following": the cursor sits at the newest data, so the viewer opens on the end of the run
+        # (the shaped paths, the settled Z) rather than replaying it from t = 0
+        rrb.TimePanel(timeline=SIM_TIME, play_state="following"),
+        # the scene and the plots get the width; the side panels open with one click
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
         collapse_panels=False,
     )
 

@@ -42,6 +42,8 @@ class RecordingContents:
         ("TimeSeries", "metrics/lyapunov"); empty without a blueprint.
       complete: False when read with ``allow_partial`` from a file without its footer.
       view_names: per view of ``views``, its title in the viewer.
+      x_ranges: per time-series view, the (start, end) of its x axis (``TimeAxis.view_range``), the
+        boundaries as in ``time_ranges``.
       time_ranges: per view of ``views``, its visible time ranges as (timeline, start, end) triples,
         each boundary ``"Infinite"``, ``("Absolute", t)`` or ``("CursorRelative", dt)`` (rerun's raw
         integers: ns on ``sim_time``); a view without any shows rerun's default (not in the mapping).
@@ -55,6 +57,7 @@ class RecordingContents:
     complete: bool
     view_names: Mapping[tuple[str, str], str]
     time_ranges: Mapping[tuple[str, str], tuple]
+    x_ranges: Mapping[tuple[str, str], tuple]
     _chunks: Mapping[str, tuple[pa.RecordBatch, ...]] = field(repr=False, compare=False)
 
     def components(self, entity: str) -> frozenset[str]:
@@ -160,7 +163,7 @@ def read_recording(path: os.PathLike | str, *, allow_partial: bool = False) -> R
                 complete = False
                 chunks = reader.stream(store=entries[0])
             batches = [chunk.to_record_batch() for chunk in chunks]
-            views, view_names, time_ranges = _blueprint_views(reader)
+            views, view_names, time_ranges, x_ranges = _blueprint_views(reader)
     except RecordingReadError:
         raise
     except (RuntimeError, ValueError, OSError) as error:
@@ -183,15 +186,16 @@ def read_recording(path: os.PathLike | str, *, allow_partial: bool = False) -> R
         complete=complete,
         view_names=MappingProxyType(view_names),
         time_ranges=MappingProxyType(time_ranges),
+        x_ranges=MappingProxyType(x_ranges),
         _chunks=MappingProxyType({entity: tuple(chunks) for entity, chunks in by_entity.items()}),
     )
 
 
-def _blueprint_views(reader: rr.chunk.RrdReader) -> tuple[frozenset[tuple[str, str]], dict, dict]:
+def _blueprint_views(reader: rr.chunk.RrdReader) -> tuple[frozenset[tuple[str, str]], dict, dict, dict]:
     """The default blueprint's views (kind, origin), their names and time ranges (see RecordingContents).
 
     A view is the entity /view/<id>; its visible time ranges live on /view/<id>/VisibleTimeRanges."""
-    views, names_of, ranges_of = {}, {}, {}
+    views, names_of, ranges_of, axes_of = {}, {}, {}, {}
     for entry in reader.blueprints():
         for chunk in reader.stream(store=entry):
             batch = chunk.to_record_batch()
@@ -207,6 +211,12 @@ def _blueprint_views(reader: rr.chunk.RrdReader) -> tuple[frozenset[tuple[str, s
                         views[entity] = (kind[0], origin[0])
                         if title:
                             names_of[entity] = title[0]
+            if "TimeAxis:view_range" in names:
+                column = batch.column("TimeAxis:view_range")
+                for row in range(len(column)):
+                    if column[row].is_valid:
+                        (span,) = _spans(column.slice(row, 1).flatten())
+                        axes_of[entity.rsplit("/", 1)[0]] = span
             if "VisibleTimeRanges:ranges" in names:
                 column = batch.column("VisibleTimeRanges:ranges")
                 for row in range(len(column)):
@@ -214,20 +224,28 @@ def _blueprint_views(reader: rr.chunk.RrdReader) -> tuple[frozenset[tuple[str, s
                         ranges_of[entity.rsplit("/", 1)[0]] = _time_ranges(column.slice(row, 1).flatten())
     time_ranges = {views[view]: ranges for view, ranges in ranges_of.items() if view in views}
     view_names = {views[view]: name for view, name in names_of.items() if view in views}
-    return frozenset(views.values()), view_names, time_ranges
+    x_ranges = {views[view]: span for view, span in axes_of.items() if view in views}
+    return frozenset(views.values()), view_names, time_ranges, x_ranges
+
+
+def _boundary(union: pa.Array, i: int):
+    """Element i of a TimeRangeBoundary dense union: "Infinite" (its null arm, so the arm's name is
+    what tells), or (arm name, integer)."""
+    code = union.type_codes[i].as_py()
+    name = union.type[union.type.type_codes.index(code)].name
+    return name if name == "Infinite" else (name, union.field(code).to_pylist()[union.offsets[i].as_py()])
+
+
+def _spans(ranges: pa.StructArray) -> tuple:
+    """(start, end) of each TimeRange in ``ranges``."""
+    start, end = ranges.field("start"), ranges.field("end")
+    return tuple((_boundary(start, i), _boundary(end, i)) for i in range(len(ranges)))
 
 
 def _time_ranges(items: pa.StructArray) -> tuple:
-    """(timeline, start, end) of each VisibleTimeRange in ``items``; boundaries decoded from the
-    dense union (its null arm is how rerun writes "Infinite", so the arm's name is what tells)."""
-    def boundary(union: pa.Array, i: int):
-        code = union.type_codes[i].as_py()
-        name = union.type[union.type.type_codes.index(code)].name
-        return name if name == "Infinite" else (name, union.field(code).to_pylist()[union.offsets[i].as_py()])
-
-    ranges = items.field("range")
-    start, end = ranges.field("start"), ranges.field("end")
-    return tuple((items.field("timeline")[i].as_py(), boundary(start, i), boundary(end, i)) for i in range(len(items)))
+    """(timeline, start, end) of each VisibleTimeRange in ``items``."""
+    spans = _spans(items.field("range"))
+    return tuple((items.field("timeline")[i].as_py(), *spans[i]) for i in range(len(items)))
 
 
 def _kind(field_: pa.Field) -> str:

@@ -45,19 +45,19 @@ ARENA_COLOR = np.array([60, 60, 60], dtype=np.uint8)  # the arena's boundary lin
 PHI_COLORMAP = "viridis"  # the true phi on the floor (rerun): low dark blue, high yellow
 
 # Short, readable titles of the metrics' plots (rerun); a metric not listed is titled by its name.
-METRIC_TITLES = {
-    "coef_error": "coefficient error |a_hat - a|",
+METRIC_TITLES = {  # short enough to be read whole above a plot in a two-column grid
+    "coef_error": "coef. error",
     "consensus_error": "consensus error",
-    "integral_param_error": "information-weighted parameter error",
-    "lyapunov": "Lyapunov-like function V",
-    "mean_waypoint_error": "mean waypoint error",
-    "stability_margin": "stability margin S (LP)",
-    "stability_margin_est": "stability margin S (estimated phi)",
+    "integral_param_error": "weighted param. error",
+    "lyapunov": "Lyapunov V",
+    "mean_waypoint_error": "waypoint error",
+    "stability_margin": "S (LP)",
+    "stability_margin_est": "S (estimated phi)",
     "mean_accumulation": "mean Z",
     "max_accumulation": "max Z",
     "tracking_error": "tracking error (m)",
-    "flown_margin": "flown margin",
-    "flown_margin_planning_radius": "flown margin (planning radius)",
+    "flown_margin": "flown S",
+    "flown_margin_planning_radius": "flown S (rho)",
     "z_peak_growth": "Z peak growth",
     "estimation_error": "estimation error (m)",
 }
