@@ -54,7 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                      help="override one scenario setting (repeatable), validated like the file")
     run.add_argument("--no-render", action="store_true", help="skip the Fig. 12 snapshots and Figs. 4-11")
-    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--quiet", action="store_true", help="no progress bar and no summary at the end")
 
     render = commands.add_parser("render", help="re-render Fig. 12 snapshots and Figs. 4-11 from a run directory")
     render.add_argument("run_dir", type=Path)
@@ -128,6 +128,10 @@ def _cmd_run(args) -> int:
     result = api.run(scenario, args.out, progress=not args.quiet, render=not args.no_render)
     out, summary = result.run_dir, result.summary
     status = summary["status"]
+    if not args.quiet:  # the result on stdout; the one status line below goes to stderr either way
+        from mjtestbed.runtime.assembly import summary_text
+
+        print(summary_text(out, summary))
     detail = f": {summary['error']}" if summary.get("error") else ""
     print(f"{status}: {out} ({summary['message']}){detail}", file=sys.stderr)
     if status == "interrupted":

@@ -300,6 +300,7 @@ class Run:
         RunDirectoryError or StorageError), and then nothing of it is left.
         """
         self.wall_start = wallclock.perf_counter()
+        self.finished = False
         with self.interrupt:
             robots = self.scenario.robots
             self.rundir = RunDirectory(self.out, scenario_toml=to_toml(self.scenario), n_robots=robots.count,
@@ -314,6 +315,7 @@ class Run:
                     hook.before_run(self)
                 self._learning()
                 self._shaping()
+                self.finished = True  # every phase ran to its end (what hooks' close may want to know)
             except KeyboardInterrupt as exc:
                 self._stopped(exc)
             except Exception as exc:  # a fault in the run is reported, never swallowed silently
@@ -424,9 +426,11 @@ class Run:
         """
         loop, snapshots = self.scenario.loop, self.scenario.render.snapshot_iterations
         last_snapshot = max(snapshots, default=0)
-        first_error, settle_until, settle_total, iteration = None, None, 0, 0
+        # settle_start: the iteration settling begins at; the bar counts each phase's own iterations
+        first_error, settle_until, settle_start, settle_total, iteration = None, None, 0, 0, 0
         budget = loop.shaping_iterations
-        stint_start, settle_start = 0, -math.inf  # iteration the shaping stint began; time settling began
+        # iteration the shaping stint began; time and iteration settling began
+        stint_start, settle_start, settle_first = 0, -math.inf, 0
         shaping_start_time = self.sim_time
         while True:
             phase = Phase.SHAPING if settle_until is None else Phase.SETTLING
@@ -447,7 +451,10 @@ class Run:
             first_error = metrics["mean_waypoint_error"] if first_error is None else first_error
             iteration += 1
             self.iterations["shaping"] = iteration
-            self._progress(phase, iteration, budget if settle_until is None else settle_total, end)
+            if settle_until is None:  # each phase's bar counts its own iterations from 0
+                self._progress(phase, iteration - stint_start, budget, end)
+            else:
+                self._progress(phase, iteration - settle_first, settle_total, end)
             if settle_until is not None and self.schedule is not None and self._disturbed_since(settle_start):
                 log.info("a field change at t = %.1f s: back to shaping", self.sim_time)
                 settle_until, stint_start = None, iteration
@@ -458,8 +465,10 @@ class Run:
                 if (converged and iteration > last_snapshot) or iteration - stint_start >= budget:
                     slowest = float(self.metrics.true_periods.max())  # of this iteration's row
                     settle = min(loop.settle_periods * slowest, loop.max_settle_iterations / loop.outer_hz)
-                    settle_until, settle_start = self.sim_time + settle, self.sim_time
-                    settle_total = iteration + int(round(settle * loop.outer_hz))  # for the progress bar
+                    settle_until, settle_start, settle_first = self.sim_time + settle, self.sim_time, iteration
+                    # for the progress bar (an estimate: settling ends on sim time, so the bar's hook
+                    # closes it at the count actually run)
+                    settle_total = max(1, int(round(settle * loop.outer_hz)))
                     log.info("shaping %s after %d iterations; settling for %.1f s",
                              "converged" if converged else "reached its budget", iteration, settle)
             if settle_until is not None and self.sim_time >= settle_until - 1e-9 and not self._event_ahead():
