@@ -28,6 +28,7 @@ import numpy as np
 from mjtestbed.controllers.state import FleetState, RobotState
 
 __all__ = [
+    "ControllerCounts",
     "ControllerStats",
     "FlightController",
     "SolverStatus",
@@ -85,6 +86,19 @@ class TrackingReference:
 
     def __len__(self) -> int:
         return len(self.times)
+
+    @classmethod
+    def of_arrays(cls, times: np.ndarray, position: np.ndarray, velocity: np.ndarray,
+                  acceleration: np.ndarray | None = None, yaw: np.ndarray | None = None) -> "TrackingReference":
+        """A reference from float arrays of the right shapes, finite, that the caller owns and no
+        longer changes, without the checks and copies of the constructor: for a reference source
+        that makes one every control period from arrays it has already checked (the fleet's path
+        follower; the checks cost about a third of sampling it)."""
+        reference = object.__new__(cls)
+        for name, value in (("times", times), ("position", position), ("velocity", velocity),
+                            ("acceleration", acceleration), ("yaw", yaw)):
+            object.__setattr__(reference, name, value)
+        return reference
 
     @classmethod
     def hover(cls, position: np.ndarray, times: np.ndarray, *, yaw: float = 0.0) -> "TrackingReference":
@@ -193,6 +207,19 @@ class SolverStatus(enum.Enum):
 
 
 @dataclass(frozen=True)
+class ControllerCounts:
+    """A controller's counters since its last `reset`, cheap to read at every iteration (the health
+    checks read them); `ControllerStats` adds the solve-time statistics, which cost a sort."""
+
+    updates: int = 0
+    solves: int = 0
+    failures: int = 0
+    fallback_plan: int = 0
+    fallback_se3: int = 0
+    non_finite_commands: int = 0
+
+
+@dataclass(frozen=True)
 class ControllerStats:
     """A snapshot of a controller's counters since its last `reset`.
 
@@ -239,6 +266,7 @@ class FlightController(Protocol):
       reference_times: (H+1,) seconds ahead at which `update` wants its reference sampled;
         a reference sampled at other times is interpolated onto these.
       stats: a `ControllerStats` snapshot.
+      counts: a `ControllerCounts` snapshot (its counters alone, cheap).
     """
 
     kind: str
@@ -250,6 +278,9 @@ class FlightController(Protocol):
 
     @property
     def stats(self) -> ControllerStats: ...
+
+    @property
+    def counts(self) -> ControllerCounts: ...
 
     def reset(self, state: RobotState) -> None:
         """Forget plans and counters; the next `update` starts from `state`."""

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from mjtestbed.controllers.base import (
+    ControllerCounts,
     ControllerStats,
     TrackingReference,
     as_triple,
@@ -107,6 +108,10 @@ class SE3Controller:
     @property
     def stats(self) -> ControllerStats:
         return ControllerStats(updates=self._updates, non_finite_commands=self._non_finite)
+
+    @property
+    def counts(self) -> ControllerCounts:
+        return ControllerCounts(updates=self._updates, non_finite_commands=self._non_finite)
 
     def reset(self, state: RobotState) -> None:
         self._reference = TrackingReference.hover(state.position, self.reference_times)

@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass
 import casadi as ca
 import numpy as np
 from mjtestbed.controllers.base import (
+    ControllerCounts,
     ControllerStats,
     SolverStatus,
     TrackingReference,
@@ -170,13 +171,21 @@ def build_problem(params, config: NMPCConfig) -> OcpProblem:
     return OcpProblem(key, c.horizon, step, stage, terminal, stage_w, terminal_w, lbu, ubu)
 
 
-def flat_attitudes(thrust_vectors: np.ndarray, yaws: np.ndarray) -> np.ndarray:
-    """Quaternions (n, 4) with body z along thrust_vectors (n, 3) and heading yaws (n,) rad.
+def flat_attitudes(thrust_vectors: np.ndarray, yaws: np.ndarray | None = None) -> np.ndarray:
+    """Quaternions (n, 4) with body z along thrust_vectors (n, 3) and heading yaws (n,) rad (None: 0).
 
     q = q_yaw (x) q_tilt, q_tilt the shortest rotation taking e3 to R_z(yaw)^T b3: exact for the
     thrust direction, and the heading of body x is yaw up to the tilt's second-order twist.
     """
     b3 = thrust_vectors / np.sqrt(np.einsum("ij,ij->i", thrust_vectors, thrust_vectors))[:, None]
+    if yaws is None:  # zero yaw (every path reference): the general formulas below with c = 1, s = 0
+        tilt_w, tilt_x, tilt_y = 1.0 + b3[:, 2], -b3[:, 1], b3[:, 0]
+        scale = 1.0 / np.sqrt(tilt_w * tilt_w + tilt_x * tilt_x + tilt_y * tilt_y)
+        out = np.zeros((len(b3), 4))
+        np.multiply(scale, tilt_w, out=out[:, 0])
+        np.multiply(scale, tilt_x, out=out[:, 1])
+        np.multiply(scale, tilt_y, out=out[:, 2])
+        return out
     c, s = np.cos(yaws), np.sin(yaws)
     # tilt = (1 + l_z, -l_y, l_x, 0) / norm with l = R_z(yaw)^T b3; thrust straight down is excluded upstream
     tilt_w, tilt_x, tilt_y = 1.0 + b3[:, 2], s * b3[:, 0] - c * b3[:, 1], c * b3[:, 0] + s * b3[:, 1]
@@ -201,7 +210,7 @@ def stage_references(params, reference: TrackingReference) -> np.ndarray:
         force += params.mass * reference.acceleration
     force[:, 2] = np.maximum(force[:, 2] + params.mass * params.gravity,
                              0.1 * params.mass * params.gravity)  # never ask for thrust down
-    out[:, 6:10] = flat_attitudes(force, reference.yaw_or_zero())
+    out[:, 6:10] = flat_attitudes(force, reference.yaw)
     out[:, 10] = np.sqrt(np.einsum("ij,ij->i", force, force))
     return out
 
@@ -251,6 +260,12 @@ class NMPCController:
     def command(self) -> np.ndarray | None:
         """(4,) the (T, omega) the inner rate loop tracks now; None while the SE(3) fallback flies."""
         return None if self._mode == "se3" else self._command.copy()
+
+    @property
+    def counts(self) -> ControllerCounts:
+        return ControllerCounts(updates=self._updates, solves=self._solves, failures=self._failures,
+                                fallback_plan=self._fallback_plan, fallback_se3=self._fallback_se3,
+                                non_finite_commands=self._non_finite)
 
     @property
     def stats(self) -> ControllerStats:
@@ -309,6 +324,16 @@ class NMPCController:
         (controllers built from the same params and config share one); robots on the SE(3)
         fallback run it one by one. A non-finite command is replaced by hover thrust and counted.
         """
+        first = controllers[0]
+        key = first.rate_loop.key
+        if all(c._mode != "se3" and c.rate_loop.key == key for c in controllers):
+            # the fleet's common case (one rate-loop key, every robot on its plan): one batch, no
+            # bookkeeping; the same arithmetic as below
+            thrusts = first.rate_loop.thrusts_many(np.array([c._command for c in controllers]),
+                                                   states.body_rates, states.rotor_thrusts)
+            if np.isfinite(thrusts).all():
+                return thrusts
+            return NMPCController._replace_non_finite(controllers, thrusts)
         thrusts = np.empty((len(controllers), 4))
         batches: dict[tuple, list[int]] = {}
         for i, controller in enumerate(controllers):
@@ -321,10 +346,16 @@ class NMPCController:
             select = slice(None) if len(rows) == len(controllers) else rows  # (a slice does not copy)
             thrusts[select] = controllers[rows[0]].rate_loop.thrusts_many(setpoints, states.body_rates[select],
                                                                           states.rotor_thrusts[select])
-        if not np.isfinite(thrusts).all():  # last line of defence: never command NaN
-            for i in np.flatnonzero(~np.isfinite(thrusts).all(axis=1)):
-                controllers[i]._non_finite += 1
-                thrusts[i] = controllers[i].params.hover_thrust
+        if not np.isfinite(thrusts).all():
+            return NMPCController._replace_non_finite(controllers, thrusts)
+        return thrusts
+
+    @staticmethod
+    def _replace_non_finite(controllers: Sequence["NMPCController"], thrusts: np.ndarray) -> np.ndarray:
+        """The last line of defence: a non-finite command row becomes hover thrust, counted."""
+        for i in np.flatnonzero(~np.isfinite(thrusts).all(axis=1)):
+            controllers[i]._non_finite += 1
+            thrusts[i] = controllers[i].params.hover_thrust
         return thrusts
 
     def compute(self, state: RobotState, reference: TrackingReference) -> np.ndarray:

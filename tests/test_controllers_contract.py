@@ -224,3 +224,37 @@ def test_every_controllers_actuate_many_matches_each_robots_own(kind, params):
     single = np.stack([c.actuate(states.robot(r)) for r, c in enumerate(fleets[1])])
     np.testing.assert_allclose(batched, single, atol=1e-15)
     assert not np.allclose(batched, params.hover_thrust)  # asked to move: not merely hovering
+
+
+@pytest.mark.parametrize("kind", sorted(controllers.CONTROLLERS))
+def test_counts_are_the_stats_counters(kind, params):
+    """`counts` (read by the health checks every iteration) says what `stats` says, without the sort."""
+    arena = Arena(1, initial_positions=[[1.0, 1.0, 1.0]])
+    controller = controllers.make(kind, params)
+    controller.reset(arena.state(0))
+    target = TrackingReference.hover([1.05, 1.0, 1.0], controller.reference_times)
+    for k in range(50):
+        if k % 10 == 0:
+            controller.update(arena.state(0), target)
+        arena.apply_rotor_thrusts(controller.actuate(arena.state(0))[None])
+        arena.step(1)
+    controller.actuate(dataclasses.replace(arena.state(0), body_rates=np.full(3, np.nan)))  # one counted
+    counts, stats = dataclasses.asdict(controller.counts), controller.stats
+    assert counts == {name: getattr(stats, name) for name in counts}
+    assert counts["updates"] == 5 and counts["non_finite_commands"] == 1
+
+
+def test_zero_yaw_attitudes_equal_the_general_formula():
+    """stage_references' zero-yaw fast path (every path reference has no yaw) gives exactly the
+    general formula's quaternions at yaw 0, unit and with body z along the thrust."""
+    from mjtestbed.controllers.nmpc import flat_attitudes
+    from mjtestbed.controllers.state import quat_to_rotation
+
+    rng = np.random.default_rng(7)
+    thrust = rng.normal(size=(500, 3))
+    thrust[:, 2] = np.abs(thrust[:, 2]) + 0.1
+    fast, general = flat_attitudes(thrust, None), flat_attitudes(thrust, np.zeros(len(thrust)))
+    assert np.array_equal(fast, general)
+    np.testing.assert_allclose(np.linalg.norm(fast, axis=1), 1.0, atol=1e-12)
+    for q, t in zip(fast[:20], thrust[:20]):
+        np.testing.assert_allclose(quat_to_rotation(q)[:, 2], t / np.linalg.norm(t), atol=1e-12)

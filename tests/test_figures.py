@@ -132,3 +132,15 @@ def test_shared_style_puts_labels_and_the_legend_inside(tmp_path):
     assert [p.suffix for p in written] == [".png", ".pdf"]
     with Image.open(written[0]) as image:
         assert image.width >= 1600
+
+
+def test_phi_colours_are_matplotlibs_viridis():
+    """style.phi_colors interpolates viridis from 33 anchors so the recording needs no matplotlib:
+    within 3 levels (of 255) of matplotlib's own colormap over the whole range."""
+    from matplotlib import colormaps
+
+    values = np.linspace(3.0, 170.0, 1001)
+    ours = style.phi_colors(values).astype(int)
+    theirs = (255 * colormaps[style.PHI_COLORMAP](np.linspace(0, 1, 1001))[:, :3]).round().astype(int)
+    assert np.abs(ours - theirs).max() <= 3
+    assert style.phi_colors(np.full(4, 7.0)).shape == (4, 3)  # a flat field: the low end, no division

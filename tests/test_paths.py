@@ -85,3 +85,25 @@ def test_stepwise_advance_agrees_with_one_vectorised_sample():
     assert follower.segments_completed > 2 * len(path)  # the walk went round more than twice
     with pytest.raises(ValueError, match="dt"):
         follower.advance(-0.1)
+
+
+def test_reference_from_path_equals_the_checked_construction():
+    """reference_from_path builds its TrackingReference without the constructor's checks: the same
+    arrays as the checked construction, finite, of the documented shapes."""
+    from mjtestbed.controllers.base import TrackingReference
+
+    from mjtestbed.flight.fleet import reference_from_path
+    from mjtestbed.flight.frames import WorldFrame
+
+    frame = WorldFrame(2.0, 1.0)
+    follower = PathFollower(zigzag_paths(1, 12)[0], 0.3)
+    follower.advance(1.7)
+    times = np.arange(11) * 0.08
+    fast = reference_from_path(follower, times, frame=frame)
+    sample = follower.sample(times)
+    checked = TrackingReference(times, frame.to_world(sample.position),
+                                np.column_stack([frame.scale * sample.velocity, np.zeros(len(times))]))
+    for name in ("times", "position", "velocity"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(checked, name))
+        assert np.isfinite(getattr(fast, name)).all()
+    assert fast.acceleration is None and fast.yaw is None and len(fast) == 11

@@ -77,9 +77,9 @@ def test_radio_latency_in_flight_applies_the_command_of_delay_steps_ago():
     input) while the robot climbs 5 cm, so that the commands change from step to step."""
     fleet = one_robot_fleet(lab("flight.radio_latency=0.01"), HOVER)
     sent, applied = [], []
-    push, apply = fleet.radio.push, fleet.arena.apply_rotor_thrusts
+    push, apply = fleet.radio.push, fleet.arena.apply_checked_rotor_thrusts
     fleet.radio.push = lambda commands: (sent.append(commands.copy()), push(commands))[1]
-    fleet.arena.apply_rotor_thrusts = lambda thrusts: (applied.append(np.array(thrusts)), apply(thrusts))[1]
+    fleet.arena.apply_checked_rotor_thrusts = lambda thrusts: (applied.append(np.array(thrusts)), apply(thrusts))[1]
     for _ in hover(fleet, 0.4, at=HOVER + [0, 0, 0.05]):
         pass
     sent, applied = np.array(sent), np.array(applied)

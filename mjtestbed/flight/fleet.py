@@ -41,6 +41,8 @@ class Fleet(Protocol):
 
     def report(self) -> dict: ...  # counters for summary.json `fleet` (e.g. each controller's solves)
 
+    def counts(self) -> dict: ...  # each controller's counters alone (cheap: read every iteration)
+
     def flight_report(self) -> dict: ...  # summary.json `flight`: the [flight] profile as flown
 
     def timing(self) -> dict[str, float]: ...  # wall seconds of the fleet's own parts of `flight`
@@ -71,6 +73,9 @@ class FollowerFleet:
         return self.frame.to_world(np.stack([f.position for f in self.followers]))
 
     def report(self) -> dict:
+        return {}
+
+    def counts(self) -> dict:
         return {}
 
     def flight_report(self) -> dict:
@@ -104,6 +109,8 @@ def reference_from_path(follower, times: np.ndarray, *, frame=None) -> TrackingR
     """
     frame = WorldFrame() if frame is None else frame
     sample = follower.sample(np.asarray(times, dtype=float))
-    n = len(sample.times)
-    velocity = np.concatenate([frame.scale * sample.velocity, np.zeros((n, 1))], axis=1)
-    return TrackingReference(sample.times, frame.to_world(sample.position), velocity)
+    velocity = np.zeros((len(sample.times), 3))
+    np.multiply(sample.velocity, frame.scale, out=velocity[:, :2])
+    # the follower's arrays are finite (a path of finite waypoints, Q-clipped, at bounded speeds) and
+    # made anew by each sample: no copy, no check (tests/test_paths.py holds this equal to the checked one)
+    return TrackingReference.of_arrays(sample.times, frame.to_world(sample.position), velocity)

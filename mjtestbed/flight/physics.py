@@ -165,7 +165,7 @@ class PhysicsFleet(FollowerFleet):
             start = clock()
             commands = self._actuate(self.arena.fleet_state())
             inner += clock() - start
-            self.arena.apply_rotor_thrusts(commands)
+            self.arena.apply_checked_rotor_thrusts(commands)  # actuate never commands NaN
             self.arena.step(1)
         return inner
 
@@ -188,7 +188,7 @@ class PhysicsFleet(FollowerFleet):
         gains = self.rotor_gains * self.battery.gain(arena.time)
         estimate, rates, rates_batch = self._estimate, self._estimate.body_rates, self._rates_batch
         actuate, motor_model, radio_push = self._actuate, self.motor_model.step, self.radio.push
-        apply, physics_step, take, add = arena.apply_rotor_thrusts, arena.step, np.take, np.add
+        apply, physics_step, take, add = arena.apply_checked_rotor_thrusts, arena.step, np.take, np.add
         step, every = self._step, mocap.every
         inner = 0.0
         for k in range(S):
@@ -241,6 +241,10 @@ class PhysicsFleet(FollowerFleet):
     def timing(self) -> dict[str, float]:
         """Wall seconds in the controllers' update (NMPC solves), their inner loops, and MuJoCo."""
         return dict(self._timing)
+
+    def counts(self) -> dict:
+        """Each controller's counters (`ControllerCounts` as a dict): cheap, for the per-iteration checks."""
+        return {f"robot_{r}": asdict(controller.counts) for r, controller in enumerate(self.controllers)}
 
     def report(self) -> dict:
         """Controller counters for summary.json (solves, failures, fallbacks, ...)."""

@@ -43,6 +43,16 @@ TINTED_GEOMS = ("pcb", "led", "prop1", "prop2", "prop3", "prop4")
 FLOOR_COLOR = np.array([200, 200, 200], dtype=np.uint8)  # the rerun floor beyond the arena
 ARENA_COLOR = np.array([60, 60, 60], dtype=np.uint8)  # the arena's boundary line
 PHI_COLORMAP = "viridis"  # the true phi on the floor (rerun): low dark blue, high yellow
+# viridis at 33 evenly spaced points (matplotlib's, rounded to uint8), interpolated linearly: the
+# recording draws the phi map without importing matplotlib (~0.5 s of every run's start); within
+# 3 levels (of 255) of matplotlib's own everywhere (tests/test_figures.py)
+_VIRIDIS_33 = np.array([[68, 1, 84], [71, 13, 96], [72, 24, 106], [72, 35, 116], [71, 45, 123], [69, 55, 129],
+                        [66, 64, 134], [62, 73, 137], [59, 82, 139], [55, 91, 141], [51, 99, 141],
+                        [47, 107, 142], [44, 114, 142], [41, 122, 142], [38, 130, 142], [35, 137, 142],
+                        [33, 145, 140], [31, 152, 139], [31, 160, 136], [34, 167, 133], [40, 174, 128],
+                        [50, 182, 122], [63, 188, 115], [78, 195, 107], [94, 201, 98], [112, 207, 87],
+                        [132, 212, 75], [152, 216, 62], [173, 220, 48], [194, 223, 35], [216, 226, 25],
+                        [236, 229, 27], [253, 231, 37]], dtype=float)
 
 # Short, readable titles of the metrics' plots (rerun); a metric not listed is titled by its name.
 METRIC_TITLES = {  # short enough to be read whole above a plot in a two-column grid
@@ -69,12 +79,12 @@ def metric_title(name: str) -> str:
 
 def phi_colors(values: np.ndarray) -> np.ndarray:
     """(..., 3) uint8 PHI_COLORMAP colours of phi values, scaled from their min to their max."""
-    from matplotlib import colormaps
-
     values = np.asarray(values, dtype=float)
     low, high = np.nanmin(values), np.nanmax(values)
     unit = (values - low) / (high - low) if high > low else np.zeros_like(values)
-    return (255 * colormaps[PHI_COLORMAP](unit)[..., :3]).round().astype(np.uint8)
+    anchors = np.linspace(0.0, 1.0, len(_VIRIDIS_33))
+    channels = [np.interp(unit, anchors, _VIRIDIS_33[:, k]) for k in range(3)]
+    return np.stack(channels, axis=-1).round().astype(np.uint8)
 
 
 def robot_colors(n_robots: int) -> np.ndarray:

@@ -382,7 +382,7 @@ class Run:
         health = self.scenario.health
         return (stops.non_finite_metric(end.metrics)
                 or stops.far_from_reference(self.fleet.positions(), self.fleet.references(), self.reference_bound)
-                or stops.fallback_flew(self.fleet.report(), health.fallback_fail_share,
+                or stops.fallback_flew(self.fleet.counts(), health.fallback_fail_share,
                                        min_updates=health.fallback_min_updates))
 
     def _progress(self, phase: Phase, iteration: int, total: int, end: IterationEnd) -> None:

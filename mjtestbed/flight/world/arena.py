@@ -195,7 +195,12 @@ class Arena:
             raise ValueError(f"thrusts: expected shape ({self.n_robots}, 4), got {thrusts.shape}")
         if not np.isfinite(thrusts).all():
             raise ValueError("thrusts: expected finite numbers, got NaN or inf")
-        # (np.clip costs twice as much on arrays this small; this runs at the physics rate)
+        self.apply_checked_rotor_thrusts(thrusts)
+
+    def apply_checked_rotor_thrusts(self, thrusts: np.ndarray) -> None:
+        """`apply_rotor_thrusts` for a caller whose commands are already a finite float (N, 4) array
+        (the physics fleet: its controllers never command NaN); this runs at the physics rate."""
+        # (np.clip costs twice as much on arrays this small)
         clipped = np.minimum(np.maximum(thrusts, self.params.thrust_min), self.params.thrust_max)
         if self.layout == "rotors":
             self.data.ctrl[self._thrust_idx] = clipped
