@@ -381,6 +381,9 @@ def fallback_fleet(share: float):
             return {f"robot_{r}": {"updates": u, "solves": u, "failures": fallbacks, "fallback_plan": 0,
                                    "fallback_se3": fallbacks} for r in range(len(self.followers))}
 
+        def counts(self):  # what the per-iteration health check reads: the same counters
+            return self.report()
+
     return FallbackFleet
 
 
