@@ -351,3 +351,20 @@ def load_npz(path: Path, shapes: dict[str, str], dims: dict[str, int]) -> dict[s
                                         f"(N = robots.count of scenario.toml)")
         arrays[key] = array.astype(float)
     return arrays
+
+
+def read_scenario(run_dir: os.PathLike):
+    """(the run directory as a Path, its scenario.toml loaded): what every reader of a run directory
+    (render, export, compare) starts from. Raises RunDirectoryError naming the directory or the file."""
+    from mjtestbed import scenario as scenarios
+
+    path = Path(run_dir)
+    if not path.is_dir():
+        raise RunDirectoryError(f"{path}: no such run directory")
+    toml = path / "scenario.toml"
+    if not toml.is_file():
+        raise RunDirectoryError(f"{toml}: file not found (is this a run directory?)")
+    try:
+        return path, scenarios.load(toml)
+    except scenarios.ScenarioError as error:
+        raise RunDirectoryError(f"{toml}: {error}") from None

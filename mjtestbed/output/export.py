@@ -27,7 +27,7 @@ import numpy as np
 
 from mjtestbed.errors import RunDirectoryError
 from mjtestbed.planning.paths import segment_vectors
-from mjtestbed.rundir import atomic_write, check_new_run_dir, load_npz
+from mjtestbed.rundir import atomic_write, check_new_run_dir, load_npz, read_scenario
 
 FORMATS = ("crazyswarm2",)
 DEGREE = 7  # uav_trajectories pieces hold 8 coefficients per axis
@@ -96,18 +96,7 @@ def load_final_paths(run_dir: os.PathLike, *, offset=(0.0, 0.0, 0.0)) -> FinalPa
     Raises RunDirectoryError (naming the file) for a missing run directory, a run without a shaping
     iteration, or one made before paths.npz held the LP speeds.
     """
-    from mjtestbed import scenario as scenarios
-
-    path = Path(run_dir)
-    toml = path / "scenario.toml"
-    if not path.is_dir():
-        raise RunDirectoryError(f"{path}: no such run directory")
-    if not toml.is_file():
-        raise RunDirectoryError(f"{toml}: file not found (is this a run directory?)")
-    try:
-        scenario = scenarios.load(toml)
-    except scenarios.ScenarioError as error:
-        raise RunDirectoryError(f"{toml}: {error}") from None
+    path, scenario = read_scenario(run_dir)
     npz = path / "paths.npz"
     arrays = load_npz(npz, {"iteration": "k", "waypoints": "k,N,n,2", "speeds": "k,N,n"},
                       {"N": scenario.robots.count})

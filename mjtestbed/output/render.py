@@ -55,7 +55,7 @@ from mjtestbed.output.style import (
     poi_radii,
     robot_colors,
 )
-from mjtestbed.rundir import RunDirectoryError, atomic_write, load_npz
+from mjtestbed.rundir import RunDirectoryError, atomic_write, load_npz, read_scenario
 from mjtestbed.scenario import Scenario
 
 __all__ = [
@@ -541,18 +541,7 @@ def load_run(run_dir: os.PathLike) -> RunSnapshots:
       RunDirectoryError: the directory or one of the files is missing, unreadable or inconsistent
         (the message names the file).
     """
-    from mjtestbed import scenario as scenarios
-
-    path = Path(run_dir)
-    if not path.is_dir():
-        raise RunDirectoryError(f"{path}: no such run directory")
-    toml = path / "scenario.toml"
-    if not toml.is_file():
-        raise RunDirectoryError(f"{toml}: file not found (is this a run directory?)")
-    try:
-        scenario = scenarios.load(toml)
-    except scenarios.ScenarioError as error:
-        raise RunDirectoryError(f"{toml}: {error}") from None
+    path, scenario = read_scenario(run_dir)
 
     dims = {"N": scenario.robots.count}
     paths = load_npz(path / "paths.npz", {"iteration": "k", "time": "k", "waypoints": "k,N,n,2",
