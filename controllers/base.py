@@ -218,10 +218,14 @@ class ControllerCounts:
     fallback_se3: int = 0
     non_finite_commands: int = 0
 
+    @property
+    def fallbacks(self) -> int:
+        return self.fallback_plan + self.fallback_se3
+
 
 @dataclass(frozen=True)
-class ControllerStats:
-    """A snapshot of a controller's counters since its last `reset`.
+class ControllerStats(ControllerCounts):
+    """A snapshot of a controller's counters since its last `reset`, with its solve-time statistics.
 
     Attributes:
       updates: calls of `update`.
@@ -237,22 +241,12 @@ class ControllerStats:
       last_message: a human-readable account of the last fallback, '' if none.
     """
 
-    updates: int = 0
-    solves: int = 0
-    failures: int = 0
-    fallback_plan: int = 0
-    fallback_se3: int = 0
-    non_finite_commands: int = 0
     last_status: SolverStatus = SolverStatus.NOT_RUN
     status_counts: dict = field(default_factory=dict)
     solve_time_median_ms: float = float("nan")
     solve_time_p99_ms: float = float("nan")
     iterations_mean: float = float("nan")
     last_message: str = ""
-
-    @property
-    def fallbacks(self) -> int:
-        return self.fallback_plan + self.fallback_se3
 
 
 @runtime_checkable

@@ -427,7 +427,7 @@ class Run:
         loop, snapshots = self.scenario.loop, self.scenario.render.snapshot_iterations
         last_snapshot = max(snapshots, default=0)
         # settle_start: the iteration settling begins at; the bar counts each phase's own iterations
-        first_error, settle_until, settle_start, settle_total, iteration = None, None, 0, 0, 0
+        first_error, settle_until, settle_total, iteration = None, None, 0, 0
         budget = loop.shaping_iterations
         # iteration the shaping stint began; time and iteration settling began
         stint_start, settle_start, settle_first = 0, -math.inf, 0
@@ -474,8 +474,8 @@ class Run:
             if settle_until is not None and self.sim_time >= settle_until - 1e-9 and not self._event_ahead():
                 break
             if self.schedule is not None and self.sim_time - shaping_start_time >= self.scenario.time_budget:
-                self.warnings.append(f"the run reached its budget of {self.scenario.time_budget:g} s of flight "
-                                     "after learning before it settled")
+                self.warn(f"the run reached its budget of {self.scenario.time_budget:g} s of flight after "
+                          "learning before it settled")
                 break
 
     # -- life-long phase logic (field events) -----------------------------------------------------------
