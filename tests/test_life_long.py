@@ -305,3 +305,28 @@ def test_without_events_forgetting_on_gives_the_paper_claims(tmp_path):
     check_shaping(out)
     metrics = read_metrics(out)
     assert np.all(metrics["relearning"] == 0) and np.all(metrics["event"] == -1) and summary["events"] == []
+
+
+@pytest.mark.slow
+def test_in_physics_the_lab_quadrotors_relearn_and_reshape_too(tmp_path):
+    """The same change flown by MuJoCo quadrotors on the lab profile (estimates, latency, mismatch):
+    detected within a period, the estimate, the margin (LP and flown) and the paths recover."""
+    out, summary = run(CHANGING, tmp_path, "physics", ["mode=physics"])
+    assert summary["flight"]["profile"] == "lab"
+    scenario = scenarios.load(out / "scenario.toml")
+    metrics = read_metrics(out)
+    (record,) = summary["events"]
+    assert record["detected_after"] is not None and record["detected_after"] < max(summary["periods"])
+    points, final_a = new_points(scenario)
+    assert metrics["coef_error"][-1] < 0.02 * np.linalg.norm(final_a)
+    assert record["coef_error_recovered_after"] is not None and record["margin_recovered_after"] is not None
+    assert metrics["stability_margin"][-1] > 0 and metrics["flown_margin"][-1] > 0
+    assert abs(metrics["z_peak_growth"][-1]) < 0.05 * metrics["max_accumulation"].max()
+    paths = np.load(out / "paths.npz")
+    before = int(np.flatnonzero(paths["time"] < scenario.field.events[0].time)[-1])
+    far_before = path_distances(points, list(paths["waypoints"][before])).mean()
+    far_after = path_distances(points, list(paths["waypoints"][-1])).mean()
+    assert far_after < 0.7 * far_before, (far_before, far_after)
+    print(f"physics (lab): detected after {record['detected_after']:.2f} s, coef_error back after "
+          f"{record['coef_error_recovered_after']:.1f} s, S > 0 after {record['margin_recovered_after']:.1f} s, "
+          f"final S {metrics['stability_margin'][-1]:+.1f}, flown {metrics['flown_margin'][-1]:+.1f}")
