@@ -330,3 +330,26 @@ def test_in_physics_the_lab_quadrotors_relearn_and_reshape_too(tmp_path):
     print(f"physics (lab): detected after {record['detected_after']:.2f} s, coef_error back after "
           f"{record['coef_error_recovered_after']:.1f} s, S > 0 after {record['margin_recovered_after']:.1f} s, "
           f"final S {metrics['stability_margin'][-1]:+.1f}, flown {metrics['flown_margin'][-1]:+.1f}")
+
+
+@pytest.mark.slow
+def test_snapshots_before_during_and_after_the_change(changing):
+    """Fig. 12-style snapshots of the change, drawn from the run directory (every shaping iteration is
+    in paths.npz): `mjtestbed render RUN --iterations <before> <during> <after>`."""
+    from PIL import Image
+
+    from mjtestbed.output.redraw import render_run
+
+    out, summary = changing
+    metrics = read_metrics(out)
+    event_time = summary["events"][0]["time"]
+    shaping = metrics["phase"] != "learning"
+    iteration, time = metrics["iteration"][shaping].astype(int), metrics["time"][shaping]
+    before = int(iteration[time < event_time][-1])
+    during = int(iteration[time >= event_time + 5.0][0])
+    after = int(iteration[-1])
+    written = render_run(out, iterations=[before, during, after])
+    tops = [out / "snapshots" / f"shaping_iter_{k:04d}_top.png" for k in (before, during, after)]
+    assert all(path in written for path in tops)
+    first, last = (np.asarray(Image.open(path)).astype(int) for path in (tops[0], tops[-1]))
+    assert np.any(np.abs(first - last) > 24, axis=-1).mean() > 0.005  # the paths moved to the new spots
