@@ -38,3 +38,11 @@ def test_readme_quotes_what_the_default_runs_give(kinematic_paper_run, physics_p
         fresh = compute(summaries[run])
         for text in quoted[name]:
             assert abs(float(text) - fresh) <= TOLERANCE[name], f"README {name} = {text}, the run gives {fresh:.3f}"
+
+
+def test_benchmarks_quote_every_benchmark_figure_as_a_number():
+    """BENCHMARKS.md's "Current figures" are the ones the script writes (numbers, not placeholders)."""
+    quoted = readme_figures.quoted((ROOT / "BENCHMARKS.md").read_text())
+    assert set(quoted) == set(readme_figures.BENCHMARK_FIGURES)
+    for name, texts in quoted.items():
+        assert all(float(text) > 0 for text in texts), name

@@ -1,11 +1,13 @@
-"""Rewrite the figures the README quotes from the runs that make them (issue: no number without a command).
+"""Rewrite the figures the README and BENCHMARKS.md quote from the commands that make them.
 
-Every quoted figure sits between markers, `<!-- figure:NAME -->VALUE<!-- /figure -->`; this script
-runs the default kinematic and physics runs (or reads run directories given with --kinematic and
---physics), computes each NAME below from their summary.json, and writes the new values in place.
-tests/test_readme_figures.py holds the README to the suite's own fresh runs of the same scenarios.
+Every quoted figure sits between markers, `<!-- figure:NAME -->VALUE<!-- /figure -->`. README.md's come
+from the default kinematic and physics runs (or run directories given with --kinematic and
+--physics), computed from their summary.json; BENCHMARKS.md's "Current figures" from `mjtestbed bench`
+(with --benchmarks: planner, cli, run-full, ~1 min). tests/test_readme_figures.py holds the README to
+the suite's own fresh runs of the same scenarios (benchmarks are noisy: they are quoted, not tested).
 
     python3 tools/readme_figures.py                      # runs both default runs (~40 s), rewrites README.md
+    python3 tools/readme_figures.py --benchmarks         # also runs the benchmarks, rewrites BENCHMARKS.md
     python3 tools/readme_figures.py --check              # only says which figures differ (exit 1 if any)
 """
 
@@ -34,6 +36,29 @@ FIGURES = {
     "physics_tracking_rms_cm": ("physics", lambda s: 100 * s["final"]["tracking_error"], lambda v: f"{v:.1f}"),
     "physics_flight_s": ("physics", lambda s: s["sim_time"], lambda v: f"{v:.0f}"),
 }
+
+
+# BENCHMARKS.md "Current figures": name -> (benchmark, figure, how it is written)
+BENCHMARK_FIGURES = {
+    "bench_planner_step_ms": ("planner", "paper_planner_step_ms", lambda v: f"{v:.2f}"),
+    "bench_cli_help_s": ("cli", "help_s", lambda v: f"{v:.2f}"),
+    "bench_cli_bad_input_s": ("cli", "bad_input_s", lambda v: f"{v:.2f}"),
+    "bench_run_full_real_time_factor": ("run-full", "real_time_factor", lambda v: f"{v:.1f}"),
+}
+
+
+def benchmark_figures() -> dict[str, str]:
+    """Each BENCHMARK_FIGURES value from one `mjtestbed bench NAME --json` process per benchmark."""
+    import subprocess
+
+    results, values = {}, {}
+    for name, (bench, figure, write) in BENCHMARK_FIGURES.items():
+        if bench not in results:
+            out = subprocess.run([sys.executable, "-m", "mjtestbed.cli", "bench", bench, "--json"], check=True,
+                                 capture_output=True, text=True).stdout
+            results[bench] = json.loads(out)["figures"]
+        values[name] = write(results[bench][figure])
+    return values
 
 
 def figures_from(summaries: dict[str, dict]) -> dict[str, str]:
@@ -72,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--kinematic", type=Path, help="a finished kinematic run directory to read instead")
     parser.add_argument("--physics", type=Path, help="a finished physics run directory to read instead")
     parser.add_argument("--check", action="store_true", help="change nothing; exit 1 if a figure differs")
+    parser.add_argument("--benchmarks", action="store_true", help="also run the benchmarks, rewrite BENCHMARKS.md")
     args = parser.parse_args(argv)
     readme = ROOT / "README.md"
     with tempfile.TemporaryDirectory() as tmp:
@@ -90,6 +116,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: README says {was}, the runs give {now}")
         return 1 if stale else 0
     readme.write_text(new)
+    if args.benchmarks:
+        bench_values = benchmark_figures()
+        benchmarks = ROOT / "BENCHMARKS.md"
+        benchmarks.write_text(rewrite(benchmarks.read_text(), bench_values))
+        values |= bench_values
     print(json.dumps(values))
     return 0
 
