@@ -147,9 +147,6 @@ class TrackingReference:
         yaw = 0.0 if self.yaw is None else float(lerp(self.yaw))
         return lerp(self.position), lerp(self.velocity), acc, yaw
 
-    def yaw_or_zero(self) -> np.ndarray:
-        return np.zeros(len(self.times)) if self.yaw is None else self.yaw
-
 
 def as_triple(value, field: str, *, allow_zero: bool = False) -> tuple[float, float, float]:
     """A config field given as one number or three, as a tuple of 3 floats (> 0, or >= 0).

@@ -131,7 +131,7 @@ def _cmd_run(args) -> int:
     if not args.quiet:  # the result on stdout; the one status line below goes to stderr either way
         from mjtestbed.runtime.assembly import summary_text
 
-        print(summary_text(out, summary))
+        print(summary_text(out, summary, result.metrics))
     detail = f": {summary['error']}" if summary.get("error") else ""
     print(f"{status}: {out} ({summary['message']}){detail}", file=sys.stderr)
     if status == "interrupted":

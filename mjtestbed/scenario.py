@@ -33,10 +33,6 @@ def _check(condition: bool, name: str, message: str, value: Any) -> None:
     checks.require(condition, name, message, value, error=ScenarioError)
 
 
-def _positive(name: str, value: float) -> None:
-    checks.positive(name, value, error=ScenarioError)
-
-
 def _non_negative(name: str, value: float) -> None:
     checks.non_negative(name, value, error=ScenarioError)
 

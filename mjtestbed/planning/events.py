@@ -23,7 +23,6 @@ a(t) is the events applied in order, the running one by the fraction of its dura
 
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import numpy as np
@@ -120,8 +119,3 @@ class FieldSchedule:
             for f in fractions:
                 active |= self._apply(event, self._before[k], float(f)) > 0
         return active
-
-    def transition_end(self, time: float) -> float:
-        """When the last event started by ``time`` ends (-inf before the first)."""
-        k = self.last_started(time)
-        return -math.inf if k < 0 else float(self.ends[k])

@@ -195,13 +195,14 @@ def run_scenario(scenario: Scenario, out: os.PathLike, *, progress: bool | Progr
     return Run(scenario, out, fleet_factory=fleet_factory(scenario), hooks=hooks).execute()
 
 
-def summary_text(out: os.PathLike, summary: dict) -> str:
+def summary_text(out: os.PathLike, summary: dict, metrics: dict | None = None) -> str:
     """The few lines a run ends with: status, S initial -> final, the flown margin (where flown),
     tracking error, mean Z in the steady state, the run directory and its figures.
 
     Read from summary.json's content and the run directory's metrics.csv, so the lines say what the
     files say. "Initial S" is the LP margin of the first path-shaping iteration (the learnt initial
     paths); the steady state is the settling phase (the last quarter of the rows without one).
+    ``metrics``: metrics.csv's columns when the caller has read them already (else read here).
     """
     import math
 
@@ -214,10 +215,11 @@ def summary_text(out: os.PathLike, summary: dict) -> str:
     def number(value) -> float:
         return float("nan") if value is None else float(value)
 
-    try:
-        metrics = read_metrics(out)
-    except (OSError, ValueError, IndexError):
-        metrics = {}
+    if metrics is None:
+        try:
+            metrics = read_metrics(out)
+        except (OSError, ValueError, IndexError):
+            metrics = {}
     rows = len(metrics.get("phase", ()))
     if rows:
         phase = metrics["phase"]
