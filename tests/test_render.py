@@ -515,9 +515,11 @@ def test_top_snapshot_waypoints_and_points_of_interest_at_their_orthographic_pix
         assert np.linalg.norm(centre - point) < 2.0, (point, centre)
 
     poi = ortho_pixels(run, (640, 480), frame.to_world(state.poi, z=0.0))
-    # a waypoint (at flight altitude, drawn above the floor) right over a point of interest hides it
-    hidden = np.linalg.norm(poi[:, None] - waypoints[None], axis=-1).min(axis=1) < 4
-    assert hidden.sum() <= 3
+    # a waypoint or a robot's arms (at flight altitude, drawn above the floor) right over a point of
+    # interest hide it; which points that is depends on where the run put the robots at iteration 20
+    hidden = ((np.linalg.norm(poi[:, None] - waypoints[None], axis=-1).min(axis=1) < 4)
+              | (np.linalg.norm(poi[:, None] - robots[None], axis=-1).min(axis=1) < 15))
+    assert hidden.sum() <= 3 + 2 * len(robots)
     poi = poi[~hidden]
     green, _ = ndimage.label(is_green(hsv))
     at = green[pixel_index(poi)]
