@@ -4,7 +4,9 @@ Every quoted figure sits between markers, `<!-- figure:NAME -->VALUE<!-- /figure
 from the default kinematic and physics runs (or run directories given with --kinematic and
 --physics), computed from their summary.json; BENCHMARKS.md's "Current figures" from `mjtestbed bench`
 (with --benchmarks: planner, cli, run-full, ~1 min). tests/test_readme_figures.py holds the README to
-the suite's own fresh runs of the same scenarios (benchmarks are noisy: they are quoted, not tested).
+the suite's own fresh runs of the same scenarios (benchmarks are noisy: they are quoted, not tested): to
+the README's rounding on a machine of the class the figures were made on (the `figures-machine` marker),
+within the measured spread across CPUs elsewhere.
 
     python3 tools/readme_figures.py                      # runs both default runs (~40 s), rewrites README.md
     python3 tools/readme_figures.py --benchmarks         # also runs the benchmarks, rewrites BENCHMARKS.md
@@ -45,6 +47,31 @@ BENCHMARK_FIGURES = {
     "bench_cli_bad_input_s": ("cli", "bad_input_s", lambda v: f"{v:.2f}"),
     "bench_run_full_real_time_factor": ("run-full", "real_time_factor", lambda v: f"{v:.1f}"),
 }
+
+
+MACHINE_MARKER = re.compile(r"<!-- figures-machine -->(?P<machine>.*?)<!-- /figures-machine -->")
+
+
+def machine_class() -> str:
+    """What decides the runs' last bits on this machine: the architecture, the CPU vendor and the vector
+    instructions that OpenBLAS (numpy's matmul) and numba pick their kernels by. Two machines of one
+    class give the same numbers bit for bit; machines of two classes round differently in the last bits,
+    and the gated path shaping amplifies that (README "Choices the paper leaves open")."""
+    import platform
+
+    vendor, flags = "", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "vendor_id" and not vendor:
+                    vendor = value.strip()
+                elif key.strip() == "flags" and not flags:
+                    flags = set(value.split())
+    except OSError:  # not Linux: the architecture alone
+        pass
+    vector = [f for f in ("fma", "avx2", "avx512f", "avx512_bf16", "amx_tile") if f in flags]
+    return " ".join([platform.machine(), vendor or platform.processor() or "unknown", *vector])
 
 
 def benchmark_figures() -> dict[str, str]:
@@ -108,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             summaries[run] = json.loads((given / "summary.json").read_text())
     values = figures_from(summaries)
     text = readme.read_text()
-    new = rewrite(text, values)
+    new = MACHINE_MARKER.sub(f"<!-- figures-machine -->{machine_class()}<!-- /figures-machine -->", rewrite(text, values))
     if args.check:
         stale = {name: (was, values[name]) for name, quotes in quoted(text).items() for was in quotes
                  if was != values[name]}
