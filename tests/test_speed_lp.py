@@ -444,6 +444,130 @@ def test_solve_fields_matches_separate_solves_and_keeps_a_basis_per_field():
         lp.solve_fields(paths, poi, phi)
 
 
+# --------------------------------------------------------------------------------------------------
+# one basis for several fields (solve_fields with share_bases, the default)
+# --------------------------------------------------------------------------------------------------
+def disjoint_instance(seed, *, n_waypoints=7, n_poi=8):
+    """Two small closed paths in the left and right halves of Q, each point of interest near one of
+    them only: no point is covered by both robots, so the LP falls apart into one block per robot."""
+    rng = np.random.default_rng(seed)
+    paths = []
+    for centre in ((0.25, 0.5), (0.75, 0.5)):
+        ang = np.sort(rng.uniform(0.0, 2 * np.pi, n_waypoints))
+        radius = rng.uniform(0.08, 0.16, n_waypoints)
+        paths.append(np.array(centre) + radius[:, None] * np.column_stack([np.cos(ang), np.sin(ang)]))
+    pool = np.concatenate(paths)
+    poi = pool[rng.choice(len(pool), n_poi, replace=False)] + rng.normal(scale=0.03, size=(n_poi, 2))
+    return paths, poi, rng.uniform(0.2, 1.0, n_poi)
+
+
+def covered_by(paths, poi):
+    """(N, m) whether robot r's path passes within rho of each point."""
+    return np.stack([chord_lengths(*segments([p]), poi, KW["rho"]).sum(axis=1) > 0 for p in paths])
+
+
+def nearby_fields(phi, seed, *, count=4, spread=1e-4):
+    """The field and count - 1 others within ``spread`` (relative) of it: estimates after consensus."""
+    rng = np.random.default_rng(seed)
+    return np.vstack([phi] + [phi * (1.0 + spread * rng.standard_normal(phi.shape)) for _ in range(count - 1)])
+
+
+@pytest.mark.parametrize("kind", ["shared points", "disjoint"])
+def test_fields_served_by_one_basis_are_each_fields_own_optimum(kind):
+    # Every field's answer against a cold whole-fleet solve of that field alone (another HiGHS
+    # instance) and scipy's interior point: the optimum always, the speeds and dS/dp where the
+    # optimum is unique (non-degenerate in both), whether or not the robots share points.
+    shared = compared = 0
+    for seed in range(12):
+        if kind == "disjoint":
+            paths, poi, phi = disjoint_instance(seed)
+            assert not covered_by(paths, poi).all(axis=0).any()  # no point is covered by both robots
+        else:
+            paths, poi, phi = random_instance(200 + seed, n_waypoints=8, n_poi=8)
+            if not covered_by(paths, poi).all(axis=0).any():
+                continue
+        phis = nearby_fields(phi, seed)
+        out = SpeedLP(**KW).solve_fields(paths, poi, phis)
+        for k, (prof, field) in enumerate(zip(out, phis)):
+            ref = solve_speed_lp(paths, poi, field, **KW)
+            assert prof.status == ref.status == SpeedLPStatus.OPTIMAL
+            assert prof.margin == pytest.approx(ref.margin, rel=1e-10, abs=1e-10)
+            assert prof.margin == pytest.approx(linprog_margin(paths, poi, field, **KW), abs=1e-7)
+            for alpha in prof.inverse_speeds:  # within the speed bounds
+                assert np.all(alpha >= 1 / KW["v_max"] - 1e-12) and np.all(alpha <= 1 / KW["v_min"] + 1e-12)
+            shared += prof.basis_of != k
+            if prof.basis_of != k and not (prof.degenerate or ref.degenerate):
+                for r in range(len(paths)):
+                    np.testing.assert_allclose(prof.speeds(r), ref.speeds(r), rtol=1e-9)
+                scale = max(1.0, max(np.abs(g).max() for g in ref.margin_gradients))
+                for g, g_ref in zip(prof.margin_gradients, ref.margin_gradients):
+                    np.testing.assert_allclose(g, g_ref, rtol=1e-8, atol=1e-10 * scale)
+                compared += 1
+    assert shared >= 10, f"only {shared} fields were served by another field's basis"
+    if kind == "shared points":  # a disjoint LP is dual degenerate: the slack robot's speeds are not unique
+        assert compared >= 5, f"only {compared} shared, non-degenerate fields to compare"
+
+
+def test_margin_gradient_of_a_shared_basis_matches_central_differences():
+    h = 1e-6
+    tested = 0
+    for seed in range(40):
+        paths, poi, phi = random_instance(300 + seed)
+        phis = nearby_fields(phi, seed, count=2, spread=1e-3)
+        prof = SpeedLP(**KW).solve_fields(paths, poi, phis)[1]
+        starts, ends = segments(paths)
+        if prof.basis_of != 0 or prof.degenerate or kink_distances(starts, ends, poi, KW["rho"]).min() < 1e-4:
+            continue
+        scale = max(1.0, max(np.abs(g).max() for g in prof.margin_gradients))
+        for r, path in enumerate(paths):
+            fd = np.zeros_like(path)
+            for i in range(len(path)):
+                for k in range(2):
+                    moved = []
+                    for step in (h, -h):
+                        shifted = [p.copy() for p in paths]
+                        shifted[r][i, k] += step
+                        moved.append(solve_speed_lp(shifted, poi, phis[1], **KW, gradients=False).margin)
+                    fd[i, k] = (moved[0] - moved[1]) / (2 * h)
+            np.testing.assert_allclose(prof.margin_gradients[r], fd, rtol=1e-6, atol=1e-6 * scale)
+        tested += 1
+        if tested == 4:
+            break
+    assert tested == 4, f"only {tested} shared, non-degenerate instances among the seeds"
+
+
+def test_a_basis_serves_another_field_only_where_it_stays_optimal():
+    paths, poi, phi = random_instance(4, n_waypoints=10, n_poi=10)
+    far = phi * np.linspace(0.3, 3.0, len(phi))  # another field: another optimal basis
+    lp = SpeedLP(**KW)
+    out = lp.solve_fields(paths, poi, np.vstack([phi, far, far * (1 + 1e-6), phi]))
+    # far's basis serves its near twin but not phi again: phi's basis is no longer the current one
+    assert [p.basis_of for p in out] == [0, 1, 1, 3]
+    for prof, field in zip(out, (phi, far, far * (1 + 1e-6), phi)):
+        assert prof.margin == pytest.approx(solve_speed_lp(paths, poi, field, **KW).margin, rel=1e-10)
+    # The field of the basis's own solve again: the same vertex, bit for bit.
+    twin = lp.solve_fields(paths, poi, np.vstack([far, far]) * (1 + 1e-9))
+    assert twin[1].basis_of == 0 and twin[1].simplex_iterations == 0
+    assert twin[1].margin == twin[0].margin
+    for a, b in zip(twin[0].inverse_speeds + twin[0].margin_gradients, twin[1].inverse_speeds + twin[1].margin_gradients):
+        assert np.array_equal(a, b)
+    # Without sharing every field runs its own simplex.
+    assert [p.basis_of for p in SpeedLP(**KW, share_bases=False).solve_fields(paths, poi, np.vstack([phi, phi]))] == [0, 1]
+
+
+def test_a_field_whose_points_differ_is_not_served_by_the_basis():
+    # A point of interest of the first field that is no point of interest of the second (phi <= 0
+    # there): the basis holds its row at phi, which the second field has no bound for.
+    paths, poi, phi = random_instance(6, n_waypoints=10, n_poi=10)
+    first = SpeedLP(**KW).solve(paths, poi, phi)
+    held = first.critical_points[0]
+    other = phi.copy()
+    other[held] = 0.0
+    out = SpeedLP(**KW).solve_fields(paths, poi, np.vstack([phi, other]))
+    assert out[1].basis_of == 1
+    assert out[1].margin == pytest.approx(solve_speed_lp(paths, poi, other, **KW).margin, rel=1e-10)
+
+
 def test_identical_inputs_are_answered_without_a_solve_and_any_change_solves_again():
     paths, poi, phi = random_instance(5, n_waypoints=10, n_poi=10)
     lp = SpeedLP(**KW)

@@ -10,16 +10,35 @@ import numpy as np
 from mjtestbed.bench.timing import median_ms
 from mjtestbed.planning.speed_lp import SpeedLP, _chord_geometry, _problem
 
+# Robot counts of the planner's scaling figures (issue 16, "Swarms").
+SCALING_ROBOTS = (1, 2, 4, 8, 16, 32)
+
+
+def _bench_scenario(n_robots: int, n_waypoints: int, quadrature: int):
+    """The paper scenario in kinematic mode with N robots of n waypoints each (zig-zags in N strips).
+
+    robots.count is validated to 1..16 (mjtestbed/scenario.py); the count is set with
+    dataclasses.replace, which does not validate, so the same construction serves N = 32.
+    """
+    import dataclasses
+
+    from mjtestbed import scenario as scenarios
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=[
+        "mode=kinematic", f"robots.waypoints={n_waypoints}", f"planner.quadrature={quadrature}"])
+    return dataclasses.replace(scenario, robots=dataclasses.replace(scenario.robots, count=n_robots))
+
 
 def _planner_iteration_ms(n_robots: int, n_waypoints: int, quadrature: int, *, iterations: int) -> dict:
-    """Median ms of one path-shaping iteration (planner step + the iteration's metrics, with its true LP)."""
-    from mjtestbed import scenario as scenarios
+    """Median CPU ms (time.process_time: the machine is shared, wall time is noisy) of one path-shaping
+    iteration: the planner step, and the step + the iteration's metrics (its true LP solved in the
+    planner's build). Estimates at the true a, as after a successful learning phase; one untimed
+    step first (numba's compile or cache load)."""
     from mjtestbed.planning.field import grid_centres, points_of_interest
     from mjtestbed.runtime.loop import build_planner, true_field
     from mjtestbed.runtime.metrics import MetricsTracker
 
-    scenario = scenarios.load(scenarios.default_path(), overrides=[
-        "mode=kinematic", f"robots.count={n_robots}", f"robots.waypoints={n_waypoints}", f"planner.quadrature={quadrature}"])
+    scenario = _bench_scenario(n_robots, n_waypoints, quadrature)
     field = true_field(scenario)
     planner = build_planner(scenario, field.basis)
     planner.estimator.estimates[:] = field.a  # as after a successful learning phase
@@ -28,16 +47,23 @@ def _planner_iteration_ms(n_robots: int, n_waypoints: int, quadrature: int, *, i
     metrics = MetricsTracker(planner, field.a, poi, phi)
     z = np.zeros(len(poi))
     step_ms, total_ms = [], []
-    for _ in range(iterations):
+    for k in range(iterations + 1):
         positions = np.stack([p[0] for p in planner.paths])
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         step = planner.step(positions, shaping=True)
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         metrics.row(step, accumulation=z, tracking_error=0.0)
-        t2 = time.perf_counter()
-        step_ms.append((t1 - t0) * 1e3)
-        total_ms.append((t2 - t0) * 1e3)
+        t2 = time.process_time()
+        if k:
+            step_ms.append((t1 - t0) * 1e3)
+            total_ms.append((t2 - t0) * 1e3)
     return {"planner_step_ms": median(step_ms), "iteration_ms": median(total_ms)}
+
+
+def planner_step_ms(n_robots: int, *, n_waypoints: int = 44, iterations: int = 20) -> float:
+    """Median CPU ms of one planner step (Planner.step, path shaping) of the paper scenario with
+    ``n_robots`` robots of ``n_waypoints`` waypoints each (any N >= 1; see _bench_scenario)."""
+    return _planner_iteration_ms(n_robots, n_waypoints, 100, iterations=iterations)["planner_step_ms"]
 
 
 def _moments_split_ms(*, repeats: int = 200) -> dict:
@@ -62,14 +88,19 @@ def _moments_split_ms(*, repeats: int = 200) -> dict:
 
 def bench_planner(*, iterations: int = 40) -> dict:
     """One outer-loop iteration of the paper scenario, its Voronoi part, and how it grows with N, n
-    and the grid."""
+    and the grid (the step at N = 1 ... 32 and its ratio to N = 2)."""
     figures = {}
     base = _planner_iteration_ms(2, 44, 100, iterations=iterations)
     figures["paper_planner_step_ms"] = base["planner_step_ms"]
     figures["paper_iteration_ms"] = base["iteration_ms"]
     figures.update(_moments_split_ms())
-    for n_robots in (4, 8):
-        figures[f"iteration_ms_N{n_robots}_n44_q100"] = _planner_iteration_ms(n_robots, 44, 100, iterations=iterations // 2)["iteration_ms"]
+    # How the step grows with N (issue 16: at most 8x the N = 2 step at N = 16, linear growth).
+    steps = {n: (base["planner_step_ms"] if n == 2 else planner_step_ms(n, iterations=iterations // 2))
+             for n in SCALING_ROBOTS}
+    for n, ms in steps.items():
+        figures[f"planner_step_ms_N{n}"] = ms
+    for n, ms in steps.items():
+        figures[f"planner_step_ratio_N{n}"] = ms / steps[2]
     for n_waypoints in (22, 88):
         figures[f"iteration_ms_N2_n{n_waypoints}_q100"] = _planner_iteration_ms(2, n_waypoints, 100, iterations=iterations // 2)["iteration_ms"]
     for quadrature in (50, 200):
@@ -150,7 +181,8 @@ def benchmark_speed_lp(
     geo = _chord_geometry(prob.starts, prob.ends, prob.poi, lp.rho)
     c_seg = np.repeat(lp._robot_consumption(prob), prob.sizes)
     lp._load(prob, geo, c_seg)
-    y, row_dual, *_ = lp._run(prob, phi, phi > 0, 0)
+    vertex, *_ = lp._run(prob, np.where(phi > 0, phi, -np.inf), 0)
+    y, row_dual = lp._y(prob, vertex.values), vertex.row_duals
     figures["gradient_ms"], _ = median_ms(lambda p: lp._margin_gradients(prob, geo, c_seg, y, row_dual))
     figures["chord_ms"], _ = median_ms(lambda p: _chord_geometry(prob.starts, prob.ends, prob.poi, lp.rho))
     return {

@@ -29,6 +29,14 @@ switch basis: paper Remark III.1) this is the derivative of the current optimal 
 value; SpeedProfile.degenerate flags degenerate bases, and the chord derivative is capped near
 tangency (DEFAULT_HALF_CHORD_FLOOR) so the gradient stays finite.
 
+Several fields over the same paths (each robot's estimate and the truth: SpeedLP.solve_fields) share
+the matrix and the cost and differ only in the coverage rows' bounds phi. The duals of a basis do not
+depend on the bounds, so an optimal basis B of one field is optimal for another field exactly when it
+stays primal feasible there: its vertex is then x' = x + B^-1 (b' - b), with b' - b nonzero only on
+the coverage rows B holds at their bound (RHS ranging). After consensus the robots' estimates nearly
+agree, and one simplex solve serves every field whose vertex stays feasible: one FTRAN each instead
+of a whole-fleet simplex run each, which is what keeps the planner's step linear in N.
+
 Pure numpy + HiGHS; no MuJoCo, no casadi.
 """
 
@@ -215,6 +223,9 @@ class SpeedProfile:
         degenerate: the optimal basis is primal or dual degenerate, so S may have a kink here and
             the gradient is the current basis's one-sided value (paper Remark III.1).
         simplex_iterations: HiGHS simplex iterations of this solve (small after a warm start).
+        basis_of: the field (index into solve_fields' phis) whose simplex solve found the optimal
+            basis used here: this field's own index, or an earlier field's whose basis stayed
+            feasible for this one (no simplex run; see the module docstring); -1 without a solve.
     """
 
     inverse_speeds: tuple[np.ndarray, ...]
@@ -227,6 +238,7 @@ class SpeedProfile:
     critical_points: np.ndarray
     degenerate: bool
     simplex_iterations: int
+    basis_of: int = -1
 
     @property
     def ok(self) -> bool:
@@ -331,6 +343,7 @@ class SpeedLP:
         v_max: float,
         half_chord_floor: float = DEFAULT_HALF_CHORD_FLOOR,
         warm_start: bool = True,
+        share_bases: bool = True,
         iteration_limit: int | None = None,
     ):
         """
@@ -340,6 +353,9 @@ class SpeedLP:
             v_min, v_max: speed bounds, environment units per s, 0 < v_min < v_max.
             half_chord_floor: tangent cap of the chord derivative (see chord_length_gradients).
             warm_start: start each re-solve of the same sizes from the previous optimal basis.
+            share_bases: in :meth:`solve_fields`, answer a field from the optimal basis of the last
+                field solved before it when that basis stays feasible (module docstring); False
+                runs the simplex for every field (the reference the tests hold the sharing to).
             iteration_limit: optional cap on simplex iterations (a real-time guard); a solve that
                 hits it is reported as FAILED.
         """
@@ -356,6 +372,7 @@ class SpeedLP:
         if iteration_limit is not None and (int(iteration_limit) != iteration_limit or iteration_limit < 0):
             raise ValueError(f"iteration_limit must be a non-negative integer or None, got {iteration_limit!r}")
         self.warm_start = bool(warm_start)
+        self.share_bases = bool(share_bases)
         self._highs = _new_highs()
         # A ~140-row LP: presolve costs more than it saves, and it would drop a supplied basis.
         self._highs.setOptionValue("presolve", "off")
@@ -363,6 +380,8 @@ class SpeedLP:
         self._highs.setOptionValue("simplex_strategy", 4)
         if iteration_limit is not None:
             self._highs.setOptionValue("simplex_iteration_limit", int(iteration_limit))
+        # a shared basis's vertex must be as feasible as HiGHS's own solves are (_from_basis)
+        self._feasibility_tolerance = float(self._highs.getOptionValue("primal_feasibility_tolerance")[1])
         self._bases: dict[int, object] = {}  # field slot -> its last optimal HiGHS basis
         self._shape: tuple | None = None  # (m, n_r per robot) the stored bases belong to
         self._bounds: tuple[np.ndarray, np.ndarray] | None = None  # column then row bounds, loaded LP
@@ -424,6 +443,7 @@ class SpeedLP:
             self._bases, self._shape = {}, shape
         profiles = []
         loaded = False
+        vertex = None  # the last simplex solve of this call: its basis may serve the fields after it
         for slot, phi in enumerate(phis):
             active = phi > 0.0
             if not active.any():
@@ -432,17 +452,30 @@ class SpeedLP:
             if not loaded:
                 self._load(prob, geo, c_seg)
                 loaded = True
-            y, row_dual, status, iters, degenerate = self._run(prob, phi, active, slot)
-            if status != _OPTIMAL:
-                profiles.append(self._failed(prob, geo, status, iters))
-                continue
+            cover_lower = np.where(active, phi, -_INF)  # rows with phi <= 0 stay free: no constraint
+            values = self._from_basis(prob, vertex, cover_lower) if self.share_bases and vertex is not None else None
+            if values is None:
+                solved, status, iters = self._run(prob, cover_lower, slot)
+                if solved is None:
+                    profiles.append(self._failed(prob, geo, status, iters))
+                    continue
+                vertex, values, origin = solved, solved.values, slot
+            else:
+                self._bases[slot] = vertex.basis  # optimal here too: the next call warm-starts from it
+                status, iters, origin = _OPTIMAL, 0, vertex.slot
+            n_col = prob.starts.shape[0] + len(prob.sizes) + 1
+            lower, upper = self._bounds
+            lower[n_col : n_col + prob.poi.shape[0]] = cover_lower
+            degenerate = _is_degenerate(values, vertex.duals, lower, upper, n_col)
+            y = self._y(prob, values)
+            row_dual = vertex.row_duals
             alpha, periods = self._inverse_speeds(prob, geo, y)
             tau = self._coverage_times(prob, geo, alpha)
             ratio = tau / periods[:, None]  # tau_r / T_r, invariant to the choice of period
             slack = c_robot @ ratio - phi
             margin = float(slack[active].min())  # the margin of the speeds returned, = s* to round-off
             if gradients[slot]:
-                grads = self._margin_gradients(prob, geo, c_seg, y, row_dual)
+                grads = self._margin_gradients(prob, geo, c_seg, y, row_dual, vertex.gradient_terms(self, prob, geo))
             else:
                 grads = [np.full((n, 2), np.nan) for n in prob.sizes]  # not computed: no silent zeros
             profiles.append(
@@ -452,6 +485,7 @@ class SpeedLP:
                     critical_points=np.flatnonzero(row_dual[: prob.poi.shape[0]] != 0.0),
                     degenerate=degenerate,
                     simplex_iterations=iters,
+                    basis_of=origin,
                 )  # fmt: skip
             )
         return tuple(profiles)
@@ -518,13 +552,12 @@ class SpeedLP:
         )  # fmt: skip
         self._bounds = (np.concatenate([col_lower, row_lower]), np.concatenate([col_upper, row_upper]))
 
-    def _run(self, prob: _Problem, phi: np.ndarray, active: np.ndarray, slot: int):
-        """Solve the loaded LP for one field; returns (y, row duals, model status, iterations,
-        degenerate). ``slot`` names the field whose previous optimal basis starts the solve."""
+    def _run(self, prob: _Problem, cover_lower: np.ndarray, slot: int):
+        """Solve the loaded LP for one field (its coverage rows' lower bounds); returns (its
+        _Vertex or None if not optimal, model status, iterations). ``slot`` names the field whose
+        previous optimal basis starts the solve."""
         h = self._highs
-        m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
-        n_col = n_seg + n_rob + 1
-        cover_lower = np.where(active, phi, -_INF)  # rows with phi <= 0 stay free: no constraint
+        m = prob.poi.shape[0]
         h.changeRowsBounds(m, np.arange(m, dtype=np.int32), cover_lower, np.full(m, _INF))
         basis = self._bases.get(slot)
         if not self.warm_start:
@@ -537,18 +570,46 @@ class SpeedLP:
         if status != _OPTIMAL:
             self._bases.pop(slot, None)
             h.clearSolver()  # the next field starts clean
-            return None, None, status, iters, True
+            return None, status, iters
         sol = h.getSolution()
-        self._bases[slot] = h.getBasis()
-        x = np.asarray(sol.col_value)
-        row_dual = np.asarray(sol.row_dual)
+        self._bases[slot] = basis = h.getBasis()
+        values = np.concatenate([sol.col_value, sol.row_value])
+        duals = np.concatenate([sol.col_dual, sol.row_dual])
+        return _Vertex(self, prob, slot, cover_lower, values, duals, basis), status, iters
+
+    def _from_basis(self, prob: _Problem, vertex: "_Vertex", cover_lower: np.ndarray) -> np.ndarray | None:
+        """The vertex of ``vertex``'s basis for the coverage bounds ``cover_lower`` (columns then
+        rows), or None when that basis is not optimal for them.
+
+        Only the bounds of the coverage rows the basis holds nonbasic (at phi) enter its vertex, so
+        x' = x + B^-1 d with d their change; the duals, and with them dual feasibility, are those of
+        the basis whatever the bounds. So the basis is optimal for the new bounds if and only if x'
+        is within every bound (HiGHS's primal feasibility tolerance, the one its own solve accepts)
+        and none of the held rows became free. The FTRAN reuses HiGHS's factorisation of the
+        basis: the HiGHS model has not been touched since it solved ``vertex``.
+        """
+        held = vertex.held
+        if not np.all(np.isfinite(cover_lower[held])):
+            return None  # a row the basis holds at its bound has no bound here
+        n_col = prob.starts.shape[0] + len(prob.sizes) + 1
+        change = np.zeros(len(vertex.row_duals))
+        change[held] = cover_lower[held] - vertex.cover_lower[held]
+        values = vertex.values.copy()
+        if change.any():  # the same bounds (estimates that agree exactly): the same vertex, bit for bit
+            _, step = self._highs.getBasisSolve(change)
+            basic = vertex.basic
+            column = basic >= 0
+            values[basic[column]] += step[column]
+            # HiGHS's logical variable of row i is -(row activity i); held rows move with their bound.
+            values[n_col - 1 - basic[~column]] -= step[~column]
+            values[n_col + held] += change[held]
         lower, upper = self._bounds
-        lower[n_col : n_col + m] = cover_lower
-        degenerate = _is_degenerate(
-            np.concatenate([x, sol.row_value]), np.concatenate([sol.col_dual, row_dual]), lower, upper, n_col
-        )
-        y = x[:n_seg] + np.repeat(x[n_seg : n_seg + n_rob], prob.sizes) / self.v_max
-        return y, row_dual, status, iters, degenerate
+        lower = lower.copy()
+        lower[n_col : n_col + prob.poi.shape[0]] = cover_lower
+        tol = self._feasibility_tolerance
+        if np.any(values < lower - tol) or np.any(values > upper + tol):
+            return None
+        return values
 
     # -- post-processing -----------------------------------------------------------------------------
     @staticmethod
@@ -570,14 +631,25 @@ class SpeedLP:
         weighted = geo.chord * alpha  # (m, S) time spent in each disc on each segment
         return np.add.reduceat(weighted, prob.offsets[:-1], axis=1).T
 
-    def _margin_gradients(self, prob, geo, c_seg, y, row_dual) -> list[np.ndarray]:
+    def _y(self, prob: _Problem, values: np.ndarray) -> np.ndarray:
+        """y = u + t / v_max of a vertex (columns then rows)."""
+        n_seg = prob.starts.shape[0]
+        return values[:n_seg] + np.repeat(values[n_seg : n_seg + len(prob.sizes)], prob.sizes) / self.v_max
+
+    def _gradient_terms(self, prob: _Problem, geo: _ChordGeometry, row_dual: np.ndarray):
+        """What dS/dp needs of a basis besides x: the covered (point, segment) pairs of the coverage
+        rows with a nonzero dual, and the chord derivatives there (shared by the fields one basis serves)."""
+        lam = row_dual[: prob.poi.shape[0]]
+        point, seg = np.nonzero((lam != 0.0)[:, None] & (geo.chord > 0.0))
+        return point, seg, *_chord_gradients(geo, point, seg, self.rho, self.half_chord_floor)
+
+    def _margin_gradients(self, prob, geo, c_seg, y, row_dual, terms=None) -> list[np.ndarray]:
         m = prob.poi.shape[0]
         lam = row_dual[:m]
         mu = row_dual[m : m + len(prob.sizes)]
         # Envelope theorem with HiGHS's (maximise) convention: dS/dA_kj = -dual_k x_j. Only the
         # covered (point, segment) pairs of rows with a nonzero dual contribute.
-        point, seg = np.nonzero((lam != 0.0)[:, None] & (geo.chord > 0.0))
-        d_start, d_end = _chord_gradients(geo, point, seg, self.rho, self.half_chord_floor)
+        point, seg, d_start, d_end = self._gradient_terms(prob, geo, row_dual) if terms is None else terms
         weight = (-lam[point] * c_seg[seg] * y[seg])[:, None]
         # Period rows: L = |b - a|, dL/db = e = -dL/da.
         robot = np.repeat(np.arange(len(prob.sizes)), prob.sizes)
@@ -596,7 +668,7 @@ class SpeedLP:
 
     def _profile(
         self, prob, alpha, periods, tau, margin, grads, status, *,
-        solver_status="", critical_points=(), degenerate=False, simplex_iterations=0,
+        solver_status="", critical_points=(), degenerate=False, simplex_iterations=0, basis_of=-1,
     ) -> SpeedProfile:  # fmt: skip
         return SpeedProfile(
             inverse_speeds=tuple(_frozen(a) for a in self._split(prob, alpha)),
@@ -609,6 +681,7 @@ class SpeedLP:
             critical_points=_frozen(np.asarray(critical_points, dtype=int)),
             degenerate=degenerate,
             simplex_iterations=simplex_iterations,
+            basis_of=basis_of,
         )
 
     def _without_points_of_interest(self, prob: _Problem, geo: _ChordGeometry) -> SpeedProfile:
@@ -627,6 +700,30 @@ class SpeedLP:
             prob, alpha, periods, tau, math.nan, grads, SpeedLPStatus.FAILED,
             solver_status=text, degenerate=True, simplex_iterations=iters,
         )  # fmt: skip
+
+
+class _Vertex:
+    """An optimal basic solution of the loaded LP for one field, with what re-using its basis for
+    another field's bounds needs (SpeedLP._from_basis)."""
+
+    def __init__(self, lp: SpeedLP, prob: _Problem, slot: int, cover_lower, values, duals, basis):
+        self.slot = slot  # the field it was solved for
+        self.cover_lower = cover_lower  # (m,) that field's coverage lower bounds
+        self.values = values  # column values then row activities
+        self.duals = duals  # column duals then row duals
+        self.row_duals = duals[len(duals) - len(basis.row_status):]
+        self.basis = basis
+        _, basic = lp._highs.getBasicVariables()  # HiGHS's order of B^-1's rows: j >= 0 column, -1 - i row i
+        self.basic = np.asarray(basic, dtype=np.int64)
+        m = prob.poi.shape[0]
+        row_basic = np.array([s == highspy.HighsBasisStatus.kBasic for s in basis.row_status[:m]], dtype=bool)
+        self.held = np.flatnonzero(~row_basic)  # coverage rows held at their bound phi by the basis
+        self._terms = None
+
+    def gradient_terms(self, lp: SpeedLP, prob: _Problem, geo: _ChordGeometry):
+        if self._terms is None:
+            self._terms = lp._gradient_terms(prob, geo, self.row_duals)
+        return self._terms
 
 
 def _is_degenerate(values, duals, lower, upper, n_col: int, tol: float = 1e-9) -> bool:
