@@ -31,3 +31,32 @@ def test_monitored_truth_equals_a_separate_lp_on_the_true_points_of_interest():
             separate = planner.new_speed_lp().solve(paths, planner.poi_candidates, planner.phi_of_interest(step.estimates[r]))
             assert profile.margin == pytest.approx(separate.margin, abs=1e-9)
     assert not planner.step(positions, shaping=False).monitored  # no LP while learning
+
+
+def test_robots_whose_estimates_nearly_agree_share_one_simplex_solve_and_get_their_own_optimum():
+    # After consensus the estimates agree to a small share: one simplex run serves every robot's
+    # LP (its basis stays optimal for each estimate), and each robot's answer is still the optimum
+    # of its own whole-fleet LP, held against a cold solve of that LP alone.
+    from mjtestbed.planning.speed_lp import solve_speed_lp
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=["mode=kinematic", "robots.count=4"])
+    field = true_field(scenario)
+    planner = build_planner(scenario, field.basis)
+    rng = np.random.default_rng(0)
+    planner.estimator.estimates[:] = field.a * (1.0 + 1e-6 * rng.standard_normal(planner.estimator.estimates.shape))
+    planner.add_monitored_field(field.a)
+    s = planner.settings
+    kw = dict(rho=s.rho, consumption_rate=s.consumption_rate, v_min=s.v_min, v_max=s.v_max)
+    shared = 0
+    for _ in range(3):
+        paths = [p.copy() for p in planner.paths]
+        step = planner.step(np.stack([p[0] for p in paths]), shaping=True)
+        for r, profile in enumerate(step.profiles):
+            cold = solve_speed_lp(paths, planner.poi_candidates, planner.phi_of_interest(step.estimates[r]), **kw)
+            # profile.margin is the margin of the speeds it returns (not s* read back), so this also
+            # says those speeds are optimal; they need not be the cold solve's: these zig-zag LPs are
+            # degenerate (tests/test_speed_lp.py compares speeds and dS/dp where the optimum is unique)
+            assert profile.margin == pytest.approx(cold.margin, rel=1e-10)
+            assert np.all(np.isfinite(profile.margin_gradients[r]))
+            shared += profile.basis_of != r
+    assert shared >= 6  # robots 1-3 at each of the 3 steps, at least most of the time

@@ -53,12 +53,16 @@ class BasisMoments:
         """M_i for parameters a (m,): shape (W,)."""
         return self.mass @ a
 
-    def centroids(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(M (W,), C (W, 2)) for parameters a (m,). Zero-mass cells get C = p (so e = 0)."""
-        mass = self.mass @ a
-        first = np.einsum("imk,m->ik", self.first, a)
+    def centroids(self, a: np.ndarray, cells: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+        """(M (W,), C (W, 2)) for parameters a (m,), of the waypoints ``cells`` only if given (one
+        robot's: each robot's law needs its own cells under its own estimate, and all W cells for
+        each of N robots would grow as N^2). Zero-mass cells get C = p (so e = 0)."""
+        # M over all cells, then sliced: a matrix-vector product of a slice may round differently
+        # (BLAS blocking); the einsum's sums do not depend on the rows around them.
+        mass = (self.mass @ a)[cells]
+        first = np.einsum("imk,m->ik", self.first[cells], a)
         has_mass = mass > 1e-12
-        centroid = np.where(has_mass[:, None], first / np.where(has_mass, mass, 1.0)[:, None], self.waypoints)
+        centroid = np.where(has_mass[:, None], first / np.where(has_mass, mass, 1.0)[:, None], self.waypoints[cells])
         return mass, centroid
 
     def b_matrices(self) -> np.ndarray:

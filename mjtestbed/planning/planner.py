@@ -195,8 +195,7 @@ class Planner:
         lp_failures = 0
         profiles, monitored = self._solve_all_speeds(estimates) if shaping else ([None] * self.n_robots, ())
         for r, (path, cells) in enumerate(zip(self.paths, self.robot_slices())):
-            mass, centroid = moments.centroids(estimates[r])
-            mass, centroid = mass[cells], centroid[cells]
+            mass, centroid = moments.centroids(estimates[r], cells)
             u = waypoint_control(path, mass, centroid, gain=s.gain, neighbour_weight=s.neighbour_weight)
             norms.append(np.linalg.norm(mass[:, None] * (centroid - path) + neighbour_pull(path, s.neighbour_weight), axis=1))
             if shaping:

@@ -585,8 +585,10 @@ class SpeedLP:
         x' = x + B^-1 d with d their change; the duals, and with them dual feasibility, are those of
         the basis whatever the bounds. So the basis is optimal for the new bounds if and only if x'
         is within every bound (HiGHS's primal feasibility tolerance, the one its own solve accepts)
-        and none of the held rows became free. The FTRAN reuses HiGHS's factorisation of the
-        basis: the HiGHS model has not been touched since it solved ``vertex``.
+        and none of the held rows became free. Only the basic variables need the check: the
+        nonbasic ones keep the values and bounds HiGHS certified, and the held rows sit at their new
+        bound. The FTRAN reuses HiGHS's factorisation of the basis: the HiGHS model has not been
+        touched since it solved ``vertex``.
         """
         held = vertex.held
         if not np.all(np.isfinite(cover_lower[held])):
@@ -603,11 +605,12 @@ class SpeedLP:
             # HiGHS's logical variable of row i is -(row activity i); held rows move with their bound.
             values[n_col - 1 - basic[~column]] -= step[~column]
             values[n_col + held] += change[held]
-        lower, upper = self._bounds
-        lower = lower.copy()
-        lower[n_col : n_col + prob.poi.shape[0]] = cover_lower
+        at, cover = vertex.basic_at, vertex.basic_cover
+        lower, upper = self._bounds[0][at], self._bounds[1][at]
+        lower[cover] = cover_lower[at[cover] - n_col]  # a basic coverage row: this field's bound
         tol = self._feasibility_tolerance
-        if np.any(values < lower - tol) or np.any(values > upper + tol):
+        basic = values[at]
+        if np.any(basic < lower - tol) or np.any(basic > upper + tol):
             return None
         return values
 
@@ -715,7 +718,9 @@ class _Vertex:
         self.basis = basis
         _, basic = lp._highs.getBasicVariables()  # HiGHS's order of B^-1's rows: j >= 0 column, -1 - i row i
         self.basic = np.asarray(basic, dtype=np.int64)
-        m = prob.poi.shape[0]
+        n_col, m = len(values) - len(basis.row_status), prob.poi.shape[0]
+        self.basic_at = np.where(self.basic >= 0, self.basic, n_col - 1 - self.basic)  # index into values
+        self.basic_cover = (self.basic_at >= n_col) & (self.basic_at < n_col + m)  # basic coverage rows
         row_basic = np.array([s == highspy.HighsBasisStatus.kBasic for s in basis.row_status[:m]], dtype=bool)
         self.held = np.flatnonzero(~row_basic)  # coverage rows held at their bound phi by the basis
         self._terms = None
