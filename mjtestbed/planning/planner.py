@@ -177,7 +177,13 @@ class Planner:
 
     def _solve_all_speeds(self, estimates: np.ndarray) -> tuple[list[SpeedProfile | None], tuple]:
         """Every robot's speed LP on its own estimate (N, m), and every monitored field's, in one build:
-        (robot profiles, None where a robot knows no point of interest; monitored profiles)."""
+        (robot profiles, None where a robot knows no point of interest; monitored profiles).
+
+        Each is the whole-fleet LP under that field (robot r plans everyone's speeds under its own
+        belief). After consensus the estimates nearly agree, and the optimal basis of one field's
+        simplex run is then optimal for the others too: SpeedLP.solve_fields answers those from it
+        (one FTRAN each), so the step's LP cost is one simplex run plus O(N) per robot, not N runs
+        of an LP of size O(N)."""
         phis = np.vstack([np.stack([self.phi_of_interest(a) for a in estimates]), self._monitored])
         gradients = np.arange(len(phis)) < self.n_robots  # field r warm-starts from robot r's basis
         profiles = self._lp.solve_fields(self.paths, self.poi_candidates, phis, gradients=gradients)

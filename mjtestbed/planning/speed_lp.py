@@ -331,7 +331,9 @@ class SpeedLP:
     points of interest changes), one period row per robot, one upper speed bound per segment (see
     _load). A re-solve of the same sizes starts from the previous optimal basis. For several fields
     over the same paths (each robot's estimate and the truth) call :meth:`solve_fields`: it builds
-    the LP once and keeps one basis per field, so each field warm-starts from its own last solve.
+    the LP once, answers a field from the optimal basis of the field solved before it where that
+    basis stays optimal (module docstring), and keeps one basis per field, so a field that needs
+    its own simplex run warm-starts from its own last optimal basis.
     """
 
     def __init__(
@@ -411,8 +413,10 @@ class SpeedLP:
         gradients: bool | Sequence[bool] = True,
     ) -> tuple[SpeedProfile, ...]:  # fmt: skip
         """One profile per field over the same paths and points (e.g. each robot's estimate and
-        the truth): chord lengths and the LP matrix are built once, and field k warm-starts from
-        field k's optimal basis of the previous call.
+        the truth): chord lengths and the LP matrix are built once; field k is answered from the
+        optimal basis of the last field solved before it when that basis is optimal for field k
+        too (``share_bases``; no simplex run: SpeedProfile.basis_of), else solved, warm-started
+        from field k's optimal basis of the previous call.
 
         Args:
             waypoints, poi: as in :meth:`solve`.
