@@ -593,6 +593,14 @@ def test_failed_solve_is_reported_not_hidden():
     np.testing.assert_allclose(prof.speeds(1), KW["v_max"])  # a flyable fallback
 
 
+def test_failed_fields_are_not_answered_from_a_basis():
+    lp = SpeedLP(**KW, iteration_limit=0)
+    paths, poi, phi = random_instance(2)
+    with pytest.warns(RuntimeWarning, match="speed LP not solved"):
+        out = lp.solve_fields(paths, poi, np.vstack([phi, phi * 1.001]))
+    assert [p.status for p in out] == [SpeedLPStatus.FAILED] * 2 and [p.basis_of for p in out] == [-1, -1]
+
+
 def test_profile_is_immutable():
     prof = solve_speed_lp([SQUARE], np.array([[0.2, 0.2]]), np.array([0.5]), **KW)
     with pytest.raises(Exception):

@@ -461,6 +461,7 @@ class SpeedLP:
             if values is None:
                 solved, status, iters = self._run(prob, cover_lower, slot)
                 if solved is None:
+                    vertex = None  # HiGHS no longer holds the last vertex's factorisation
                     profiles.append(self._failed(prob, geo, status, iters))
                     continue
                 vertex, values, origin = solved, solved.values, slot
@@ -602,7 +603,9 @@ class SpeedLP:
         change[held] = cover_lower[held] - vertex.cover_lower[held]
         values = vertex.values.copy()
         if change.any():  # the same bounds (estimates that agree exactly): the same vertex, bit for bit
-            _, step = self._highs.getBasisSolve(change)
+            status, step = self._highs.getBasisSolve(change)
+            if status != highspy.HighsStatus.kOk:
+                return None
             basic = vertex.basic
             column = basic >= 0
             values[basic[column]] += step[column]
