@@ -60,3 +60,12 @@ def test_robots_whose_estimates_nearly_agree_share_one_simplex_solve_and_get_the
             assert np.all(np.isfinite(profile.margin_gradients[r]))
             shared += profile.basis_of != r
     assert shared >= 6  # robots 1-3 at each of the 3 steps, at least most of the time
+
+
+def test_planner_step_bench_runs_beyond_the_scenario_bound_on_robots():
+    # `mjtestbed bench planner` times N = 32 although robots.count is validated to 1..16
+    from mjtestbed.bench.planning import _bench_scenario, planner_step_ms
+
+    assert _bench_scenario(17, 10, 20).robots.count == 17
+    ms = planner_step_ms(17, n_waypoints=10, iterations=1)
+    assert np.isfinite(ms) and ms > 0
