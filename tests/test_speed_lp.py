@@ -566,6 +566,19 @@ def test_a_field_whose_points_differ_is_not_served_by_the_basis():
     out = SpeedLP(**KW).solve_fields(paths, poi, np.vstack([phi, other]))
     assert out[1].basis_of == 1
     assert out[1].margin == pytest.approx(solve_speed_lp(paths, poi, other, **KW).margin, rel=1e-10)
+    # The other way round a free row gains a bound: the basis holds it basic, so it serves the new
+    # field where the row's activity already meets it (a slack point) and not where it does not.
+    ref = solve_speed_lp(paths, poi, phi, **KW)
+    served = []
+    for extra in range(len(phi)):
+        fewer = phi.copy()
+        fewer[extra] = 0.0
+        out = SpeedLP(**KW).solve_fields(paths, poi, np.vstack([fewer, phi]))
+        assert out[1].margin == pytest.approx(ref.margin, rel=1e-10)
+        served.append(out[1].basis_of == 0)
+        if served[-1]:  # the point was slack at the vertex of the field without it: the same optimum
+            assert out[0].margin == pytest.approx(ref.margin, rel=1e-9)
+    assert any(served) and not all(served)
 
 
 def test_identical_inputs_are_answered_without_a_solve_and_any_change_solves_again():
