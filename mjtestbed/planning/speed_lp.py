@@ -596,23 +596,19 @@ class SpeedLP:
         touched since it solved ``vertex``.
         """
         held = vertex.held
-        if not np.all(np.isfinite(cover_lower[held])):
-            return None  # a row the basis holds at its bound has no bound here
+        if not np.all(np.isfinite(cover_lower[held])) or np.any(np.isfinite(cover_lower[vertex.free_nonbasic])):
+            return None  # a row the basis holds at its bound has no bound here, or a free nonbasic row gained one
         n_col = prob.starts.shape[0] + len(prob.sizes) + 1
         change = np.zeros(len(vertex.row_duals))
         change[held] = cover_lower[held] - vertex.cover_lower[held]
         values = vertex.values.copy()
+        at, cover = vertex.basic_at, vertex.basic_cover
         if change.any():  # the same bounds (estimates that agree exactly): the same vertex, bit for bit
             status, step = self._highs.getBasisSolve(change)
             if status != highspy.HighsStatus.kOk:
                 return None
-            basic = vertex.basic
-            column = basic >= 0
-            values[basic[column]] += step[column]
-            # HiGHS's logical variable of row i is -(row activity i); held rows move with their bound.
-            values[n_col - 1 - basic[~column]] -= step[~column]
-            values[n_col + held] += change[held]
-        at, cover = vertex.basic_at, vertex.basic_cover
+            values[at] += vertex.basic_sign * step
+            values[n_col + held] += change[held]  # held rows move with their bound
         lower, upper = self._bounds[0][at], self._bounds[1][at]
         lower[cover] = cover_lower[at[cover] - n_col]  # a basic coverage row: this field's bound
         tol = self._feasibility_tolerance
@@ -724,12 +720,16 @@ class _Vertex:
         self.row_duals = duals[len(duals) - len(basis.row_status):]
         self.basis = basis
         _, basic = lp._highs.getBasicVariables()  # HiGHS's order of B^-1's rows: j >= 0 column, -1 - i row i
-        self.basic = np.asarray(basic, dtype=np.int64)
+        basic = np.asarray(basic, dtype=np.int64)
         n_col, m = len(values) - len(basis.row_status), prob.poi.shape[0]
-        self.basic_at = np.where(self.basic >= 0, self.basic, n_col - 1 - self.basic)  # index into values
+        self.basic_at = np.where(basic >= 0, basic, n_col - 1 - basic)  # index into values
+        # HiGHS's logical variable of row i is -(row activity i): B^-1 d moves it the other way
+        self.basic_sign = np.where(basic >= 0, 1.0, -1.0)
         self.basic_cover = (self.basic_at >= n_col) & (self.basic_at < n_col + m)  # basic coverage rows
         row_basic = np.array([s == highspy.HighsBasisStatus.kBasic for s in basis.row_status[:m]], dtype=bool)
-        self.held = np.flatnonzero(~row_basic)  # coverage rows held at their bound phi by the basis
+        bounded = np.isfinite(cover_lower)
+        self.held = np.flatnonzero(~row_basic & bounded)  # coverage rows held at their bound phi by the basis
+        self.free_nonbasic = np.flatnonzero(~row_basic & ~bounded)  # free rows left nonbasic (at 0 activity)
         self._terms = None
 
     def gradient_terms(self, lp: SpeedLP, prob: _Problem, geo: _ChordGeometry):
