@@ -177,7 +177,13 @@ class Planner:
 
     def _solve_all_speeds(self, estimates: np.ndarray) -> tuple[list[SpeedProfile | None], tuple]:
         """Every robot's speed LP on its own estimate (N, m), and every monitored field's, in one build:
-        (robot profiles, None where a robot knows no point of interest; monitored profiles)."""
+        (robot profiles, None where a robot knows no point of interest; monitored profiles).
+
+        Each is the whole-fleet LP under that field (robot r plans everyone's speeds under its own
+        belief). After consensus the estimates nearly agree, and the optimal basis of one field's
+        simplex run is then optimal for the others too: SpeedLP.solve_fields answers those from it
+        (one FTRAN each), so the step's LP cost is one simplex run plus O(N) per robot, not N runs
+        of an LP of size O(N)."""
         phis = np.vstack([np.stack([self.phi_of_interest(a) for a in estimates]), self._monitored])
         gradients = np.arange(len(phis)) < self.n_robots  # field r warm-starts from robot r's basis
         profiles = self._lp.solve_fields(self.paths, self.poi_candidates, phis, gradients=gradients)
@@ -195,8 +201,7 @@ class Planner:
         lp_failures = 0
         profiles, monitored = self._solve_all_speeds(estimates) if shaping else ([None] * self.n_robots, ())
         for r, (path, cells) in enumerate(zip(self.paths, self.robot_slices())):
-            mass, centroid = moments.centroids(estimates[r])
-            mass, centroid = mass[cells], centroid[cells]
+            mass, centroid = moments.centroids(estimates[r], cells)
             u = waypoint_control(path, mass, centroid, gain=s.gain, neighbour_weight=s.neighbour_weight)
             norms.append(np.linalg.norm(mass[:, None] * (centroid - path) + neighbour_pull(path, s.neighbour_weight), axis=1))
             if shaping:
