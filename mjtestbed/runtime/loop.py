@@ -464,7 +464,10 @@ class Run:
                     converged = converged and self._quiet()
                 if (converged and iteration > last_snapshot) or iteration - stint_start >= budget:
                     slowest = float(self.metrics.true_periods.max())  # of this iteration's row
-                    settle = min(loop.settle_periods * slowest, loop.max_settle_iterations / loop.outer_hz)
+                    # a period in whole outer iterations, as the flown margin's window counts it
+                    # (study.analysis: ceil(T outer_hz) rows), so that settle_periods periods hold as many windows
+                    period = math.ceil(slowest * loop.outer_hz - 1e-9) / loop.outer_hz
+                    settle = min(loop.settle_periods * period, loop.max_settle_iterations / loop.outer_hz)
                     settle_until, settle_start, settle_first = self.sim_time + settle, self.sim_time, iteration
                     # for the progress bar (an estimate: settling ends on sim time, so the bar's hook
                     # closes it at the count actually run)
