@@ -10,6 +10,8 @@ then the shared mixer. The rotors follow their commands with a first-order lag (
 
 Every method has a `_many` form over n robots with the same loop (arrays with a leading robot
 axis), which is what the fleet runs at the physics rate; the one-robot forms call it with n = 1.
+The arithmetic is compiled, per robot, in controllers/kernels.py (`rate_loop_row`), which the
+fleet's fused per-physics-step loop runs too.
 """
 
 from __future__ import annotations
@@ -39,20 +41,10 @@ class BodyRateLoop:
         # omega x J omega for a diagonal J: (J_z - J_y) w_y w_z, (J_x - J_z) w_z w_x, (J_y - J_x) w_x w_y
         j = self.inertia
         self._gyroscopic = np.array([j[2] - j[1], j[0] - j[2], j[1] - j[0]])
-        self._next, self._after = np.array([1, 2, 0]), np.array([2, 0, 1])  # (take: 3x faster than [:, [1, 2, 0]])
         m = self.mixer
         # loops with equal keys compute the same thrusts from the same inputs (see `thrusts_many`)
         self.key = (tuple(j), tuple(self.gains), self.lag_compensation, m.thrust_min, m.thrust_max,
                     m.allocation.tobytes())
-
-    def torque(self, rates_des: np.ndarray, rates: np.ndarray) -> np.ndarray:
-        """Body torque (3,) N m for desired and measured body rates (3,) rad/s."""
-        return self.torques_many(np.reshape(rates_des, (1, 3)), np.reshape(rates, (1, 3)))[0]
-
-    def torques_many(self, rates_des: np.ndarray, rates: np.ndarray) -> np.ndarray:
-        """Body torques (n, 3) N m for desired and measured body rates (n, 3) rad/s."""
-        cyclic = rates.take(self._next, axis=1) * rates.take(self._after, axis=1)  # (w_y w_z, w_z w_x, w_x w_y)
-        return self._inertia_gains * (rates_des - rates) + self._gyroscopic * cyclic
 
     def thrusts(self, collective: float, rates_des: np.ndarray, state) -> np.ndarray:
         """Rotor thrust commands (4,) N for a collective thrust (N) and desired body rates (3,) rad/s.
@@ -66,7 +58,7 @@ class BodyRateLoop:
                                  np.reshape(state.rotor_thrusts, (1, 4)))[0]
 
     def thrusts_many(self, setpoints: np.ndarray, rates: np.ndarray, rotor_thrusts: np.ndarray) -> np.ndarray:
-        """Rotor thrust commands (n, 4) N for n robots.
+        """Rotor thrust commands (n, 4) N for n robots (controllers/kernels.py's `rate_loop_row` each).
 
         Args:
           setpoints: (n, 4) [collective thrust N, desired body rates (3,) rad/s].
@@ -74,10 +66,13 @@ class BodyRateLoop:
           rotor_thrusts: (n, 4) thrusts the rotors produce now, N.
         Returns NaN rows where a robot's inputs are not finite.
         """
-        wrenches = np.empty((len(setpoints), 4))
-        wrenches[:, 0] = setpoints[:, 0]
-        wrenches[:, 1:] = self.torques_many(setpoints[:, 1:], rates)
-        return self.compensate_many(self.mixer.thrusts_many(wrenches), rotor_thrusts)
+        from mjtestbed.controllers import kernels
+
+        out = np.empty((len(setpoints), 4))
+        m = self.mixer
+        kernels.rate_loop_rows(*self._contiguous(setpoints, rates, rotor_thrusts), self._inertia_gains,
+                               self._gyroscopic, m.inverse, m.thrust_min, m.thrust_max, self.lag_compensation, out)
+        return out
 
     def compensate(self, wanted: np.ndarray, state) -> np.ndarray:
         """Motor-lag lead: wanted (4,) + c (wanted - produced), clipped to the rotor limits."""
@@ -86,8 +81,17 @@ class BodyRateLoop:
         return self.compensate_many(np.reshape(wanted, (1, 4)), np.reshape(state.rotor_thrusts, (1, 4)))[0]
 
     def compensate_many(self, wanted: np.ndarray, produced: np.ndarray) -> np.ndarray:
-        """`compensate` for n robots: wanted and produced thrusts (n, 4) -> commands (n, 4)."""
+        """`compensate` for n robots: wanted and produced thrusts (n, 4) -> commands (n, 4) (kernels.lead_row)."""
         if self.lag_compensation == 0.0:
             return wanted
-        command = wanted + self.lag_compensation * (wanted - produced)
-        return np.minimum(np.maximum(command, self.mixer.thrust_min, out=command), self.mixer.thrust_max, out=command)
+        from mjtestbed.controllers import kernels
+
+        command, produced = self._contiguous(wanted, produced)
+        command = command.copy() if command is wanted else command
+        kernels.lead_rows(command, produced, self.mixer.thrust_min, self.mixer.thrust_max, self.lag_compensation)
+        return command
+
+    @staticmethod
+    def _contiguous(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+        """C-contiguous float copies only where needed (the kernels are compiled for them)."""
+        return tuple(np.ascontiguousarray(a, dtype=float) for a in arrays)

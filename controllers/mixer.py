@@ -24,7 +24,7 @@ class Mixer:
 
     def __init__(self, params):
         self.allocation = np.asarray(params.allocation_matrix(), dtype=float)
-        self.inverse = np.linalg.inv(self.allocation)
+        self.inverse = np.ascontiguousarray(np.linalg.inv(self.allocation))
         self.thrust_min = float(params.thrust_min)
         self.thrust_max = float(params.thrust_max)
 
@@ -40,35 +40,13 @@ class Mixer:
         return self.thrusts_many(wrench[None])[0]
 
     def thrusts_many(self, wrenches: np.ndarray) -> np.ndarray:
-        """Rotor thrusts (n, 4) for n wrenches (n, 4) at once; a row whose wrench is not finite is NaN."""
-        lo, hi = self.thrust_min, self.thrust_max
-        exact = wrenches @ self.inverse.T
-        if lo <= exact.min() and exact.max() <= hi:  # the common case: nothing to give up (False for NaN)
-            return exact
-        for i in np.flatnonzero(~((exact.min(axis=1) >= lo) & (exact.max(axis=1) <= hi))):
-            exact[i] = self._saturated(wrenches[i]) if np.isfinite(wrenches[i]).all() else np.nan
-        return exact
+        """Rotor thrusts (n, 4) for n wrenches (n, 4) at once; a row whose wrench is not finite is NaN.
 
-    def _saturated(self, wrench: np.ndarray) -> np.ndarray:
-        """Rotor thrusts (4,) for a finite wrench (4,) that the rotors cannot produce exactly."""
-        lo, hi = self.thrust_min, self.thrust_max
-        collective = self.inverse[:, 0] * wrench[0]
-        roll_pitch = self.inverse[:, 1:3] @ wrench[1:3]
-        yaw = self.inverse[:, 3] * wrench[3]
+        The arithmetic is controllers/kernels.py's `mix_row` (compiled; the fleet's fused loop runs
+        the same), which gives up the wrench in the order of the class docstring."""
+        from mjtestbed.controllers import kernels
 
-        # 3. roll/pitch alone must fit in the band [lo, hi] (spread <= hi - lo).
-        spread = roll_pitch.max() - roll_pitch.min()
-        if spread > hi - lo:
-            roll_pitch = roll_pitch * ((hi - lo) / spread)
-        # 2. move the collective thrust (equal on all rotors) as little as possible.
-        base = collective + roll_pitch
-        shift = max(0.0, lo - base.min()) - max(0.0, base.max() - hi)
-        base = base + shift
-        # 1. the largest yaw fraction s in [0, 1] with lo <= base + s * yaw <= hi.
-        scale = 1.0
-        for b, y in zip(base, yaw):
-            if y > 0:
-                scale = min(scale, (hi - b) / y)
-            elif y < 0:
-                scale = min(scale, (lo - b) / y)
-        return np.minimum(np.maximum(base + max(scale, 0.0) * yaw, lo), hi)
+        wrenches = np.ascontiguousarray(wrenches, dtype=float)
+        out = np.empty((len(wrenches), 4))
+        kernels.mix_rows(wrenches, self.inverse, self.thrust_min, self.thrust_max, out)
+        return out
