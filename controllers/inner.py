@@ -69,10 +69,16 @@ class BodyRateLoop:
         from mjtestbed.controllers import kernels
 
         out = np.empty((len(setpoints), 4))
-        m = self.mixer
-        kernels.rate_loop_rows(*self._contiguous(setpoints, rates, rotor_thrusts), self._inertia_gains,
-                               self._gyroscopic, m.inverse, m.thrust_min, m.thrust_max, self.lag_compensation, out)
+        kernels.rate_loop_rows(*self._contiguous(setpoints, rates, rotor_thrusts), *self.kernel_constants, out)
         return out
+
+    @property
+    def kernel_constants(self) -> tuple:
+        """The loop's constants in the order `kernels.rate_loop_row` takes them after its state arguments:
+        inertia x gains (3,), gyroscopic coefficients (3,), the mixer's inverse (4, 4), thrust_min,
+        thrust_max, lag_compensation (for a compiled loop that runs this one, e.g. the fleet's)."""
+        m = self.mixer
+        return (self._inertia_gains, self._gyroscopic, m.inverse, m.thrust_min, m.thrust_max, self.lag_compensation)
 
     def compensate(self, wanted: np.ndarray, state) -> np.ndarray:
         """Motor-lag lead: wanted (4,) + c (wanted - produced), clipped to the rotor limits."""

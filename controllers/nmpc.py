@@ -351,6 +351,23 @@ class NMPCController:
         return thrusts
 
     @staticmethod
+    def rate_loop_batch(controllers: Sequence["NMPCController"]) -> tuple[BodyRateLoop, np.ndarray, np.ndarray] | None:
+        """What `actuate_many` runs until the next `update`, for a compiled per-physics-step loop that
+        runs it in its place: (the rate loop, setpoints (n, 4) [T, omega], hover thrusts (n,) N, the
+        replacement of a non-finite command) when every controller flies its plan with one rate-loop
+        key; None otherwise (some robot is on the SE(3) fallback: call `actuate_many`). The caller
+        reports the non-finite commands it replaced with `count_non_finite`."""
+        key = controllers[0].rate_loop.key
+        if not all(c._mode != "se3" and c.rate_loop.key == key for c in controllers):
+            return None
+        return (controllers[0].rate_loop, np.array([c._command for c in controllers]),
+                np.array([c.params.hover_thrust for c in controllers], dtype=float))
+
+    def count_non_finite(self, count: int) -> None:
+        """`count` commands of this controller were not finite and were replaced by hover thrust."""
+        self._non_finite += int(count)
+
+    @staticmethod
     def _replace_non_finite(controllers: Sequence["NMPCController"], thrusts: np.ndarray) -> np.ndarray:
         """The last line of defence: a non-finite command row becomes hover thrust, counted."""
         for i in np.flatnonzero(~np.isfinite(thrusts).all(axis=1)):

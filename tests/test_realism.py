@@ -74,8 +74,9 @@ def test_radio_latency_delays_commands_by_its_steps():
 
 def test_radio_latency_in_flight_applies_the_command_of_delay_steps_ago():
     """Records what the controller sends (the radio's input) and what MuJoCo is given (the arena's
-    input) while the robot climbs 5 cm, so that the commands change from step to step."""
-    fleet = one_robot_fleet(lab("flight.radio_latency=0.01"), HOVER)
+    input) while the robot climbs 5 cm, so that the commands change from step to step (the Python loop,
+    whose radio and arena calls can be watched; tests/test_stepping.py holds the compiled one to it)."""
+    fleet = one_robot_fleet(lab("flight.radio_latency=0.01"), HOVER, fused=False)
     sent, applied = [], []
     push, apply = fleet.radio.push, fleet.arena.apply_checked_rotor_thrusts
     fleet.radio.push = lambda commands: (sent.append(commands.copy()), push(commands))[1]

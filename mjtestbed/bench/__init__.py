@@ -16,6 +16,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "kinematic": ("runs:bench_kinematic", "the whole kinematic paper run (s)"),
     "lp": ("planning:bench_lp", "the speed LP: cold, warm and gradient times (ms)"),
     "physics": ("flight:bench_physics", "MuJoCo physics steps per second for N = 2 and 8"),
+    "steps": ("flight:bench_steps", "the fleet's per-physics-step loop per control period (ms), compiled vs Python, N = 2, 8"),
     "recording": ("output:bench_recording", "rerun logging throughput and file size"),
     "nmpc": ("flight:bench_nmpc", "NMPC solve time per call (ms) and iterations for rti, sqpmethod, fatrop, ipopt"),
     "render": ("output:bench_render", "offscreen EGL snapshot time (ms) at 640x480 and 1280x960"),

@@ -112,6 +112,53 @@ def benchmark_nmpc(*, solver: str = "rti", repeats: int = 200, config: NMPCConfi
             "jit": bool(config.jit and solver != "sqpmethod"), "build_s": build_s}
 
 
+def benchmark_steps(n_robots: int, *, overrides=(), periods: int = 100, blocks: int = 5) -> dict:
+    """The physics fleet's per-physics-step loop, compiled (flight/stepping.py) against the Python loop.
+
+    Two fleets of the default scenario with `n_robots` robots (lab profile unless `overrides` say
+    otherwise) fly their zig-zag paths side by side in one process, in alternating blocks of
+    `periods` control periods (the machine's load hits both alike). Per control period, medians over
+    the blocks: `steps_ms` the physics steps (wall, the fleet's own `flight.steps`), `period_cpu_ms`
+    the whole `advance` (process CPU time: NMPC update, steps, estimator, reference sampling).
+    """
+    from mjtestbed import scenario as scenarios
+    from mjtestbed.flight.frames import WorldFrame
+    from mjtestbed.flight.physics import PhysicsFleet
+    from mjtestbed.planning.paths import zigzag_paths
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=[f"robots.count={n_robots}", *overrides])
+    frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
+    paths = zigzag_paths(n_robots, scenario.robots.waypoints, crossings=scenario.robots.zigzag_crossings)
+    fleets = {name: PhysicsFleet(scenario, paths, scenario.speeds.learning, frame, fused=name == "fused")
+              for name in ("fused", "python")}
+    samples = {name: {"steps_ms": [], "period_cpu_ms": []} for name in fleets}
+    dt = scenario.control_dt
+    for fleet in fleets.values():
+        for _ in range(20):  # past the first period (always the Python loop) and numba's first call
+            fleet.advance(dt)
+    for _ in range(blocks):
+        for name, fleet in fleets.items():
+            before = fleet.timing()["flight.steps"]
+            start = time.process_time()
+            for _ in range(periods):
+                fleet.advance(dt)
+            samples[name]["period_cpu_ms"].append(1e3 * (time.process_time() - start) / periods)
+            samples[name]["steps_ms"].append(1e3 * (fleet.timing()["flight.steps"] - before) / periods)
+    figures = {f"{name}_{key}": float(np.median(values)) for name in samples for key, values in samples[name].items()}
+    figures["steps_speedup"] = figures["python_steps_ms"] / figures["fused_steps_ms"]
+    figures["same_flight"] = bool(np.array_equal(fleets["fused"].arena.data.qpos, fleets["python"].arena.data.qpos))
+    return figures
+
+
+def bench_steps() -> dict:
+    """The per-physics-step loop, compiled vs Python, per control period: N = 2 and 8 (lab), N = 2 ideal."""
+    figures = {}
+    for label, n, overrides in (("N2", 2, ()), ("N8", 8, ()), ("N2_ideal", 2, ("flight.profile=ideal",))):
+        for key, value in benchmark_steps(n, overrides=overrides).items():
+            figures[f"{label}_{key}"] = value
+    return figures
+
+
 def bench_physics() -> dict:
     figures = {}
     for n in (2, 8):

@@ -25,7 +25,7 @@ import numpy as np
 from mjtestbed import controllers
 from mjtestbed.controllers.state import FleetState
 from mjtestbed.errors import FlightFault
-from mjtestbed.flight import realism
+from mjtestbed.flight import realism, stepping
 from mjtestbed.flight.fleet import FollowerFleet, reference_from_path
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.world import Arena, WindParams
@@ -56,7 +56,10 @@ def batched_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
 class PhysicsFleet(FollowerFleet):
     """Robots as rigid bodies in one MuJoCo arena, satisfying `mjtestbed.flight.fleet.Fleet`."""
 
-    def __init__(self, scenario: Scenario, paths: list[np.ndarray], speed: float, frame: WorldFrame):
+    def __init__(self, scenario: Scenario, paths: list[np.ndarray], speed: float, frame: WorldFrame, *,
+                 fused: bool = True):
+        """fused: fly the physics steps in the compiled loop of flight/stepping.py where it applies (the
+        same numbers as the Python loop, which `fused=False` keeps: tests compare the two)."""
         super().__init__(paths, speed, frame)
         world = scenario.world
         self.realism = scenario.flight.resolved()
@@ -81,7 +84,12 @@ class PhysicsFleet(FollowerFleet):
         self.steps_per_control = scenario.physics_steps_per_control
         self.has_estimator = self.realism.estimated
         self._actuate = batched_actuate(self.controllers)
-        self._timing = {"flight.controller_update": 0.0, "flight.inner_loop": 0.0, "flight.physics": 0.0}
+        # the fused per-physics-step loop (flight/stepping.py) when the controllers' class offers a batch
+        self._rate_loop_batch = getattr(type(self.controllers[0]), "rate_loop_batch", None)
+        if len({type(c) for c in self.controllers}) != 1 or self._rate_loop_batch is None:
+            self._rate_loop_batch = lambda controllers: None
+        self._fused = stepping.ArenaSteps(self.arena) if fused and stepping.ArenaSteps.applies(self.arena) else None
+        self._timing = {"flight.controller_update": 0.0, "flight.steps": 0.0, "flight.estimator": 0.0}
         self.arena.reset()
         states = self.arena.fleet_state()
         if self.realism.estimated:
@@ -96,7 +104,7 @@ class PhysicsFleet(FollowerFleet):
         m = self.arena.model
         adr = lambda name: np.array([m.sensor_adr[m.sensor(robot_prefix(i) + name).id] for i in range(n)])  # noqa: E731
         self._imu_idx = np.concatenate([adr("body_gyro")[:, None] + np.arange(3),
-                                        adr("body_linacc")[:, None] + np.arange(3)], axis=1)  # (N, 6)
+                                        adr("body_linacc")[:, None] + np.arange(3)], axis=1).astype(np.int64)  # (N, 6)
         self._streams = streams
         self._gyro_bias = self._noise("imu_bias", (3,), r.imu_gyro_bias)
         self._accel_bias = self._noise("imu_bias", (3,), r.imu_accel_bias)
@@ -147,55 +155,72 @@ class PhysicsFleet(FollowerFleet):
         for r, controller in enumerate(self.controllers):
             controller.update(states.robot(r), references[r])
         t1 = clock()
-        inner = self._steps_estimated() if self.realism.estimated else self._steps_true()
-        t2 = clock()
+        batch = self._fused_batch()
+        if self.realism.estimated:
+            rate_offsets = self._rate_offsets()
+            if batch is None:
+                self._steps_python(rate_offsets)
+            else:
+                self._steps_fused(batch, rate_offsets)
+            t2 = clock()
+            self._estimate_period()
+        else:
+            if batch is None:
+                self._steps_true()
+            else:
+                self._steps_fused(batch, None)
+            t2 = clock()
+        t3 = clock()
         self._timing["flight.controller_update"] += t1 - t0
-        self._timing["flight.inner_loop"] += inner
-        self._timing["flight.physics"] += t2 - t1 - inner
+        self._timing["flight.steps"] += t2 - t1
+        self._timing["flight.estimator"] += t3 - t2
         crashed = self.arena.crashed()
         if np.any(crashed):
             robots = ", ".join(f"robot_{r}" for r in np.flatnonzero(crashed))
             raise FlightFault(f"{robots} crashed at t = {self.arena.time:.2f} s (contact, upside down or NaN state)")
 
-    def _steps_true(self) -> float:
-        """The ideal profile: the controllers read the true state every step. Returns the inner-loop seconds."""
-        clock = time.perf_counter
-        inner = 0.0
+    def _fused_batch(self):
+        """The controllers' rate loop, setpoints and hover thrusts for `stepping.fly_steps` this period, or
+        None for the Python loop: fused stepping off or not applicable (see mjtestbed/flight/stepping.py),
+        a robot on the SE(3) fallback, or the first period (its first step goes through `mujoco.mj_step`,
+        which turns a MuJoCo error into an exception)."""
+        if self._fused is None or self.arena.time == 0.0:
+            return None
+        return self._rate_loop_batch(self.controllers)
+
+    def _steps_true(self) -> None:
+        """The ideal profile: the controllers read the true state every step."""
         for _ in range(self.steps_per_control):
-            start = clock()
             commands = self._actuate(self.arena.fleet_state())
-            inner += clock() - start
             self.arena.apply_checked_rotor_thrusts(commands)  # actuate never commands NaN
             self.arena.step(1)
-        return inner
 
-    def _steps_estimated(self) -> float:
-        """lab / outdoor: one control period of physics steps on estimates, then the estimator's update.
+    def _rate_offsets(self) -> np.ndarray:
+        """(S, N, 3) gyro noise + bias - estimated bias for each step of the period (drawn once per period)."""
+        r, S = self.realism, self.steps_per_control
+        return self._noise("imu", (S, 3), r.imu_gyro_std).swapaxes(0, 1) + (self._gyro_bias - self.estimator.gyro_bias)
+
+    def _steps_python(self, rate_offsets: np.ndarray) -> None:
+        """lab / outdoor: one control period of physics steps on estimates, in Python (the reference of
+        `stepping.fly_steps`, which flies the same arithmetic compiled).
 
         Per step: the last gyro sample (noise, bias, less the estimated bias; MuJoCo's sensors after a
         step hold the rates at its start) is the body rate the inner loop sees; its command goes into
-        the controller's motor model (its thrust estimate) and, late by the radio latency and scaled by the rotors' gains and the battery, to MuJoCo. A fix of
-        the true pose is taken every fix period and delivered after its latency. After the period the
-        estimator integrates the period's IMU samples and applies the fixes that arrived. Noise is
-        drawn once per period; nothing is allocated per step but the command arrays.
+        the controller's motor model (its thrust estimate) and, late by the radio latency and scaled by
+        the rotors' gains and the battery, to MuJoCo. A fix of the true pose is taken every fix period
+        and delivered after its latency. Nothing is allocated per step but the command arrays.
         """
-        clock = time.perf_counter
-        r, S, arena = self.realism, self.steps_per_control, self.arena
+        S, arena = self.steps_per_control, self.arena
         sensordata, imu_idx, imu_batch = arena.data.sensordata, self._imu_idx, self._imu_batch
-        est, mocap = self.estimator, self.mocap
-        # gyro noise + bias - estimated bias for each step of the period: (S, N, 3)
-        rate_offsets = self._noise("imu", (S, 3), r.imu_gyro_std).swapaxes(0, 1) + (self._gyro_bias - est.gyro_bias)
+        mocap = self.mocap
         gains = self.rotor_gains * self.battery.gain(arena.time)
         estimate, rates, rates_batch = self._estimate, self._estimate.body_rates, self._rates_batch
         actuate, motor_model, radio_push = self._actuate, self.motor_model.step, self.radio.push
         apply, physics_step, take, add = arena.apply_checked_rotor_thrusts, arena.step, np.take, np.add
         step, every = self._step, mocap.every
-        inner = 0.0
         for k in range(S):
-            start = clock()
             commands = actuate(estimate)  # on the rates of the last gyro sample
             motor_model(commands)
-            inner += clock() - start
             apply(radio_push(commands) * gains)
             physics_step(1)
             sample = imu_batch[k]
@@ -206,14 +231,53 @@ class PhysicsFleet(FollowerFleet):
             if step % every == 0:
                 mocap.sample(step, arena.positions(), arena.quaternions())
         self._step = step
-        accel = imu_batch[:, :, 3:] + self._accel_bias + self._noise("imu", (S, 3), r.imu_accel_std).swapaxes(0, 1)
-        est.predict(rates_batch, accel)
-        for fix in mocap.arrived(self._step):
+
+    def _steps_fused(self, batch: tuple, rate_offsets: np.ndarray | None) -> None:
+        """One control period of physics steps in one compiled call (`stepping.fly_steps`): the arithmetic
+        of `_steps_python` (lab / outdoor, rate_offsets given) or `_steps_true` (ideal, None)."""
+        loop, setpoints, hover = batch
+        S, fused, n = self.steps_per_control, self._fused, self.arena.n_robots
+        non_finite = np.zeros(n, dtype=np.int64)
+        windy, gust, gust_a, gust_b, draws, mean = fused.wind(S)
+        rotor_min, rotor_max = fused.rotor_limits
+        if rate_offsets is not None:
+            est, mocap, radio = self._estimate, self.mocap, self.radio
+            gains = self.rotor_gains * self.battery.gain(self.arena.time)
+            ring, ring_at = radio.ring_state()
+            fixes = S // mocap.every + 1
+            fix_steps, fix_positions, fix_quaternions = np.zeros(fixes, dtype=np.int64), np.zeros((fixes, n, 3)), np.zeros((fixes, n, 4))
+            step, ring_at, taken = stepping.fly_steps(
+                fused.model, fused.data, S, True, *fused.arrays, fused.thrust_idx, fused.act_idx, fused.pos_idx,
+                fused.quat_idx, fused.rate_idx, fused.drag_idx, self._imu_idx, setpoints, hover, *loop.kernel_constants,
+                rotor_min, rotor_max, est.body_rates, est.rotor_thrusts, self.motor_model.alpha, ring, ring_at, gains,
+                np.ascontiguousarray(rate_offsets), self._imu_batch, self._rates_batch, self._step, mocap.every,
+                fix_steps, fix_positions, fix_quaternions, windy, gust, gust_a, gust_b, draws, mean, non_finite)
+            radio.set_ring_index(ring_at)
+            self._step = step
+            for j in range(taken):
+                mocap.sample(int(fix_steps[j]), fix_positions[j], fix_quaternions[j])
+        else:
+            none3, none4 = np.zeros((n, 3)), np.zeros((n, 4))
+            stepping.fly_steps(
+                fused.model, fused.data, S, False, *fused.arrays, fused.thrust_idx, fused.act_idx, fused.pos_idx,
+                fused.quat_idx, fused.rate_idx, fused.drag_idx, np.zeros((n, 6), dtype=np.int64), setpoints, hover,
+                *loop.kernel_constants, rotor_min, rotor_max, none3, none4, 0.0, np.zeros((1, n, 4)), 0, none4,
+                np.zeros((S, n, 3)), np.zeros((S, n, 6)), np.zeros((S, n, 3)), 0, 1, np.zeros(1, dtype=np.int64),
+                np.zeros((1, n, 3)), np.zeros((1, n, 4)), windy, gust, gust_a, gust_b, draws, mean, non_finite)
+        for r in np.flatnonzero(non_finite):
+            self.controllers[r].count_non_finite(non_finite[r])
+
+    def _estimate_period(self) -> None:
+        """After a period's physics steps: the estimator integrates its IMU samples (accelerometer noise
+        and bias added here) and applies the fixes that arrived; the controllers' state follows it."""
+        r, S, est, estimate = self.realism, self.steps_per_control, self.estimator, self._estimate
+        accel = self._imu_batch[:, :, 3:] + self._accel_bias + self._noise("imu", (S, 3), r.imu_accel_std).swapaxes(0, 1)
+        est.predict(self._rates_batch, accel)
+        for fix in self.mocap.arrived(self._step):
             est.correct(*fix)
         estimate.position[:] = est.position
         estimate.velocity[:] = est.velocity
         estimate.quaternion[:] = est.quaternion
-        return inner
 
     def estimated_positions(self) -> np.ndarray:
         """(N, 3) where the robots believe they are, m (the truth under the ideal profile)."""
@@ -239,7 +303,8 @@ class PhysicsFleet(FollowerFleet):
         return self.arena.fleet_state().quaternion
 
     def timing(self) -> dict[str, float]:
-        """Wall seconds in the controllers' update (NMPC solves), their inner loops, and MuJoCo."""
+        """Wall seconds in the controllers' update (NMPC solves), the physics steps (inner rate loops,
+        motors, radio, MuJoCo, IMU), and the estimator's per-period update."""
         return dict(self._timing)
 
     def counts(self) -> dict:
@@ -255,8 +320,9 @@ class PhysicsFleet(FollowerFleet):
         return report
 
 
-def one_robot_fleet(scenario: Scenario, start: np.ndarray) -> PhysicsFleet:
-    """A PhysicsFleet of one robot of `scenario` at rest at `start` (3,) m, to be flown with `fly_period`.
+def one_robot_fleet(scenario: Scenario, start: np.ndarray, *, fused: bool = True) -> PhysicsFleet:
+    """A PhysicsFleet of one robot of `scenario` at rest at `start` (3,) m, to be flown with `fly_period`
+    (`fused`: as PhysicsFleet's).
 
     The fleet starts its robot at its path's first waypoint; the path is never followed (the
     references are passed to `fly_period`), so a minimal closed path at the start does.
@@ -264,7 +330,7 @@ def one_robot_fleet(scenario: Scenario, start: np.ndarray) -> PhysicsFleet:
     frame = WorldFrame(scenario.world.scale, float(start[2]))
     unused_path = frame.to_env(np.asarray(start, dtype=float)) + np.array([[0.0, 0.0], [1e-3, 0.0], [0.0, 1e-3]])
     one_robot = scenario.replace(robots=dataclasses.replace(scenario.robots, count=1, initial_paths=()))
-    return PhysicsFleet(one_robot, [unused_path], scenario.speeds.learning, frame)
+    return PhysicsFleet(one_robot, [unused_path], scenario.speeds.learning, frame, fused=fused)
 
 
 def fly_manoeuvre(scenario: Scenario, reference, duration: float, *, after: float = 0.0) -> dict:

@@ -93,6 +93,14 @@ class LatencyBuffer:
         self._i = (self._i + 1) % len(ring)
         return ring[self._i]  # the oldest: written `delay` pushes ago
 
+    def ring_state(self) -> tuple[np.ndarray, int]:
+        """(the ring (delay + 1, ...), the index of the oldest entry), for a compiled loop that pushes
+        itself as `push` does (write at the index, advance it, read there); `set_ring_index` after."""
+        return self._ring, self._i
+
+    def set_ring_index(self, i: int) -> None:
+        self._i = int(i)
+
 
 class MotionCapture:
     """Pose fixes (motion capture, or GNSS + AHRS outdoors) of N robots: every `every` physics steps the

@@ -63,6 +63,20 @@ class Gusts:
         if self._params.gust_std > 0:
             self._gust = self._a * self._gust + self._b * self._rng.standard_normal(self._gust.shape)
 
+    def advance_with(self) -> tuple[np.ndarray, float, float, np.ndarray]:
+        """What a compiled stepping loop needs to run `advance` itself, step by step: (the gust state
+        (n_robots, 3), updated in place as g <- a g + b xi, a, b, the mean (3,)). Its xi come from
+        `draws`."""
+        return self._gust, self._a, self._b, self._params.mean
+
+    def draws(self, steps: int) -> np.ndarray:
+        """The xi of the next `steps` calls of `advance`, (steps, n_robots, 3), drawn at once: the same
+        numbers in the same order as the calls would draw (a Generator fills its output in order);
+        (0, n_robots, 3) for a steady wind, which draws none."""
+        if self._params.gust_std > 0:
+            return self._rng.standard_normal((steps, *self._gust.shape))
+        return np.zeros((0, *self._gust.shape))
+
     def velocities(self) -> np.ndarray:
         """(n_robots, 3) air velocity at each robot in the world frame, m/s."""
         return self._params.mean + self._gust

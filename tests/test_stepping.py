@@ -1,0 +1,165 @@
+"""The compiled per-physics-step loop (mjtestbed/flight/stepping.py) against the Python loop it replaces,
+and the compiled mixer / rate loop (controllers/kernels.py) against plain implementations.
+
+The fused loop must give the Python loop's numbers to the last bit (same arithmetic, same random
+draws): every comparison here is exact equality of MuJoCo's state, the estimate, the motor model,
+the radio FIFO, the motion-capture queue and the controllers' counters.
+"""
+
+from __future__ import annotations
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+from mjtestbed.controllers.base import TrackingReference
+from mjtestbed.controllers.kernels import mix_rows
+from mjtestbed.controllers.mixer import Mixer
+
+from mjtestbed import scenario as scenarios
+from mjtestbed.flight import stepping
+from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.flight.physics import PhysicsFleet
+from mjtestbed.flight.world import quadrotor
+from mjtestbed.flight.world.wind import Gusts, WindParams
+from mjtestbed.planning.paths import zigzag_paths
+
+
+def fleets(*overrides: str, robots: int = 2):
+    """The same scenario flown twice: fused (compiled steps) and the Python loop."""
+    scenario = scenarios.load(scenarios.default_path(), overrides=[f"robots.count={robots}", *overrides])
+    frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
+    paths = zigzag_paths(robots, scenario.robots.waypoints, crossings=scenario.robots.zigzag_crossings)
+    return [PhysicsFleet(scenario, paths, scenario.speeds.learning, frame, fused=fused) for fused in (True, False)]
+
+
+def assert_same_flight(fused: PhysicsFleet, python: PhysicsFleet) -> None:
+    for name in ("qpos", "qvel", "act", "ctrl", "sensordata", "time"):
+        assert np.array_equal(getattr(fused.arena.data, name), getattr(python.arena.data, name)), name
+    assert fused.counts() == python.counts()
+    if fused.has_estimator:
+        for name in ("position", "velocity", "quaternion", "body_rates", "rotor_thrusts"):
+            assert np.array_equal(getattr(fused._estimate, name), getattr(python._estimate, name)), name
+        assert np.array_equal(fused.estimator.gyro_bias, python.estimator.gyro_bias)
+        assert fused.radio.ring_state()[1] == python.radio.ring_state()[1]
+        assert np.array_equal(fused.radio.ring_state()[0], python.radio.ring_state()[0])
+        assert fused._step == python._step
+        assert [s for s, _, _ in fused.mocap._pending] == [s for s, _, _ in python.mocap._pending]
+        for (_, p1, q1), (_, p2, q2) in zip(fused.mocap._pending, python.mocap._pending):
+            assert np.array_equal(p1, p2) and np.array_equal(q1, q2)
+
+
+@pytest.mark.parametrize("overrides, robots", [
+    ((), 2),  # the default: lab profile
+    (("flight.profile=ideal",), 2),  # the true state, no estimator
+    (("flight.profile=outdoor",), 2),  # GNSS fixes, a gusty default wind
+    (("world.wind_speed=0.6", "flight.radio_latency=0.0"), 3),  # steady wind, no radio delay
+])
+def test_fused_steps_fly_the_python_loops_numbers(overrides, robots):
+    fused, python = fleets(*overrides, robots=robots)
+    assert fused._fused is not None and python._fused is None
+    for k in range(60):  # 1.2 s along the paths, the fused loop from the second period on
+        fused.advance(0.02)
+        python.advance(0.02)
+        if k in (0, 1, 59):
+            assert_same_flight(fused, python)
+    assert fused._fused_batch() is not None  # it really flew the compiled loop
+
+
+def test_fused_steps_saturate_and_replace_non_finite_commands_as_the_python_loop():
+    """A reference 0.3 m off saturates the mixer (the priorities of `saturated_row`); a NaN setpoint on
+    robot 1 for some periods is replaced by hover thrust and counted, in both loops alike."""
+    fused, python = fleets("flight.profile=lab")
+    times = fused.controllers[0].reference_times
+    far = [TrackingReference.hover(p, times) for p in fused.positions() + [[0.3, 0.0, 0.2], [0.0, -0.3, -0.2]]]
+    for fleet in (fused, python):
+        controller = fleet.controllers[1]
+        original = controller.update
+
+        def update(state, reference, controller=controller, original=original):
+            original(state, reference)
+            if 3 <= controller.counts.updates <= 5:
+                controller._command = np.full(4, np.nan)
+
+        controller.update = update
+    saturated = 0
+    for _ in range(15):
+        for fleet in (fused, python):
+            fleet.fly_period(far)
+        commands = fused.arena.data.ctrl[fused.arena._thrust_idx]
+        saturated += int(np.any(commands <= fused.arena.params.thrust_min)
+                         or np.any(commands >= fused.arena.params.thrust_max))
+        assert_same_flight(fused, python)
+    assert saturated > 0
+    assert fused.counts()["robot_1"]["non_finite_commands"] == 3 * 10 - 0  # three periods of 10 steps
+    assert fused.counts()["robot_0"]["non_finite_commands"] == 0
+
+
+def test_fused_steps_apply_where_they_can(tmp_path):
+    from test_menagerie_model import _write
+
+    lab, _ = fleets()
+    assert stepping.ArenaSteps.applies(lab.arena)
+    cf2 = _write(tmp_path / "cf2.xml")
+    fleet, _ = fleets(f"world.model={str(cf2)!r}", robots=1)
+    assert fleet.arena.layout == "wrench" and fleet._fused is None  # its rotor lag lives in Arena.step
+    fleet.advance(0.02)
+
+
+def test_gust_draws_at_once_are_the_draws_step_by_step():
+    params = WindParams(mean=np.array([0.5, 0.0, 0.0]), gust_std=0.3)
+    one, other = (Gusts(params, 3, 0.002, np.random.default_rng(11)) for _ in range(2))
+    draws = one.draws(10)
+    rng = np.random.default_rng(11)
+    assert np.array_equal(draws, np.stack([rng.standard_normal((3, 3)) for _ in range(10)]))
+    assert Gusts(WindParams(mean=np.ones(3)), 3, 0.002, np.random.default_rng(1)).draws(10).shape == (0, 3, 3)
+
+
+def _fma_chain(a, b) -> float:
+    """sum_k a_k b_k as fma(a3, b3, fma(a2, b2, fma(a1, b1, a0 b0))), each step rounded once (exact rationals)."""
+    s = Fraction(float(Fraction(a[0]) * Fraction(b[0])))
+    for k in range(1, 4):
+        s = Fraction(float(Fraction(a[k]) * Fraction(b[k]) + s))
+    return float(s)
+
+
+def _saturated_plain(mixer: Mixer, wrench: np.ndarray) -> np.ndarray:
+    """The mixer's priorities in plain numpy (roll/pitch, then collective, then yaw), as it was before the kernel."""
+    lo, hi, inverse = mixer.thrust_min, mixer.thrust_max, mixer.inverse
+    collective, roll_pitch, yaw = inverse[:, 0] * wrench[0], inverse[:, 1:3] @ wrench[1:3], inverse[:, 3] * wrench[3]
+    spread = roll_pitch.max() - roll_pitch.min()
+    if spread > hi - lo:
+        roll_pitch = roll_pitch * ((hi - lo) / spread)
+    base = collective + roll_pitch
+    base = base + max(0.0, lo - base.min()) - max(0.0, base.max() - hi)
+    scale = 1.0
+    for b, y in zip(base, yaw):
+        if y > 0:
+            scale = min(scale, (hi - b) / y)
+        elif y < 0:
+            scale = min(scale, (lo - b) / y)
+    return np.minimum(np.maximum(base + max(scale, 0.0) * yaw, lo), hi)
+
+
+def test_mixer_kernel_is_index_order_fma_inside_the_band_and_keeps_the_priorities_outside():
+    mixer = Mixer(quadrotor.default_params())
+    rng = np.random.default_rng(5)
+    hover = 4 * quadrotor.default_params().hover_thrust
+    inside = np.column_stack([hover * (1 + 0.05 * rng.standard_normal(200)), 2e-5 * rng.standard_normal((200, 2)),
+                              2e-6 * rng.standard_normal(200)])
+    out = np.empty_like(inside)
+    mix_rows(inside, mixer.inverse, mixer.thrust_min, mixer.thrust_max, out)
+    exact = np.array([[_fma_chain(mixer.inverse[i], w) for i in range(4)] for w in inside])
+    assert np.array_equal(out, exact)
+    np.testing.assert_allclose(out, np.linalg.solve(mixer.allocation, inside.T).T, rtol=1e-12)
+    outside = np.column_stack([hover * rng.uniform(0.0, 2.5, 300), 3e-3 * rng.standard_normal((300, 2)),
+                               3e-3 * rng.standard_normal(300)])
+    out = np.empty_like(outside)
+    mix_rows(outside, mixer.inverse, mixer.thrust_min, mixer.thrust_max, out)
+    within = (mixer.inverse @ outside.T).T
+    saturating = ~((within >= mixer.thrust_min) & (within <= mixer.thrust_max)).all(axis=1)
+    assert saturating.sum() > 100
+    for w, got in zip(outside[saturating], out[saturating]):
+        np.testing.assert_allclose(got, _saturated_plain(mixer, w), rtol=0, atol=1e-12)
+    bad = np.array([[np.nan, 0, 0, 0], [hover, np.inf, 0, 0]])
+    assert np.isnan(mixer.thrusts_many(bad)).all()
