@@ -1,5 +1,6 @@
 """The compiled per-physics-step loop (mjtestbed/flight/stepping.py) against the Python loop it replaces,
-and the compiled mixer / rate loop (controllers/kernels.py) against plain implementations.
+the compiled mixer / rate loop (controllers/kernels.py) and estimator (flight/estimation.py) against
+plain implementations.
 
 The fused loop must give the Python loop's numbers to the last bit (same arithmetic, same random
 draws): every comparison here is exact equality of MuJoCo's state, the estimate, the motor model,
@@ -15,9 +16,10 @@ import pytest
 from mjtestbed.controllers.base import TrackingReference
 from mjtestbed.controllers.kernels import mix_rows
 from mjtestbed.controllers.mixer import Mixer
+from mjtestbed.controllers.state import FleetState
 
 from mjtestbed import scenario as scenarios
-from mjtestbed.flight import stepping
+from mjtestbed.flight import realism, stepping
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.physics import PhysicsFleet
 from mjtestbed.flight.world import quadrotor
@@ -163,3 +165,77 @@ def test_mixer_kernel_is_index_order_fma_inside_the_band_and_keeps_the_prioritie
         np.testing.assert_allclose(got, _saturated_plain(mixer, w), rtol=0, atol=1e-12)
     bad = np.array([[np.nan, 0, 0, 0], [hover, np.inf, 0, 0]])
     assert np.isnan(mixer.thrusts_many(bad)).all()
+
+
+# -- the estimator's compiled arithmetic against its numpy form -------------------------------------
+
+def _quat_multiply(a, b):
+    outer = a[..., :, None] * b[..., None, :]
+    return outer.reshape(outer.shape[:-2] + (16,)) @ realism._HAMILTON_16
+
+
+def _small_rotation(theta):
+    q = np.empty(theta.shape[:-1] + (4,))
+    q[..., 0] = 1.0
+    q[..., 1:] = 0.5 * theta
+    return q / np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+
+
+def _rotate(q, v):
+    outer = q[..., :, None] * q[..., None, :]
+    R = (outer.reshape(outer.shape[:-2] + (16,)) @ realism._ROTATION_16).reshape(q.shape[:-1] + (3, 3))
+    return (R @ v[..., None])[..., 0]
+
+
+def _predict_numpy(est, rates, accel):
+    """StateEstimator.predict as numpy array operations (the estimator before it was compiled)."""
+    S, dt, end = est.S, est.dt, est.end
+    dtheta = rates * dt
+    theta = np.cumsum(dtheta, axis=0)
+    q = _quat_multiply(est.q[end - 1], _small_rotation(np.concatenate([theta - 0.5 * dtheta, theta])))
+    dv = (_rotate(q[:S], accel) - (est.accel_bias + est._gravity)) * dt
+    v = np.cumsum(dv, axis=0) + est.v[end - 1]
+    p = np.cumsum((dv * -0.5 + v) * dt, axis=0) + est.p[end - 1]
+    est.p[end : end + S], est.v[end : end + S], est.q[end : end + S] = p, v, q[S:]
+    est.end = end + S
+
+
+def _correct_numpy(est, age, position, attitude, attitude_noise):
+    end = est.end
+    i = end - 1 - age
+    y = position - est.p[i]
+    est.p[i:end] += est._cp[: age + 1, None, None] * y
+    est.v[i:end] += est._cv[: age + 1, None, None] * y
+    est.accel_bias += est.Kp[2] * y
+    error = _quat_multiply(est.q[i] * realism._CONJUGATE, attitude)
+    error = 2.0 * error[:, 1:] * np.where(error[:, :1] < 0, -1.0, 1.0) + attitude_noise
+    est.q[i:end] = _quat_multiply(est.q[i:end], _small_rotation(est._cq[: age + 1, None, None] * error))
+    est.gyro_bias += est.Kq[1] * error
+
+
+@pytest.mark.parametrize("robots", [1, 2, 5])
+def test_compiled_estimator_is_the_numpy_estimator(robots):
+    """Twenty periods of tumbling IMU samples and delayed fixes: the compiled predict and correct give
+    the numpy operations' numbers (to rounding: the order of a sum may differ from BLAS's)."""
+    import copy
+
+    rng = np.random.default_rng(robots)
+    truth = FleetState(rng.uniform(0, 2, (robots, 3)), np.zeros((robots, 3)), np.tile([1.0, 0, 0, 0], (robots, 1)),
+                       np.zeros((robots, 3)), np.zeros((robots, 4)))
+    compiled = realism.StateEstimator(truth, physics_dt=0.002, steps_per_control=10, fix_steps=5, max_age=10,
+                                      accel_std=0.02, gyro_std=0.002, position_std=5e-4, attitude_std=5e-3,
+                                      gravity=9.81)
+    numpy = copy.deepcopy(compiled)
+    for k in range(20):
+        rates = rng.normal(0, 2.0, (10, robots, 3))
+        accel = rng.normal([0, 0, 9.81], 1.0, (10, robots, 3))
+        compiled.predict(rates, accel)
+        _predict_numpy(numpy, rates, accel)
+        fix = (7, rng.uniform(0, 2, (robots, 3)), _small_rotation(rng.normal(0, 0.3, (robots, 3))),
+               rng.normal(0, 5e-3, (robots, 3)))
+        compiled.correct(*fix)
+        _correct_numpy(numpy, *fix)
+        assert compiled.end == numpy.end
+        for name in ("p", "v", "q", "accel_bias", "gyro_bias"):
+            np.testing.assert_allclose(getattr(compiled, name), getattr(numpy, name), rtol=0, atol=1e-12, err_msg=name)
+    assert np.abs(compiled.q[compiled.end - 1, :, 1:]).max() > 0.05  # it really turned

@@ -118,8 +118,9 @@ def benchmark_steps(n_robots: int, *, overrides=(), periods: int = 100, blocks: 
     Two fleets of the default scenario with `n_robots` robots (lab profile unless `overrides` say
     otherwise) fly their zig-zag paths side by side in one process, in alternating blocks of
     `periods` control periods (the machine's load hits both alike). Per control period, medians over
-    the blocks: `steps_ms` the physics steps (wall, the fleet's own `flight.steps`), `period_cpu_ms`
-    the whole `advance` (process CPU time: NMPC update, steps, estimator, reference sampling).
+    the blocks of process CPU time: `steps_ms` the physics steps alone (the fleet's step methods,
+    timed here), `period_ms` the whole `advance` (reference sampling, NMPC updates, steps, estimator).
+    `same_flight`: both fleets ended in the same MuJoCo state, to the bit.
     """
     from mjtestbed import scenario as scenarios
     from mjtestbed.flight.frames import WorldFrame
@@ -131,19 +132,27 @@ def benchmark_steps(n_robots: int, *, overrides=(), periods: int = 100, blocks: 
     paths = zigzag_paths(n_robots, scenario.robots.waypoints, crossings=scenario.robots.zigzag_crossings)
     fleets = {name: PhysicsFleet(scenario, paths, scenario.speeds.learning, frame, fused=name == "fused")
               for name in ("fused", "python")}
-    samples = {name: {"steps_ms": [], "period_cpu_ms": []} for name in fleets}
+    spent = {name: [0.0] for name in fleets}
+    for name, fleet in fleets.items():
+        for method in ("_steps_fused", "_steps_python", "_steps_true"):
+            def timed(*args, _call=getattr(fleet, method), _spent=spent[name]):
+                start = time.process_time()
+                _call(*args)
+                _spent[0] += time.process_time() - start
+            setattr(fleet, method, timed)
+    samples = {name: {"steps_ms": [], "period_ms": []} for name in fleets}
     dt = scenario.control_dt
     for fleet in fleets.values():
         for _ in range(20):  # past the first period (always the Python loop) and numba's first call
             fleet.advance(dt)
     for _ in range(blocks):
         for name, fleet in fleets.items():
-            before = fleet.timing()["flight.steps"]
+            spent[name][0] = 0.0
             start = time.process_time()
             for _ in range(periods):
                 fleet.advance(dt)
-            samples[name]["period_cpu_ms"].append(1e3 * (time.process_time() - start) / periods)
-            samples[name]["steps_ms"].append(1e3 * (fleet.timing()["flight.steps"] - before) / periods)
+            samples[name]["period_ms"].append(1e3 * (time.process_time() - start) / periods)
+            samples[name]["steps_ms"].append(1e3 * spent[name][0] / periods)
     figures = {f"{name}_{key}": float(np.median(values)) for name in samples for key, values in samples[name].items()}
     figures["steps_speedup"] = figures["python_steps_ms"] / figures["fused_steps_ms"]
     figures["same_flight"] = bool(np.array_equal(fleets["fused"].arena.data.qpos, fleets["python"].arena.data.qpos))

@@ -15,7 +15,8 @@ assets/quadrotor/README.md, "Flight profiles"):
 
 All randomness comes from numpy Generators spawned from the scenario seed, one stream per effect
 and robot (`realism_streams`). The profiles' constants are data in mjtestbed/profiles.py; this module
-holds the models that fly them and imports numpy and the controllers' state type only.
+holds the models that fly them and imports numpy and the controllers' state type only (the estimator's
+compiled arithmetic, flight/estimation.py, on first use).
 """
 
 from __future__ import annotations
@@ -205,38 +206,6 @@ _HAMILTON_16 = _HAMILTON.reshape(16, 4)
 _ROTATION_16 = _ROTATION.reshape(16, 9)
 
 
-def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a (x) b over the last axis (w, x, y, z), broadcasting: the outer product of
-    the two times the structure tensor, two numpy calls whatever the batch (it runs per period)."""
-    outer = a[..., :, None] * b[..., None, :]
-    return (outer.reshape(outer.shape[:-2] + (16,)) @ _HAMILTON_16)
-
-
-def _small_rotation(theta: np.ndarray) -> np.ndarray:
-    """Unit quaternions of small rotation vectors theta (..., 3): (1, theta / 2) normalised."""
-    q = np.empty(theta.shape[:-1] + (4,))
-    q[..., 0] = 1.0
-    q[..., 1:] = 0.5 * theta
-    q /= np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
-    return q
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over the last axis (np.cross costs several times more on arrays this small)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
-
-
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """R(q) v over the last axes for unit quaternions q (..., 4) and vectors v (..., 3)."""
-    outer = q[..., :, None] * q[..., None, :]
-    R = (outer.reshape(outer.shape[:-2] + (16,)) @ _ROTATION_16).reshape(q.shape[:-1] + (3, 3))
-    return (R @ v[..., None])[..., 0]
-
-
 class StateEstimator:
     """On-board estimate of position, velocity and attitude of N robots: IMU prediction, delayed fix correction.
 
@@ -246,7 +215,8 @@ class StateEstimator:
     specific force is rotated into the world frame, gravity and the estimated accelerometer bias
     (held in the world frame, which near hover is the body frame up to the yaw) are removed, and
     v, p are integrated step by step with cumulative sums. This keeps a per-physics-step history of
-    estimates long enough to reach back over the fix latency.
+    estimates long enough to reach back over the fix latency. The arithmetic, one loop over steps and
+    robots, is compiled in mjtestbed/flight/estimation.py.
 
     Correction with a delayed fix (why not rewinding): a fix taken at step s arrives `latency` later.
     Rewinding would restore the estimate at s, correct it and re-integrate the IMU since; because the
@@ -290,38 +260,24 @@ class StateEstimator:
         self.Kq = steady_state_gain(Fq, Qq, np.array([1.0, 0]), sq**2)
         e = np.arange(self.L) * physics_dt  # elapsed time since the fix, per history entry
         k = self.Kp
-        self._cp = (k[0] + e * k[1] - 0.5 * e * e * k[2])[:, None, None]
-        self._cv = (k[1] - e * k[2])[:, None, None]
-        self._cq = (self.Kq[0] - e * self.Kq[1])[:, None, None]
-        self._weights = np.arange(1, steps_per_control + 1)
+        self._cp = k[0] + e * k[1] - 0.5 * e * e * k[2]  # (L,): the fix's share of each later history entry
+        self._cv = k[1] - e * k[2]
+        self._cq = self.Kq[0] - e * self.Kq[1]
 
     def predict(self, rates: np.ndarray, accel: np.ndarray) -> None:
         """Integrate one control period's IMU samples (S, N, 3) and append the S per-step estimates to
         the history. Step k: `rates` the gyro at its start less the estimated gyro bias (what the inner
         loop flew on), `accel` the measured specific force over it."""
-        S, dt = self.S, self.dt
-        end = self.end
+        from mjtestbed.flight import estimation
+
+        S, end = self.S, self.end
         if end + S > len(self.p):
             for history in (self.p, self.v, self.q):
                 history[: self.L] = history[end - self.L : end]
             end = self.L
-        dtheta = rates * dt
-        theta = np.cumsum(dtheta, axis=0)  # rotation from the start-of-period body frame, after step k
-        # attitudes at the middle of each step (to rotate its specific force) and at its end (history)
-        q = _quat_multiply(self.q[end - 1], _small_rotation(np.concatenate([theta - 0.5 * dtheta, theta])))
-        dv = _rotate(q[:S], accel)
-        dv -= self.accel_bias + self._gravity
-        dv *= dt  # each step's velocity change
-        v = self.v[end : end + S]
-        np.cumsum(dv, axis=0, out=v)
-        v += self.v[end - 1]
-        dv *= -0.5
-        dv += v  # the mean velocity over each step
-        dv *= dt
-        p = self.p[end : end + S]
-        np.cumsum(dv, axis=0, out=p)
-        p += self.p[end - 1]
-        self.q[end : end + S] = q[S:]
+        estimation.predict(self.p, self.v, self.q, end, np.ascontiguousarray(rates, dtype=float),
+                           np.ascontiguousarray(accel, dtype=float), self.dt, self.accel_bias, self._gravity,
+                           _HAMILTON_16, _ROTATION_16)
         self.end = end + S
 
     def correct(self, age: int, position: np.ndarray, attitude: np.ndarray, attitude_noise: np.ndarray) -> None:
@@ -332,16 +288,12 @@ class StateEstimator:
         attitude_noise (N, 3) rad the measurement's small rotation error in the body frame, added to
         the innovation (to first order the same as measuring attitude (x) exp(noise), at a fraction of
         the cost)."""
-        end = self.end
-        i = end - 1 - age
-        y = position - self.p[i]
-        self.p[i:end] += self._cp[: age + 1] * y
-        self.v[i:end] += self._cv[: age + 1] * y
-        self.accel_bias += self.Kp[2] * y  # (K[2] < 0: the bias enters the prediction with a minus sign)
-        error = _quat_multiply(self.q[i] * _CONJUGATE, attitude)
-        error = 2.0 * error[:, 1:] * np.where(error[:, :1] < 0, -1.0, 1.0) + attitude_noise  # body frame, estimate -> fix
-        self.q[i:end] = _quat_multiply(self.q[i:end], _small_rotation(self._cq[: age + 1] * error))
-        self.gyro_bias += self.Kq[1] * error  # (K[1] < 0, likewise)
+        from mjtestbed.flight import estimation
+
+        estimation.correct(self.p, self.v, self.q, self.end, int(age), np.ascontiguousarray(position, dtype=float),
+                           np.ascontiguousarray(attitude, dtype=float), np.ascontiguousarray(attitude_noise, dtype=float),
+                           self._cp, self._cv, self._cq, float(self.Kp[2]), float(self.Kq[1]), self.accel_bias,
+                           self.gyro_bias, _HAMILTON_16, _CONJUGATE)
 
     @property
     def position(self) -> np.ndarray:
