@@ -3,7 +3,9 @@
 Each robot's reference is a `PathFollower` advancing along its current path at its LP speeds (the
 same follower the kinematic fleet uses as the robot itself). Per control period: every controller's
 `update` with the reference sampled over its horizon; per physics step: every controller's `actuate`
-(the inner rate loop), the rotor commands applied, one MuJoCo step.
+(the inner rate loop), the rotor commands applied, one MuJoCo step. The physics steps of a period run
+for all robots in one compiled call (flight/stepping.py) whenever every robot flies its NMPC plan; the
+Python loop here is its reference and flies the rest (an SE(3) fallback, other controllers or models).
 
 With `[flight] profile` other than ideal (mjtestbed/realism.py) the controllers see only the on-board
 estimate (position, velocity, attitude from the estimator; body rates from the noisy, biased gyro less
@@ -156,20 +158,16 @@ class PhysicsFleet(FollowerFleet):
             controller.update(states.robot(r), references[r])
         t1 = clock()
         batch = self._fused_batch()
-        if self.realism.estimated:
-            rate_offsets = self._rate_offsets()
-            if batch is None:
-                self._steps_python(rate_offsets)
-            else:
-                self._steps_fused(batch, rate_offsets)
-            t2 = clock()
-            self._estimate_period()
+        rate_offsets = self._rate_offsets() if self.realism.estimated else None
+        if batch is not None:
+            self._steps_fused(batch, rate_offsets)
+        elif rate_offsets is not None:
+            self._steps_python(rate_offsets)
         else:
-            if batch is None:
-                self._steps_true()
-            else:
-                self._steps_fused(batch, None)
-            t2 = clock()
+            self._steps_true()
+        t2 = clock()
+        if self.realism.estimated:
+            self._estimate_period()
         t3 = clock()
         self._timing["flight.controller_update"] += t1 - t0
         self._timing["flight.steps"] += t2 - t1
