@@ -11,9 +11,17 @@ In the world frame with z up (the paper has z down; the signs of g e3 flip accor
 with b1_c = (cos yaw, sin yaw, 0). The whole law runs in `actuate`, at the physics rate, on the
 reference interpolated at the time elapsed since the last `update` (a polyline reference is
 piecewise linear, so that is exact between corners). The wrench goes through the shared mixer.
-Corners: the reference velocity jumps there and there is no preview; the position and velocity
-errors simply pull the robot round. The desired force is limited to `max_tilt` and to the rotors'
-total thrust so that saturation tilts less instead of flipping.
+The desired force is limited to `max_tilt` and to the rotors' total thrust so that saturation
+tilts less instead of flipping.
+
+The feedforward a_d of a reference without acceleration (a path follower's polyline: its
+acceleration is zero on the segments and a Dirac impulse at each vertex) is the velocity's change
+over the next `acceleration_window` W seconds, a_d(t) = (v(t + W) - v(t)) / W. Why: without it the
+law flies a curve of centripetal acceleration a_c, turning at w rad/s, a_c / |k_x/m - w^2 + i w k_v/m|
+off (47 mm on a 0.3 m circle at 0.5 m/s; 0.16 m at 1 m/s), and meets a corner only once it has
+passed it; the difference spreads each vertex's impulse over W and starts it W early, which is the
+preview the law lacks. W = 0.2 s: the 0.3 m polygon at 0.5 m/s 6 mm RMS; robot 0's zig-zag at 1 m/s
+321 -> 38 mm RMS (tests/test_nmpc_flight.py).
 """
 
 from __future__ import annotations
@@ -50,6 +58,10 @@ class SE3Config:
       rate_gain: (3,) k_W / J, 1/s.
       max_tilt: largest tilt of the desired thrust from vertical, rad, in (0, pi/2).
       lag_compensation: motor-lag lead, >= 0 (see controllers/inner.py).
+      acceleration_window: W, s, > 0: a reference without acceleration gets (v(t + W) - v(t)) / W
+        (the module docstring says why). Any W: `reference_times` reaches W beyond the period's end
+        (a multiple of control_dt was required once, which broke an NMPC whose loop.control_hz made
+        0.2 s no multiple of its period, e.g. 12 Hz).
     """
 
     control_dt: float = 0.02
@@ -60,9 +72,12 @@ class SE3Config:
     rate_gain: tuple = (30.0, 30.0, 15.0)
     max_tilt: float = 0.6
     lag_compensation: float = 1.0
+    acceleration_window: float = 0.2
 
     def __post_init__(self):
         check_rates(self.control_dt, self.physics_dt, owner="se3")
+        if not (np.isfinite(self.acceleration_window) and self.acceleration_window > 0):
+            raise ValueError(f"se3.acceleration_window must be > 0 s, got {self.acceleration_window!r}")
         for name in ("position_gain", "velocity_gain", "attitude_gain", "rate_gain"):
             object.__setattr__(self, name, as_triple(getattr(self, name), f"se3.{name}"))
         if not (0 < self.max_tilt < np.pi / 2):
@@ -96,14 +111,17 @@ class SE3Controller:
         self._kw = np.asarray(params.inertia) * np.asarray(c.rate_gain)
         self._thrust_cap = 4 * params.thrust_max
         self._reference: TrackingReference | None = None
+        self._feedforward_pending = False
         self._elapsed = 0.0
         self._updates = 0
         self._non_finite = 0
 
     @property
     def reference_times(self) -> np.ndarray:
-        """(3,): now, one and two control periods ahead (enough to interpolate within a period)."""
-        return np.arange(3) * self.control_dt
+        """Now, one and two control periods ahead (enough to interpolate within a period), and on
+        by acceleration_window more (the velocity W ahead of each of the first three)."""
+        c = self.config
+        return np.arange(3 + int(np.ceil(c.acceleration_window / c.control_dt - 1e-9))) * self.control_dt
 
     @property
     def stats(self) -> ControllerStats:
@@ -115,18 +133,34 @@ class SE3Controller:
 
     def reset(self, state: RobotState) -> None:
         self._reference = TrackingReference.hover(state.position, self.reference_times)
+        self._feedforward_pending = False
         self._elapsed = 0.0
         self._updates = 0
         self._non_finite = 0
 
     def update(self, state: RobotState, reference: TrackingReference) -> None:
         self._reference = reference
+        self._feedforward_pending = reference.acceleration is None  # worked out at the first actuate
         self._elapsed = 0.0
         self._updates += 1
+
+    def _with_feedforward(self, reference: TrackingReference) -> TrackingReference:
+        """The reference with a_d(t_k) = (v(t_k + W) - v(t_k)) / W at its sample times (v held
+        beyond its last sample)."""
+        times, velocity, window = reference.times, reference.velocity, self.config.acceleration_window
+        if len(times) == 1:
+            return TrackingReference.of_arrays(times, reference.position, velocity, np.zeros_like(velocity),
+                                               reference.yaw)
+        ahead = np.stack([np.interp(times + window, times, velocity[:, i]) for i in range(3)], axis=1)
+        return TrackingReference.of_arrays(times, reference.position, velocity, (ahead - velocity) / window,
+                                           reference.yaw)
 
     def actuate(self, state: RobotState) -> np.ndarray:
         if self._reference is None:
             self.reset(state)
+        if self._feedforward_pending:  # here, not in update: the NMPC updates its fallback every period
+            self._reference = self._with_feedforward(self._reference)
+            self._feedforward_pending = False
         position, velocity, acceleration, yaw = self._reference.at(self._elapsed)
         self._elapsed += self.physics_dt
         wrench = self.wrench(state, position, velocity, acceleration, yaw)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from mjtestbed.controllers.base import TrackingReference
 from mjtestbed.controllers.nmpc import NMPCConfig, NMPCController
+from mjtestbed.controllers.state import RobotState
 
 from mjtestbed import controllers
 from mjtestbed.bench.flight import benchmark_nmpc
@@ -142,3 +143,64 @@ def test_benchmark_reports_its_figures(params):
     figures = benchmark_nmpc(solver="rti", repeats=5, warmup=2, params=params)
     assert figures["failures"] == 0 and figures["iterations_mean"] == 1.0
     assert 0 < figures["median_ms"] <= figures["p99_ms"]
+
+
+def test_se3_feedforward_of_a_reference_without_acceleration_is_its_velocity_change_over_the_window(params):
+    controller = controllers.SE3Controller(params)
+    window = controller.config.acceleration_window
+    times = controller.reference_times
+    assert times[-1] == pytest.approx(2 * controller.control_dt + window)
+    v1, v2 = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])  # a right-angle corner 0.1 s ahead
+    velocity = np.where((times < 0.1 - 1e-9)[:, None], v1, v2)
+    position = np.cumsum(velocity, axis=0) * controller.control_dt
+    state = RobotState(position[0], v1, np.array([1.0, 0, 0, 0]), np.zeros(3), np.full(4, params.hover_thrust))
+    controller.reset(state)
+    controller.update(state, TrackingReference(times, position, velocity))
+    controller.actuate(state)
+    # every sample within 0.1 s of the corner sees the whole change v2 - v1 spread over W
+    np.testing.assert_allclose(controller._reference.acceleration[:3], np.tile((v2 - v1) / window, (3, 1)), atol=1e-12)
+    given = np.full((len(times), 3), 0.3)  # a reference's own acceleration is flown as it is
+    controller.update(state, TrackingReference(times, position, velocity, given))
+    controller.actuate(state)
+    assert controller._reference.acceleration is not None and np.array_equal(controller._reference.acceleration, given)
+
+
+def test_se3_on_a_polyline_curve_does_not_lag_by_its_centripetal_acceleration(params):
+    """A 0.3 m circle as a 24-gon at 0.5 m/s: without feedforward (the reference's acceleration given
+    as zero) the PD law's steady lag on a circle flown at angular rate w is
+    a_c / |k_x/m - w^2 + i w k_v/m| (the error turns with the reference); with the velocity-change
+    feedforward the robot follows the polygon, more than five times closer."""
+    radius, speed, frame = 0.15, 0.25, WorldFrame()  # environment units: 0.3 m, 0.5 m/s
+    theta = np.linspace(0.0, 2 * np.pi, 25)[:-1]
+    polygon = np.c_[0.5 + radius * np.cos(theta), 0.5 + radius * np.sin(theta)]
+
+    def flown(zero_acceleration: bool) -> float:
+        follower = PathFollower(polygon, np.full(len(polygon), speed))
+        source = PathReference(follower, frame)
+        if zero_acceleration:
+            plain = source
+            source = lambda t, times: dataclasses.replace(plain(t, times), acceleration=np.zeros((len(times), 3)))  # noqa: E731
+        arena = Arena(1, initial_positions=[frame.to_world(follower.position)])
+        log = fly(arena, controllers.make("se3", params), source, 8.0)
+        assert not log.crashed
+        return log.rms(after=3.0)
+
+    config = controllers.SE3Config()
+    rate = speed / radius  # rad/s
+    lag = (frame.scale * speed) * rate / abs(config.position_gain[0] - rate**2 + 1j * rate * config.velocity_gain[0])
+    without, with_feedforward = flown(True), flown(False)
+    print(f"polyline circle 0.3 m at 0.5 m/s: SE(3) RMS {1e3 * without:.1f} mm without feedforward "
+          f"(the PD law: {1e3 * lag:.1f} mm), {1e3 * with_feedforward:.1f} mm with")
+    assert 0.85 * lag < without < 1.15 * lag
+    assert with_feedforward < without / 5
+
+
+def test_se3_window_need_not_be_a_multiple_of_the_control_period():
+    """A 30 ms control period (0.2 s is 6.67 periods) builds, the NMPC's fallback too, and the
+    reference reaches W beyond the period's end, where the feedforward reads the velocity."""
+    config = controllers.SE3Config(control_dt=0.03, physics_dt=0.002)
+    times = controllers.SE3Controller(quadrotor.default_params(), config).reference_times
+    assert times[-1] >= 2 * config.control_dt + config.acceleration_window - 1e-12
+    NMPCController(quadrotor.default_params(), NMPCConfig(control_dt=0.03, physics_dt=0.002))
+    with pytest.raises(ValueError, match=r"se3\.acceleration_window"):
+        controllers.SE3Config(acceleration_window=0.0)
