@@ -258,3 +258,144 @@ def test_zero_yaw_attitudes_equal_the_general_formula():
     np.testing.assert_allclose(np.linalg.norm(fast, axis=1), 1.0, atol=1e-12)
     for q, t in zip(fast[:20], thrust[:20]):
         np.testing.assert_allclose(quat_to_rotation(q)[:, 2], t / np.linalg.norm(t), atol=1e-12)
+
+
+def _plain_se3(controller, state, elapsed: float):
+    """The SE(3) law for one robot written plainly in numpy (the module docstring's equations, as the
+    one-robot law was before it was batched): an implementation independent of the compiled kernel.
+    Returns (thrusts (4,), tilt limited?, thrust capped?)."""
+    from mjtestbed.controllers.state import quat_to_rotation
+
+    p, c = controller.params, controller.config
+    reference = controller._reference
+    acceleration = controller.reference_acceleration()
+    reference = TrackingReference(reference.times, reference.position, reference.velocity, acceleration,
+                                  reference.yaw)
+    position, velocity, acc, yaw = reference.at(elapsed)
+    if not all(np.isfinite(v).all() for v in dataclasses.astuple(state)):
+        return np.full(4, p.hover_thrust), False, False
+    rot = quat_to_rotation(state.quaternion)
+    force = (-p.mass * np.array(c.position_gain) * (state.position - position)
+             - p.mass * np.array(c.velocity_gain) * (state.velocity - velocity) + p.mass * acc
+             + [0, 0, p.mass * p.gravity])
+    force[2] = max(force[2], 0.2 * p.mass * p.gravity)
+    h_max = force[2] * np.tan(c.max_tilt)
+    tilted = np.linalg.norm(force[:2]) > h_max
+    if tilted:
+        force[:2] *= h_max / np.linalg.norm(force[:2])
+    capped = np.linalg.norm(force) > 4 * p.thrust_max
+    if capped:
+        force *= 4 * p.thrust_max / np.linalg.norm(force)
+    b3 = force / np.linalg.norm(force)
+    b2 = np.cross(b3, [np.cos(yaw), np.sin(yaw), 0.0])
+    b2 /= np.linalg.norm(b2)
+    rot_d = np.column_stack([np.cross(b2, b3), b2, b3])
+    skew = rot_d.T @ rot - rot.T @ rot_d
+    e_r = 0.5 * np.array([skew[2, 1], skew[0, 2], skew[1, 0]])
+    inertia, omega = np.asarray(p.inertia), state.body_rates
+    moment = (-inertia * np.array(c.attitude_gain) * e_r - inertia * np.array(c.rate_gain) * omega
+              + np.cross(omega, inertia * omega))
+    wanted = Mixer(p).thrusts(np.r_[force @ rot[:, 2], moment])
+    command = wanted + c.lag_compensation * (wanted - state.rotor_thrusts)
+    return np.clip(command, p.thrust_min, p.thrust_max), tilted, capped
+
+
+def _se3_cases(params):
+    """Six robots, each in a different corner of the SE(3) law, and their references and configs."""
+    from mjtestbed.controllers.state import FleetState
+
+    hover = params.hover_thrust
+    tilt = np.array([np.cos(0.2), np.sin(0.2) * 0.6, np.sin(0.2) * 0.8, 0.0])  # 0.4 rad about an oblique axis
+    states = FleetState(
+        position=np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [0.5, 0.5, 0.2], [1.0, 1.0, np.nan], [1.2, 0.8, 1.1],
+                           [0.3, 1.7, 0.9]]),
+        velocity=np.array([[0.1, -0.2, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0, 0, 0], [0.3, 0.2, 0.1],
+                           [-0.4, 0.1, 0.05]]),
+        quaternion=np.array([[1.0, 0, 0, 0], tilt, [1.0, 0, 0, 0], [1.0, 0, 0, 0], [0.9, 0.1, -0.2, 0.3],
+                             [1.0, 0, 0, 0]]),
+        body_rates=np.array([[0.1, -0.3, 0.2], [1.0, 2.0, -0.5], [0, 0, 0], [0, 0, 0], [-0.5, 0.4, 0.3],
+                             [0.2, 0.1, -0.1]]),
+        rotor_thrusts=np.array([[hover] * 4, [hover * 0.8] * 4, [hover] * 4, [hover] * 4,
+                                [hover, hover * 1.1, hover * 0.9, hover], [hover, np.nan, hover, hover]]))
+    configs = [{}, {}, {}, {}, {"position_gain": (9.0, 9.0, 16.0), "lag_compensation": 0.5}, {}]
+    offsets = [[0.05, -0.03, 0.02],  # 0: plain tracking
+               [2.0, 1.5, 0.0],      # 1: 2.5 m off sideways, tilted: the force is tilt-limited
+               [0.0, 0.0, 3.0],      # 2: 3 m below, falling: the force is capped at the rotors' total thrust
+               [0.0, 0.0, 0.0],      # 3: NaN position: hover thrust, counted
+               [0.1, 0.2, -0.1],     # 4: other gains and lag lead (a second mixer / lag group); a yawed reference
+               [0.0, 0.1, 0.0]]      # 5: NaN rotor thrust: hover thrust, counted
+    return states, configs, offsets
+
+
+def _se3_fleet(params, states, configs, offsets):
+    fleet = [controllers.make("se3", params, options) for options in configs]
+    for r, controller in enumerate(fleet):
+        times = controller.reference_times
+        start = np.nan_to_num(states.position[r], nan=1.0)
+        velocity = np.tile([0.5 * np.cos(r), 0.5 * np.sin(r), 0.0], (len(times), 1))
+        velocity[len(times) // 2:] *= -1  # a corner ahead: the feedforward is not zero
+        yaw = np.full(len(times), 0.7) if r == 4 else None
+        acceleration = np.full((len(times), 3), 0.3) if r == 0 else None  # robot 0 brings its own
+        reference = TrackingReference(times, start + offsets[r] + times[:, None] * velocity, velocity,
+                                      acceleration, yaw)
+        measured = dataclasses.replace(states.robot(r), position=start)  # (a NaN position cannot be held)
+        controller.reset(measured)
+        controller.update(measured, reference)
+    return fleet
+
+
+def test_batched_se3_is_the_one_robot_law_in_every_regime(params):
+    """SE3Controller.actuate_many over six robots (plain, tilt-limited, thrust-capped, NaN position,
+    other gains with a yawed reference, NaN rotor thrust) equals each robot's own `actuate`, step
+    after step: the law's wrenches bit for bit (one compiled loop whose rows do not depend on n), the
+    thrusts to 1e-15 (the mixer's `wrenches @ inverse.T` is BLAS, whose kernels for 1 row and for n
+    rows round differently by an ulp); and a plain numpy implementation of the law to 1e-12 (another
+    arithmetic order: np.cross, matrix products)."""
+    from mjtestbed.controllers.geometric import _wrenches
+
+    states, configs, offsets = _se3_cases(params)
+    batched_fleet, single_fleet = (_se3_fleet(params, states, configs, offsets) for _ in range(2))
+    regimes = [_plain_se3(c, states.robot(r), 0.0)[1:] for r, c in enumerate(batched_fleet)]
+    assert regimes[1] == (True, False) and regimes[2][1] and regimes[0] == (False, False)
+    for step in range(12):  # past a control period (10 steps): the clock runs past the second sample
+        elapsed = step * batched_fleet[0].physics_dt
+        plain = np.stack([_plain_se3(c, states.robot(r), elapsed)[0] for r, c in enumerate(single_fleet)])
+        batched = controllers.SE3Controller.actuate_many(batched_fleet, states)
+        single = np.stack([c.actuate(states.robot(r)) for r, c in enumerate(single_fleet)])
+        np.testing.assert_allclose(batched, single, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(batched, plain, rtol=0, atol=1e-12)
+        b = batched_fleet[0]._batch
+        inputs = [b.times, b.lengths, b.position, b.velocity, b.acceleration, b.yaw, b.elapsed - b.physics_dt,
+                  states.position, states.velocity, states.quaternion, states.body_rates, b.constants]
+        together, alone = np.empty((6, 4)), np.empty((6, 4))
+        _wrenches(*inputs, together)
+        for r in range(6):
+            _wrenches(*(a[r:r + 1] for a in inputs), alone[r:r + 1])
+        assert np.array_equal(together, alone, equal_nan=True)
+    assert np.isfinite(batched).all() and np.all(batched[[3, 5]] == params.hover_thrust)
+    assert [c.counts.non_finite_commands for c in batched_fleet] == [0, 0, 0, 12, 0, 12]
+    assert [c.counts.non_finite_commands for c in single_fleet] == [0, 0, 0, 12, 0, 12]
+
+
+def test_se3_clocks_survive_changing_batches(params):
+    """A controller flown in a batch, then alone, then in another batch, then updated, keeps one clock
+    (time since its update): the same commands as robots flown one by one throughout."""
+    states, configs, offsets = _se3_cases(params)
+    a, b = (_se3_fleet(params, states, configs[:3], offsets[:3]) for _ in range(2))
+    sequence = [[0, 1, 2]] * 3 + [[1]] * 2 + [[2, 0]] * 2 + ["update 1"] + [[0, 1, 2]] * 4 + [[1, 2]]
+    for rows in sequence:
+        if rows == "update 1":
+            for fleet in (a, b):
+                fleet[1].update(states.robot(1), fleet[1]._reference)
+            continue
+        sub = _rows(states, rows)
+        batched = controllers.SE3Controller.actuate_many([a[r] for r in rows], sub)
+        single = np.stack([b[r].actuate(states.robot(r)) for r in rows])
+        np.testing.assert_allclose(batched, single, rtol=0, atol=1e-15, err_msg=str(rows))
+
+
+def _rows(states, rows):
+    """The FleetState of some of the robots, in the order given."""
+    from mjtestbed.controllers.state import FleetState
+
+    return FleetState(*(getattr(states, f.name)[rows] for f in dataclasses.fields(FleetState)))

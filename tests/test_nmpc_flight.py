@@ -156,13 +156,17 @@ def test_se3_feedforward_of_a_reference_without_acceleration_is_its_velocity_cha
     state = RobotState(position[0], v1, np.array([1.0, 0, 0, 0]), np.zeros(3), np.full(4, params.hover_thrust))
     controller.reset(state)
     controller.update(state, TrackingReference(times, position, velocity))
-    controller.actuate(state)
+    flown = controller.reference_acceleration()
     # every sample within 0.1 s of the corner sees the whole change v2 - v1 spread over W
-    np.testing.assert_allclose(controller._reference.acceleration[:3], np.tile((v2 - v1) / window, (3, 1)), atol=1e-12)
+    np.testing.assert_allclose(flown[:3], np.tile((v2 - v1) / window, (3, 1)), atol=1e-12)
+    # ... which is what the law flies: the batch's table
+    controller.actuate(state)
+    assert np.array_equal(controller._batch.acceleration[0], flown)
     given = np.full((len(times), 3), 0.3)  # a reference's own acceleration is flown as it is
     controller.update(state, TrackingReference(times, position, velocity, given))
     controller.actuate(state)
-    assert controller._reference.acceleration is not None and np.array_equal(controller._reference.acceleration, given)
+    assert np.array_equal(controller.reference_acceleration(), given)
+    assert np.array_equal(controller._batch.acceleration[0], given)
 
 
 def test_se3_on_a_polyline_curve_does_not_lag_by_its_centripetal_acceleration(params):
