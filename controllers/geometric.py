@@ -96,8 +96,9 @@ class SE3Config:
             raise ValueError(f"se3.lag_compensation must be >= 0, got {self.lag_compensation!r}")
 
 
-# The per-robot constants of the law, one row per robot in a batch (`SE3Controller._constants`).
-_KX, _KV, _KR, _KW, _INERTIA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
+# The per-robot constants of the law, one row per robot in a batch (`SE3Controller._constants`): the
+# first column of each 3-vector (k_x, k_v: world x, y, z; k_R, k_W, J: body axes), then scalars.
+_KX, _KV, _KR, _KW, _INERTIA = 0, 3, 6, 9, 12
 _MASS, _GRAVITY, _TAN_TILT, _THRUST_CAP = 15, 16, 17, 18
 _N_CONSTANTS = 19
 
@@ -145,7 +146,7 @@ def _wrenches(times, lengths, ref_position, ref_velocity, ref_acceleration, ref_
     e_x, e_v, f_d, ref, A = np.empty(3), np.empty(3), np.empty(3), np.empty(10), np.empty((3, 3))
     for r in range(times.shape[0]):
         c = constants[r]
-        m, g = c[15], c[16]
+        m, g = c[_MASS], c[_GRAVITY]
         i, j, f = _segment(times[r], lengths[r], elapsed[r])
         for k in range(3):
             ref[k] = ref_position[r, i, k] + f * (ref_position[r, j, k] - ref_position[r, i, k])
@@ -163,7 +164,7 @@ def _wrenches(times, lengths, ref_position, ref_velocity, ref_acceleration, ref_
         for k in range(3):
             e_x[k] = position[r, k] - ref[k]
             e_v[k] = velocity[r, k] - ref[3 + k]
-            f_d[k] = -c[k] * e_x[k] - c[3 + k] * e_v[k] + m * ref[6 + k]
+            f_d[k] = -c[_KX + k] * e_x[k] - c[_KV + k] * e_v[k] + m * ref[6 + k]
         f_d[2] += m * g
         # the limit: vertical at least 0.2 m g (never thrust down), tilt at most max_tilt, |F| at most
         # the rotors' total thrust: saturation tilts less instead of flipping
@@ -171,14 +172,14 @@ def _wrenches(times, lengths, ref_position, ref_velocity, ref_acceleration, ref_
         if floor > f_d[2]:  # (not max(): a NaN stays NaN, for the caller's fallback)
             f_d[2] = floor
         h = math.sqrt(f_d[0] * f_d[0] + f_d[1] * f_d[1])
-        h_max = f_d[2] * c[17]
+        h_max = f_d[2] * c[_TAN_TILT]
         if h > h_max:
             f_d[0] *= h_max / h
             f_d[1] *= h_max / h
         norm = math.sqrt(f_d[0] * f_d[0] + f_d[1] * f_d[1] + f_d[2] * f_d[2])
-        if norm > c[18]:
+        if norm > c[_THRUST_CAP]:
             for k in range(3):
-                f_d[k] *= c[18] / norm
+                f_d[k] *= c[_THRUST_CAP] / norm
             norm = math.sqrt(f_d[0] * f_d[0] + f_d[1] * f_d[1] + f_d[2] * f_d[2])
         # R_d = [b1, b2, b3]: b3 along F, b2 = b3 x b1_c normalised, b1 = b2 x b3
         b3x, b3y, b3z = f_d[0] / norm, f_d[1] / norm, f_d[2] / norm
@@ -195,11 +196,11 @@ def _wrenches(times, lengths, ref_position, ref_velocity, ref_acceleration, ref_
         e_r0, e_r1, e_r2 = 0.5 * (A[2, 1] - A[1, 2]), 0.5 * (A[0, 2] - A[2, 0]), 0.5 * (A[1, 0] - A[0, 1])
         # M = -k_R e_R - k_W W + W x J W (W_d = 0)
         w0, w1, w2 = rates[r, 0], rates[r, 1], rates[r, 2]
-        j0, j1, j2 = c[12] * w0, c[13] * w1, c[14] * w2
+        j0, j1, j2 = c[_INERTIA] * w0, c[_INERTIA + 1] * w1, c[_INERTIA + 2] * w2  # J W (J diagonal)
         out[r, 0] = f_d[0] * R[0][2] + f_d[1] * R[1][2] + f_d[2] * R[2][2]  # f = F . R e3
-        out[r, 1] = -c[6] * e_r0 - c[9] * w0 + (w1 * j2 - w2 * j1)
-        out[r, 2] = -c[7] * e_r1 - c[10] * w1 + (w2 * j0 - w0 * j2)
-        out[r, 3] = -c[8] * e_r2 - c[11] * w2 + (w0 * j1 - w1 * j0)
+        out[r, 1] = -c[_KR] * e_r0 - c[_KW] * w0 + (w1 * j2 - w2 * j1)
+        out[r, 2] = -c[_KR + 1] * e_r1 - c[_KW + 1] * w1 + (w2 * j0 - w0 * j2)
+        out[r, 3] = -c[_KR + 2] * e_r2 - c[_KW + 2] * w2 + (w0 * j1 - w1 * j0)
 
 
 class _Batch:
@@ -304,11 +305,11 @@ class SE3Controller:
         c = self.config
         constants = np.empty(_N_CONSTANTS)
         inertia = np.asarray(params.inertia, dtype=float)
-        constants[_KX] = params.mass * np.asarray(c.position_gain)  # k_x = m (k_x / m): gains per unit mass
-        constants[_KV] = params.mass * np.asarray(c.velocity_gain)
-        constants[_KR] = inertia * np.asarray(c.attitude_gain)  # k_R = J (k_R / J) per body axis
-        constants[_KW] = inertia * np.asarray(c.rate_gain)
-        constants[_INERTIA] = inertia
+        constants[_KX:_KX + 3] = params.mass * np.asarray(c.position_gain)  # k_x = m (k_x / m): per unit mass
+        constants[_KV:_KV + 3] = params.mass * np.asarray(c.velocity_gain)
+        constants[_KR:_KR + 3] = inertia * np.asarray(c.attitude_gain)  # k_R = J (k_R / J) per body axis
+        constants[_KW:_KW + 3] = inertia * np.asarray(c.rate_gain)
+        constants[_INERTIA:_INERTIA + 3] = inertia
         constants[[_MASS, _GRAVITY, _TAN_TILT, _THRUST_CAP]] = (params.mass, params.gravity, np.tan(c.max_tilt),
                                                                4 * params.thrust_max)
         constants.setflags(write=False)
