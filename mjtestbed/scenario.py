@@ -101,6 +101,12 @@ class WorldSection:
                self.model)
 
 
+# The most robots one run flies (README "Swarms"): measured here, a planner step of 64 robots x 20 waypoints
+# takes ~1 s of wall time for 0.1 s of flight (64 whole-fleet speed LPs, each 64 x 20 segments wide),
+# and 64 NMPCs + MuJoCo fly ~10x slower than real time; beyond, one run takes days. Memory is not the bound.
+ROBOTS_MAX = 64
+
+
 @dataclass(frozen=True)
 class RobotsSection:
     """The team: N robots, each with a closed path of n waypoints."""
@@ -108,13 +114,20 @@ class RobotsSection:
     count: int = 2
     waypoints: int = 44
     zigzag_crossings: int = 5  # levels each initial zig-zag crosses its strip at
+    # the initial zig-zags tile Q in this many rows of cells (count must be a multiple): 1 = the paper's
+    # vertical strips; a swarm needs rows so that its cells are not slivers (planning/paths.zigzag_paths)
+    zigzag_rows: int = 1
     # Optional explicit initial paths, environment units: count lists of waypoints lists of [x, y].
     initial_paths: tuple = ()
 
     def validate(self, prefix: str) -> None:
-        _check(1 <= self.count <= 16, f"{prefix}.count", "must be an integer in 1..16", self.count)
+        _integer(f"{prefix}.count", self.count, 1, ROBOTS_MAX,
+                 why=f"at most {ROBOTS_MAX}: beyond, one planner step takes over 10x its flight time on this machine")
         _integer(f"{prefix}.waypoints", self.waypoints, 3, 1000)
         _integer(f"{prefix}.zigzag_crossings", self.zigzag_crossings, 1, 1000)
+        _integer(f"{prefix}.zigzag_rows", self.zigzag_rows, 1, ROBOTS_MAX)
+        _check(self.count % self.zigzag_rows == 0, f"{prefix}.zigzag_rows",
+               f"must divide robots.count = {self.count} (each row holds the same number of cells)", self.zigzag_rows)
         if self.initial_paths:
             paths = self.initial_paths
             _check(len(paths) == self.count, f"{prefix}.initial_paths", f"must hold {self.count} paths (robots.count)", len(paths))
@@ -469,6 +482,32 @@ class HealthSection:
         _integer(f"{prefix}.fallback_min_updates", self.fallback_min_updates, 1, ITERATIONS_MAX)
 
 
+@dataclass(frozen=True)
+class SeparationSection:
+    """The safety layer that keeps the quadrotors apart (flight/separation.py): a control-barrier filter on
+    the references, acting only when two robots come near. Off by default: the paper's two robots pass
+    within the filter distance, and its numbers are those of the unfiltered paths."""
+
+    enabled: bool = False
+    # m guaranteed between the true centres: two hulls of assets/quadrotor (0.112 x 0.112 m boxes, same
+    # yaw) are disjoint beyond their diagonal 0.112 sqrt(2) = 0.158 m (Crazyswarm's collision ellipsoid,
+    # 0.12 m horizontal radius, Hoenig et al., IEEE T-RO 2018, is smaller: it leaves out the propellers)
+    distance: float = 0.16
+    # m each robot may be off its reference: the lab profile's worst case on the paper's paths is ~5 cm
+    # (1.7 cm RMS); the references are kept distance + 2 tracking_allowance apart
+    tracking_allowance: float = 0.05
+    rate: float = 10.0  # 1/s, the barrier's rate: a pair closes on the filter distance at most e^-(rate t)
+    recovery_gain: float = 2.0  # 1/s: a reference moved aside returns to its path with this rate ...
+    recovery_speed: float = 0.2  # m/s: ... adding at most this to its speed
+
+    def validate(self, prefix: str) -> None:
+        _range(f"{prefix}.distance", self.distance, 0, LENGTH_MAX, why="m")
+        _range(f"{prefix}.tracking_allowance", self.tracking_allowance, 0, 1.0, low_open=False, why="m")
+        _range(f"{prefix}.rate", self.rate, 0, CONTROL_HZ_MAX, why="1/s")
+        _range(f"{prefix}.recovery_gain", self.recovery_gain, 0, CONTROL_HZ_MAX, why="1/s")
+        _range(f"{prefix}.recovery_speed", self.recovery_speed, 0, SPEED_MAX, low_open=False, why="m/s")
+
+
 SECTIONS = {
     "world": WorldSection,
     "robots": RobotsSection,
@@ -482,6 +521,7 @@ SECTIONS = {
     "render": RenderSection,
     "flight": FlightSection,
     "health": HealthSection,
+    "separation": SeparationSection,
 }
 
 
@@ -503,6 +543,7 @@ class Scenario:
     render: RenderSection = dataclasses.field(default_factory=RenderSection)
     flight: FlightSection = dataclasses.field(default_factory=FlightSection)
     health: HealthSection = dataclasses.field(default_factory=HealthSection)
+    separation: SeparationSection = dataclasses.field(default_factory=SeparationSection)
 
     def validate(self) -> None:
         _check(self.mode in MODES, "mode", "must be one of 'physics', 'kinematic'", self.mode)
@@ -518,6 +559,10 @@ class Scenario:
             _check(end <= budget, f"field.events[{k}]",
                    f"must end within the run's budget of {budget:g} s of flight ((loop.shaping_iterations + "
                    f"loop.max_settle_iterations) / loop.outer_hz); it ends at", end)
+        for name in ("rate", "recovery_gain"):  # the discrete barrier and pull back hold for gain * dt < 1
+            value = getattr(self.separation, name)
+            _check(value * self.control_dt < 1, f"separation.{name}",
+                   f"must be below loop.control_hz = {self.loop.control_hz:g} (the filter's step is one control period)", value)
         _check(self.adaptation.detection_window >= self.control_dt, "adaptation.detection_window",
                f"must hold at least one control period ({self.control_dt:g} s)", self.adaptation.detection_window)
         if self.mode == "physics":

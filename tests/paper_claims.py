@@ -22,8 +22,22 @@ def path_distances(points: np.ndarray, paths: Sequence[np.ndarray]) -> np.ndarra
         best = np.minimum(best, np.min(np.linalg.norm(points[:, None, :] - nearest, axis=-1), axis=1))
     return best
 
-A_NORM = 60.0 * 3  # |a| of the paper's field: nine parameters of 60
-RHO = 0.12
+def _scenario(run_dir: Path) -> dict:
+    """The run's scenario.toml (every default filled in): the field and footprint the claims scale with."""
+    import tomllib
+
+    return tomllib.loads((Path(run_dir) / "scenario.toml").read_text())
+
+
+def field_norm(run_dir: Path) -> float:
+    """|a| of the run's true field: len(active) parameters of `value` (the paper's: nine of 60, 180)."""
+    field = _scenario(run_dir)["field"]
+    return float(field["value"]) * len(field["active"]) ** 0.5
+
+
+def footprint(run_dir: Path) -> float:
+    """The run's planning footprint radius rho (the paper's 0.12)."""
+    return float(_scenario(run_dir)["sensor"]["rho"])
 
 
 def _phase(metrics, *names):
@@ -37,8 +51,9 @@ def _max_rise(values):
 
 def check_learning(run_dir: Path) -> None:
     learning = _phase(read_metrics(run_dir), "learning")
-    assert learning["coef_error"][-1] < 0.05 * A_NORM  # Fig. 4
-    assert learning["consensus_error"][-1] < 0.01 * A_NORM  # Fig. 5
+    a_norm = field_norm(run_dir)
+    assert learning["coef_error"][-1] < 0.05 * a_norm  # Fig. 4
+    assert learning["consensus_error"][-1] < 0.01 * a_norm  # Fig. 5
     integral = learning["integral_param_error"]  # Fig. 6: tends to zero
     assert integral[-1] < 1e-3 * integral.max()
     v = learning["lyapunov"]  # Fig. 7: non-increasing
@@ -59,7 +74,7 @@ def check_shaping(run_dir: Path, *, settled: bool = True) -> None:
     assert margin[0] < 0 < margin[-1]
     paths = np.load(Path(run_dir) / "paths.npz")
     distances = path_distances(paths["poi"], list(paths["waypoints"][-1]))
-    assert np.all(distances <= RHO)  # every point of interest within rho of some path
+    assert np.all(distances <= footprint(run_dir))  # every point of interest within rho of some path
     if not settled:
         return
     # Fig. 11: Z is periodic in steady state, so compare whole periods of the slowest path: the last

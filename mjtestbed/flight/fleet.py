@@ -14,7 +14,9 @@ from typing import Protocol
 import numpy as np
 
 from mjtestbed.controllers.base import TrackingReference
+from mjtestbed.errors import ScenarioError
 from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.flight.separation import SeparationFilter, SeparationSettings
 from mjtestbed.planning.paths import PathFollower
 
 
@@ -47,15 +49,52 @@ class Fleet(Protocol):
 
     def timing(self) -> dict[str, float]: ...  # wall seconds of the fleet's own parts of `flight`
 
+    def separation_report(self) -> dict: ...  # summary.json `separation`: the filter's settings and counters
+
 
 class FollowerFleet:
-    """What every fleet shares: one PathFollower per robot, the reference it is asked to be at."""
+    """What every fleet shares: one PathFollower per robot, the reference it is asked to be at, and
+    (with ``separation``) the filter that keeps those references apart (flight/separation.py)."""
 
     has_estimator = False
 
-    def __init__(self, paths: list[np.ndarray], speed: float, frame: WorldFrame):
+    def __init__(self, paths: list[np.ndarray], speed: float, frame: WorldFrame, *,
+                 separation: SeparationSettings | None = None):
         self.frame = frame
         self.followers = [PathFollower(p, speed) for p in paths]
+        self.separation = None if separation is None else SeparationFilter(separation, len(paths))
+        if self.separation is not None:
+            close = self.separation.check_start(self._nominal_planar())
+            if close:
+                i, j, d = close
+                raise ScenarioError(
+                    f"separation: robots {i} and {j} start {d:.3f} m apart, closer than the filter distance "
+                    f"{separation.filter_distance:.3f} m (separation.distance + 2 separation.tracking_allowance); "
+                    "space the initial paths (world.scale, robots.zigzag_rows, robots.initial_paths)")
+
+    def _nominal_planar(self) -> np.ndarray:
+        """(N, 2) m: the followers' positions, the nominal references in the plane."""
+        return self.frame.scale * np.stack([f.position for f in self.followers])
+
+    def _separate(self, dt: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The separation filter's (offset, rate) (N, 2) m, m/s for the coming control period of dt s,
+        or None without a filter. The nominal displacement over the period is sampled from the followers."""
+        if self.separation is None:
+            return None
+        ahead = np.array([0.0, dt])
+        samples = [f.sample(ahead).position for f in self.followers]
+        now = self.frame.scale * np.stack([s[0] for s in samples])
+        after = self.frame.scale * np.stack([s[1] for s in samples])
+        return self.separation.step(now, after, dt)
+
+    def separation_report(self) -> dict:
+        """summary.json `separation`: the filter's settings and counters ({"enabled": False} without one)."""
+        if self.separation is None:
+            return {"enabled": False}
+        s = self.separation.settings
+        return {"enabled": True, "distance_m": s.distance, "tracking_allowance_m": s.tracking_allowance,
+                "filter_distance_m": s.filter_distance, "activation_distance_m": s.activation_distance,
+                **self.separation.report()}
 
     def set_paths(self, paths, speeds, *, blend: float = 0.0, speed_limit: float = math.inf) -> None:
         """New paths and speeds; the paths are blended in over ``blend`` seconds of flight with no
@@ -70,7 +109,11 @@ class FollowerFleet:
         return self.positions()
 
     def references(self) -> np.ndarray:
-        return self.frame.to_world(np.stack([f.position for f in self.followers]))
+        """(N, 3) m: the followers' points, moved by the separation filter's offsets."""
+        world = self.frame.to_world(np.stack([f.position for f in self.followers]))
+        if self.separation is not None:
+            world[:, :2] += self.separation.offset
+        return world
 
     def report(self) -> dict:
         return {}
@@ -89,6 +132,7 @@ class KinematicFleet(FollowerFleet):
     """The paper's simulation: each robot is a point moving along its path exactly at the LP speed."""
 
     def advance(self, dt: float) -> None:
+        self._separate(dt)  # the offsets move on with the followers; positions() adds them
         for follower in self.followers:
             follower.advance(dt)
 
@@ -97,6 +141,16 @@ class KinematicFleet(FollowerFleet):
 
     def quaternions(self) -> np.ndarray:
         return np.tile([1.0, 0.0, 0.0, 0.0], (len(self.followers), 1))
+
+
+def separation_settings(scenario) -> SeparationSettings | None:
+    """The separation filter's settings of a scenario ([separation]), or None when it is off."""
+    sep = scenario.separation
+    if not sep.enabled:
+        return None
+    return SeparationSettings(distance=sep.distance, tracking_allowance=sep.tracking_allowance, rate=sep.rate,
+                              recovery_gain=sep.recovery_gain, recovery_speed=sep.recovery_speed,
+                              max_speed=scenario.speeds.v_max * scenario.world.scale)
 
 
 def reference_from_path(follower, times: np.ndarray, *, frame=None) -> TrackingReference:

@@ -23,10 +23,11 @@ from typing import Callable
 import numpy as np
 
 from mjtestbed import controllers
+from mjtestbed.controllers.base import TrackingReference
 from mjtestbed.controllers.state import FleetState
 from mjtestbed.errors import FlightFault
 from mjtestbed.flight import realism
-from mjtestbed.flight.fleet import FollowerFleet, reference_from_path
+from mjtestbed.flight.fleet import FollowerFleet, reference_from_path, separation_settings
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.world import Arena, WindParams
 from mjtestbed.flight.world.compose import robot_prefix
@@ -53,11 +54,30 @@ def batched_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
     return lambda states: np.stack([c.actuate(states.robot(r)) for r, c in enumerate(fleet)])
 
 
+def separated_references(references: list, offset: np.ndarray, rate: np.ndarray, gain: float) -> list:
+    """The references moved by the separation filter's offsets (N, 2) m and their rates (N, 2) m/s.
+
+    A robot without offset keeps its reference object, untouched. Otherwise the horizon is shifted by
+    the offset as the pull back would shrink it (o exp(-k t), velocity -k o exp(-k t)) and its first
+    sample moves at the filtered velocity (the nominal one plus the rate): in position the reference is
+    the filtered point, continuous from period to period."""
+    out = list(references)
+    for r in np.flatnonzero(np.any(offset != 0.0, axis=1) | np.any(rate != 0.0, axis=1)):
+        ref = references[r]
+        decay = np.exp(-gain * ref.times)[:, None]
+        position, velocity = ref.position.copy(), ref.velocity.copy()
+        position[:, :2] += decay * offset[r]
+        velocity[:, :2] -= gain * decay * offset[r]
+        velocity[0, :2] = ref.velocity[0, :2] + rate[r]
+        out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
+    return out
+
+
 class PhysicsFleet(FollowerFleet):
     """Robots as rigid bodies in one MuJoCo arena, satisfying `mjtestbed.flight.fleet.Fleet`."""
 
     def __init__(self, scenario: Scenario, paths: list[np.ndarray], speed: float, frame: WorldFrame):
-        super().__init__(paths, speed, frame)
+        super().__init__(paths, speed, frame, separation=separation_settings(scenario))
         world = scenario.world
         self.realism = scenario.flight.resolved()
         wind_speed, gusts = world.wind_speed, world.gust_intensity
@@ -135,6 +155,9 @@ class PhysicsFleet(FollowerFleet):
             raise ValueError(f"advance({dt}) must be one control period ({self.steps_per_control} physics steps)")
         references = [reference_from_path(follower, controller.reference_times, frame=self.frame)
                       for controller, follower in zip(self.controllers, self.followers)]
+        separation = self._separate(dt)
+        if separation is not None:
+            references = separated_references(references, *separation, self.separation.settings.recovery_gain)
         self.fly_period(references)
         for follower in self.followers:
             follower.advance(dt)

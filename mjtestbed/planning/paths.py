@@ -37,13 +37,17 @@ def resample_closed(polyline: np.ndarray, n: int) -> np.ndarray:
     return vertices[seg] + frac[:, None] * segment_vectors(vertices)[seg]
 
 
-def zigzag_paths(n_robots: int, n_waypoints: int, *, crossings: int = 5, inset: float = 0.06) -> list[np.ndarray]:
+def zigzag_paths(n_robots: int, n_waypoints: int, *, crossings: int = 5, inset: float = 0.06,
+                 rows: int = 1) -> list[np.ndarray]:
     """Initial closed zig-zag paths, as in the paper's Fig. 3.
 
-    Q = [0, 1]^2 is cut into ``n_robots`` vertical strips; robot r zig-zags up its strip across
-    ``crossings`` levels and comes back down on the levels in between, so that between all robots most
-    of Q is traversed (which the adaptation law needs: the union of the paths must excite every basis
-    function). Each path is resampled to ``n_waypoints`` waypoints equally spaced in arc length.
+    Q = [0, 1]^2 is cut into ``rows`` rows of ``n_robots / rows`` cells (rows = 1: the paper's vertical
+    strips); robot r zig-zags up its cell (row r // columns, column r % columns) across ``crossings``
+    levels and comes back down on the levels in between, so that between all robots most of Q is
+    traversed (which the adaptation law needs: the union of the paths must excite every basis
+    function). Neighbouring cells' paths keep ``inset`` apart. Each path is resampled to
+    ``n_waypoints`` waypoints equally spaced in arc length. A swarm needs rows: 16 strips are 1/16
+    wide, slivers whose paths run 0.0625 units apart side by side.
 
     Returns:
       A list of n_robots arrays, shape (n_waypoints, 2), in environment units.
@@ -52,11 +56,18 @@ def zigzag_paths(n_robots: int, n_waypoints: int, *, crossings: int = 5, inset: 
         raise ValueError(f"robots.count must be >= 1, got {n_robots}")
     if n_waypoints < 3:
         raise ValueError(f"robots.waypoints must be >= 3, got {n_waypoints}")
+    if rows < 1 or n_robots % rows:
+        raise ValueError(f"robots.zigzag_rows must divide robots.count = {n_robots}, got {rows}")
     paths = []
-    width = 1.0 / n_robots
-    levels = np.linspace(inset, 1.0 - inset, 2 * crossings + 1)
+    columns = n_robots // rows
+    width, height = 1.0 / columns, 1.0 / rows
     for r in range(n_robots):
-        left, right = r * width + inset / 2, (r + 1) * width - inset / 2
+        row, column = divmod(r, columns)
+        bottom, top = row * height + inset, (row + 1) * height - inset
+        if rows > 1:  # cells meet cells above and below: half the inset each side, as between columns
+            bottom, top = bottom - (inset / 2 if row > 0 else 0.0), top + (inset / 2 if row < rows - 1 else 0.0)
+        levels = np.linspace(bottom, top, 2 * crossings + 1)
+        left, right = column * width + inset / 2, (column + 1) * width - inset / 2
         up = levels[0::2]  # the zig going up, alternately at the left and right edge
         down = levels[1::2][::-1]  # the zag coming back down on the levels in between
         side_up = np.where(np.arange(len(up)) % 2 == 0, left, right)

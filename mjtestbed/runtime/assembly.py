@@ -10,10 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mjtestbed.flight.fleet import KinematicFleet
 from mjtestbed.rundir import METRIC_NAMES
 from mjtestbed.runtime.hooks import ControlStep, IterationEnd, RunHooks, Snapshot
-from mjtestbed.runtime.loop import Run
+from mjtestbed.runtime.loop import Run, kinematic_fleet_factory
 from mjtestbed.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -168,7 +167,7 @@ class Figures(RunHooks):
 def fleet_factory(scenario: Scenario):
     """The fleet for the scenario's mode: a callable (paths, learning_speed, frame) -> Fleet."""
     if scenario.mode == "kinematic":
-        return KinematicFleet
+        return kinematic_fleet_factory(scenario)
     from mjtestbed.flight.physics import PhysicsFleet
 
     return lambda paths, speed, frame: PhysicsFleet(scenario, paths, speed, frame)

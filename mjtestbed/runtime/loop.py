@@ -21,8 +21,9 @@ import numpy as np
 
 from mjtestbed import provenance
 from mjtestbed.errors import HealthFault, MjtestbedError
-from mjtestbed.flight.fleet import Fleet, KinematicFleet
+from mjtestbed.flight.fleet import Fleet, KinematicFleet, separation_settings
 from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.flight.separation import ClosestApproach
 from mjtestbed.planning.accumulation import AccumulationField
 from mjtestbed.planning.adaptation import AdaptationGains, RelearningSettings
 from mjtestbed.planning.events import FieldSchedule
@@ -51,7 +52,7 @@ def initial_paths(scenario: Scenario) -> list[np.ndarray]:
     robots = scenario.robots
     if robots.initial_paths:
         return [np.asarray(p, dtype=float) for p in robots.initial_paths]
-    return zigzag_paths(robots.count, robots.waypoints, crossings=robots.zigzag_crossings)
+    return zigzag_paths(robots.count, robots.waypoints, crossings=robots.zigzag_crossings, rows=robots.zigzag_rows)
 
 
 def true_field(scenario: Scenario) -> SensoryField:
@@ -107,6 +108,12 @@ def field_schedule(scenario: Scenario, field: SensoryField) -> FieldSchedule | N
     return FieldSchedule(field.a, scenario.field.basis_grid, events) if events else None
 
 
+def kinematic_fleet_factory(scenario: Scenario) -> Callable[..., Fleet]:
+    """(paths, learning_speed, frame) -> the kinematic fleet, its points kept apart by [separation] when on."""
+    settings = separation_settings(scenario)
+    return lambda paths, speed, frame: KinematicFleet(paths, speed, frame, separation=settings)
+
+
 # warnings also go to stderr, the first this many of them (every one is counted in summary.json)
 STDERR_WARNINGS = 10
 
@@ -117,7 +124,8 @@ class Run:
     Args:
       scenario: the validated scenario.
       out: the new run directory.
-      fleet_factory: (paths, learning_speed, frame) -> Fleet; the kinematic fleet by default.
+      fleet_factory: (paths, learning_speed, frame) -> Fleet; the kinematic fleet (with the scenario's
+        [separation]) by default.
       hooks: observers called at the run's named points (runtime/hooks.py), in this order.
     """
 
@@ -152,7 +160,10 @@ class Run:
         self._noise = measurement_rng(scenario)
         self.frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
         paths = [p.copy() for p in self.planner.paths]
-        self.fleet: Fleet = (fleet_factory or KinematicFleet)(paths, scenario.speeds.learning, self.frame)
+        if fleet_factory is None:
+            fleet_factory = kinematic_fleet_factory(scenario)
+        self.fleet: Fleet = fleet_factory(paths, scenario.speeds.learning, self.frame)
+        self.approach = ClosestApproach()  # of the true positions and the references, every control period
         self.sim_time = 0.0
         self.iterations = {"learning": 0, "shaping": 0}
         self.warnings: list[str] = []
@@ -218,6 +229,7 @@ class Run:
                 self.accumulation.step(planar, dt)
                 self.flown.sample(planar)
                 self.peaks.sample(self.accumulation.max)
+                self.approach.sample(self.sim_time, positions, references)
                 squared.append(np.sum((positions - references) ** 2, axis=1))
                 estimation.append(np.sum((believed - positions) ** 2, axis=1))
             with watch("logging"):
@@ -581,6 +593,9 @@ class Run:
             "timing": {**self.stopwatch.totals, **self.fleet.timing()},
             # life-long: per field event its detect / recover times and the peaks of Z (event_summary)
             "events": self.event_summary(),
+            # swarm: the separation filter's settings and activations, the closest approach of the true
+            # positions (and of the references) over the run
+            "separation": {**self.fleet.separation_report(), **self.approach.report()},
             "warnings": self.warnings[-50:],
             "warning_count": len(self.warnings),
             "versions": provenance.versions(),

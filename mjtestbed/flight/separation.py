@@ -1,0 +1,225 @@
+"""Separation: a control-barrier filter on the references, so that no two quadrotors come closer than a set distance.
+
+Where it acts. Each robot's nominal reference is its `PathFollower` (the point advancing along its path
+at its LP speeds). The filter keeps, per robot, a planar offset o_i (metres) from that nominal point; the
+reference a robot tracks (physics) or is (kinematic) is p_i = n_i + o_i. While no two robots are near,
+o_i = 0 exactly and the references are the nominal ones, untouched (a scenario in which robots never
+come near flies bit-identically with the filter on or off). The footprint still consumes Z at the true
+planar position: the filter moves the references, never the sensing.
+
+The barrier. Each control period of dt seconds the reference point moves with velocity v_i,
+p_i(t + dt) = p_i + dt v_i (a single integrator). For each pair h_ij = |p_i - p_j|^2 - d_f^2 >= 0 is the
+safe set (d_f the filter distance). Its discrete change is
+    h_ij(t + dt) - h_ij = 2 dt (p_i - p_j).(v_i - v_j) + dt^2 |v_i - v_j|^2 >= 2 dt (p_i - p_j).(v_i - v_j),
+so the control-barrier condition 2 (p_i - p_j).(v_i - v_j) >= -rate h_ij gives h_ij(t + dt) >= (1 - rate dt) h_ij:
+with rate dt < 1 the references never come closer than d_f, exactly, in discrete time (the dt^2 term only
+helps). Each robot takes half of each pair's condition (Wang, Ames, Egerstedt, "Safety barrier certificates
+for collisions-free multirobot systems", IEEE T-RO 2017), a linear constraint on its own velocity only:
+    (p_i - p_j).v_i >= -rate h_ij / 4,
+and v_i is the velocity nearest its nominal one w_i within these half-planes (a QP in the plane, solved
+exactly: its optimum has at most two active constraints). v = 0 satisfies every constraint while h >= 0,
+so the QP is feasible; projecting onto a convex set holding 0 never lengthens a vector, so |v_i| <= |w_i|.
+
+Active only when near. A pair's constraint enters the QP only within the activation distance D, chosen so
+that the constraint is slack there for any velocity up to v_cap (the fastest reference: D |v| <= rate (D^2 - d_f^2) / 4,
+solved for D): the filtered velocity is continuous as robots come near, and the reference stays continuous
+in position (integrated) and velocity.
+
+Nominal velocity. w_i = u_i - min(k |o_i|, recovery_speed) o_i / |o_i|: the path's own velocity u_i (the
+follower's displacement over the coming period / dt, so that p moves by exactly dt v) plus a pull back to
+the path at rate k, capped at recovery_speed. A head-on pair whose nominal velocities are opposite would
+stop at d_f forever (a CBF deadlock); each robot whose nominal velocity breaks a constraint adds to it that
+violation along the constraint's right-hand tangent before the projection, so both veer to their right
+and pass (the addition is 0 where the constraint just becomes active: continuous). The result is capped
+at v_cap = max_speed + recovery_speed, a scaling towards 0 that keeps every constraint (b <= 0).
+
+Distances. `distance` d is the guaranteed distance between the true centres; each robot may be up to
+`tracking_allowance` e off its reference (the lab profile tracks the paper's paths at 1-2 cm RMS), so the
+filter keeps the references d_f = d + 2 e apart: |x_i - x_j| >= |p_i - p_j| - |x_i - p_i| - |x_j - p_j| >= d.
+No MuJoCo here: the filter sees planar positions in metres and is tested alone (tests/test_separation.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SeparationSettings:
+    """The filter's constants (scenario [separation]), metres and seconds.
+
+    Attributes:
+      distance: d, guaranteed between the true centres (m).
+      tracking_allowance: e, how far a robot may be off its reference (m).
+      rate: the barrier's rate (1/s): how fast a pair may close on d_f; rate * dt < 1.
+      recovery_gain: k (1/s), the offset's pull back to the path.
+      recovery_speed: the most the pull back adds to a reference's speed (m/s).
+      max_speed: the fastest nominal reference (m/s): speeds.v_max * world.scale.
+    """
+
+    distance: float = 0.16
+    tracking_allowance: float = 0.05
+    rate: float = 10.0
+    recovery_gain: float = 2.0
+    recovery_speed: float = 0.2
+    max_speed: float = 1.0
+
+    @property
+    def filter_distance(self) -> float:
+        """d_f = d + 2 e: the references' distance that keeps the true centres d apart."""
+        return self.distance + 2.0 * self.tracking_allowance
+
+    @property
+    def speed_cap(self) -> float:
+        """v_cap: no filtered reference moves faster (m/s)."""
+        return self.max_speed + self.recovery_speed
+
+    @property
+    def activation_distance(self) -> float:
+        """D: beyond it a pair's half-constraint (p_ij.v >= -rate h / 4) is slack for any |v| <= v_cap,
+        the root of D^2 - (4 v_cap / rate) D - d_f^2 = 0."""
+        b = 4.0 * self.speed_cap / self.rate
+        return 0.5 * (b + math.sqrt(b * b + 4.0 * self.filter_distance**2))
+
+
+def _project(w: np.ndarray, normals: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The velocity nearest w (2,) with normals[k].v >= bounds[k] (normals unit (K, 2)), and which
+    constraints are active. In the plane the optimum has at most two active constraints: the
+    candidates are w, its projection onto each line, and each pair of lines' crossing; the nearest
+    feasible one is the optimum. If none is feasible (a pair already closer than d_f), the one that
+    breaks the constraints least."""
+    tolerance = 1e-12
+    candidates = [w]
+    for a, b in zip(normals, bounds):
+        candidates.append(w + max(0.0, b - a @ w) * a)
+    K = len(normals)
+    for k in range(K):
+        for m in range(k + 1, K):
+            A = np.stack([normals[k], normals[m]])
+            if abs(np.linalg.det(A)) > 1e-9:
+                candidates.append(np.linalg.solve(A, np.array([bounds[k], bounds[m]])))
+    best, best_cost, best_violation = w, math.inf, math.inf
+    for v in candidates:
+        violation = float(np.max(bounds - normals @ v, initial=0.0))
+        cost = float(np.sum((v - w) ** 2))
+        if (violation <= tolerance and (best_violation > tolerance or cost < best_cost)) or \
+                (best_violation > tolerance and violation < best_violation):
+            best, best_cost, best_violation = v, cost, violation
+    return best, normals @ best <= bounds + 1e-9
+
+
+class SeparationFilter:
+    """The offsets of N references from their paths, advanced one control period at a time.
+
+    ``offset`` (N, 2) m is in effect for the followers' current positions; ``step`` takes the nominal
+    positions now and after the coming period and returns the offset and its rate for the period.
+    Counts: ``activations`` (periods in which some reference was changed), ``robot_activations`` (N,),
+    ``pair_activations`` {(i, j): periods with that pair's constraint active}.
+    """
+
+    def __init__(self, settings: SeparationSettings, n_robots: int):
+        self.settings = settings
+        self.offset = np.zeros((n_robots, 2))
+        self.activations = 0
+        self.robot_activations = np.zeros(n_robots, dtype=int)
+        self.pair_activations: dict[tuple[int, int], int] = {}
+
+    def check_start(self, positions: np.ndarray) -> tuple[int, int, float] | None:
+        """The closest pair (i, j, distance) of the starting references (N, 2) m if it is closer than d_f, else None."""
+        i, j, d = closest_pair(positions)
+        return (i, j, d) if d < self.settings.filter_distance else None
+
+    def step(self, now: np.ndarray, after: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """One control period: the nominal positions (N, 2) m now and after dt s; returns (offset, rate),
+        each (N, 2): the reference is now + offset, moving at (after - now) / dt + rate over the period."""
+        s = self.settings
+        n = len(now)
+        u = (after - now) / dt
+        offset = self.offset
+        p = now + offset
+        w = u.copy()
+        lag = np.hypot(offset[:, 0], offset[:, 1])
+        pulled = lag > 0
+        if pulled.any():
+            pull = np.minimum(s.recovery_gain * lag[pulled], s.recovery_speed) / lag[pulled]
+            w[pulled] -= pull[:, None] * offset[pulled]
+        v = w.copy()
+        d_f2 = s.filter_distance**2
+        if n > 1:
+            diff = p[:, None, :] - p[None, :, :]
+            dist2 = np.sum(diff**2, axis=-1)
+            np.fill_diagonal(dist2, np.inf)
+            near = dist2 < s.activation_distance**2
+            changed, pairs = False, set()
+            for i in np.flatnonzero(near.any(axis=1)):
+                others = np.flatnonzero(near[i])
+                rel = diff[i, others]
+                norm = np.sqrt(dist2[i, others])
+                normals = rel / norm[:, None]
+                bounds = -s.rate * (dist2[i, others] - d_f2) / (4.0 * norm)
+                violation = bounds - normals @ w[i]
+                if not np.any(violation > 0):
+                    continue  # every constraint slack: the nominal velocity stands, untouched
+                nominal = w[i].copy()
+                for k in np.flatnonzero(violation > 0):  # the right-hand rule against head-on deadlock
+                    a = normals[k]
+                    nominal += violation[k] * np.array([a[1], -a[0]])
+                v[i], active = _project(nominal, normals, bounds)
+                speed = float(np.hypot(*v[i]))
+                if speed > s.speed_cap:
+                    v[i] *= s.speed_cap / speed
+                changed = True
+                self.robot_activations[i] += 1
+                pairs.update((int(min(i, j)), int(max(i, j))) for j in others[active])
+            for key in pairs:
+                self.pair_activations[key] = self.pair_activations.get(key, 0) + 1
+            self.activations += int(changed)
+        rate = v - u
+        current = offset.copy()
+        self.offset = current + dt * rate
+        # an offset recovered to within a micrometre is snapped to 0: the reference is the path's again
+        small = (np.hypot(self.offset[:, 0], self.offset[:, 1]) < 1e-6) & np.all(v == w, axis=1)
+        self.offset[small] = 0.0
+        return current, rate
+
+    def report(self) -> dict:
+        """summary.json `separation` counters."""
+        pairs = sorted(self.pair_activations.items(), key=lambda item: -item[1])
+        return {"activations": int(self.activations), "robot_activations": self.robot_activations.tolist(),
+                "pair_activations": {f"{i}-{j}": c for (i, j), c in pairs[:20]},
+                "max_offset_m": float(np.max(np.hypot(self.offset[:, 0], self.offset[:, 1]), initial=0.0))}
+
+
+def closest_pair(points: np.ndarray) -> tuple[int, int, float]:
+    """The closest two of points (N, k): (i, j, distance), i < j; (-1, -1, inf) for fewer than two."""
+    points = np.asarray(points, dtype=float)
+    if len(points) < 2:
+        return -1, -1, math.inf
+    dist2 = np.sum((points[:, None, :] - points[None, :, :]) ** 2, axis=-1)
+    dist2[np.tril_indices(len(points))] = np.inf
+    k = int(np.argmin(dist2))
+    i, j = divmod(k, len(points))
+    return i, j, float(math.sqrt(dist2[i, j]))
+
+
+class ClosestApproach:
+    """The closest approach of the true positions and of the references over a run (summary.json)."""
+
+    def __init__(self):
+        self.distance, self.time, self.pair = math.inf, None, None
+        self.reference_distance = math.inf
+
+    def sample(self, time: float, positions: np.ndarray, references: np.ndarray) -> None:
+        i, j, d = closest_pair(positions)
+        if d < self.distance:
+            self.distance, self.time, self.pair = d, float(time), [i, j]
+        self.reference_distance = min(self.reference_distance, closest_pair(references)[2])
+
+    def report(self) -> dict:
+        finite = math.isfinite(self.distance)
+        return {"closest_approach_m": self.distance if finite else None, "closest_approach_time": self.time,
+                "closest_pair": self.pair,
+                "closest_reference_approach_m": self.reference_distance if finite else None}
