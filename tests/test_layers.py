@@ -35,6 +35,8 @@ FORBIDDEN_THIRD_PARTY = {
     "mjtestbed.planning": ("mujoco", "dm_control", "casadi", "rerun", "matplotlib"),
     "mjtestbed.controllers": ("mujoco", "dm_control", "rerun", "matplotlib"),
     "mjtestbed.errors": ("numpy", "mujoco", "casadi", "numba"),
+    # the separation filter is plain geometry, unit-tested without a simulator
+    "mjtestbed.flight.separation": ("mujoco", "dm_control", "casadi", "rerun", "matplotlib"),
 }
 
 

@@ -37,7 +37,7 @@ BAD = {
     "unknown key": ("[planner]\ngains = 3\n", "planner.gains is not a known setting"),
     "wrong type": ("[planner]\ngain = 'fast'\n", "planner.gain must be a number"),
     "negative gain": ("[planner]\ngain = -90\n", "planner.gain must be a number in (0, 1e+06]"),
-    "no robots": ("[robots]\ncount = 0\n", "robots.count must be an integer in 1..16"),
+    "no robots": ("[robots]\ncount = 0\n", "robots.count must be an integer in 1..64 (at most 64"),
     "outside Q": (
         "[robots]\ncount = 1\nwaypoints = 3\ninitial_paths = [[[0.1, 0.1], [0.5, 1.5], [0.9, 0.1]]]\n",
         "robots.initial_paths[0] waypoints must be [x, y] inside Q",

@@ -1,0 +1,185 @@
+"""The separation filter (mjtestbed/flight/separation.py): references never closer than the filter distance,
+untouched while robots are apart, continuous; the fleets and the scenario around it."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mjtestbed import scenario as scenarios
+from mjtestbed.errors import ScenarioError
+from mjtestbed.flight.fleet import KinematicFleet, separation_settings
+from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.flight.separation import SeparationFilter, SeparationSettings, closest_pair
+from mjtestbed.planning.paths import PathFollower, zigzag_paths
+
+DT = 0.02  # the default control period
+
+
+def plain_min_distance(points: np.ndarray) -> float:
+    """The closest pair's distance by the definition: every pair, one at a time."""
+    return min(math.dist(points[i], points[j]) for i in range(len(points)) for j in range(i + 1, len(points)))
+
+
+def fly_straight(starts, velocities, settings, seconds):
+    """Nominal references moving in straight lines at constant velocities through the filter: the filtered
+    positions (steps, N, 2) and the filter."""
+    nominal, velocities = np.array(starts, dtype=float), np.array(velocities, dtype=float)
+    filt = SeparationFilter(settings, len(nominal))
+    out = []
+    for _ in range(int(round(seconds / DT))):
+        offset, _ = filt.step(nominal, nominal + DT * velocities, DT)
+        out.append(nominal + offset)
+        nominal = nominal + DT * velocities
+    out.append(nominal + filt.offset)
+    return np.array(out), filt
+
+
+def test_activation_distance_is_where_the_barrier_is_slack_at_full_speed():
+    s = SeparationSettings()
+    D, d_f, v = s.activation_distance, s.filter_distance, s.speed_cap
+    assert d_f == pytest.approx(s.distance + 2 * s.tracking_allowance)
+    # the half-constraint p.v >= -rate h / 4 holds at D for the worst v (straight at the other robot)
+    assert -D * v == pytest.approx(-s.rate * (D**2 - d_f**2) / 4)
+    assert D > d_f
+
+
+@pytest.mark.parametrize("speed", [0.3, 1.0])
+def test_head_on_references_never_come_closer_than_the_filter_distance_and_pass(speed):
+    s = SeparationSettings()
+    positions, filt = fly_straight([[-1.5, 0.0], [1.5, 0.0]], [[speed, 0], [-speed, 0]], s, 6.0 / speed)
+    distances = np.linalg.norm(positions[:, 0] - positions[:, 1], axis=1)
+    assert distances.min() >= s.filter_distance - 1e-9
+    assert filt.activations > 0
+    # no deadlock: they passed each other (the right-hand rule) and are back on their lines
+    assert positions[-1, 0, 0] > 1.0 and positions[-1, 1, 0] < -1.0
+    assert np.abs(positions[-1, :, 1]).max() < 0.05
+
+
+def test_crossing_references_keep_apart_and_stay_continuous():
+    """Four robots crossing at one point at 1 m/s from four sides: a squeeze no pair alone would see."""
+    s = SeparationSettings()
+    starts = [[-2, 0], [2, 0], [0, -2], [0, 2]]
+    velocities = [[1, 0], [-1, 0], [0, 1], [0, -1]]
+    positions, filt = fly_straight(starts, velocities, s, 5.0)
+    closest = min(plain_min_distance(p) for p in positions)
+    assert closest >= s.filter_distance - 1e-9
+    # continuous: no reference moves faster than the cap in any period
+    steps = np.linalg.norm(np.diff(positions, axis=0), axis=-1) / DT
+    assert steps.max() <= s.speed_cap + 1e-9
+    assert filt.activations > 0
+
+
+def test_apart_robots_are_untouched_exactly():
+    """Beyond the activation distance the references are the nominal ones, bit for bit."""
+    s = SeparationSettings()
+    starts = [[0.0, 0.0], [0.0, 2 * s.activation_distance]]
+    positions, filt = fly_straight(starts, [[1.0, 0.3], [1.0, 0.3]], s, 2.0)
+    assert filt.activations == 0
+    assert not filt.offset.any()
+    nominal = np.array(starts) + DT * np.arange(len(positions))[:, None, None] * np.array([[1.0, 0.3], [1.0, 0.3]])
+    np.testing.assert_allclose(positions, nominal, rtol=0, atol=1e-12)
+
+
+def test_sixteen_robot_start_of_the_swarm_never_closer_than_the_set_distance():
+    """The swarm scenario's 16 zig-zags flown as kinematic points through the filter, each robot at its
+    own speed between v_min and v_max (so that neighbours meet at their shared edges): every pair of
+    references keeps the filter distance, checked pair by pair."""
+    scenario = scenarios.load_scenario("swarm16", overrides=["mode=kinematic"])
+    settings = separation_settings(scenario)
+    robots = scenario.robots
+    paths = zigzag_paths(robots.count, robots.waypoints, crossings=robots.zigzag_crossings, rows=robots.zigzag_rows)
+    frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
+    fleet = KinematicFleet(paths, scenario.speeds.v_max, frame, separation=settings)
+    v = scenario.speeds
+    fleet.set_paths(paths, list(np.linspace(v.v_min, v.v_max, robots.count)))
+    closest = math.inf
+    for _ in range(int(20.0 / DT)):
+        fleet.advance(DT)
+        closest = min(closest, plain_min_distance(fleet.positions()[:, :2]))
+    assert closest >= settings.filter_distance - 1e-9
+    assert fleet.separation.activations > 0  # the neighbours' paths do come near: the filter worked
+
+
+def test_closest_pair_is_the_plain_definition():
+    rng = np.random.default_rng(4)
+    points = rng.uniform(0, 3, (12, 3))
+    i, j, d = closest_pair(points)
+    assert d == pytest.approx(plain_min_distance(points))
+    assert d == pytest.approx(math.dist(points[i], points[j])) and i < j
+
+
+def test_a_start_closer_than_the_filter_distance_is_refused():
+    frame = WorldFrame(2.0, 1.0)
+    paths = zigzag_paths(16, 20)  # the paper's strips at N = 16: neighbours start 0.125 m apart
+    with pytest.raises(ScenarioError, match="robots 0 and 1 start 0.125 m apart, closer than the filter distance"):
+        KinematicFleet(paths, 0.25, frame, separation=SeparationSettings())
+
+
+def test_follower_reference_stays_on_the_path_when_nothing_is_near():
+    """One robot alone: the filter never moves it (the fleet's references are the follower's)."""
+    frame = WorldFrame(2.0, 1.0)
+    path = zigzag_paths(1, 20)[0]
+    fleet = KinematicFleet([path], 0.25, frame, separation=SeparationSettings())
+    follower = PathFollower(path, 0.25)
+    for _ in range(100):
+        fleet.advance(DT)
+        follower.advance(DT)
+    np.testing.assert_array_equal(fleet.positions(), frame.to_world(follower.position[None]))
+
+
+def run_cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "mjtestbed.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=120)
+
+
+def test_over_the_robot_limit_is_refused_with_one_line_naming_it(tmp_path):
+    out = tmp_path / "run"
+    done = run_cli("run", "--mode", "kinematic", "--set", f"robots.count={scenarios.ROBOTS_MAX + 1}", "--out",
+                   str(out), cwd=tmp_path)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1
+    assert f"robots.count must be an integer in 1..{scenarios.ROBOTS_MAX}" in lines[0] and "planner step" in lines[0]
+    assert not out.exists()
+
+
+def test_the_paper_strips_at_sixteen_robots_are_refused_with_separation_on(tmp_path):
+    """The issue's crash (16 paper strips at 2 m: robots 14 and 15 touched at t = 1.5 s) is now bad input."""
+    out = tmp_path / "run"
+    done = run_cli("run", "--mode", "kinematic", "--set", "robots.count=16", "--set", "separation.enabled=true",
+                   "--out", str(out), cwd=tmp_path)
+    assert done.returncode == 2, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and "separation: robots" in done.stderr
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("separation.distance=0", "separation.distance"),
+    ("separation.rate=60", "separation.rate must be below loop.control_hz"),
+    ("robots.zigzag_rows=3", "robots.zigzag_rows must divide robots.count"),
+])
+def test_bad_separation_settings_name_the_setting(setting, message):
+    with pytest.raises(ScenarioError, match=message):
+        scenarios.load_scenario("paper", overrides=[setting])
+
+
+def test_separation_is_off_in_the_paper_scenario_and_reported():
+    """Off by default (the paper's numbers are the unfiltered paths'); summary.json still reports the
+    closest approach (conftest's kinematic paper run)."""
+    assert not scenarios.load_scenario("paper").separation.enabled
+
+
+def test_paper_summary_reports_the_closest_approach(kinematic_paper_run):
+    out, summary = kinematic_paper_run
+    separation = json.loads((out / "summary.json").read_text())["separation"]
+    assert separation["enabled"] is False
+    trajectory = np.load(out / "trajectory.npz")
+    positions = trajectory["position"]
+    closest = min(np.linalg.norm(p[0] - p[1]) for p in positions)
+    assert separation["closest_approach_m"] == pytest.approx(closest)

@@ -1,0 +1,69 @@
+"""The swarm scenarios (scenarios/swarm16.toml, swarm32.toml): 16 quadrotors complete the paper's claims in
+both modes with the separation filter on, and never come closer than the set distance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from paper_claims import check_learning, check_shaping
+
+from mjtestbed import scenario as scenarios
+from mjtestbed.flight.separation import closest_pair
+from mjtestbed.runtime.assembly import run_scenario
+
+
+def run(tmp_path, name, overrides):
+    scenario = scenarios.load_scenario(name, overrides=overrides)
+    out = tmp_path / name
+    return scenario, out, run_scenario(scenario, out, progress=False, render=False, record=False)
+
+
+def closest_in_trajectory(out) -> float:
+    """The closest two true positions over trajectory.npz, every control period."""
+    positions = np.load(out / "trajectory.npz")["position"]
+    return min(closest_pair(p)[2] for p in positions)
+
+
+def assert_separated(scenario, out, summary):
+    separation = summary["separation"]
+    assert separation["enabled"] and separation["distance_m"] == scenario.separation.distance
+    assert separation["closest_approach_m"] >= scenario.separation.distance
+    assert separation["closest_approach_m"] == pytest.approx(closest_in_trajectory(out))
+
+
+@pytest.mark.slow
+def test_swarm16_kinematic_completes_the_paper_claims_and_keeps_apart(tmp_path):
+    """The whole kinematic run (shaping to convergence, three periods of settling): every claim of
+    tests/paper_claims.py, the points never closer than the filter distance, the filter at work."""
+    scenario, out, summary = run(tmp_path, "swarm16", ["mode=kinematic", "render.snapshot_iterations=[0]"])
+    assert summary["status"] == "completed", summary["error"]
+    check_learning(out)
+    check_shaping(out)
+    assert_separated(scenario, out, summary)
+    # kinematic robots are their references: the filter's own distance holds for them
+    assert summary["separation"]["closest_approach_m"] >= scenario.separation.distance + \
+        2 * scenario.separation.tracking_allowance - 1e-9
+    assert summary["separation"]["activations"] > 0
+
+
+@pytest.mark.slow
+def test_swarm16_physics_learns_shapes_and_never_collides(tmp_path):
+    """16 lab-profile quadrotors (NMPC): learning and shaping claims to convergence (no settling: at N = 16
+    physics costs ~10x the paper's run per second of flight), never closer than the set distance."""
+    scenario, out, summary = run(tmp_path, "swarm16", ["render.snapshot_iterations=[0]", "loop.settle_periods=0"])
+    assert summary["status"] == "completed", summary["error"]
+    check_learning(out)
+    check_shaping(out, settled=False)
+    assert_separated(scenario, out, summary)
+
+
+def test_the_swarm_scenarios_keep_the_papers_speeds_in_metres():
+    """world.scale maps the speed bounds to the paper's 0.1 ... 1.0 m/s and the footprint to its 0.24 m."""
+    paper = scenarios.load_scenario("paper")
+    for name, count in (("swarm16", 16), ("swarm32", 32)):
+        swarm = scenarios.load_scenario(name)
+        assert swarm.robots.count == count and swarm.separation.enabled
+        for key in ("v_min", "v_max"):
+            assert getattr(swarm.speeds, key) * swarm.world.scale == pytest.approx(
+                getattr(paper.speeds, key) * paper.world.scale)
+        assert swarm.sensor.rho * swarm.world.scale == pytest.approx(paper.sensor.rho * paper.world.scale)
