@@ -101,9 +101,10 @@ class WorldSection:
                self.model)
 
 
-# The most robots one run flies (README "Swarms"): measured here, a planner step of 64 robots x 20 waypoints
-# takes ~1 s of wall time for 0.1 s of flight (64 whole-fleet speed LPs, each 64 x 20 segments wide),
-# and 64 NMPCs + MuJoCo fly ~10x slower than real time; beyond, one run takes days. Memory is not the bound.
+# The most robots one run flies (README "Swarms"). The planner is the bound, not memory: each planner step
+# solves one whole-fleet speed LP per robot, so its cost grows ~N^2. Measured here (kinematic, swarm32.toml
+# and it scaled to 64 robots): 0.15 s of wall time per step at N = 32, 0.73 s at N = 64, for 0.1 s of
+# flight each, i.e. 7x slower than real time in planning alone at 64 and ~35x (extrapolated) at 128.
 ROBOTS_MAX = 64
 
 
@@ -122,7 +123,7 @@ class RobotsSection:
 
     def validate(self, prefix: str) -> None:
         _integer(f"{prefix}.count", self.count, 1, ROBOTS_MAX,
-                 why=f"at most {ROBOTS_MAX}: beyond, one planner step takes over 10x its flight time on this machine")
+                 why=f"at most {ROBOTS_MAX}: a planner step of 64 robots already takes 7x its flight time here")
         _integer(f"{prefix}.waypoints", self.waypoints, 3, 1000)
         _integer(f"{prefix}.zigzag_crossings", self.zigzag_crossings, 1, 1000)
         _integer(f"{prefix}.zigzag_rows", self.zigzag_rows, 1, ROBOTS_MAX)

@@ -206,20 +206,25 @@ def closest_pair(points: np.ndarray) -> tuple[int, int, float]:
 
 
 class ClosestApproach:
-    """The closest approach of the true positions and of the references over a run (summary.json)."""
+    """The closest approach of the true positions and of the references over a run, and the largest
+    distance of a robot from its reference (summary.json `separation`): the filter keeps the references
+    d_f = d + 2 e apart, so the true centres keep d wherever every robot stayed within e of its reference."""
 
     def __init__(self):
         self.distance, self.time, self.pair = math.inf, None, None
         self.reference_distance = math.inf
+        self.tracking = 0.0
 
     def sample(self, time: float, positions: np.ndarray, references: np.ndarray) -> None:
         i, j, d = closest_pair(positions)
         if d < self.distance:
             self.distance, self.time, self.pair = d, float(time), [i, j]
         self.reference_distance = min(self.reference_distance, closest_pair(references)[2])
+        self.tracking = max(self.tracking, float(np.max(np.linalg.norm(positions - references, axis=-1), initial=0.0)))
 
     def report(self) -> dict:
         finite = math.isfinite(self.distance)
         return {"closest_approach_m": self.distance if finite else None, "closest_approach_time": self.time,
                 "closest_pair": self.pair,
-                "closest_reference_approach_m": self.reference_distance if finite else None}
+                "closest_reference_approach_m": self.reference_distance if finite else None,
+                "max_tracking_error_m": self.tracking}
