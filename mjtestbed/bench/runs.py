@@ -50,3 +50,26 @@ def bench_run() -> dict:
 def bench_run_full() -> dict:
     """The whole default physics run of the paper scenario (several minutes)."""
     return _physics_run([])
+
+
+SWARM_RUN = ["loop.learning_laps=0.5", "loop.shaping_iterations=30", "loop.settle_periods=0",
+             "render.snapshot_iterations=[0]"]
+
+
+def bench_swarm() -> dict:
+    """swarm16 and swarm32 (separation on) in physics, shortened (half the learning lap and 30 shaping
+    iterations): real-time factor, planner ms per iteration, the filter's activations and closest approach."""
+    from mjtestbed import scenario as scenarios
+    from mjtestbed.runtime.assembly import run_scenario
+
+    figures = {}
+    for name in ("swarm16", "swarm32"):
+        scenario = scenarios.load_scenario(name, overrides=SWARM_RUN)
+        with tempfile.TemporaryDirectory() as tmp:
+            summary = run_scenario(scenario, os.path.join(tmp, "run"), progress=False, render=False, record=False)
+        iterations = summary["iterations"]["learning"] + summary["iterations"]["shaping"]
+        figures[f"{name}_real_time_factor"] = summary["sim_time"] / summary["wall_time"]
+        figures[f"{name}_planner_ms_per_iteration"] = 1e3 * summary["timing"]["planner"] / iterations
+        figures[f"{name}_separation_activations"] = summary["separation"]["activations"]
+        figures[f"{name}_closest_approach_m"] = summary["separation"]["closest_approach_m"]
+    return figures
