@@ -494,9 +494,10 @@ class SeparationSection:
     # yaw) are disjoint beyond their diagonal 0.112 sqrt(2) = 0.158 m (Crazyswarm's collision ellipsoid,
     # 0.12 m horizontal radius, Hoenig et al., IEEE T-RO 2018, is smaller: it leaves out the propellers)
     distance: float = 0.16
-    # m each robot may be off its reference: the lab profile's worst case on the paper's paths is ~5 cm
-    # (1.7 cm RMS); the references are kept distance + 2 tracking_allowance apart
-    tracking_allowance: float = 0.05
+    # m each robot may be off its reference; the references are kept distance + 2 tracking_allowance apart.
+    # The lab profile tracks the paper's paths at 1.7 cm RMS, but its transients reach 6.6 cm (starting
+    # from rest onto a 0.5 m/s reference) and 8 cm when the filter stops a robot (tests/test_separation.py)
+    tracking_allowance: float = 0.10
     rate: float = 10.0  # 1/s, the barrier's rate: a pair closes on the filter distance at most e^-(rate t)
     recovery_gain: float = 2.0  # 1/s: a reference moved aside returns to its path with this rate ...
     recovery_speed: float = 0.2  # m/s: ... adding at most this to its speed

@@ -33,7 +33,7 @@ def fly_straight(starts, velocities, settings, seconds):
     filt = SeparationFilter(settings, len(nominal))
     out = []
     for _ in range(int(round(seconds / DT))):
-        offset, _ = filt.step(nominal, nominal + DT * velocities, DT)
+        offset, *_ = filt.step(nominal, nominal + DT * velocities, DT)
         out.append(nominal + offset)
         nominal = nominal + DT * velocities
     out.append(nominal + filt.offset)
@@ -183,3 +183,47 @@ def test_paper_summary_reports_the_closest_approach(kinematic_paper_run):
     positions = trajectory["position"]
     closest = min(np.linalg.norm(p[0] - p[1]) for p in positions)
     assert separation["closest_approach_m"] == pytest.approx(closest)
+
+
+ENCOUNTERS = {  # two robots' closed paths (environment units, 2 m arena) that meet in their learning lap
+    "head-on": ([[0.1, 0.5], [0.9, 0.5], [0.9, 0.55], [0.1, 0.55]], [[0.9, 0.5], [0.1, 0.5], [0.1, 0.45], [0.9, 0.45]]),
+    "crossing": ([[0.1, 0.5], [0.9, 0.5], [0.9, 0.6], [0.1, 0.6]], [[0.5, 0.1], [0.5, 0.9], [0.6, 0.9], [0.6, 0.1]]),
+}
+
+
+def encounter(tmp_path, kind: str, mode: str):
+    from mjtestbed.runtime.assembly import run_scenario
+
+    paths = ENCOUNTERS[kind]
+    text = (f'name = "{kind}"\nmode = "{mode}"\n[robots]\ncount = 2\nwaypoints = 4\ninitial_paths = {list(paths)!r}\n'
+            '[loop]\nshaping_iterations = 1\nsettle_periods = 0\n[render]\nsnapshot_iterations = [0]\n'
+            '[separation]\nenabled = true\n')
+    path = tmp_path / f"{kind}.toml"
+    path.write_text(text)
+    scenario = scenarios.load(path)
+    out = tmp_path / f"{kind}-{mode}"
+    summary = run_scenario(scenario, out, progress=False, render=False, record=False)
+    assert summary["status"] == "completed", summary["error"]
+    positions = np.load(out / "trajectory.npz")["position"]
+    closest = min(math.dist(p[0], p[1]) for p in positions)
+    return scenario, summary["separation"], closest
+
+
+@pytest.mark.parametrize("kind", sorted(ENCOUNTERS))
+def test_kinematic_encounters_keep_the_filter_distance(tmp_path, kind):
+    scenario, separation, closest = encounter(tmp_path, kind, "kinematic")
+    assert separation["activations"] > 0
+    assert closest == pytest.approx(separation["closest_approach_m"])
+    assert closest >= separation["filter_distance_m"] - 1e-9
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", sorted(ENCOUNTERS))
+def test_physics_encounters_never_closer_than_the_set_distance(tmp_path, kind):
+    """Lab-profile quadrotors (NMPC) on the head-on and crossing paths: the true centres keep the set
+    distance, and every robot stayed within its tracking allowance of the filtered reference."""
+    scenario, separation, closest = encounter(tmp_path, kind, "physics")
+    assert separation["activations"] > 0
+    assert closest == pytest.approx(separation["closest_approach_m"])
+    assert closest >= scenario.separation.distance
+    assert separation["max_tracking_error_m"] <= scenario.separation.tracking_allowance

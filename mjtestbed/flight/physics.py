@@ -54,20 +54,25 @@ def batched_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
     return lambda states: np.stack([c.actuate(states.robot(r)) for r, c in enumerate(fleet)])
 
 
-def separated_references(references: list, offset: np.ndarray, rate: np.ndarray, gain: float) -> list:
-    """The references moved by the separation filter's offsets (N, 2) m and their rates (N, 2) m/s.
+def separated_references(references: list, offset: np.ndarray, rate: np.ndarray, held: np.ndarray,
+                         gain: float) -> list:
+    """The references moved by the separation filter: offsets (N, 2) m, their rates (N, 2) m/s and the
+    part of the rate the barrier took (``held``, N, 2; SeparationFilter.step).
 
-    A robot without offset keeps its reference object, untouched. Otherwise the horizon is shifted by
-    the offset as the pull back would shrink it (o exp(-k t), velocity -k o exp(-k t)) and its first
-    sample moves at the filtered velocity (the nominal one plus the rate): in position the reference is
-    the filtered point, continuous from period to period."""
+    A robot without offset or rate keeps its reference object, untouched. Otherwise the horizon is the
+    path's shifted by the predicted offset o(t) = o exp(-k t) + held t: the pull back shrinks it and the
+    barrier is taken to hold on as it does now, so a robot the barrier stops is shown a reference that
+    stays put rather than the path running on into the other robot (tracked, that ran the quadrotor
+    half a metre ahead of its reference). The first sample moves at the filtered velocity (the path's
+    plus the rate): in position the reference is the filtered point, continuous from period to period."""
     out = list(references)
     for r in np.flatnonzero(np.any(offset != 0.0, axis=1) | np.any(rate != 0.0, axis=1)):
         ref = references[r]
-        decay = np.exp(-gain * ref.times)[:, None]
+        t = ref.times[:, None]
+        decay = np.exp(-gain * t)
         position, velocity = ref.position.copy(), ref.velocity.copy()
-        position[:, :2] += decay * offset[r]
-        velocity[:, :2] -= gain * decay * offset[r]
+        position[:, :2] += decay * offset[r] + t * held[r]
+        velocity[:, :2] += -gain * decay * offset[r] + held[r]
         velocity[0, :2] = ref.velocity[0, :2] + rate[r]
         out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
     return out

@@ -34,7 +34,8 @@ and pass (the addition is 0 where the constraint just becomes active: continuous
 at v_cap = max_speed + recovery_speed, a scaling towards 0 that keeps every constraint (b <= 0).
 
 Distances. `distance` d is the guaranteed distance between the true centres; each robot may be up to
-`tracking_allowance` e off its reference (the lab profile tracks the paper's paths at 1-2 cm RMS), so the
+`tracking_allowance` e off its reference (the lab profile tracks the paper's paths at 1-2 cm RMS, its
+transients reach 8 cm), so the
 filter keeps the references d_f = d + 2 e apart: |x_i - x_j| >= |p_i - p_j| - |x_i - p_i| - |x_j - p_j| >= d.
 No MuJoCo here: the filter sees planar positions in metres and is tested alone (tests/test_separation.py).
 """
@@ -61,7 +62,7 @@ class SeparationSettings:
     """
 
     distance: float = 0.16
-    tracking_allowance: float = 0.05
+    tracking_allowance: float = 0.10
     rate: float = 10.0
     recovery_gain: float = 2.0
     recovery_speed: float = 0.2
@@ -132,9 +133,10 @@ class SeparationFilter:
         i, j, d = closest_pair(positions)
         return (i, j, d) if d < self.settings.filter_distance else None
 
-    def step(self, now: np.ndarray, after: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """One control period: the nominal positions (N, 2) m now and after dt s; returns (offset, rate),
-        each (N, 2): the reference is now + offset, moving at (after - now) / dt + rate over the period."""
+    def step(self, now: np.ndarray, after: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One control period: the nominal positions (N, 2) m now and after dt s; returns (offset, rate,
+        held), each (N, 2): the reference is now + offset, moving at (after - now) / dt + rate over the
+        period; ``held`` = v - w is the part of the rate the barrier took (0 for a robot it left alone)."""
         s = self.settings
         n = len(now)
         u = (after - now) / dt
@@ -178,12 +180,13 @@ class SeparationFilter:
                 self.pair_activations[key] = self.pair_activations.get(key, 0) + 1
             self.activations += int(changed)
         rate = v - u
+        held = v - w
         current = offset.copy()
         self.offset = current + dt * rate
         # an offset recovered to within a micrometre is snapped to 0: the reference is the path's again
         small = (np.hypot(self.offset[:, 0], self.offset[:, 1]) < 1e-6) & np.all(v == w, axis=1)
         self.offset[small] = 0.0
-        return current, rate
+        return current, rate, held
 
     def report(self) -> dict:
         """summary.json `separation` counters."""
