@@ -29,6 +29,7 @@ from mjtestbed.errors import FlightFault
 from mjtestbed.flight import realism
 from mjtestbed.flight.fleet import FollowerFleet, reference_from_path, separation_settings
 from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.flight.separation import predicted_offset
 from mjtestbed.flight.world import Arena, WindParams
 from mjtestbed.flight.world.compose import robot_prefix
 from mjtestbed.scenario import Scenario
@@ -55,24 +56,25 @@ def batched_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
 
 
 def separated_references(references: list, offset: np.ndarray, rate: np.ndarray, held: np.ndarray,
-                         gain: float) -> list:
+                         settings) -> list:
     """The references moved by the separation filter: offsets (N, 2) m, their rates (N, 2) m/s and the
-    part of the rate the barrier took (``held``, N, 2; SeparationFilter.step).
+    part of the rate the barrier took (``held``, N, 2; SeparationFilter.step), with its `SeparationSettings`.
 
     A robot without offset or rate keeps its reference object, untouched. Otherwise the horizon is the
-    path's shifted by the predicted offset o(t) = o exp(-k t) + held t: the pull back shrinks it and the
-    barrier is taken to hold on as it does now, so a robot the barrier stops is shown a reference that
-    stays put rather than the path running on into the other robot (tracked, that ran the quadrotor
-    half a metre ahead of its reference). The first sample moves at the filtered velocity (the path's
-    plus the rate): in position the reference is the filtered point, continuous from period to period."""
+    path's shifted by the offset as the filter's law predicts it (separation.predicted_offset: the capped
+    pull back, the barrier holding on as now), so a robot the barrier stops is shown a reference that
+    stays put rather than the path running on into the other robot, and a robot coming back is shown
+    its reference's true pace (horizons that ignored either ran quadrotors 0.25-0.5 m ahead of their
+    references). The first sample moves at the filtered velocity (the path's plus the rate): in position
+    the reference is the filtered point, continuous from period to period."""
     out = list(references)
     for r in np.flatnonzero(np.any(offset != 0.0, axis=1) | np.any(rate != 0.0, axis=1)):
         ref = references[r]
-        t = ref.times[:, None]
-        decay = np.exp(-gain * t)
+        shift, shift_rate = predicted_offset(offset[r], held[r], ref.times, settings.recovery_gain,
+                                             settings.recovery_speed)
         position, velocity = ref.position.copy(), ref.velocity.copy()
-        position[:, :2] += decay * offset[r] + t * held[r]
-        velocity[:, :2] += -gain * decay * offset[r] + held[r]
+        position[:, :2] += shift
+        velocity[:, :2] += shift_rate
         velocity[0, :2] = ref.velocity[0, :2] + rate[r]
         out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
     return out
@@ -162,7 +164,7 @@ class PhysicsFleet(FollowerFleet):
                       for controller, follower in zip(self.controllers, self.followers)]
         separation = self._separate(dt)
         if separation is not None:
-            references = separated_references(references, *separation, self.separation.settings.recovery_gain)
+            references = separated_references(references, *separation, self.separation.settings)
         self.fly_period(references)
         for follower in self.followers:
             follower.advance(dt)
