@@ -231,16 +231,16 @@ def test_physics_encounters_never_closer_than_the_set_distance(tmp_path, kind):
 @pytest.mark.parametrize("offset", [[-0.3, 0.1], [0.02, -0.05]])
 def test_predicted_offset_is_the_pull_back_law_integrated(offset):
     """The horizon's offset against a plain Euler integration of |o|' = -min(k |o|, v_rec) (both regimes:
-    the capped speed above |o| = v_rec / k = 0.1 m, the exponential below), plus the barrier's hold."""
+    the capped speed above |o| = v_rec / k = 0.1 m, the exponential below)."""
     from mjtestbed.flight.separation import predicted_offset
 
-    k, v, held = 2.0, 0.2, np.array([0.05, -0.02])
+    k, v = 2.0, 0.2
     times = np.linspace(0.0, 1.6, 9)
-    predicted, _ = predicted_offset(np.array(offset), held, times, k, v)
+    predicted, _ = predicted_offset(np.array(offset), times, k, v)
     dt, x, plain = 1e-5, np.array(offset, dtype=float), []
     for step in range(int(round(1.6 / dt)) + 1):
         if step % int(round(0.2 / dt)) == 0:
-            plain.append(x + step * dt * held)
+            plain.append(x.copy())
         n = math.hypot(*x)
         x = x - dt * min(k * n, v) * x / n
     np.testing.assert_allclose(predicted, plain, atol=1e-5)

@@ -61,20 +61,21 @@ def separated_references(references: list, offset: np.ndarray, rate: np.ndarray,
     part of the rate the barrier took (``held``, N, 2; SeparationFilter.step), with its `SeparationSettings`.
 
     A robot without offset or rate keeps its reference object, untouched. Otherwise the horizon is the
-    path's shifted by the offset as the filter's law predicts it (separation.predicted_offset: the capped
-    pull back, the barrier holding on as now), so a robot the barrier stops is shown a reference that
-    stays put rather than the path running on into the other robot, and a robot coming back is shown
-    its reference's true pace (horizons that ignored either ran quadrotors 0.25-0.5 m ahead of their
-    references). The first sample moves at the filtered velocity (the path's plus the rate): in position
-    the reference is the filtered point, continuous from period to period."""
+    path's shifted by the offset as the filter's law predicts it: the pull back shrinking it
+    (separation.predicted_offset) and the barrier holding on as now (+ held t), so a robot the barrier
+    stops is shown a reference that stays put rather than the path running on into the other robot.
+    The first sample is the filtered point moving at the filtered velocity (the path's plus the rate):
+    continuous from period to period. Measured on swarm16 in physics (max / 99.9th percentile of the
+    tracking error): the path's horizon shifted by the offset alone 0.51 / 0.33 m, with an uncapped
+    exponential pull back 0.25 / 0.19 m, this 0.21 / 0.15 m, a straight line at the filtered velocity
+    while held 0.39 / 0.20 m (it hides the path's corners until the barrier lets go)."""
     out = list(references)
     for r in np.flatnonzero(np.any(offset != 0.0, axis=1) | np.any(rate != 0.0, axis=1)):
         ref = references[r]
-        shift, shift_rate = predicted_offset(offset[r], held[r], ref.times, settings.recovery_gain,
-                                             settings.recovery_speed)
+        shift, shift_rate = predicted_offset(offset[r], ref.times, settings.recovery_gain, settings.recovery_speed)
         position, velocity = ref.position.copy(), ref.velocity.copy()
-        position[:, :2] += shift
-        velocity[:, :2] += shift_rate
+        position[:, :2] += shift + ref.times[:, None] * held[r]
+        velocity[:, :2] += shift_rate + held[r]
         velocity[0, :2] = ref.velocity[0, :2] + rate[r]
         out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
     return out

@@ -196,14 +196,14 @@ class SeparationFilter:
                 "max_offset_m": float(np.max(np.hypot(self.offset[:, 0], self.offset[:, 1]), initial=0.0))}
 
 
-def predicted_offset(offset: np.ndarray, held: np.ndarray, times: np.ndarray, gain: float,
-                     speed: float) -> tuple[np.ndarray, np.ndarray]:
-    """The offset (2,) m predicted over ``times`` (H,) s ahead and its rate: (H, 2) each.
+def predicted_offset(offset: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """The offset (2,) m of a robot the barrier leaves alone, predicted over ``times`` (H,) s ahead, and
+    its rate: (H, 2) each.
 
     The pull back shrinks |o| at min(k |o|, recovery speed): linearly at the capped speed down to
-    |o| = speed / k, exponentially at rate k after; the barrier is taken to go on holding as it does
-    now (``held`` t). This is the filter's own law, so a controller tracking the horizon is shown where
-    its reference will be (an uncapped exponential would show a reference catching up at up to k |o|)."""
+    |o| = speed / k, exponentially at rate k after. This is the filter's own law, so a controller
+    tracking the horizon is shown where its reference will be (an uncapped exponential would show a
+    reference catching up at up to k |o|, and ran a quadrotor 0.25 m ahead of it)."""
     times = np.asarray(times, dtype=float)
     lag = float(np.hypot(*offset))
     radius = np.zeros_like(times)
@@ -214,12 +214,11 @@ def predicted_offset(offset: np.ndarray, held: np.ndarray, times: np.ndarray, ga
         linear = times < t1
         radius[linear] = lag - speed * times[linear]
         shrink[linear] = -speed
-        start = min(lag, knee)
-        decay = start * np.exp(-gain * (times[~linear] - (t1 if np.isfinite(t1) else 0.0)))
+        decay = min(lag, knee) * np.exp(-gain * (times[~linear] - (t1 if np.isfinite(t1) else 0.0)))
         radius[~linear] = decay
         shrink[~linear] = -gain * decay
     direction = offset / lag if lag > 0 else np.zeros(2)
-    return radius[:, None] * direction + times[:, None] * held, shrink[:, None] * direction + held
+    return radius[:, None] * direction, shrink[:, None] * direction
 
 
 def closest_pair(points: np.ndarray) -> tuple[int, int, float]:
