@@ -5,7 +5,12 @@ at its LP speeds). The filter keeps, per robot, a planar offset o_i (metres) fro
 reference a robot tracks (physics) or is (kinematic) is p_i = n_i + o_i. While no two robots are near,
 o_i = 0 exactly and the references are the nominal ones, untouched (a scenario in which robots never
 come near flies bit-identically with the filter on or off). The footprint still consumes Z at the true
-planar position: the filter moves the references, never the sensing.
+planar position: the filter moves the references, never the sensing. It acts in both modes, between
+sampling the followers and flying the control period (FollowerFleet._separate): the kinematic robots are
+points, but they are the reference physics runs are held to, so they fly the same filtered references and
+report the same closest approach. All robots keep one altitude (the paper's): no altitude lanes, whose
+spacing would have to exceed the downwash clearance (Crazyswarm's ellipsoid: 0.3 m vertically) and
+would change the camera's and the footprint's geometry per robot; the horizontal barrier alone suffices.
 
 The barrier. Each control period of dt seconds the reference point moves with velocity v_i,
 p_i(t + dt) = p_i + dt v_i (a single integrator). For each pair h_ij = |p_i - p_j|^2 - d_f^2 >= 0 is the
@@ -18,7 +23,7 @@ for collisions-free multirobot systems", IEEE T-RO 2017), a linear constraint on
     (p_i - p_j).v_i >= -rate h_ij / 4,
 and v_i is the velocity nearest its nominal one w_i within these half-planes (a QP in the plane, solved
 exactly: its optimum has at most two active constraints). v = 0 satisfies every constraint while h >= 0,
-so the QP is feasible; projecting onto a convex set holding 0 never lengthens a vector, so |v_i| <= |w_i|.
+so the QP is feasible; projecting onto a convex set holding 0 never lengthens a vector.
 
 Active only when near. A pair's constraint enters the QP only within the activation distance D, chosen so
 that the constraint is slack there for any velocity up to v_cap (the fastest reference: D |v| <= rate (D^2 - d_f^2) / 4,
@@ -35,8 +40,9 @@ at v_cap = max_speed + recovery_speed, a scaling towards 0 that keeps every cons
 
 Distances. `distance` d is the guaranteed distance between the true centres; each robot may be up to
 `tracking_allowance` e off its reference (the lab profile tracks the paper's paths at 1-2 cm RMS, its
-transients reach 8 cm), so the
-filter keeps the references d_f = d + 2 e apart: |x_i - x_j| >= |p_i - p_j| - |x_i - p_i| - |x_j - p_j| >= d.
+transients reach 8 cm), so the filter keeps the references d_f = d + 2 e apart:
+|x_i - x_j| >= |p_i - p_j| - |x_i - p_i| - |x_j - p_j| >= d. That holds while every robot stays within e;
+summary.json reports the largest tracking error beside the closest approach, so a run shows whether it did.
 No MuJoCo here: the filter sees planar positions in metres and is tested alone (tests/test_separation.py).
 """
 
