@@ -244,3 +244,22 @@ def test_predicted_offset_is_the_pull_back_law_integrated(offset):
         n = math.hypot(*x)
         x = x - dt * min(k * n, v) * x / n
     np.testing.assert_allclose(predicted, plain, atol=1e-5)
+
+
+def test_filter_on_but_never_near_flies_the_paper_bit_identically(tmp_path):
+    """The paper's physics run (learning lap and 20 shaping iterations: its robots stay > D apart) with
+    the filter on and off: metrics.csv and trajectory.npz byte for byte the same, no activation."""
+    from mjtestbed.runtime.assembly import run_scenario
+
+    short = ["loop.shaping_iterations=20", "loop.settle_periods=0", "render.snapshot_iterations=[0]"]
+    outs = {}
+    for enabled in (False, True):
+        scenario = scenarios.load_scenario("paper", overrides=[*short, f"separation.enabled={str(enabled).lower()}"])
+        outs[enabled] = tmp_path / f"on-{enabled}"
+        summary = run_scenario(scenario, outs[enabled], progress=False, render=False, record=False)
+        assert summary["status"] == "completed", summary["error"]
+    assert summary["separation"]["activations"] == 0
+    assert summary["separation"]["closest_reference_approach_m"] > summary["separation"]["activation_distance_m"]
+    assert (outs[False] / "metrics.csv").read_bytes() == (outs[True] / "metrics.csv").read_bytes()
+    off, on = np.load(outs[False] / "trajectory.npz"), np.load(outs[True] / "trajectory.npz")
+    assert all(np.array_equal(off[k], on[k]) for k in off.files)
