@@ -25,6 +25,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "cli": ("cli:bench_cli", "start-up of the mjtestbed command: --help, scenarios, a bad input, bench list (s)"),
     "run-full": ("runs:bench_run_full", "the whole default physics run: real-time factor and wall-time split"),
     "scale": ("scale:bench_scale", "N = 1..32: run per CPU second, flight cost per robot against its floors, planner step"),
+    "swarm": ("runs:bench_swarm", "swarm16 and swarm32 in physics, shortened: real-time factor, planner, separation"),
 }
 
 

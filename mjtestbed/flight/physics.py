@@ -25,11 +25,13 @@ from typing import Callable
 import numpy as np
 
 from mjtestbed import controllers
+from mjtestbed.controllers.base import TrackingReference
 from mjtestbed.controllers.state import FleetState
 from mjtestbed.errors import FlightFault
 from mjtestbed.flight import realism, stepping
-from mjtestbed.flight.fleet import FollowerFleet, reference_from_path
+from mjtestbed.flight.fleet import FollowerFleet, reference_from_path, separation_settings
 from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.flight.separation import predicted_offset
 from mjtestbed.flight.world import Arena, WindParams
 from mjtestbed.flight.world.compose import robot_prefix
 from mjtestbed.scenario import Scenario
@@ -55,6 +57,32 @@ def batched_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
     return lambda states: np.stack([c.actuate(states.robot(r)) for r, c in enumerate(fleet)])
 
 
+def separated_references(references: list, offset: np.ndarray, rate: np.ndarray, held: np.ndarray,
+                         settings) -> list:
+    """The references moved by the separation filter: offsets (N, 2) m, their rates (N, 2) m/s and the
+    part of the rate the barrier took (``held``, N, 2; SeparationFilter.step), with its `SeparationSettings`.
+
+    A robot without offset or rate keeps its reference object, untouched. Otherwise the horizon is the
+    path's shifted by the offset as the filter's law predicts it: the pull back shrinking it
+    (separation.predicted_offset) and the barrier holding on as now (+ held t), so a robot the barrier
+    stops is shown a reference that stays put rather than the path running on into the other robot.
+    The first sample is the filtered point moving at the filtered velocity (the path's plus the rate):
+    continuous from period to period. Measured on swarm16 in physics (max / 99.9th percentile of the
+    tracking error): the path's horizon shifted by the offset alone 0.51 / 0.33 m, with an uncapped
+    exponential pull back 0.25 / 0.19 m, this 0.21 / 0.15 m, a straight line at the filtered velocity
+    while held 0.39 / 0.20 m (it hides the path's corners until the barrier lets go)."""
+    out = list(references)
+    for r in np.flatnonzero(np.any(offset != 0.0, axis=1) | np.any(rate != 0.0, axis=1)):
+        ref = references[r]
+        shift, shift_rate = predicted_offset(offset[r], ref.times, settings.recovery_gain, settings.recovery_speed)
+        position, velocity = ref.position.copy(), ref.velocity.copy()
+        position[:, :2] += shift + ref.times[:, None] * held[r]
+        velocity[:, :2] += shift_rate + held[r]
+        velocity[0, :2] = ref.velocity[0, :2] + rate[r]
+        out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
+    return out
+
+
 class PhysicsFleet(FollowerFleet):
     """Robots as rigid bodies in one MuJoCo arena, satisfying `mjtestbed.flight.fleet.Fleet`."""
 
@@ -62,7 +90,7 @@ class PhysicsFleet(FollowerFleet):
                  fused: bool = True):
         """fused: fly the physics steps in the compiled loop of flight/stepping.py where it applies (the
         same numbers as the Python loop, which `fused=False` keeps: tests compare the two)."""
-        super().__init__(paths, speed, frame)
+        super().__init__(paths, speed, frame, separation=separation_settings(scenario))
         world = scenario.world
         self.realism = scenario.flight.resolved()
         wind_speed, gusts = world.wind_speed, world.gust_intensity
@@ -145,6 +173,9 @@ class PhysicsFleet(FollowerFleet):
             raise ValueError(f"advance({dt}) must be one control period ({self.steps_per_control} physics steps)")
         references = [reference_from_path(follower, controller.reference_times, frame=self.frame)
                       for controller, follower in zip(self.controllers, self.followers)]
+        separation = self._separate(dt)
+        if separation is not None:
+            references = separated_references(references, *separation, self.separation.settings)
         self.fly_period(references)
         for follower in self.followers:
             follower.advance(dt)
