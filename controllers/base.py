@@ -12,7 +12,9 @@ Every controller in this folder satisfies `FlightController`. The loop drives it
 one rate. Every controller class also has `actuate_many(controllers, states)`: the `actuate` of
 several of its instances at once on a `FleetState` (the NMPC batches its rate loops so; the SE(3)
 controller calls each one's `actuate`); the physics fleet calls it at the physics rate when all its
-controllers are of that class.
+controllers are of that class. Likewise `update_many(controllers, states, references)` on a
+`FleetReference` (every robot's reference at the same sample times): the NMPC computes every
+robot's stage references in one batch; the fleet calls it at the control rate.
 
 Units are SI and world metres throughout (DESIGN.md section 1: only `mjtestbed/world` and
 `controllers/` see metres); quaternions are MuJoCo's (w, x, y, z), body -> world.
@@ -30,6 +32,7 @@ from mjtestbed.controllers.state import FleetState, RobotState
 __all__ = [
     "ControllerCounts",
     "ControllerStats",
+    "FleetReference",
     "FlightController",
     "SolverStatus",
     "TrackingReference",
@@ -146,6 +149,57 @@ class TrackingReference:
         acc = np.zeros(3) if self.acceleration is None else lerp(self.acceleration)
         yaw = 0.0 if self.yaw is None else float(lerp(self.yaw))
         return lerp(self.position), lerp(self.velocity), acc, yaw
+
+
+@dataclass(frozen=True)
+class FleetReference:
+    """Every robot's TrackingReference at the same sample times, stacked on a leading robot axis.
+
+    What a fleet samples once per control period for all its robots: one array operation over the
+    fleet instead of N small ones, and one batched `update_many` (the NMPC computes every robot's
+    stage references at once). Robot r's reference is ``self[r]`` (views of row r). The arrays are
+    the caller's, finite and no longer changed (as for `TrackingReference.of_arrays`): not copied,
+    not checked.
+
+    Attributes:
+      times: (H+1,) seconds from now (TrackingReference.times).
+      position, velocity: (N, H+1, 3) m, m/s.
+      acceleration: (N, H+1, 3) m/s^2, or None (zero).
+      yaw: (N, H+1) rad, or None (0).
+    """
+
+    times: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray | None = None
+    yaw: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.position)
+
+    def __getitem__(self, r: int) -> TrackingReference:
+        return TrackingReference.of_arrays(
+            self.times, self.position[r], self.velocity[r],
+            None if self.acceleration is None else self.acceleration[r], None if self.yaw is None else self.yaw[r])
+
+    @classmethod
+    def stack(cls, references: Sequence[TrackingReference]) -> "FleetReference | None":
+        """The references as one FleetReference, or None when their sample times differ (then they
+        cannot share one horizon). An acceleration or yaw that only some have is taken as zero for the rest."""
+        times = references[0].times
+        if any(len(r.times) != len(times) or not np.array_equal(r.times, times) for r in references[1:]):
+            return None
+
+        def stacked(name: str, shape: tuple) -> np.ndarray | None:
+            values = [getattr(r, name) for r in references]
+            if all(v is None for v in values):
+                return None
+            return np.array([np.zeros(shape) if v is None else v for v in values], dtype=float)
+
+        n = len(times)
+        return cls(times, np.array([r.position for r in references], dtype=float),
+                   np.array([r.velocity for r in references], dtype=float), stacked("acceleration", (n, 3)),
+                   stacked("yaw", (n,)))
 
 
 def as_triple(value, field: str, *, allow_zero: bool = False) -> tuple[float, float, float]:
@@ -288,3 +342,7 @@ class FlightController(Protocol):
     @staticmethod
     def actuate_many(controllers: Sequence["FlightController"], states: FleetState) -> np.ndarray:
         """`actuate` of several instances of this class, robot i's state being states.robot(i): (n, 4) N."""
+
+    @staticmethod
+    def update_many(controllers: Sequence["FlightController"], states: FleetState, references: FleetReference) -> None:
+        """`update` of several instances of this class, robot i's being on states.robot(i), references[i]."""

@@ -144,6 +144,12 @@ class SE3Controller:
         return self.actuate(state)
 
     @staticmethod
+    def update_many(controllers: Sequence["SE3Controller"], states: FleetState, references) -> None:
+        """Each controller's `update` on its robot's state and reference (a FleetReference or a list)."""
+        for i, controller in enumerate(controllers):
+            controller.update(states.robot(i), references[i])
+
+    @staticmethod
     def actuate_many(controllers: Sequence["SE3Controller"], states: FleetState) -> np.ndarray:
         """Each controller's `actuate` on its robot's state, stacked (n, 4) N (not batched yet)."""
         return np.stack([c.actuate(states.robot(i)) for i, c in enumerate(controllers)])

@@ -25,6 +25,7 @@ a solve succeeds again; each case is counted in `stats`, and `actuate` never ret
 from __future__ import annotations
 
 import collections
+import functools
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -33,6 +34,7 @@ import numpy as np
 from mjtestbed.controllers.base import (
     ControllerCounts,
     ControllerStats,
+    FleetReference,
     SolverStatus,
     TrackingReference,
     as_triple,
@@ -196,23 +198,39 @@ def flat_attitudes(thrust_vectors: np.ndarray, yaws: np.ndarray | None = None) -
                      yaw_z * tilt_w], axis=1)
 
 
-def stage_references(params, reference: TrackingReference) -> np.ndarray:
-    """Per-stage references (H+1, 14) [p, v, q_ref, T_ref, omega_ref] of a TrackingReference.
+def stage_references(params, reference: TrackingReference | FleetReference) -> np.ndarray:
+    """Per-stage references (H+1, 14) [p, v, q_ref, T_ref, omega_ref] of a TrackingReference; of a
+    FleetReference, every robot's at once: (N, H+1, 14).
 
     T_ref and q_ref by differential flatness from the acceleration (zero if absent), with the
-    drag of the reference velocity (body ~ world near hover) included; omega_ref = 0.
+    drag of the reference velocity (body ~ world near hover) included; omega_ref = 0. Each stage's
+    row depends on that stage's sample alone, so the fleet's samples are taken as one (N (H+1), 3)
+    batch: the same operations per row as one robot's (tests/test_nmpc.py holds them equal).
     """
-    out = np.zeros((len(reference), NY))
-    out[:, 0:3] = reference.position
-    out[:, 3:6] = reference.velocity
-    force = np.asarray(params.linear_drag, dtype=float) * reference.velocity
+    position = reference.position
+    rows = position.shape[:-1]
+    out = np.zeros(rows + (NY,))
+    flat = out.reshape(-1, NY)
+    velocity = reference.velocity.reshape(-1, 3)
+    flat[:, 0:3] = position.reshape(-1, 3)
+    flat[:, 3:6] = velocity
+    force = np.asarray(params.linear_drag, dtype=float) * velocity
     if reference.acceleration is not None:
-        force += params.mass * reference.acceleration
+        force += params.mass * reference.acceleration.reshape(-1, 3)
     force[:, 2] = np.maximum(force[:, 2] + params.mass * params.gravity,
                              0.1 * params.mass * params.gravity)  # never ask for thrust down
-    out[:, 6:10] = flat_attitudes(force, reference.yaw)
-    out[:, 10] = np.sqrt(np.einsum("ij,ij->i", force, force))
+    flat[:, 6:10] = flat_attitudes(force, None if reference.yaw is None else reference.yaw.reshape(-1))
+    flat[:, 10] = np.sqrt(np.einsum("ij,ij->i", force, force))
     return out
+
+
+@functools.cache
+def _node_times(horizon: int, dt: float) -> np.ndarray:
+    """The shooting nodes k * dt, k = 0..horizon (read-only), one array for all controllers of one
+    horizon: a fleet's FleetReference then carries the very array each controller checks against."""
+    times = np.arange(horizon + 1) * dt
+    times.setflags(write=False)
+    return times
 
 
 class NMPCController:
@@ -233,8 +251,7 @@ class NMPCController:
         self.problem = build_problem(params, c)
         self.ocp = MultipleShootingOCP(self.problem, solver=c.solver, max_iter=c.iteration_limit, tol=c.tol,
                                        jit=c.jit)
-        self._node_times = np.arange(c.horizon + 1) * c.dt
-        self._node_times.setflags(write=False)
+        self._node_times = _node_times(c.horizon, c.dt)
         self._hover_u = np.r_[params.mass * params.gravity, 0.0, 0.0, 0.0]
         self._shift_tables: dict[float, tuple] = {}
         self._plan: OcpSolution | None = None
@@ -288,12 +305,34 @@ class NMPCController:
         self._command = self._hover_u.copy()
 
     def update(self, state: RobotState, reference: TrackingReference) -> None:
+        if np.array_equal(reference.times, self._node_times):  # the fleet samples at the nodes already
+            y_ref = stage_references(self.params, reference)
+        else:
+            y_ref = stage_references(self.params, reference.resample(self._node_times))
+        self._update(state, reference, y_ref)
+
+    @staticmethod
+    def update_many(controllers: Sequence["NMPCController"], states: FleetState, references: FleetReference) -> None:
+        """`update` of n NMPC controllers, robot i's state and reference being states.robot(i) and
+        references[i]: when they share their model and shooting nodes (a fleet's controllers do) and
+        the references are sampled at those nodes, every robot's stage references come from one
+        batched `stage_references`; then each robot's solve."""
+        first = controllers[0]
+        nodes = first._node_times
+        if ((references.times is nodes or np.array_equal(references.times, nodes))
+                and all(c.params is first.params and c._node_times is nodes for c in controllers)):
+            y_refs = stage_references(first.params, references)
+            for i, controller in enumerate(controllers):
+                controller._update(states.robot(i), references[i], y_refs[i])
+            return
+        for i, controller in enumerate(controllers):
+            controller.update(states.robot(i), references[i])
+
+    def _update(self, state: RobotState, reference: TrackingReference, y_ref: np.ndarray) -> None:
+        """One update towards `reference`, whose stage references at the nodes are y_ref (H+1, NY)."""
         self._updates += 1
         self.fallback.update(state, reference)
         x0 = self._state_vector(state)
-        if not np.array_equal(reference.times, self._node_times):  # the fleet samples at the nodes already
-            reference = reference.resample(self._node_times)
-        y_ref = stage_references(self.params, reference)
         if not np.isfinite(x0).all():
             self._fail(SolverStatus.NOT_FINITE, "the measured state is not finite")
             return
@@ -303,15 +342,14 @@ class NMPCController:
         self._solves += 1
         self._solve_times.append(solution.solve_time)
         self._iterations.append(solution.iterations)
-        self._last_status = solution.status
-        self._status_counts[solution.status.code] = self._status_counts.get(solution.status.code, 0) + 1
-        if solution.status.ok:
+        status = self._last_status = solution.status
+        self._status_counts[status.code] = self._status_counts.get(status.code, 0) + 1
+        if status.ok:
             self._plan, self._plan_age, self._consecutive_failures = solution, 0, 0
             self._mode = "nmpc"
             self._command = solution.U[0].copy()
         else:
-            self._fail(solution.status, solution.status.describe(self.config.solver)
-                       + f" ({solution.return_status})")
+            self._fail(status, status.describe(self.config.solver) + f" ({solution.return_status})")
 
     def actuate(self, state: RobotState) -> np.ndarray:
         return self.actuate_many([self], FleetState.of_robot(state))[0]

@@ -42,6 +42,8 @@ __all__ = ["SOLVERS", "OcpProblem", "OcpSolution", "MultipleShootingOCP", "cache
 SOLVERS = ("rti", "sqpmethod", "fatrop", "ipopt")
 
 _CACHE: dict[str, ca.Function] = {}
+_NO_MULTIPLIERS = np.empty(0)
+_NO_MULTIPLIERS.setflags(write=False)
 
 
 def _nlp(problem: OcpProblem):
@@ -176,12 +178,12 @@ class MultipleShootingOCP:
         X_guess (N+1, nx), U_guess (N, nu); lam_g/lam_x multipliers of a previous solve (SQP uses them).
         """
         n, nx = self.problem.horizon, self.problem.nx
+        if self.solver == "rti":  # x_init is fixed through the iterate's x_0 (RealTimeIteration eliminates it)
+            return self._solve_rti(x_init, X_guess, U_guess, y_ref)
         x_init = np.asarray(x_init, dtype=float)
         X_guess = np.array(X_guess, dtype=float)
         X_guess[0] = x_init
         w0, p = self.pack(X_guess, U_guess), np.asarray(y_ref, dtype=float).reshape(-1)
-        if self.solver == "rti":  # x_init is fixed through w0's x_0 (RealTimeIteration eliminates it)
-            return self._solve_rti(w0, p)
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[:nx] = ubw[:nx] = x_init
         args = {"x0": w0, "p": p, "lbx": lbw, "ubx": ubw, "lbg": 0.0, "ubg": 0.0}
@@ -212,12 +214,20 @@ class MultipleShootingOCP:
         return OcpSolution(X, U, status, iterations, elapsed, float(out["f"]), w,
                            np.array(out["lam_g"]).reshape(-1), np.array(out["lam_x"]).reshape(-1), return_status)
 
-    def _solve_rti(self, w: np.ndarray, p: np.ndarray) -> OcpSolution:
+    def _solve_rti(self, x_init: np.ndarray, X_guess: np.ndarray, U_guess: np.ndarray,
+                   y_ref: np.ndarray) -> OcpSolution:
+        """`max_iter` real-time iterations from the guess, in the RealTimeIteration's own buffers: the
+        guess is written into them once, each step's iterate goes back into them for the next."""
         start = time.perf_counter()
+        rti = self.function
+        rti.load(x_init, X_guess, U_guess, y_ref)
+        grid = rti.grid.copy()  # the iterate so far (the guess when no step is taken)
         cost = float("nan")
         status, return_status, done = SolverStatus.MAX_ITER, "no iteration taken", 0
         for _ in range(self.max_iter):
-            w, cost, feasible, qp_status = self.function(w, p)
+            if done:
+                rti.grid[:] = grid
+            grid, cost, feasible, qp_status = rti.step()
             done += 1
             if not feasible:
                 status = SolverStatus.QP_FAILED
@@ -225,11 +235,13 @@ class MultipleShootingOCP:
                 break
             status, return_status = SolverStatus.RTI_STEP, "QP step taken"
         elapsed = time.perf_counter() - start
+        nx, n = self.problem.nx, self.problem.horizon
+        w = grid.reshape(-1)[: self._nw]
         if status.ok and not np.isfinite(w).all():
             status = SolverStatus.NOT_FINITE
-        X, U = self.unpack(w)
-        # no multipliers: RTI needs none
-        return OcpSolution(X, U, status, done, elapsed, cost, w, np.empty(0), np.empty(0), return_status)
+        # X, U: views of the step's own new array (the next solve allocates another); no multipliers: RTI needs none
+        return OcpSolution(grid[:, :nx], grid[:n, nx:], status, done, elapsed, cost, w, _NO_MULTIPLIERS,
+                           _NO_MULTIPLIERS, return_status)
 
     def _status(self, stats: dict, iterations: int, return_status: str) -> SolverStatus:
         if self.solver == "sqpmethod":

@@ -15,6 +15,7 @@ time). Without gcc, or if compiling fails, the un-jitted functions run instead.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import pathlib
 import shutil
@@ -148,7 +149,12 @@ class RealTimeIteration:
             digest = hashlib.sha1(f"{problem.key}|{_CODE_VERSION}|casadi={ca.__version__}".encode()).hexdigest()[:16]
             data, check = _compiled([data, check], f"rti_{digest}")
         qp = self.qp
-        self._w, self._y = np.zeros(self.nw), np.zeros(ny * (n + 1))
+        # the iterate as HPIPM's step lays it out: row k = [x_k, u_k], u_N = 0 (never written); _w, its
+        # first nw entries, is the decision vector (x_0, u_0, ..., x_N) the compiled functions read
+        self.grid = np.zeros((n + 1, nx + nu))
+        self._w = self.grid.reshape(-1)[: self.nw]
+        self.references = np.zeros((n + 1, ny))  # the stage references y_k, row k
+        self._y = self.references.reshape(-1)
         self._cost, self._primal = np.zeros(1), np.zeros(2)
         self._evaluate_data = _bind(data, [self._w, self._y],
                                     [qp.A, qp.B, qp.b, qp.Q, qp.S, qp.R, qp.q, qp.r, qp.lbu, qp.ubu, self._cost])
@@ -191,18 +197,33 @@ class RealTimeIteration:
         return ca.Function("rti_primal", [step, A, B, b, lbu, ubu],
                            [ca.vertcat(ca.mmax(per_stage), ca.norm_inf(ca.vec(b)))])
 
-    def __call__(self, w: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float, bool, str]:
-        """One step from w (nw,) (its x_0 the measured state) for the stage references y ((N+1) ny,).
+    def load(self, x_init: np.ndarray, X: np.ndarray, U: np.ndarray, y: np.ndarray) -> None:
+        """Set the iterate to X (N+1, nx) with x_0 = x_init (nx,), U (N, nu), and the stage references
+        y (N+1, ny), in the bound buffers (no decision vector is assembled)."""
+        nx, n = self.qp.nx, self.qp.horizon
+        self.grid[:, :nx] = X
+        self.grid[0, :nx] = x_init
+        self.grid[:n, nx:] = U
+        self.references[:] = y
 
-        Returns (w_new, cost at w, whether the QP step is usable, HPIPM's status): usable means
-        finite and feasible for the linearised dynamics and bounds (primal residual <= 1e-6 (1 + |b|)),
-        which a step at HPIPM's iteration limit may still be.
+    def step(self) -> tuple[np.ndarray, float, bool, str]:
+        """One step from the loaded iterate: (the new iterate (N+1, nx + nu), rows [x_k, u_k] as `grid`,
+        a new array; the cost at the loaded iterate; whether the QP step is usable; HPIPM's status).
+
+        Usable means finite and feasible for the linearised dynamics and bounds (primal residual
+        <= 1e-6 (1 + |b|)), which a step at HPIPM's iteration limit may still be.
         """
-        self._w[:] = w
-        self._y[:] = y
         self._evaluate_data()
         status, _ = self.qp.solve()
         self._evaluate_check()
-        primal, scale = self._primal
-        ok = status != "nan_sol" and bool(np.isfinite(primal) and primal <= 1e-6 * (1.0 + scale))
-        return self._w + self.qp.step.reshape(-1)[: self.nw], float(self._cost[0]), ok, status
+        primal, scale = self._primal.tolist()
+        ok = status != "nan_sol" and math.isfinite(primal) and primal <= 1e-6 * (1.0 + scale)
+        return self.grid + self.qp.step, float(self._cost[0]), ok, status
+
+    def __call__(self, w: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float, bool, str]:
+        """One step from w (nw,) (its x_0 the measured state) for the stage references y ((N+1) ny,):
+        `step` on a flat decision vector; returns (w_new (nw,), cost at w, usable, HPIPM's status)."""
+        self._w[:] = w
+        self._y[:] = y
+        new, cost, ok, status = self.step()
+        return new.reshape(-1)[: self.nw], cost, ok, status

@@ -13,9 +13,9 @@ from typing import Protocol
 
 import numpy as np
 
-from mjtestbed.controllers.base import TrackingReference
+from mjtestbed.controllers.base import FleetReference, TrackingReference
 from mjtestbed.flight.frames import WorldFrame
-from mjtestbed.planning.paths import PathFollower
+from mjtestbed.planning.paths import PathFollower, sample_followers
 
 
 class Fleet(Protocol):
@@ -114,3 +114,14 @@ def reference_from_path(follower, times: np.ndarray, *, frame=None) -> TrackingR
     # the follower's arrays are finite (a path of finite waypoints, Q-clipped, at bounded speeds) and
     # made anew by each sample: no copy, no check (tests/test_paths.py holds this equal to the checked one)
     return TrackingReference.of_arrays(sample.times, frame.to_world(sample.position), velocity)
+
+
+def references_from_paths(followers, times: np.ndarray, *, frame: WorldFrame) -> FleetReference:
+    """Every `PathFollower` sampled at the same ``times`` (H+1,) s ahead as one FleetReference in
+    metres: robot r's reference is `reference_from_path(followers[r], times, frame=frame)` exactly
+    (the same arithmetic, batched by planning.paths.sample_followers; tests/test_paths.py)."""
+    times = np.asarray(times, dtype=float)
+    planar, planar_velocity = sample_followers(followers, times)
+    velocity = np.zeros(planar.shape[:-1] + (3,))
+    np.multiply(planar_velocity, frame.scale, out=velocity[..., :2])
+    return FleetReference(times, frame.to_world(planar), velocity)

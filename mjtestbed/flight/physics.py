@@ -23,10 +23,11 @@ from typing import Callable
 import numpy as np
 
 from mjtestbed import controllers
+from mjtestbed.controllers.base import FleetReference
 from mjtestbed.controllers.state import FleetState
 from mjtestbed.errors import FlightFault
 from mjtestbed.flight import realism
-from mjtestbed.flight.fleet import FollowerFleet, reference_from_path
+from mjtestbed.flight.fleet import FollowerFleet, reference_from_path, references_from_paths
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.world import Arena, WindParams
 from mjtestbed.flight.world.compose import robot_prefix
@@ -41,6 +42,21 @@ def controller_config(scenario: Scenario) -> dict:
     options["control_dt"] = scenario.control_dt
     options["physics_dt"] = scenario.world.physics_dt
     return options
+
+
+def batched_update(fleet: list) -> Callable[[FleetState, FleetReference], None]:
+    """One control period's updates from the fleet's state and references: one `update_many` call
+    when every controller is of one class (the NMPC batches its stage references), else each one's `update`."""
+    kinds = {type(controller) for controller in fleet}
+    if len(kinds) == 1:
+        batched = kinds.pop().update_many
+        return lambda states, references: batched(fleet, states, references)
+
+    def each(states: FleetState, references: FleetReference) -> None:
+        for r, controller in enumerate(fleet):
+            controller.update(states.robot(r), references[r])
+
+    return each
 
 
 def batched_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
@@ -81,6 +97,11 @@ class PhysicsFleet(FollowerFleet):
         self.steps_per_control = scenario.physics_steps_per_control
         self.has_estimator = self.realism.estimated
         self._actuate = batched_actuate(self.controllers)
+        self._update = batched_update(self.controllers)
+        # the one horizon every robot's reference is sampled over (None: the controllers' differ)
+        times = self.controllers[0].reference_times
+        same = all(np.array_equal(c.reference_times, times) for c in self.controllers)
+        self._reference_times = times if same else None
         self._timing = {"flight.controller_update": 0.0, "flight.inner_loop": 0.0, "flight.physics": 0.0}
         self.arena.reset()
         states = self.arena.fleet_state()
@@ -133,19 +154,31 @@ class PhysicsFleet(FollowerFleet):
         steps = int(round(dt / self.arena.physics_dt))
         if steps != self.steps_per_control:
             raise ValueError(f"advance({dt}) must be one control period ({self.steps_per_control} physics steps)")
-        references = [reference_from_path(follower, controller.reference_times, frame=self.frame)
-                      for controller, follower in zip(self.controllers, self.followers)]
-        self.fly_period(references)
+        self.fly_period(self.sample_references())
         for follower in self.followers:
             follower.advance(dt)
 
-    def fly_period(self, references: list) -> None:
-        """One control period: each controller's update towards its TrackingReference, then the physics steps."""
+    def sample_references(self) -> FleetReference | list:
+        """Every robot's reference over its controller's horizon, from its follower, not moved: one
+        FleetReference for all (one batched sample) when the controllers share their horizon, else a list."""
+        if self._reference_times is not None:
+            return references_from_paths(self.followers, self._reference_times, frame=self.frame)
+        return [reference_from_path(follower, controller.reference_times, frame=self.frame)
+                for controller, follower in zip(self.controllers, self.followers)]
+
+    def fly_period(self, references) -> None:
+        """One control period: each controller's update towards its reference (a FleetReference, or
+        a list of TrackingReferences), then the physics steps."""
         clock = time.perf_counter
         t0 = clock()
         states = self._estimate if self.realism.estimated else self.arena.fleet_state()
-        for r, controller in enumerate(self.controllers):
-            controller.update(states.robot(r), references[r])
+        if not isinstance(references, FleetReference):
+            references = FleetReference.stack(references) or references  # a list of differing horizons stays one
+        if isinstance(references, FleetReference):
+            self._update(states, references)
+        else:
+            for r, controller in enumerate(self.controllers):
+                controller.update(states.robot(r), references[r])
         t1 = clock()
         inner = self._steps_estimated() if self.realism.estimated else self._steps_true()
         t2 = clock()

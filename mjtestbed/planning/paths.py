@@ -8,6 +8,7 @@ last segment wraps back to waypoint 0 (the paper's closed paths). Units are what
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -260,3 +261,54 @@ class PathFollower:
             position = position + moving[:, None] * under
             velocity = velocity + (times < duration - elapsed)[:, None] * under
         return ReferenceSample(times=times, position=position, velocity=velocity)
+
+
+def sample_followers(followers: Sequence[PathFollower], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every follower's `PathFollower.sample` at the same ``times`` (H,) (>= 0) at once, none moved:
+    positions and velocities, each (N, H, 2).
+
+    Why: a fleet samples every robot's reference over the same horizon each control period, and one
+    follower's sample is ~25 numpy calls on arrays of H elements, i.e. call overhead; here the same
+    calls run once on (N, H) arrays. Element by element the arithmetic is `sample`'s, in its order,
+    so the result equals the stacked per-follower samples exactly (tests/test_paths.py); the segment
+    lookup counts the start times <= each path time, which is what searchsorted(side="right") returns
+    on the non-decreasing clock. Followers of different segment counts, or a path of zero length,
+    are sampled one by one.
+    """
+    times = np.asarray(times, dtype=float)
+    first = followers[0]
+    n = first.n_segments
+    if any(f.n_segments != n or not f._clock[-1] > 0.0 for f in followers):
+        samples = [f.sample(times) for f in followers]
+        return np.array([s.position for s in samples]), np.array([s.velocity for s in samples])
+    clocks = np.array([f._clock for f in followers])  # (N, n + 1)
+    durations = np.array([f._durations for f in followers])  # (N, n)
+    rows = np.arange(len(followers))
+    segments = np.array([f.segment for f in followers])
+    fractions = np.array([f.fraction for f in followers])
+    # _locate, for all followers: the point's own path time, plus each query, modulo the period
+    now = clocks[rows, segments] + fractions * durations[rows, segments]
+    path_time = np.mod(now[:, None] + times, clocks[:, -1:])  # (N, H)
+    found = np.count_nonzero(clocks[:, None, :] <= path_time[:, :, None], axis=2) - 1
+    segment = np.minimum(found, n - 1)
+    row = rows[:, None]
+    duration = durations[row, segment]
+    fraction = np.where(duration > 0, (path_time - clocks[row, segment]) / np.where(duration > 0, duration, 1.0), 0.0)
+    fraction = np.clip(fraction, 0.0, 1.0)
+    waypoints = np.array([f._waypoints for f in followers])  # (N, n, 2)
+    vectors = np.array([f._vectors for f in followers])
+    position = waypoints[row, segment] + fraction[:, :, None] * vectors[row, segment]
+    velocity = np.array([f._velocities for f in followers])[row, segment]
+    blending = [f for f in followers if f._blend is not None]
+    if blending:  # the followers without a blend move by rate 0 for 0 s: their values stay as they are
+        rates = np.zeros((len(followers), n, 2))
+        remaining = np.zeros(len(followers))
+        for r, f in enumerate(followers):
+            if f._blend is not None:
+                _, rates[r], elapsed, blend_duration = f._blend
+                remaining[r] = blend_duration - elapsed
+        under = (1.0 - fraction)[:, :, None] * rates[row, segment] + fraction[:, :, None] * rates[row, (segment + 1) % n]
+        moving = np.clip(remaining[:, None], 0.0, times)
+        position = position + moving[:, :, None] * under
+        velocity = velocity + (times < remaining[:, None])[:, :, None] * under
+    return position, velocity
