@@ -258,3 +258,97 @@ def test_zero_yaw_attitudes_equal_the_general_formula():
     np.testing.assert_allclose(np.linalg.norm(fast, axis=1), 1.0, atol=1e-12)
     for q, t in zip(fast[:20], thrust[:20]):
         np.testing.assert_allclose(quat_to_rotation(q)[:, 2], t / np.linalg.norm(t), atol=1e-12)
+
+
+def _plain_stage_references(params, position, velocity, acceleration=None, yaw=None) -> np.ndarray:
+    """Per-stage references written out stage by stage from DESIGN.md's flatness: thrust vector
+    f = D v + m a + m g e3 (its z at least 0.1 m g), q_ref the yaw rotation after the shortest
+    rotation taking e3 to f / |f|, T_ref = |f|, omega_ref = 0."""
+    from mjtestbed.controllers.state import quat_to_rotation
+
+    rows = []
+    for k in range(len(position)):
+        a = np.zeros(3) if acceleration is None else acceleration[k]
+        f = np.asarray(params.linear_drag, dtype=float) * velocity[k] + params.mass * a
+        f[2] = max(f[2] + params.mass * params.gravity, 0.1 * params.mass * params.gravity)
+        psi = 0.0 if yaw is None else float(yaw[k])
+        b3 = f / np.linalg.norm(f)
+        local = quat_to_rotation([np.cos(psi / 2), 0, 0, np.sin(psi / 2)]).T @ b3  # b3 in the yawed frame
+        tilt = np.array([1 + local[2], -local[1], local[0], 0.0])
+        tilt /= np.linalg.norm(tilt)
+        w, z = np.cos(psi / 2), np.sin(psi / 2)  # (w, 0, 0, z) (x) tilt
+        q = np.array([w * tilt[0] - z * tilt[3], w * tilt[1] - z * tilt[2], w * tilt[2] + z * tilt[1],
+                      w * tilt[3] + z * tilt[0]])
+        rows.append(np.r_[position[k], velocity[k], q, np.linalg.norm(f), 0.0, 0.0, 0.0])
+    return np.array(rows)
+
+
+@pytest.mark.parametrize("with_extras", [False, True])
+def test_fleet_stage_references_equal_each_robots_and_the_plain_formula(with_extras, params):
+    """stage_references of a FleetReference (one batch for all robots, the fleet's path) equals each
+    robot's own stage_references bit for bit, and a plain stage-by-stage implementation of the
+    flatness formulas to rounding; the quaternion's body z is along the thrust vector."""
+    from mjtestbed.controllers.base import FleetReference
+    from mjtestbed.controllers.nmpc import stage_references
+    from mjtestbed.controllers.state import quat_to_rotation
+
+    rng = np.random.default_rng(3)
+    n, h = 4, 11
+    position, velocity = rng.normal(size=(n, h, 3)), rng.normal(size=(n, h, 3))
+    acceleration = 3 * rng.normal(size=(n, h, 3)) if with_extras else None
+    yaw = rng.uniform(-3, 3, size=(n, h)) if with_extras else None
+    if with_extras:
+        acceleration[0, 0] = [0.0, 0.0, -30.0]  # asks for thrust down: clamped to 0.1 m g up
+    fleet = FleetReference(np.arange(h) * 0.08, position, velocity, acceleration, yaw)
+    batched = stage_references(params, fleet)
+    assert batched.shape == (n, h, 14)
+    for r in range(n):
+        assert np.array_equal(batched[r], stage_references(params, fleet[r]))
+        plain = _plain_stage_references(params, position[r], velocity[r], None if acceleration is None else
+                                        acceleration[r], None if yaw is None else yaw[r])
+        np.testing.assert_allclose(batched[r], plain, rtol=1e-12, atol=1e-12)
+        for row in batched[r]:
+            force_dir = quat_to_rotation(row[6:10])[:, 2]
+            assert force_dir[2] > 0 and abs(np.linalg.norm(row[6:10]) - 1) < 1e-12
+    if with_extras:
+        vertical = batched[0, 0, 10] * quat_to_rotation(batched[0, 0, 6:10])[2, 2]  # T_ref's world z part
+        np.testing.assert_allclose(vertical, 0.1 * params.mass * params.gravity, rtol=1e-9)
+
+
+@pytest.mark.parametrize("kind", sorted(controllers.CONTROLLERS))
+def test_every_controllers_update_many_matches_each_robots_own(kind, params):
+    """update_many on a FleetReference (the physics fleet's path) leaves every controller as its own
+    `update` does: the same commands and plans, bit for bit, over several periods of a moving reference."""
+    from mjtestbed.controllers.base import FleetReference
+
+    arena = Arena(3, initial_positions=[[0.5, 0.5, 1.0], [1.5, 0.5, 1.0], [1.0, 1.5, 1.0]])
+    states = arena.fleet_state()
+    fleets = [[controllers.make(kind, params) for _ in range(3)] for _ in range(2)]
+    for fleet in fleets:
+        for r, controller in enumerate(fleet):
+            controller.reset(states.robot(r))
+    times = fleets[0][0].reference_times
+    for k in range(4):
+        position = states.position[:, None, :] + np.array([0.3, -0.1, 0.05]) * (times[:, None] + 0.02 * k)
+        velocity = np.broadcast_to([0.3, -0.1, 0.05], position.shape).copy()
+        fleet_reference = FleetReference(times, position, velocity)
+        type(fleets[0][0]).update_many(fleets[0], states, fleet_reference)
+        for r, controller in enumerate(fleets[1]):
+            controller.update(states.robot(r), TrackingReference(times, position[r], velocity[r]))
+        for batched, single in zip(*fleets):
+            assert np.array_equal(batched.actuate(states.robot(0)), single.actuate(states.robot(0)))
+            if kind == "nmpc":
+                assert np.array_equal(batched.plan.X, single.plan.X) and np.array_equal(batched.plan.U, single.plan.U)
+    assert all(c.counts.updates == 4 for c in fleets[0])
+
+
+def test_fleet_reference_stacks_and_indexes():
+    from mjtestbed.controllers.base import FleetReference
+
+    times = np.arange(3) * 0.1
+    one = TrackingReference(times, np.ones((3, 3)), np.zeros((3, 3)))
+    two = TrackingReference(times, 2 * np.ones((3, 3)), np.ones((3, 3)), yaw=np.full(3, 0.5))
+    fleet = FleetReference.stack([one, two])
+    assert len(fleet) == 2 and fleet.acceleration is None
+    assert np.array_equal(fleet[1].position, two.position) and np.array_equal(fleet.yaw, [[0, 0, 0], [0.5] * 3])
+    assert FleetReference.stack([one, TrackingReference(times * 2, one.position, one.velocity)]) is None

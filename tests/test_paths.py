@@ -8,6 +8,7 @@ from mjtestbed.planning.field import grid_centres
 from mjtestbed.planning.paths import (
     PathFollower,
     resample_closed,
+    sample_followers,
     segment_lengths,
     zigzag_paths,
 )
@@ -107,3 +108,49 @@ def test_reference_from_path_equals_the_checked_construction():
         np.testing.assert_array_equal(getattr(fast, name), getattr(checked, name))
         assert np.isfinite(getattr(fast, name)).all()
     assert fast.acceleration is None and fast.yaw is None and len(fast) == 11
+
+
+def _fleet_of_followers(seed: int, n_robots: int = 5) -> list[PathFollower]:
+    """Followers in every state sample_followers must handle: mid-segment, on a waypoint, blends under
+    way (one about to end), one without a blend, per-segment speeds, a zero-length segment."""
+    rng = np.random.default_rng(seed)
+    followers = []
+    for r, path in enumerate(zigzag_paths(n_robots, 12)):
+        path = path.copy()
+        if r == 1:
+            path[4] = path[3]  # a zero-length segment: it lasts no time, it is never the answer
+        follower = PathFollower(path, 0.2 + 0.2 * rng.random(len(path)), speed_limit=0.5)
+        follower.advance(rng.random() * 7.0)
+        if r != 3:  # robot 3 flies without a blend, the others are blending in a new path
+            follower.set_path(path + 0.02 * rng.standard_normal(path.shape), blend=0.1 + 0.3 * rng.random())
+            follower.advance(rng.random() * 0.15)
+        followers.append(follower)
+    followers[4].segment, followers[4].fraction = 6, 0.0  # exactly on a waypoint
+    return followers
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_batched_sampling_equals_each_followers_own(seed):
+    """sample_followers (the fleet's one call per control period, a compiled kernel) gives every
+    follower's own `sample` exactly, bit for bit, over a horizon longer than a blend and a lap."""
+    from mjtestbed.flight.fleet import reference_from_path, references_from_paths
+    from mjtestbed.flight.frames import WorldFrame
+
+    followers = _fleet_of_followers(seed)
+    times = np.concatenate([np.arange(11) * 0.08, [3.3, 9.0, 40.0]])
+    position, velocity = sample_followers(followers, times)
+    assert position.shape == velocity.shape == (len(followers), len(times), 2)
+    for r, follower in enumerate(followers):
+        own = follower.sample(times)
+        assert np.array_equal(position[r], own.position) and np.array_equal(velocity[r], own.velocity)
+    frame = WorldFrame(2.0, 1.3)
+    fleet = references_from_paths(followers, times, frame=frame)
+    for r, follower in enumerate(followers):  # and in metres: the per-robot reference_from_path
+        one = reference_from_path(follower, times, frame=frame)
+        assert np.array_equal(fleet[r].position, one.position) and np.array_equal(fleet[r].velocity, one.velocity)
+    # followers of different segment counts, or a path of zero length: one by one, still equal
+    mixed = [followers[0], PathFollower(zigzag_paths(1, 7)[0], 0.3), PathFollower(np.zeros((3, 2)), 0.3)]
+    position, velocity = sample_followers(mixed, times)
+    for r, follower in enumerate(mixed):
+        assert np.array_equal(position[r], follower.sample(times).position)
+        assert np.array_equal(velocity[r], follower.sample(times).velocity)

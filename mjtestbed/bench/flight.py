@@ -145,3 +145,81 @@ def bench_figure8() -> dict:
         figures[f"{profile}_estimate_rms_mm"] = 1e3 * flight["rms_estimate_m"]
         figures[f"{profile}_wall_s"] = time.perf_counter() - start
     return figures
+
+
+# -- the update side of a control period, per robot (issue "swarms") --------------------------------------
+
+
+def update_cost_per_robot(n_robots: int, kind: str = "nmpc", *, periods: int = 250, warmup: int = 50) -> dict:
+    """CPU microseconds per robot per control period of the update side of the physics fleet's flight.
+
+    The fleet of the default scenario with robots.count = n_robots and controller.kind = kind flies
+    `warmup` + `periods` control periods (learning-lap paths); around each period's own work the
+    process CPU time is taken: `reference_us` for sampling every robot's reference
+    (PhysicsFleet.sample_references), `update_us` for that plus the controllers' updates (stage
+    references, the solves and their glue), and `hpipm_us` for the HPIPM solves alone (StageQP.solve
+    of the controllers' real-time iteration, timed where it is called; 0 for a controller without one).
+    `ratio` = update_us / hpipm_us: how far the update side is from its floor, the QP solve.
+    """
+    from mjtestbed import scenario as scenarios
+    from mjtestbed.flight.frames import WorldFrame
+    from mjtestbed.flight.physics import PhysicsFleet
+    from mjtestbed.runtime.loop import initial_paths
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=[f"robots.count={n_robots}",
+                                                                   f"controller.kind={kind}"])
+    frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
+    fleet = PhysicsFleet(scenario, initial_paths(scenario), scenario.speeds.learning, frame)
+    clock = time.process_time
+    hpipm = [0.0]
+    qps = {id(q): q for q in (getattr(getattr(c, "ocp", None), "function", None) for c in fleet.controllers)
+           if hasattr(q, "qp")}
+    for rti in qps.values():  # the QP solve timed where the RTI calls it (an instance attribute over the method)
+        def timed(solve=rti.qp.solve):
+            start = clock()
+            result = solve()
+            hpipm[0] += clock() - start
+            return result
+        rti.qp.solve = timed
+    dt = scenario.control_dt
+    reference_s = update_s = 0.0
+    try:
+        for k in range(warmup + periods):
+            if k == warmup:
+                reference_s = update_s = hpipm[0] = 0.0
+            t0 = clock()
+            references = fleet.sample_references()
+            t1 = clock()
+            states = fleet._estimate if fleet.realism.estimated else fleet.arena.fleet_state()
+            fleet._update(states, references)
+            t2 = clock()
+            reference_s += t1 - t0
+            update_s += t2 - t0
+            fleet._steps_estimated() if fleet.realism.estimated else fleet._steps_true()
+            for follower in fleet.followers:
+                follower.advance(dt)
+    finally:
+        for rti in qps.values():
+            del rti.qp.solve
+    per = 1e6 / (periods * n_robots)
+    figures = {"n_robots": n_robots, "kind": kind, "reference_us": reference_s * per, "update_us": update_s * per,
+               "hpipm_us": hpipm[0] * per}
+    figures["ratio"] = figures["update_us"] / figures["hpipm_us"] if hpipm[0] > 0 else float("nan")
+    return figures
+
+
+def bench_update_cost() -> dict:
+    """update_cost_per_robot for N = 2, 16 (and 32 where the scenario allows it): the median of 3."""
+    from statistics import median
+
+    from mjtestbed.errors import ScenarioError
+
+    figures = {}
+    for n in (2, 16, 32):
+        try:
+            runs = [update_cost_per_robot(n) for _ in range(3)]
+        except ScenarioError:  # robots.count above the scenario's bound
+            continue
+        for key in ("reference_us", "update_us", "hpipm_us", "ratio"):
+            figures[f"N{n}_{key}"] = median(r[key] for r in runs)
+    return figures

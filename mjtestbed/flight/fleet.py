@@ -15,7 +15,7 @@ import numpy as np
 
 from mjtestbed.controllers.base import FleetReference, TrackingReference
 from mjtestbed.flight.frames import WorldFrame
-from mjtestbed.planning.paths import PathFollower, sample_followers
+from mjtestbed.planning.paths import PathFollower, sample_followers_scaled
 
 
 class Fleet(Protocol):
@@ -119,9 +119,7 @@ def reference_from_path(follower, times: np.ndarray, *, frame=None) -> TrackingR
 def references_from_paths(followers, times: np.ndarray, *, frame: WorldFrame) -> FleetReference:
     """Every `PathFollower` sampled at the same ``times`` (H+1,) s ahead as one FleetReference in
     metres: robot r's reference is `reference_from_path(followers[r], times, frame=frame)` exactly
-    (the same arithmetic, batched by planning.paths.sample_followers; tests/test_paths.py)."""
+    (the same arithmetic, batched by planning.paths.sample_followers_scaled; tests/test_paths.py)."""
     times = np.asarray(times, dtype=float)
-    planar, planar_velocity = sample_followers(followers, times)
-    velocity = np.zeros(planar.shape[:-1] + (3,))
-    np.multiply(planar_velocity, frame.scale, out=velocity[..., :2])
-    return FleetReference(times, frame.to_world(planar), velocity)
+    position, velocity = sample_followers_scaled(followers, times, scale=frame.scale, height=frame.altitude)
+    return FleetReference(times, position, velocity)

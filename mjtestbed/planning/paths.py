@@ -7,6 +7,7 @@ last segment wraps back to waypoint 0 (the paper's closed paths). Units are what
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -265,50 +266,88 @@ class PathFollower:
 
 def sample_followers(followers: Sequence[PathFollower], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Every follower's `PathFollower.sample` at the same ``times`` (H,) (>= 0) at once, none moved:
-    positions and velocities, each (N, H, 2).
+    positions and velocities, each (N, H, 2), equal to the stacked per-follower samples exactly."""
+    position, velocity = sample_followers_scaled(followers, times, scale=1.0, height=0.0)
+    return position[..., :2], velocity[..., :2]
 
-    Why: a fleet samples every robot's reference over the same horizon each control period, and one
-    follower's sample is ~25 numpy calls on arrays of H elements, i.e. call overhead; here the same
-    calls run once on (N, H) arrays. Element by element the arithmetic is `sample`'s, in its order,
-    so the result equals the stacked per-follower samples exactly (tests/test_paths.py); the segment
-    lookup counts the start times <= each path time, which is what searchsorted(side="right") returns
-    on the non-decreasing clock. Followers of different segment counts, or a path of zero length,
-    are sampled one by one.
+
+def sample_followers_scaled(followers: Sequence[PathFollower], times: np.ndarray, *, scale: float,
+                            height: float) -> tuple[np.ndarray, np.ndarray]:
+    """`sample_followers` with the positions and velocities scaled by ``scale`` and a third
+    coordinate (``height`` for the positions, 0 for the velocities): (N, H, 3) each, e.g. metres
+    at a flight altitude (planar x scale, as flight.frames.WorldFrame.to_world computes it).
+
+    Why one compiled kernel: a fleet samples every robot's reference over the same horizon each
+    control period, and one follower's `sample` is ~25 numpy calls on arrays of H elements (call
+    overhead, more than the NMPC's QP solve). The kernel does `sample`'s arithmetic element by element
+    in its order (the segment found by bisection on the start times as searchsorted(side="right")
+    does; the path time by fmod, which is np.mod for the non-negative times here), so each robot's
+    rows equal its own sample exactly (tests/test_paths.py). Followers of different segment counts,
+    or a path of zero length, are sampled one by one.
     """
-    times = np.asarray(times, dtype=float)
-    first = followers[0]
-    n = first.n_segments
+    times = np.ascontiguousarray(times, dtype=float)
+    n = followers[0].n_segments
     if any(f.n_segments != n or not f._clock[-1] > 0.0 for f in followers):
         samples = [f.sample(times) for f in followers]
-        return np.array([s.position for s in samples]), np.array([s.velocity for s in samples])
-    clocks = np.array([f._clock for f in followers])  # (N, n + 1)
-    durations = np.array([f._durations for f in followers])  # (N, n)
-    rows = np.arange(len(followers))
-    segments = np.array([f.segment for f in followers])
-    fractions = np.array([f.fraction for f in followers])
-    # _locate, for all followers: the point's own path time, plus each query, modulo the period
-    now = clocks[rows, segments] + fractions * durations[rows, segments]
-    path_time = np.mod(now[:, None] + times, clocks[:, -1:])  # (N, H)
-    found = np.count_nonzero(clocks[:, None, :] <= path_time[:, :, None], axis=2) - 1
-    segment = np.minimum(found, n - 1)
-    row = rows[:, None]
-    duration = durations[row, segment]
-    fraction = np.where(duration > 0, (path_time - clocks[row, segment]) / np.where(duration > 0, duration, 1.0), 0.0)
-    fraction = np.clip(fraction, 0.0, 1.0)
-    waypoints = np.array([f._waypoints for f in followers])  # (N, n, 2)
-    vectors = np.array([f._vectors for f in followers])
-    position = waypoints[row, segment] + fraction[:, :, None] * vectors[row, segment]
-    velocity = np.array([f._velocities for f in followers])[row, segment]
-    blending = [f for f in followers if f._blend is not None]
-    if blending:  # the followers without a blend move by rate 0 for 0 s: their values stay as they are
-        rates = np.zeros((len(followers), n, 2))
-        remaining = np.zeros(len(followers))
-        for r, f in enumerate(followers):
-            if f._blend is not None:
-                _, rates[r], elapsed, blend_duration = f._blend
-                remaining[r] = blend_duration - elapsed
-        under = (1.0 - fraction)[:, :, None] * rates[row, segment] + fraction[:, :, None] * rates[row, (segment + 1) % n]
-        moving = np.clip(remaining[:, None], 0.0, times)
-        position = position + moving[:, :, None] * under
-        velocity = velocity + (times < remaining[:, None])[:, :, None] * under
+        position = np.full((len(followers), len(times), 3), float(height))
+        velocity = np.zeros((len(followers), len(times), 3))
+        for r, sample in enumerate(samples):
+            np.multiply(sample.position, scale, out=position[r, :, :2])
+            np.multiply(sample.velocity, scale, out=velocity[r, :, :2])
+        return position, velocity
+    blends = [f._blend for f in followers]
+    blending = np.array([b is not None for b in blends])
+    if blending.any():
+        rates = np.array([b[1] if b is not None else np.zeros((n, 2)) for b in blends])
+        remaining = np.array([b[3] - b[2] if b is not None else 0.0 for b in blends])
+    else:
+        rates, remaining = np.zeros((len(followers), 1, 2)), np.zeros(len(followers))
+    position = np.empty((len(followers), len(times), 3))
+    velocity = np.empty((len(followers), len(times), 3))
+    _kernel()(np.array([f._clock for f in followers]), np.array([f._durations for f in followers]),
+              np.array([f._waypoints for f in followers]), np.array([f._vectors for f in followers]),
+              np.array([f._velocities for f in followers]), np.array([f.segment for f in followers]),
+              np.array([f.fraction for f in followers]), blending, rates, remaining, times, float(scale),
+              float(height), position, velocity)
     return position, velocity
+
+
+def _sample_kernel(clocks, durations, waypoints, vectors, velocities, segments, fractions, blending, rates,
+                   remaining, times, scale, height, position, velocity):  # pragma: no cover (compiled)
+    """PathFollower._locate and .sample for every follower r and time h (see sample_followers_scaled)."""
+    n_robots, n = durations.shape
+    for r in range(n_robots):
+        period = clocks[r, n]
+        now = clocks[r, segments[r]] + fractions[r] * durations[r, segments[r]]
+        for h in range(len(times)):
+            path_time = np.fmod(now + times[h], period)
+            lo, hi = 0, n + 1  # the number of start times <= path_time
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if clocks[r, mid] <= path_time:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            segment = min(lo - 1, n - 1)
+            duration = durations[r, segment]
+            fraction = (path_time - clocks[r, segment]) / duration if duration > 0 else 0.0
+            fraction = min(max(fraction, 0.0), 1.0)
+            for k in range(2):
+                p = waypoints[r, segment, k] + fraction * vectors[r, segment, k]
+                v = velocities[r, segment, k]
+                if blending[r]:  # the rest of the blend moves the point with its segment's ends
+                    under = (1.0 - fraction) * rates[r, segment, k] + fraction * rates[r, (segment + 1) % n, k]
+                    p = p + min(max(remaining[r], 0.0), times[h]) * under
+                    v = v + (1.0 if times[h] < remaining[r] else 0.0) * under
+                position[r, h, k] = scale * p
+                velocity[r, h, k] = v * scale
+            position[r, h, 2] = height
+            velocity[r, h, 2] = 0.0
+
+
+@functools.cache
+def _kernel():
+    """_sample_kernel compiled by numba on first use (cached on disk), not at import."""
+    import numba
+
+    return numba.njit(cache=True)(_sample_kernel)
