@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import collections
 import functools
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -224,6 +225,26 @@ def stage_references(params, reference: TrackingReference | FleetReference) -> n
     return out
 
 
+def _state_vectors(positions: np.ndarray, velocities: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
+    """The OCP's state vectors (n, 10) [p, v, q] of n measured states (n, 3), (n, 3), (n, 4), each
+    quaternion normalised to the w >= 0 one of q and -q (the same attitude; the cost's error term
+    wants w > 0). Each row's norm is its own 4-element dot product (so one robot's vector is the same
+    whether it comes alone or in a fleet); a zero quaternion gives NaN (the state is then not finite)."""
+    x = np.concatenate((positions, velocities, quaternions), axis=1)
+    for q in x[:, 6:10]:
+        norm = math.sqrt(q @ q)
+        q *= ((1.0 if q[0] >= 0 else -1.0) / norm) if norm > 0 else math.nan
+    return x
+
+
+def _normalise_quaternions(X: np.ndarray) -> None:
+    """Make the quaternions X[..., 6:10] of state vectors (..., 10) unit, in place: every row's norm
+    from one einsum over all rows (the same 4-element sum for each row however many rows there are)."""
+    quaternions = X[..., 6:10]
+    rows = quaternions.reshape(-1, 4)  # (read only: a view or a copy, the same numbers)
+    quaternions /= np.sqrt(np.einsum("ij,ij->i", rows, rows)).reshape(quaternions.shape[:-1] + (1,))
+
+
 @functools.cache
 def _node_times(horizon: int, dt: float) -> np.ndarray:
     """The shooting nodes k * dt, k = 0..horizon (read-only), one array for all controllers of one
@@ -314,29 +335,60 @@ class NMPCController:
     @staticmethod
     def update_many(controllers: Sequence["NMPCController"], states: FleetState, references: FleetReference) -> None:
         """`update` of n NMPC controllers, robot i's state and reference being states.robot(i) and
-        references[i]: when they share their model and shooting nodes (a fleet's controllers do) and
-        the references are sampled at those nodes, every robot's stage references come from one
-        batched `stage_references`; then each robot's solve."""
+        references[i], with the same result as each one's `update`.
+
+        When they share their model and shooting nodes (a fleet's controllers do) and the references
+        are sampled at those nodes, the work around the solves is done for all robots at once: every
+        robot's stage references in one `stage_references`, the measured state vectors in one array,
+        and (each flying its last plan, solved by "rti") the warm starts as one batch of shifted
+        plans; then each robot's solve. Row by row these are the per-robot operations in their order
+        (tests/test_controllers_contract.py holds update_many equal to each robot's update).
+        """
         first = controllers[0]
         nodes = first._node_times
-        if ((references.times is nodes or np.array_equal(references.times, nodes))
+        if not ((references.times is nodes or np.array_equal(references.times, nodes))
                 and all(c.params is first.params and c._node_times is nodes for c in controllers)):
-            y_refs = stage_references(first.params, references)
             for i, controller in enumerate(controllers):
-                controller._update(states.robot(i), references[i], y_refs[i])
+                controller.update(states.robot(i), references[i])
             return
+        y_refs = stage_references(first.params, references)
+        x0s = _state_vectors(states.position, states.velocity, states.quaternion)
+        finite = np.isfinite(x0s).all(axis=1)
+        guesses = NMPCController._shifted_plans(controllers)
         for i, controller in enumerate(controllers):
-            controller.update(states.robot(i), references[i])
+            guess = None if guesses is None else (guesses[0][i], guesses[1][i])
+            controller._update(states.robot(i), references[i], y_refs[i], x0s[i], bool(finite[i]), guess)
 
-    def _update(self, state: RobotState, reference: TrackingReference, y_ref: np.ndarray) -> None:
-        """One update towards `reference`, whose stage references at the nodes are y_ref (H+1, NY)."""
+    @staticmethod
+    def _shifted_plans(controllers: Sequence["NMPCController"]) -> tuple[np.ndarray, np.ndarray] | None:
+        """Every controller's `_warm_start` guess (X (n, N+1, 10), U (n, N, 4)) as one batch of `_shifted`,
+        when each flies its last plan (age 0), solved by "rti" (no multipliers), on one shift table; else None."""
+        first = controllers[0]
+        shape = (first.config.horizon, first.config.dt, first.control_dt)
+        if not all(c._plan is not None and c._plan_age == 0 and c.config.solver == "rti"
+                   and (c.config.horizon, c.config.dt, c.control_dt) == shape for c in controllers):
+            return None
+        below, above, weight, u_index = first._shift_table(first.control_dt)
+        plans = np.array([c._plan.X for c in controllers])
+        X_below = plans[:, below]
+        X = X_below + weight * (plans[:, above] - X_below)  # linear interpolation
+        _normalise_quaternions(X)
+        return X, np.array([c._plan.U for c in controllers])[:, u_index]
+
+    def _update(self, state: RobotState, reference: TrackingReference, y_ref: np.ndarray, x0: np.ndarray | None = None,
+                finite: bool | None = None, guess: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """One update towards `reference`, whose stage references at the nodes are y_ref (H+1, NY);
+        x0, finite, guess: the state vector, whether it is finite, and the warm start's (X, U) if
+        update_many computed them already."""
         self._updates += 1
         self.fallback.update(state, reference)
-        x0 = self._state_vector(state)
-        if not np.isfinite(x0).all():
+        if x0 is None:
+            x0 = _state_vectors(state.position[None], state.velocity[None], state.quaternion[None])[0]
+            finite = bool(np.isfinite(x0).all())
+        if not finite:
             self._fail(SolverStatus.NOT_FINITE, "the measured state is not finite")
             return
-        X_guess, U_guess, lam_g, lam_x = self._warm_start(x0)
+        X_guess, U_guess, lam_g, lam_x = self._warm_start(x0) if guess is None else (*guess, None, None)
         solution = self.ocp.solve(x0, y_ref, X_guess=X_guess, U_guess=U_guess, lam_g=lam_g, lam_x=lam_x)
         self._last_solve = solution
         self._solves += 1
@@ -415,21 +467,12 @@ class NMPCController:
         self._mode = "nmpc"
         self._command = self._hover_u.copy()
 
-    def _state_vector(self, state: RobotState) -> np.ndarray:
-        x = np.empty(NX)
-        x[0:3] = state.position
-        x[3:6] = state.velocity
-        q = x[6:10]
-        q[:] = state.quaternion
-        # q and -q are the same attitude; the cost's error term wants the w > 0 one
-        q *= (1.0 if q[0] >= 0 else -1.0) / np.sqrt(q @ q)
-        return x
-
     def _shifted(self, solution: OcpSolution, shift: float) -> tuple[np.ndarray, np.ndarray]:
         """The solution's X (N+1, 10), U (N, 4) advanced by `shift` seconds, the end held."""
         below, above, weight, u_index = self._shift_table(shift)
-        X = solution.X[below] + weight * (solution.X[above] - solution.X[below])  # linear interpolation
-        X[:, 6:10] /= np.sqrt(np.einsum("ij,ij->i", X[:, 6:10], X[:, 6:10]))[:, None]
+        X_below = solution.X[below]
+        X = X_below + weight * (solution.X[above] - X_below)  # linear interpolation
+        _normalise_quaternions(X)
         return X, solution.U[u_index]
 
     def _shift_table(self, shift: float):
