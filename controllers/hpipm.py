@@ -147,6 +147,7 @@ class StageQP:
         self._get_all = (_pointers(self.step[:, nx:]), _pointers(self.step[:, :nx]),
                          *[discard] * 9)  # ls, us, pi, lam_lb, lam_ub, lam_lg, lam_ug, lam_ls, lam_us
         self._du = self.step[:n, nx:]
+        self._lbu, self._ubu = self.lbu[:-1], self.ubu[:-1]  # the bounds of the stages with an input
 
     def solve(self) -> tuple[str, int]:
         """Solve the QP held in the data arrays into `step`; returns (status, interior-point iterations).
@@ -156,6 +157,6 @@ class StageQP:
         """
         status, iterations = self._free.solve(self._set_all, self._get_all)
         du = self._du
-        if status == "success" and (du >= self.lbu[:-1]).all() and (du <= self.ubu[:-1]).all():
+        if status == "success" and ((du >= self._lbu) & (du <= self._ubu)).all():
             return status, iterations
         return self._boxed.solve(self._set_all, self._get_all)

@@ -221,7 +221,7 @@ class MultipleShootingOCP:
         start = time.perf_counter()
         rti = self.function
         rti.load(x_init, X_guess, U_guess, y_ref)
-        grid = rti.grid.copy()  # the iterate so far (the guess when no step is taken)
+        grid = rti.grid.copy() if self.max_iter == 0 else None  # the iterate so far (the guess, without a step)
         cost = float("nan")
         status, return_status, done = SolverStatus.MAX_ITER, "no iteration taken", 0
         for _ in range(self.max_iter):
