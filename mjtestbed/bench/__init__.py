@@ -23,7 +23,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "figure8": ("flight:bench_figure8", "Crazyswarm figure-8 tracking error (mm) on the ideal, lab and outdoor profiles"),
     "cli": ("cli:bench_cli", "start-up of the mjtestbed command: --help, scenarios, a bad input, bench list (s)"),
     "run-full": ("runs:bench_run_full", "the whole default physics run: real-time factor and wall-time split"),
-    "update-cost": ("flight:bench_update_cost", "CPU us per robot per control period of the update side and of HPIPM, N = 2, 16"),
+    "update-cost": ("flight:bench_update_cost", "CPU us per robot and control period: update side, HPIPM alone"),
 }
 
 

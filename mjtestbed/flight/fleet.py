@@ -70,7 +70,7 @@ class FollowerFleet:
         return self.positions()
 
     def references(self) -> np.ndarray:
-        return self.frame.to_world(np.stack([f.position for f in self.followers]))
+        return self.frame.to_world(np.array([f.position for f in self.followers]))
 
     def report(self) -> dict:
         return {}
@@ -96,7 +96,9 @@ class KinematicFleet(FollowerFleet):
         return self.references()  # a kinematic robot is exactly where its reference is
 
     def quaternions(self) -> np.ndarray:
-        return np.tile([1.0, 0.0, 0.0, 0.0], (len(self.followers), 1))
+        quaternions = np.zeros((len(self.followers), 4))
+        quaternions[:, 0] = 1.0  # a point has no attitude: the identity
+        return quaternions
 
 
 def reference_from_path(follower, times: np.ndarray, *, frame=None) -> TrackingReference:

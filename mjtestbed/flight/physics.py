@@ -269,7 +269,7 @@ class PhysicsFleet(FollowerFleet):
         return self.arena.positions()
 
     def quaternions(self) -> np.ndarray:
-        return self.arena.fleet_state().quaternion
+        return self.arena.quaternions()
 
     def timing(self) -> dict[str, float]:
         """Wall seconds in the controllers' update (NMPC solves), their inner loops, and MuJoCo."""

@@ -196,6 +196,7 @@ class _FanOutBuffer(_Buffer):
             stream.send_columns(entity, indexes=indexes, columns=columns)
 
 
+_FLOOR = np.array([1.0, 1.0, 0.0])  # (x, y, z) -> (x, y, 0)
 FLOOR_MARGIN = 0.25  # the floor reaches this fraction of the arena side beyond each edge
 PHI_LIFT = 0.001  # m: the phi map sits this far above the floor (no z-fighting)
 
@@ -379,7 +380,7 @@ class RunRecorder:
         quaternions = finite_array("quaternions", quaternions, (self.n_robots, 4), finite=False, copy=True)
         if references is not None:
             references = finite_array("references", references, (self.n_robots, 3), finite=False, copy=True)
-        floor = positions * np.array([1.0, 1.0, 0.0])  # the footprint's centre, under the robot
+        floor = positions * _FLOOR  # the footprint's centre, under the robot
         times = (float(sim_time),)
         self._robots.append(times, translation=positions, quaternion=quaternions)
         self._footprints.append(times, translation=floor)

@@ -12,8 +12,9 @@ import numpy as np
 
 def covering_counts(points: np.ndarray, robot_positions: np.ndarray, radius: float) -> np.ndarray:
     """How many footprints of ``radius`` cover each point: points (m, 2), robot_positions (N, 2) -> (m,)."""
-    squared = np.sum((points[:, None, :] - robot_positions[None, :, :]) ** 2, axis=-1)
-    return np.count_nonzero(squared <= radius**2, axis=1)
+    dx = points[:, 0:1] - robot_positions[:, 0]  # (m, N) each: fewer, smaller temporaries than (m, N, 2);
+    dy = points[:, 1:2] - robot_positions[:, 1]  # dx^2 + dy^2 is the sum of the squares exactly
+    return np.count_nonzero(dx * dx + dy * dy <= radius**2, axis=1)
 
 
 class AccumulationField:

@@ -246,8 +246,12 @@ class PathFollower:
 
     @property
     def position(self) -> np.ndarray:
-        start = self._waypoints[self.segment]
-        return start + self.fraction * (self._waypoints[(self.segment + 1) % self.n_segments] - start)
+        """(2,) where the point is: start + fraction (end - start) of its segment, in plain floats
+        (read every control period; the same operations as on the arrays, coordinate by coordinate)."""
+        x0, y0 = self._waypoints[self.segment].tolist()
+        x1, y1 = self._waypoints[(self.segment + 1) % self.n_segments].tolist()
+        f = self.fraction
+        return np.array([x0 + f * (x1 - x0), y0 + f * (y1 - y0)])
 
     def sample(self, times: np.ndarray) -> ReferenceSample:
         """The reference at ``times`` (H,) seconds ahead (>= 0), without moving the point."""

@@ -22,7 +22,12 @@ class Stopwatch:
         try:
             yield
         finally:
-            self.totals[part] = self.totals.get(part, 0.0) + wallclock.perf_counter() - start
+            self.add(part, wallclock.perf_counter() - start)
+
+    def add(self, part: str, seconds: float) -> None:
+        """Count `seconds` to `part` (for a loop that reads the clock itself: a context manager per
+        part and control period costs more than the bookkeeping it times)."""
+        self.totals[part] = self.totals.get(part, 0.0) + seconds
 
 
 class DeferredInterrupt:

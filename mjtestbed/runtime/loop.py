@@ -202,32 +202,39 @@ class Run:
         dt = duration / substeps
         squared, estimation = [], []
         estimating = self.fleet.has_estimator
-        watch = self.stopwatch
-        for _ in range(substeps):
-            with watch("flight"):
-                self.fleet.advance(dt)
-            self.sim_time += dt
-            self._set_truth(self.sim_time)
-            with watch("sensing"):
-                positions = self.fleet.positions()
-                references = self.fleet.references()
-                planar = self.frame.to_env(positions)
-                believed = self.fleet.estimated_positions() if estimating else positions
-                self.planner.observe(self.frame.to_env(believed), self._measure(planar), dt, learning=learning,
-                                     time=self.sim_time)
+        clock, fleet, to_env = wallclock.perf_counter, self.fleet, self.frame.to_env
+        flight = sensing = logging = 0.0  # the stopwatch's parts, read directly (it is per control period)
+        try:
+            for _ in range(substeps):
+                t0 = clock()
+                fleet.advance(dt)
+                t1 = clock()
+                self.sim_time += dt
+                self._set_truth(self.sim_time)
+                positions = fleet.positions()
+                references = fleet.references()
+                planar = to_env(positions)
+                believed = fleet.estimated_positions() if estimating else positions
+                self.planner.observe(to_env(believed), self._measure(planar), dt, learning=learning, time=self.sim_time)
                 self.accumulation.step(planar, dt)
                 self.flown.sample(planar)
                 self.peaks.sample(self.accumulation.max)
                 squared.append(np.sum((positions - references) ** 2, axis=1))
                 estimation.append(np.sum((believed - positions) ** 2, axis=1))
-            with watch("logging"):
-                quaternions = self.fleet.quaternions()
-                self.rundir.add_trajectory(self.sim_time, positions, references, quaternions,
-                                           estimates=believed)
+                t2 = clock()
+                quaternions = fleet.quaternions()
+                self.rundir.add_trajectory(self.sim_time, positions, references, quaternions, estimates=believed)
                 if self.hooks:
                     control_step = ControlStep(self.sim_time, positions, references, quaternions)
                     for hook in self.hooks:
                         hook.after_control_step(self, control_step)
+                t3 = clock()
+                flight += t1 - t0
+                sensing += t2 - t1
+                logging += t3 - t2
+        finally:  # a fault mid-iteration still counts the time flown
+            for part, seconds in (("flight", flight), ("sensing", sensing), ("logging", logging)):
+                self.stopwatch.add(part, seconds)
         tracking = float(np.sqrt(np.mean(squared)))
         return tracking, float(np.sqrt(np.mean(estimation))) if estimating else float("nan")
 
