@@ -223,7 +223,8 @@ class Relearning:
         self._count += 1
         if self._count < samples or self.time < self.hold_until:
             return
-        self.statistic = self._buffer.mean(axis=0)
+        # the window mean as np.mean computes it (the sum over the window, then / count), per control period
+        self.statistic = np.add.reduce(self._buffer, axis=0) / samples
         tripped = self.statistic > self.threshold
         if not tripped.any():
             return
