@@ -142,3 +142,18 @@ def test_benchmark_reports_its_figures(params):
     figures = benchmark_nmpc(solver="rti", repeats=5, warmup=2, params=params)
     assert figures["failures"] == 0 and figures["iterations_mean"] == 1.0
     assert 0 < figures["median_ms"] <= figures["p99_ms"]
+
+
+@pytest.mark.parametrize("kind", ["nmpc", "se3"])
+def test_update_cost_benchmark_reports_its_parts(kind):
+    """update_cost_per_robot (issue "swarms") flies the fleet and splits its update side: the reference
+    sampling and the HPIPM solves are parts of the whole, and the solves ran (the NMPC's) or not (SE(3))."""
+    from mjtestbed.bench.flight import update_cost_per_robot
+
+    figures = update_cost_per_robot(3, kind, periods=4, warmup=2)
+    assert figures["n_robots"] == 3 and figures["kind"] == kind
+    assert 0 < figures["reference_us"] < figures["update_us"]
+    if kind == "nmpc":
+        assert 0 < figures["hpipm_us"] < figures["update_us"] and figures["ratio"] > 1
+    else:
+        assert figures["hpipm_us"] == 0 and np.isnan(figures["ratio"])

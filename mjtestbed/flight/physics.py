@@ -173,7 +173,8 @@ class PhysicsFleet(FollowerFleet):
         t0 = clock()
         states = self._estimate if self.realism.estimated else self.arena.fleet_state()
         if not isinstance(references, FleetReference):
-            references = FleetReference.stack(references) or references  # a list of differing horizons stays one
+            stacked = FleetReference.stack(references)  # None: differing horizons, the list stays a list
+            references = references if stacked is None else stacked
         if isinstance(references, FleetReference):
             self._update(states, references)
         else:
