@@ -154,3 +154,39 @@ def test_batched_sampling_equals_each_followers_own(seed):
     for r, follower in enumerate(mixed):
         assert np.array_equal(position[r], follower.sample(times).position)
         assert np.array_equal(velocity[r], follower.sample(times).velocity)
+
+
+def _plain_timetable(follower: PathFollower):
+    """PathFollower's timetable from numpy expressions: vectors, lengths, speeds flown (capped at
+    speed_limit - deformation_speed mid-blend), durations, start times (cumsum), velocities."""
+    vectors = np.roll(follower.waypoints, -1, axis=0) - follower.waypoints
+    lengths = np.hypot(vectors[:, 0], vectors[:, 1])
+    flown = follower.speeds
+    if follower._blend is not None and np.isfinite(follower.speed_limit):
+        flown = np.minimum(follower.speeds, follower.speed_limit - follower.deformation_speed)
+    durations = lengths / flown
+    clock = np.concatenate([[0.0], np.cumsum(durations)])
+    velocities = vectors / np.where(lengths > 0, lengths, 1.0)[:, None] * flown[:, None]
+    return vectors, lengths, flown, durations, clock, velocities
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_timetable_equals_the_numpy_expressions(seed):
+    """The timetable (rebuilt every control period while a blend moves the waypoints, in one compiled
+    pass) equals the plain numpy expressions bit for bit: scales from 1e-6 to 1e3, a zero-length
+    segment, blends with and without a speed limit, and the blend's end (the cap lifted)."""
+    rng = np.random.default_rng(seed)
+    for trial in range(60):
+        n = int(rng.integers(3, 50))
+        waypoints = rng.random((n, 2)) * rng.choice([1e-6, 1.0, 1e3])
+        waypoints[1] = waypoints[0] if trial % 5 == 0 else waypoints[1]
+        follower = PathFollower(waypoints, 0.01 + rng.random(n), speed_limit=rng.choice([np.inf, 0.4]))
+        if trial % 2:
+            follower.set_path(waypoints + 0.01 * rng.standard_normal(waypoints.shape), blend=0.2)
+            follower.advance(0.05)  # mid-blend
+        for _ in range(2):
+            compiled = (follower._vectors, follower._lengths, follower.flown_speeds, follower._durations,
+                        follower._clock, follower._velocities)
+            for got, want in zip(compiled, _plain_timetable(follower)):
+                assert np.array_equal(got, want)
+            follower.advance(1.0)  # past the blend's end: the speeds asked for are flown again

@@ -8,6 +8,7 @@ last segment wraps back to waypoint 0 (the paper's closed paths). Units are what
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -94,8 +95,6 @@ class PathFollower:
         """waypoints (n, 2); speeds (n,) per segment (> 0) or one speed for all; speed_limit: the most
         the reference may move per second (path units), inf = no cap."""
         self._waypoints = np.array(waypoints, dtype=float)
-        self._vectors = segment_vectors(self._waypoints)  # cached: sample() runs at the control rate
-        self._lengths = np.hypot(self._vectors[:, 0], self._vectors[:, 1])
         self.segment = int(segment)
         self.fraction = float(fraction)
         self.distance_travelled = 0.0
@@ -142,8 +141,6 @@ class PathFollower:
 
     def _move_waypoints(self, waypoints: np.ndarray) -> None:
         self._waypoints = np.array(waypoints, dtype=float)
-        self._vectors = segment_vectors(self._waypoints)
-        self._lengths = np.hypot(self._vectors[:, 0], self._vectors[:, 1])
         self._timetable()
 
     @property
@@ -175,16 +172,18 @@ class PathFollower:
         return (self.segments_completed + self.fraction) / self.n_segments
 
     def _timetable(self) -> None:
-        """Each segment's duration (n,), the path time at which it begins (n + 1,), its vector and
-        velocity (n, 2): sample() runs at the control rate, paths and speeds change at the outer-loop rate."""
-        self._flown = self._speeds
-        if self._blend is not None and np.isfinite(self.speed_limit):
-            self._flown = np.minimum(self._speeds, self.speed_limit - self._deformation_speed)
-        self._durations = self._lengths / self._flown
-        self._clock = np.zeros(len(self._durations) + 1)
-        np.cumsum(self._durations, out=self._clock[1:])
-        lengths = np.where(self._lengths > 0, self._lengths, 1.0)[:, None]  # a zero-length segment: velocity 0
-        self._velocities = self._vectors / lengths * self._flown[:, None]
+        """Each segment's vector (n, 2) and length (n,), the speed flown on it (n,), its duration (n,),
+        the path time at which it begins (n + 1,) and its velocity (n, 2), from the waypoints and the
+        speeds: sample() runs at the control rate, and so does this while a blend moves the waypoints
+        (hence one compiled pass, `_timetable_kernel`). The speeds flown are capped at
+        speed_limit - deformation_speed while a blend is under way."""
+        n = len(self._waypoints)
+        capped = self._blend is not None and np.isfinite(self.speed_limit)
+        cap = self.speed_limit - self._deformation_speed if capped else math.inf
+        self._vectors, self._velocities = np.empty((n, 2)), np.empty((n, 2))
+        self._lengths, self._flown, self._durations, self._clock = np.empty(n), np.empty(n), np.empty(n), np.empty(n + 1)
+        _compiled("_timetable_kernel")(self._waypoints, self._speeds, cap, self._vectors, self._lengths, self._flown,
+                                       self._durations, self._clock, self._velocities)
 
     def _locate(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Where the point is after each of ``times`` (k,) seconds: (segment, fraction), each (k,).
@@ -308,7 +307,7 @@ def sample_followers_scaled(followers: Sequence[PathFollower], times: np.ndarray
         rates, remaining = np.zeros((len(followers), 1, 2)), np.zeros(len(followers))
     position = np.empty((len(followers), len(times), 3))
     velocity = np.empty((len(followers), len(times), 3))
-    _kernel()(np.array([f._clock for f in followers]), np.array([f._durations for f in followers]),
+    _compiled("_sample_kernel")(np.array([f._clock for f in followers]), np.array([f._durations for f in followers]),
               np.array([f._waypoints for f in followers]), np.array([f._vectors for f in followers]),
               np.array([f._velocities for f in followers]), np.array([f.segment for f in followers]),
               np.array([f.fraction for f in followers]), blending, rates, remaining, times, float(scale),
@@ -349,9 +348,28 @@ def _sample_kernel(clocks, durations, waypoints, vectors, velocities, segments, 
             velocity[r, h, 2] = 0.0
 
 
+def _timetable_kernel(waypoints, speeds, cap, vectors, lengths, flown, durations, clock,
+                      velocities):  # pragma: no cover (compiled)
+    """PathFollower._timetable's arrays, element by element as the numpy expressions compute them:
+    vector p_{j+1} - p_j (segment_vectors), length hypot(v), speed min(s_j, cap), duration l / s, the
+    clock as the running sum (cumsum's order), velocity v / l * s (v / 1 * s for a zero-length segment)."""
+    n = len(waypoints)
+    clock[0] = 0.0
+    for j in range(n):
+        k = j + 1 if j + 1 < n else 0
+        vx, vy = waypoints[k, 0] - waypoints[j, 0], waypoints[k, 1] - waypoints[j, 1]
+        length = np.hypot(vx, vy)
+        speed = min(speeds[j], cap)
+        vectors[j, 0], vectors[j, 1], lengths[j], flown[j] = vx, vy, length, speed
+        durations[j] = length / speed
+        clock[j + 1] = durations[j] if j == 0 else clock[j] + durations[j]
+        safe = length if length > 0 else 1.0
+        velocities[j, 0], velocities[j, 1] = vx / safe * speed, vy / safe * speed
+
+
 @functools.cache
-def _kernel():
-    """_sample_kernel compiled by numba on first use (cached on disk), not at import."""
+def _compiled(name: str):
+    """The kernel ``name`` of this module compiled by numba on first use (cached on disk), not at import."""
     import numba
 
-    return numba.njit(cache=True)(_sample_kernel)
+    return numba.njit(cache=True)(globals()[name])
