@@ -181,7 +181,8 @@ class PathFollower:
         capped = self._blend is not None and np.isfinite(self.speed_limit)
         cap = self.speed_limit - self._deformation_speed if capped else math.inf
         self._vectors, self._velocities = np.empty((n, 2)), np.empty((n, 2))
-        self._lengths, self._flown, self._durations, self._clock = np.empty(n), np.empty(n), np.empty(n), np.empty(n + 1)
+        self._lengths, self._flown, self._durations = np.empty(n), np.empty(n), np.empty(n)
+        self._clock = np.empty(n + 1)
         _compiled("_timetable_kernel")(self._waypoints, self._speeds, cap, self._vectors, self._lengths, self._flown,
                                        self._durations, self._clock, self._velocities)
 
