@@ -381,6 +381,12 @@ class SE3Controller:
         return self.actuate(state)
 
     @staticmethod
+    def update_many(controllers: Sequence["SE3Controller"], states: FleetState, references) -> None:
+        """Each controller's `update` on its robot's state and reference (a FleetReference or a list)."""
+        for i, controller in enumerate(controllers):
+            controller.update(states.robot(i), references[i])
+
+    @staticmethod
     def actuate_many(controllers: Sequence["SE3Controller"], states: FleetState) -> np.ndarray:
         """`actuate` of n SE(3) controllers at once, robot i's state being states.robot(i): (n, 4) N.
 

@@ -208,3 +208,18 @@ def test_se3_window_need_not_be_a_multiple_of_the_control_period():
     NMPCController(quadrotor.default_params(), NMPCConfig(control_dt=0.03, physics_dt=0.002))
     with pytest.raises(ValueError, match=r"se3\.acceleration_window"):
         controllers.SE3Config(acceleration_window=0.0)
+
+
+@pytest.mark.parametrize("kind", ["nmpc", "se3"])
+def test_update_cost_benchmark_reports_its_parts(kind):
+    """update_cost_per_robot (issue "swarms") flies the fleet and splits its update side: the reference
+    sampling and the HPIPM solves are parts of the whole, and the solves ran (the NMPC's) or not (SE(3))."""
+    from mjtestbed.bench.flight import update_cost_per_robot
+
+    figures = update_cost_per_robot(3, kind, periods=4, warmup=2)
+    assert figures["n_robots"] == 3 and figures["kind"] == kind
+    assert 0 < figures["reference_us"] < figures["update_us"]
+    if kind == "nmpc":
+        assert 0 < figures["hpipm_us"] < figures["update_us"] and figures["ratio"] > 1
+    else:
+        assert figures["hpipm_us"] == 0 and np.isnan(figures["ratio"])

@@ -13,11 +13,11 @@ from typing import Protocol
 
 import numpy as np
 
-from mjtestbed.controllers.base import TrackingReference
+from mjtestbed.controllers.base import FleetReference, TrackingReference
 from mjtestbed.errors import ScenarioError
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.separation import SeparationFilter, SeparationSettings
-from mjtestbed.planning.paths import PathFollower
+from mjtestbed.planning.paths import PathFollower, sample_followers_scaled
 
 
 class Fleet(Protocol):
@@ -110,7 +110,7 @@ class FollowerFleet:
 
     def references(self) -> np.ndarray:
         """(N, 3) m: the followers' points, moved by the separation filter's offsets."""
-        world = self.frame.to_world(np.stack([f.position for f in self.followers]))
+        world = self.frame.to_world(np.array([f.position for f in self.followers]))
         if self.separation is not None:
             world[:, :2] += self.separation.offset
         return world
@@ -140,7 +140,9 @@ class KinematicFleet(FollowerFleet):
         return self.references()  # a kinematic robot is exactly where its reference is
 
     def quaternions(self) -> np.ndarray:
-        return np.tile([1.0, 0.0, 0.0, 0.0], (len(self.followers), 1))
+        quaternions = np.zeros((len(self.followers), 4))
+        quaternions[:, 0] = 1.0  # a point has no attitude: the identity
+        return quaternions
 
 
 def separation_settings(scenario) -> SeparationSettings | None:
@@ -168,3 +170,12 @@ def reference_from_path(follower, times: np.ndarray, *, frame=None) -> TrackingR
     # the follower's arrays are finite (a path of finite waypoints, Q-clipped, at bounded speeds) and
     # made anew by each sample: no copy, no check (tests/test_paths.py holds this equal to the checked one)
     return TrackingReference.of_arrays(sample.times, frame.to_world(sample.position), velocity)
+
+
+def references_from_paths(followers, times: np.ndarray, *, frame: WorldFrame) -> FleetReference:
+    """Every `PathFollower` sampled at the same ``times`` (H+1,) s ahead as one FleetReference in
+    metres: robot r's reference is `reference_from_path(followers[r], times, frame=frame)` exactly
+    (the same arithmetic, batched by planning.paths.sample_followers_scaled; tests/test_paths.py)."""
+    times = np.asarray(times, dtype=float)
+    position, velocity = sample_followers_scaled(followers, times, scale=frame.scale, height=frame.altitude)
+    return FleetReference(times, position, velocity)

@@ -25,11 +25,11 @@ from typing import Callable
 import numpy as np
 
 from mjtestbed import controllers
-from mjtestbed.controllers.base import TrackingReference
+from mjtestbed.controllers.base import FleetReference, TrackingReference
 from mjtestbed.controllers.state import FleetState
 from mjtestbed.errors import FlightFault
 from mjtestbed.flight import realism, stepping
-from mjtestbed.flight.fleet import FollowerFleet, reference_from_path, separation_settings
+from mjtestbed.flight.fleet import FollowerFleet, reference_from_path, references_from_paths, separation_settings
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.separation import predicted_offset
 from mjtestbed.flight.world import Arena, WindParams
@@ -47,6 +47,21 @@ def controller_config(scenario: Scenario) -> dict:
     return options
 
 
+def batched_update(fleet: list) -> Callable[[FleetState, FleetReference], None]:
+    """One control period's updates from the fleet's state and references: one `update_many` call
+    when every controller is of one class (the NMPC batches its stage references), else each one's `update`."""
+    kinds = {type(controller) for controller in fleet}
+    if len(kinds) == 1:
+        batched = kinds.pop().update_many
+        return lambda states, references: batched(fleet, states, references)
+
+    def each(states: FleetState, references: FleetReference) -> None:
+        for r, controller in enumerate(fleet):
+            controller.update(states.robot(r), references[r])
+
+    return each
+
+
 def batched_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
     """One physics step's rotor commands (N, 4) from the fleet's state: one `actuate_many` call when
     every controller is of one class (the NMPC batches its rate loops), else each one's `actuate`."""
@@ -57,12 +72,12 @@ def batched_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
     return lambda states: np.stack([c.actuate(states.robot(r)) for r, c in enumerate(fleet)])
 
 
-def separated_references(references: list, offset: np.ndarray, rate: np.ndarray, held: np.ndarray,
-                         settings) -> list:
-    """The references moved by the separation filter: offsets (N, 2) m, their rates (N, 2) m/s and the
-    part of the rate the barrier took (``held``, N, 2; SeparationFilter.step), with its `SeparationSettings`.
+def separated_references(references, offset: np.ndarray, rate: np.ndarray, held: np.ndarray, settings):
+    """The references (a FleetReference, or a list of TrackingReferences) moved by the separation
+    filter: offsets (N, 2) m, their rates (N, 2) m/s and the part of the rate the barrier took
+    (``held``, N, 2; SeparationFilter.step), with its `SeparationSettings`.
 
-    A robot without offset or rate keeps its reference object, untouched. Otherwise the horizon is the
+    A robot without offset or rate keeps its reference, untouched. Otherwise the horizon is the
     path's shifted by the offset as the filter's law predicts it: the pull back shrinking it
     (separation.predicted_offset) and the barrier holding on as now (+ held t), so a robot the barrier
     stops is shown a reference that stays put rather than the path running on into the other robot.
@@ -71,14 +86,27 @@ def separated_references(references: list, offset: np.ndarray, rate: np.ndarray,
     tracking error): the path's horizon shifted by the offset alone 0.51 / 0.33 m, with an uncapped
     exponential pull back 0.25 / 0.19 m, this 0.21 / 0.15 m, a straight line at the filtered velocity
     while held 0.39 / 0.20 m (it hides the path's corners until the barrier lets go)."""
+    moved = np.flatnonzero(np.any(offset != 0.0, axis=1) | np.any(rate != 0.0, axis=1))
+    if len(moved) == 0:
+        return references
+
+    def shift(times, position, velocity, r):  # robot r's horizon, moved in place
+        first = velocity[0, :2].copy()
+        offset_now, offset_rate = predicted_offset(offset[r], times, settings.recovery_gain, settings.recovery_speed)
+        position[:, :2] += offset_now + times[:, None] * held[r]
+        velocity[:, :2] += offset_rate + held[r]
+        velocity[0, :2] = first + rate[r]
+
+    if isinstance(references, FleetReference):  # the followers' arrays are the caller's: copy once
+        position, velocity = references.position.copy(), references.velocity.copy()
+        for r in moved:
+            shift(references.times, position[r], velocity[r], r)
+        return dataclasses.replace(references, position=position, velocity=velocity)
     out = list(references)
-    for r in np.flatnonzero(np.any(offset != 0.0, axis=1) | np.any(rate != 0.0, axis=1)):
+    for r in moved:
         ref = references[r]
-        shift, shift_rate = predicted_offset(offset[r], ref.times, settings.recovery_gain, settings.recovery_speed)
         position, velocity = ref.position.copy(), ref.velocity.copy()
-        position[:, :2] += shift + ref.times[:, None] * held[r]
-        velocity[:, :2] += shift_rate + held[r]
-        velocity[0, :2] = ref.velocity[0, :2] + rate[r]
+        shift(ref.times, position, velocity, r)
         out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
     return out
 
@@ -120,6 +148,11 @@ class PhysicsFleet(FollowerFleet):
             self._rate_loop_batch = lambda controllers: None
         self._fused = stepping.ArenaSteps(self.arena) if fused and stepping.ArenaSteps.applies(self.arena) else None
         self._timing = {"flight.controller_update": 0.0, "flight.steps": 0.0, "flight.estimator": 0.0}
+        self._update = batched_update(self.controllers)
+        # the one horizon every robot's reference is sampled over (None: the controllers' differ)
+        times = self.controllers[0].reference_times
+        same = all(np.array_equal(c.reference_times, times) for c in self.controllers)
+        self._reference_times = times if same else None
         self.arena.reset()
         states = self.arena.fleet_state()
         if self.realism.estimated:
@@ -171,8 +204,7 @@ class PhysicsFleet(FollowerFleet):
         steps = int(round(dt / self.arena.physics_dt))
         if steps != self.steps_per_control:
             raise ValueError(f"advance({dt}) must be one control period ({self.steps_per_control} physics steps)")
-        references = [reference_from_path(follower, controller.reference_times, frame=self.frame)
-                      for controller, follower in zip(self.controllers, self.followers)]
+        references = self.sample_references()
         separation = self._separate(dt)
         if separation is not None:
             references = separated_references(references, *separation, self.separation.settings)
@@ -180,22 +212,30 @@ class PhysicsFleet(FollowerFleet):
         for follower in self.followers:
             follower.advance(dt)
 
-    def fly_period(self, references: list) -> None:
-        """One control period: each controller's update towards its TrackingReference, then the physics steps."""
+    def sample_references(self) -> FleetReference | list:
+        """Every robot's reference over its controller's horizon, from its follower, not moved: one
+        FleetReference for all (one batched sample) when the controllers share their horizon, else a list."""
+        if self._reference_times is not None:
+            return references_from_paths(self.followers, self._reference_times, frame=self.frame)
+        return [reference_from_path(follower, controller.reference_times, frame=self.frame)
+                for controller, follower in zip(self.controllers, self.followers)]
+
+    def fly_period(self, references) -> None:
+        """One control period: each controller's update towards its reference (a FleetReference, or
+        a list of TrackingReferences), then the physics steps."""
         clock = time.perf_counter
         t0 = clock()
         states = self._estimate if self.realism.estimated else self.arena.fleet_state()
-        for r, controller in enumerate(self.controllers):
-            controller.update(states.robot(r), references[r])
-        t1 = clock()
-        batch = self._fused_batch()
-        rate_offsets = self._rate_offsets() if self.realism.estimated else None
-        if batch is not None:
-            self._steps_fused(batch, rate_offsets)
-        elif rate_offsets is not None:
-            self._steps_python(rate_offsets)
+        if not isinstance(references, FleetReference):
+            stacked = FleetReference.stack(references)  # None: differing horizons, the list stays a list
+            references = references if stacked is None else stacked
+        if isinstance(references, FleetReference):
+            self._update(states, references)
         else:
-            self._steps_true()
+            for r, controller in enumerate(self.controllers):
+                controller.update(states.robot(r), references[r])
+        t1 = clock()
+        self._steps()
         t2 = clock()
         if self.realism.estimated:
             self._estimate_period()
@@ -216,6 +256,17 @@ class PhysicsFleet(FollowerFleet):
         if self._fused is None or self.arena.time == 0.0:
             return None
         return self._rate_loop_batch(self.controllers)
+
+    def _steps(self) -> None:
+        """The control period's physics steps: compiled where they can be (flight/stepping.py), else in Python."""
+        batch = self._fused_batch()
+        rate_offsets = self._rate_offsets() if self.realism.estimated else None
+        if batch is not None:
+            self._steps_fused(batch, rate_offsets)
+        elif rate_offsets is not None:
+            self._steps_python(rate_offsets)
+        else:
+            self._steps_true()
 
     def _steps_true(self) -> None:
         """The ideal profile: the controllers read the true state every step."""
@@ -329,7 +380,7 @@ class PhysicsFleet(FollowerFleet):
         return self.arena.positions()
 
     def quaternions(self) -> np.ndarray:
-        return self.arena.fleet_state().quaternion
+        return self.arena.quaternions()
 
     def timing(self) -> dict[str, float]:
         """Wall seconds in the controllers' update (NMPC solves), the physics steps (inner rate loops,

@@ -7,7 +7,10 @@ last segment wraps back to waypoint 0 (the paper's closed paths). Units are what
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -103,8 +106,6 @@ class PathFollower:
         """waypoints (n, 2); speeds (n,) per segment (> 0) or one speed for all; speed_limit: the most
         the reference may move per second (path units), inf = no cap."""
         self._waypoints = np.array(waypoints, dtype=float)
-        self._vectors = segment_vectors(self._waypoints)  # cached: sample() runs at the control rate
-        self._lengths = np.hypot(self._vectors[:, 0], self._vectors[:, 1])
         self.segment = int(segment)
         self.fraction = float(fraction)
         self.distance_travelled = 0.0
@@ -151,8 +152,6 @@ class PathFollower:
 
     def _move_waypoints(self, waypoints: np.ndarray) -> None:
         self._waypoints = np.array(waypoints, dtype=float)
-        self._vectors = segment_vectors(self._waypoints)
-        self._lengths = np.hypot(self._vectors[:, 0], self._vectors[:, 1])
         self._timetable()
 
     @property
@@ -184,16 +183,19 @@ class PathFollower:
         return (self.segments_completed + self.fraction) / self.n_segments
 
     def _timetable(self) -> None:
-        """Each segment's duration (n,), the path time at which it begins (n + 1,), its vector and
-        velocity (n, 2): sample() runs at the control rate, paths and speeds change at the outer-loop rate."""
-        self._flown = self._speeds
-        if self._blend is not None and np.isfinite(self.speed_limit):
-            self._flown = np.minimum(self._speeds, self.speed_limit - self._deformation_speed)
-        self._durations = self._lengths / self._flown
-        self._clock = np.zeros(len(self._durations) + 1)
-        np.cumsum(self._durations, out=self._clock[1:])
-        lengths = np.where(self._lengths > 0, self._lengths, 1.0)[:, None]  # a zero-length segment: velocity 0
-        self._velocities = self._vectors / lengths * self._flown[:, None]
+        """Each segment's vector (n, 2) and length (n,), the speed flown on it (n,), its duration (n,),
+        the path time at which it begins (n + 1,) and its velocity (n, 2), from the waypoints and the
+        speeds: sample() runs at the control rate, and so does this while a blend moves the waypoints
+        (hence one compiled pass, `_timetable_kernel`). The speeds flown are capped at
+        speed_limit - deformation_speed while a blend is under way."""
+        n = len(self._waypoints)
+        capped = self._blend is not None and np.isfinite(self.speed_limit)
+        cap = self.speed_limit - self._deformation_speed if capped else math.inf
+        self._vectors, self._velocities = np.empty((n, 2)), np.empty((n, 2))
+        self._lengths, self._flown, self._durations = np.empty(n), np.empty(n), np.empty(n)
+        self._clock = np.empty(n + 1)
+        _compiled("_timetable_kernel")(self._waypoints, self._speeds, cap, self._vectors, self._lengths, self._flown,
+                                       self._durations, self._clock, self._velocities)
 
     def _locate(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Where the point is after each of ``times`` (k,) seconds: (segment, fraction), each (k,).
@@ -255,8 +257,12 @@ class PathFollower:
 
     @property
     def position(self) -> np.ndarray:
-        start = self._waypoints[self.segment]
-        return start + self.fraction * (self._waypoints[(self.segment + 1) % self.n_segments] - start)
+        """(2,) where the point is: start + fraction (end - start) of its segment, in plain floats
+        (read every control period; the same operations as on the arrays, coordinate by coordinate)."""
+        x0, y0 = self._waypoints[self.segment].tolist()
+        x1, y1 = self._waypoints[(self.segment + 1) % self.n_segments].tolist()
+        f = self.fraction
+        return np.array([x0 + f * (x1 - x0), y0 + f * (y1 - y0)])
 
     def sample(self, times: np.ndarray) -> ReferenceSample:
         """The reference at ``times`` (H,) seconds ahead (>= 0), without moving the point."""
@@ -271,3 +277,111 @@ class PathFollower:
             position = position + moving[:, None] * under
             velocity = velocity + (times < duration - elapsed)[:, None] * under
         return ReferenceSample(times=times, position=position, velocity=velocity)
+
+
+def sample_followers(followers: Sequence[PathFollower], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every follower's `PathFollower.sample` at the same ``times`` (H,) (>= 0) at once, none moved:
+    positions and velocities, each (N, H, 2), equal to the stacked per-follower samples exactly."""
+    position, velocity = sample_followers_scaled(followers, times, scale=1.0, height=0.0)
+    return position[..., :2], velocity[..., :2]
+
+
+def sample_followers_scaled(followers: Sequence[PathFollower], times: np.ndarray, *, scale: float,
+                            height: float) -> tuple[np.ndarray, np.ndarray]:
+    """`sample_followers` with the positions and velocities scaled by ``scale`` and a third
+    coordinate (``height`` for the positions, 0 for the velocities): (N, H, 3) each, e.g. metres
+    at a flight altitude (planar x scale, as flight.frames.WorldFrame.to_world computes it).
+
+    Why one compiled kernel: a fleet samples every robot's reference over the same horizon each
+    control period, and one follower's `sample` is ~25 numpy calls on arrays of H elements (call
+    overhead, more than the NMPC's QP solve). The kernel does `sample`'s arithmetic element by element
+    in its order (the segment found by bisection on the start times as searchsorted(side="right")
+    does; the path time by fmod, which is np.mod for the non-negative times here), so each robot's
+    rows equal its own sample exactly (tests/test_paths.py). Followers of different segment counts,
+    or a path of zero length, are sampled one by one.
+    """
+    times = np.ascontiguousarray(times, dtype=float)
+    n = followers[0].n_segments
+    if any(f.n_segments != n or not f._clock[-1] > 0.0 for f in followers):
+        samples = [f.sample(times) for f in followers]
+        position = np.full((len(followers), len(times), 3), float(height))
+        velocity = np.zeros((len(followers), len(times), 3))
+        for r, sample in enumerate(samples):
+            np.multiply(sample.position, scale, out=position[r, :, :2])
+            np.multiply(sample.velocity, scale, out=velocity[r, :, :2])
+        return position, velocity
+    blends = [f._blend for f in followers]
+    blending = np.array([b is not None for b in blends])
+    if blending.any():
+        rates = np.array([b[1] if b is not None else np.zeros((n, 2)) for b in blends])
+        remaining = np.array([b[3] - b[2] if b is not None else 0.0 for b in blends])
+    else:
+        rates, remaining = np.zeros((len(followers), 1, 2)), np.zeros(len(followers))
+    position = np.empty((len(followers), len(times), 3))
+    velocity = np.empty((len(followers), len(times), 3))
+    _compiled("_sample_kernel")(np.array([f._clock for f in followers]), np.array([f._durations for f in followers]),
+              np.array([f._waypoints for f in followers]), np.array([f._vectors for f in followers]),
+              np.array([f._velocities for f in followers]), np.array([f.segment for f in followers]),
+              np.array([f.fraction for f in followers]), blending, rates, remaining, times, float(scale),
+              float(height), position, velocity)
+    return position, velocity
+
+
+def _sample_kernel(clocks, durations, waypoints, vectors, velocities, segments, fractions, blending, rates,
+                   remaining, times, scale, height, position, velocity):  # pragma: no cover (compiled)
+    """PathFollower._locate and .sample for every follower r and time h (see sample_followers_scaled)."""
+    n_robots, n = durations.shape
+    for r in range(n_robots):
+        period = clocks[r, n]
+        now = clocks[r, segments[r]] + fractions[r] * durations[r, segments[r]]
+        for h in range(len(times)):
+            path_time = np.fmod(now + times[h], period)
+            lo, hi = 0, n + 1  # the number of start times <= path_time
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if clocks[r, mid] <= path_time:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            segment = min(lo - 1, n - 1)
+            duration = durations[r, segment]
+            fraction = (path_time - clocks[r, segment]) / duration if duration > 0 else 0.0
+            fraction = min(max(fraction, 0.0), 1.0)
+            for k in range(2):
+                p = waypoints[r, segment, k] + fraction * vectors[r, segment, k]
+                v = velocities[r, segment, k]
+                if blending[r]:  # the rest of the blend moves the point with its segment's ends
+                    under = (1.0 - fraction) * rates[r, segment, k] + fraction * rates[r, (segment + 1) % n, k]
+                    p = p + min(max(remaining[r], 0.0), times[h]) * under
+                    v = v + (1.0 if times[h] < remaining[r] else 0.0) * under
+                position[r, h, k] = scale * p
+                velocity[r, h, k] = v * scale
+            position[r, h, 2] = height
+            velocity[r, h, 2] = 0.0
+
+
+def _timetable_kernel(waypoints, speeds, cap, vectors, lengths, flown, durations, clock,
+                      velocities):  # pragma: no cover (compiled)
+    """PathFollower._timetable's arrays, element by element as the numpy expressions compute them:
+    vector p_{j+1} - p_j (segment_vectors), length hypot(v), speed min(s_j, cap), duration l / s, the
+    clock as the running sum (cumsum's order), velocity v / l * s (v / 1 * s for a zero-length segment)."""
+    n = len(waypoints)
+    clock[0] = 0.0
+    for j in range(n):
+        k = j + 1 if j + 1 < n else 0
+        vx, vy = waypoints[k, 0] - waypoints[j, 0], waypoints[k, 1] - waypoints[j, 1]
+        length = np.hypot(vx, vy)
+        speed = min(speeds[j], cap)
+        vectors[j, 0], vectors[j, 1], lengths[j], flown[j] = vx, vy, length, speed
+        durations[j] = length / speed
+        clock[j + 1] = durations[j] if j == 0 else clock[j] + durations[j]
+        safe = length if length > 0 else 1.0
+        velocities[j, 0], velocities[j, 1] = vx / safe * speed, vy / safe * speed
+
+
+@functools.cache
+def _compiled(name: str):
+    """The kernel ``name`` of this module compiled by numba on first use (cached on disk), not at import."""
+    import numba
+
+    return numba.njit(cache=True)(globals()[name])
