@@ -74,16 +74,15 @@ def test_fused_steps_saturate_and_replace_non_finite_commands_as_the_python_loop
     fused, python = fleets("flight.profile=lab")
     times = fused.controllers[0].reference_times
     far = [TrackingReference.hover(p, times) for p in fused.positions() + [[0.3, 0.0, 0.2], [0.0, -0.3, -0.2]]]
-    for fleet in (fused, python):
-        controller = fleet.controllers[1]
-        original = controller.update
+    for fleet in (fused, python):  # after the fleet's batched update (update_many) of every robot
+        original = fleet._update
 
-        def update(state, reference, controller=controller, original=original):
-            original(state, reference)
+        def update(states, references, controller=fleet.controllers[1], original=original):
+            original(states, references)
             if 3 <= controller.counts.updates <= 5:
                 controller._command = np.full(4, np.nan)
 
-        controller.update = update
+        fleet._update = update
     saturated = 0
     for _ in range(15):
         for fleet in (fused, python):
