@@ -206,6 +206,89 @@ def bench_figure8() -> dict:
 # -- the update side of a control period, per robot (issue "swarms") --------------------------------------
 
 
+def _real_time_iterations(fleet) -> list:
+    """The controllers' real-time iterations that hold an HPIPM QP (none for the SE(3) baseline)."""
+    found = (getattr(getattr(c, "ocp", None), "function", None) for c in fleet.controllers)
+    return list({id(q): q for q in found if hasattr(q, "qp")}.values())
+
+
+def _time_hpipm(fleet) -> list[float]:
+    """Time every HPIPM solve of the fleet's controllers where the RTI calls it (an instance attribute
+    over the method): returns the one-element list the process CPU seconds add up in."""
+    spent = [0.0]
+    for rti in _real_time_iterations(fleet):
+        def timed(solve=rti.qp.solve):
+            start = time.process_time()
+            result = solve()
+            spent[0] += time.process_time() - start
+            return result
+        rti.qp.solve = timed
+    return spent
+
+
+def _untime_hpipm(fleet) -> None:
+    for rti in _real_time_iterations(fleet):
+        del rti.qp.solve
+
+
+def swarm_scenario(n_robots: int, overrides=()):
+    """The swarm scenario for n_robots: swarm16's 4 m arena up to 16 robots, swarm32's 6 m one above
+    (the separation check refuses starts closer than the filter distance), robots.count = n_robots."""
+    from mjtestbed import scenario as scenarios
+
+    name = "swarm16" if n_robots <= 16 else "swarm32"
+    rows = max(r for r in range(1, int(n_robots**0.5) + 1) if n_robots % r == 0)  # cells as square as N allows
+    return scenarios.load_scenario(name, overrides=[f"robots.count={n_robots}", f"robots.zigzag_rows={rows}",
+                                                    *overrides])
+
+
+def flight_cost_per_robot(n_robots: int, kind: str = "nmpc", profile: str = "lab", *, periods: int = 200,
+                          warmup: int = 30) -> dict:
+    """CPU microseconds per robot per control period of the physics fleet's whole flight, next to its floors.
+
+    The swarm scenario's fleet (`swarm_scenario`) flies `warmup` + `periods` control periods of its
+    learning-lap paths; `flight_us` is the process CPU time of `PhysicsFleet.advance` (reference
+    sampling, separation, updates, the physics steps, the estimator, the crash check) per robot and
+    period. The floors: `solve_us`, the HPIPM solves alone (timed where the RTI calls them; 0 for
+    SE(3)); `mujoco_us`, MuJoCo's `mj_step` alone, the same arena stepped as many times with the
+    hover thrusts. `over_floor` = flight_us / (solve_us + mujoco_us).
+    """
+    import mujoco
+
+    from mjtestbed.flight.frames import WorldFrame
+    from mjtestbed.flight.physics import PhysicsFleet
+    from mjtestbed.runtime.loop import initial_paths
+
+    scenario = swarm_scenario(n_robots, [f"controller.kind={kind}", f"flight.profile={profile}"])
+    frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
+    fleet = PhysicsFleet(scenario, initial_paths(scenario), scenario.speeds.learning, frame)
+    dt, clock = scenario.control_dt, time.process_time
+    for _ in range(warmup):  # numba's first calls, the NMPC's first iterations
+        fleet.advance(dt)
+    solves = _time_hpipm(fleet)
+    try:
+        start = clock()
+        for _ in range(periods):
+            fleet.advance(dt)
+        flight = clock() - start
+    finally:
+        _untime_hpipm(fleet)
+    arena = Arena(n_robots, physics_dt=scenario.world.physics_dt,
+                  initial_positions=frame.to_world(np.stack([p[0] for p in initial_paths(scenario)])),
+                  arena_size=2 * frame.scale)
+    arena.apply_rotor_thrusts(np.full((n_robots, 4), arena.params.hover_thrust))
+    model, data, steps = arena.model, arena.data, periods * scenario.physics_steps_per_control
+    start = clock()
+    for _ in range(steps):
+        mujoco.mj_step(model, data)
+    physics = clock() - start
+    per = 1e6 / (periods * n_robots)
+    figures = {"n_robots": n_robots, "kind": kind, "profile": profile, "flight_us": flight * per,
+               "solve_us": solves[0] * per, "mujoco_us": physics * per}
+    figures["over_floor"] = figures["flight_us"] / (figures["solve_us"] + figures["mujoco_us"])
+    return figures
+
+
 def update_cost_per_robot(n_robots: int, kind: str = "nmpc", *, periods: int = 250, warmup: int = 50) -> dict:
     """CPU microseconds per robot per control period of the update side of the physics fleet's flight.
 
@@ -227,16 +310,7 @@ def update_cost_per_robot(n_robots: int, kind: str = "nmpc", *, periods: int = 2
     frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
     fleet = PhysicsFleet(scenario, initial_paths(scenario), scenario.speeds.learning, frame)
     clock = time.process_time
-    hpipm = [0.0]
-    qps = {id(q): q for q in (getattr(getattr(c, "ocp", None), "function", None) for c in fleet.controllers)
-           if hasattr(q, "qp")}
-    for rti in qps.values():  # the QP solve timed where the RTI calls it (an instance attribute over the method)
-        def timed(solve=rti.qp.solve):
-            start = clock()
-            result = solve()
-            hpipm[0] += clock() - start
-            return result
-        rti.qp.solve = timed
+    hpipm = _time_hpipm(fleet)
     dt = scenario.control_dt
     reference_s = update_s = 0.0
     try:
@@ -257,8 +331,7 @@ def update_cost_per_robot(n_robots: int, kind: str = "nmpc", *, periods: int = 2
             for follower in fleet.followers:
                 follower.advance(dt)
     finally:
-        for rti in qps.values():
-            del rti.qp.solve
+        _untime_hpipm(fleet)
     per = 1e6 / (periods * n_robots)
     figures = {"n_robots": n_robots, "kind": kind, "reference_us": reference_s * per, "update_us": update_s * per,
                "hpipm_us": hpipm[0] * per}

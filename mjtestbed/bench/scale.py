@@ -1,6 +1,6 @@
 """`mjtestbed bench scale`: how the testbed's costs grow with the number of robots N.
 
-For N = 1, 2, 4, 8, 16, 32 (the swarm scenario with `robots.count = N`):
+For N = 1, 2, 4, 8, 16, 32 (the swarm scenario with `robots.count = N`: swarm16 up to 16, swarm32 above):
 - the whole run's real-time factor per CPU second: a shortened physics run (the learning lap and a
   few shaping iterations) in its own `mjtestbed run` process, CPU = user + sys of that process
   (start-up included, as `/usr/bin/time` counts it);
@@ -54,7 +54,9 @@ def bench_scale(*, counts=COUNTS, scenario: str = "swarm16") -> dict:
 
     figures: dict[str, float] = {}
     for n in counts:
-        run = run_cpu(scenario, [f"robots.count={n}", *SHORT])
+        # swarm16's 4 m arena holds up to 16 robots apart, swarm32's 6 m one more (bench.flight.swarm_scenario)
+        rows = max(r for r in range(1, int(n**0.5) + 1) if n % r == 0)  # as bench.flight.swarm_scenario
+        run = run_cpu("swarm16" if n <= 16 else "swarm32", [f"robots.count={n}", f"robots.zigzag_rows={rows}", *SHORT])
         figures[f"N{n}_run_real_time_per_cpu_s"] = run["real_time_per_cpu_s"]
         cost = flight_cost_per_robot(n)
         figures[f"N{n}_flight_us_per_robot_period"] = cost["flight_us"]
