@@ -193,7 +193,9 @@ def test_a_real_full_disk_mid_run_and_at_start(tmpfs):
     summary = assert_readable(out, recording="partial")
     assert summary["status"] == "failed" and "Errno 28" in summary["error"], summary["error"]
     recorded = read_recording(out / "recording.rrd", allow_partial=True)
-    assert "world/poi" in recorded.entity_paths  # readable up to its last whole chunk
+    # readable up to its last whole chunk: which entities that holds depends on when rerun's batcher
+    # flushed (a start-up pause, e.g. numba loading its cache, reorders the first chunks)
+    assert "metrics/stability_margin" in recorded.entity_paths or "world/poi" in recorded.entity_paths
     assert "Traceback" not in err
     # a disk full before the run starts: one line, exit 1, and the same --out works afterwards
     filler = disk / "filler"
