@@ -101,10 +101,10 @@ class WorldSection:
                self.model)
 
 
-# The most robots one run flies (README "Swarms"). The planner is the bound, not memory: each planner step
-# solves one whole-fleet speed LP per robot, so its cost grows ~N^2. Measured here (kinematic, swarm32.toml
-# and it scaled to 64 robots): 0.15 s of wall time per step at N = 32, 0.73 s at N = 64, for 0.1 s of
-# flight each, i.e. 7x slower than real time in planning alone at 64 and ~35x (extrapolated) at 128.
+# The most robots one run flies (README "Swarms"). The planner is the bound, not memory: its step grows a
+# little faster than N (BENCHMARKS.md "Planner scaling": the speed LPs share one simplex run, but each
+# field's coverage times stay O(N)). Measured here (CPU, `planner_step_ms`): 37 ms per step at N = 32 and
+# 113 ms at N = 64, for 0.1 s of flight each: at 64 robots planning alone runs at real time.
 ROBOTS_MAX = 64
 
 
@@ -123,7 +123,7 @@ class RobotsSection:
 
     def validate(self, prefix: str) -> None:
         _integer(f"{prefix}.count", self.count, 1, ROBOTS_MAX,
-                 why=f"at most {ROBOTS_MAX}: a planner step of 64 robots already takes 7x its flight time here")
+                 why=f"at most {ROBOTS_MAX}: a planner step of 64 robots already takes as long as its flight")
         _integer(f"{prefix}.waypoints", self.waypoints, 3, 1000)
         _integer(f"{prefix}.zigzag_crossings", self.zigzag_crossings, 1, 1000)
         _integer(f"{prefix}.zigzag_rows", self.zigzag_rows, 1, ROBOTS_MAX)
