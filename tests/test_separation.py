@@ -106,9 +106,10 @@ def test_sixteen_robot_start_of_the_swarm_never_closer_than_the_set_distance():
     assert fleet.separation.activations > 0  # the neighbours' paths do come near: the filter worked
 
 
-def test_closest_pair_is_the_plain_definition():
+@pytest.mark.parametrize("n", [2, 3, 12])  # two robots take their own path (no N x N table)
+def test_closest_pair_is_the_plain_definition(n):
     rng = np.random.default_rng(4)
-    points = rng.uniform(0, 3, (12, 3))
+    points = rng.uniform(0, 3, (n, 3))
     i, j, d = closest_pair(points)
     assert d == pytest.approx(plain_min_distance(points))
     assert d == pytest.approx(math.dist(points[i], points[j])) and i < j

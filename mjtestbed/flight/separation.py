@@ -48,6 +48,7 @@ No MuJoCo here: the filter sees planar positions in metres and is tested alone (
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -227,13 +228,24 @@ def predicted_offset(offset: np.ndarray, times: np.ndarray, gain: float, speed: 
     return radius[:, None] * direction, shrink[:, None] * direction
 
 
+@functools.lru_cache(maxsize=8)
+def _lower_triangle(n: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.tril_indices(n)
+
+
 def closest_pair(points: np.ndarray) -> tuple[int, int, float]:
-    """The closest two of points (N, k): (i, j, distance), i < j; (-1, -1, inf) for fewer than two."""
+    """The closest two of points (N, k): (i, j, distance), i < j; (-1, -1, inf) for fewer than two.
+
+    Called twice every control period (ClosestApproach), so the pair of two robots skips the N x N table.
+    """
     points = np.asarray(points, dtype=float)
     if len(points) < 2:
         return -1, -1, math.inf
-    dist2 = np.sum((points[:, None, :] - points[None, :, :]) ** 2, axis=-1)
-    dist2[np.tril_indices(len(points))] = np.inf
+    if len(points) == 2:
+        return 0, 1, math.dist(points[0], points[1])
+    difference = points[:, None, :] - points[None, :, :]
+    dist2 = np.einsum("ijk,ijk->ij", difference, difference)
+    dist2[_lower_triangle(len(points))] = np.inf
     k = int(np.argmin(dist2))
     i, j = divmod(k, len(points))
     return i, j, float(math.sqrt(dist2[i, j]))
