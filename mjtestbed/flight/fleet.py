@@ -81,11 +81,9 @@ class FollowerFleet:
         or None without a filter. The nominal displacement over the period is sampled from the followers."""
         if self.separation is None:
             return None
-        ahead = np.array([0.0, dt])
-        samples = [f.sample(ahead).position for f in self.followers]
-        now = self.frame.scale * np.stack([s[0] for s in samples])
-        after = self.frame.scale * np.stack([s[1] for s in samples])
-        return self.separation.step(now, after, dt)
+        # every follower at once (one compiled call; each row equals its own sample, scaled, exactly)
+        position, _ = sample_followers_scaled(self.followers, np.array([0.0, dt]), scale=self.frame.scale, height=0.0)
+        return self.separation.step(position[:, 0, :2], position[:, 1, :2], dt)
 
     def separation_report(self) -> dict:
         """summary.json `separation`: the filter's settings and counters ({"enabled": False} without one)."""
