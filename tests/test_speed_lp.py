@@ -352,6 +352,24 @@ def test_linprog_reference_agrees(seed):
     assert prof.margin == pytest.approx(margin, rel=1e-12)
 
 
+def central_differences(paths, margin_of, h):
+    """dS/dp of every waypoint coordinate by central differences: margin_of(paths) -> S, each waypoint
+    of each path moved by +-h in x and in y. A list of (n_r, 2) arrays like SpeedProfile.margin_gradients."""
+    gradients = []
+    for r, path in enumerate(paths):
+        fd = np.zeros_like(path)
+        for i in range(len(path)):
+            for k in range(2):
+                moved = []
+                for step in (h, -h):
+                    shifted = [p.copy() for p in paths]
+                    shifted[r][i, k] += step
+                    moved.append(margin_of(shifted))
+                fd[i, k] = (moved[0] - moved[1]) / (2 * h)
+        gradients.append(fd)
+    return gradients
+
+
 def test_margin_gradient_matches_central_differences():
     # Random instances; S is differentiable where the optimal basis is neither primal nor dual
     # degenerate and no chord sits at a kink. Others are skipped (not loosened) and counted.
@@ -365,17 +383,9 @@ def test_margin_gradient_matches_central_differences():
         if prof.degenerate or kink_distances(starts, ends, poi, KW["rho"]).min() < 1e-4:
             continue
         scale = max(1.0, max(np.abs(g).max() for g in prof.margin_gradients))
-        for r, path in enumerate(paths):
-            fd = np.zeros_like(path)
-            for i in range(len(path)):
-                for k in range(2):
-                    moved = []
-                    for step in (h, -h):
-                        shifted = [p.copy() for p in paths]
-                        shifted[r][i, k] += step
-                        moved.append(lp.solve(shifted, poi, phi, gradients=False).margin)
-                    fd[i, k] = (moved[0] - moved[1]) / (2 * h)
-            np.testing.assert_allclose(prof.margin_gradients[r], fd, rtol=1e-6, atol=1e-6 * scale)
+        fd = central_differences(paths, lambda moved: lp.solve(moved, poi, phi, gradients=False).margin, h)
+        for r in range(len(paths)):
+            np.testing.assert_allclose(prof.margin_gradients[r], fd[r], rtol=1e-6, atol=1e-6 * scale)
         tested += 1
         if tested == 5:
             break
@@ -519,17 +529,10 @@ def test_margin_gradient_of_a_shared_basis_matches_central_differences():
         if prof.basis_of != 0 or prof.degenerate or kink_distances(starts, ends, poi, KW["rho"]).min() < 1e-4:
             continue
         scale = max(1.0, max(np.abs(g).max() for g in prof.margin_gradients))
-        for r, path in enumerate(paths):
-            fd = np.zeros_like(path)
-            for i in range(len(path)):
-                for k in range(2):
-                    moved = []
-                    for step in (h, -h):
-                        shifted = [p.copy() for p in paths]
-                        shifted[r][i, k] += step
-                        moved.append(solve_speed_lp(shifted, poi, phis[1], **KW, gradients=False).margin)
-                    fd[i, k] = (moved[0] - moved[1]) / (2 * h)
-            np.testing.assert_allclose(prof.margin_gradients[r], fd, rtol=1e-6, atol=1e-6 * scale)
+        field_margin = lambda moved: solve_speed_lp(moved, poi, phis[1], **KW, gradients=False).margin  # noqa: E731
+        fd = central_differences(paths, field_margin, h)
+        for r in range(len(paths)):
+            np.testing.assert_allclose(prof.margin_gradients[r], fd[r], rtol=1e-6, atol=1e-6 * scale)
         tested += 1
         if tested == 4:
             break
