@@ -15,10 +15,12 @@ from mjtestbed import scenario as scenarios
 from mjtestbed.errors import ScenarioError
 from mjtestbed.flight.fleet import KinematicFleet, separation_settings
 from mjtestbed.flight.frames import WorldFrame
-from mjtestbed.flight.separation import SeparationFilter, SeparationSettings, closest_pair
+from mjtestbed.flight.separation import SeparationFilter, closest_pair
 from mjtestbed.planning.paths import PathFollower, zigzag_paths
 
 DT = 0.02  # the default control period
+# the scenario's defaults (scenario.SeparationSection), at the paper's 1 m/s
+SETTINGS = separation_settings(scenarios.load(scenarios.default_path(), overrides=["separation.enabled=true"]))
 
 
 def plain_min_distance(points: np.ndarray) -> float:
@@ -41,7 +43,7 @@ def fly_straight(starts, velocities, settings, seconds):
 
 
 def test_activation_distance_is_where_the_barrier_is_slack_at_full_speed():
-    s = SeparationSettings()
+    s = SETTINGS
     D, d_f, v = s.activation_distance, s.filter_distance, s.speed_cap
     assert d_f == pytest.approx(s.distance + 2 * s.tracking_allowance)
     # the half-constraint p.v >= -rate h / 4 holds at D for the worst v (straight at the other robot)
@@ -51,7 +53,7 @@ def test_activation_distance_is_where_the_barrier_is_slack_at_full_speed():
 
 @pytest.mark.parametrize("speed", [0.3, 1.0])
 def test_head_on_references_never_come_closer_than_the_filter_distance_and_pass(speed):
-    s = SeparationSettings()
+    s = SETTINGS
     positions, filt = fly_straight([[-1.5, 0.0], [1.5, 0.0]], [[speed, 0], [-speed, 0]], s, 6.0 / speed)
     distances = np.linalg.norm(positions[:, 0] - positions[:, 1], axis=1)
     assert distances.min() >= s.filter_distance - 1e-9
@@ -63,7 +65,7 @@ def test_head_on_references_never_come_closer_than_the_filter_distance_and_pass(
 
 def test_crossing_references_keep_apart_and_stay_continuous():
     """Four robots crossing at one point at 1 m/s from four sides: a squeeze no pair alone would see."""
-    s = SeparationSettings()
+    s = SETTINGS
     starts = [[-2, 0], [2, 0], [0, -2], [0, 2]]
     velocities = [[1, 0], [-1, 0], [0, 1], [0, -1]]
     positions, filt = fly_straight(starts, velocities, s, 5.0)
@@ -77,7 +79,7 @@ def test_crossing_references_keep_apart_and_stay_continuous():
 
 def test_apart_robots_are_untouched_exactly():
     """Beyond the activation distance the references are the nominal ones, bit for bit."""
-    s = SeparationSettings()
+    s = SETTINGS
     starts = [[0.0, 0.0], [0.0, 2 * s.activation_distance]]
     positions, filt = fly_straight(starts, [[1.0, 0.3], [1.0, 0.3]], s, 2.0)
     assert filt.activations == 0
@@ -119,14 +121,14 @@ def test_a_start_closer_than_the_filter_distance_is_refused():
     frame = WorldFrame(2.0, 1.0)
     paths = zigzag_paths(16, 20)  # the paper's strips at N = 16: neighbours start 0.125 m apart
     with pytest.raises(ScenarioError, match="robots 0 and 1 start 0.125 m apart, closer than the filter distance"):
-        KinematicFleet(paths, 0.25, frame, separation=SeparationSettings())
+        KinematicFleet(paths, 0.25, frame, separation=SETTINGS)
 
 
 def test_follower_reference_stays_on_the_path_when_nothing_is_near():
     """One robot alone: the filter never moves it (the fleet's references are the follower's)."""
     frame = WorldFrame(2.0, 1.0)
     path = zigzag_paths(1, 20)[0]
-    fleet = KinematicFleet([path], 0.25, frame, separation=SeparationSettings())
+    fleet = KinematicFleet([path], 0.25, frame, separation=SETTINGS)
     follower = PathFollower(path, 0.25)
     for _ in range(100):
         fleet.advance(DT)

@@ -59,6 +59,9 @@ import numpy as np
 class SeparationSettings:
     """The filter's constants (scenario [separation]), metres and seconds.
 
+    No defaults here: mjtestbed/scenario.py `SeparationSection` holds the one default of each, with
+    its source (`flight.fleet.separation_settings` makes these from a scenario).
+
     Attributes:
       distance: d, guaranteed between the true centres (m).
       tracking_allowance: e, how far a robot may be off its reference (m).
@@ -68,12 +71,12 @@ class SeparationSettings:
       max_speed: the fastest nominal reference (m/s): speeds.v_max * world.scale.
     """
 
-    distance: float = 0.16
-    tracking_allowance: float = 0.10
-    rate: float = 10.0
-    recovery_gain: float = 2.0
-    recovery_speed: float = 0.2
-    max_speed: float = 1.0
+    distance: float
+    tracking_allowance: float
+    rate: float
+    recovery_gain: float
+    recovery_speed: float
+    max_speed: float
 
     @property
     def filter_distance(self) -> float:
