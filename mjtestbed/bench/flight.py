@@ -231,15 +231,20 @@ def _untime_hpipm(fleet) -> None:
         del rti.qp.solve
 
 
+def swarm_of(n_robots: int) -> tuple[str, list[str]]:
+    """The swarm scenario for n_robots and its overrides: swarm16's 4 m arena up to 16 robots, swarm32's
+    6 m one above (the separation check refuses starts closer than the filter distance), robots.count =
+    n_robots in zig-zag rows as square as N allows."""
+    rows = max(r for r in range(1, int(n_robots**0.5) + 1) if n_robots % r == 0)
+    return ("swarm16" if n_robots <= 16 else "swarm32"), [f"robots.count={n_robots}", f"robots.zigzag_rows={rows}"]
+
+
 def swarm_scenario(n_robots: int, overrides=()):
-    """The swarm scenario for n_robots: swarm16's 4 m arena up to 16 robots, swarm32's 6 m one above
-    (the separation check refuses starts closer than the filter distance), robots.count = n_robots."""
+    """`swarm_of(n_robots)` loaded, with further `overrides`."""
     from mjtestbed import scenario as scenarios
 
-    name = "swarm16" if n_robots <= 16 else "swarm32"
-    rows = max(r for r in range(1, int(n_robots**0.5) + 1) if n_robots % r == 0)  # cells as square as N allows
-    return scenarios.load_scenario(name, overrides=[f"robots.count={n_robots}", f"robots.zigzag_rows={rows}",
-                                                    *overrides])
+    name, sized = swarm_of(n_robots)
+    return scenarios.load_scenario(name, overrides=[*sized, *overrides])
 
 
 def flight_cost_per_robot(n_robots: int, kind: str = "nmpc", profile: str = "lab", *, periods: int = 200,

@@ -49,14 +49,13 @@ def run_cpu(scenario: str, overrides: list[str]) -> dict:
 
 
 def bench_scale(*, counts=COUNTS, scenario: str = "swarm16") -> dict:
-    from mjtestbed.bench.flight import flight_cost_per_robot
+    from mjtestbed.bench.flight import flight_cost_per_robot, swarm_of
     from mjtestbed.bench.planning import planner_step_ms
 
     figures: dict[str, float] = {}
     for n in counts:
-        # swarm16's 4 m arena holds up to 16 robots apart, swarm32's 6 m one more (bench.flight.swarm_scenario)
-        rows = max(r for r in range(1, int(n**0.5) + 1) if n % r == 0)  # as bench.flight.swarm_scenario
-        run = run_cpu("swarm16" if n <= 16 else "swarm32", [f"robots.count={n}", f"robots.zigzag_rows={rows}", *SHORT])
+        name, sized = swarm_of(n)
+        run = run_cpu(name, [*sized, *SHORT])
         figures[f"N{n}_run_real_time_per_cpu_s"] = run["real_time_per_cpu_s"]
         cost = flight_cost_per_robot(n)
         figures[f"N{n}_flight_us_per_robot_period"] = cost["flight_us"]
@@ -74,6 +73,8 @@ def bench_scale(*, counts=COUNTS, scenario: str = "swarm16") -> dict:
     figures[f"{scenario}_real_time_per_cpu_s"] = whole["real_time_per_cpu_s"]
     se3 = flight_cost_per_robot(16, kind="se3")
     figures["N16_se3_flight_us_per_robot_period"] = se3["flight_us"]
-    figures["N16_se3_over_nmpc"] = se3["flight_us"] / figures.get("N16_flight_us_per_robot_period",
-                                                                    flight_cost_per_robot(16)["flight_us"])
+    nmpc = figures.get("N16_flight_us_per_robot_period")
+    if nmpc is None:  # 16 not among the counts: fly the NMPC fleet for the comparison too
+        nmpc = flight_cost_per_robot(16)["flight_us"]
+    figures["N16_se3_over_nmpc"] = se3["flight_us"] / nmpc
     return figures
