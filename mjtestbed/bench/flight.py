@@ -294,6 +294,51 @@ def flight_cost_per_robot(n_robots: int, kind: str = "nmpc", profile: str = "lab
     return figures
 
 
+def mujoco_stage_costs(n_robots: int, *, steps: int = 2000) -> dict:
+    """CPU microseconds of MuJoCo's step on the swarm arena of n_robots hovering quadrotors, and of the
+    parts of it that grow faster than N.
+
+    The arena and start of `swarm_scenario(n_robots)`, rotors at hover thrust; `step_us` is one
+    `mj_step` (all robots), `per_robot_us` that over N; `transmission_us` is `mj_transmission` alone
+    (each actuator's moment arm: for a site transmission MuJoCo computes the site's Jacobian over all
+    nv = 6 N degrees of freedom, so the 7 N actuators cost O(N^2)), `collision_us` `mj_collision` (its
+    broad phase pairs every body's bounding volume). Each timed over `steps` calls on the same state.
+    """
+    from mjtestbed.flight.frames import WorldFrame
+    from mjtestbed.runtime.loop import initial_paths
+
+    scenario = swarm_scenario(n_robots)
+    frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
+    arena = Arena(n_robots, physics_dt=scenario.world.physics_dt,
+                  initial_positions=frame.to_world(np.stack([p[0] for p in initial_paths(scenario)])),
+                  arena_size=2 * frame.scale)
+    arena.apply_rotor_thrusts(np.full((n_robots, 4), arena.params.hover_thrust))
+    model, data = arena.model, arena.data
+
+    def cpu_us(function) -> float:
+        start = time.process_time()
+        for _ in range(steps):
+            function(model, data)
+        return (time.process_time() - start) / steps * 1e6
+
+    mujoco.mj_step(model, data)
+    step = cpu_us(mujoco.mj_step)
+    return {"n_robots": n_robots, "nv": model.nv, "nu": model.nu, "step_us": step, "per_robot_us": step / n_robots,
+            "transmission_us": cpu_us(mujoco.mj_transmission), "collision_us": cpu_us(mujoco.mj_collision)}
+
+
+def bench_mujoco_stages() -> dict:
+    """`mujoco_stage_costs` for N = 1 ... 32, and each N's per-robot step over N = 2's."""
+    figures = {}
+    for n in (1, 2, 4, 8, 16, 32):
+        for key, value in mujoco_stage_costs(n).items():
+            if key != "n_robots":
+                figures[f"N{n}_{key}"] = value
+    for n in (1, 2, 4, 8, 16, 32):
+        figures[f"N{n}_per_robot_over_N2"] = figures[f"N{n}_per_robot_us"] / figures["N2_per_robot_us"]
+    return figures
+
+
 def update_cost_per_robot(n_robots: int, kind: str = "nmpc", *, periods: int = 250, warmup: int = 50) -> dict:
     """CPU microseconds per robot per control period of the update side of the physics fleet's flight.
 
