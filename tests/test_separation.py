@@ -266,3 +266,52 @@ def test_filter_on_but_never_near_flies_the_paper_bit_identically(tmp_path):
     assert (outs[False] / "metrics.csv").read_bytes() == (outs[True] / "metrics.csv").read_bytes()
     off, on = np.load(outs[False] / "trajectory.npz"), np.load(outs[True] / "trajectory.npz")
     assert all(np.array_equal(off[k], on[k]) for k in off.files)
+
+
+def test_predicted_hold_is_its_fading_rate_integrated():
+    """The hold's displacement over the horizon against a fine trapezoidal integral of its rate
+    held e^(-t / T); the rate at t = 0 is the hold itself (the reference stays continuous)."""
+    from mjtestbed.flight.separation import HOLD_TIME, predicted_hold
+
+    held = np.array([-0.6, 0.25])
+    times = np.linspace(0.0, 0.8, 11)
+    shift, rate = predicted_hold(held, times)
+    np.testing.assert_array_equal(rate[0], held)
+    fine = np.linspace(0.0, 0.8, 80001)
+    fine_rate = np.exp(-fine / HOLD_TIME)[:, None] * held
+    integral = np.concatenate([[np.zeros(2)], np.cumsum(0.5 * (fine_rate[1:] + fine_rate[:-1]) * np.diff(fine)[:, None],
+                                                        axis=0)])
+    np.testing.assert_allclose(shift, integral[::8000], atol=1e-9)
+    np.testing.assert_allclose(rate, np.exp(-times / HOLD_TIME)[:, None] * held, rtol=1e-15)
+
+
+def test_max_offset_is_the_largest_over_the_run_not_the_last():
+    """Two references meeting head-on: the reported max_offset_m is the largest |offset| any step left,
+    which the pull back has shrunk again by the end."""
+    sep = SeparationFilter(SETTINGS, 2)
+    dt, speed = 0.02, 0.5
+    now = np.array([[-1.0, 0.0], [1.0, 0.0]])
+    largest = 0.0
+    for _ in range(400):
+        after = now + dt * speed * np.array([[1.0, 0.0], [-1.0, 0.0]]) if now[0, 0] < 1.0 else now
+        sep.step(now, after, dt)
+        largest = max(largest, float(np.max(np.hypot(sep.offset[:, 0], sep.offset[:, 1]))))
+        now = after
+    report = sep.report()
+    assert largest > 0.05
+    assert report["max_offset_m"] == largest
+    assert float(np.max(np.hypot(sep.offset[:, 0], sep.offset[:, 1]))) < largest
+
+
+def test_separation_warning_says_when_the_guarantee_did_not_hold():
+    from mjtestbed.runtime.stops import separation_warning
+
+    report = {"enabled": True, "distance_m": 0.16, "tracking_allowance_m": 0.10, "closest_approach_m": 0.28,
+              "closest_approach_time": 48.7, "closest_pair": [8, 12], "max_tracking_error_m": 0.08,
+              "max_tracking_error_time": 33.7, "max_tracking_error_robot": 8}
+    assert separation_warning(report) is None
+    assert separation_warning({"enabled": False}) is None
+    over = separation_warning({**report, "max_tracking_error_m": 0.24})
+    assert "robot 8 flew 0.240 m off its reference at t = 33.70 s" in over and "tracking_allowance = 0.1" in over
+    closer = separation_warning({**report, "max_tracking_error_m": 0.24, "closest_approach_m": 0.15})
+    assert closer.startswith("separation: robots [8, 12] came 0.150 m apart at t = 48.70 s")

@@ -31,7 +31,7 @@ from mjtestbed.errors import FlightFault
 from mjtestbed.flight import realism, stepping
 from mjtestbed.flight.fleet import FollowerFleet, reference_from_path, references_from_paths, separation_settings
 from mjtestbed.flight.frames import WorldFrame
-from mjtestbed.flight.separation import predicted_offset
+from mjtestbed.flight.separation import predicted_hold, predicted_offset
 from mjtestbed.flight.world import Arena, WindParams
 from mjtestbed.flight.world.compose import robot_prefix
 from mjtestbed.scenario import Scenario
@@ -79,13 +79,14 @@ def separated_references(references, offset: np.ndarray, rate: np.ndarray, held:
 
     A robot without offset or rate keeps its reference, untouched. Otherwise the horizon is the
     path's shifted by the offset as the filter's law predicts it: the pull back shrinking it
-    (separation.predicted_offset) and the barrier holding on as now (+ held t), so a robot the barrier
-    stops is shown a reference that stays put rather than the path running on into the other robot.
-    The first sample is the filtered point moving at the filtered velocity (the path's plus the rate):
-    continuous from period to period. Measured on swarm16 in physics (max / 99.9th percentile of the
-    tracking error): the path's horizon shifted by the offset alone 0.51 / 0.33 m, with an uncapped
-    exponential pull back 0.25 / 0.19 m, this 0.21 / 0.15 m, a straight line at the filtered velocity
-    while held 0.39 / 0.20 m (it hides the path's corners until the barrier lets go)."""
+    (separation.predicted_offset) and the barrier's hold fading as such holds do
+    (separation.predicted_hold), so a robot the barrier stops is shown a reference that stays put for a
+    while rather than the path running on into the other robot. The first sample is the filtered point
+    moving at the filtered velocity (the path's plus the rate): continuous from period to period.
+    Measured on swarm16 in physics (max / 99.9th percentile of the tracking error): the path's horizon
+    shifted by the offset alone 0.51 / 0.33 m, with an uncapped exponential pull back 0.25 / 0.19 m, the
+    hold lasting the whole horizon (+ held t) 0.24 / 0.16 m, this 0.19 / 0.13 m, a straight line at the
+    filtered velocity while held 0.39 / 0.20 m (it hides the path's corners until the barrier lets go)."""
     moved = np.flatnonzero(np.any(offset != 0.0, axis=1) | np.any(rate != 0.0, axis=1))
     if len(moved) == 0:
         return references
@@ -93,8 +94,9 @@ def separated_references(references, offset: np.ndarray, rate: np.ndarray, held:
     def shift(times, position, velocity, r):  # robot r's horizon, moved in place
         first = velocity[0, :2].copy()
         offset_now, offset_rate = predicted_offset(offset[r], times, settings.recovery_gain, settings.recovery_speed)
-        position[:, :2] += offset_now + times[:, None] * held[r]
-        velocity[:, :2] += offset_rate + held[r]
+        hold_now, hold_rate = predicted_hold(held[r], times)
+        position[:, :2] += offset_now + hold_now
+        velocity[:, :2] += offset_rate + hold_rate
         velocity[0, :2] = first + rate[r]
 
     if isinstance(references, FleetReference):  # the followers' arrays are the caller's: copy once

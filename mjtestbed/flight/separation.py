@@ -137,6 +137,7 @@ class SeparationFilter:
         self.activations = 0
         self.robot_activations = np.zeros(n_robots, dtype=int)
         self.pair_activations: dict[tuple[int, int], int] = {}
+        self.max_offset = 0.0  # m, the largest |offset| over the run
 
     def check_start(self, positions: np.ndarray) -> tuple[int, int, float] | None:
         """The closest pair (i, j, distance) of the starting references (N, 2) m if it is closer than d_f, else None."""
@@ -196,6 +197,7 @@ class SeparationFilter:
         # an offset recovered to within a micrometre is snapped to 0: the reference is the path's again
         small = (np.hypot(self.offset[:, 0], self.offset[:, 1]) < 1e-6) & np.all(v == w, axis=1)
         self.offset[small] = 0.0
+        self.max_offset = max(self.max_offset, float(np.max(np.hypot(self.offset[:, 0], self.offset[:, 1]), initial=0.0)))
         return current, rate, held
 
     def report(self) -> dict:
@@ -203,7 +205,29 @@ class SeparationFilter:
         pairs = sorted(self.pair_activations.items(), key=lambda item: -item[1])
         return {"activations": int(self.activations), "robot_activations": self.robot_activations.tolist(),
                 "pair_activations": {f"{i}-{j}": c for (i, j), c in pairs[:20]},
-                "max_offset_m": float(np.max(np.hypot(self.offset[:, 0], self.offset[:, 1]), initial=0.0))}
+                "max_offset_m": self.max_offset}
+
+
+# s: how long the barrier's hold on a reference is expected to last, for the horizon's prediction. Measured
+# on swarm16 (physics, 400 shaping iterations): hold episodes last 0.19 s median, 0.29 s mean, 0.79 s at
+# the 90th percentile; the held rate's autocorrelation is 0.44 at 0.2 s, 0.28 at 0.4 s, 0.03 at 0.8 s.
+# Largest tracking error (whole swarm16 run / head-on / crossing encounters of tests/test_separation.py):
+# a hold lasting the whole horizon (held t) 0.241 / 0.096 / 0.085 m, T = 0.4 s 0.168 / 0.103 / 0.109 m,
+# T = 0.8 s 0.185 / 0.082 / 0.092 m; the two robots of an encounter are held for longer than a swarm's.
+# 0.8 s (the NMPC's horizon) keeps both encounters within the 0.10 m allowance.
+HOLD_TIME = 0.8
+
+
+def predicted_hold(held: np.ndarray, times: np.ndarray, hold_time: float = HOLD_TIME) -> tuple[np.ndarray, np.ndarray]:
+    """The displacement (H, 2) m the barrier's hold adds to a reference over ``times`` (H,) s ahead, and
+    its rate (H, 2) m/s, for a hold ``held`` (2,) m/s now (SeparationFilter.step).
+
+    The hold is expected to fade at the rate 1 / hold_time (the pair it answers moves on): rate
+    held e^(-t / T), displacement held T (1 - e^(-t / T)). Extrapolating it unchanged over the whole
+    horizon (held t) showed a robot held while its path turned back a reference running on 0.5 m past
+    the turn, and the robot followed it: 0.24 m off its real reference on swarm16."""
+    fade = np.exp(-np.asarray(times, dtype=float) / hold_time)
+    return (hold_time * (1.0 - fade))[:, None] * held, fade[:, None] * held
 
 
 def predicted_offset(offset: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
@@ -262,18 +286,23 @@ class ClosestApproach:
     def __init__(self):
         self.distance, self.time, self.pair = math.inf, None, None
         self.reference_distance = math.inf
-        self.tracking = 0.0
+        self.tracking, self.tracking_time, self.tracking_robot = 0.0, None, None
 
     def sample(self, time: float, positions: np.ndarray, references: np.ndarray) -> None:
         i, j, d = closest_pair(positions)
         if d < self.distance:
             self.distance, self.time, self.pair = d, float(time), [i, j]
         self.reference_distance = min(self.reference_distance, closest_pair(references)[2])
-        self.tracking = max(self.tracking, float(np.max(np.linalg.norm(positions - references, axis=-1), initial=0.0)))
+        errors = np.linalg.norm(positions - references, axis=-1)
+        if len(errors):
+            r = int(np.argmax(errors))
+            if errors[r] > self.tracking:
+                self.tracking, self.tracking_time, self.tracking_robot = float(errors[r]), float(time), r
 
     def report(self) -> dict:
         finite = math.isfinite(self.distance)
         return {"closest_approach_m": self.distance if finite else None, "closest_approach_time": self.time,
                 "closest_pair": self.pair,
                 "closest_reference_approach_m": self.reference_distance if finite else None,
-                "max_tracking_error_m": self.tracking}
+                "max_tracking_error_m": self.tracking, "max_tracking_error_time": self.tracking_time,
+                "max_tracking_error_robot": self.tracking_robot}

@@ -389,10 +389,12 @@ class Run:
         return summary
 
     def _end_warnings(self) -> None:
-        """What the fleet's counters say about the whole run: failed solves, a fallback that flew much."""
+        """What the fleet's counters say about the whole run: failed solves, a fallback that flew much, a
+        separation guarantee whose condition failed."""
         report = self.fleet.report()
         for problem in (stops.failed_solves(report),
-                        stops.fallback_warning(report, self.scenario.health.fallback_warn_share)):
+                        stops.fallback_warning(report, self.scenario.health.fallback_warn_share),
+                        stops.separation_warning({**self.fleet.separation_report(), **self.approach.report()})):
             if problem:
                 self.warn(problem)
 

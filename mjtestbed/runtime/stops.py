@@ -121,3 +121,22 @@ def failed_solves(report: Mapping[str, Mapping]) -> str | None:
     failing = [f"{robot} {stats['failures']} of {stats.get('solves', 0)}" for robot, stats in report.items()
                if isinstance(stats, Mapping) and stats.get("failures")]
     return f"controller solves failed: {', '.join(failing)}" if failing else None
+
+
+def separation_warning(report: Mapping) -> str | None:
+    """A warning when the separation filter's guarantee did not hold throughout (run's end): it keeps the
+    true centres `distance_m` apart only while every robot stays within `tracking_allowance_m` of its
+    reference, so a robot that flew further off is said, with the closest approach the run measured."""
+    if not report.get("enabled"):
+        return None
+    error, allowance = report.get("max_tracking_error_m") or 0.0, report["tracking_allowance_m"]
+    closest, distance = report.get("closest_approach_m"), report["distance_m"]
+    if closest is not None and closest < distance:
+        return (f"separation: robots {report['closest_pair']} came {closest:.3f} m apart at t = "
+                f"{report['closest_approach_time']:.2f} s, closer than separation.distance = {distance} m "
+                f"(the largest tracking error {error:.3f} m, allowance {allowance} m)")
+    if error > allowance:
+        return (f"separation: robot {report['max_tracking_error_robot']} flew {error:.3f} m off its reference at "
+                f"t = {report['max_tracking_error_time']:.2f} s, beyond separation.tracking_allowance = {allowance} m: "
+                f"the {distance} m guarantee did not hold then (closest approach {closest:.3f} m)")
+    return None
