@@ -44,6 +44,7 @@ import numpy as np
 from mjtestbed.controllers.base import (
     ControllerCounts,
     ControllerStats,
+    FleetReference,
     TrackingReference,
     as_triple,
     check_rates,
@@ -317,7 +318,7 @@ class SE3Controller:
         times = np.arange(3 + int(np.ceil(c.acceleration_window / c.control_dt - 1e-9))) * c.control_dt
         times.setflags(write=False)
         self._reference_times = times  # (made once: the fleet asks for it every period)
-        self._reference: TrackingReference | None = None
+        self._reference = None  # (the property's setter: TrackingReference | None)
         self._elapsed = 0.0  # the clock while no batch holds it (see _Batch)
         self._batch: _Batch | None = None  # the last batch it joined
         self._row = 0
@@ -347,6 +348,29 @@ class SE3Controller:
     def update(self, state: RobotState, reference: TrackingReference) -> None:
         self._start(reference)
         self._updates += 1
+
+    @staticmethod
+    def update_rows(controllers: Sequence["SE3Controller"], references: FleetReference) -> None:
+        """`update` of each controller i with references[i], that TrackingReference built only when it is
+        read (the NMPC updates its SE(3) fallback every period, and it seldom flies: `references[i]` costs
+        more than the rest of an update). The FleetReference's arrays are not changed later (its contract)."""
+        for i, controller in enumerate(controllers):
+            controller._pending = (references, i)
+            controller._elapsed = 0.0
+            controller._serial = next(_serials)
+            controller._updates += 1
+
+    @property
+    def _reference(self) -> TrackingReference | None:
+        """The reference being flown (built here from an `update_rows` row on its first read)."""
+        if self._pending is not None:
+            references, i = self._pending
+            self._pending, self._flown = None, references[i]
+        return self._flown
+
+    @_reference.setter
+    def _reference(self, reference: TrackingReference | None) -> None:
+        self._pending, self._flown = None, reference
 
     def _start(self, reference: TrackingReference) -> None:
         """Fly `reference` from now: the clock restarts and the batch holding the old one is retired."""

@@ -42,10 +42,11 @@ from mjtestbed.controllers.base import (
     check_rates,
 )
 from mjtestbed.controllers.geometric import SE3Config, SE3Controller
+from mjtestbed.controllers.hpipm import STATUS
 from mjtestbed.controllers.inner import BodyRateLoop
 from mjtestbed.controllers.mixer import Mixer
 from mjtestbed.controllers.model import NU, NX, continuous_dynamics, discrete_step
-from mjtestbed.controllers.ocp import SOLVERS, MultipleShootingOCP, OcpProblem, OcpSolution
+from mjtestbed.controllers.ocp import _NO_MULTIPLIERS, SOLVERS, MultipleShootingOCP, OcpProblem, OcpSolution
 from mjtestbed.controllers.state import FleetState, RobotState
 
 __all__ = ["NMPCConfig", "NMPCController", "build_problem", "stage_references"]
@@ -228,12 +229,17 @@ def stage_references(params, reference: TrackingReference | FleetReference) -> n
 def _state_vectors(positions: np.ndarray, velocities: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
     """The OCP's state vectors (n, 10) [p, v, q] of n measured states (n, 3), (n, 3), (n, 4), each
     quaternion normalised to the w >= 0 one of q and -q (the same attitude; the cost's error term
-    wants w > 0). Each row's norm is its own 4-element dot product (so one robot's vector is the same
-    whether it comes alone or in a fleet); a zero quaternion gives NaN (the state is then not finite)."""
+    wants w > 0). Each row's squared norm is summed in order, ((w^2 + x^2) + y^2) + z^2, for all rows at
+    once (so one robot's vector is the same whether it comes alone or in a fleet; it is also the sum
+    `q @ q` gives, which this loop over the rows replaced); a zero quaternion gives NaN (the state is
+    then not finite)."""
     x = np.concatenate((positions, velocities, quaternions), axis=1)
-    for q in x[:, 6:10]:
-        norm = math.sqrt(q @ q)
-        q *= ((1.0 if q[0] >= 0 else -1.0) / norm) if norm > 0 else math.nan
+    q = x[:, 6:10]
+    w, i, j, k = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    norm = np.sqrt(((w * w + i * i) + j * j) + k * k)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(w >= 0, 1.0, -1.0) / norm
+        q *= np.where(norm > 0, scale, math.nan)[:, None]
     return x
 
 
@@ -355,9 +361,69 @@ class NMPCController:
         x0s = _state_vectors(states.position, states.velocity, states.quaternion)
         finite = np.isfinite(x0s).all(axis=1)
         guesses = NMPCController._shifted_plans(controllers)
+        fleet = NMPCController._fleet_step(controllers)
+        if fleet is not None:
+            NMPCController._update_fleet(controllers, fleet, references, y_refs, x0s, finite, guesses)
+            return
         for i, controller in enumerate(controllers):
             guess = None if guesses is None else (guesses[0][i], guesses[1][i])
             controller._update(states.robot(i), references[i], y_refs[i], x0s[i], bool(finite[i]), guess)
+
+    @staticmethod
+    def _fleet_step(controllers: Sequence["NMPCController"]):
+        """The one-call step of all robots (controllers/fleet_rti.py) when every controller solves by "rti"
+        on one RealTimeIteration (the fleet's: one problem) with one iteration count >= 1; else None."""
+        ocp = controllers[0].ocp
+        rti, max_iter = ocp.function, ocp.max_iter
+        if not (ocp.solver == "rti" and max_iter >= 1
+                and all(c.ocp.function is rti and c.ocp.max_iter == max_iter for c in controllers)):
+            return None
+        return rti.fleet()
+
+    @staticmethod
+    def _update_fleet(controllers: Sequence["NMPCController"], fleet, references: FleetReference, y_refs: np.ndarray,
+                      x0s: np.ndarray, finite: np.ndarray, guesses: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """`_update` of every controller with the steps of all robots in one `fleet.step_many` (the steps of
+        ocp.py's `_solve_rti`, to the bit): the fallbacks' updates in one `SE3Controller.update_rows` (the
+        reference of robot i is built only if its fallback reads it), the robots whose state is not
+        finite failed as in `_update`, every other robot's iterate loaded as `RealTimeIteration.load` does."""
+        first = controllers[0]
+        n, nx = first.config.horizon, NX
+        ocp = first.ocp
+        SE3Controller.update_rows([c.fallback for c in controllers], references)
+        rows = np.flatnonzero(finite)
+        everyone = len(rows) == len(controllers)
+        grids = np.zeros((len(rows), n + 1, nx + NU))
+        if guesses is not None:
+            grids[:, :, :nx] = guesses[0] if everyone else guesses[0][rows]
+            grids[:, :n, nx:] = guesses[1] if everyone else guesses[1][rows]
+        else:
+            for j, i in enumerate(rows):
+                grids[j, :, :nx], grids[j, :n, nx:] = controllers[i]._warm_start(x0s[i])[:2]
+        grids[:, 0, :nx] = x0s if everyone else x0s[rows]
+        refs = y_refs if everyone else np.ascontiguousarray(y_refs[rows])
+        if len(rows):
+            out, costs, qp_status, done, feasible, seconds = fleet.step_many(grids, refs, ocp.max_iter)
+            # each robot's solution as _solve_rti gives it: views of its row of the new iterates
+            Xs, Us, ws = out[:, :, :nx], out[:, :n, nx:], out.reshape(len(rows), -1)[:, : ocp._nw]
+            usable = np.isfinite(ws).all(axis=1).tolist()
+            costs, qp_status, done = costs.tolist(), qp_status.tolist(), done.tolist()
+            feasible, seconds = feasible.tolist(), seconds.tolist()
+        j = 0
+        for i, controller in enumerate(controllers):
+            controller._updates += 1
+            if not finite[i]:
+                controller._fail(SolverStatus.NOT_FINITE, "the measured state is not finite")
+                continue
+            if not feasible[j]:
+                status = SolverStatus.QP_FAILED
+                return_status = f"QP step infeasible or not finite (HPIPM: {STATUS[qp_status[j]]})"
+            else:
+                status = SolverStatus.RTI_STEP if usable[j] else SolverStatus.NOT_FINITE
+                return_status = "QP step taken"
+            controller._record(OcpSolution(Xs[j], Us[j], status, done[j], seconds[j], costs[j], ws[j],
+                                           _NO_MULTIPLIERS, _NO_MULTIPLIERS, return_status))
+            j += 1
 
     @staticmethod
     def _shifted_plans(controllers: Sequence["NMPCController"]) -> tuple[np.ndarray, np.ndarray] | None:
@@ -389,7 +455,10 @@ class NMPCController:
             self._fail(SolverStatus.NOT_FINITE, "the measured state is not finite")
             return
         X_guess, U_guess, lam_g, lam_x = self._warm_start(x0) if guess is None else (*guess, None, None)
-        solution = self.ocp.solve(x0, y_ref, X_guess=X_guess, U_guess=U_guess, lam_g=lam_g, lam_x=lam_x)
+        self._record(self.ocp.solve(x0, y_ref, X_guess=X_guess, U_guess=U_guess, lam_g=lam_g, lam_x=lam_x))
+
+    def _record(self, solution: OcpSolution) -> None:
+        """A solve's result: counted, and flown if it is ok, else a failure (`_fail`)."""
         self._last_solve = solution
         self._solves += 1
         self._solve_times.append(solution.solve_time)

@@ -35,6 +35,7 @@ _CODE_VERSION = "rti-hpipm-2"
 # mode that converged (~3 iterations); the QP changes too much between calls for a warm start.
 _QP_ITER_MAX = 30
 _QP_MODE = "speed_abs"
+_UNBUILT = object()
 
 
 def cache_dir() -> pathlib.Path:
@@ -145,9 +146,17 @@ class RealTimeIteration:
         self.nw = (n + 1) * nx + n * nu
         self.qp = StageQP(n, nx, nu, iter_max=_QP_ITER_MAX, mode=_QP_MODE)
         data, check = self._stage_data(problem), self._primal_residual(problem)
+        self.key = problem.key
+        # the two functions as compiled into the library (None when they run un-jitted): the fleet's
+        # one-call step (controllers/fleet_rti.py) generates the same code from them
+        self.generated: tuple[ca.Function, ca.Function] | None = None
+        self._fleet = _UNBUILT
         if jit:  # one C library for both: no MX interpreter overhead per call
             digest = hashlib.sha1(f"{problem.key}|{_CODE_VERSION}|casadi={ca.__version__}".encode()).hexdigest()[:16]
-            data, check = _compiled([data, check], f"rti_{digest}")
+            compiled = _compiled([data, check], f"rti_{digest}")
+            if compiled[0] is not data:
+                self.generated = (data, check)
+            data, check = compiled
         qp = self.qp
         # the iterate as HPIPM's step lays it out: row k = [x_k, u_k], u_N = 0 (never written); _w, its
         # first nw entries, is the decision vector (x_0, u_0, ..., x_N) the compiled functions read
@@ -196,6 +205,15 @@ class RealTimeIteration:
         per_stage = stage.map(n, "serial")(dX[:, :n], dU, dX[:, 1:], A, B, b, lbu[:, :n], ubu[:, :n])
         return ca.Function("rti_primal", [step, A, B, b, lbu, ubu],
                            [ca.vertcat(ca.mmax(per_stage), ca.norm_inf(ca.vec(b)))])
+
+    def fleet(self):
+        """The fleet's one-call step on this iteration's QP (a controllers/fleet_rti.FleetRTI, built on the
+        first call), or None when it cannot be had (un-jitted, or no compiler): then step each robot."""
+        if self._fleet is _UNBUILT:
+            from mjtestbed.controllers.fleet_rti import FleetRTI
+
+            self._fleet = FleetRTI.build(self)
+        return self._fleet
 
     def load(self, x_init: np.ndarray, X: np.ndarray, U: np.ndarray, y: np.ndarray) -> None:
         """Set the iterate to X (N+1, nx) with x_0 = x_init (nx,), U (N, nu), and the stage references

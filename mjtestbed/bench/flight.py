@@ -214,7 +214,9 @@ def _real_time_iterations(fleet) -> list:
 
 def _time_hpipm(fleet) -> list[float]:
     """Time every HPIPM solve of the fleet's controllers where the RTI calls it (an instance attribute
-    over the method): returns the one-element list the process CPU seconds add up in."""
+    over the method) and inside the fleet's one-call step (controllers/fleet_rti.py times its HPIPM
+    calls and bound check, what StageQP.solve covers, with the same process CPU clock): returns the
+    one-element list the process CPU seconds add up in."""
     spent = [0.0]
     for rti in _real_time_iterations(fleet):
         def timed(solve=rti.qp.solve):
@@ -223,12 +225,18 @@ def _time_hpipm(fleet) -> list[float]:
             spent[0] += time.process_time() - start
             return result
         rti.qp.solve = timed
+        one_call = rti.fleet()
+        if one_call is not None:
+            one_call.qp_clock = spent
     return spent
 
 
 def _untime_hpipm(fleet) -> None:
     for rti in _real_time_iterations(fleet):
         del rti.qp.solve
+        one_call = rti.fleet()
+        if one_call is not None:
+            one_call.qp_clock = None
 
 
 def swarm_of(n_robots: int) -> tuple[str, list[str]]:
