@@ -347,8 +347,10 @@ class NMPCController:
         are sampled at those nodes, the work around the solves is done for all robots at once: every
         robot's stage references in one `stage_references`, the measured state vectors in one array,
         and (each flying its last plan, solved by "rti") the warm starts as one batch of shifted
-        plans; then each robot's solve. Row by row these are the per-robot operations in their order
-        (tests/test_controllers_contract.py holds update_many equal to each robot's update).
+        plans; then each robot's solve: when all solve by "rti" on one RealTimeIteration, every robot's
+        steps in one compiled call (controllers/fleet_rti.py, `_update_fleet`), else one by one. Row by
+        row these are the per-robot operations in their order (tests/test_controllers_contract.py and
+        tests/test_fleet_rti.py hold update_many equal to each robot's update, to the bit).
         """
         first = controllers[0]
         nodes = first._node_times

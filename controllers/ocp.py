@@ -13,7 +13,9 @@ Solvers (`SOLVERS`):
     (constant-structure Hessian J_r^T W J_r, no line search, full step from the shifted plan), the
     QP solved by HPIPM on the stage structure (called directly: controllers/hpipm.py). The QP data
     come from small per-stage SX functions mapped over the horizon, generated as C and compiled with
-    gcc -O3 (cached on disk), so a call costs one compiled evaluation plus one HPIPM solve;
+    gcc -O3 (cached on disk), so a call costs one compiled evaluation plus one HPIPM solve; a fleet's
+    controllers (one shared RealTimeIteration) step all robots in one compiled call instead
+    (controllers/fleet_rti.py, used by NMPCController.update_many);
   * "sqpmethod": casadi's `sqpmethod` doing the same (max_iter 1, the Gauss-Newton Hessian given as
     `hess_lag`, HPIPM as qpsol, no line search) on the flat SX NLP;
   * "fatrop": interior point on the OCP structure (Riccati), exact Hessian;

@@ -262,8 +262,9 @@ def flight_cost_per_robot(n_robots: int, kind: str = "nmpc", profile: str = "lab
     The swarm scenario's fleet (`swarm_scenario`) flies `warmup` + `periods` control periods of its
     learning-lap paths; `flight_us` is the process CPU time of `PhysicsFleet.advance` (reference
     sampling, separation, updates, the physics steps, the estimator, the crash check) per robot and
-    period. The floors: `solve_us`, the HPIPM solves alone (timed where the RTI calls them; 0 for
-    SE(3)); `mujoco_us`, MuJoCo's `mj_step` alone, the same arena stepped as many times with the
+    period. The floors: `solve_us`, the HPIPM solves alone (timed where the RTI calls them, inside
+    the fleet's one-call step once that runs: HPIPM's calls and the bound check, without the ctypes
+    wrapper the Python path's timer includes; 0 for SE(3)); `mujoco_us`, MuJoCo's `mj_step` alone, the same arena stepped as many times with the
     hover thrusts. `over_floor` = flight_us / (solve_us + mujoco_us).
     """
     import mujoco
@@ -310,7 +311,8 @@ def update_cost_per_robot(n_robots: int, kind: str = "nmpc", *, periods: int = 2
     process CPU time is taken: `reference_us` for sampling every robot's reference
     (PhysicsFleet.sample_references), `update_us` for that plus the controllers' updates (stage
     references, the solves and their glue), and `hpipm_us` for the HPIPM solves alone (StageQP.solve
-    of the controllers' real-time iteration, timed where it is called; 0 for a controller without one).
+    of the controllers' real-time iteration, timed where it is called, or inside the fleet's one-call
+    step, controllers/fleet_rti.py; 0 for a controller without one).
     `ratio` = update_us / hpipm_us: how far the update side is from its floor, the QP solve.
     """
     from mjtestbed import scenario as scenarios
