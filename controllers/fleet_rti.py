@@ -39,9 +39,10 @@ import numpy as np
 from mjtestbed.controllers.hpipm import _library
 from mjtestbed.controllers.rti import cache_dir, compiler_available
 
-__all__ = ["FleetRTI"]
+__all__ = ["FleetRTI", "fleet_of"]
 
-_FLEET_VERSION = "fleet-rti-1"
+_FLEET_VERSION = "fleet-rti-2"
+_UNBUILT = object()
 
 # The loop over the robots; the generated functions rti_stage_data / rti_primal precede it in the file.
 _LOOP = r"""
@@ -176,8 +177,11 @@ def _library_path(functions: list[ca.Function], name: str) -> pathlib.Path | Non
     source, tmp = directory / f"{stem}.c", directory / f"{stem}.so"
     try:
         source.write_text(source.read_text() + _LOOP)
+        # -Bsymbolic: the loop calls this library's own generated functions, never a same-named one
+        # of another problem's library loaded earlier in the process
         subprocess.run(["gcc", "-O3", "-fPIC", "-shared", str(source), "-o", str(tmp), f"-L{hpipm_dir}",
-                        "-l:libhpipm.so", f"-Wl,-rpath,{hpipm_dir}", "-lm"], check=True, capture_output=True, text=True)
+                        "-l:libhpipm.so", f"-Wl,-rpath,{hpipm_dir}", "-Wl,-Bsymbolic", "-lm"],
+                       check=True, capture_output=True, text=True)
     except (OSError, subprocess.CalledProcessError) as error:
         warnings.warn(f"compiling the fleet's real-time iteration failed ({error}); stepping each robot on its own",
                       RuntimeWarning)
@@ -189,11 +193,20 @@ def _library_path(functions: list[ca.Function], name: str) -> pathlib.Path | Non
     return library
 
 
+def fleet_of(rti) -> "FleetRTI | None":
+    """The one-call step on `rti` (a RealTimeIteration), built on the first call and kept on it (as
+    `rti._fleet`), or None when it cannot be had (un-jitted, no compiler): then step each robot."""
+    fleet = rti.__dict__.get("_fleet", _UNBUILT)
+    if fleet is _UNBUILT:
+        fleet = rti._fleet = FleetRTI.build(rti)
+    return fleet
+
+
 class FleetRTI:
     """`RealTimeIteration.step` of n robots in one compiled call, on the RealTimeIteration's own StageQP.
 
-    Build with `FleetRTI.build(rti)` (None when it cannot be compiled); `step_many` then runs the
-    steps of ocp.py's `_solve_rti` for every robot.
+    Build with `fleet_of(rti)` (None when it cannot be compiled); `step_many` then runs the steps
+    of ocp.py's `_solve_rti` for every robot.
     """
 
     def __init__(self, rti, library: pathlib.Path):

@@ -41,6 +41,7 @@ from mjtestbed.controllers.base import (
     as_triple,
     check_rates,
 )
+from mjtestbed.controllers.fleet_rti import fleet_of
 from mjtestbed.controllers.geometric import SE3Config, SE3Controller
 from mjtestbed.controllers.hpipm import STATUS
 from mjtestbed.controllers.inner import BodyRateLoop
@@ -380,7 +381,7 @@ class NMPCController:
         if not (ocp.solver == "rti" and max_iter >= 1
                 and all(c.ocp.function is rti and c.ocp.max_iter == max_iter for c in controllers)):
             return None
-        return rti.fleet()
+        return fleet_of(rti)
 
     @staticmethod
     def _update_fleet(controllers: Sequence["NMPCController"], fleet, references: FleetReference, y_refs: np.ndarray,
@@ -388,7 +389,8 @@ class NMPCController:
         """`_update` of every controller with the steps of all robots in one `fleet.step_many` (the steps of
         ocp.py's `_solve_rti`, to the bit): the fallbacks' updates in one `SE3Controller.update_rows` (the
         reference of robot i is built only if its fallback reads it), the robots whose state is not
-        finite failed as in `_update`, every other robot's iterate loaded as `RealTimeIteration.load` does."""
+        finite failed as in `_update`, every other robot's iterate loaded as `RealTimeIteration.load` does.
+        A solution's solve_time is the robot's own wall time inside the call."""
         first = controllers[0]
         n, nx = first.config.horizon, NX
         ocp = first.ocp

@@ -35,7 +35,6 @@ _CODE_VERSION = "rti-hpipm-2"
 # mode that converged (~3 iterations); the QP changes too much between calls for a warm start.
 _QP_ITER_MAX = 30
 _QP_MODE = "speed_abs"
-_UNBUILT = object()
 
 
 def cache_dir() -> pathlib.Path:
@@ -150,7 +149,6 @@ class RealTimeIteration:
         # the two functions as compiled into the library (None when they run un-jitted): the fleet's
         # one-call step (controllers/fleet_rti.py) generates the same code from them
         self.generated: tuple[ca.Function, ca.Function] | None = None
-        self._fleet = _UNBUILT
         if jit:  # one C library for both: no MX interpreter overhead per call
             digest = hashlib.sha1(f"{problem.key}|{_CODE_VERSION}|casadi={ca.__version__}".encode()).hexdigest()[:16]
             compiled = _compiled([data, check], f"rti_{digest}")
@@ -205,15 +203,6 @@ class RealTimeIteration:
         per_stage = stage.map(n, "serial")(dX[:, :n], dU, dX[:, 1:], A, B, b, lbu[:, :n], ubu[:, :n])
         return ca.Function("rti_primal", [step, A, B, b, lbu, ubu],
                            [ca.vertcat(ca.mmax(per_stage), ca.norm_inf(ca.vec(b)))])
-
-    def fleet(self):
-        """The fleet's one-call step on this iteration's QP (a controllers/fleet_rti.FleetRTI, built on the
-        first call), or None when it cannot be had (un-jitted, or no compiler): then step each robot."""
-        if self._fleet is _UNBUILT:
-            from mjtestbed.controllers.fleet_rti import FleetRTI
-
-            self._fleet = FleetRTI.build(self)
-        return self._fleet
 
     def load(self, x_init: np.ndarray, X: np.ndarray, U: np.ndarray, y: np.ndarray) -> None:
         """Set the iterate to X (N+1, nx) with x_0 = x_init (nx,), U (N, nu), and the stage references

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 from mjtestbed.controllers.base import FleetReference, SolverStatus
+from mjtestbed.controllers.fleet_rti import fleet_of
 from mjtestbed.controllers.hpipm import STATUS
 from mjtestbed.controllers.nmpc import NMPCConfig, NMPCController, build_problem
 from mjtestbed.controllers.ocp import MultipleShootingOCP
@@ -23,7 +24,7 @@ def params():
 @pytest.fixture(scope="module")
 def rti(params):
     rti = MultipleShootingOCP(build_problem(params, NMPCConfig()), solver="rti", max_iter=1, jit=True).function
-    if rti.fleet() is None:
+    if fleet_of(rti) is None:
         pytest.skip("no compiler: the fleet's one-call step is not built (each robot steps on its own)")
     return rti
 
@@ -53,7 +54,7 @@ def _batch(params, problem):
 def test_fleet_step_equals_each_robots_step_to_the_bit(max_iter, params, rti):
     problem = build_problem(params, NMPCConfig())
     grids, refs = _batch(params, problem)
-    fleet = rti.fleet()
+    fleet = fleet_of(rti)
     clock = fleet.qp_clock = [0.0]
     try:
         out, cost, status, done, feasible, seconds = fleet.step_many(grids, refs, max_iter)
@@ -96,7 +97,7 @@ def test_fleet_step_equals_each_robots_step_to_the_bit(max_iter, params, rti):
 def test_step_many_checks_its_arrays(rti):
     grids = np.zeros((2, 3, 14))
     with pytest.raises(ValueError):
-        rti.fleet().step_many(grids, np.zeros((2, 3, 14)), 1)
+        fleet_of(rti).step_many(grids, np.zeros((2, 3, 14)), 1)
 
 
 @pytest.mark.parametrize("sqp_iterations", [1, 2])
@@ -107,7 +108,7 @@ def test_update_many_on_the_fleet_step_equals_the_per_robot_path(sqp_iterations,
     config = NMPCConfig(sqp_iterations=sqp_iterations)
     fleets = [[NMPCController(params, config) for _ in range(4)] for _ in range(2)]
     assert all(c.ocp.function is fleets[0][0].ocp.function for fleet in fleets for c in fleet)
-    one_call = fleets[0][0].ocp.function.fleet()
+    one_call = fleet_of(fleets[0][0].ocp.function)
     assert one_call is not None
     start = np.array([[0.5, 0.5, 1.0], [1.5, 0.5, 1.0], [1.0, 1.5, 1.0], [1.0, 1.0, 1.0]])
     times = fleets[0][0].reference_times

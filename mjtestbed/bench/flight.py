@@ -9,6 +9,7 @@ from dataclasses import asdict
 import mujoco
 import numpy as np
 
+from mjtestbed.controllers.fleet_rti import fleet_of
 from mjtestbed.controllers.model import continuous_dynamics, discrete_step
 from mjtestbed.controllers.nmpc import NMPCConfig, NMPCController
 from mjtestbed.controllers.state import RobotState
@@ -225,7 +226,7 @@ def _time_hpipm(fleet) -> list[float]:
             spent[0] += time.process_time() - start
             return result
         rti.qp.solve = timed
-        one_call = rti.fleet()
+        one_call = fleet_of(rti)
         if one_call is not None:
             one_call.qp_clock = spent
     return spent
@@ -234,7 +235,7 @@ def _time_hpipm(fleet) -> list[float]:
 def _untime_hpipm(fleet) -> None:
     for rti in _real_time_iterations(fleet):
         del rti.qp.solve
-        one_call = rti.fleet()
+        one_call = fleet_of(rti)
         if one_call is not None:
             one_call.qp_clock = None
 
