@@ -145,9 +145,16 @@ class RealTimeIteration:
         self.nw = (n + 1) * nx + n * nu
         self.qp = StageQP(n, nx, nu, iter_max=_QP_ITER_MAX, mode=_QP_MODE)
         data, check = self._stage_data(problem), self._primal_residual(problem)
+        self.key = problem.key
+        # the two functions as compiled into the library (None when they run un-jitted): the fleet's
+        # one-call step (controllers/fleet_rti.py) generates the same code from them
+        self.generated: tuple[ca.Function, ca.Function] | None = None
         if jit:  # one C library for both: no MX interpreter overhead per call
             digest = hashlib.sha1(f"{problem.key}|{_CODE_VERSION}|casadi={ca.__version__}".encode()).hexdigest()[:16]
-            data, check = _compiled([data, check], f"rti_{digest}")
+            compiled = _compiled([data, check], f"rti_{digest}")
+            if compiled[0] is not data:
+                self.generated = (data, check)
+            data, check = compiled
         qp = self.qp
         # the iterate as HPIPM's step lays it out: row k = [x_k, u_k], u_N = 0 (never written); _w, its
         # first nw entries, is the decision vector (x_0, u_0, ..., x_N) the compiled functions read

@@ -9,6 +9,7 @@ from dataclasses import asdict
 import mujoco
 import numpy as np
 
+from mjtestbed.controllers.fleet_rti import fleet_of
 from mjtestbed.controllers.model import continuous_dynamics, discrete_step
 from mjtestbed.controllers.nmpc import NMPCConfig, NMPCController
 from mjtestbed.controllers.state import RobotState
@@ -214,7 +215,9 @@ def _real_time_iterations(fleet) -> list:
 
 def _time_hpipm(fleet) -> list[float]:
     """Time every HPIPM solve of the fleet's controllers where the RTI calls it (an instance attribute
-    over the method): returns the one-element list the process CPU seconds add up in."""
+    over the method) and inside the fleet's one-call step (controllers/fleet_rti.py times its HPIPM
+    calls and bound check, what StageQP.solve covers, with the same process CPU clock): returns the
+    one-element list the process CPU seconds add up in."""
     spent = [0.0]
     for rti in _real_time_iterations(fleet):
         def timed(solve=rti.qp.solve):
@@ -223,12 +226,18 @@ def _time_hpipm(fleet) -> list[float]:
             spent[0] += time.process_time() - start
             return result
         rti.qp.solve = timed
+        one_call = fleet_of(rti)
+        if one_call is not None:
+            one_call.qp_clock = spent
     return spent
 
 
 def _untime_hpipm(fleet) -> None:
     for rti in _real_time_iterations(fleet):
         del rti.qp.solve
+        one_call = fleet_of(rti)
+        if one_call is not None:
+            one_call.qp_clock = None
 
 
 def swarm_of(n_robots: int) -> tuple[str, list[str]]:
@@ -254,8 +263,9 @@ def flight_cost_per_robot(n_robots: int, kind: str = "nmpc", profile: str = "lab
     The swarm scenario's fleet (`swarm_scenario`) flies `warmup` + `periods` control periods of its
     learning-lap paths; `flight_us` is the process CPU time of `PhysicsFleet.advance` (reference
     sampling, separation, updates, the physics steps, the estimator, the crash check) per robot and
-    period. The floors: `solve_us`, the HPIPM solves alone (timed where the RTI calls them; 0 for
-    SE(3)); `mujoco_us`, MuJoCo's `mj_step` alone, the same arena stepped as many times with the
+    period. The floors: `solve_us`, the HPIPM solves alone (timed where the RTI calls them, inside
+    the fleet's one-call step once that runs: HPIPM's calls and the bound check, without the ctypes
+    wrapper the Python path's timer includes; 0 for SE(3)); `mujoco_us`, MuJoCo's `mj_step` alone, the same arena stepped as many times with the
     hover thrusts. `over_floor` = flight_us / (solve_us + mujoco_us).
     """
     import mujoco
@@ -347,7 +357,8 @@ def update_cost_per_robot(n_robots: int, kind: str = "nmpc", *, periods: int = 2
     process CPU time is taken: `reference_us` for sampling every robot's reference
     (PhysicsFleet.sample_references), `update_us` for that plus the controllers' updates (stage
     references, the solves and their glue), and `hpipm_us` for the HPIPM solves alone (StageQP.solve
-    of the controllers' real-time iteration, timed where it is called; 0 for a controller without one).
+    of the controllers' real-time iteration, timed where it is called, or inside the fleet's one-call
+    step, controllers/fleet_rti.py; 0 for a controller without one).
     `ratio` = update_us / hpipm_us: how far the update side is from its floor, the QP solve.
     """
     from mjtestbed import scenario as scenarios
