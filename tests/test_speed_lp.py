@@ -693,3 +693,83 @@ def test_benchmark_reports_its_figures():
     for key in ("cold_ms", "warm_ms", "warm_nowarm_ms", "warm_with_gradients_ms", "gradient_ms", "chord_ms"):
         assert np.isfinite(out[key]) and out[key] > 0, key
     assert out["n_poi"] == 12
+
+
+# --------------------------------------------------------------------------------------------------
+# the fields post-processed together (bit-identity with the dense, one-field-at-a-time formulation)
+# --------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("sizes", [(3, 5, 7), (8, 9, 12), (20, 20, 20), (17, 44, 130), (129, 2)])
+def test_sparse_coverage_times_have_the_bits_of_the_dense_reduction(sizes):
+    # _CoverageSums follows numpy's pairwise reduction over the nonzero chords only: held to the
+    # dense np.add.reduceat to the bit, on terms of wildly different magnitude (where any other
+    # order of the additions rounds differently)
+    from mjtestbed.planning.speed_lp import _CoverageSums
+
+    rng = np.random.default_rng(sum(sizes))
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    m, n_seg = 40, int(offsets[-1])
+    chord = np.where(rng.uniform(size=(m, n_seg)) < 0.3, 10.0 ** rng.uniform(-8, 2, (m, n_seg)), 0.0)
+    chord[0] = 10.0 ** rng.uniform(-8, 2, n_seg)  # a point that every segment covers
+    chord[1] = 0.0  # and one that none does
+    alpha = 10.0 ** rng.uniform(-3, 3, (4, n_seg))
+    got = _CoverageSums(chord, offsets, sizes).times(alpha)
+    left_to_right_differs = False
+    for k in range(len(alpha)):
+        terms = chord * alpha[k]
+        dense = np.add.reduceat(terms, offsets[:-1], axis=1)
+        assert np.array_equal(got[k], dense)
+        sequential = np.stack([np.cumsum(terms[:, a:b], axis=1)[:, -1] for a, b in zip(offsets[:-1], offsets[1:])], 1)
+        left_to_right_differs |= not np.array_equal(sequential, dense)
+    assert left_to_right_differs  # the data tell the orders of summation apart
+
+
+def test_solve_fields_post_processes_its_fields_together_with_the_bits_of_one_at_a_time(monkeypatch):
+    # K fields' profiles in one numpy call per step must equal each field's own post-processing bit
+    # for bit (path shaping is chaotic: a rounding difference would move every later iteration)
+    from mjtestbed.planning import speed_lp
+
+    pairs = []
+    together = speed_lp.SpeedLP._optimal_profiles
+
+    def both(self, prob, geo, sums, c_robot, c_seg, phis, gradients, optimal, profiles):
+        together(self, prob, geo, sums, c_robot, c_seg, phis, gradients, optimal, profiles)
+        for field in optimal:
+            alone = [None] * len(phis)
+            together(self, prob, geo, sums, c_robot, c_seg, phis, gradients, [field], alone)
+            pairs.append((profiles[field[0]], alone[field[0]]))
+
+    monkeypatch.setattr(speed_lp.SpeedLP, "_optimal_profiles", both)
+    paths, poi, phi = random_instance(5, n_robots=3, n_waypoints=9, n_poi=12)
+    rng = np.random.default_rng(2)
+    phis = np.vstack([phi * (1.0 + 1e-4 * rng.standard_normal(phi.shape)) for _ in range(4)] + [phi[::-1]])
+    lp = SpeedLP(**KW)
+    for call in range(3):
+        lp.solve_fields([p + 1e-3 * call for p in paths], poi, phis, gradients=[True, True, False, True, True])
+    assert len(pairs) == 15
+    for a, b in pairs:
+        for x, y in zip((*a.inverse_speeds, a.periods, a.coverage_times, *a.margin_gradients, a.critical_points),
+                        (*b.inverse_speeds, b.periods, b.coverage_times, *b.margin_gradients, b.critical_points)):
+            assert x.tobytes() == y.tobytes() and not x.flags.writeable
+        assert (a.margin, a.degenerate, a.basis_of) == (b.margin, b.degenerate, b.basis_of)
+    assert len({p.basis_of for p, _ in pairs}) > 1  # some fields shared a basis, some were solved
+
+
+def test_vertex_reads_the_basic_rows_as_the_basis_status_says():
+    # _Vertex takes the basic rows from HiGHS's basic variables (the basis's row_status list is slow to read)
+    import highspy
+
+    paths, poi, phi = random_instance(8, n_waypoints=8, n_poi=10)
+    lp = SpeedLP(**KW)
+    lp.solve(paths, poi, phi)
+    from mjtestbed.planning.speed_lp import _chord_geometry, _problem
+
+    prob = _problem(paths, poi)
+    geo = _chord_geometry(prob.starts, prob.ends, prob.poi, KW["rho"])
+    lp._load(prob, geo, np.repeat(lp._robot_consumption(prob), prob.sizes))
+    cover_lower = np.where(phi > 0, phi, -np.inf)
+    vertex, *_ = lp._run(prob, cover_lower, 0)
+    status = vertex.basis.row_status[: len(poi)]
+    basic = np.array([s == highspy.HighsBasisStatus.kBasic for s in status])
+    assert np.array_equal(vertex.held, np.flatnonzero(~basic & np.isfinite(cover_lower)))
+    assert np.array_equal(vertex.free_nonbasic, np.flatnonzero(~basic & ~np.isfinite(cover_lower)))
+    assert np.array_equal(vertex.critical_points, np.flatnonzero(vertex.row_duals[: len(poi)] != 0.0))

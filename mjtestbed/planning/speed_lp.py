@@ -192,6 +192,64 @@ def chord_length_gradients(
     return d_start, d_end
 
 
+class _CoverageSums:
+    """tau_r(q) = sum_j alpha_rj l_rj(q) for K speed profiles at once, in O(nnz) of the chords, with
+    the bits of the dense ``np.add.reduceat(chord * alpha, offsets, axis=1)``.
+
+    Why the care: path shaping with gated waypoints is chaotic, so tau must round as the dense sum
+    always did. numpy reduces robot r's block x_0..x_{n-1} (n = n_r, x_j = l_rj(q) alpha_rj) as
+    x_0 + P(x_1..x_{L}), L = n - 1, P its pairwise sum: for L < 8 a running sum from 0; for
+    8 <= L <= 128 eight running sums r_k over the terms i = k mod 8 of the first L - L mod 8,
+    combined as ((r_0 + r_1) + (r_2 + r_3)) + ((r_4 + r_5) + (r_6 + r_7)), then the last L mod 8
+    terms added one by one (tests/test_speed_lp.py holds this to the dense sum). Adding a zero is
+    exact (every term is >= 0), so the same tree over the nonzero chords alone (a disc of radius
+    rho meets a few segments, ~2% of the (m, S) pairs) gives the same bits. Blocks of more than 129
+    segments (where P splits recursively) take the dense sum.
+    """
+
+    def __init__(self, chord: np.ndarray, offsets: np.ndarray, sizes: Sequence[int]):
+        m = chord.shape[0]
+        n_rob = len(sizes)
+        sizes = np.asarray(sizes)
+        self.shape = (m, n_rob)
+        self._offsets = offsets
+        self._dense = chord if sizes.max() > 129 else None
+        if self._dense is not None:
+            return
+        point, seg = np.nonzero(chord)  # by point, then segment: each block's terms in their order
+        robot = np.repeat(np.arange(n_rob), sizes)[seg]
+        self._chord, self._seg = chord[point, seg], seg
+        self._key, group = np.unique(point * n_rob + robot, return_inverse=True)  # (q, r) blocks that cover
+        i = seg - offsets[robot] - 1  # index in x_1..x_L; -1 for x_0
+        rest = sizes[robot] - 1
+        laned_end = np.where(rest >= 8, rest - rest % 8, 0)  # P's lanes hold x_1..x_{laned_end}
+        laned = (i >= 0) & (i < laned_end)
+        tail = (i >= laned_end)
+        self._head = (np.flatnonzero(i < 0), group[i < 0])
+        self._rounds = [(np.flatnonzero(laned & (i // 8 == k)), group[laned & (i // 8 == k)],
+                         i[laned & (i // 8 == k)] % 8) for k in range(int(laned_end.max(initial=0)) // 8)]
+        order = i - laned_end
+        self._tails = [(np.flatnonzero(tail & (order == k)), group[tail & (order == k)]) for k in range(8)]
+
+    def times(self, alpha: np.ndarray) -> np.ndarray:
+        """(K, m, N) tau^T for inverse speeds alpha (K, S): tau of profile k is ``times(alpha)[k].T``."""
+        if self._dense is not None:
+            return np.add.reduceat(self._dense[None] * alpha[:, None, :], self._offsets[:-1], axis=2)
+        w = self._chord * alpha[:, self._seg]  # (K, nnz): the nonzero terms x
+        lanes = np.zeros((len(alpha), len(self._key), 8))
+        for at, group, lane in self._rounds:  # one term per (block, lane) and round
+            lanes[:, group, lane] += w[:, at]
+        r = [lanes[:, :, k] for k in range(8)]
+        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+        for at, group in self._tails:
+            res[:, group] += w[:, at]
+        at, group = self._head
+        res[:, group] += w[:, at]  # x_0 + P(x_1..x_L)
+        out = np.zeros((len(alpha), self.shape[0] * self.shape[1]))
+        out[:, self._key] = res
+        return out.reshape(len(alpha), *self.shape)
+
+
 # --------------------------------------------------------------------------------------------------
 # Results
 # --------------------------------------------------------------------------------------------------
@@ -442,16 +500,20 @@ class SpeedLP:
         c_robot = self._robot_consumption(prob)
         c_seg = np.repeat(c_robot, prob.sizes)
         geo = _chord_geometry(prob.starts, prob.ends, prob.poi, self.rho)
+        sums = _CoverageSums(geo.chord, prob.offsets, prob.sizes)
         shape = (prob.poi.shape[0], prob.sizes)
         if shape != self._shape:  # stored bases are for another LP size
             self._bases, self._shape = {}, shape
-        profiles = []
+        profiles: list[SpeedProfile | None] = [None] * len(phis)
+        optimal = []  # (slot, its vertex, the vertex's values for it, status, iterations, basis_of)
         loaded = False
         vertex = None  # the last simplex solve of this call: its basis may serve the fields after it
+        # First the vertex of every field, in order (a field that needs its own simplex run makes
+        # its basis the one the next fields try), then the fields' profiles all at once.
         for slot, phi in enumerate(phis):
             active = phi > 0.0
             if not active.any():
-                profiles.append(self._without_points_of_interest(prob, geo))
+                profiles[slot] = self._without_points_of_interest(prob, geo, sums)
                 continue
             if not loaded:
                 self._load(prob, geo, c_seg)
@@ -462,38 +524,53 @@ class SpeedLP:
                 solved, status, iters = self._run(prob, cover_lower, slot)
                 if solved is None:
                     vertex = None  # HiGHS no longer holds the last vertex's factorisation
-                    profiles.append(self._failed(prob, geo, status, iters))
+                    profiles[slot] = self._failed(prob, geo, sums, status, iters)
                     continue
                 vertex, values, origin = solved, solved.values, slot
             else:
                 self._bases[slot] = vertex.basis  # optimal here too: the next call warm-starts from it
                 status, iters, origin = _OPTIMAL, 0, vertex.slot
-            n_col = prob.starts.shape[0] + len(prob.sizes) + 1
-            lower, upper = self._bounds
-            lower[n_col : n_col + prob.poi.shape[0]] = cover_lower
-            degenerate = _is_degenerate(values, vertex.duals, lower, upper, n_col)
-            y = self._y(prob, values)
-            row_dual = vertex.row_duals
-            alpha, periods = self._inverse_speeds(prob, geo, y)
-            tau = self._coverage_times(prob, geo, alpha)
-            ratio = tau / periods[:, None]  # tau_r / T_r, invariant to the choice of period
-            slack = c_robot @ ratio - phi
-            margin = float(slack[active].min())  # the margin of the speeds returned, = s* to round-off
-            if gradients[slot]:
-                grads = self._margin_gradients(prob, geo, c_seg, y, row_dual, vertex.gradient_terms(self, prob, geo))
-            else:
-                grads = [np.full((n, 2), np.nan) for n in prob.sizes]  # not computed: no silent zeros
-            profiles.append(
-                self._profile(
-                    prob, alpha, periods, tau, margin, grads, SpeedLPStatus.OPTIMAL,
-                    solver_status=self._highs.modelStatusToString(status),
-                    critical_points=np.flatnonzero(row_dual[: prob.poi.shape[0]] != 0.0),
-                    degenerate=degenerate,
-                    simplex_iterations=iters,
-                    basis_of=origin,
-                )  # fmt: skip
-            )
+            optimal.append((slot, vertex, values, cover_lower, status, iters, origin))
+        if optimal:
+            self._optimal_profiles(prob, geo, sums, c_robot, c_seg, phis, gradients, optimal, profiles)
         return tuple(profiles)
+
+    def _optimal_profiles(self, prob, geo, sums, c_robot, c_seg, phis, gradients, optimal, profiles) -> None:
+        """The profiles of the fields with an optimal vertex, into ``profiles``. The fields are stacked
+        (K, ...) and each step is one numpy call for all of them: the same elementwise operations and
+        per-row reductions as one field at a time (so the same bits), without K times numpy's call cost."""
+        m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
+        n_col = n_seg + n_rob + 1
+        values = np.stack([o[2] for o in optimal])
+        lower = np.tile(self._bounds[0], (len(optimal), 1))
+        lower[:, n_col : n_col + m] = np.stack([o[3] for o in optimal])
+        degenerate = _is_degenerate(values, np.stack([o[1].duals for o in optimal]), lower, self._bounds[1], n_col)
+        y = self._y(prob, values)
+        alpha, periods = self._inverse_speeds(prob, geo, y)
+        tau = sums.times(alpha)  # (K, m, N)
+        grads = np.full((len(optimal), n_seg, 2), np.nan)  # not computed: no silent zeros
+        sharing: dict[int, tuple] = {}  # the fields with gradients by the vertex they share
+        for k, o in enumerate(optimal):
+            if gradients[o[0]]:
+                sharing.setdefault(id(o[1]), (o[1], []))[1].append(k)
+        for vertex, ks in sharing.values():
+            grads[ks] = self._margin_gradients(prob, geo, c_seg, y[ks], vertex.row_duals,
+                                               vertex.gradient_terms(self, prob, geo))
+        coverage = _frozen(tau.transpose(0, 2, 1))
+        alpha, periods, grads = _frozen(alpha), _frozen(periods), _frozen(grads)
+        for k, (slot, vertex, _, _, status, iters, origin) in enumerate(optimal):
+            phi = phis[slot]
+            ratio = tau[k].T / periods[k][:, None]  # tau_r / T_r, invariant to the choice of period
+            slack = c_robot @ ratio - phi
+            margin = float(slack[phi > 0.0].min())  # the margin of the speeds returned, = s* to round-off
+            profiles[slot] = self._profile(
+                prob, alpha[k], periods[k], coverage[k], margin, grads[k], SpeedLPStatus.OPTIMAL,
+                solver_status=self._highs.modelStatusToString(status),
+                critical_points=vertex.critical_points,
+                degenerate=bool(degenerate[k]),
+                simplex_iterations=iters,
+                basis_of=origin,
+            )  # fmt: skip
 
     # -- LP assembly and solve ---------------------------------------------------------------------
     def _robot_consumption(self, prob: _Problem) -> np.ndarray:
@@ -623,24 +700,21 @@ class SpeedLP:
         return [flat[prob.offsets[r] : prob.offsets[r + 1]] for r in range(len(prob.sizes))]
 
     def _inverse_speeds(self, prob: _Problem, geo: _ChordGeometry, y: np.ndarray):
+        """(alpha (K, S), T (K, N)) of K fields' y (K, S)."""
         # y fixes alpha = y / t_r only up to t_r in [v_min max y, v_max min y]; take the largest t_r,
         # the shortest period (the fastest profile with the same margin). Zero-length segments
         # carry no time and are left out of that choice.
         starts = prob.offsets[:-1]
         moving = geo.length > 0.0
-        t = self.v_max * np.minimum.reduceat(np.where(moving, y, np.inf), starts)  # (N,)
+        t = self.v_max * np.minimum.reduceat(np.where(moving, y, np.inf), starts, axis=1)  # (K, N)
         robot = np.repeat(np.arange(len(prob.sizes)), prob.sizes)
-        alpha = np.where(moving, np.clip(y / t[robot], 1.0 / self.v_max, 1.0 / self.v_min), 1.0 / self.v_max)
-        return alpha, np.add.reduceat(alpha * geo.length, starts)
-
-    def _coverage_times(self, prob: _Problem, geo: _ChordGeometry, alpha: np.ndarray) -> np.ndarray:
-        weighted = geo.chord * alpha  # (m, S) time spent in each disc on each segment
-        return np.add.reduceat(weighted, prob.offsets[:-1], axis=1).T
+        alpha = np.where(moving, np.clip(y / t[:, robot], 1.0 / self.v_max, 1.0 / self.v_min), 1.0 / self.v_max)
+        return alpha, np.add.reduceat(alpha * geo.length, starts, axis=1)
 
     def _y(self, prob: _Problem, values: np.ndarray) -> np.ndarray:
-        """y = u + t / v_max of a vertex (columns then rows)."""
+        """y = u + t / v_max (K, S) of K vertices (K, columns then rows)."""
         n_seg = prob.starts.shape[0]
-        return values[:n_seg] + np.repeat(values[n_seg : n_seg + len(prob.sizes)], prob.sizes) / self.v_max
+        return values[:, :n_seg] + np.repeat(values[:, n_seg : n_seg + len(prob.sizes)], prob.sizes, axis=1) / self.v_max
 
     def _gradient_terms(self, prob: _Problem, geo: _ChordGeometry, row_dual: np.ndarray):
         """What dS/dp needs of a basis besides x: the covered (point, segment) pairs of the coverage
@@ -649,39 +723,44 @@ class SpeedLP:
         point, seg = np.nonzero((lam != 0.0)[:, None] & (geo.chord > 0.0))
         return point, seg, *_chord_gradients(geo, point, seg, self.rho, self.half_chord_floor)
 
-    def _margin_gradients(self, prob, geo, c_seg, y, row_dual, terms=None) -> list[np.ndarray]:
+    def _margin_gradients(self, prob, geo, c_seg, y, row_dual, terms=None) -> np.ndarray:
+        """dS/dp (K, S, 2), waypoints stacked, of K fields' y (K, S) that share one basis (its row duals)."""
         m = prob.poi.shape[0]
         lam = row_dual[:m]
         mu = row_dual[m : m + len(prob.sizes)]
         # Envelope theorem with HiGHS's (maximise) convention: dS/dA_kj = -dual_k x_j. Only the
         # covered (point, segment) pairs of rows with a nonzero dual contribute.
         point, seg, d_start, d_end = self._gradient_terms(prob, geo, row_dual) if terms is None else terms
-        weight = (-lam[point] * c_seg[seg] * y[seg])[:, None]
+        weight = (-lam[point] * c_seg[seg] * y[:, seg])[:, :, None]
         # Period rows: L = |b - a|, dL/db = e = -dL/da.
         robot = np.repeat(np.arange(len(prob.sizes)), prob.sizes)
-        d_len = (-mu[robot] * y)[:, None] * geo.direction
-        # Segment s runs from waypoint s to waypoint prob.next_waypoint[s] (flat indices).
-        n_wp = prob.starts.shape[0]
+        d_len = (-mu[robot] * y)[:, :, None] * geo.direction
+        # Segment s runs from waypoint s to waypoint prob.next_waypoint[s] (flat indices). One
+        # bincount for all K fields (field k's waypoints offset by k W): each bin still sums its
+        # own field's terms in the order of one field's bincount.
+        n_wp, n_fields = prob.starts.shape[0], len(y)
         index = np.concatenate([seg, prob.next_waypoint[seg], np.arange(n_wp), prob.next_waypoint])
-        contrib = np.concatenate([weight * d_start, weight * d_end, -d_len, d_len])
-        grad = np.column_stack([np.bincount(index, contrib[:, k], minlength=n_wp) for k in range(2)])
-        return self._split(prob, grad)
+        index = (index + n_wp * np.arange(n_fields)[:, None]).ravel()
+        contrib = np.concatenate([weight * d_start, weight * d_end, -d_len, d_len], axis=1).reshape(-1, 2)
+        grad = np.column_stack([np.bincount(index, contrib[:, k], minlength=n_fields * n_wp) for k in range(2)])
+        return grad.reshape(n_fields, n_wp, 2)
 
-    def _uniform(self, prob: _Problem, geo: _ChordGeometry):
-        alpha = np.full(prob.starts.shape[0], 1.0 / self.v_max)
-        periods = np.add.reduceat(alpha * geo.length, prob.offsets[:-1])
-        return alpha, periods, self._coverage_times(prob, geo, alpha)
+    def _uniform(self, prob: _Problem, geo: _ChordGeometry, sums: _CoverageSums):
+        alpha = np.full((1, prob.starts.shape[0]), 1.0 / self.v_max)
+        periods = np.add.reduceat(alpha * geo.length, prob.offsets[:-1], axis=1)
+        return alpha[0], periods[0], sums.times(alpha)[0].T
 
     def _profile(
         self, prob, alpha, periods, tau, margin, grads, status, *,
         solver_status="", critical_points=(), degenerate=False, simplex_iterations=0, basis_of=-1,
     ) -> SpeedProfile:  # fmt: skip
+        """A SpeedProfile from the flat alpha (S,) and dS/dp (S, 2): each robot's part a read-only view."""
         return SpeedProfile(
-            inverse_speeds=tuple(_frozen(a) for a in self._split(prob, alpha)),
+            inverse_speeds=tuple(self._split(prob, _frozen(alpha))),
             periods=_frozen(periods),
             margin=margin,
             coverage_times=_frozen(tau),
-            margin_gradients=tuple(_frozen(g) for g in grads),
+            margin_gradients=tuple(self._split(prob, _frozen(grads))),
             status=status,
             solver_status=solver_status,
             critical_points=_frozen(np.asarray(critical_points, dtype=int)),
@@ -690,18 +769,18 @@ class SpeedLP:
             basis_of=basis_of,
         )
 
-    def _without_points_of_interest(self, prob: _Problem, geo: _ChordGeometry) -> SpeedProfile:
+    def _without_points_of_interest(self, prob: _Problem, geo: _ChordGeometry, sums: _CoverageSums) -> SpeedProfile:
         # Nothing to sense: S = -max over an empty set = +inf; fly the shortest period.
-        alpha, periods, tau = self._uniform(prob, geo)
-        grads = [np.zeros((n, 2)) for n in prob.sizes]
+        alpha, periods, tau = self._uniform(prob, geo, sums)
+        grads = np.zeros((prob.starts.shape[0], 2))
         return self._profile(prob, alpha, periods, tau, math.inf, grads, SpeedLPStatus.NO_POINTS_OF_INTEREST)
 
-    def _failed(self, prob: _Problem, geo: _ChordGeometry, status, iters: int) -> SpeedProfile:
+    def _failed(self, prob: _Problem, geo: _ChordGeometry, sums: _CoverageSums, status, iters: int) -> SpeedProfile:
         # A flyable fallback (v_max everywhere), but margin and gradients nan: no silent wrong number.
         text = self._highs.modelStatusToString(status)
         warnings.warn(f"speed LP not solved ({text}); falling back to v_max everywhere", RuntimeWarning, stacklevel=4)
-        alpha, periods, tau = self._uniform(prob, geo)
-        grads = [np.full((n, 2), np.nan) for n in prob.sizes]
+        alpha, periods, tau = self._uniform(prob, geo, sums)
+        grads = np.full((prob.starts.shape[0], 2), np.nan)
         return self._profile(
             prob, alpha, periods, tau, math.nan, grads, SpeedLPStatus.FAILED,
             solver_status=text, degenerate=True, simplex_iterations=iters,
@@ -717,16 +796,19 @@ class _Vertex:
         self.cover_lower = cover_lower  # (m,) that field's coverage lower bounds
         self.values = values  # column values then row activities
         self.duals = duals  # column duals then row duals
-        self.row_duals = duals[len(duals) - len(basis.row_status):]
         self.basis = basis
         _, basic = lp._highs.getBasicVariables()  # HiGHS's order of B^-1's rows: j >= 0 column, -1 - i row i
-        basic = np.asarray(basic, dtype=np.int64)
-        n_col, m = len(values) - len(basis.row_status), prob.poi.shape[0]
+        basic = np.asarray(basic, dtype=np.int64)  # one per row
+        n_col, m = len(values) - len(basic), prob.poi.shape[0]
+        self.row_duals = duals[n_col:]
+        self.critical_points = np.flatnonzero(self.row_duals[:m] != 0.0)  # the rows whose dual pins the margin
         self.basic_at = np.where(basic >= 0, basic, n_col - 1 - basic)  # index into values
         # HiGHS's logical variable of row i is -(row activity i): B^-1 d moves it the other way
         self.basic_sign = np.where(basic >= 0, 1.0, -1.0)
         self.basic_cover = (self.basic_at >= n_col) & (self.basic_at < n_col + m)  # basic coverage rows
-        row_basic = np.array([s == highspy.HighsBasisStatus.kBasic for s in basis.row_status[:m]], dtype=bool)
+        row_basic = np.zeros(m, dtype=bool)  # status kBasic: the rows among the basic variables
+        rows = -1 - basic[basic < 0]
+        row_basic[rows[rows < m]] = True
         bounded = np.isfinite(cover_lower)
         self.held = np.flatnonzero(~row_basic & bounded)  # coverage rows held at their bound phi by the basis
         self.free_nonbasic = np.flatnonzero(~row_basic & ~bounded)  # free rows left nonbasic (at 0 activity)
@@ -738,8 +820,9 @@ class _Vertex:
         return self._terms
 
 
-def _is_degenerate(values, duals, lower, upper, n_col: int, tol: float = 1e-9) -> bool:
-    """Whether the optimal vertex is primal or dual degenerate (arrays over columns then rows).
+def _is_degenerate(values, duals, lower, upper, n_col: int, tol: float = 1e-9) -> np.ndarray:
+    """Whether each optimal vertex is primal or dual degenerate (arrays (..., columns then rows); one
+    bool per vertex).
 
     A basis has exactly n_col nonbasic entries, each on a bound with (generically) a nonzero dual.
     More than n_col entries on a bound: a basic one sits on a bound too (primal degenerate, several
@@ -748,7 +831,7 @@ def _is_degenerate(values, duals, lower, upper, n_col: int, tol: float = 1e-9) -
     """
     scale = tol * (1.0 + np.abs(values))
     on_bound = (np.abs(values - lower) <= scale) | (np.abs(upper - values) <= scale)
-    return int(on_bound.sum()) != n_col or int((np.abs(duals) > tol).sum()) != n_col
+    return (np.count_nonzero(on_bound, axis=-1) != n_col) | (np.count_nonzero(np.abs(duals) > tol, axis=-1) != n_col)
 
 
 def solve_speed_lp(
