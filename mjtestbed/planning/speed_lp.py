@@ -714,7 +714,8 @@ class SpeedLP:
     def _y(self, prob: _Problem, values: np.ndarray) -> np.ndarray:
         """y = u + t / v_max (K, S) of K vertices (K, columns then rows)."""
         n_seg = prob.starts.shape[0]
-        return values[:, :n_seg] + np.repeat(values[:, n_seg : n_seg + len(prob.sizes)], prob.sizes, axis=1) / self.v_max
+        t = values[:, n_seg : n_seg + len(prob.sizes)]
+        return values[:, :n_seg] + np.repeat(t, prob.sizes, axis=1) / self.v_max
 
     def _gradient_terms(self, prob: _Problem, geo: _ChordGeometry, row_dual: np.ndarray):
         """What dS/dp needs of a basis besides x: the covered (point, segment) pairs of the coverage
