@@ -103,3 +103,25 @@ def test_zero_mass_cells_have_no_centroid_error():
     points = np.array([[0.1, 0.1], [0.9, 0.9]])  # the second cell sees none of the field
     mass, centroid = basis_moments(grid, points, sensing_weight=1.0).centroids(np.array([1.0]))
     assert mass[1] == 0.0 and np.array_equal(centroid[1], points[1])
+
+
+@pytest.mark.parametrize("sizes", [(20,) * 16, (44, 44), (5, 12, 7)])
+@pytest.mark.parametrize("n_basis", [1, 25])
+def test_fleet_centroids_and_neighbour_cost_have_the_bits_of_one_robot_at_a_time(sizes, n_basis):
+    # the planner weighs every robot's cells by its own estimate in one call (BasisMoments.fleet_centroids)
+    from mjtestbed.planning.coverage import neighbour_cost
+
+    rng = np.random.default_rng(n_basis + len(sizes))
+    basis = Basis(centres=rng.uniform(0.1, 0.9, (n_basis, 2)), sigma=0.2, rho_trunc=0.5)
+    points = rng.uniform(0, 1, (sum(sizes), 2))
+    moments = basis_moments(QuadratureGrid.build(basis, 40), points, sensing_weight=150.0)
+    estimates = 10.0 ** rng.uniform(-3, 2, (len(sizes), n_basis))
+    mass, centroid = moments.fleet_centroids(estimates, sizes)
+    ends = np.cumsum(sizes)
+    paths = []
+    for a, start, end in zip(estimates, ends - np.array(sizes), ends):
+        m, c = moments.centroids(a, slice(start, end))
+        assert np.array_equal(mass[start:end], m) and np.array_equal(centroid[start:end], c)
+        paths.append(points[start:end])
+    plain = 0.5 * 6.0 * sum(float(np.sum((np.roll(p, -1, axis=0) - p) ** 2)) for p in paths)
+    assert neighbour_cost(paths, neighbour_weight=6.0) == plain

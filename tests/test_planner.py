@@ -69,3 +69,29 @@ def test_planner_step_bench_runs_beyond_the_scenario_bound_on_robots():
     assert _bench_scenario(17, 10, 20).robots.count == 17
     ms = planner_step_ms(17, n_waypoints=10, iterations=1)
     assert np.isfinite(ms) and ms > 0
+
+
+def test_a_robot_without_a_speed_lp_holds_its_path_while_robots_of_other_waypoint_counts_move():
+    # the fleet's stacked law with paths of different lengths (the per-robot branches of
+    # fleet_centroids, neighbour_cost and the b-terms), and a robot without a point of interest:
+    # its gate stays down and its gate state untouched, its waypoints do not move
+    from mjtestbed.planning.planner import Planner
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=["mode=kinematic"])
+    field = true_field(scenario)
+    built = build_planner(scenario, field.basis)
+    paths = [built.paths[0], built.paths[1][::2].copy()]
+    planner = Planner(built.settings, field.basis, paths, built.poi_candidates, adaptation=built.estimator.gains)
+    planner.estimator.estimates[0] = field.a
+    planner.estimator.estimates[1] = 0.0  # knows no point of interest: no LP, no margin gradient
+    planner.gate.open[len(paths[0]) :: 3] = False  # some of robot 1's gates down since t = 0
+    state = planner.gate.open.copy(), planner.gate.switched_up.copy()
+    before = [p.copy() for p in planner.paths]
+    step = planner.step(np.stack([p[0] for p in before]), shaping=True)  # (consensus then shares the estimate)
+    assert step.lp_failures == 1 and step.profiles[1] is None
+    assert np.array_equal(planner.paths[1], before[1]) and not step.gates[1].any()
+    assert not np.array_equal(planner.paths[0], before[0]) and step.gates[0].any()
+    tail = slice(len(paths[0]), None)
+    assert np.array_equal(planner.gate.open[tail], state[0][tail])
+    assert np.array_equal(planner.gate.switched_up[tail], state[1][tail])
+    assert [len(g) for g in step.gates] == [len(p) for p in paths] == [len(n) for n in step.gradient_norms]

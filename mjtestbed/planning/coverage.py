@@ -9,11 +9,13 @@ M, L, C for any parameter vector (each robot's estimate and the truth) by one ma
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
 from mjtestbed.planning.cells import SparseBasis, assign
 from mjtestbed.planning.field import Basis, grid_centres
+from mjtestbed.planning.informative import closed_neighbours
 
 
 @dataclass(frozen=True)
@@ -61,9 +63,24 @@ class BasisMoments:
         # (BLAS blocking); the einsum's sums do not depend on the rows around them.
         mass = (self.mass @ a)[cells]
         first = np.einsum("imk,m->ik", self.first[cells], a)
-        has_mass = mass > 1e-12
-        centroid = np.where(has_mass[:, None], first / np.where(has_mass, mass, 1.0)[:, None], self.waypoints[cells])
-        return mass, centroid
+        return mass, _centroids(mass, first, self.waypoints[cells])
+
+    def fleet_centroids(self, estimates: np.ndarray, sizes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """(M (W,), C (W, 2)) of every robot's cells under its own estimate: the r-th block of ``sizes``
+        waypoints under estimates[r] (N, m). The numbers of ``centroids(estimates[r], cells of r)`` for
+        every r (one matrix-vector product per robot, as there), the rest in one call for the fleet;
+        the einsum over robots of equal waypoint counts sums each cell as the per-robot one does
+        (tests/test_coverage.py)."""
+        ends = np.cumsum(sizes)
+        starts = ends - np.asarray(sizes)
+        mass = np.concatenate([(self.mass @ a)[s:e] for a, s, e in zip(estimates, starts, ends)])
+        if len(set(sizes)) == 1:
+            n, m = sizes[0], self.first.shape[1]
+            first = np.einsum("rimk,rm->rik", self.first.reshape(len(sizes), n, m, 2), estimates).reshape(-1, 2)
+        else:
+            first = np.concatenate([np.einsum("imk,m->ik", self.first[s:e], a)
+                                    for a, s, e in zip(estimates, starts, ends)])
+        return mass, _centroids(mass, first, self.waypoints)
 
     def b_matrices(self) -> np.ndarray:
         """int_{V_i} W_s K(q) (q - p_i)^T dq for every waypoint: shape (W, m, 2) (eq. 19)."""
@@ -72,6 +89,12 @@ class BasisMoments:
     def sensing_cost(self, a: np.ndarray) -> float:
         """sum_i int_{V_i} W_s/2 |q - p_i|^2 phi(q) dq for parameters a (m,)."""
         return 0.5 * float(np.sum(self.second_about @ a))
+
+
+def _centroids(mass: np.ndarray, first: np.ndarray, waypoints: np.ndarray) -> np.ndarray:
+    """C = L / M per cell, and C = p where the cell has no mass (so e = 0 there)."""
+    has_mass = mass > 1e-12
+    return np.where(has_mass[:, None], first / np.where(has_mass, mass, 1.0)[:, None], waypoints)
 
 
 def basis_moments(grid: QuadratureGrid, waypoints: np.ndarray, *, sensing_weight: float) -> BasisMoments:
@@ -90,8 +113,19 @@ def basis_moments(grid: QuadratureGrid, waypoints: np.ndarray, *, sensing_weight
 
 
 def neighbour_cost(paths: list[np.ndarray], *, neighbour_weight: float) -> float:
-    """sum_r sum_i W_n/2 |p_i - p_{i+1}|^2 over each robot's closed path (the second term of eq. 2)."""
-    return 0.5 * neighbour_weight * sum(float(np.sum((np.roll(p, -1, axis=0) - p) ** 2)) for p in paths)
+    """sum_r sum_i W_n/2 |p_i - p_{i+1}|^2 over each robot's closed path (the second term of eq. 2).
+
+    Each robot's sum as np.sum of its (n, 2) squares, the robots' sums added in order; for robots of
+    equal waypoint counts in one call (rows of the (N, 2n) squares: the same pairwise sums).
+    """
+    sizes = [len(p) for p in paths]
+    if len(set(sizes)) == 1:
+        stacked = np.concatenate(paths)
+        squares = ((stacked[closed_neighbours(tuple(sizes))[0]] - stacked) ** 2).reshape(len(paths), -1)
+        per_robot = squares.sum(axis=1).tolist()
+    else:
+        per_robot = [float(np.sum((np.roll(p, -1, axis=0) - p) ** 2)) for p in paths]
+    return 0.5 * neighbour_weight * sum(per_robot)
 
 
 def cost(moments: BasisMoments, paths: list[np.ndarray], a: np.ndarray, *, neighbour_weight: float) -> float:

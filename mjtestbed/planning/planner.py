@@ -20,7 +20,7 @@ from mjtestbed.planning.field import Basis
 from mjtestbed.planning.informative import (
     WaypointGate,
     limit_waypoint_steps,
-    neighbour_pull,
+    sensing_and_neighbour_terms,
     waypoint_control,
 )
 from mjtestbed.planning.speed_lp import SpeedLP, SpeedProfile
@@ -104,7 +104,7 @@ class Planner:
         self.estimator = ParameterEstimator(len(self.paths), basis.size, adaptation)
         self.relearning = (None if relearning is None
                            else Relearning(relearning, len(self.paths), adaptation.learning_weight))
-        self.gates = [WaypointGate(len(p), dwell=settings.dwell) for p in self.paths]
+        self.gate = WaypointGate(sum(len(p) for p in self.paths), dwell=settings.dwell)  # all waypoints, stacked
         # One LP for all robots' estimates (the chord lengths and the matrix depend only on the
         # paths, so they are built once per iteration) and one for margins asked for outside step.
         self._lp = self.new_speed_lp()
@@ -192,45 +192,59 @@ class Planner:
         return robots, tuple(profiles[n:])
 
     def step(self, robot_positions: np.ndarray, *, shaping: bool) -> PlanStep:
-        """One iteration. robot_positions (N, 2) in environment units (for the consensus weights)."""
+        """One iteration. robot_positions (N, 2) in environment units (for the consensus weights).
+
+        The waypoint law, the gate and the step limit run on all robots' waypoints stacked (W, 2), one
+        numpy call for the fleet; each robot's cells are weighed by its own estimate
+        (BasisMoments.fleet_centroids) and its step limited on its own (limit_waypoint_steps).
+        """
         s = self.settings
+        sizes = tuple(len(p) for p in self.paths)
+        slices = self.robot_slices()
         stacked = np.concatenate(self.paths)
         moments = basis_moments(self.grid, stacked, sensing_weight=s.sensing_weight)
         estimates = self.estimator.estimates.copy()
-        gates, norms, velocities = [], [], []
         lp_failures = 0
         profiles, monitored = self._solve_all_speeds(estimates) if shaping else ([None] * self.n_robots, ())
-        for r, (path, cells) in enumerate(zip(self.paths, self.robot_slices())):
-            mass, centroid = moments.centroids(estimates[r], cells)
-            u = waypoint_control(path, mass, centroid, gain=s.gain, neighbour_weight=s.neighbour_weight)
-            norms.append(np.linalg.norm(mass[:, None] * (centroid - path) + neighbour_pull(path, s.neighbour_weight), axis=1))
-            if shaping:
-                profile = profiles[r]
-                if profile is None or not profile.ok:
+        mass, centroid = moments.fleet_centroids(estimates, sizes)
+        u = waypoint_control(stacked, mass, centroid, gain=s.gain, neighbour_weight=s.neighbour_weight, sizes=sizes)
+        norms = np.linalg.norm(sensing_and_neighbour_terms(stacked, mass, centroid, neighbour_weight=s.neighbour_weight,
+                                                           sizes=sizes), axis=1)
+        if shaping:
+            solved = [profile is not None and profile.ok for profile in profiles]
+            for r, profile in enumerate(profiles):
+                if solved[r]:
+                    self._profiles[r] = profile
+                else:
                     lp_failures += 1
                     log.warning("speed LP of robot %d failed at iteration %d: %s", r, self.iteration,
                                 "no point of interest" if profile is None else profile.status)
-                    gate = np.zeros(len(path))  # without a margin gradient, do not risk moving the path
-                else:
-                    self._profiles[r] = profile
-                    gate = self.gates[r].update(self.time, profile.margin_gradients[r], u)
-            else:
-                gate = np.ones(len(path))  # I = 1, but the learning phase holds the waypoints still
-            gates.append(gate)
-            velocities.append(limit_waypoint_steps(gate[:, None] * u, s.dt, s.max_step) if shaping else np.zeros_like(u))
-        velocity = np.concatenate(velocities)  # (W, 2) p_dot
+            # robot r's gate from its own LP's dS/dp_r; without a margin gradient, do not risk moving the path
+            gradient = np.concatenate([profile.margin_gradients[r] if ok else np.zeros((n, 2))
+                                       for r, (profile, ok, n) in enumerate(zip(profiles, solved, sizes))])
+            where = None if all(solved) else np.repeat(solved, sizes)
+            gate = self.gate.update(self.time, gradient, u, where=where)
+            if where is not None:
+                gate = gate * where
+            velocity = limit_waypoint_steps(gate[:, None] * u, s.dt, s.max_step, sizes)  # (W, 2) p_dot
+        else:
+            gate = np.ones(len(stacked))  # I = 1, but the learning phase holds the waypoints still
+            velocity = np.zeros_like(u)
         b_per_waypoint = np.einsum("imk,ik->im", moments.b_matrices(), velocity)
-        b_terms = np.stack([b_per_waypoint[cells].sum(axis=0) for cells in self.robot_slices()])
+        if len(set(sizes)) == 1:  # each robot's rows summed in order, as b_per_waypoint[cells].sum(axis=0)
+            b_terms = b_per_waypoint.reshape(self.n_robots, sizes[0], -1).sum(axis=1)
+        else:
+            b_terms = np.stack([b_per_waypoint[cells].sum(axis=0) for cells in slices])
         self.estimator.step(s.dt, b_terms=b_terms, positions=np.asarray(robot_positions, dtype=float))
-        for r, cells in enumerate(self.robot_slices()):
-            self.paths[r] = np.clip(self.paths[r] + s.dt * velocity[cells], 0.0, 1.0)  # waypoints stay in Q
+        moved = np.clip(stacked + s.dt * velocity, 0.0, 1.0)  # waypoints stay in Q
+        self.paths = [moved[cells] for cells in slices]
         self.time += s.dt
         self.iteration += 1
         return PlanStep(
             moments=moments,
             estimates=estimates,
-            gates=tuple(gates),
-            gradient_norms=tuple(norms),
+            gates=tuple(gate[cells] for cells in slices),
+            gradient_norms=tuple(norms[cells] for cells in slices),
             profiles=tuple(self._profiles) if shaping else (None,) * self.n_robots,
             lp_failures=lp_failures,
             monitored=monitored,
