@@ -16,10 +16,17 @@ def coefficient_error(estimates: np.ndarray, truth: np.ndarray) -> float:
 
 
 def consensus_error(estimates: np.ndarray) -> float:
-    """Mean over robot pairs of |a_hat_r - a_hat_r'| (Fig. 5); 0 for one robot."""
-    n = len(estimates)
-    pairs = [np.linalg.norm(estimates[i] - estimates[j]) for i in range(n) for j in range(i + 1, n)]
-    return float(np.mean(pairs)) if pairs else 0.0
+    """Mean over robot pairs of |a_hat_r - a_hat_r'| (Fig. 5); 0 for one robot.
+
+    All N (N - 1) / 2 pairs in one call: np.vecdot of a row with itself is the dot product that
+    np.linalg.norm takes of one vector (the same BLAS sum), so each norm has the bits of
+    np.linalg.norm(a_hat_i - a_hat_j) (tests/test_metrics.py).
+    """
+    first, second = np.triu_indices(len(estimates), 1)  # (0, 1), (0, 2), ..., (1, 2), ...: pairs i < j in order
+    if not len(first):
+        return 0.0
+    differences = estimates[first] - estimates[second]
+    return float(np.mean(np.sqrt(np.vecdot(differences, differences))))
 
 
 def integral_parameter_error(estimates: np.ndarray, truth: np.ndarray, information: np.ndarray) -> float:
