@@ -761,11 +761,12 @@ def test_vertex_reads_the_basic_rows_as_the_basis_status_says():
     paths, poi, phi = random_instance(8, n_waypoints=8, n_poi=10)
     lp = SpeedLP(**KW)
     lp.solve(paths, poi, phi)
-    from mjtestbed.planning.speed_lp import _chord_geometry, _problem
+    from mjtestbed.planning.speed_lp import _chord_geometry, _CoverageSums, _problem
 
     prob = _problem(paths, poi)
     geo = _chord_geometry(prob.starts, prob.ends, prob.poi, KW["rho"])
-    lp._load(prob, geo, np.repeat(lp._robot_consumption(prob), prob.sizes))
+    sums = _CoverageSums(geo.chord, prob.offsets, prob.sizes)
+    lp._load(prob, geo, sums, np.repeat(lp._robot_consumption(prob), prob.sizes))
     cover_lower = np.where(phi > 0, phi, -np.inf)
     vertex, *_ = lp._run(prob, cover_lower, 0)
     status = vertex.basis.row_status[: len(poi)]
@@ -773,3 +774,38 @@ def test_vertex_reads_the_basic_rows_as_the_basis_status_says():
     assert np.array_equal(vertex.held, np.flatnonzero(~basic & np.isfinite(cover_lower)))
     assert np.array_equal(vertex.free_nonbasic, np.flatnonzero(~basic & ~np.isfinite(cover_lower)))
     assert np.array_equal(vertex.critical_points, np.flatnonzero(vertex.row_duals[: len(poi)] != 0.0))
+
+
+def _numpy_chord_geometry(starts, ends, points, rho):
+    """The chord geometry as numpy wrote it before the compiled kernel (the reference of its bits)."""
+    d = ends - starts
+    length = np.hypot(d[:, 0], d[:, 1])
+    moving = length > 0.0
+    e = d / np.where(moving, length, 1.0)[:, None]
+    qx, qy = points[:, :1], points[:, 1:]
+    along = qx * e[:, 0] + qy * e[:, 1] - (starts[:, 0] * e[:, 0] + starts[:, 1] * e[:, 1])
+    offset = qy * e[:, 0] - qx * e[:, 1] - (starts[:, 1] * e[:, 0] - starts[:, 0] * e[:, 1])
+    w2 = rho * rho - offset * offset
+    cuts = (w2 > 0.0) & moving
+    half = np.sqrt(np.where(cuts, w2, 0.0))
+    chord = np.where(cuts, np.maximum(np.minimum(along + half, length) - np.maximum(along - half, 0.0), 0.0), 0.0)
+    return chord, (along, offset, half, along - half <= 0.0, along + half >= length)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_chord_geometry_has_the_bits_of_the_numpy_formulation(seed):
+    from mjtestbed.planning.speed_lp import _chord_geometry
+
+    rng = np.random.default_rng(seed)
+    starts = rng.uniform(0, 1, (60, 2))
+    ends = starts + rng.normal(scale=0.1, size=(60, 2))
+    ends[:3] = starts[:3]  # zero-length segments
+    ends[3] = starts[3] + [0.05, 0.0]
+    rho = [0.1, 0.06, 0.3][seed % 3]
+    points = np.vstack([rng.uniform(0, 1, (50, 2)), starts[3] + [0.02, rho]])  # the last one (nearly) tangent to 3
+    geo = _chord_geometry(starts, ends, points, rho)
+    chord, rest = _numpy_chord_geometry(starts, ends, points, rho)
+    assert np.array_equal(geo.chord, chord) and (chord > 0).any()
+    point, seg = np.nonzero(np.ones_like(chord, dtype=bool))
+    for got, want in zip(geo.at(point, seg), rest):
+        assert got.tobytes() == want[point, seg].tobytes()

@@ -8,7 +8,7 @@ from statistics import median
 import numpy as np
 
 from mjtestbed.bench.timing import median_ms
-from mjtestbed.planning.speed_lp import SpeedLP, _chord_geometry, _problem
+from mjtestbed.planning.speed_lp import SpeedLP, _chord_geometry, _CoverageSums, _problem
 
 # Robot counts of the planner's scaling figures (issue 16, "Swarms").
 SCALING_ROBOTS = (1, 2, 4, 8, 16, 32)
@@ -180,7 +180,7 @@ def benchmark_speed_lp(
     prob = _problem(base, poi)
     geo = _chord_geometry(prob.starts, prob.ends, prob.poi, lp.rho)
     c_seg = np.repeat(lp._robot_consumption(prob), prob.sizes)
-    lp._load(prob, geo, c_seg)
+    lp._load(prob, geo, _CoverageSums(geo.chord, prob.offsets, prob.sizes), c_seg)
     vertex, *_ = lp._run(prob, np.where(phi > 0, phi, -np.inf), 0)
     y, row_dual = lp._y(prob, vertex.values[None]), vertex.row_duals
     figures["gradient_ms"], _ = median_ms(lambda p: lp._margin_gradients(prob, geo, c_seg, y, row_dual))

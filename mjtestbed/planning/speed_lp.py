@@ -37,7 +37,8 @@ the coverage rows B holds at their bound (RHS ranging). After consensus the robo
 agree, and one simplex solve serves every field whose vertex stays feasible: one FTRAN each instead
 of a whole-fleet simplex run each, which is what keeps the planner's step linear in N.
 
-Pure numpy + HiGHS; no MuJoCo, no casadi.
+Pure numpy + HiGHS (and one numba kernel for the chord geometry, compiled at its first call and
+cached); no MuJoCo, no casadi.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import highspy
+import numba
 import numpy as np
 
 from mjtestbed.checks import finite_array, positive
@@ -75,45 +77,72 @@ DEFAULT_HALF_CHORD_FLOOR = 1e-2
 # --------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class _ChordGeometry:
-    """Geometry of segments a->b against discs (q, rho), per point (m) and segment (S)."""
+    """Geometry of segments a->b against discs (q, rho), per point (m) and segment (S): the chord
+    lengths for every pair, the rest (what the chord derivatives need) for given pairs (``at``)."""
 
+    starts: np.ndarray  # (S, 2) a
+    points: np.ndarray  # (m, 2) q
+    rho: float
     length: np.ndarray  # (S,) |b - a|
     direction: np.ndarray  # (S, 2) unit vector e along the segment (0 for a zero-length segment)
-    along: np.ndarray  # (m, S) s0 = (q - a) . e, arc length from a to the foot of q on the line
-    offset: np.ndarray  # (m, S) h = e x (q - a), signed distance of q from the line
-    half_chord: np.ndarray  # (m, S) w = sqrt(rho^2 - h^2) where the line cuts the disc, else 0
-    start_inside: np.ndarray  # (m, S) bool: the covered piece begins at a (a inside the disc)
-    end_inside: np.ndarray  # (m, S) bool: the covered piece ends at b (b inside the disc)
     chord: np.ndarray  # (m, S) l, length of the segment inside the disc
+    covered: tuple[np.ndarray, np.ndarray]  # (point, segment) of the pairs with l > 0, by point then segment
+
+    def at(self, point: np.ndarray, seg: np.ndarray):
+        """For the (point, segment) pairs given by index arrays (P,): s0 = (q - a) . e, the arc length
+        from a to the foot of q on the line; h = e x (q - a), the signed distance of q from the line;
+        w = sqrt(rho^2 - h^2) where the line cuts the disc, else 0; whether the covered piece begins at
+        a (a inside the disc) and whether it ends at b. The operations of _chord_kernel, pair by pair."""
+        e, a, q, n = self.direction[seg], self.starts[seg], self.points[point], self.length[seg]
+        along = q[:, 0] * e[:, 0] + q[:, 1] * e[:, 1] - (a[:, 0] * e[:, 0] + a[:, 1] * e[:, 1])
+        offset = q[:, 1] * e[:, 0] - q[:, 0] * e[:, 1] - (a[:, 1] * e[:, 0] - a[:, 0] * e[:, 1])
+        w2 = self.rho * self.rho - offset * offset
+        half = np.sqrt(np.where((w2 > 0.0) & (n > 0.0), w2, 0.0))
+        return along, offset, half, along - half <= 0.0, along + half >= n
 
 
 def _chord_geometry(starts: np.ndarray, ends: np.ndarray, points: np.ndarray, rho: float) -> _ChordGeometry:
-    # Arc-length form of DESIGN.md's u1,2 = (-B -/+ sqrt(D)) / 2A: the line meets the circle at
-    # s0 -/+ w (sqrt(D) = 2 |d| w), so l = max(0, min(s0 + w, |d|) - max(s0 - w, 0)); D <= 0 <=> w^2 <= 0.
-    # s0 = q.e - a.e and h = q.nu - a.nu (nu = e turned +90 deg) as outer sums: no (m, S, 2)
-    # temporaries, and no BLAS call (its threads only cost time on these small shapes).
     d = ends - starts
     length = np.hypot(d[:, 0], d[:, 1])
-    moving = length > 0.0
-    e = d / np.where(moving, length, 1.0)[:, None]
-    qx, qy = points[:, :1], points[:, 1:]
-    along = qx * e[:, 0] + qy * e[:, 1] - (starts[:, 0] * e[:, 0] + starts[:, 1] * e[:, 1])
-    offset = qy * e[:, 0] - qx * e[:, 1] - (starts[:, 1] * e[:, 0] - starts[:, 0] * e[:, 1])
-    w2 = rho * rho - offset * offset
-    cuts = (w2 > 0.0) & moving
-    half = np.sqrt(np.where(cuts, w2, 0.0))
-    hi = np.minimum(along + half, length)
-    lo = np.maximum(along - half, 0.0)
-    return _ChordGeometry(
-        length=length,
-        direction=e,
-        along=along,
-        offset=offset,
-        half_chord=half,
-        start_inside=along - half <= 0.0,
-        end_inside=along + half >= length,
-        chord=np.where(cuts, np.maximum(hi - lo, 0.0), 0.0),
-    )
+    e = d / np.where(length > 0.0, length, 1.0)[:, None]
+    points = np.ascontiguousarray(points, dtype=float)
+    starts = np.ascontiguousarray(starts, dtype=float)
+    chord = _chord_kernel(points, starts, e, length, float(rho))
+    return _ChordGeometry(starts=starts, points=points, rho=float(rho), length=length, direction=e, chord=chord,
+                          covered=np.nonzero(chord))
+
+
+@numba.njit(cache=True)
+def _chord_kernel(points, starts, e, length, rho):
+    """(m, S) length of segment s inside the disc of radius rho around point q.
+
+    Arc-length form of DESIGN.md's u1,2 = (-B -/+ sqrt(D)) / 2A: the line meets the circle at
+    s0 -/+ w (sqrt(D) = 2 |d| w), so l = max(0, min(s0 + w, |d|) - max(s0 - w, 0)); D <= 0 <=> w^2 <= 0,
+    with s0 = q.e - a.e and h = q.nu - a.nu (nu = e turned +90 deg). Compiled, one pass: the numpy
+    formulation wrote ~15 (m, S) temporaries, ~1 ms at m = 100, S = 320, most of it in fresh pages
+    of memory. The same operations in the same order, no fast-math: the same bits
+    (tests/test_speed_lp.py holds it to the numpy formulation)."""
+    m, n_seg = points.shape[0], starts.shape[0]
+    chord = np.empty((m, n_seg))
+    rho2 = rho * rho
+    a_along = np.empty(n_seg)
+    a_offset = np.empty(n_seg)
+    for s in range(n_seg):
+        a_along[s] = starts[s, 0] * e[s, 0] + starts[s, 1] * e[s, 1]  # a.e
+        a_offset[s] = starts[s, 1] * e[s, 0] - starts[s, 0] * e[s, 1]  # a.nu
+    for q in range(m):
+        qx, qy = points[q, 0], points[q, 1]
+        for s in range(n_seg):
+            n = length[s]
+            h = (qy * e[s, 0] - qx * e[s, 1]) - a_offset[s]
+            w2 = rho2 - h * h
+            piece = 0.0
+            if w2 > 0.0 and n > 0.0:
+                s0 = (qx * e[s, 0] + qy * e[s, 1]) - a_along[s]
+                w = math.sqrt(w2)
+                piece = min(s0 + w, n) - max(s0 - w, 0.0)
+            chord[q, s] = piece if piece > 0.0 else 0.0
+    return chord
 
 
 def _check_segments(starts, ends, points, rho) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -148,12 +177,12 @@ def _chord_gradients(geo: _ChordGeometry, point: np.ndarray, seg: np.ndarray, rh
     e = geo.direction[seg]
     nu = np.column_stack([-e[:, 1], e[:, 0]])
     covered = geo.chord[point, seg] > 0.0
-    big_e = (covered & geo.end_inside[point, seg]).astype(float)
-    big_i = (covered & geo.start_inside[point, seg]).astype(float)
+    s0, h, half, start_inside, end_inside = geo.at(point, seg)
+    big_e = (covered & end_inside).astype(float)
+    big_i = (covered & start_inside).astype(float)
     k_s0 = big_i - big_e
     k_w = np.where(covered, 2.0 - big_e - big_i, 0.0)
-    w = np.maximum(geo.half_chord[point, seg], half_chord_floor * rho)  # the tangent cap
-    h, s0 = geo.offset[point, seg], geo.along[point, seg]
+    w = np.maximum(half, half_chord_floor * rho)  # the tangent cap
     c_a = h * (k_w * (1.0 - s0 / n) / w - k_s0 / n)
     c_b = h * (k_w * s0 / (n * w) + k_s0 / n)
     return -big_i[:, None] * e + c_a[:, None] * nu, big_e[:, None] * e + c_b[:, None] * nu
@@ -185,7 +214,7 @@ def chord_length_gradients(
     starts, ends, points, rho = _check_segments(starts, ends, points, rho)
     floor = positive("half_chord_floor", half_chord_floor)
     geo = _chord_geometry(starts, ends, points, rho)
-    point, seg = np.nonzero(geo.chord > 0.0)  # elsewhere l = 0 on an open set (or tangent): 0
+    point, seg = geo.covered  # elsewhere l = 0 on an open set (or tangent): 0
     d_start = np.zeros(geo.chord.shape + (2,))
     d_end = np.zeros_like(d_start)
     d_start[point, seg], d_end[point, seg] = _chord_gradients(geo, point, seg, rho, floor)
@@ -207,47 +236,51 @@ class _CoverageSums:
     segments (where P splits recursively) take the dense sum.
     """
 
-    def __init__(self, chord: np.ndarray, offsets: np.ndarray, sizes: Sequence[int]):
+    def __init__(self, chord: np.ndarray, offsets: np.ndarray, sizes: Sequence[int], covered=None):
+        """``covered``: np.nonzero(chord), if known (_ChordGeometry.covered)."""
         m = chord.shape[0]
         n_rob = len(sizes)
         sizes = np.asarray(sizes)
         self.shape = (m, n_rob)
         self._offsets = offsets
+        point, seg = np.nonzero(chord) if covered is None else covered  # by point, then segment: in block order
+        self.point, self.seg, self.chord = point, seg, chord[point, seg]  # the nonzero chords
         self._dense = chord if sizes.max() > 129 else None
         if self._dense is not None:
             return
-        point, seg = np.nonzero(chord)  # by point, then segment: each block's terms in their order
         robot = np.repeat(np.arange(n_rob), sizes)[seg]
-        self._chord, self._seg = chord[point, seg], seg
         self._key, group = np.unique(point * n_rob + robot, return_inverse=True)  # (q, r) blocks that cover
         i = seg - offsets[robot] - 1  # index in x_1..x_L; -1 for x_0
         rest = sizes[robot] - 1
         laned_end = np.where(rest >= 8, rest - rest % 8, 0)  # P's lanes hold x_1..x_{laned_end}
-        laned = (i >= 0) & (i < laned_end)
-        tail = (i >= laned_end)
-        self._head = (np.flatnonzero(i < 0), group[i < 0])
-        self._rounds = [(np.flatnonzero(laned & (i // 8 == k)), group[laned & (i // 8 == k)],
-                         i[laned & (i // 8 == k)] % 8) for k in range(int(laned_end.max(initial=0)) // 8)]
-        order = i - laned_end
-        self._tails = [(np.flatnonzero(tail & (order == k)), group[tail & (order == k)]) for k in range(8)]
+        # Each term's place in a (block, 8 R + 9) table, R rounds of the lanes: lane k of round j at
+        # 8 j + k (= i), the t-th term after the lanes at 8 R + t, x_0 at 8 R + 8; one term per place.
+        self._rounds = rounds = int(laned_end.max(initial=0)) // 8
+        column = np.where(i < 0, 8 * rounds + 8, np.where(i < laned_end, i, 8 * rounds + i - laned_end))
+        self._place = group * (8 * rounds + 9) + column
 
     def times(self, alpha: np.ndarray) -> np.ndarray:
         """(K, m, N) tau^T for inverse speeds alpha (K, S): tau of profile k is ``times(alpha)[k].T``."""
         if self._dense is not None:
             return np.add.reduceat(self._dense[None] * alpha[:, None, :], self._offsets[:-1], axis=2)
-        w = self._chord * alpha[:, self._seg]  # (K, nnz): the nonzero terms x
-        lanes = np.zeros((len(alpha), len(self._key), 8))
-        for at, group, lane in self._rounds:  # one term per (block, lane) and round
-            lanes[:, group, lane] += w[:, at]
-        r = [lanes[:, :, k] for k in range(8)]
-        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
-        for at, group in self._tails:
-            res[:, group] += w[:, at]
-        at, group = self._head
-        res[:, group] += w[:, at]  # x_0 + P(x_1..x_L)
-        out = np.zeros((len(alpha), self.shape[0] * self.shape[1]))
+        n_fields, rounds = len(alpha), self._rounds
+        table = np.zeros((n_fields, len(self._key) * (8 * rounds + 9)))
+        table[:, self._place] = self.chord * alpha[:, self.seg]  # the nonzero terms x, zeros elsewhere
+        table = table.reshape(n_fields, len(self._key), 8 * rounds + 9)
+        if rounds:
+            lanes = table[:, :, 0:8]
+            for j in range(1, rounds):  # each lane's running sum (0 + x = x exactly)
+                lanes = lanes + table[:, :, 8 * j : 8 * j + 8]
+            r = [lanes[:, :, k] for k in range(8)]
+            res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+        else:
+            res = np.zeros(table.shape[:2])
+        for t in range(8):  # the terms after the lanes, one by one
+            res = res + table[:, :, 8 * rounds + t]
+        res = table[:, :, 8 * rounds + 8] + res  # x_0 + P(x_1..x_L)
+        out = np.zeros((n_fields, self.shape[0] * self.shape[1]))
         out[:, self._key] = res
-        return out.reshape(len(alpha), *self.shape)
+        return out.reshape(n_fields, *self.shape)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -326,6 +359,7 @@ class _Problem:
     offsets: np.ndarray  # (N + 1,) segment index where robot r begins
     next_waypoint: np.ndarray  # (S,) flat index of the waypoint segment s ends at
     poi: np.ndarray  # (m, 2)
+    parts: tuple[slice, ...]  # robot r's segments in the flat arrays
 
 
 def _problem(waypoints: Sequence[np.ndarray], poi) -> _Problem:
@@ -356,7 +390,8 @@ def _problem(waypoints: Sequence[np.ndarray], poi) -> _Problem:
         r = int(np.flatnonzero(~(path_length > 0.0))[0])
         raise ValueError(f"waypoints[{r}] is a path of zero length: its period is undefined")
     poi = finite_array("poi", poi, (None, 2))
-    return _Problem(starts, ends, sizes, offsets, next_waypoint, poi)
+    parts = tuple(slice(a, b) for a, b in zip(offsets[:-1].tolist(), offsets[1:].tolist()))
+    return _Problem(starts, ends, sizes, offsets, next_waypoint, poi, parts)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -500,7 +535,7 @@ class SpeedLP:
         c_robot = self._robot_consumption(prob)
         c_seg = np.repeat(c_robot, prob.sizes)
         geo = _chord_geometry(prob.starts, prob.ends, prob.poi, self.rho)
-        sums = _CoverageSums(geo.chord, prob.offsets, prob.sizes)
+        sums = _CoverageSums(geo.chord, prob.offsets, prob.sizes, geo.covered)
         shape = (prob.poi.shape[0], prob.sizes)
         if shape != self._shape:  # stored bases are for another LP size
             self._bases, self._shape = {}, shape
@@ -516,7 +551,7 @@ class SpeedLP:
                 profiles[slot] = self._without_points_of_interest(prob, geo, sums)
                 continue
             if not loaded:
-                self._load(prob, geo, c_seg)
+                self._load(prob, geo, sums, c_seg)
                 loaded = True
             cover_lower = np.where(active, phi, -_INF)  # rows with phi <= 0 stay free: no constraint
             values = self._from_basis(prob, vertex, cover_lower) if self.share_bases and vertex is not None else None
@@ -556,13 +591,14 @@ class SpeedLP:
         for vertex, ks in sharing.values():
             grads[ks] = self._margin_gradients(prob, geo, c_seg, y[ks], vertex.row_duals,
                                                vertex.gradient_terms(self, prob, geo))
+        # tau_r / T_r, invariant to the choice of period; each field's (N, m) laid out as tau[k].T, so
+        # that the matrix-vector product per field is the BLAS call of one field alone
+        ratio = tau.transpose(0, 2, 1) / periods[:, :, None]
+        slack = c_robot @ ratio - phis[[o[0] for o in optimal]]  # (K, m)
         coverage = _frozen(tau.transpose(0, 2, 1))
         alpha, periods, grads = _frozen(alpha), _frozen(periods), _frozen(grads)
         for k, (slot, vertex, _, _, status, iters, origin) in enumerate(optimal):
-            phi = phis[slot]
-            ratio = tau[k].T / periods[k][:, None]  # tau_r / T_r, invariant to the choice of period
-            slack = c_robot @ ratio - phi
-            margin = float(slack[phi > 0.0].min())  # the margin of the speeds returned, = s* to round-off
+            margin = float(slack[k][phis[slot] > 0.0].min())  # the margin of the speeds returned, = s* to round-off
             profiles[slot] = self._profile(
                 prob, alpha[k], periods[k], coverage[k], margin, grads[k], SpeedLPStatus.OPTIMAL,
                 solver_status=self._highs.modelStatusToString(status),
@@ -580,22 +616,25 @@ class SpeedLP:
             raise ValueError(f"consumption_rate has {c.shape[0]} entries but there are {n_rob} robots")
         return np.broadcast_to(c, (n_rob,)).astype(float)
 
-    def _matrix(self, prob: _Problem, geo: _ChordGeometry, c_seg: np.ndarray):
+    def _matrix(self, prob: _Problem, geo: _ChordGeometry, sums: _CoverageSums, c_seg: np.ndarray):
         """Column-wise (CSC) constraint matrix in the shifted variables u = y - t/v_max (see _load):
         ((rows, cols), column starts, row indices, values)."""
         m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
         robot = np.repeat(np.arange(n_rob), prob.sizes)
         seg = np.arange(n_seg)
-        cover = geo.chord * c_seg  # (m, S): c_r l_rj(q)
-        cover_t = np.add.reduceat(cover, prob.offsets[:-1], axis=1) / self.v_max  # (m, N): t's share
+        # the nonzero c_r l_rj(q) by segment, then point (the order of np.nonzero of the (S, m) matrix)
+        by_segment = np.argsort(sums.seg, kind="stable")
+        j, q = sums.seg[by_segment], sums.point[by_segment]
+        cover = sums.chord[by_segment] * c_seg[j]
+        j, q, cover = j[cover != 0.0], q[cover != 0.0], cover[cover != 0.0]
+        cover_t = sums.times(c_seg[None])[0] / self.v_max  # (m, N): t's share, sum_j c_r l_rj(q) / v_max
         path_t = np.add.reduceat(geo.length, prob.offsets[:-1]) / self.v_max
-        j, q = np.nonzero(cover.T)
         qt, rt = np.nonzero(cover_t)
         moving = np.flatnonzero(geo.length > 0.0)
         kappa = 1.0 / self.v_min - 1.0 / self.v_max
         # (row, column, value) blocks: u in coverage / period / bound rows, t in the same, s.
         blocks = (
-            (q, j, cover[q, j]),
+            (q, j, cover),
             (m + robot[moving], moving, geo.length[moving]),
             (m + n_rob + seg, seg, np.ones(n_seg)),
             (qt, n_seg + rt, cover_t[qt, rt]),
@@ -609,7 +648,7 @@ class SpeedLP:
         start = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n_col))]).astype(np.int32)
         return (m + n_rob + n_seg, n_col), start, rows[order].astype(np.int32), values[order]
 
-    def _load(self, prob: _Problem, geo: _ChordGeometry, c_seg: np.ndarray) -> None:
+    def _load(self, prob: _Problem, geo: _ChordGeometry, sums: _CoverageSums, c_seg: np.ndarray) -> None:
         """Pass the LP of these paths to HiGHS, coverage rows still free (set per field in _run).
 
         The lower speed bound is a column bound after the shift y = u + t/v_max, u >= 0, which
@@ -618,7 +657,7 @@ class SpeedLP:
         coefficients of t in the first two blocks are those of y times 1/v_max, so the envelope
         formula in y is unchanged (d A . x = d l . y).
         """
-        (n_row, n_col), start, index, value = self._matrix(prob, geo, c_seg)
+        (n_row, n_col), start, index, value = self._matrix(prob, geo, sums, c_seg)
         m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
         cost = np.zeros(n_col)
         cost[-1] = 1.0
@@ -673,31 +712,31 @@ class SpeedLP:
         touched since it solved ``vertex``.
         """
         held = vertex.held
-        if not np.all(np.isfinite(cover_lower[held])) or np.any(np.isfinite(cover_lower[vertex.free_nonbasic])):
+        bound = cover_lower[held]
+        if not np.isfinite(bound).all() or np.isfinite(cover_lower[vertex.free_nonbasic]).any():
             return None  # a row the basis holds at its bound has no bound here, or a free nonbasic row gained one
-        n_col = prob.starts.shape[0] + len(prob.sizes) + 1
-        change = np.zeros(len(vertex.row_duals))
-        change[held] = cover_lower[held] - vertex.cover_lower[held]
+        change = bound - vertex.held_bound
         values = vertex.values.copy()
-        at, cover = vertex.basic_at, vertex.basic_cover
+        at = vertex.basic_at
         if change.any():  # the same bounds (estimates that agree exactly): the same vertex, bit for bit
-            status, step = self._highs.getBasisSolve(change)
+            rhs = np.zeros(len(vertex.row_duals))
+            rhs[held] = change
+            status, step = self._highs.getBasisSolve(rhs)
             if status != highspy.HighsStatus.kOk:
                 return None
             values[at] += vertex.basic_sign * step
-            values[n_col + held] += change[held]  # held rows move with their bound
-        lower, upper = self._bounds[0][at], self._bounds[1][at]
-        lower[cover] = cover_lower[at[cover] - n_col]  # a basic coverage row: this field's bound
-        tol = self._feasibility_tolerance
+            values[vertex.held_at] += change  # held rows move with their bound
+        lower = vertex.basic_lower.copy()  # less the tolerance, as upper has it added
+        lower[vertex.basic_cover] = cover_lower[vertex.cover_rows] - self._feasibility_tolerance  # this field's bound
         basic = values[at]
-        if np.any(basic < lower - tol) or np.any(basic > upper + tol):
+        if (basic < lower).any() or (basic > vertex.basic_upper).any():
             return None
         return values
 
     # -- post-processing -----------------------------------------------------------------------------
     @staticmethod
     def _split(prob: _Problem, flat: np.ndarray) -> list[np.ndarray]:
-        return [flat[prob.offsets[r] : prob.offsets[r + 1]] for r in range(len(prob.sizes))]
+        return [flat[part] for part in prob.parts]
 
     def _inverse_speeds(self, prob: _Problem, geo: _ChordGeometry, y: np.ndarray):
         """(alpha (K, S), T (K, N)) of K fields' y (K, S)."""
@@ -721,7 +760,9 @@ class SpeedLP:
         """What dS/dp needs of a basis besides x: the covered (point, segment) pairs of the coverage
         rows with a nonzero dual, and the chord derivatives there (shared by the fields one basis serves)."""
         lam = row_dual[: prob.poi.shape[0]]
-        point, seg = np.nonzero((lam != 0.0)[:, None] & (geo.chord > 0.0))
+        point, seg = geo.covered
+        critical = lam[point] != 0.0
+        point, seg = point[critical], seg[critical]
         return point, seg, *_chord_gradients(geo, point, seg, self.rho, self.half_chord_floor)
 
     def _margin_gradients(self, prob, geo, c_seg, y, row_dual, terms=None) -> np.ndarray:
@@ -813,6 +854,12 @@ class _Vertex:
         bounded = np.isfinite(cover_lower)
         self.held = np.flatnonzero(~row_basic & bounded)  # coverage rows held at their bound phi by the basis
         self.free_nonbasic = np.flatnonzero(~row_basic & ~bounded)  # free rows left nonbasic (at 0 activity)
+        # for SpeedLP._from_basis: the held rows' bounds and places, the basic variables' bounds with
+        # HiGHS's feasibility tolerance (a basic coverage row's lower bound is the field's)
+        self.held_bound, self.held_at = cover_lower[self.held], n_col + self.held
+        self.cover_rows = self.basic_at[self.basic_cover] - n_col
+        tol = lp._feasibility_tolerance
+        self.basic_lower, self.basic_upper = lp._bounds[0][self.basic_at] - tol, lp._bounds[1][self.basic_at] + tol
         self._terms = None
 
     def gradient_terms(self, lp: SpeedLP, prob: _Problem, geo: _ChordGeometry):
