@@ -95,3 +95,24 @@ def test_a_robot_without_a_speed_lp_holds_its_path_while_robots_of_other_waypoin
     assert np.array_equal(planner.gate.open[tail], state[0][tail])
     assert np.array_equal(planner.gate.switched_up[tail], state[1][tail])
     assert [len(g) for g in step.gates] == [len(p) for p in paths] == [len(n) for n in step.gradient_norms]
+
+
+def test_paths_held_still_keep_their_voronoi_moments():
+    # the learning phase (and gated paths) hold the waypoints: the step reuses the last moments,
+    # which are those a fresh computation gives
+    from mjtestbed.planning.coverage import basis_moments
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=["mode=kinematic"])
+    field = true_field(scenario)
+    planner = build_planner(scenario, field.basis)
+    positions = np.stack([p[0] for p in planner.paths])
+    first = planner.step(positions, shaping=False).moments
+    second = planner.step(positions, shaping=False).moments
+    assert second is first
+    fresh = basis_moments(planner.grid, np.concatenate(planner.paths), sensing_weight=planner.settings.sensing_weight)
+    for name in ("labels", "mass", "first", "second_about"):
+        assert np.array_equal(getattr(second, name), getattr(fresh, name))
+    planner.estimator.estimates[:] = field.a
+    moved = planner.step(positions, shaping=True).moments  # the first shaping step starts from the same waypoints
+    assert moved is first
+    assert planner.step(positions, shaping=True).moments is not first  # which it moved

@@ -111,6 +111,7 @@ class Planner:
         self._monitor_lp = self.new_speed_lp()
         self._monitored = np.zeros((0, len(self.poi_candidates)))  # (K, k) phi of fields to monitor
         self._profiles: list[SpeedProfile | None] = [None] * len(self.paths)
+        self._moments = None  # the latest step's Voronoi moments (gated paths often stand still)
         self.time = 0.0
         self.iteration = 0
 
@@ -202,7 +203,9 @@ class Planner:
         sizes = tuple(len(p) for p in self.paths)
         slices = self.robot_slices()
         stacked = np.concatenate(self.paths)
-        moments = basis_moments(self.grid, stacked, sensing_weight=s.sensing_weight)
+        moments = self._moments
+        if moments is None or not np.array_equal(moments.waypoints, stacked):  # else: paths held still, same cells
+            moments = self._moments = basis_moments(self.grid, stacked, sensing_weight=s.sensing_weight)
         estimates = self.estimator.estimates.copy()
         lp_failures = 0
         profiles, monitored = self._solve_all_speeds(estimates) if shaping else ([None] * self.n_robots, ())
