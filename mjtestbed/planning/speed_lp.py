@@ -37,8 +37,8 @@ the coverage rows B holds at their bound (RHS ranging). After consensus the robo
 agree, and one simplex solve serves every field whose vertex stays feasible: one FTRAN each instead
 of a whole-fleet simplex run each, which is what keeps the planner's step linear in N.
 
-Pure numpy + HiGHS (and one numba kernel for the chord geometry, compiled at its first call and
-cached); no MuJoCo, no casadi.
+Pure numpy + HiGHS (and two numba kernels, the chord lengths and the coverage sums, compiled at
+their first call and cached in __pycache__); no MuJoCo, no casadi.
 """
 
 from __future__ import annotations
@@ -253,34 +253,46 @@ class _CoverageSums:
         i = seg - offsets[robot] - 1  # index in x_1..x_L; -1 for x_0
         rest = sizes[robot] - 1
         laned_end = np.where(rest >= 8, rest - rest % 8, 0)  # P's lanes hold x_1..x_{laned_end}
-        # Each term's place in a (block, 8 R + 9) table, R rounds of the lanes: lane k of round j at
-        # 8 j + k (= i), the t-th term after the lanes at 8 R + t, x_0 at 8 R + 8; one term per place.
-        self._rounds = rounds = int(laned_end.max(initial=0)) // 8
-        column = np.where(i < 0, 8 * rounds + 8, np.where(i < laned_end, i, 8 * rounds + i - laned_end))
-        self._place = group * (8 * rounds + 9) + column
+        # each term's part in the sum: -1 x_0, 0..7 its lane in P, 8 after the lanes
+        self._lane = np.where(i < 0, -1, np.where(i < laned_end, i % 8, 8))
+        self._blocks = np.searchsorted(group, np.arange(len(self._key) + 1))  # the terms of block g (sorted by key)
 
     def times(self, alpha: np.ndarray) -> np.ndarray:
         """(K, m, N) tau^T for inverse speeds alpha (K, S): tau of profile k is ``times(alpha)[k].T``."""
         if self._dense is not None:
             return np.add.reduceat(self._dense[None] * alpha[:, None, :], self._offsets[:-1], axis=2)
-        n_fields, rounds = len(alpha), self._rounds
-        table = np.zeros((n_fields, len(self._key) * (8 * rounds + 9)))
-        table[:, self._place] = self.chord * alpha[:, self.seg]  # the nonzero terms x, zeros elsewhere
-        table = table.reshape(n_fields, len(self._key), 8 * rounds + 9)
-        if rounds:
-            lanes = table[:, :, 0:8]
-            for j in range(1, rounds):  # each lane's running sum (0 + x = x exactly)
-                lanes = lanes + table[:, :, 8 * j : 8 * j + 8]
-            r = [lanes[:, :, k] for k in range(8)]
-            res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
-        else:
-            res = np.zeros(table.shape[:2])
-        for t in range(8):  # the terms after the lanes, one by one
-            res = res + table[:, :, 8 * rounds + t]
-        res = table[:, :, 8 * rounds + 8] + res  # x_0 + P(x_1..x_L)
+        n_fields = len(alpha)
         out = np.zeros((n_fields, self.shape[0] * self.shape[1]))
-        out[:, self._key] = res
+        out[:, self._key] = _block_sums(self.chord, self.seg, self._lane, self._blocks, np.ascontiguousarray(alpha))
         return out.reshape(n_fields, *self.shape)
+
+
+@numba.njit(cache=True)
+def _block_sums(chord, seg, lane, blocks, alpha):
+    """(K, B) numpy's x_0 + P(x_1..x_L) of each block's nonzero terms x = chord * alpha[k, seg] (see
+    _CoverageSums): the lanes' running sums, their tree, the terms after them one by one, then x_0.
+    Compiled without fast-math: the additions in this order, no other."""
+    n_fields, n_blocks = alpha.shape[0], len(blocks) - 1
+    out = np.empty((n_fields, n_blocks))
+    r = np.empty(8)
+    for k in range(n_fields):
+        for b in range(n_blocks):
+            r[:] = 0.0
+            head = 0.0
+            e, end = blocks[b], blocks[b + 1]
+            while e < end and lane[e] < 8:  # x_0 first, then the lanes' terms in order
+                x = chord[e] * alpha[k, seg[e]]
+                if lane[e] < 0:
+                    head = x
+                else:
+                    r[lane[e]] += x
+                e += 1
+            res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+            while e < end:
+                res += chord[e] * alpha[k, seg[e]]
+                e += 1
+            out[k, b] = head + res
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
