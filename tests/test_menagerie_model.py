@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import warnings
 
 import mujoco
 import numpy as np
@@ -66,6 +67,31 @@ def test_loads_with_the_models_mass_and_inertia_and_an_imu(cf2):
     assert arena.model.sensor("robot_1/body_gyro").id >= 0  # added: the lab profile reads it
     # the arena's option (implicitfast, still air), not the robot file's RK4 and air density
     assert arena.model.opt.integrator == int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST) and arena.model.opt.density == 0
+
+
+def test_composes_without_attach_conflicts_and_finds_its_meshes_beside_it(tmp_path, monkeypatch):
+    """The robot file's own <option> (RK4, air density) gives way to the arena's without a conflict
+    warning, and a mesh it names is read relative to the file (meshdir), from any working directory."""
+    (tmp_path / "assets").mkdir()
+    corners = [(x, y, z) for z in (-0.01, 0.01) for y in (-0.01, 0.01) for x in (-0.01, 0.01)]
+    faces = [(1, 3, 2), (2, 3, 4), (5, 6, 7), (6, 8, 7), (1, 2, 5), (2, 6, 5), (3, 7, 4), (4, 7, 8), (1, 5, 3),
+             (3, 5, 7), (2, 4, 6), (4, 8, 6)]
+    (tmp_path / "assets" / "hull.obj").write_text("".join(f"v {x} {y} {z}\n" for x, y, z in corners)
+                                                   + "".join(f"f {a} {b} {c}\n" for a, b, c in faces))
+    xml = CF2.replace("MOMENT", "0.01").replace(
+        '<compiler inertiafromgeom="false" autolimits="true"/>',
+        '<compiler inertiafromgeom="false" autolimits="true" meshdir="assets"/>\n'
+        '  <asset><mesh name="hull" file="hull.obj"/></asset>').replace(
+        '<geom type="box" size="0.045 0.045 0.012" group="3"/>',
+        '<geom type="box" size="0.045 0.045 0.012" group="3"/><geom type="mesh" mesh="hull" group="2" contype="0" '
+        'conaffinity="0"/>')
+    (tmp_path / "cf2.xml").write_text(xml)
+    monkeypatch.chdir(tmp_path / "assets")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        arena = Arena(2, model_xml=tmp_path / "cf2.xml")
+    assert arena.model.nmesh == 2 and list(arena.model.mesh_vertnum) == [8, 8]
+    assert arena.model.opt.integrator == int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
 
 
 def test_rotor_thrusts_reach_the_model_as_the_allocated_wrench_after_the_lag(cf2):

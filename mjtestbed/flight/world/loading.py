@@ -6,7 +6,6 @@ import os
 import pathlib
 
 import mujoco
-from dm_control import mjcf
 
 from mjtestbed.errors import ModelError
 
@@ -26,19 +25,24 @@ def compile_xml(path: str | os.PathLike) -> mujoco.MjModel:
         raise ModelError(f"{path}: MuJoCo could not load the model: {e}") from e
 
 
-def load_mjcf(path: str | os.PathLike) -> mjcf.RootElement:
-    """Parses an MJCF file into a PyMJCF tree; raises `ModelError` naming `path` and the cause."""
+def load_spec(path: str | os.PathLike, *, xml: str | None = None) -> mujoco.MjSpec:
+    """Parses an MJCF file (or the text `xml` made from it) into an MjSpec; raises `ModelError` naming
+    `path` and MuJoCo's message. The files the model names (textures, meshes) are relative to `path`."""
     path = pathlib.Path(path)
     _check_exists(path)
     try:
-        return mjcf.from_path(str(path))
-    except Exception as e:  # lxml syntax errors, unknown elements/attributes, bad values.
+        if xml is None:
+            return mujoco.MjSpec.from_file(str(path))
+        spec = mujoco.MjSpec.from_string(xml)
+    except ValueError as e:  # MuJoCo's parser: XML syntax, unknown elements, attributes or values.
         raise ModelError(f"{path}: could not parse the MJCF: {e}") from e
+    spec.modelfiledir = str(path.parent)
+    return spec
 
 
-def compile_mjcf(root: mjcf.RootElement, *, origin: str) -> mujoco.MjModel:
-    """Compiles a PyMJCF tree; `origin` names where it came from in the error message."""
+def compile_mjcf(spec: mujoco.MjSpec, *, origin: str) -> mujoco.MjModel:
+    """Compiles a composed model (compose.compose); `origin` names where it came from in the error message."""
     try:
-        return mujoco.MjModel.from_xml_string(root.to_xml_string(), assets=root.get_assets())
+        return spec.compile()
     except ValueError as e:
         raise ModelError(f"{origin}: MuJoCo could not compile the composed model: {e}") from e
