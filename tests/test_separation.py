@@ -266,3 +266,45 @@ def test_filter_on_but_never_near_flies_the_paper_bit_identically(tmp_path):
     assert (outs[False] / "metrics.csv").read_bytes() == (outs[True] / "metrics.csv").read_bytes()
     off, on = np.load(outs[False] / "trajectory.npz"), np.load(outs[True] / "trajectory.npz")
     assert all(np.array_equal(off[k], on[k]) for k in off.files)
+
+
+def test_predicted_offsets_are_each_rows_own_to_the_bit():
+    """The batched prediction (the physics fleet's, one call for every moved robot) equals predicted_offset
+    row by row exactly: both regimes, a row starting below the knee, a row without offset, and no cap."""
+    from mjtestbed.flight.separation import predicted_offset, predicted_offsets
+
+    rng = np.random.default_rng(3)
+    offsets = np.concatenate([rng.normal(0.0, 0.2, (12, 2)), [[0.0, 0.0], [1e-7, 0.0], [0.03, -0.01]]])
+    times = np.arange(21) * 0.08
+    for k, v in [(2.0, 0.2), (3.0, 0.05), (1.0, 0.0)]:
+        now, rate = predicted_offsets(offsets, times, k, v)
+        for r, offset in enumerate(offsets):
+            one_now, one_rate = predicted_offset(offset, times, k, v)
+            assert now[r].tobytes() == one_now.tobytes() and rate[r].tobytes() == one_rate.tobytes(), (k, v, r)
+
+
+def test_the_batched_slack_screen_steps_as_the_plain_per_robot_test(monkeypatch):
+    """SeparationFilter.step with its all-pairs screen (separation._maybe_violated) against the plain
+    formulation (every robot with a near neighbour tested on its own), to the bit, over crowded random
+    flights that activate the barrier."""
+    from mjtestbed.flight import separation
+
+    def fly(screen):
+        monkeypatch.setattr(separation, "_maybe_violated", screen)
+        rng = np.random.default_rng(11)
+        nominal = rng.uniform(0.0, 2.5, (16, 2))
+        while closest_pair(nominal)[2] < SETTINGS.filter_distance:  # a legal start
+            nominal = rng.uniform(0.0, 2.5, (16, 2))
+        filt, out = SeparationFilter(SETTINGS, 16), []
+        velocity = rng.normal(0.0, 0.6, (16, 2))
+        for _ in range(300):
+            velocity += rng.normal(0.0, 0.1, (16, 2))
+            after = nominal + DT * velocity
+            out.append(np.concatenate(filt.step(nominal, after, DT)))
+            nominal = after
+        return np.array(out), filt.activations
+
+    batched, activations = fly(separation._maybe_violated)
+    plain, plain_activations = fly(lambda diff, dist2, near, *rest: np.flatnonzero(near.any(axis=1)))
+    assert activations == plain_activations > 20
+    assert batched.tobytes() == plain.tobytes()

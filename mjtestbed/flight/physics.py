@@ -31,9 +31,10 @@ from mjtestbed.errors import FlightFault
 from mjtestbed.flight import realism, stepping
 from mjtestbed.flight.fleet import FollowerFleet, reference_from_path, references_from_paths, separation_settings
 from mjtestbed.flight.frames import WorldFrame
-from mjtestbed.flight.separation import predicted_offset
+from mjtestbed.flight.separation import predicted_offset, predicted_offsets
 from mjtestbed.flight.world import Arena, WindParams
 from mjtestbed.flight.world.compose import robot_prefix
+from mjtestbed.planning.paths import sample_followers_scaled
 from mjtestbed.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -98,9 +99,14 @@ def separated_references(references, offset: np.ndarray, rate: np.ndarray, held:
         velocity[0, :2] = first + rate[r]
 
     if isinstance(references, FleetReference):  # the followers' arrays are the caller's: copy once
-        position, velocity = references.position.copy(), references.velocity.copy()
-        for r in moved:
-            shift(references.times, position[r], velocity[r], r)
+        # every moved robot at once: `shift`'s arithmetic on (moved, H) arrays (tests/test_physics_batched.py)
+        times, position, velocity = references.times, references.position.copy(), references.velocity.copy()
+        offset_now, offset_rate = predicted_offsets(offset[moved], times, settings.recovery_gain,
+                                                    settings.recovery_speed)
+        first = velocity[moved, 0, :2]  # a copy (fancy indexing)
+        position[moved, :, :2] += offset_now + times[None, :, None] * held[moved][:, None, :]
+        velocity[moved, :, :2] += offset_rate + held[moved][:, None, :]
+        velocity[moved, 0, :2] = first + rate[moved]
         return dataclasses.replace(references, position=position, velocity=velocity)
     out = list(references)
     for r in moved:
@@ -153,6 +159,7 @@ class PhysicsFleet(FollowerFleet):
         times = self.controllers[0].reference_times
         same = all(np.array_equal(c.reference_times, times) for c in self.controllers)
         self._reference_times = times if same else None
+        self._extended_times: dict[float, np.ndarray] = {}  # dt -> the horizon's times and dt (_sample_and_separate)
         self.arena.reset()
         states = self.arena.fleet_state()
         if self.realism.estimated:
@@ -204,8 +211,10 @@ class PhysicsFleet(FollowerFleet):
         steps = int(round(dt / self.arena.physics_dt))
         if steps != self.steps_per_control:
             raise ValueError(f"advance({dt}) must be one control period ({self.steps_per_control} physics steps)")
-        references = self.sample_references()
-        separation = self._separate(dt)
+        if self.separation is not None and self._reference_times is not None:
+            references, separation = self._sample_and_separate(dt)
+        else:
+            references, separation = self.sample_references(), self._separate(dt)
         if separation is not None:
             references = separated_references(references, *separation, self.separation.settings)
         self.fly_period(references)
@@ -219,6 +228,22 @@ class PhysicsFleet(FollowerFleet):
             return references_from_paths(self.followers, self._reference_times, frame=self.frame)
         return [reference_from_path(follower, controller.reference_times, frame=self.frame)
                 for controller, follower in zip(self.controllers, self.followers)]
+
+    def _sample_and_separate(self, dt: float) -> tuple[FleetReference, tuple]:
+        """`sample_references` and `_separate(dt)` from one batched sample of the followers: the
+        horizon's times and dt after them. Each time's sample is computed on its own, so the horizon's
+        rows are `sample_references`'s and the first and last planar points `_separate`'s own sample
+        (at 0 and dt; its height is not read), exactly: half the followers' gathering per period."""
+        times = self._reference_times
+        extended = self._extended_times.get(dt)
+        if extended is None:
+            extended = self._extended_times[dt] = np.append(times, dt)
+        frame = self.frame
+        position, velocity = sample_followers_scaled(self.followers, extended, scale=frame.scale, height=frame.altitude)
+        separation = self.separation.step(position[:, 0, :2], position[:, -1, :2], dt)
+        # contiguous copies of the horizon's rows: what references_from_paths hands the controllers
+        references = FleetReference(times, np.ascontiguousarray(position[:, :-1]), np.ascontiguousarray(velocity[:, :-1]))
+        return references, separation
 
     def fly_period(self, references) -> None:
         """One control period: each controller's update towards its reference (a FleetReference, or

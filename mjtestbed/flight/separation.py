@@ -166,7 +166,7 @@ class SeparationFilter:
             np.fill_diagonal(dist2, np.inf)
             near = dist2 < s.activation_distance**2
             changed, pairs = False, set()
-            for i in np.flatnonzero(near.any(axis=1)):
+            for i in _maybe_violated(diff, dist2, near, w, s.rate, d_f2):
                 others = np.flatnonzero(near[i])
                 rel = diff[i, others]
                 norm = np.sqrt(dist2[i, others])
@@ -206,6 +206,26 @@ class SeparationFilter:
                 "max_offset_m": float(np.max(np.hypot(self.offset[:, 0], self.offset[:, 1]), initial=0.0))}
 
 
+def _maybe_violated(diff: np.ndarray, dist2: np.ndarray, near: np.ndarray, w: np.ndarray, rate: float,
+                    d_f2: float) -> np.ndarray:
+    """The robots (indices) whose nominal velocity w (N, 2) may break a near pair's half-constraint:
+    SeparationFilter.step works these out one by one, exactly; every other robot keeps its w.
+
+    Why a screen: in a swarm most robots have a neighbour within the activation distance and keep
+    every constraint slack, and the per-robot test of step is ~10 numpy calls each (0.15 ms a period
+    for 16 robots). Here all pairs are tested at once with the same arithmetic but for the dot product
+    (written out, where step's matmul may round differently in the last bits), so a robot counts as
+    slack only with a margin far above that rounding; the borderline ones go to the exact test.
+    """
+    with np.errstate(invalid="ignore"):  # the diagonal (inf) and far pairs are masked out by `near`
+        norm = np.sqrt(dist2)
+        normals = diff / norm[:, :, None]
+        bounds = -rate * (dist2 - d_f2) / (4.0 * norm)
+        violation = bounds - (normals[:, :, 0] * w[:, None, 0] + normals[:, :, 1] * w[:, None, 1])
+    margin = 1e-12 * (1.0 + np.abs(bounds) + np.hypot(w[:, 0], w[:, 1])[:, None])
+    return np.flatnonzero(np.any(near & (violation > -margin), axis=1))
+
+
 def predicted_offset(offset: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
     """The offset (2,) m of a robot the barrier leaves alone, predicted over ``times`` (H,) s ahead, and
     its rate: (H, 2) each.
@@ -229,6 +249,31 @@ def predicted_offset(offset: np.ndarray, times: np.ndarray, gain: float, speed: 
         shrink[~linear] = -gain * decay
     direction = offset / lag if lag > 0 else np.zeros(2)
     return radius[:, None] * direction, shrink[:, None] * direction
+
+
+def predicted_offsets(offsets: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """`predicted_offset` of every row of ``offsets`` (M, 2) m over the same ``times`` (H,): (M, H, 2)
+    each, every row equal to its own `predicted_offset` to the bit (tests/test_separation.py).
+
+    Why: the physics fleet moves the horizon of every robot the filter has touched each control period
+    (a handful in a swarm), and `predicted_offset` is ~20 numpy calls a robot. The same elementwise
+    arithmetic on (M, H) arrays, with the linear and the exponential phase chosen per element."""
+    times = np.asarray(times, dtype=float)
+    offsets = np.asarray(offsets, dtype=float)
+    lag = np.hypot(offsets[:, 0], offsets[:, 1])
+    pulled = lag > 0
+    knee = speed / gain
+    t1 = np.maximum(lag - knee, 0.0) / speed if speed > 0 else np.full(len(lag), np.inf)
+    linear = times[None, :] < t1[:, None]
+    start = np.where(np.isfinite(t1), t1, 0.0)
+    with np.errstate(over="ignore"):  # exp of the linear phase's elements, not used
+        decay = np.minimum(lag, knee)[:, None] * np.exp(-gain * (times[None, :] - start[:, None]))
+    keep = pulled[:, None]  # a robot without offset stays at 0 (exactly: +0, not -gain * 0)
+    radius = np.where(keep, np.where(linear, lag[:, None] - speed * times[None, :], decay), 0.0)
+    shrink = np.where(keep, np.where(linear, -speed, -gain * decay), 0.0)
+    direction = np.zeros_like(offsets)
+    np.divide(offsets, lag[:, None], out=direction, where=pulled[:, None])
+    return radius[:, :, None] * direction[:, None, :], shrink[:, :, None] * direction[:, None, :]
 
 
 @functools.lru_cache(maxsize=8)

@@ -1,0 +1,64 @@
+"""The physics fleet's per-period bookkeeping batched over the robots (mjtestbed/flight/physics.py) against
+its plain per-robot formulation, to the bit: the references and the separation filter's step from one
+sample of the followers, and the separation's move of every touched robot's horizon at once."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+from mjtestbed.controllers.base import FleetReference
+
+from mjtestbed import scenario as scenarios
+from mjtestbed.flight.frames import WorldFrame
+from mjtestbed.flight.physics import PhysicsFleet, separated_references
+from mjtestbed.runtime.loop import initial_paths
+
+DT = 0.02
+
+
+def swarm_fleet() -> PhysicsFleet:
+    """The swarm16 scenario's 16 robots on their initial paths, separation on."""
+    scenario = scenarios.load_scenario("swarm16")
+    frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
+    return PhysicsFleet(scenario, initial_paths(scenario), scenario.speeds.learning, frame)
+
+
+def test_one_sample_gives_the_references_and_the_filters_step_of_two():
+    fleet = swarm_fleet()
+    rng = np.random.default_rng(5)
+    for follower in fleet.followers:  # somewhere along its path, mid-blend to a moved one
+        follower.advance(float(rng.uniform(0.0, 3.0)))
+        follower.set_path(follower.waypoints + rng.normal(0.0, 0.01, follower.waypoints.shape), blend=0.1)
+        follower.advance(0.03)
+    fleet.separation.offset = rng.normal(0.0, 0.05, fleet.separation.offset.shape)  # some robots offset
+    plain_filter = copy.deepcopy(fleet.separation)
+    references, separation = fleet._sample_and_separate(DT)
+    fleet.separation, batched_filter = plain_filter, fleet.separation
+    plain_references, plain_separation = fleet.sample_references(), fleet._separate(DT)
+    assert references.times is plain_references.times
+    for name in ("position", "velocity"):
+        batched, plain = getattr(references, name), getattr(plain_references, name)
+        assert batched.flags.c_contiguous and batched.shape == plain.shape and batched.tobytes() == plain.tobytes()
+    assert all(a.tobytes() == b.tobytes() for a, b in zip(separation, plain_separation))
+    assert batched_filter.offset.tobytes() == plain_filter.offset.tobytes()
+
+
+def test_the_horizons_of_all_moved_robots_are_moved_as_each_ones_own():
+    """The FleetReference branch (all moved robots in one batch) against the list branch (each robot's
+    TrackingReference shifted on its own): robots with an offset, with only a rate, and untouched."""
+    fleet = swarm_fleet()
+    references = fleet.sample_references()
+    rng = np.random.default_rng(8)
+    n = len(fleet.followers)
+    offset, rate, held = rng.normal(0.0, 0.08, (n, 2)), rng.normal(0.0, 0.3, (n, 2)), rng.normal(0.0, 0.2, (n, 2))
+    offset[:4], rate[:2], held[:2] = 0.0, 0.0, 0.0  # robots 0, 1 untouched; 2, 3 with a rate only
+    held[5] = 0.0
+    settings = fleet.separation.settings
+    batched = separated_references(references, offset, rate, held, settings)
+    plain = separated_references([references[r] for r in range(n)], offset, rate, held, settings)
+    assert isinstance(batched, FleetReference)
+    for r in range(n):
+        assert batched.position[r].tobytes() == plain[r].position.tobytes(), r
+        assert batched.velocity[r].tobytes() == plain[r].velocity.tobytes(), r
+    assert not np.shares_memory(batched.position, references.position)  # the followers' arrays untouched
