@@ -404,3 +404,33 @@ def test_the_row_bound_sends_the_fullest_buffers_and_the_read_back_is_the_same(t
                                 references=np.ones((N_ROBOTS, 3)))
         assert recorder._pending <= 20 and len(recorder._robots) == 0  # the robots' stream went out
         assert all(len(buffer) == 1 for buffer in recorder._waypoints)  # the plan's rows wait
+
+
+def test_robot_streams_are_sent_per_entity_as_rerun_builds_them_one_by_one():
+    """_FanOutBuffer converts all N entities' rows to arrow at once and sends each entity its slice: the
+    arrays sent equal, to the bit, what the archetype's columns() makes of that entity's rows alone."""
+    import rerun as rr
+
+    from mjtestbed.flight.frames import wxyz_to_xyzw
+    from mjtestbed.output.recording import _FanOutBuffer
+
+    class Stream:
+        def __init__(self):
+            self.sent = {}
+
+        def send_columns(self, entity, *, indexes, columns):
+            self.sent[entity] = [(c.component_descriptor(), c.as_arrow_array()) for c in columns]
+
+    rng = np.random.default_rng(2)
+    entities = [f"world/robots/robot_{r}" for r in range(5)]
+    buffer = _FanOutBuffer(entities, rr.Transform3D, ("sim_time",), convert={"quaternion": wxyz_to_xyzw})
+    translations, quaternions = rng.normal(size=(7, 5, 3)), rng.normal(size=(7, 5, 4))
+    for k in range(7):
+        buffer.append((0.02 * k,), translation=translations[k], quaternion=quaternions[k])
+    stream = Stream()
+    buffer.flush(stream)
+    for r, entity in enumerate(entities):
+        plain = [(c.component_descriptor(), c.as_arrow_array()) for c in
+                 rr.Transform3D.columns(translation=translations[:, r], quaternion=wxyz_to_xyzw(quaternions[:, r]))]
+        assert [d for d, _ in stream.sent[entity]] == [d for d, _ in plain]
+        assert all(a.equals(b) and a.type == b.type for (_, a), (_, b) in zip(stream.sent[entity], plain)), entity

@@ -50,6 +50,7 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -187,13 +188,29 @@ class _FanOutBuffer(_Buffer):
         if not self._rows:
             return
         indexes, rows = self._drain()
+        t, n = len(rows), len(self.entities)
         stacked = {}
         for name in rows[0]:
             column = np.stack([row[name] for row in rows])  # (t, N, d)
-            stacked[name] = self.convert[name](column) if name in self.convert else column
+            column = self.convert[name](column) if name in self.convert else column
+            stacked[name] = column.swapaxes(0, 1).reshape(n * t, -1)  # entity-major: entity r's rows r t .. (r + 1) t
+        # one conversion to arrow for all N entities (rerun's per-call validation is most of a send's
+        # cost); entity r sends its slice of each component, the very values a per-entity columns() makes
+        flat = [(column.descriptor, column.component_batch.as_arrow_array())
+                for column in self.archetype.columns(**stacked)]
         for r, entity in enumerate(self.entities):
-            columns = self.archetype.columns(**{name: column[:, r] for name, column in stacked.items()})
+            columns = [rr.ComponentColumn(descriptor, _ArrowBatch(array.slice(r * t, t))) for descriptor, array in flat]
             stream.send_columns(entity, indexes=indexes, columns=columns)
+
+
+class _ArrowBatch:
+    """An arrow array as a rerun component batch (what rr.ComponentColumn partitions into rows)."""
+
+    def __init__(self, array: pa.Array):
+        self._array = array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self._array
 
 
 _FLOOR = np.array([1.0, 1.0, 0.0])  # (x, y, z) -> (x, y, 0)
