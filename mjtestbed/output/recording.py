@@ -276,7 +276,9 @@ class RunRecorder:
       overwrite: replace an existing file at ``path``.
       flush_rows: buffered rows (over all entities) that trigger a ``send_columns`` of the fullest
         buffers, down to half as many rows. Larger batches mean fewer, bigger chunks: faster and smaller
-        files; the file lags by at most this many rows until ``flush`` or ``close`` ...
+        files; the file lags by at most this many rows until ``flush`` or ``close`` ... (the default
+        holds over two seconds of a 16-robot run, ~60 rows a control period at ~140 periods a second, so
+        the time flush sends first; 5000 sent the robots' streams ~3 times as often: 0.08 ms a period)
       flush_seconds: ... or by this many seconds of wall time: then the buffers are sent and the file
         flushed, so that a killed run loses at most this much.
       poi_radius_range: POI marker radius in metres at Z = 0 and at the frame's largest Z.
@@ -296,7 +298,7 @@ class RunRecorder:
         metric_names: Sequence[str] = (),
         application_id: str = "mjtestbed",
         overwrite: bool = False,
-        flush_rows: int = 5000,
+        flush_rows: int = 20000,
         flush_seconds: float = 1.0,
         poi_radius_range: tuple[float, float] = POI_RADIUS_RANGE,
         phi_grid: np.ndarray | None = None,
