@@ -308,3 +308,29 @@ def test_the_batched_slack_screen_steps_as_the_plain_per_robot_test(monkeypatch)
     plain, plain_activations = fly(lambda diff, dist2, near, *rest: np.flatnonzero(near.any(axis=1)))
     assert activations == plain_activations > 20
     assert batched.tobytes() == plain.tobytes()
+
+
+def test_the_slack_screen_flags_every_breaking_robot_and_passes_the_clearly_slack_ones():
+    """separation._maybe_violated against the half-constraints worked out one pair at a time: a robot
+    with a near pair its nominal velocity breaks is flagged, one keeping every constraint with room is not."""
+    from mjtestbed.flight.separation import _maybe_violated
+
+    rng = np.random.default_rng(4)
+    d_f2, rate, D2 = SETTINGS.filter_distance**2, SETTINGS.rate, SETTINGS.activation_distance**2
+    skipped = 0
+    for _ in range(200):
+        p, w = rng.uniform(0.0, 1.5, (8, 2)), rng.normal(0.0, 0.8, (8, 2))
+        diff = p[:, None, :] - p[None, :, :]
+        dist2 = np.sum(diff**2, axis=-1)
+        np.fill_diagonal(dist2, np.inf)
+        near = dist2 < D2
+        flagged = set(_maybe_violated(diff, dist2, near, w, rate, d_f2).tolist())
+        for i in range(8):
+            worst = max(((-rate * (dist2[i, j] - d_f2) / 4 - diff[i, j] @ w[i]) / math.sqrt(dist2[i, j])
+                         for j in np.flatnonzero(near[i])), default=-math.inf)
+            if worst > 0:
+                assert i in flagged
+            elif worst < -1e-9:
+                assert i not in flagged
+                skipped += near[i].any()
+    assert skipped > 100  # near robots the exact test is spared

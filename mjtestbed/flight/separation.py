@@ -213,17 +213,41 @@ def _maybe_violated(diff: np.ndarray, dist2: np.ndarray, near: np.ndarray, w: np
 
     Why a screen: in a swarm most robots have a neighbour within the activation distance and keep
     every constraint slack, and the per-robot test of step is ~10 numpy calls each (0.15 ms a period
-    for 16 robots). Here all pairs are tested at once with the same arithmetic but for the dot product
-    (written out, where step's matmul may round differently in the last bits), so a robot counts as
-    slack only with a margin far above that rounding; the borderline ones go to the exact test.
+    for 16 robots). Here all pairs are tested in one compiled pass (`_screen_kernel`) with step's
+    arithmetic but for the dot product (written out, where step's matmul may round differently in the
+    last bits), so a robot counts as slack only with a margin far above that rounding; the borderline
+    ones go to the exact test, and step's result is the same to the bit (tests/test_separation.py).
     """
-    with np.errstate(invalid="ignore"):  # the diagonal (inf) and far pairs are masked out by `near`
-        norm = np.sqrt(dist2)
-        normals = diff / norm[:, :, None]
-        bounds = -rate * (dist2 - d_f2) / (4.0 * norm)
-        violation = bounds - (normals[:, :, 0] * w[:, None, 0] + normals[:, :, 1] * w[:, None, 1])
-    margin = 1e-12 * (1.0 + np.abs(bounds) + np.hypot(w[:, 0], w[:, 1])[:, None])
-    return np.flatnonzero(np.any(near & (violation > -margin), axis=1))
+    return np.flatnonzero(_compiled_screen()(diff, dist2, near, w, float(rate), float(d_f2)))
+
+
+SCREEN_MARGIN = 1e-12  # relative: a violation above -margin (1 + |bound| + |w|) goes to the exact test
+
+
+def _screen_kernel(diff, dist2, near, w, rate, d_f2):  # pragma: no cover (compiled)
+    """(N,) bool: robot i has a near pair j whose half-constraint w_i may break (within the margin)."""
+    n = len(w)
+    out = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        speed = np.hypot(w[i, 0], w[i, 1])
+        for j in range(n):
+            if not near[i, j]:
+                continue
+            norm = np.sqrt(dist2[i, j])
+            bound = -rate * (dist2[i, j] - d_f2) / (4.0 * norm)
+            violation = bound - (diff[i, j, 0] / norm * w[i, 0] + diff[i, j, 1] / norm * w[i, 1])
+            if violation > -SCREEN_MARGIN * (1.0 + abs(bound) + speed):
+                out[i] = True
+                break
+    return out
+
+
+@functools.cache
+def _compiled_screen():
+    """`_screen_kernel` compiled by numba on first use (cached on disk), not at import."""
+    import numba
+
+    return numba.njit(cache=True)(_screen_kernel)
 
 
 def predicted_offset(offset: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
