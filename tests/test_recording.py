@@ -376,36 +376,6 @@ def test_bad_inputs_are_refused_with_the_argument_named(tmp_path):
         contents.translations("world/robots/robot_0")
 
 
-def test_the_row_bound_sends_the_fullest_buffers_and_the_read_back_is_the_same(tmp_path):
-    """A row-triggered flush sends the robots' streams (the fullest buffers) and leaves the plan's few
-    rows for the time flush, down to half the bound; what is read back is what a recording that sends
-    everything at the end holds, row for row."""
-    every_row, at_the_end = tmp_path / "small.rrd", tmp_path / "end.rrd"
-    _write_run(every_row, flush_rows=64)
-    _write_run(at_the_end, flush_rows=10**9)
-    small, end = read_recording(every_row), read_recording(at_the_end)
-    assert small.entity_paths == end.entity_paths
-    for entity in sorted(end.entity_paths):
-        for component in sorted(end.components(entity)):
-            for timeline in ("sim_time", "iteration"):
-                try:
-                    expected = end.series(entity, component, timeline=timeline)
-                except KeyError:
-                    continue
-                times, values = small.series(entity, component, timeline=timeline)
-                assert np.array_equal(times, expected[0]), (entity, component)
-                assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(values, expected[1]))
-    with RunRecorder(tmp_path / "bound.rrd", n_robots=N_ROBOTS, frame=FRAME, poi=np.full((2, 2), 0.5),
-                     footprint_radius=RHO, metric_names=METRICS, flush_rows=40, flush_seconds=1e6) as recorder:
-        recorder.log_plan(0, 0.0, waypoints=[_circle(4) * 0.1 + 0.5] * N_ROBOTS, accumulation=np.zeros(2),
-                          metrics={name: 1.0 for name in METRICS})
-        for k in range(4):  # 9 plan rows + 4 x 9 robot rows = 45 >= 40: the bound flushes
-            recorder.log_robots(0.02 * k, positions=np.ones((N_ROBOTS, 3)), quaternions=np.ones((N_ROBOTS, 4)),
-                                references=np.ones((N_ROBOTS, 3)))
-        assert recorder._pending <= 20 and len(recorder._robots) == 0  # the robots' stream went out
-        assert all(len(buffer) == 1 for buffer in recorder._waypoints)  # the plan's rows wait
-
-
 def test_robot_streams_are_sent_per_entity_as_rerun_builds_them_one_by_one():
     """_FanOutBuffer converts all N entities' rows to arrow at once and sends each entity its slice: the
     arrays sent equal, to the bit, what the archetype's columns() makes of that entity's rows alone."""

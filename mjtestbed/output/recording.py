@@ -274,11 +274,9 @@ class RunRecorder:
         empty, any name matching [A-Za-z0-9_]+ is accepted and the blueprint shows one plot of all.
       application_id: rerun application id.
       overwrite: replace an existing file at ``path``.
-      flush_rows: buffered rows (over all entities) that trigger a ``send_columns`` of the fullest
-        buffers, down to half as many rows. Larger batches mean fewer, bigger chunks: faster and smaller
-        files; the file lags by at most this many rows until ``flush`` or ``close`` ... (the default
-        holds over two seconds of a 16-robot run, ~60 rows a control period at ~140 periods a second, so
-        the time flush sends first; 5000 sent the robots' streams ~3 times as often: 0.08 ms a period)
+      flush_rows: buffered rows (over all entities) that trigger a ``send_columns`` of every buffer.
+        Larger batches mean fewer, bigger chunks: faster and smaller files; the file lags by at most
+        this many rows until ``flush`` or ``close`` ...
       flush_seconds: ... or by this many seconds of wall time: then the buffers are sent and the file
         flushed, so that a killed run loses at most this much.
       poi_radius_range: POI marker radius in metres at Z = 0 and at the frame's largest Z.
@@ -298,7 +296,7 @@ class RunRecorder:
         metric_names: Sequence[str] = (),
         application_id: str = "mjtestbed",
         overwrite: bool = False,
-        flush_rows: int = 20000,
+        flush_rows: int = 5000,
         flush_seconds: float = 1.0,
         poi_radius_range: tuple[float, float] = POI_RADIUS_RANGE,
         phi_grid: np.ndarray | None = None,
@@ -559,7 +557,7 @@ class RunRecorder:
 
     def _maybe_flush(self) -> None:
         if self._pending >= self._flush_rows:
-            self._send_largest(self._flush_rows // 2)
+            self._send_buffers()
         if time.monotonic() - self._last_flush >= self._flush_seconds:
             self._send_buffers()
             self._flush_stream()  # on disk now, not only in rerun's batcher
@@ -580,28 +578,11 @@ class RunRecorder:
             left = "free space unknown" if free is None else f"{free} bytes free"
             raise OSError(code, f"{self.path}: the recording's writer stopped ({error}; {left})") from None
 
-    def _buffers(self) -> list[_Buffer]:
-        return [self._robots, self._footprints, self._references, *self._waypoints, *self._paths, self._poi,
-                *self._metrics.values()]
-
     def _send_buffers(self) -> None:
-        for buffer in self._buffers():
+        buffers = [self._robots, self._footprints, self._references, *self._waypoints, *self._paths, self._poi]
+        for buffer in [*buffers, *self._metrics.values()]:
             buffer.flush(self._stream)
         self._pending = 0
-
-    def _send_largest(self, keep: int) -> None:
-        """Send the fullest buffers until at most ``keep`` rows stay buffered (the row bound's flush).
-
-        Why not every buffer: each send costs ~0.2 ms whatever it holds, and between two flushes the
-        robots' streams fill up (N rows a control period each) while the plan's ~2N + 20 entities hold
-        a row per iteration; those go out with the time flush (flush_seconds). A 16-robot run sends
-        ~35% fewer chunks; every row still reaches the file in its order, and the time and close flushes
-        send everything."""
-        for buffer in sorted(self._buffers(), key=len, reverse=True):
-            if self._pending <= keep:
-                break
-            self._pending -= len(buffer)
-            buffer.flush(self._stream)
 
     def _check_open(self) -> None:
         if self._closed:
