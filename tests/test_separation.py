@@ -315,3 +315,71 @@ def test_separation_warning_says_when_the_guarantee_did_not_hold():
     assert "robot 8 flew 0.240 m off its reference at t = 33.70 s" in over and "tracking_allowance = 0.1" in over
     closer = separation_warning({**report, "max_tracking_error_m": 0.24, "closest_approach_m": 0.15})
     assert closer.startswith("separation: robots [8, 12] came 0.150 m apart at t = 48.70 s")
+
+
+def test_predicted_offsets_are_each_rows_own_to_the_bit():
+    """The batched prediction (the physics fleet's, one call for every moved robot) equals predicted_offset
+    row by row exactly: both regimes, a row starting below the knee, a row without offset, and no cap."""
+    from mjtestbed.flight.separation import predicted_offset, predicted_offsets
+
+    rng = np.random.default_rng(3)
+    offsets = np.concatenate([rng.normal(0.0, 0.2, (12, 2)), [[0.0, 0.0], [1e-7, 0.0], [0.03, -0.01]]])
+    times = np.arange(21) * 0.08
+    for k, v in [(2.0, 0.2), (3.0, 0.05), (1.0, 0.0)]:
+        now, rate = predicted_offsets(offsets, times, k, v)
+        for r, offset in enumerate(offsets):
+            one_now, one_rate = predicted_offset(offset, times, k, v)
+            assert now[r].tobytes() == one_now.tobytes() and rate[r].tobytes() == one_rate.tobytes(), (k, v, r)
+
+
+def test_the_batched_slack_screen_steps_as_the_plain_per_robot_test(monkeypatch):
+    """SeparationFilter.step with its all-pairs screen (separation._maybe_violated) against the plain
+    formulation (every robot with a near neighbour tested on its own), to the bit, over crowded random
+    flights that activate the barrier."""
+    from mjtestbed.flight import separation
+
+    def fly(screen):
+        monkeypatch.setattr(separation, "_maybe_violated", screen)
+        rng = np.random.default_rng(11)
+        nominal = rng.uniform(0.0, 2.5, (16, 2))
+        while closest_pair(nominal)[2] < SETTINGS.filter_distance:  # a legal start
+            nominal = rng.uniform(0.0, 2.5, (16, 2))
+        filt, out = SeparationFilter(SETTINGS, 16), []
+        velocity = rng.normal(0.0, 0.6, (16, 2))
+        for _ in range(300):
+            velocity += rng.normal(0.0, 0.1, (16, 2))
+            after = nominal + DT * velocity
+            out.append(np.concatenate(filt.step(nominal, after, DT)))
+            nominal = after
+        return np.array(out), filt.activations
+
+    batched, activations = fly(separation._maybe_violated)
+    plain, plain_activations = fly(lambda diff, dist2, near, *rest: np.flatnonzero(near.any(axis=1)))
+    assert activations == plain_activations > 20
+    assert batched.tobytes() == plain.tobytes()
+
+
+def test_the_slack_screen_flags_every_breaking_robot_and_passes_the_clearly_slack_ones():
+    """separation._maybe_violated against the half-constraints worked out one pair at a time: a robot
+    with a near pair its nominal velocity breaks is flagged, one keeping every constraint with room is not."""
+    from mjtestbed.flight.separation import _maybe_violated
+
+    rng = np.random.default_rng(4)
+    d_f2, rate, D2 = SETTINGS.filter_distance**2, SETTINGS.rate, SETTINGS.activation_distance**2
+    skipped = 0
+    for _ in range(200):
+        p, w = rng.uniform(0.0, 1.5, (8, 2)), rng.normal(0.0, 0.8, (8, 2))
+        diff = p[:, None, :] - p[None, :, :]
+        dist2 = np.sum(diff**2, axis=-1)
+        np.fill_diagonal(dist2, np.inf)
+        near = dist2 < D2
+        flagged = set(_maybe_violated(diff, dist2, near, w, rate, d_f2).tolist())
+        for i in range(8):
+            worst = max(((-rate * (dist2[i, j] - d_f2) / 4 - diff[i, j] @ w[i]) / math.sqrt(dist2[i, j])
+                         for j in np.flatnonzero(near[i])), default=-math.inf)
+            if worst > 0:
+                assert i in flagged
+            elif worst < -1e-9:
+                assert i not in flagged
+                skipped += near[i].any()
+    assert skipped > 100  # near robots the exact test is spared

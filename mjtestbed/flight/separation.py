@@ -167,7 +167,7 @@ class SeparationFilter:
             np.fill_diagonal(dist2, np.inf)
             near = dist2 < s.activation_distance**2
             changed, pairs = False, set()
-            for i in np.flatnonzero(near.any(axis=1)):
+            for i in _maybe_violated(diff, dist2, near, w, s.rate, d_f2):
                 others = np.flatnonzero(near[i])
                 rel = diff[i, others]
                 norm = np.sqrt(dist2[i, others])
@@ -220,14 +220,60 @@ HOLD_TIME = 0.8
 
 def predicted_hold(held: np.ndarray, times: np.ndarray, hold_time: float = HOLD_TIME) -> tuple[np.ndarray, np.ndarray]:
     """The displacement (H, 2) m the barrier's hold adds to a reference over ``times`` (H,) s ahead, and
-    its rate (H, 2) m/s, for a hold ``held`` (2,) m/s now (SeparationFilter.step).
+    its rate (H, 2) m/s, for a hold ``held`` (2,) m/s now (SeparationFilter.step); for holds (M, 2) of
+    M robots, (M, H, 2) each, every row the same elementwise arithmetic as its own.
 
     The hold is expected to fade at the rate 1 / hold_time (the pair it answers moves on): rate
     held e^(-t / T), displacement held T (1 - e^(-t / T)). Extrapolating it unchanged over the whole
     horizon (held t) showed a robot held while its path turned back a reference running on 0.5 m past
     the turn, and the robot followed it: 0.24 m off its real reference on swarm16."""
     fade = np.exp(-np.asarray(times, dtype=float) / hold_time)
+    held = np.asarray(held, dtype=float)[..., None, :]
     return (hold_time * (1.0 - fade))[:, None] * held, fade[:, None] * held
+
+
+def _maybe_violated(diff: np.ndarray, dist2: np.ndarray, near: np.ndarray, w: np.ndarray, rate: float,
+                    d_f2: float) -> np.ndarray:
+    """The robots (indices) whose nominal velocity w (N, 2) may break a near pair's half-constraint:
+    SeparationFilter.step works these out one by one, exactly; every other robot keeps its w.
+
+    Why a screen: in a swarm most robots have a neighbour within the activation distance and keep
+    every constraint slack, and the per-robot test of step is ~10 numpy calls each (0.15 ms a period
+    for 16 robots). Here all pairs are tested in one compiled pass (`_screen_kernel`) with step's
+    arithmetic but for the dot product (written out, where step's matmul may round differently in the
+    last bits), so a robot counts as slack only with a margin far above that rounding; the borderline
+    ones go to the exact test, and step's result is the same to the bit (tests/test_separation.py).
+    """
+    return np.flatnonzero(_compiled_screen()(diff, dist2, near, w, float(rate), float(d_f2)))
+
+
+SCREEN_MARGIN = 1e-12  # relative: a violation above -margin (1 + |bound| + |w|) goes to the exact test
+
+
+def _screen_kernel(diff, dist2, near, w, rate, d_f2):  # pragma: no cover (compiled)
+    """(N,) bool: robot i has a near pair j whose half-constraint w_i may break (within the margin)."""
+    n = len(w)
+    out = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        speed = np.hypot(w[i, 0], w[i, 1])
+        for j in range(n):
+            if not near[i, j]:
+                continue
+            norm = np.sqrt(dist2[i, j])
+            bound = -rate * (dist2[i, j] - d_f2) / (4.0 * norm)
+            violation = bound - (diff[i, j, 0] / norm * w[i, 0] + diff[i, j, 1] / norm * w[i, 1])
+            if violation > -SCREEN_MARGIN * (1.0 + abs(bound) + speed):
+                out[i] = True
+                break
+    return out
+
+
+@functools.cache
+def _compiled_screen():
+    """`_screen_kernel` compiled by numba on first use (cached on disk), not at import."""
+    import numba
+
+    return numba.njit(cache=True)(_screen_kernel)
 
 
 def predicted_offset(offset: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
@@ -253,6 +299,31 @@ def predicted_offset(offset: np.ndarray, times: np.ndarray, gain: float, speed: 
         shrink[~linear] = -gain * decay
     direction = offset / lag if lag > 0 else np.zeros(2)
     return radius[:, None] * direction, shrink[:, None] * direction
+
+
+def predicted_offsets(offsets: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """`predicted_offset` of every row of ``offsets`` (M, 2) m over the same ``times`` (H,): (M, H, 2)
+    each, every row equal to its own `predicted_offset` to the bit (tests/test_separation.py).
+
+    Why: the physics fleet moves the horizon of every robot the filter has touched each control period
+    (a handful in a swarm), and `predicted_offset` is ~20 numpy calls a robot. The same elementwise
+    arithmetic on (M, H) arrays, with the linear and the exponential phase chosen per element."""
+    times = np.asarray(times, dtype=float)
+    offsets = np.asarray(offsets, dtype=float)
+    lag = np.hypot(offsets[:, 0], offsets[:, 1])
+    pulled = lag > 0
+    knee = speed / gain
+    t1 = np.maximum(lag - knee, 0.0) / speed if speed > 0 else np.full(len(lag), np.inf)
+    linear = times[None, :] < t1[:, None]
+    start = np.where(np.isfinite(t1), t1, 0.0)
+    with np.errstate(over="ignore"):  # exp of the linear phase's elements, not used
+        decay = np.minimum(lag, knee)[:, None] * np.exp(-gain * (times[None, :] - start[:, None]))
+    keep = pulled[:, None]  # a robot without offset stays at 0 (exactly: +0, not -gain * 0)
+    radius = np.where(keep, np.where(linear, lag[:, None] - speed * times[None, :], decay), 0.0)
+    shrink = np.where(keep, np.where(linear, -speed, -gain * decay), 0.0)
+    direction = np.zeros_like(offsets)
+    np.divide(offsets, lag[:, None], out=direction, where=pulled[:, None])
+    return radius[:, :, None] * direction[:, None, :], shrink[:, :, None] * direction[:, None, :]
 
 
 @functools.lru_cache(maxsize=8)
