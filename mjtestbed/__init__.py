@@ -7,7 +7,7 @@ import os
 # This must happen before numpy or casadi are first imported; a user's own setting wins.
 for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
-# MuJoCo (and dm_control) read MUJOCO_GL once, when first imported; headless machines have EGL (or
+# MuJoCo reads MUJOCO_GL once, when first imported; headless machines have EGL (or
 # Mesa's software EGL), not a display for GLFW. Here, because every mjtestbed module's import runs
 # this file first, whatever it imports after. setdefault: a user's MUJOCO_GL still wins.
 os.environ.setdefault("MUJOCO_GL", "egl")
