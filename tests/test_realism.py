@@ -92,10 +92,9 @@ def test_battery_sag_lowers_the_thrust_per_command_over_time():
     assert realism.BatterySag(0.1, 10.0).gain(5.0) == pytest.approx(0.95)
     assert realism.BatterySag(0.1, 10.0).gain(50.0) == pytest.approx(0.9)  # the whole sag, then flat
     fleet = one_robot_fleet(lab("flight.battery_sag=0.1", "flight.battery_sag_duration=10"), HOVER)
-    act = fleet.arena._act_idx
     ratios, times = [], []
     for f in hover(fleet, 6.0):
-        ratios.append(f.arena.data.act[act].sum() / f.motor_model.thrusts.sum())  # produced / commanded
+        ratios.append(f.arena.rotor_thrusts().sum() / f.motor_model.thrusts.sum())  # produced / commanded
         times.append(f.arena.time - 0.02)  # the gain of a period is the one at its start
     ratios, times = np.array(ratios), np.array(times)
     late = times > 1.0  # past the first second's transient

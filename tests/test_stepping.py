@@ -36,8 +36,10 @@ def fleets(*overrides: str, robots: int = 2):
 
 
 def assert_same_flight(fused: PhysicsFleet, python: PhysicsFleet) -> None:
-    for name in ("qpos", "qvel", "act", "ctrl", "sensordata", "time"):
+    for name in ("qpos", "qvel", "qfrc_applied", "sensordata", "time"):
         assert np.array_equal(getattr(fused.arena.data, name), getattr(python.arena.data, name)), name
+    for name in ("_rotors", "_rotor_commands", "_air"):  # the rotors' lag state, commands, body-frame air
+        assert np.array_equal(getattr(fused.arena, name), getattr(python.arena, name)), name
     assert fused.counts() == python.counts()
     if fused.has_estimator:
         for name in ("position", "velocity", "quaternion", "body_rates", "rotor_thrusts"):
@@ -87,7 +89,7 @@ def test_fused_steps_saturate_and_replace_non_finite_commands_as_the_python_loop
     for _ in range(15):
         for fleet in (fused, python):
             fleet.fly_period(far)
-        commands = fused.arena.data.ctrl[fused.arena._thrust_idx]
+        commands = fused.arena.rotor_commands()
         saturated += int(np.any(commands <= fused.arena.params.thrust_min)
                          or np.any(commands >= fused.arena.params.thrust_max))
         assert_same_flight(fused, python)

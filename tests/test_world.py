@@ -135,7 +135,7 @@ def test_commands_are_clipped_and_checked():
     arena = Arena(2)
     p = arena.params
     arena.apply_rotor_thrusts(np.array([[-1.0, 0.0, 0.05, 9.0], [0.1, 0.1, 0.1, 0.1]]))
-    np.testing.assert_allclose(arena.data.ctrl[:4], [p.thrust_min, 0.0, 0.05, p.thrust_max])
+    np.testing.assert_allclose(arena.rotor_commands()[0], [p.thrust_min, 0.0, 0.05, p.thrust_max])
     with pytest.raises(ValueError, match="shape"):
         arena.apply_rotor_thrusts(np.zeros(4))
     with pytest.raises(ValueError, match="finite"):

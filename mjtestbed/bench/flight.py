@@ -301,9 +301,12 @@ def mujoco_stage_costs(n_robots: int, *, steps: int = 2000) -> dict:
     The arena and start of `swarm_scenario(n_robots)`, rotors at hover thrust; `step_us` is one
     `mj_step` (all robots), `per_robot_us` that over N; `transmission_us` is `mj_transmission` alone
     (each actuator's moment arm: for a site transmission MuJoCo computes the site's Jacobian over all
-    nv = 6 N degrees of freedom, so the 7 N actuators cost O(N^2)), `collision_us` `mj_collision` (its
-    broad phase pairs every body's bounding volume). Each timed over `steps` calls on the same state.
+    nv = 6 N degrees of freedom, so 7 N actuators would cost O(N^2); the arena has none since the rotors'
+    forces go to qfrc_applied, flight/world/forces.py), `forces_us` those forces (`forces.fleet_forces`,
+    all robots), `collision_us` `mj_collision` (its broad phase pairs every body's bounding volume). Each
+    timed over `steps` calls on the same state.
     """
+    from mjtestbed.flight.world import forces
     from mjtestbed.flight.frames import WorldFrame
     from mjtestbed.runtime.loop import initial_paths
 
@@ -323,8 +326,12 @@ def mujoco_stage_costs(n_robots: int, *, steps: int = 2000) -> dict:
 
     mujoco.mj_step(model, data)
     step = cpu_us(mujoco.mj_step)
+    force_args = (data.qpos, data.qvel, data.qfrc_applied, arena._quat_idx, arena._dof_idx, arena._rotors,
+                  arena._air, *arena._force_constants)
     return {"n_robots": n_robots, "nv": model.nv, "nu": model.nu, "step_us": step, "per_robot_us": step / n_robots,
-            "transmission_us": cpu_us(mujoco.mj_transmission), "collision_us": cpu_us(mujoco.mj_collision)}
+            "transmission_us": cpu_us(mujoco.mj_transmission),
+            "forces_us": cpu_us(lambda m, d: forces.fleet_forces(*force_args)),
+            "collision_us": cpu_us(mujoco.mj_collision)}
 
 
 def bench_mujoco_stages() -> dict:

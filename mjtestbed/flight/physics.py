@@ -327,8 +327,8 @@ class PhysicsFleet(FollowerFleet):
             fixes = S // mocap.every + 1
             fix_steps, fix_positions, fix_quaternions = np.zeros(fixes, dtype=np.int64), np.zeros((fixes, n, 3)), np.zeros((fixes, n, 4))
             step, ring_at, taken = stepping.fly_steps(
-                fused.model, fused.data, S, True, *fused.arrays, fused.thrust_idx, fused.act_idx, fused.pos_idx,
-                fused.quat_idx, fused.rate_idx, fused.drag_idx, self._imu_idx, setpoints, hover, *loop.kernel_constants,
+                fused.model, fused.data, S, True, *fused.arrays, *fused.rotors, fused.pos_idx,
+                fused.quat_idx, fused.rate_idx, fused.dof_idx, self._imu_idx, setpoints, hover, *loop.kernel_constants,
                 rotor_min, rotor_max, est.body_rates, est.rotor_thrusts, self.motor_model.alpha, ring, ring_at, gains,
                 np.ascontiguousarray(rate_offsets), self._imu_batch, self._rates_batch, self._step, mocap.every,
                 fix_steps, fix_positions, fix_quaternions, windy, gust, gust_a, gust_b, draws, mean, non_finite)
@@ -339,8 +339,8 @@ class PhysicsFleet(FollowerFleet):
         else:
             none3, none4 = np.zeros((n, 3)), np.zeros((n, 4))
             stepping.fly_steps(
-                fused.model, fused.data, S, False, *fused.arrays, fused.thrust_idx, fused.act_idx, fused.pos_idx,
-                fused.quat_idx, fused.rate_idx, fused.drag_idx, np.zeros((n, 6), dtype=np.int64), setpoints, hover,
+                fused.model, fused.data, S, False, *fused.arrays, *fused.rotors, fused.pos_idx,
+                fused.quat_idx, fused.rate_idx, fused.dof_idx, np.zeros((n, 6), dtype=np.int64), setpoints, hover,
                 *loop.kernel_constants, rotor_min, rotor_max, none3, none4, 0.0, np.zeros((1, n, 4)), 0, none4,
                 np.zeros((S, n, 3)), np.zeros((S, n, 6)), np.zeros((S, n, 3)), 0, 1, np.zeros(1, dtype=np.int64),
                 np.zeros((1, n, 3)), np.zeros((1, n, 4)), windy, gust, gust_a, gust_b, draws, mean, non_finite)

@@ -1,7 +1,8 @@
 """The physics fleet's per-physics-step loop for all N robots, compiled: one call per control period.
 
 Per physics step the fleet runs every robot's inner rate loop, the controller's motor model, the
-radio latency, the rotors' gains, the clip into MuJoCo, the gusts, one MuJoCo step, and the IMU
+radio latency, the rotors' gains, the clip, the gusts, the rotors' forces into qfrc_applied and their
+lag (flight/world/forces.py), one MuJoCo step, and the IMU
 read-out (flight/physics.py, `PhysicsFleet._steps_python`, says what each is). In Python that is
 some 20 numpy calls and a MuJoCo call per step, each costing microseconds on arrays of N x 4; here
 the whole control period is one numba call that calls MuJoCo's C `mj_step` itself (through the
@@ -34,6 +35,7 @@ from llvmlite import binding
 from numba import types
 
 from mjtestbed.controllers.kernels import rate_loop_row
+from mjtestbed.flight.world.forces import advance_rotors, fleet_forces
 
 
 def _libmujoco() -> str | None:
@@ -65,8 +67,9 @@ def _rotate_into_body(q, v, out):
 
 
 @numba.njit(cache=True)
-def fly_steps(model, data, steps, estimated, qpos, qvel, act, ctrl, sensordata,
-              thrust_idx, act_idx, pos_idx, quat_idx, rate_idx, drag_idx, imu_idx,
+def fly_steps(model, data, steps, estimated, qpos, qvel, qfrc_applied, sensordata,
+              rotors, rotor_commands, air, lag, rotor_pos, yaw, drag, imu_pos,
+              pos_idx, quat_idx, rate_idx, dof_idx, imu_idx,
               setpoints, hover, inertia_gains, gyroscopic, inverse, lo, hi, lag_compensation, rotor_min, rotor_max,
               rates, produced, alpha, ring, ring_at, gains, rate_offsets, imu_batch, rates_batch,
               step, every, fix_steps, fix_positions, fix_quaternions,
@@ -74,9 +77,12 @@ def fly_steps(model, data, steps, estimated, qpos, qvel, act, ctrl, sensordata,
     """`steps` physics steps of N robots; returns (step, ring_at, fixes taken).
 
     model, data: the mjModel / mjData addresses. qpos ... sensordata: numpy views of mjData's arrays;
-    the *_idx arrays index them per robot (rows of N). Rate loop: setpoints (N, 4) held over the
-    period, hover (N,) thrust replacing a non-finite command (counted in non_finite (N,)), the loop's
-    constants (`BodyRateLoop.kernel_constants`); rotor_min / rotor_max clip what reaches MuJoCo.
+    the *_idx arrays index them per robot (rows of N). The arena's rotors (flight/world/forces.py): their
+    thrusts (N, 4, the lag's state, moved on after each step by `lag`), commands (N, 4) and body-frame
+    air velocities (N, 3), updated here; rotor_pos ... imu_pos the constants of `forces.robot_forces`,
+    which writes each robot's generalized force to qfrc_applied before every step. Rate loop: setpoints
+    (N, 4) held over the period, hover (N,) thrust replacing a non-finite command (counted in non_finite
+    (N,)), the loop's constants (`BodyRateLoop.kernel_constants`); rotor_min / rotor_max clip the commands.
 
     estimated: the rate loop flies on `rates` (N, 3) and `produced` (N, 4), the estimate's (updated
     here: the gyro less its bias, and the motor model's thrusts with gain `alpha`); commands go through
@@ -86,16 +92,14 @@ def fly_steps(model, data, steps, estimated, qpos, qvel, act, ctrl, sensordata,
     recorded for the motion capture (fix_steps, fix_positions, fix_quaternions). Otherwise the rate
     loop reads the true rates and rotor thrusts and commands MuJoCo directly.
 
-    windy: the drag actuators get each robot's air velocity in its body frame before every step,
-    the gusts advanced first (g <- a g + b xi, xi = gust_draws[k]; no draws: a steady wind).
+    windy: each robot's air velocity in its body frame goes to `air` before every step, the gusts
+    advanced first (g <- a g + b xi, xi = gust_draws[k]; no draws: a steady wind).
     """
     n = setpoints.shape[0]
     delay = ring.shape[0] - 1
     commands = np.empty((n, 4))
     state_rates = np.empty(3)
-    state_thrusts = np.empty(4)
     wind = np.empty(3)
-    body_wind = np.empty(3)
     fixes = 0
     for k in range(steps):
         for r in range(n):
@@ -105,9 +109,7 @@ def fly_steps(model, data, steps, estimated, qpos, qvel, act, ctrl, sensordata,
             else:
                 for i in range(3):
                     state_rates[i] = qvel[rate_idx[r, i]]
-                for i in range(4):
-                    state_thrusts[i] = act[act_idx[r, i]]
-                rate_loop_row(setpoints[r], state_rates, state_thrusts, inertia_gains, gyroscopic, inverse, lo, hi,
+                rate_loop_row(setpoints[r], state_rates, rotors[r], inertia_gains, gyroscopic, inverse, lo, hi,
                               lag_compensation, commands[r])
             if not (np.isfinite(commands[r, 0]) and np.isfinite(commands[r, 1]) and np.isfinite(commands[r, 2])
                     and np.isfinite(commands[r, 3])):
@@ -124,21 +126,21 @@ def fly_steps(model, data, steps, estimated, qpos, qvel, act, ctrl, sensordata,
                 sent = ring[ring_at]  # the oldest: written `delay` steps ago
             for r in range(n):
                 for i in range(4):
-                    ctrl[thrust_idx[r, i]] = min(max(sent[r, i] * gains[r, i], rotor_min), rotor_max)
+                    rotor_commands[r, i] = min(max(sent[r, i] * gains[r, i], rotor_min), rotor_max)
         else:
             for r in range(n):
                 for i in range(4):
-                    ctrl[thrust_idx[r, i]] = min(max(commands[r, i], rotor_min), rotor_max)
+                    rotor_commands[r, i] = min(max(commands[r, i], rotor_min), rotor_max)
         if windy:
             for r in range(n):
                 for i in range(3):
                     if gust_draws.shape[0] > 0:
                         gust[r, i] = gust_a * gust[r, i] + gust_b * gust_draws[k, r, i]
                     wind[i] = wind_mean[i] + gust[r, i]
-                _rotate_into_body(qpos[quat_idx[r]], wind, body_wind)
-                for i in range(3):
-                    ctrl[drag_idx[r, i]] = body_wind[i]
+                _rotate_into_body(qpos[quat_idx[r]], wind, air[r])
+        fleet_forces(qpos, qvel, qfrc_applied, quat_idx, dof_idx, rotors, air, rotor_pos, yaw, drag, imu_pos)
         _mj_step(model, data)
+        advance_rotors(rotors, rotor_commands, lag)
         if estimated:
             for r in range(n):
                 for i in range(6):
@@ -164,21 +166,20 @@ class ArenaSteps:
     def __init__(self, arena):
         m, d = arena.model, arena.data
         self.model, self.data = m._address, d._address
-        self.arrays = (d.qpos, d.qvel, d.act, d.ctrl, d.sensordata)
-        n = arena.n_robots
+        self.arrays = (d.qpos, d.qvel, d.qfrc_applied, d.sensordata)
+        # the arena's rotor state (arrays it owns, updated in place) and the forces' constants
+        self.rotors = (arena._rotors, arena._rotor_commands, arena._air, float(arena._lag), *arena._force_constants)
         as_index = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
-        self.thrust_idx, self.act_idx = as_index(arena._thrust_idx), as_index(arena._act_idx)
         self.pos_idx, self.quat_idx = as_index(arena._pos_idx), as_index(arena._quat_idx)
-        self.rate_idx = as_index(arena._rate_idx)
+        self.rate_idx, self.dof_idx = as_index(arena._rate_idx), as_index(arena._dof_idx)
         gusts = arena._gusts
         self.windy = gusts is not None
-        self.drag_idx = as_index(arena._drag_idx) if self.windy else np.zeros((n, 3), dtype=np.int64)
         self.gusts = gusts
         self.rotor_limits = (float(arena.params.thrust_min), float(arena.params.thrust_max))
 
     @staticmethod
     def applies(arena) -> bool:
-        """Whether `fly_steps` can fly this arena: a rotor-actuated model and a libmujoco to call."""
+        """Whether `fly_steps` can fly this arena: the rotors layout (forces in qfrc_applied) and a libmujoco to call."""
         return AVAILABLE and arena.layout == "rotors"
 
     def wind(self, steps: int) -> tuple:

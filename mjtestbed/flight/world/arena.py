@@ -12,9 +12,9 @@ import numpy as np
 
 from mjtestbed.controllers.state import FleetState, RobotState
 from mjtestbed.errors import ModelError
-from mjtestbed.flight.world import quadrotor
+from mjtestbed.flight.world import forces, quadrotor
 from mjtestbed.flight.world.compose import compose, robot_prefix
-from mjtestbed.flight.world.loading import compile_mjcf
+from mjtestbed.flight.world.loading import compile_mjcf, compile_xml
 from mjtestbed.flight.world.wind import Gusts, WindParams
 
 DEFAULT_ALTITUDE = 1.0  # m
@@ -46,6 +46,12 @@ class Arena:
 
     The rotor commands set with `apply_rotor_thrusts` hold until the next call; `step` advances
     the physics. Drag (and wind, through the drag) is part of the model: see quadrotor.xml.
+
+    The rotors layout (quadrotor.xml) flies without MuJoCo actuators: the composed world has none, and
+    each step the rotors' thrusts, yaw reaction torques and drag, with the constants of the robot file's
+    actuators, are written to qfrc_applied (flight/world/forces.py: MuJoCo's site transmissions cost
+    O(N^2) per step). The motor lag runs in code as MuJoCo's filterexact did: `rotor_thrusts()` are the
+    thrusts now produced (the old `act`), `rotor_commands()` the commands (the old `ctrl`).
     """
 
     def __init__(self, n_robots: int, *, physics_dt: float = 0.002,
@@ -89,15 +95,24 @@ class Arena:
             initial_yaws = np.zeros(self.n_robots)
         self._initial_yaws = self._checked(initial_yaws, (self.n_robots,), "initial_yaws")
 
+        try:  # the robot file alone: its layout and, for the rotors, the constants of its actuators
+            robot = compile_xml(model_xml)
+            self.layout = quadrotor.layout(robot)
+            self._forces = forces.RotorForces(robot, float(physics_dt)) if self.layout == "rotors" else None
+        except ModelError as error:  # name the file the user gave
+            raise ModelError(error if str(model_xml) in str(error) else f"{model_xml}: {error}") from None
         root = compose(self.n_robots, arena_size=self.arena_size, physics_dt=float(physics_dt),
-                       quadrotor_xml=model_xml)
+                       quadrotor_xml=model_xml, actuators=self._forces is None)
         self.model = compile_mjcf(root, origin=f"{quadrotor.SCENE_XML} + {self.n_robots} x {model_xml}")
         self.data = mujoco.MjData(self.model)
 
         try:
-            self.params = quadrotor.read_params(self.model, prefix=robot_prefix(0))
-            for r in range(1, self.n_robots):  # all robots are the same model: one params.
-                quadrotor.read_params(self.model, prefix=robot_prefix(r))
+            if self._forces is not None:  # all robots are the same model: one params.
+                self.params = self._forces.params
+            else:
+                self.params = quadrotor.read_params(self.model, prefix=robot_prefix(0))
+                for r in range(1, self.n_robots):
+                    quadrotor.read_params(self.model, prefix=robot_prefix(r))
             self._index_robots()
         except ModelError as error:  # name the file the user gave
             raise ModelError(f"{model_xml}: {error}") from None
@@ -118,10 +133,12 @@ class Arena:
         return array
 
     def _index_robots(self) -> None:
-        """Caches each robot's addresses in qpos, qvel, ctrl and act (arrays indexed [robot, k]).
+        """Caches each robot's addresses in qpos, qvel (and a wrench model's ctrl), arrays indexed [robot, k].
 
-        A wrench model (quadrotor.layout) has no rotor actuators: its virtual rotors' thrusts live in
-        `_rotors` (N, 4), lagged in code at every step, and reach MuJoCo as the wrench A @ thrusts.
+        Both layouts hold the rotors' thrusts in `_rotors` (N, 4) and their commands in `_rotor_commands`,
+        lagged in code at every step. The rotors layout's reach MuJoCo through qfrc_applied (with the drag
+        of the body-frame air velocity `_air`, N x 3); a wrench model (quadrotor.layout) has no rotor
+        actuators: its virtual rotors reach MuJoCo as the wrench A @ thrusts.
         """
         m = self.model
         name2id = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
@@ -132,24 +149,24 @@ class Arena:
         self._quat_idx = qpos[:, None] + np.arange(3, 7)
         self._vel_idx = qvel[:, None] + np.arange(3)
         self._rate_idx = qvel[:, None] + np.arange(3, 6)
-        self.layout = quadrotor.layout(m, prefix=robot_prefix(0))
+        self._dof_idx = qvel[:, None] + np.arange(6)
+        self._rotors = np.zeros((self.n_robots, 4))  # the rotors' thrusts (after the lag), N
+        self._rotor_commands = np.zeros((self.n_robots, 4))
+        self._lag = 1.0 - np.exp(-m.opt.timestep / self.params.motor_time_constant)  # filterexact, per step
         if self.layout == "rotors":
-            self._thrust_idx = np.array([[name2id(mujoco.mjtObj.mjOBJ_ACTUATOR, robot_prefix(r) + a)
-                                          for a in quadrotor.THRUST_ACTUATORS] for r in range(self.n_robots)])
-            self._act_idx = m.actuator_actadr[self._thrust_idx]
-            self._drag_idx = np.array([[name2id(mujoco.mjtObj.mjOBJ_ACTUATOR, robot_prefix(r) + a)
-                                        for a in quadrotor.DRAG_ACTUATORS] for r in range(self.n_robots)])
+            self._air = np.zeros((self.n_robots, 3))  # each robot's air velocity in its body frame, m/s
+            self._lag = self._forces.lag
+            self._force_constants = self._forces.constants()
+            body = lambda r: int(m.site_bodyid[name2id(mujoco.mjtObj.mjOBJ_SITE,  # noqa: E731
+                                                       robot_prefix(r) + quadrotor.ROTOR_SITES[0])])
         else:
             wrenches = [quadrotor.wrench_actuators(m, prefix=robot_prefix(r)) for r in range(self.n_robots)]
             self._wrench_idx = np.array([ids for ids, _, _ in wrenches])  # (N, 4)
             self._wrench_sign = np.array([signs for _, signs, _ in wrenches])
             self._wrench_range = np.array([ranges for _, _, ranges in wrenches])  # (N, 4, 2)
             self._allocation = self.params.allocation_matrix()
-            self._rotors = np.zeros((self.n_robots, 4))  # the virtual rotors' thrusts (after the lag), N
-            self._rotor_commands = np.zeros((self.n_robots, 4))
-            self._lag = 1.0 - np.exp(-m.opt.timestep / self.params.motor_time_constant)  # filterexact, per step
-        self._body_ids = np.array([name2id(mujoco.mjtObj.mjOBJ_BODY, quadrotor.body_name(m, prefix=robot_prefix(r)))
-                                   for r in range(self.n_robots)])
+            body = lambda r: name2id(mujoco.mjtObj.mjOBJ_BODY, quadrotor.body_name(m, prefix=robot_prefix(r)))  # noqa: E731
+        self._body_ids = np.array([body(r) for r in range(self.n_robots)])
 
     @property
     def time(self) -> float:
@@ -171,16 +188,11 @@ class Arena:
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self._pos_idx] = self._initial_positions
         self.data.qpos[self._quat_idx] = _yaw_quaternions(self._initial_yaws)
-        hover = self.params.hover_thrust
-        if self.layout == "rotors":
-            self.data.ctrl[self._thrust_idx] = hover
-            self.data.act[self._act_idx] = hover  # motors already spun up: no start-up transient.
-        else:
-            self._rotors[:], self._rotor_commands[:] = hover, hover
-            self._set_wrench()
+        self._rotors[:], self._rotor_commands[:] = self.params.hover_thrust, self.params.hover_thrust  # spun up
         if self._gusts is not None:
             self._gusts.reset()
         self._set_air_velocity()
+        self._set_forces()
         mujoco.mj_forward(self.model, self.data)
 
     def apply_rotor_thrusts(self, thrusts: np.ndarray) -> None:
@@ -201,11 +213,17 @@ class Arena:
         """`apply_rotor_thrusts` for a caller whose commands are already a finite float (N, 4) array
         (the physics fleet: its controllers never command NaN); this runs at the physics rate."""
         # (np.clip costs twice as much on arrays this small)
-        clipped = np.minimum(np.maximum(thrusts, self.params.thrust_min), self.params.thrust_max)
+        self._rotor_commands[:] = np.minimum(np.maximum(thrusts, self.params.thrust_min), self.params.thrust_max)
+
+    def _set_forces(self) -> None:
+        """What MuJoCo gets from the rotors now: qfrc_applied (rotors layout: forces.fleet_forces) or the
+        wrench actuators' ctrl."""
         if self.layout == "rotors":
-            self.data.ctrl[self._thrust_idx] = clipped
+            d = self.data
+            forces.fleet_forces(d.qpos, d.qvel, d.qfrc_applied, self._quat_idx, self._dof_idx, self._rotors,
+                                self._air, *self._force_constants)
         else:
-            self._rotor_commands[:] = clipped
+            self._set_wrench()
 
     def _set_wrench(self) -> None:
         """A wrench model's ctrl: the virtual rotors' wrench A @ thrusts, in each actuator's gear sign,
@@ -218,25 +236,21 @@ class Arena:
         """Advances the physics by `n_steps` time steps of `physics_dt`."""
         if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
             raise ValueError(f"n_steps: expected an integer >= 1, got {n_steps!r}")
-        if self.layout == "wrench":  # the lag in code: force from the thrusts at the step's start, as filterexact
-            for _ in range(n_steps):
-                self._set_wrench()
-                mujoco.mj_step(self.model, self.data)
-                self._rotors += self._lag * (self._rotor_commands - self._rotors)
-        elif self._gusts is None:
-            mujoco.mj_step(self.model, self.data, nstep=n_steps)
-        else:
-            for _ in range(n_steps):  # the body-frame air velocity changes as the robots turn.
+        # the lag in code: the force from the thrusts at the step's start, then the thrusts move on (filterexact)
+        for _ in range(n_steps):
+            if self._gusts is not None:  # the body-frame air velocity changes as the robots turn.
                 self._gusts.advance()
                 self._set_air_velocity()
-                mujoco.mj_step(self.model, self.data)
+            self._set_forces()
+            mujoco.mj_step(self.model, self.data)
+            forces.advance_rotors(self._rotors, self._rotor_commands, self._lag)
 
     def _set_air_velocity(self) -> None:
-        """Writes each robot's air velocity, in its body frame, to its drag actuators' ctrl."""
+        """Each robot's air velocity in its body frame, for its drag (`_air`; zero in still air)."""
         if self._gusts is None:
             return
         wind = self._gusts.velocities()  # (N, 3) world frame
-        self.data.ctrl[self._drag_idx] = _rotate_into_body(self.data.qpos[self._quat_idx], wind)
+        self._air[:] = _rotate_into_body(self.data.qpos[self._quat_idx], wind)
 
     # -- Read-out ----------------------------------------------------------------------------
 
@@ -258,7 +272,7 @@ class Arena:
             velocity=d.qvel[self._vel_idx[robot]].copy(),
             quaternion=d.qpos[self._quat_idx[robot]].copy(),
             body_rates=d.qvel[self._rate_idx[robot]].copy(),
-            rotor_thrusts=self._rotor_thrusts()[robot].copy(),
+            rotor_thrusts=self._rotors[robot].copy(),
         )
 
     def states(self) -> list[RobotState]:
@@ -268,11 +282,15 @@ class Arena:
         """Every robot's state at once (copies), for what runs per physics step."""
         d = self.data
         return FleetState(d.qpos[self._pos_idx], d.qvel[self._vel_idx], d.qpos[self._quat_idx],
-                          d.qvel[self._rate_idx], self._rotor_thrusts())
+                          d.qvel[self._rate_idx], self.rotor_thrusts())
 
-    def _rotor_thrusts(self) -> np.ndarray:
+    def rotor_thrusts(self) -> np.ndarray:
         """(N, 4) the thrust each rotor produces now (after the motor lag), N (a copy)."""
-        return self.data.act[self._act_idx] if self.layout == "rotors" else self._rotors.copy()
+        return self._rotors.copy()
+
+    def rotor_commands(self) -> np.ndarray:
+        """(N, 4) the rotors' commanded thrusts, after the clip to [thrust_min, thrust_max], N (a copy)."""
+        return self._rotor_commands.copy()
 
     def crashed(self) -> np.ndarray:
         """(N,) bool: robot r has a non-finite state, is upside down, or touches anything.

@@ -27,7 +27,7 @@ def robot_prefix(index: int) -> str:
 
 
 def load_arena(arena_size: float = SCENE_ARENA_SIZE, *,
-               scene_xml: str | os.PathLike = quadrotor.SCENE_XML) -> mjcf.RootElement:
+               scene_xml: str | os.PathLike = quadrotor.SCENE_XML, actuators: bool = True) -> mjcf.RootElement:
     """The arena of `scene_xml` without any robot, scaled to a square of side `arena_size` m."""
     scene_xml = pathlib.Path(scene_xml)
     if not scene_xml.is_file():
@@ -82,13 +82,15 @@ def add_missing_imu(robot: mjcf.RootElement, body: mjcf.Element) -> None:
 
 def compose(n_robots: int, *, arena_size: float = SCENE_ARENA_SIZE, physics_dt: float | None = None,
             quadrotor_xml: str | os.PathLike = quadrotor.QUADROTOR_XML,
-            scene_xml: str | os.PathLike = quadrotor.SCENE_XML) -> mjcf.RootElement:
+            scene_xml: str | os.PathLike = quadrotor.SCENE_XML, actuators: bool = True) -> mjcf.RootElement:
     """The arena with `n_robots` quadrotors named robot_0/ ... robot_{N-1}/.
 
     Each robot's free joint moves from its own body to its attachment frame (a free joint must
     sit on a child of the world); the frame is the robot's root body, and the robot's body sits
     at the frame's origin, so qpos of the free joint is the robot's CoM pose. The robot's
     keyframes are dropped: they would not follow the frame, initial states are set in code.
+    actuators=False drops the robots' actuators too (the rotors layout's forces are then written to
+    qfrc_applied by the Arena: flight/world/forces.py).
     """
     arena = load_arena(arena_size, scene_xml=scene_xml)
     if physics_dt is not None:
@@ -103,6 +105,9 @@ def compose(n_robots: int, *, arena_size: float = SCENE_ARENA_SIZE, physics_dt: 
             joint.remove()
         for key in robot.find_all("key"):
             key.remove()
+        if not actuators:
+            for actuator in list(robot.actuator.all_children()):
+                actuator.remove()
         # the world's <option> is the arena's (its timestep, integrator); a robot file's own (Menagerie's
         # cf2.xml sets RK4 and air density) would conflict with it in the composed model
         robot.option.set_attributes(**{name: None for name in robot.option.get_attributes()})

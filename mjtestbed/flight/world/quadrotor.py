@@ -8,7 +8,8 @@ Two layouts fly (the model contract, README "Other quadrotor models"):
 
 - ``rotors`` (assets/quadrotor/quadrotor.xml): sites rotor1-4 on the free body, each with a thrust
   actuator thrust1-4 (filter dynamics: the motor lag; gear [0 0 1 0 0 +-k]: the yaw reaction torque),
-  drag actuators drag_x/y/z and the site imu.
+  drag actuators drag_x/y/z and the site imu. The N-robot Arena reads these actuators' constants and
+  flies them in code, as generalized forces in qfrc_applied (flight/world/forces.py), without actuators.
 - ``wrench`` (MuJoCo Menagerie's bitcraze_crazyflie_2/cf2.xml): one site ``actuation`` at the CoM on
   the free body with a ``body_thrust`` actuator (gear [0 0 1 0 0 0]) and ``x_moment``, ``y_moment``,
   ``z_moment`` actuators (gear +-1 about one body axis). The controllers command four rotor thrusts;
