@@ -306,8 +306,8 @@ def mujoco_stage_costs(n_robots: int, *, steps: int = 2000) -> dict:
     all robots), `collision_us` `mj_collision` (its broad phase pairs every body's bounding volume). Each
     timed over `steps` calls on the same state.
     """
-    from mjtestbed.flight.world import forces
     from mjtestbed.flight.frames import WorldFrame
+    from mjtestbed.flight.world import forces
     from mjtestbed.runtime.loop import initial_paths
 
     scenario = swarm_scenario(n_robots)
