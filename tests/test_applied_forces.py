@@ -3,16 +3,18 @@ own actuator model of quadrotor.xml (site transmissions, filterexact lag, affine
 
 The Arena flies without actuators; the reference is the same arena composed with the robots' actuators
 and stepped by MuJoCo alone (ctrl = thrust commands and the body-frame air velocity, act = the lag).
-The rotor forces, torques and lag are the same arithmetic: ~1e-12 agreement. The drag differs: MuJoCo's
-implicitfast took its velocity term -b v implicitly, the Arena's is explicit. Implicitly a step's velocity
-change is h (M - h D)^-1 f, with D = -R diag(b) R^T on the translational dofs: every translational
-acceleration (thrust, gravity and drag alike) is scaled by 1 / (1 + h b_i / m) along body axis i, so each
-step's change differs by about h a dv_k (a = max b_i / m, h a = 4.6e-4), and over a flight
+The rotor forces, torques and lag are the same arithmetic, and the drag's velocity term is taken implicitly
+as implicitfast took it (forces.py: f' = f - k (f + G)), so the flights agree to ~1e-13: positions,
+velocities, attitudes, rates, thrusts. The accelerometer differs by k |a| (a the net acceleration): MuJoCo's
+read the explicit acceleration M^-1 (f + G) while it integrated the implicit one.
+
+Flown with the explicit drag instead (k = 0, the force MuJoCo's actuators apply), the flights differ as
+the implicit scaling says: a step's velocity change h M^-1 f against h (M - h D)^-1 f, D = -R diag(b) R^T,
+i.e. every translational acceleration scaled by 1 / (1 + h b_i / m) along body axis i, so
 
     |dv(t)| <= h a sum_k |v_{k+1} - v_k| (the velocity's path length), |dx(T)| <= sum_k h |dv(t_k)|,
 
-to first order in h a (the drag's damping only shrinks dv). The drag acts at the CoM (no torque) and
-M is block-diagonal, so the attitudes stay ~1e-14 apart. A robot that moved 1 cm is ~5 um off.
+to first order in h a (a = max b_i / m, h a = 4.6e-4; the drag's damping only shrinks dv).
 """
 
 from __future__ import annotations
@@ -81,18 +83,23 @@ class Reference:
         mujoco.mj_step(self.model, self.data)
 
 
-def fly_both(model_xml, n_robots: int, seconds: float, wind: WindParams | None = None, seed: int = 3):
-    """Arena (qfrc_applied) and Reference (actuators) flown with the same random thrust commands (new ones
-    every 10 ms); the largest differences over the flight of position, attitude, velocity, accelerometer."""
+def fly_both(model_xml, n_robots: int, seconds: float, wind: WindParams | None = None, seed: int = 3, *,
+             implicit: bool = True):
+    """Arena (qfrc_applied; implicit=False: the explicit drag) and Reference (actuators) flown with the same
+    random thrust commands (new ones every 10 ms); the largest differences over the flight of position,
+    attitude, velocity, rates, accelerometer, thrusts; the explicit drag's bounds (module docstring) and
+    the largest net acceleration |v_{k+1} - v_k| / h."""
     rng = np.random.default_rng(seed)
     arena = Arena(n_robots, physics_dt=DT, wind=wind, rng=np.random.default_rng(seed), model_xml=model_xml)
+    if not implicit:
+        arena._force_constants = RotorForces(compile_xml(model_xml), DT).constants(implicit=False)
     reference = Reference(arena, model_xml, wind, seed)
     hover = arena.params.hover_thrust
     a, b = arena.data, reference.data
     accel = [arena.model.sensor_adr[arena.model.sensor(robot_prefix(r) + "body_linacc").id] + np.arange(3)
              for r in range(n_robots)]
     worst = dict.fromkeys(("position", "attitude", "velocity", "rates", "accelerometer", "thrusts"), 0.0)
-    contacts, path, dv_bound, dx_bound = 0, np.zeros(n_robots), 0.0, 0.0
+    contacts, path, dv_bound, dx_bound, acceleration = 0, np.zeros(n_robots), 0.0, 0.0, 0.0
     a_max = np.max(arena.params.linear_drag) / arena.params.mass
     for k in range(int(round(seconds / DT))):
         if k % 5 == 0:
@@ -100,7 +107,9 @@ def fly_both(model_xml, n_robots: int, seconds: float, wind: WindParams | None =
         arena.apply_rotor_thrusts(commands)
         before = a.qvel[arena._vel_idx]
         arena.step(1)
-        path += np.linalg.norm(a.qvel[arena._vel_idx] - before, axis=1)
+        change = np.linalg.norm(a.qvel[arena._vel_idx] - before, axis=1)
+        path += change
+        acceleration = max(acceleration, change.max() / DT)
         dv_bound = DT * a_max * path.max()
         dx_bound += DT * dv_bound
         reference.step(np.clip(commands, arena.params.thrust_min, arena.params.thrust_max))
@@ -114,19 +123,21 @@ def fly_both(model_xml, n_robots: int, seconds: float, wind: WindParams | None =
             worst[name] = max(worst[name], float(np.abs(x - y).max()))
     assert contacts == 0 and not arena.crashed().any()  # free flight throughout
     moved = np.abs(a.qpos[arena._quat_idx][:, 1:]).max()
-    worst["dv_bound"], worst["dx_bound"] = dv_bound, dx_bound
+    worst["dv_bound"], worst["dx_bound"], worst["acceleration"] = dv_bound, dx_bound, acceleration
     return worst, arena, moved
 
 
 @pytest.mark.parametrize("xml", ["stock", "offset"])
 def test_generalized_force_is_mujocos_qfrc_actuator(tmp_path, xml):
-    """A random pose, velocity, thrusts and air velocity for 3 robots: forces.fleet_forces gives MuJoCo's
-    qfrc_actuator of the actuator model, and mj_applyFT's mapping of the same body-frame forces."""
+    """A random pose, velocity, thrusts and air velocity for 3 robots: forces.fleet_forces with the explicit
+    drag (k = 0) gives MuJoCo's qfrc_actuator of the actuator model, and mj_applyFT's mapping of the same
+    body-frame forces; with the implicit k, the translational acceleration M^-1 (f' + G) is
+    (M - h D)^-1 (f + G) with MuJoCo's M and the drag actuators' D = moment^T diag(-b) moment."""
     model_xml = str(quadrotor.QUADROTOR_XML) if xml == "stock" else offset_sites(tmp_path)
     n = 3
     arena = Arena(n, model_xml=model_xml)
     reference = Reference(arena, model_xml)
-    constants = RotorForces(compile_xml(model_xml), DT).constants()
+    constants = RotorForces(compile_xml(model_xml), DT).constants(implicit=False)
     rng = np.random.default_rng(7)
     m, d = reference.model, reference.data
     for trial in range(20):
@@ -144,7 +155,7 @@ def test_generalized_force_is_mujocos_qfrc_actuator(tmp_path, xml):
         assert np.abs(d.qfrc_actuator).max() > 0.05
 
         # mj_applyFT: each force at its site's world position, the reaction torques as torques
-        rotor_pos, yaw, drag, imu_pos = constants
+        rotor_pos, yaw, drag, imu_pos, _, _ = constants
         applied = np.zeros(m.nv)
         for r in range(n):
             body = arena._body_ids[r]
@@ -155,6 +166,24 @@ def test_generalized_force_is_mujocos_qfrc_actuator(tmp_path, xml):
                 mujoco.mj_applyFT(m, d, R @ [0, 0, f], R @ [0, 0, k * f], x + R @ s, body, applied)
             mujoco.mj_applyFT(m, d, R @ (drag * (air[r] - v_body)), np.zeros(3), x + R @ imu_pos, body, applied)
         np.testing.assert_allclose(ours, applied, rtol=0, atol=1e-14)
+
+        # the implicit drag against MuJoCo's implicit step: (M - h D) qacc = f + qfrc_passive - qfrc_bias
+        if xml == "stock":  # (exact for the drag at the CoM)
+            implicit = RotorForces(compile_xml(model_xml), DT).constants()
+            scaled = np.zeros(m.nv)
+            fleet_forces(d.qpos, d.qvel, scaled, arena._quat_idx, arena._dof_idx, thrusts, air, *implicit)
+            M = np.zeros((m.nv, m.nv))
+            mujoco.mj_fullM(m, d, M)
+            moment = np.zeros((m.nu, m.nv))  # the actuators' moment arms, sparse in mjData
+            mujoco.mju_sparse2dense(moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+            b = m.actuator_biasprm[:, 2]  # dforce / dvelocity: -b for the drag actuators, 0 for the rotors
+            D = moment.T @ np.diag(b) @ moment
+            rhs = d.qfrc_actuator - d.qfrc_bias
+            want = np.linalg.solve(M - DT * D, rhs)
+            got = np.linalg.solve(M, scaled - d.qfrc_bias)
+            trans = arena._vel_idx.ravel()  # the rotations may feel gyroscopic terms implicitfast drops: the same in both
+            np.testing.assert_allclose(got[trans], want[trans], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(scaled[arena._rate_idx.ravel()], ours[arena._rate_idx.ravel()], rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("n_robots, windy", [(1, False), (3, True)])
@@ -172,12 +201,27 @@ def test_without_drag_the_flight_is_the_actuator_models(tmp_path, n_robots, wind
 
 
 @pytest.mark.parametrize("n_robots, windy", [(1, False), (3, True)])
-def test_with_drag_the_flight_differs_only_by_the_explicit_drag(n_robots, windy):
-    """The stock model: velocities and positions within the explicit-vs-implicit bound of the module
-    docstring (measured 0.62-0.73 of it: 0.5-0.65 mm and 0.9-1.0 mm/s after 2 s of these commands, which
-    tumble the robots to 2.5-2.8 m/s), attitudes, rates and thrusts to rounding (measured 2e-14)."""
+def test_with_drag_the_flight_is_the_actuator_models(n_robots, windy):
+    """The stock model, 2 s of random commands (and gusty wind): the implicit drag flies MuJoCo's implicitfast
+    flight to rounding (measured 2e-13 m, 3e-13 m/s); the accelerometer within k |a| of MuJoCo's (measured
+    0.9-1.0 of that bound: 1.4e-3 m/s^2 at accelerations of 3 m/s^2)."""
     wind = WindParams(mean=np.array([1.0, -0.5, 0.2]), gust_std=0.3) if windy else None
     worst, arena, _ = fly_both(str(quadrotor.QUADROTOR_XML), n_robots, 2.0, wind)
+    k = RotorForces(compile_xml(quadrotor.QUADROTOR_XML), DT).implicit.max()
+    for name, bound in (("position", 1e-12), ("attitude", 1e-12), ("velocity", 1e-12), ("rates", 1e-11),
+                        ("thrusts", 1e-15)):
+        assert worst[name] < bound, (name, worst[name])
+    assert 0.2 * k * worst["acceleration"] < worst["accelerometer"] < 1.05 * k * worst["acceleration"], worst
+
+
+@pytest.mark.parametrize("n_robots, windy", [(1, False), (3, True)])
+def test_the_explicit_drag_differs_by_the_implicit_scaling(n_robots, windy):
+    """The explicit drag (k = 0), for the record of why forces.py takes it implicitly: velocities and
+    positions within the bound of the module docstring (measured 0.62-0.73 of it: 0.5-0.65 mm and
+    0.9-1.0 mm/s after 2 s of these commands, which tumble the robots to 2.5-2.8 m/s), attitudes, rates
+    and thrusts to rounding (the drag acts at the CoM)."""
+    wind = WindParams(mean=np.array([1.0, -0.5, 0.2]), gust_std=0.3) if windy else None
+    worst, arena, _ = fly_both(str(quadrotor.QUADROTOR_XML), n_robots, 2.0, wind, implicit=False)
     assert worst["velocity"] < 1.05 * worst["dv_bound"], worst
     assert worst["position"] < 1.05 * worst["dx_bound"], worst
     assert worst["position"] > 0.2 * worst["dx_bound"]  # the bound is the difference's size, not loose

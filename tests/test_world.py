@@ -177,7 +177,9 @@ def test_steady_wind_pushes_with_the_drag_force():
     mujoco.mj_forward(arena.model, arena.data)
     for r in range(2):
         R = arena.state(r).rotation_matrix()
-        expected = R @ (DRAG * (R.T @ w)) / MASS  # at rest: F = R D R^T (w - 0)
+        # at rest: F = R D R^T (w - 0); the step's acceleration, the drag taken implicitly as implicitfast
+        # did with the drag actuators: scaled by m / (m + dt b_i) along body axis i (flight/world/forces.py)
+        expected = R @ ((1.0 - arena._forces.implicit) * DRAG * (R.T @ w)) / MASS
         dof = arena.model.joint(f"robot_{r}/").dofadr[0]
         np.testing.assert_allclose(arena.data.qacc[dof:dof + 3], expected, rtol=1e-9, atol=1e-12)
     # Yawed 90 degrees, world x wind is along body -y: the same coefficient, so the same push.

@@ -26,7 +26,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "run-full": ("runs:bench_run_full", "the whole default physics run: real-time factor and wall-time split"),
     "scale": ("scale:bench_scale", "N = 1..32: run per CPU second, flight cost per robot against its floors, planner step"),
     "swarm": ("runs:bench_swarm", "swarm16 and swarm32 in physics, shortened: real-time factor, planner, separation"),
-    "mujoco-stages": ("flight:bench_mujoco_stages", "N = 1..32: MuJoCo's step per robot (CPU us), its transmission and collision parts"),
+    "mujoco-stages": ("flight:bench_mujoco_stages", "N = 1..32: MuJoCo's step per robot (CPU us), its transmission and collision parts, the rotors' forces kernel"),
     "update-cost": ("flight:bench_update_cost", "CPU us per robot and control period: update side, HPIPM alone"),
 }
 

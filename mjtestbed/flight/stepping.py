@@ -68,7 +68,7 @@ def _rotate_into_body(q, v, out):
 
 @numba.njit(cache=True)
 def fly_steps(model, data, steps, estimated, qpos, qvel, qfrc_applied, sensordata,
-              rotors, rotor_commands, air, lag, rotor_pos, yaw, drag, imu_pos,
+              rotors, rotor_commands, air, lag, rotor_pos, yaw, drag, imu_pos, implicit, weight,
               pos_idx, quat_idx, rate_idx, dof_idx, imu_idx,
               setpoints, hover, inertia_gains, gyroscopic, inverse, lo, hi, lag_compensation, rotor_min, rotor_max,
               rates, produced, alpha, ring, ring_at, gains, rate_offsets, imu_batch, rates_batch,
@@ -79,7 +79,7 @@ def fly_steps(model, data, steps, estimated, qpos, qvel, qfrc_applied, sensordat
     model, data: the mjModel / mjData addresses. qpos ... sensordata: numpy views of mjData's arrays;
     the *_idx arrays index them per robot (rows of N). The arena's rotors (flight/world/forces.py): their
     thrusts (N, 4, the lag's state, moved on after each step by `lag`), commands (N, 4) and body-frame
-    air velocities (N, 3), updated here; rotor_pos ... imu_pos the constants of `forces.robot_forces`,
+    air velocities (N, 3), updated here; rotor_pos ... weight the constants of `forces.robot_forces`,
     which writes each robot's generalized force to qfrc_applied before every step. Rate loop: setpoints
     (N, 4) held over the period, hover (N,) thrust replacing a non-finite command (counted in non_finite
     (N,)), the loop's constants (`BodyRateLoop.kernel_constants`); rotor_min / rotor_max clip the commands.
@@ -138,7 +138,8 @@ def fly_steps(model, data, steps, estimated, qpos, qvel, qfrc_applied, sensordat
                         gust[r, i] = gust_a * gust[r, i] + gust_b * gust_draws[k, r, i]
                     wind[i] = wind_mean[i] + gust[r, i]
                 _rotate_into_body(qpos[quat_idx[r]], wind, air[r])
-        fleet_forces(qpos, qvel, qfrc_applied, quat_idx, dof_idx, rotors, air, rotor_pos, yaw, drag, imu_pos)
+        fleet_forces(qpos, qvel, qfrc_applied, quat_idx, dof_idx, rotors, air, rotor_pos, yaw, drag, imu_pos, implicit,
+                     weight)
         _mj_step(model, data)
         advance_rotors(rotors, rotor_commands, lag)
         if estimated:

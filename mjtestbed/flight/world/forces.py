@@ -23,11 +23,21 @@ tests/test_applied_forces.py checks this against MuJoCo's own actuator model (qf
 The lag: MuJoCo's filterexact with actearly="false": the force of step k is that of act_k, then
 act_{k+1} = act_k + (ctrl_k - act_k) (1 - exp(-dt / tau)).
 
-One difference from the actuator model: MuJoCo's implicitfast integrator took the drag actuators'
-velocity term (-b v) implicitly; here it is explicit, a known force during the step. That changes the
-drag's effect by about b dt / m = 6.3e-3 * 0.002 / 0.027 = 4.6e-4 of itself per step (the thrusts and
-torques, which do not depend on the velocity, are the same to rounding); after 2 s of flight the
-positions differ by micrometres (tests/test_applied_forces.py measures it).
+The drag's velocity term, implicit as MuJoCo's implicitfast integrator took it: with the drag actuators,
+MuJoCo's step was v_{k+1} = v_k + h (M - h D)^-1 f, D = -R diag(b) R^T on the translational dofs (the
+drag's -b v), so every translational acceleration (thrust, drag and gravity alike) was scaled by
+m / (m + h b_i) along body axis i: 4.6e-4 less at h = 2 ms (b = 6.3e-3 N s/m, m = 27 g). An explicit
+drag (a known force during the step) flies a different flight by that much (measured: 0.5 mm after 2 s
+of tumbling commands), and the path shaping amplifies it: tests/test_life_long.py's changing field
+ended with a negative flown margin in 6 of 12 runs (seeds and 1e-9 perturbations), against 0 of 11
+with the actuators and 0 of 4 of those 6 with this implicit form (BENCHMARKS.md). So the force written
+is f' = f - k (f + G), k_i = h b_i / (m + h b_i), G the weight in the body frame: M^-1 (f' + G) is
+MuJoCo's implicit acceleration, and the flight is the actuator
+model's to ~1e-13 m (tests/test_applied_forces.py). Exact for the drag at the CoM (imu at the body
+origin: then D does not couple into the rotation) and no contact force (the implicit scaling of a contact
+is not reproduced; a robot touching anything counts as crashed). What differs: the accelerometer, which
+reads M^-1 (f' + G) where MuJoCo's read the explicit M^-1 (f + G): by k |a| (a the net acceleration;
+4.6e-4 of it, ~5e-5 m/s^2 in hover-class flight).
 
 Compiled on first use and cached (`cache=True`).
 """
@@ -39,11 +49,12 @@ import numpy as np
 
 
 @numba.njit(cache=True)
-def robot_forces(qpos, qvel, qfrc, quat_idx, dof_idx, thrusts, air, rotor_pos, yaw, drag, imu_pos):
+def robot_forces(qpos, qvel, qfrc, quat_idx, dof_idx, thrusts, air, rotor_pos, yaw, drag, imu_pos, implicit, weight):
     """Writes one robot's generalized force to qfrc[dof_idx] (6,) from its pose and velocity (qpos at
     quat_idx (4,), qvel at dof_idx), its rotors' thrusts (4,) N, its body-frame air velocity (3,) m/s, and
     the constants: rotor sites' positions (4, 3) m, signed yaw coefficients (4,) m, drag gains (3,)
-    N/(m/s), the imu site's position (3,) m (all in the body frame)."""
+    N/(m/s), the imu site's position (3,) m (all in the body frame), the implicit drag's k (3,) (0: the
+    explicit force, the actuators' qfrc_actuator) and the weight m g, N."""
     qw, qx, qy, qz = qpos[quat_idx[0]], qpos[quat_idx[1]], qpos[quat_idx[2]], qpos[quat_idx[3]]
     vx, vy, vz = qvel[dof_idx[0]], qvel[dof_idx[1]], qvel[dof_idx[2]]
     wx, wy, wz = qvel[dof_idx[3]], qvel[dof_idx[4]], qvel[dof_idx[5]]
@@ -72,6 +83,16 @@ def robot_forces(qpos, qvel, qfrc, quat_idx, dof_idx, thrusts, air, rotor_pos, y
         my -= rotor_pos[i, 0] * f
         mz += yaw[i] * f
     fz += thrust
+    # the implicit drag: f' = f - k (f + G), G = R^T (0, 0, -m g) the weight in the body frame
+    gz = -weight
+    tx = 2.0 * (uy * gz)
+    ty = -2.0 * (ux * gz)
+    gx = qw * tx - uz * ty
+    gy = qw * ty + uz * tx
+    gz = gz + (ux * ty - uy * tx)
+    fx -= implicit[0] * (fx + gx)
+    fy -= implicit[1] * (fy + gy)
+    fz -= implicit[2] * (fz + gz)
     # the world-frame force R F: u = +q_vec
     tx = 2.0 * (qy * fz - qz * fy)
     ty = 2.0 * (qz * fx - qx * fz)
@@ -85,10 +106,11 @@ def robot_forces(qpos, qvel, qfrc, quat_idx, dof_idx, thrusts, air, rotor_pos, y
 
 
 @numba.njit(cache=True)
-def fleet_forces(qpos, qvel, qfrc, quat_idx, dof_idx, thrusts, air, rotor_pos, yaw, drag, imu_pos):
+def fleet_forces(qpos, qvel, qfrc, quat_idx, dof_idx, thrusts, air, rotor_pos, yaw, drag, imu_pos, implicit, weight):
     """`robot_forces` for every robot: quat_idx (N, 4), dof_idx (N, 6), thrusts (N, 4), air (N, 3)."""
     for r in range(quat_idx.shape[0]):
-        robot_forces(qpos, qvel, qfrc, quat_idx[r], dof_idx[r], thrusts[r], air[r], rotor_pos, yaw, drag, imu_pos)
+        robot_forces(qpos, qvel, qfrc, quat_idx[r], dof_idx[r], thrusts[r], air[r], rotor_pos, yaw, drag, imu_pos,
+                     implicit, weight)
 
 
 @numba.njit(cache=True)
@@ -132,7 +154,11 @@ class RotorForces:
         self.imu_pos = np.ascontiguousarray(model.site_pos[sites[4]], dtype=float)
         tau = params.motor_time_constant  # filterexact integrates exactly, filter with Euler (MuJoCo's)
         self.lag = float(1.0 - np.exp(-physics_dt / tau)) if exact else float(physics_dt / tau)
+        self.implicit = np.ascontiguousarray(physics_dt * self.drag / (params.mass + physics_dt * self.drag))
+        self.weight = float(params.mass * params.gravity)
 
-    def constants(self) -> tuple:
-        """(rotor_pos, yaw, drag, imu_pos): the constant arguments of `robot_forces`."""
-        return self.rotor_pos, self.yaw, self.drag, self.imu_pos
+    def constants(self, *, implicit: bool = True) -> tuple:
+        """(rotor_pos, yaw, drag, imu_pos, implicit k, weight): the constant arguments of `robot_forces`;
+        implicit=False: k = 0, the explicit force (= the actuators' qfrc_actuator)."""
+        k = self.implicit if implicit else np.zeros(3)
+        return self.rotor_pos, self.yaw, self.drag, self.imu_pos, k, self.weight
