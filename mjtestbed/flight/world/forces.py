@@ -30,7 +30,7 @@ m / (m + h b_i) along body axis i: 4.6e-4 less at h = 2 ms (b = 6.3e-3 N s/m, m 
 drag (a known force during the step) flies a different flight by that much (measured: 0.5 mm after 2 s
 of tumbling commands), and the path shaping amplifies it: tests/test_life_long.py's changing field
 ended with a negative flown margin in 6 of 12 runs (seeds and 1e-9 perturbations), against 0 of 11
-with the actuators and 0 of 4 of those 6 with this implicit form (BENCHMARKS.md). So the force written
+with the actuators and 1 of 5 of those 6 with this implicit form (BENCHMARKS.md). So the force written
 is f' = f - k (f + G), k_i = h b_i / (m + h b_i), G the weight in the body frame: M^-1 (f' + G) is
 MuJoCo's implicit acceleration, and the flight is the actuator
 model's to ~1e-13 m (tests/test_applied_forces.py). Exact for the drag at the CoM (imu at the body
