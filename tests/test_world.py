@@ -135,7 +135,7 @@ def test_commands_are_clipped_and_checked():
     arena = Arena(2)
     p = arena.params
     arena.apply_rotor_thrusts(np.array([[-1.0, 0.0, 0.05, 9.0], [0.1, 0.1, 0.1, 0.1]]))
-    np.testing.assert_allclose(arena.data.ctrl[:4], [p.thrust_min, 0.0, 0.05, p.thrust_max])
+    np.testing.assert_allclose(arena.rotor_commands()[0], [p.thrust_min, 0.0, 0.05, p.thrust_max])
     with pytest.raises(ValueError, match="shape"):
         arena.apply_rotor_thrusts(np.zeros(4))
     with pytest.raises(ValueError, match="finite"):
@@ -177,7 +177,9 @@ def test_steady_wind_pushes_with_the_drag_force():
     mujoco.mj_forward(arena.model, arena.data)
     for r in range(2):
         R = arena.state(r).rotation_matrix()
-        expected = R @ (DRAG * (R.T @ w)) / MASS  # at rest: F = R D R^T (w - 0)
+        # at rest: F = R D R^T (w - 0); the step's acceleration, the drag taken implicitly as implicitfast
+        # did with the drag actuators: scaled by m / (m + dt b_i) along body axis i (flight/world/forces.py)
+        expected = R @ ((1.0 - arena._forces.implicit) * DRAG * (R.T @ w)) / MASS
         dof = arena.model.joint(f"robot_{r}/").dofadr[0]
         np.testing.assert_allclose(arena.data.qacc[dof:dof + 3], expected, rtol=1e-9, atol=1e-12)
     # Yawed 90 degrees, world x wind is along body -y: the same coefficient, so the same push.

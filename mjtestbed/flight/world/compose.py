@@ -89,7 +89,7 @@ def add_missing_imu(robot: mujoco.MjSpec, body: mujoco.MjsBody) -> None:
 
 def compose(n_robots: int, *, arena_size: float = SCENE_ARENA_SIZE, physics_dt: float | None = None,
             quadrotor_xml: str | os.PathLike = quadrotor.QUADROTOR_XML,
-            scene_xml: str | os.PathLike = quadrotor.SCENE_XML) -> mujoco.MjSpec:
+            scene_xml: str | os.PathLike = quadrotor.SCENE_XML, actuators: bool = True) -> mujoco.MjSpec:
     """The arena with `n_robots` quadrotors named robot_0/ ... robot_{N-1}/ (compile it with
     loading.compile_mjcf).
 
@@ -97,6 +97,8 @@ def compose(n_robots: int, *, arena_size: float = SCENE_ARENA_SIZE, physics_dt: 
     sit on a child of the world); the frame is the robot's root body, named by its prefix, and the
     robot's body sits at the frame's origin, so qpos of the free joint is the robot's CoM pose. The
     robot's keyframes are dropped: they would not follow the frame, initial states are set in code.
+    actuators=False drops the robots' actuators too (the rotors layout's forces are then written to
+    qfrc_applied by the Arena: flight/world/forces.py).
     """
     arena = load_arena(arena_size, scene_xml=scene_xml)
     if physics_dt is not None:
@@ -110,6 +112,9 @@ def compose(n_robots: int, *, arena_size: float = SCENE_ARENA_SIZE, physics_dt: 
         robot.delete(joint)
     for key in list(robot.keys):
         robot.delete(key)
+    if not actuators:
+        for actuator in list(robot.actuators):
+            robot.delete(actuator)
     # the world's <option> is the arena's (its timestep, integrator); a robot file's own (Menagerie's
     # cf2.xml sets RK4 and air density) would conflict with it when attached
     robot.option = arena.option
