@@ -40,7 +40,7 @@ at v_cap = max_speed + recovery_speed, a scaling towards 0 that keeps every cons
 
 Distances. `distance` d is the guaranteed distance between the true centres; each robot may be up to
 `tracking_allowance` e off its reference (the lab profile tracks the paper's paths at 1-2 cm RMS, its
-transients reach 8 cm), so the filter keeps the references d_f = d + 2 e apart:
+transients reach 8 cm; a robot the barrier holds, more: README "Swarms"), so the filter keeps the references d_f = d + 2 e apart:
 |x_i - x_j| >= |p_i - p_j| - |x_i - p_i| - |x_j - p_j| >= d. That holds while every robot stays within e;
 summary.json reports the largest tracking error beside the closest approach, so a run shows whether it did.
 No MuJoCo here: the filter sees planar positions in metres and is tested alone (tests/test_separation.py).
