@@ -29,15 +29,12 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
-import os
 import pathlib
-import subprocess
-import warnings
 
 import casadi as ca
 import numpy as np
 from mjtestbed.controllers.hpipm import _library
-from mjtestbed.controllers.rti import cache_dir, compiler_available
+from mjtestbed.controllers.rti import build_library
 
 __all__ = ["FleetRTI", "fleet_of"]
 
@@ -160,37 +157,13 @@ def _address(obj) -> int:
 
 
 def _library_path(functions: list[ca.Function], name: str) -> pathlib.Path | None:
-    """The fleet library for the generated `functions` (built once into cache_dir()), or None."""
-    directory = cache_dir()
-    library = directory / f"{name}.so"
-    if library.exists():
-        return library
-    if not compiler_available():
-        return None
+    """The fleet library: the generated `functions` and the loop over the robots, linked against the
+    libhpipm next to casadi (rti.build_library: built once into cache_dir()), or None."""
     hpipm_dir = pathlib.Path(_library()._name).parent
-    directory.mkdir(parents=True, exist_ok=True)
-    stem = f"{name}_{os.getpid()}"
-    generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})  # rti.py's _compiled, the same options
-    for f in functions:
-        generator.add(f)
-    generator.generate(str(directory) + os.sep)
-    source, tmp = directory / f"{stem}.c", directory / f"{stem}.so"
-    try:
-        source.write_text(source.read_text() + _LOOP)
-        # -Bsymbolic: the loop calls this library's own generated functions, never a same-named one
-        # of another problem's library loaded earlier in the process
-        subprocess.run(["gcc", "-O3", "-fPIC", "-shared", str(source), "-o", str(tmp), f"-L{hpipm_dir}",
-                        "-l:libhpipm.so", f"-Wl,-rpath,{hpipm_dir}", "-Wl,-Bsymbolic", "-lm"],
-                       check=True, capture_output=True, text=True)
-    except (OSError, subprocess.CalledProcessError) as error:
-        warnings.warn(f"compiling the fleet's real-time iteration failed ({error}); stepping each robot on its own",
-                      RuntimeWarning)
-        tmp.unlink(missing_ok=True)
-        return None
-    finally:
-        source.unlink(missing_ok=True)
-    os.replace(tmp, library)  # atomic: a concurrent process sees the whole library or none
-    return library
+    # -Bsymbolic: the loop calls this library's own generated functions, never a same-named one
+    # of another problem's library loaded earlier in the process
+    return build_library(functions, name, source=_LOOP, what="the fleet's real-time iteration",
+                         link=(f"-L{hpipm_dir}", "-l:libhpipm.so", f"-Wl,-rpath,{hpipm_dir}", "-Wl,-Bsymbolic"))
 
 
 def fleet_of(rti) -> "FleetRTI | None":

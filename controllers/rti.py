@@ -51,34 +51,46 @@ def compiler_available() -> bool:
     return shutil.which("gcc") is not None
 
 
-def _compiled(functions: list[ca.Function], name: str) -> list[ca.Function]:
-    """The functions compiled by gcc -O3 into one shared library in cache_dir(), loaded as externals.
-
-    The library is built once (named by `name`, a hash of the problem) and reused by later
-    processes. Without a compiler, or if compiling fails, the functions are returned unchanged.
-    """
+def build_library(functions: list[ca.Function], name: str, *, source: str = "", link: tuple[str, ...] = (),
+                  what: str = "the NMPC stage functions") -> pathlib.Path | None:
+    """The shared library `name`.so in cache_dir() holding casadi's C of `functions` (CodeGenerator,
+    without header) followed by `source`, compiled by gcc -O3 with the extra `link` arguments: built
+    once and reused by later processes (`name` is a hash of what goes in). None without a compiler or
+    if compiling fails (warning that `what` runs without it)."""
     directory = cache_dir()
     library = directory / f"{name}.so"
-    if not library.exists():
-        if not compiler_available():
-            return functions
-        directory.mkdir(parents=True, exist_ok=True)
-        stem = f"{name}_{os.getpid()}"
-        generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
-        for f in functions:
-            generator.add(f)
-        generator.generate(str(directory) + os.sep)
-        tmp = directory / f"{stem}.so"
-        try:
-            subprocess.run(["gcc", "-O3", "-fPIC", "-shared", str(directory / f"{stem}.c"), "-o", str(tmp), "-lm"],
-                           check=True, capture_output=True, text=True)
-        except (OSError, subprocess.CalledProcessError) as error:
-            warnings.warn(f"compiling the NMPC stage functions failed ({error}); running them un-jitted",
-                          RuntimeWarning)
-            return functions
-        finally:
-            (directory / f"{stem}.c").unlink(missing_ok=True)
-        os.replace(tmp, library)  # atomic: a concurrent process sees the whole library or none
+    if library.exists():
+        return library
+    if not compiler_available():
+        return None
+    directory.mkdir(parents=True, exist_ok=True)
+    stem = f"{name}_{os.getpid()}"
+    generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
+    for f in functions:
+        generator.add(f)
+    generator.generate(str(directory) + os.sep)
+    code, tmp = directory / f"{stem}.c", directory / f"{stem}.so"
+    try:
+        if source:
+            code.write_text(code.read_text() + source)
+        subprocess.run(["gcc", "-O3", "-fPIC", "-shared", str(code), "-o", str(tmp), *link, "-lm"],
+                       check=True, capture_output=True, text=True)
+    except (OSError, subprocess.CalledProcessError) as error:
+        warnings.warn(f"compiling {what} failed ({error}); running without it", RuntimeWarning)
+        tmp.unlink(missing_ok=True)
+        return None
+    finally:
+        code.unlink(missing_ok=True)
+    os.replace(tmp, library)  # atomic: a concurrent process sees the whole library or none
+    return library
+
+
+def _compiled(functions: list[ca.Function], name: str) -> list[ca.Function]:
+    """The functions compiled by gcc -O3 into one shared library in cache_dir(), loaded as externals
+    (`build_library`); without a compiler, or if compiling fails, the functions unchanged (un-jitted)."""
+    library = build_library(functions, name)
+    if library is None:
+        return functions
     return [ca.external(f.name(), str(library)) for f in functions]
 
 

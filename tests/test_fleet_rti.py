@@ -153,9 +153,10 @@ def test_update_many_on_the_fleet_step_equals_the_per_robot_path(sqp_iterations,
 def test_without_a_compiler_each_robot_steps_on_its_own(params, rti, monkeypatch, tmp_path):
     """No gcc and no library in the cache: no fleet step (None), and update_many takes the per-robot path."""
     from mjtestbed.controllers import fleet_rti
+    from mjtestbed.controllers import rti as rti_module
 
     monkeypatch.setenv("MJTESTBED_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(fleet_rti, "compiler_available", lambda: False)
+    monkeypatch.setattr(rti_module, "compiler_available", lambda: False)  # build_library's check
     assert fleet_rti.FleetRTI.build(rti) is None
     saved = rti._fleet
     rti._fleet = fleet_rti.FleetRTI.build(rti)
