@@ -47,7 +47,14 @@ from mjtestbed.controllers.hpipm import STATUS
 from mjtestbed.controllers.inner import BodyRateLoop
 from mjtestbed.controllers.mixer import Mixer
 from mjtestbed.controllers.model import NU, NX, continuous_dynamics, discrete_step
-from mjtestbed.controllers.ocp import _NO_MULTIPLIERS, SOLVERS, MultipleShootingOCP, OcpProblem, OcpSolution
+from mjtestbed.controllers.ocp import (
+    _NO_MULTIPLIERS,
+    SOLVERS,
+    MultipleShootingOCP,
+    OcpProblem,
+    OcpSolution,
+    rti_outcome,
+)
 from mjtestbed.controllers.state import FleetState, RobotState
 
 __all__ = ["NMPCConfig", "NMPCController", "build_problem", "stage_references"]
@@ -419,12 +426,7 @@ class NMPCController:
             if not finite[i]:
                 controller._fail(SolverStatus.NOT_FINITE, "the measured state is not finite")
                 continue
-            if not feasible[j]:
-                status = SolverStatus.QP_FAILED
-                return_status = f"QP step infeasible or not finite (HPIPM: {STATUS[qp_status[j]]})"
-            else:
-                status = SolverStatus.RTI_STEP if usable[j] else SolverStatus.NOT_FINITE
-                return_status = "QP step taken"
+            status, return_status = rti_outcome(feasible[j], STATUS[qp_status[j]], usable[j])
             controller._record(OcpSolution(Xs[j], Us[j], status, done[j], seconds[j], costs[j], ws[j],
                                            _NO_MULTIPLIERS, _NO_MULTIPLIERS, return_status))
             j += 1

@@ -138,6 +138,14 @@ _IPOPT_OK = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 _IPOPT_INFEASIBLE = {"Infeasible_Problem_Detected", "Restoration_Failed"}
 
 
+def rti_outcome(feasible: bool, qp_status: str, finite: bool) -> tuple[SolverStatus, str]:
+    """The status and message of one or more real-time iterations, from the last step taken: whether
+    its QP step was usable (RealTimeIteration.step), HPIPM's status, and whether the new iterate is finite."""
+    if not feasible:
+        return SolverStatus.QP_FAILED, f"QP step infeasible or not finite (HPIPM: {qp_status})"
+    return (SolverStatus.RTI_STEP if finite else SolverStatus.NOT_FINITE), "QP step taken"
+
+
 class MultipleShootingOCP:
     """The compiled OCP of `problem` for one solver. Cheap to construct after the first time."""
 
@@ -232,15 +240,12 @@ class MultipleShootingOCP:
             grid, cost, feasible, qp_status = rti.step()
             done += 1
             if not feasible:
-                status = SolverStatus.QP_FAILED
-                return_status = f"QP step infeasible or not finite (HPIPM: {qp_status})"
                 break
-            status, return_status = SolverStatus.RTI_STEP, "QP step taken"
         elapsed = time.perf_counter() - start
         nx, n = self.problem.nx, self.problem.horizon
         w = grid.reshape(-1)[: self._nw]
-        if status.ok and not np.isfinite(w).all():
-            status = SolverStatus.NOT_FINITE
+        if done:
+            status, return_status = rti_outcome(feasible, qp_status, bool(feasible and np.isfinite(w).all()))
         # X, U: views of the step's own new array (the next solve allocates another); no multipliers: RTI needs none
         return OcpSolution(grid[:, :nx], grid[:n, nx:], status, done, elapsed, cost, w, _NO_MULTIPLIERS,
                            _NO_MULTIPLIERS, return_status)
