@@ -313,6 +313,8 @@ def test_separation_warning_says_when_the_guarantee_did_not_hold():
     assert separation_warning({"enabled": False}) is None
     over = separation_warning({**report, "max_tracking_error_m": 0.24})
     assert "robot 8 flew 0.240 m off its reference at t = 33.70 s" in over and "tracking_allowance = 0.1" in over
+    alone = separation_warning({**report, "max_tracking_error_m": 0.24, "closest_approach_m": None, "closest_pair": None})
+    assert alone.endswith("did not hold then (one robot: no pair)")
     closer = separation_warning({**report, "max_tracking_error_m": 0.24, "closest_approach_m": 0.15})
     assert closer.startswith("separation: robots [8, 12] came 0.150 m apart at t = 48.70 s")
 

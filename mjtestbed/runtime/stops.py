@@ -136,7 +136,8 @@ def separation_warning(report: Mapping) -> str | None:
                 f"{report['closest_approach_time']:.2f} s, closer than separation.distance = {distance} m "
                 f"(the largest tracking error {error:.3f} m, allowance {allowance} m)")
     if error > allowance:
+        approach = "one robot: no pair" if closest is None else f"closest approach {closest:.3f} m"
         return (f"separation: robot {report['max_tracking_error_robot']} flew {error:.3f} m off its reference at "
                 f"t = {report['max_tracking_error_time']:.2f} s, beyond separation.tracking_allowance = {allowance} m: "
-                f"the {distance} m guarantee did not hold then (closest approach {closest:.3f} m)")
+                f"the {distance} m guarantee did not hold then ({approach})")
     return None
