@@ -388,13 +388,18 @@ class Run:
                   f"the run ended {line}", file=sys.stderr)
         return summary
 
+    def separation_summary(self) -> dict:
+        """summary.json `separation`: the filter's settings and counters, and the closest approach of the
+        true positions (and of the references) over the run with the largest tracking error."""
+        return {**self.fleet.separation_report(), **self.approach.report()}
+
     def _end_warnings(self) -> None:
         """What the fleet's counters say about the whole run: failed solves, a fallback that flew much, a
         separation guarantee whose condition failed."""
         report = self.fleet.report()
         for problem in (stops.failed_solves(report),
                         stops.fallback_warning(report, self.scenario.health.fallback_warn_share),
-                        stops.separation_warning({**self.fleet.separation_report(), **self.approach.report()})):
+                        stops.separation_warning(self.separation_summary())):
             if problem:
                 self.warn(problem)
 
@@ -607,7 +612,7 @@ class Run:
             "events": self.event_summary(),
             # swarm: the separation filter's settings and activations, the closest approach of the true
             # positions (and of the references) over the run
-            "separation": {**self.fleet.separation_report(), **self.approach.report()},
+            "separation": self.separation_summary(),
             "warnings": self.warnings[-50:],
             "warning_count": len(self.warnings),
             "versions": provenance.versions(),
