@@ -152,7 +152,6 @@ class Arena:
         self._dof_idx = qvel[:, None] + np.arange(6)
         self._rotors = np.zeros((self.n_robots, 4))  # the rotors' thrusts (after the lag), N
         self._rotor_commands = np.zeros((self.n_robots, 4))
-        self._lag = 1.0 - np.exp(-m.opt.timestep / self.params.motor_time_constant)  # filterexact, per step
         if self.layout == "rotors":
             self._air = np.zeros((self.n_robots, 3))  # each robot's air velocity in its body frame, m/s
             self._lag = self._forces.lag
@@ -165,6 +164,7 @@ class Arena:
             self._wrench_sign = np.array([signs for _, signs, _ in wrenches])
             self._wrench_range = np.array([ranges for _, _, ranges in wrenches])  # (N, 4, 2)
             self._allocation = self.params.allocation_matrix()
+            self._lag = 1.0 - np.exp(-m.opt.timestep / self.params.motor_time_constant)  # filterexact, per step
             body = lambda r: name2id(mujoco.mjtObj.mjOBJ_BODY, quadrotor.body_name(m, prefix=robot_prefix(r)))  # noqa: E731
         self._body_ids = np.array([body(r) for r in range(self.n_robots)])
 
