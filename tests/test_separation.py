@@ -235,11 +235,11 @@ def test_physics_encounters_never_closer_than_the_set_distance(tmp_path, kind):
 def test_predicted_offset_is_the_pull_back_law_integrated(offset):
     """The horizon's offset against a plain Euler integration of |o|' = -min(k |o|, v_rec) (both regimes:
     the capped speed above |o| = v_rec / k = 0.1 m, the exponential below)."""
-    from mjtestbed.flight.separation import predicted_offset
+    from mjtestbed.flight.separation import predicted_offsets
 
     k, v = 2.0, 0.2
     times = np.linspace(0.0, 1.6, 9)
-    predicted, _ = predicted_offset(np.array(offset), times, k, v)
+    predicted = predicted_offsets(np.array([offset]), times, k, v)[0][0]
     dt, x, plain = 1e-5, np.array(offset, dtype=float), []
     for step in range(int(round(1.6 / dt)) + 1):
         if step % int(round(0.2 / dt)) == 0:
@@ -319,10 +319,31 @@ def test_separation_warning_says_when_the_guarantee_did_not_hold():
     assert closer.startswith("separation: robots [8, 12] came 0.150 m apart at t = 48.70 s")
 
 
+def plain_predicted_offset(offset, times, gain, speed):
+    """One robot's pull back predicted over ``times`` (H,): (H, 2) offset and rate, in plain scalar steps
+    (the one-robot formulation the batched separation.predicted_offsets is held to, bit for bit)."""
+    times = np.asarray(times, dtype=float)
+    lag = float(np.hypot(*offset))
+    radius = np.zeros_like(times)
+    shrink = np.zeros_like(times)  # d|o|/dt
+    if lag > 0:
+        knee = speed / gain  # below it the pull back is k |o|, above it the cap
+        t1 = max(lag - knee, 0.0) / speed if speed > 0 else np.inf
+        linear = times < t1
+        radius[linear] = lag - speed * times[linear]
+        shrink[linear] = -speed
+        decay = min(lag, knee) * np.exp(-gain * (times[~linear] - (t1 if np.isfinite(t1) else 0.0)))
+        radius[~linear] = decay
+        shrink[~linear] = -gain * decay
+    direction = offset / lag if lag > 0 else np.zeros(2)
+    return radius[:, None] * direction, shrink[:, None] * direction
+
+
 def test_predicted_offsets_are_each_rows_own_to_the_bit():
-    """The batched prediction (the physics fleet's, one call for every moved robot) equals predicted_offset
-    row by row exactly: both regimes, a row starting below the knee, a row without offset, and no cap."""
-    from mjtestbed.flight.separation import predicted_offset, predicted_offsets
+    """The batched prediction (the physics fleet's, one call for every moved robot) equals the plain
+    one-robot formulation row by row exactly: both regimes, a row starting below the knee, a row without
+    offset, and no cap."""
+    from mjtestbed.flight.separation import predicted_offsets
 
     rng = np.random.default_rng(3)
     offsets = np.concatenate([rng.normal(0.0, 0.2, (12, 2)), [[0.0, 0.0], [1e-7, 0.0], [0.03, -0.01]]])
@@ -330,7 +351,7 @@ def test_predicted_offsets_are_each_rows_own_to_the_bit():
     for k, v in [(2.0, 0.2), (3.0, 0.05), (1.0, 0.0)]:
         now, rate = predicted_offsets(offsets, times, k, v)
         for r, offset in enumerate(offsets):
-            one_now, one_rate = predicted_offset(offset, times, k, v)
+            one_now, one_rate = plain_predicted_offset(offset, times, k, v)
             assert now[r].tobytes() == one_now.tobytes() and rate[r].tobytes() == one_rate.tobytes(), (k, v, r)
 
 

@@ -31,7 +31,7 @@ from mjtestbed.errors import FlightFault
 from mjtestbed.flight import realism, stepping
 from mjtestbed.flight.fleet import FollowerFleet, reference_from_path, references_from_paths, separation_settings
 from mjtestbed.flight.frames import WorldFrame
-from mjtestbed.flight.separation import predicted_hold, predicted_offset, predicted_offsets
+from mjtestbed.flight.separation import predicted_hold, predicted_offsets
 from mjtestbed.flight.world import Arena, WindParams
 from mjtestbed.flight.world.compose import robot_prefix
 from mjtestbed.planning.paths import sample_followers_scaled
@@ -80,7 +80,7 @@ def separated_references(references, offset: np.ndarray, rate: np.ndarray, held:
 
     A robot without offset or rate keeps its reference, untouched. Otherwise the horizon is the
     path's shifted by the offset as the filter's law predicts it: the pull back shrinking it
-    (separation.predicted_offset) and the barrier's hold fading as such holds do
+    (separation.predicted_offsets) and the barrier's hold fading as such holds do
     (separation.predicted_hold), so a robot the barrier stops is shown a reference that stays put for a
     while rather than the path running on into the other robot. The first sample is the filtered point
     moving at the filtered velocity (the path's plus the rate): continuous from period to period.
@@ -92,30 +92,25 @@ def separated_references(references, offset: np.ndarray, rate: np.ndarray, held:
     if len(moved) == 0:
         return references
 
-    def shift(times, position, velocity, r):  # robot r's horizon, moved in place
-        first = velocity[0, :2].copy()
-        offset_now, offset_rate = predicted_offset(offset[r], times, settings.recovery_gain, settings.recovery_speed)
-        hold_now, hold_rate = predicted_hold(held[r], times)
-        position[:, :2] += offset_now + hold_now
-        velocity[:, :2] += offset_rate + hold_rate
-        velocity[0, :2] = first + rate[r]
+    def shift(times, position, velocity, rows):  # the horizons (M, H, 3) of robots `rows`, moved in place
+        offset_now, offset_rate = predicted_offsets(offset[rows], times, settings.recovery_gain, settings.recovery_speed)
+        hold_now, hold_rate = predicted_hold(held[rows], times)
+        first = velocity[:, 0, :2].copy()
+        position[:, :, :2] += offset_now + hold_now
+        velocity[:, :, :2] += offset_rate + hold_rate
+        velocity[:, 0, :2] = first + rate[rows]
 
     if isinstance(references, FleetReference):  # the followers' arrays are the caller's: copy once
-        # every moved robot at once: `shift`'s arithmetic on (moved, H) arrays (tests/test_physics_batched.py)
-        times, position, velocity = references.times, references.position.copy(), references.velocity.copy()
-        offset_now, offset_rate = predicted_offsets(offset[moved], times, settings.recovery_gain,
-                                                    settings.recovery_speed)
-        first = velocity[moved, 0, :2]  # a copy (fancy indexing)
-        hold_now, hold_rate = predicted_hold(held[moved], times)
-        position[moved, :, :2] += offset_now + hold_now
-        velocity[moved, :, :2] += offset_rate + hold_rate
-        velocity[moved, 0, :2] = first + rate[moved]
+        position, velocity = references.position.copy(), references.velocity.copy()
+        moved_position, moved_velocity = position[moved], velocity[moved]  # every moved robot at once
+        shift(references.times, moved_position, moved_velocity, moved)
+        position[moved], velocity[moved] = moved_position, moved_velocity
         return dataclasses.replace(references, position=position, velocity=velocity)
     out = list(references)
     for r in moved:
         ref = references[r]
         position, velocity = ref.position.copy(), ref.velocity.copy()
-        shift(ref.times, position, velocity, r)
+        shift(ref.times, position[None], velocity[None], [r])
         out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
     return out
 

@@ -276,38 +276,17 @@ def _compiled_screen():
     return numba.njit(cache=True)(_screen_kernel)
 
 
-def predicted_offset(offset: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
-    """The offset (2,) m of a robot the barrier leaves alone, predicted over ``times`` (H,) s ahead, and
-    its rate: (H, 2) each.
+def predicted_offsets(offsets: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """The offsets (M, 2) m of M robots the barrier leaves alone, predicted over ``times`` (H,) s ahead,
+    and their rates: (M, H, 2) each.
 
     The pull back shrinks |o| at min(k |o|, recovery speed): linearly at the capped speed down to
     |o| = speed / k, exponentially at rate k after. This is the filter's own law, so a controller
     tracking the horizon is shown where its reference will be (an uncapped exponential would show a
-    reference catching up at up to k |o|, and ran a quadrotor 0.25 m ahead of it)."""
-    times = np.asarray(times, dtype=float)
-    lag = float(np.hypot(*offset))
-    radius = np.zeros_like(times)
-    shrink = np.zeros_like(times)  # d|o|/dt
-    if lag > 0:
-        knee = speed / gain  # below it the pull back is k |o|, above it the cap
-        t1 = max(lag - knee, 0.0) / speed if speed > 0 else np.inf
-        linear = times < t1
-        radius[linear] = lag - speed * times[linear]
-        shrink[linear] = -speed
-        decay = min(lag, knee) * np.exp(-gain * (times[~linear] - (t1 if np.isfinite(t1) else 0.0)))
-        radius[~linear] = decay
-        shrink[~linear] = -gain * decay
-    direction = offset / lag if lag > 0 else np.zeros(2)
-    return radius[:, None] * direction, shrink[:, None] * direction
-
-
-def predicted_offsets(offsets: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
-    """`predicted_offset` of every row of ``offsets`` (M, 2) m over the same ``times`` (H,): (M, H, 2)
-    each, every row equal to its own `predicted_offset` to the bit (tests/test_separation.py).
-
-    Why: the physics fleet moves the horizon of every robot the filter has touched each control period
-    (a handful in a swarm), and `predicted_offset` is ~20 numpy calls a robot. The same elementwise
-    arithmetic on (M, H) arrays, with the linear and the exponential phase chosen per element."""
+    reference catching up at up to k |o|, and ran a quadrotor 0.25 m ahead of it). All robots at once,
+    the linear and the exponential phase chosen per element: the physics fleet moves the horizon of
+    every robot the filter has touched each control period (tests/test_separation.py holds each row to
+    a plain one-robot formulation, to the bit)."""
     times = np.asarray(times, dtype=float)
     offsets = np.asarray(offsets, dtype=float)
     lag = np.hypot(offsets[:, 0], offsets[:, 1])
