@@ -368,6 +368,9 @@ class RunRecorder:
         self._log_ground(phi_grid)
         if body_shape:
             self._log_shapes()
+        # the scene on disk before any row: a recording cut short (a full disk, a kill) holds it whatever
+        # order rerun's batcher would have sent its chunks in with the first rows
+        self._flush_stream()
 
     # -- context manager -------------------------------------------------------------------------
     def __enter__(self) -> RunRecorder:
