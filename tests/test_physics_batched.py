@@ -45,20 +45,25 @@ def test_one_sample_gives_the_references_and_the_filters_step_of_two():
 
 
 def test_the_horizons_of_all_moved_robots_are_moved_as_each_ones_own():
-    """The FleetReference branch (all moved robots in one batch) against the list branch (each robot's
-    TrackingReference shifted on its own): robots with an offset, with only a rate, and untouched."""
+    """The FleetReference branch (every robot's horizon predicted and moved at once) against the list
+    branch (the robots' TrackingReferences, each moved on its own): robots with an offset, with only a
+    rate, and untouched ones (bit for bit their nominal references)."""
     fleet = swarm_fleet()
     references = fleet.sample_references()
     rng = np.random.default_rng(8)
     n = len(fleet.followers)
-    offset, rate, held = rng.normal(0.0, 0.08, (n, 2)), rng.normal(0.0, 0.3, (n, 2)), rng.normal(0.0, 0.2, (n, 2))
-    offset[:4], rate[:2], held[:2] = 0.0, 0.0, 0.0  # robots 0, 1 untouched; 2, 3 with a rate only
-    held[5] = 0.0
-    settings = fleet.separation.settings
-    batched = separated_references(references, offset, rate, held, settings)
-    plain = separated_references([references[r] for r in range(n)], offset, rate, held, settings)
+    offset, rate = rng.normal(0.0, 0.08, (n, 2)), rng.normal(0.0, 0.3, (n, 2))
+    offset[:4], rate[:2] = 0.0, 0.0  # robots 0, 1 without either; 2, 3 with a rate only
+    batched = separated_references(references, offset, rate, fleet.separation, fleet._nominal_at)
+    plain = separated_references([references[r] for r in range(n)], offset, rate, fleet.separation, fleet._nominal_at)
     assert isinstance(batched, FleetReference)
+    offsets, rates = fleet.separation.predict(references.position[:, :, :2], references.times, offset)
+    untouched = 0
     for r in range(n):
         assert batched.position[r].tobytes() == plain[r].position.tobytes(), r
         assert batched.velocity[r].tobytes() == plain[r].velocity.tobytes(), r
+        if not (offsets[r].any() or rates[r].any() or rate[r].any()):
+            assert batched.position[r].tobytes() == references.position[r].tobytes()
+            untouched += 1
+    assert 0 < untouched < n
     assert not np.shares_memory(batched.position, references.position)  # the followers' arrays untouched

@@ -231,24 +231,6 @@ def test_physics_encounters_never_closer_than_the_set_distance(tmp_path, kind):
     assert separation["max_tracking_error_m"] <= scenario.separation.tracking_allowance
 
 
-@pytest.mark.parametrize("offset", [[-0.3, 0.1], [0.02, -0.05]])
-def test_predicted_offset_is_the_pull_back_law_integrated(offset):
-    """The horizon's offset against a plain Euler integration of |o|' = -min(k |o|, v_rec) (both regimes:
-    the capped speed above |o| = v_rec / k = 0.1 m, the exponential below)."""
-    from mjtestbed.flight.separation import predicted_offsets
-
-    k, v = 2.0, 0.2
-    times = np.linspace(0.0, 1.6, 9)
-    predicted = predicted_offsets(np.array([offset]), times, k, v)[0][0]
-    dt, x, plain = 1e-5, np.array(offset, dtype=float), []
-    for step in range(int(round(1.6 / dt)) + 1):
-        if step % int(round(0.2 / dt)) == 0:
-            plain.append(x.copy())
-        n = math.hypot(*x)
-        x = x - dt * min(k * n, v) * x / n
-    np.testing.assert_allclose(predicted, plain, atol=1e-5)
-
-
 def test_filter_on_but_never_near_flies_the_paper_bit_identically(tmp_path):
     """The paper's physics run (learning lap and 20 shaping iterations: its robots stay > D apart) with
     the filter on and off: metrics.csv and trajectory.npz byte for byte the same, no activation."""
@@ -266,23 +248,6 @@ def test_filter_on_but_never_near_flies_the_paper_bit_identically(tmp_path):
     assert (outs[False] / "metrics.csv").read_bytes() == (outs[True] / "metrics.csv").read_bytes()
     off, on = np.load(outs[False] / "trajectory.npz"), np.load(outs[True] / "trajectory.npz")
     assert all(np.array_equal(off[k], on[k]) for k in off.files)
-
-
-def test_predicted_hold_is_its_fading_rate_integrated():
-    """The hold's displacement over the horizon against a fine trapezoidal integral of its rate
-    held e^(-t / T); the rate at t = 0 is the hold itself (the reference stays continuous)."""
-    from mjtestbed.flight.separation import HOLD_TIME, predicted_hold
-
-    held = np.array([-0.6, 0.25])
-    times = np.linspace(0.0, 0.8, 11)
-    shift, rate = predicted_hold(held, times)
-    np.testing.assert_array_equal(rate[0], held)
-    fine = np.linspace(0.0, 0.8, 80001)
-    fine_rate = np.exp(-fine / HOLD_TIME)[:, None] * held
-    integral = np.concatenate([[np.zeros(2)], np.cumsum(0.5 * (fine_rate[1:] + fine_rate[:-1]) * np.diff(fine)[:, None],
-                                                        axis=0)])
-    np.testing.assert_allclose(shift, integral[::8000], atol=1e-9)
-    np.testing.assert_allclose(rate, np.exp(-times / HOLD_TIME)[:, None] * held, rtol=1e-15)
 
 
 def test_max_offset_is_the_largest_over_the_run_not_the_last():
@@ -319,90 +284,121 @@ def test_separation_warning_says_when_the_guarantee_did_not_hold():
     assert closer.startswith("separation: robots [8, 12] came 0.150 m apart at t = 48.70 s")
 
 
-def plain_predicted_offset(offset, times, gain, speed):
-    """One robot's pull back predicted over ``times`` (H,): (H, 2) offset and rate, in plain scalar steps
-    (the one-robot formulation the batched separation.predicted_offsets is held to, bit for bit)."""
-    times = np.asarray(times, dtype=float)
-    lag = float(np.hypot(*offset))
-    radius = np.zeros_like(times)
-    shrink = np.zeros_like(times)  # d|o|/dt
-    if lag > 0:
-        knee = speed / gain  # below it the pull back is k |o|, above it the cap
-        t1 = max(lag - knee, 0.0) / speed if speed > 0 else np.inf
-        linear = times < t1
-        radius[linear] = lag - speed * times[linear]
-        shrink[linear] = -speed
-        decay = min(lag, knee) * np.exp(-gain * (times[~linear] - (t1 if np.isfinite(t1) else 0.0)))
-        radius[~linear] = decay
-        shrink[~linear] = -gain * decay
-    direction = offset / lag if lag > 0 else np.zeros(2)
-    return radius[:, None] * direction, shrink[:, None] * direction
+def plain_project(w: np.ndarray, normals: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest velocity to w (2,) within normals[k].v >= bounds[k], by enumerating its candidates
+    in numpy (w, each line's projection, each pair of lines' crossing): the plain formulation the
+    compiled separation._project is held to."""
+    candidates = [w]
+    for a, b in zip(normals, bounds):
+        candidates.append(w + max(0.0, b - a @ w) * a)
+    for k in range(len(normals)):
+        for m in range(k + 1, len(normals)):
+            A = np.stack([normals[k], normals[m]])
+            if abs(np.linalg.det(A)) > 1e-9:
+                candidates.append(np.linalg.solve(A, np.array([bounds[k], bounds[m]])))
+    best, best_cost, best_violation = w, math.inf, math.inf
+    for v in candidates:
+        violation = float(np.max(bounds - normals @ v, initial=0.0))
+        cost = float(np.sum((v - w) ** 2))
+        if (violation <= 1e-12 and (best_violation > 1e-12 or cost < best_cost)) or \
+                (best_violation > 1e-12 and violation < best_violation):
+            best, best_cost, best_violation = v, cost, violation
+    return best, normals @ best <= bounds + 1e-9
 
 
-def test_predicted_offsets_are_each_rows_own_to_the_bit():
-    """The batched prediction (the physics fleet's, one call for every moved robot) equals the plain
-    one-robot formulation row by row exactly: both regimes, a row starting below the knee, a row without
-    offset, and no cap."""
-    from mjtestbed.flight.separation import predicted_offsets
-
-    rng = np.random.default_rng(3)
-    offsets = np.concatenate([rng.normal(0.0, 0.2, (12, 2)), [[0.0, 0.0], [1e-7, 0.0], [0.03, -0.01]]])
-    times = np.arange(21) * 0.08
-    for k, v in [(2.0, 0.2), (3.0, 0.05), (1.0, 0.0)]:
-        now, rate = predicted_offsets(offsets, times, k, v)
-        for r, offset in enumerate(offsets):
-            one_now, one_rate = plain_predicted_offset(offset, times, k, v)
-            assert now[r].tobytes() == one_now.tobytes() and rate[r].tobytes() == one_rate.tobytes(), (k, v, r)
-
-
-def test_the_batched_slack_screen_steps_as_the_plain_per_robot_test(monkeypatch):
-    """SeparationFilter.step with its all-pairs screen (separation._maybe_violated) against the plain
-    formulation (every robot with a near neighbour tested on its own), to the bit, over crowded random
-    flights that activate the barrier."""
-    from mjtestbed.flight import separation
-
-    def fly(screen):
-        monkeypatch.setattr(separation, "_maybe_violated", screen)
-        rng = np.random.default_rng(11)
-        nominal = rng.uniform(0.0, 2.5, (16, 2))
-        while closest_pair(nominal)[2] < SETTINGS.filter_distance:  # a legal start
-            nominal = rng.uniform(0.0, 2.5, (16, 2))
-        filt, out = SeparationFilter(SETTINGS, 16), []
-        velocity = rng.normal(0.0, 0.6, (16, 2))
-        for _ in range(300):
-            velocity += rng.normal(0.0, 0.1, (16, 2))
-            after = nominal + DT * velocity
-            out.append(np.concatenate(filt.step(nominal, after, DT)))
-            nominal = after
-        return np.array(out), filt.activations
-
-    batched, activations = fly(separation._maybe_violated)
-    plain, plain_activations = fly(lambda diff, dist2, near, *rest: np.flatnonzero(near.any(axis=1)))
-    assert activations == plain_activations > 20
-    assert batched.tobytes() == plain.tobytes()
+def plain_law(s, offset, now, after, dt):
+    """The filter's law for one step in numpy, robot by robot: (v, w, u, active pairs {(i, j)}, changed
+    robots) as the module docstring states it."""
+    u = (after - now) / dt
+    w = u.copy()
+    for i, o in enumerate(offset):
+        lag = math.hypot(*o)
+        if lag > 0:
+            w[i] -= min(s.recovery_gain * lag, s.recovery_speed) / lag * o
+    v, p, d_f2 = w.copy(), now + offset, s.filter_distance**2
+    pairs, changed = set(), set()
+    for i in range(len(p)):
+        others = [j for j in range(len(p)) if j != i and np.sum((p[i] - p[j]) ** 2) < s.activation_distance**2]
+        if not others:
+            continue
+        rel = p[i] - p[others]
+        dist2 = np.sum(rel**2, axis=1)
+        norm = np.sqrt(dist2)
+        normals, bounds = rel / norm[:, None], -s.rate * (dist2 - d_f2) / (4.0 * norm)
+        violation = bounds - normals @ w[i]
+        if not np.any(violation > 0):
+            continue
+        nominal = w[i] + sum(violation[k] * np.array([normals[k, 1], -normals[k, 0]]) for k in np.flatnonzero(violation > 0))
+        v[i], active = plain_project(nominal, normals, bounds)
+        speed = math.hypot(*v[i])
+        if speed > s.speed_cap:
+            v[i] *= s.speed_cap / speed
+        changed.add(i)
+        pairs.update((min(i, j), max(i, j)) for j in np.array(others)[active])
+    return v, w, u, pairs, changed
 
 
-def test_the_slack_screen_flags_every_breaking_robot_and_passes_the_clearly_slack_ones():
-    """separation._maybe_violated against the half-constraints worked out one pair at a time: a robot
-    with a near pair its nominal velocity breaks is flagged, one keeping every constraint with room is not."""
-    from mjtestbed.flight.separation import _maybe_violated
+def crowded_flight(seed: int, n: int = 16, steps: int = 300):
+    """Nominal references wandering at up to ~1 m/s in a 2.5 m square: (steps + 1, n, 2) m, every DT."""
+    rng = np.random.default_rng(seed)
+    nominal = rng.uniform(0.0, 2.5, (n, 2))
+    while closest_pair(nominal)[2] < SETTINGS.filter_distance:  # a legal start
+        nominal = rng.uniform(0.0, 2.5, (n, 2))
+    velocity, out = rng.normal(0.0, 0.6, (n, 2)), [nominal]
+    for _ in range(steps):
+        velocity += rng.normal(0.0, 0.1, (n, 2))
+        out.append(out[-1] + DT * velocity)
+    return np.array(out)
 
-    rng = np.random.default_rng(4)
-    d_f2, rate, D2 = SETTINGS.filter_distance**2, SETTINGS.rate, SETTINGS.activation_distance**2
-    skipped = 0
-    for _ in range(200):
-        p, w = rng.uniform(0.0, 1.5, (8, 2)), rng.normal(0.0, 0.8, (8, 2))
-        diff = p[:, None, :] - p[None, :, :]
-        dist2 = np.sum(diff**2, axis=-1)
-        np.fill_diagonal(dist2, np.inf)
-        near = dist2 < D2
-        flagged = set(_maybe_violated(diff, dist2, near, w, rate, d_f2).tolist())
-        for i in range(8):
-            worst = max(((-rate * (dist2[i, j] - d_f2) / 4 - diff[i, j] @ w[i]) / math.sqrt(dist2[i, j])
-                         for j in np.flatnonzero(near[i])), default=-math.inf)
-            if worst > 0:
-                assert i in flagged
-            elif worst < -1e-9:
-                assert i not in flagged
-                skipped += near[i].any()
-    assert skipped > 100  # near robots the exact test is spared
+
+def test_the_compiled_law_is_the_plain_one():
+    """SeparationFilter.step (the compiled law) against the plain numpy formulation from the same state at
+    every step of crowded flights: the same robots changed and pairs counted, velocities to rounding."""
+    checked = 0
+    for seed in (11, 12):
+        flight = crowded_flight(seed)
+        filt = SeparationFilter(SETTINGS, flight.shape[1])
+        for k in range(len(flight) - 1):
+            offset = filt.offset.copy()
+            pairs_before, robots_before = dict(filt.pair_activations), filt.robot_activations.copy()
+            current, rate = filt.step(flight[k], flight[k + 1], DT)
+            v, w, u, pairs, changed = plain_law(SETTINGS, offset, flight[k], flight[k + 1], DT)
+            np.testing.assert_array_equal(current, offset)
+            np.testing.assert_allclose(rate, v - u, rtol=0, atol=1e-12)
+            assert set(np.flatnonzero(filt.robot_activations - robots_before)) == changed
+            assert {key for key, c in filt.pair_activations.items() if c != pairs_before.get(key, 0)} == pairs
+            checked += len(changed)
+    assert checked > 100  # the barrier acted on many robot-steps
+
+
+def test_the_prediction_is_what_the_filter_then_does():
+    """SeparationFilter.predict over a horizon sampled every control period equals the filter stepped
+    over the same nominal points, to the bit: offsets at each sample and the rate leaving it."""
+    flight = crowded_flight(13, steps=120)
+    filt = SeparationFilter(SETTINGS, flight.shape[1])
+    for k in range(40):  # into the crowd: some offsets, some holds
+        filt.step(flight[k], flight[k + 1], DT)
+    horizon = flight[40:81]  # 41 samples, 0.8 s
+    times = np.arange(len(horizon)) * DT
+    offsets, rates = filt.predict(horizon.transpose(1, 0, 2), times, filt.offset)
+    moved = 0
+    for k in range(len(horizon) - 1):
+        offset, rate = filt.step(horizon[k], horizon[k + 1], times[k + 1] - times[k])
+        assert offsets[:, k].tobytes() == offset.tobytes() and rates[:, k].tobytes() == rate.tobytes(), k
+        moved += int(np.any(rate != 0))
+    assert offsets[:, -1].tobytes() == filt.offset.tobytes()
+    assert moved > 10
+
+
+def test_a_coarse_prediction_keeps_the_barrier():
+    """A head-on pair predicted over samples 0.25 s apart (rate dt = 2.5: one step per sample would let
+    the barrier overshoot): the predicted references keep the filter distance, and they pass."""
+    s = SETTINGS
+    times = np.arange(25) * 0.25
+    nominal = np.stack([np.stack([-2.0 + times, 0.0 * times], axis=1), np.stack([2.0 - times, 0.0 * times], axis=1)])
+    offsets, rates = SeparationFilter(s, 2).predict(nominal, times, np.zeros((2, 2)))
+    predicted = nominal + offsets
+    distances = np.linalg.norm(predicted[0] - predicted[1], axis=1)
+    assert distances.min() >= s.filter_distance - 1e-9
+    assert predicted[0, -1, 0] > 1.0 and predicted[1, -1, 0] < -1.0  # no deadlock
+    assert np.abs(rates).max() > 0.1

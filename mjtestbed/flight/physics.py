@@ -31,7 +31,7 @@ from mjtestbed.errors import FlightFault
 from mjtestbed.flight import realism, stepping
 from mjtestbed.flight.fleet import FollowerFleet, reference_from_path, references_from_paths, separation_settings
 from mjtestbed.flight.frames import WorldFrame
-from mjtestbed.flight.separation import predicted_hold, predicted_offsets
+from mjtestbed.flight.separation import SeparationFilter
 from mjtestbed.flight.world import Arena, WindParams
 from mjtestbed.flight.world.compose import robot_prefix
 from mjtestbed.planning.paths import sample_followers_scaled
@@ -73,46 +73,62 @@ def batched_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
     return lambda states: np.stack([c.actuate(states.robot(r)) for r, c in enumerate(fleet)])
 
 
-def separated_references(references, offset: np.ndarray, rate: np.ndarray, held: np.ndarray, settings):
+def separated_references(references, offset: np.ndarray, rate: np.ndarray, separation: SeparationFilter, nominal_at):
     """The references (a FleetReference, or a list of TrackingReferences) moved by the separation
-    filter: offsets (N, 2) m, their rates (N, 2) m/s and the part of the rate the barrier took
-    (``held``, N, 2; SeparationFilter.step), with its `SeparationSettings`.
+    filter: its step's offsets (N, 2) m and rates (N, 2) m/s for the coming period, the filter, and
+    ``nominal_at(times)`` -> (N, H, 2) m, every robot's nominal planar point at those times (needed
+    only for a list whose horizons differ; a FleetReference carries them).
 
-    A robot without offset or rate keeps its reference, untouched. Otherwise the horizon is the
-    path's shifted by the offset as the filter's law predicts it: the pull back shrinking it
-    (separation.predicted_offsets) and the barrier's hold fading as such holds do
-    (separation.predicted_hold), so a robot the barrier stops is shown a reference that stays put for a
-    while rather than the path running on into the other robot. The first sample is the filtered point
-    moving at the filtered velocity (the path's plus the rate): continuous from period to period.
-    Measured on swarm16 in physics (max / 99.9th percentile of the tracking error): the path's horizon
-    shifted by the offset alone 0.51 / 0.33 m, with an uncapped exponential pull back 0.25 / 0.19 m, the
-    hold lasting the whole horizon (+ held t) 0.24 / 0.16 m, this 0.19 / 0.13 m, a straight line at the
-    filtered velocity while held 0.39 / 0.20 m (it hides the path's corners until the barrier lets go)."""
-    moved = np.flatnonzero(np.any(offset != 0.0, axis=1) | np.any(rate != 0.0, axis=1))
-    if len(moved) == 0:
-        return references
+    The horizon is where the filter will put the reference: SeparationFilter.predict runs its law over
+    the horizon's samples for all robots together (the barrier's future depends on the neighbours'
+    futures). Its first sample is the filtered point moving at the filtered velocity of this period's
+    step (the path's plus ``rate``): continuous from period to period. A robot the prediction leaves
+    alone keeps its reference, untouched (bit for bit: the filter's law adds exact zeros there).
+    Measured on swarm16 in physics (seeds 0 / 1; largest tracking error, 99.9th percentile, closest
+    approach of the true centres): an earlier heuristic prediction (the path shifted by the offset as the
+    pull back shrinks it, plus the current hold fading over 0.8 s) 0.17 / 0.18 m, 0.134 / 0.137 m, 0.267 /
+    0.284 m; this one 0.153 / 0.143 m, 0.080 / 0.075 m, 0.347 / 0.342 m, the largest errors now the
+    same as with the filter off (the paths' own speed steps at the start of shaping)."""
+    if isinstance(references, FleetReference):
+        groups = [(references.times, np.arange(len(offset)))]
+        nominal = {0: references.position[:, :, :2]}
+    else:  # the robots grouped by their horizons' times
+        keys: dict[bytes, list[int]] = {}
+        for r, ref in enumerate(references):
+            keys.setdefault(np.asarray(ref.times, dtype=float).tobytes(), []).append(r)
+        groups = [(references[rows[0]].times, np.array(rows)) for rows in keys.values()]
+        nominal = {g: nominal_at(times) for g, (times, _) in enumerate(groups)}
+    moved_any = False
+    out = references if isinstance(references, FleetReference) else list(references)
+    for g, (times, rows) in enumerate(groups):
+        offsets, rates = separation.predict(nominal[g], times, offset)
+        moved = rows[np.any(offsets[rows] != 0.0, axis=(1, 2)) | np.any(rates[rows] != 0.0, axis=(1, 2))
+                     | np.any(rate[rows] != 0.0, axis=1)]
+        if len(moved) == 0:
+            continue
+        if isinstance(references, FleetReference):  # the followers' arrays are the caller's: copy once
+            position, velocity = references.position.copy(), references.velocity.copy()
+            moved_position, moved_velocity = position[moved], velocity[moved]  # every moved robot at once
+            _move(moved_position, moved_velocity, offsets[moved], rates[moved], rate[moved])
+            position[moved], velocity[moved] = moved_position, moved_velocity
+            out = dataclasses.replace(references, position=position, velocity=velocity)
+        else:
+            for r in moved:
+                ref = references[r]
+                position, velocity = ref.position.copy(), ref.velocity.copy()
+                _move(position[None], velocity[None], offsets[r:r + 1], rates[r:r + 1], rate[r:r + 1])
+                out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
+        moved_any = True
+    return out if moved_any else references
 
-    def shift(times, position, velocity, rows):  # the horizons (M, H, 3) of robots `rows`, moved in place
-        offset_now, offset_rate = predicted_offsets(offset[rows], times, settings.recovery_gain, settings.recovery_speed)
-        hold_now, hold_rate = predicted_hold(held[rows], times)
-        first = velocity[:, 0, :2].copy()
-        position[:, :, :2] += offset_now + hold_now
-        velocity[:, :, :2] += offset_rate + hold_rate
-        velocity[:, 0, :2] = first + rate[rows]
 
-    if isinstance(references, FleetReference):  # the followers' arrays are the caller's: copy once
-        position, velocity = references.position.copy(), references.velocity.copy()
-        moved_position, moved_velocity = position[moved], velocity[moved]  # every moved robot at once
-        shift(references.times, moved_position, moved_velocity, moved)
-        position[moved], velocity[moved] = moved_position, moved_velocity
-        return dataclasses.replace(references, position=position, velocity=velocity)
-    out = list(references)
-    for r in moved:
-        ref = references[r]
-        position, velocity = ref.position.copy(), ref.velocity.copy()
-        shift(ref.times, position[None], velocity[None], [r])
-        out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
-    return out
+def _move(position, velocity, offsets, rates, rate):
+    """Horizons (M, H, 3), in place: moved by the predicted offsets and rates (M, H, 2), the first
+    sample's velocity the step's own (the path's plus rate (M, 2))."""
+    first = velocity[:, 0, :2] + rate
+    position[:, :, :2] += offsets
+    velocity[:, :, :2] += rates
+    velocity[:, 0, :2] = first
 
 
 class PhysicsFleet(FollowerFleet):
@@ -214,7 +230,7 @@ class PhysicsFleet(FollowerFleet):
         else:
             references, separation = self.sample_references(), self._separate(dt)
         if separation is not None:
-            references = separated_references(references, *separation, self.separation.settings)
+            references = separated_references(references, *separation, self.separation, self._nominal_at)
         self.fly_period(references)
         for follower in self.followers:
             follower.advance(dt)
@@ -226,6 +242,12 @@ class PhysicsFleet(FollowerFleet):
             return references_from_paths(self.followers, self._reference_times, frame=self.frame)
         return [reference_from_path(follower, controller.reference_times, frame=self.frame)
                 for controller, follower in zip(self.controllers, self.followers)]
+
+    def _nominal_at(self, times: np.ndarray) -> np.ndarray:
+        """Every robot's nominal planar reference (N, H, 2) m at ``times`` s ahead (its follower's point)."""
+        frame = self.frame
+        return sample_followers_scaled(self.followers, np.asarray(times, dtype=float), scale=frame.scale,
+                                       height=frame.altitude)[0][:, :, :2]
 
     def _sample_and_separate(self, dt: float) -> tuple[FleetReference, tuple]:
         """`sample_references` and `_separate(dt)` from one batched sample of the followers: the

@@ -43,7 +43,14 @@ Distances. `distance` d is the guaranteed distance between the true centres; eac
 transients reach 8 cm; a robot the barrier holds, more: README "Swarms"), so the filter keeps the references d_f = d + 2 e apart:
 |x_i - x_j| >= |p_i - p_j| - |x_i - p_i| - |x_j - p_j| >= d. That holds while every robot stays within e;
 summary.json reports the largest tracking error beside the closest approach, so a run shows whether it did.
-No MuJoCo here: the filter sees planar positions in metres and is tested alone (tests/test_separation.py).
+The horizon. A tracking controller sees its reference over a horizon (the NMPC's 0.8 s), and where the
+barrier will put the reference there depends on every robot's future: `SeparationFilter.predict` runs
+the same law over the horizon's nominal samples for all robots together (flight/physics.py moves each
+horizon by it), so a robot heading for a neighbour is shown the slow-down it will get.
+
+The law is one compiled kernel (`_law`, numba) for the step and the prediction; tests/test_separation.py
+holds it to a plain numpy formulation. No MuJoCo here: the filter sees planar positions in metres and is
+tested alone.
 """
 
 from __future__ import annotations
@@ -52,6 +59,7 @@ import functools
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 
@@ -96,39 +104,14 @@ class SeparationSettings:
         return 0.5 * (b + math.sqrt(b * b + 4.0 * self.filter_distance**2))
 
 
-def _project(w: np.ndarray, normals: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The velocity nearest w (2,) with normals[k].v >= bounds[k] (normals unit (K, 2)), and which
-    constraints are active. In the plane the optimum has at most two active constraints: the
-    candidates are w, its projection onto each line, and each pair of lines' crossing; the nearest
-    feasible one is the optimum. If none is feasible (a pair already closer than d_f), the one that
-    breaks the constraints least."""
-    tolerance = 1e-12
-    candidates = [w]
-    for a, b in zip(normals, bounds):
-        candidates.append(w + max(0.0, b - a @ w) * a)
-    K = len(normals)
-    for k in range(K):
-        for m in range(k + 1, K):
-            A = np.stack([normals[k], normals[m]])
-            if abs(np.linalg.det(A)) > 1e-9:
-                candidates.append(np.linalg.solve(A, np.array([bounds[k], bounds[m]])))
-    best, best_cost, best_violation = w, math.inf, math.inf
-    for v in candidates:
-        violation = float(np.max(bounds - normals @ v, initial=0.0))
-        cost = float(np.sum((v - w) ** 2))
-        if (violation <= tolerance and (best_violation > tolerance or cost < best_cost)) or \
-                (best_violation > tolerance and violation < best_violation):
-            best, best_cost, best_violation = v, cost, violation
-    return best, normals @ best <= bounds + 1e-9
-
-
 class SeparationFilter:
     """The offsets of N references from their paths, advanced one control period at a time.
 
     ``offset`` (N, 2) m is in effect for the followers' current positions; ``step`` takes the nominal
-    positions now and after the coming period and returns the offset and its rate for the period.
-    Counts: ``activations`` (periods in which some reference was changed), ``robot_activations`` (N,),
-    ``pair_activations`` {(i, j): periods with that pair's constraint active}.
+    positions now and after the coming period and returns the offset and its rate for the period;
+    ``predict`` runs the same law over a horizon without advancing. Counts: ``activations`` (periods in
+    which some reference was changed), ``robot_activations`` (N,), ``pair_activations`` {(i, j): periods
+    with that pair's constraint active}.
     """
 
     def __init__(self, settings: SeparationSettings, n_robots: int):
@@ -138,67 +121,58 @@ class SeparationFilter:
         self.robot_activations = np.zeros(n_robots, dtype=int)
         self.pair_activations: dict[tuple[int, int], int] = {}
         self.max_offset = 0.0  # m, the largest |offset| over the run
+        s = settings
+        # the kernels' constants, in _law's order (rate, d_f^2, D^2, k, recovery speed, v_cap)
+        self._constants = (float(s.rate), float(s.filter_distance**2), float(s.activation_distance**2),
+                           float(s.recovery_gain), float(s.recovery_speed), float(s.speed_cap))
+        n = n_robots  # the law's outputs and scratch, reused every period
+        self._v, self._w, self._u = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
+        self._active, self._changed = np.empty((n, n), dtype=np.bool_), np.empty(n, dtype=np.bool_)
+        self._scratch = (np.empty((n, 2)), np.empty(n), np.empty(n, dtype=np.int64))
 
     def check_start(self, positions: np.ndarray) -> tuple[int, int, float] | None:
         """The closest pair (i, j, distance) of the starting references (N, 2) m if it is closer than d_f, else None."""
         i, j, d = closest_pair(positions)
         return (i, j, d) if d < self.settings.filter_distance else None
 
-    def step(self, now: np.ndarray, after: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One control period: the nominal positions (N, 2) m now and after dt s; returns (offset, rate,
-        held), each (N, 2): the reference is now + offset, moving at (after - now) / dt + rate over the
-        period; ``held`` = v - w is the part of the rate the barrier took (0 for a robot it left alone)."""
-        s = self.settings
-        n = len(now)
-        u = (after - now) / dt
+    def step(self, now: np.ndarray, after: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """One control period: the nominal positions (N, 2) m now and after dt s; returns (offset, rate),
+        each (N, 2): the reference is now + offset, moving at (after - now) / dt + rate over the period."""
+        v, w, u, active, changed = self._v, self._w, self._u, self._active, self._changed
         offset = self.offset
-        p = now + offset
-        w = u.copy()
-        lag = np.hypot(offset[:, 0], offset[:, 1])
-        pulled = lag > 0
-        if pulled.any():
-            pull = np.minimum(s.recovery_gain * lag[pulled], s.recovery_speed) / lag[pulled]
-            w[pulled] -= pull[:, None] * offset[pulled]
-        v = w.copy()
-        d_f2 = s.filter_distance**2
-        if n > 1:
-            diff = p[:, None, :] - p[None, :, :]
-            dist2 = np.sum(diff**2, axis=-1)
-            np.fill_diagonal(dist2, np.inf)
-            near = dist2 < s.activation_distance**2
-            changed, pairs = False, set()
-            for i in _maybe_violated(diff, dist2, near, w, s.rate, d_f2):
-                others = np.flatnonzero(near[i])
-                rel = diff[i, others]
-                norm = np.sqrt(dist2[i, others])
-                normals = rel / norm[:, None]
-                bounds = -s.rate * (dist2[i, others] - d_f2) / (4.0 * norm)
-                violation = bounds - normals @ w[i]
-                if not np.any(violation > 0):
-                    continue  # every constraint slack: the nominal velocity stands, untouched
-                nominal = w[i].copy()
-                for k in np.flatnonzero(violation > 0):  # the right-hand rule against head-on deadlock
-                    a = normals[k]
-                    nominal += violation[k] * np.array([a[1], -a[0]])
-                v[i], active = _project(nominal, normals, bounds)
-                speed = float(np.hypot(*v[i]))
-                if speed > s.speed_cap:
-                    v[i] *= s.speed_cap / speed
-                changed = True
-                self.robot_activations[i] += 1
-                pairs.update((int(min(i, j)), int(max(i, j))) for j in others[active])
-            for key in pairs:
+        _law(offset, np.ascontiguousarray(now, dtype=float), np.ascontiguousarray(after, dtype=float),
+                      float(dt), *self._constants, v, w, u, active, changed, *self._scratch)
+        if changed.any():
+            self.activations += 1
+            self.robot_activations += changed
+            rows, cols = np.nonzero(active)
+            for key in set(zip(np.minimum(rows, cols).tolist(), np.maximum(rows, cols).tolist())):
                 self.pair_activations[key] = self.pair_activations.get(key, 0) + 1
-            self.activations += int(changed)
         rate = v - u
-        held = v - w
         current = offset.copy()
         self.offset = current + dt * rate
         # an offset recovered to within a micrometre is snapped to 0: the reference is the path's again
-        small = (np.hypot(self.offset[:, 0], self.offset[:, 1]) < 1e-6) & np.all(v == w, axis=1)
+        small = (np.hypot(self.offset[:, 0], self.offset[:, 1]) < SNAP) & np.all(v == w, axis=1)
         self.offset[small] = 0.0
         self.max_offset = max(self.max_offset, float(np.max(np.hypot(self.offset[:, 0], self.offset[:, 1]), initial=0.0)))
-        return current, rate, held
+        return current, rate
+
+    def predict(self, nominal: np.ndarray, times: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What the filter will do over a horizon if every nominal reference goes as sampled: the offsets
+        and their rates (N, H, 2) at ``times`` (H,) s ahead, from ``offset`` (N, 2) at times[0], for the
+        nominal positions (N, H, 2) m there. Nothing is counted or advanced.
+
+        Why: a controller tracking a horizon needs to be shown where its reference will be. The
+        barrier's future holds depend on every robot's future, so the law itself is run forward over
+        the horizon, all robots together: between two samples the nominal points move in straight lines,
+        in steps short enough for the discrete barrier (rate dt < 1, and k dt < 1 for the pull back). A
+        robot heading for a neighbour is shown the slow-down it will get, not its path running on (which
+        ran a lab quadrotor on swarm16 0.17 m past a reference the barrier then held: README "Swarms")."""
+        nominal = np.ascontiguousarray(nominal, dtype=float)
+        times = np.ascontiguousarray(times, dtype=float)
+        offsets, rates = np.empty_like(nominal), np.empty_like(nominal)
+        _predict(nominal, times, np.array(offset, dtype=float), *self._constants, offsets, rates)
+        return offsets, rates
 
     def report(self) -> dict:
         """summary.json `separation` counters."""
@@ -208,101 +182,143 @@ class SeparationFilter:
                 "max_offset_m": self.max_offset}
 
 
-# s: how long the barrier's hold on a reference is expected to last, for the horizon's prediction. Measured
-# on swarm16 (physics, 400 shaping iterations): hold episodes last 0.19 s median, 0.29 s mean, 0.79 s at
-# the 90th percentile; the held rate's autocorrelation is 0.44 at 0.2 s, 0.28 at 0.4 s, 0.03 at 0.8 s.
-# Largest tracking error (whole swarm16 run / head-on / crossing encounters of tests/test_separation.py):
-# a hold lasting the whole horizon (held t) 0.241 / 0.096 / 0.085 m, T = 0.4 s 0.168 / 0.103 / 0.109 m,
-# T = 0.8 s 0.185 / 0.082 / 0.092 m; the two robots of an encounter are held for longer than a swarm's.
-# 0.8 s (the NMPC's horizon) keeps both encounters within the 0.10 m allowance.
-HOLD_TIME = 0.8
+SNAP = 1e-6  # m: an offset this small, with the barrier idle, is the path's reference again
+TOLERANCE = 1e-12  # the projection's feasibility tolerance (m/s)
 
 
-def predicted_hold(held: np.ndarray, times: np.ndarray, hold_time: float = HOLD_TIME) -> tuple[np.ndarray, np.ndarray]:
-    """The displacement (H, 2) m the barrier's hold adds to a reference over ``times`` (H,) s ahead, and
-    its rate (H, 2) m/s, for a hold ``held`` (2,) m/s now (SeparationFilter.step); for holds (M, 2) of
-    M robots, (M, H, 2) each, every row the same elementwise arithmetic as its own.
+@numba.njit(cache=True)
+def _law(offset, now, after, dt, rate, d_f2, D2, gain, recovery_speed, speed_cap, v, w, u, active, changed,
+         normals, bounds, others):
+    """The filter's law for one step of dt s: u = (after - now) / dt the paths' velocities, w the nominal
+    velocities (u and the pull back of the offsets), v the filtered ones; active[i, j] when robot i's
+    half-constraint against j is active at v_i, changed[i] when v_i != w_i. (N, 2) / (N, N) / (N,)
+    outputs written in place; normals, bounds, others are scratch of N rows.
 
-    The hold is expected to fade at the rate 1 / hold_time (the pair it answers moves on): rate
-    held e^(-t / T), displacement held T (1 - e^(-t / T)). Extrapolating it unchanged over the whole
-    horizon (held t) showed a robot held while its path turned back a reference running on 0.5 m past
-    the turn, and the robot followed it: 0.24 m off its real reference on swarm16."""
-    fade = np.exp(-np.asarray(times, dtype=float) / hold_time)
-    held = np.asarray(held, dtype=float)[..., None, :]
-    return (hold_time * (1.0 - fade))[:, None] * held, fade[:, None] * held
-
-
-def _maybe_violated(diff: np.ndarray, dist2: np.ndarray, near: np.ndarray, w: np.ndarray, rate: float,
-                    d_f2: float) -> np.ndarray:
-    """The robots (indices) whose nominal velocity w (N, 2) may break a near pair's half-constraint:
-    SeparationFilter.step works these out one by one, exactly; every other robot keeps its w.
-
-    Why a screen: in a swarm most robots have a neighbour within the activation distance and keep
-    every constraint slack, and the per-robot test of step is ~10 numpy calls each (0.15 ms a period
-    for 16 robots). Here all pairs are tested in one compiled pass (`_screen_kernel`) with step's
-    arithmetic but for the dot product (written out, where step's matmul may round differently in the
-    last bits), so a robot counts as slack only with a margin far above that rounding; the borderline
-    ones go to the exact test, and step's result is the same to the bit (tests/test_separation.py).
-    """
-    return np.flatnonzero(_compiled_screen()(diff, dist2, near, w, float(rate), float(d_f2)))
-
-
-SCREEN_MARGIN = 1e-12  # relative: a violation above -margin (1 + |bound| + |w|) goes to the exact test
-
-
-def _screen_kernel(diff, dist2, near, w, rate, d_f2):  # pragma: no cover (compiled)
-    """(N,) bool: robot i has a near pair j whose half-constraint w_i may break (within the margin)."""
-    n = len(w)
-    out = np.zeros(n, dtype=np.bool_)
+    Per robot (the module docstring has the why): its near pairs' half-planes n.v >= b; if w_i keeps
+    them all it stands, untouched; else the right-hand rule adds each violation along its constraint's
+    tangent, and v_i is that velocity's projection onto the half-planes, capped at v_cap."""
+    n = now.shape[0]
     for i in range(n):
-        speed = np.hypot(w[i, 0], w[i, 1])
+        u[i, 0] = (after[i, 0] - now[i, 0]) / dt
+        u[i, 1] = (after[i, 1] - now[i, 1]) / dt
+        w[i, 0], w[i, 1] = u[i, 0], u[i, 1]
+        lag = np.hypot(offset[i, 0], offset[i, 1])
+        if lag > 0:
+            pull = min(gain * lag, recovery_speed) / lag
+            w[i, 0] -= pull * offset[i, 0]
+            w[i, 1] -= pull * offset[i, 1]
+    for i in range(n):
+        v[i, 0], v[i, 1] = w[i, 0], w[i, 1]
+        changed[i] = False
         for j in range(n):
-            if not near[i, j]:
+            active[i, j] = False
+        near = 0
+        for j in range(n):
+            if j == i:
                 continue
-            norm = np.sqrt(dist2[i, j])
-            bound = -rate * (dist2[i, j] - d_f2) / (4.0 * norm)
-            violation = bound - (diff[i, j, 0] / norm * w[i, 0] + diff[i, j, 1] / norm * w[i, 1])
-            if violation > -SCREEN_MARGIN * (1.0 + abs(bound) + speed):
-                out[i] = True
-                break
-    return out
+            d0 = (now[i, 0] + offset[i, 0]) - (now[j, 0] + offset[j, 0])
+            d1 = (now[i, 1] + offset[i, 1]) - (now[j, 1] + offset[j, 1])
+            dist2 = d0 * d0 + d1 * d1
+            if dist2 < D2:
+                norm = np.sqrt(dist2)
+                normals[near, 0], normals[near, 1] = d0 / norm, d1 / norm
+                bounds[near] = -rate * (dist2 - d_f2) / (4.0 * norm)
+                others[near] = j
+                near += 1
+        if near == 0:
+            continue
+        t0, t1 = w[i, 0], w[i, 1]
+        violated = False
+        for c in range(near):
+            violation = bounds[c] - (normals[c, 0] * w[i, 0] + normals[c, 1] * w[i, 1])
+            if violation > 0:  # the right-hand rule against a head-on deadlock
+                violated = True
+                t0 += violation * normals[c, 1]
+                t1 -= violation * normals[c, 0]
+        if not violated:
+            continue  # every constraint slack: the nominal velocity stands, untouched
+        x0, x1 = _project(t0, t1, normals, bounds, near)
+        for c in range(near):  # at the projection (the cap below only scales towards 0, keeping them)
+            active[i, others[c]] = normals[c, 0] * x0 + normals[c, 1] * x1 <= bounds[c] + 1e-9
+        speed = np.hypot(x0, x1)
+        if speed > speed_cap:
+            x0, x1 = x0 * (speed_cap / speed), x1 * (speed_cap / speed)
+        v[i, 0], v[i, 1] = x0, x1
+        changed[i] = True
 
 
-@functools.cache
-def _compiled_screen():
-    """`_screen_kernel` compiled by numba on first use (cached on disk), not at import."""
-    import numba
+@numba.njit(cache=True)
+def _project(w0, w1, normals, bounds, k):
+    """The velocity nearest w with normals[c].v >= bounds[c] for c < k (unit normals). In the plane the
+    optimum has at most two active constraints: the candidates are w, its projection onto each line and
+    each pair of lines' crossing; the nearest feasible one is the optimum. If none is feasible (a pair
+    already closer than d_f), the one that breaks the constraints least."""
+    best0, best1, best_cost, best_violation = w0, w1, np.inf, np.inf
+    for candidate in range(1 + k + k * (k - 1) // 2):
+        if candidate == 0:
+            x0, x1 = w0, w1
+        elif candidate <= k:
+            c = candidate - 1
+            lift = max(0.0, bounds[c] - (normals[c, 0] * w0 + normals[c, 1] * w1))
+            x0, x1 = w0 + lift * normals[c, 0], w1 + lift * normals[c, 1]
+        else:  # the crossing of lines a < b, in the order (0, 1), (0, 2), ..., (1, 2), ...
+            index, a = candidate - 1 - k, 0
+            while index >= k - 1 - a:
+                index -= k - 1 - a
+                a += 1
+            b = a + 1 + index
+            det = normals[a, 0] * normals[b, 1] - normals[a, 1] * normals[b, 0]
+            if abs(det) <= 1e-9:
+                continue
+            x0 = (bounds[a] * normals[b, 1] - normals[a, 1] * bounds[b]) / det
+            x1 = (normals[a, 0] * bounds[b] - bounds[a] * normals[b, 0]) / det
+        violation = 0.0
+        for c in range(k):
+            violation = max(violation, bounds[c] - (normals[c, 0] * x0 + normals[c, 1] * x1))
+        cost = (x0 - w0) ** 2 + (x1 - w1) ** 2
+        if (violation <= TOLERANCE and (best_violation > TOLERANCE or cost < best_cost)) or \
+                (best_violation > TOLERANCE and violation < best_violation):
+            best0, best1, best_cost, best_violation = x0, x1, cost, violation
+    return best0, best1
 
-    return numba.njit(cache=True)(_screen_kernel)
 
-
-def predicted_offsets(offsets: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
-    """The offsets (M, 2) m of M robots the barrier leaves alone, predicted over ``times`` (H,) s ahead,
-    and their rates: (M, H, 2) each.
-
-    The pull back shrinks |o| at min(k |o|, recovery speed): linearly at the capped speed down to
-    |o| = speed / k, exponentially at rate k after. This is the filter's own law, so a controller
-    tracking the horizon is shown where its reference will be (an uncapped exponential would show a
-    reference catching up at up to k |o|, and ran a quadrotor 0.25 m ahead of it). All robots at once,
-    the linear and the exponential phase chosen per element: the physics fleet moves the horizon of
-    every robot the filter has touched each control period (tests/test_separation.py holds each row to
-    a plain one-robot formulation, to the bit)."""
-    times = np.asarray(times, dtype=float)
-    offsets = np.asarray(offsets, dtype=float)
-    lag = np.hypot(offsets[:, 0], offsets[:, 1])
-    pulled = lag > 0
-    knee = speed / gain
-    t1 = np.maximum(lag - knee, 0.0) / speed if speed > 0 else np.full(len(lag), np.inf)
-    linear = times[None, :] < t1[:, None]
-    start = np.where(np.isfinite(t1), t1, 0.0)
-    with np.errstate(over="ignore"):  # exp of the linear phase's elements, not used
-        decay = np.minimum(lag, knee)[:, None] * np.exp(-gain * (times[None, :] - start[:, None]))
-    keep = pulled[:, None]  # a robot without offset stays at 0 (exactly: +0, not -gain * 0)
-    radius = np.where(keep, np.where(linear, lag[:, None] - speed * times[None, :], decay), 0.0)
-    shrink = np.where(keep, np.where(linear, -speed, -gain * decay), 0.0)
-    direction = np.zeros_like(offsets)
-    np.divide(offsets, lag[:, None], out=direction, where=pulled[:, None])
-    return radius[:, :, None] * direction[:, None, :], shrink[:, :, None] * direction[:, None, :]
+@numba.njit(cache=True)
+def _predict(nominal, times, offset, rate, d_f2, D2, gain, recovery_speed, speed_cap, offsets,
+             rates):
+    """SeparationFilter.predict's loop: _law stepped over the horizon (offsets, rates written in place)."""
+    n, h = nominal.shape[0], nominal.shape[1]
+    v, w, u = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
+    active, changed = np.empty((n, n), dtype=np.bool_), np.empty(n, dtype=np.bool_)
+    normals, bounds, others = np.empty((n, 2)), np.empty(n), np.empty(n, dtype=np.int64)
+    now, after, o = np.empty((n, 2)), np.empty((n, 2)), offset.copy()
+    for k in range(h):
+        offsets[:, k, :] = o
+        if k == h - 1:  # the last sample moves on as the one before it (a one-sample horizon, at the path's)
+            if h > 1:
+                rates[:, k, :] = rates[:, k - 1, :]
+            else:
+                rates[:, k, :] = 0.0
+            break
+        interval = times[k + 1] - times[k]
+        substeps = int(max(rate, gain) * interval) + 1  # each with rate dt < 1 and k dt < 1
+        dt = interval / substeps
+        for s in range(substeps):
+            for i in range(n):  # the samples themselves at the interval's ends, exactly
+                for c in range(2):
+                    step = nominal[i, k + 1, c] - nominal[i, k, c]
+                    now[i, c] = nominal[i, k, c] if s == 0 else nominal[i, k, c] + step * (s / substeps)
+                    after[i, c] = nominal[i, k + 1, c] if s == substeps - 1 else \
+                        nominal[i, k, c] + step * ((s + 1) / substeps)
+            _law(o, now, after, dt, rate, d_f2, D2, gain, recovery_speed, speed_cap, v, w, u, active, changed,
+                 normals, bounds, others)
+            for i in range(n):
+                r0, r1 = v[i, 0] - u[i, 0], v[i, 1] - u[i, 1]
+                if s == 0:
+                    rates[i, k, 0], rates[i, k, 1] = r0, r1
+                o[i, 0] += dt * r0
+                o[i, 1] += dt * r1
+                if np.hypot(o[i, 0], o[i, 1]) < SNAP and v[i, 0] == w[i, 0] and v[i, 1] == w[i, 1]:
+                    o[i, 0], o[i, 1] = 0.0, 0.0
 
 
 @functools.lru_cache(maxsize=8)
