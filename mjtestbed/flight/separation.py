@@ -139,22 +139,17 @@ class SeparationFilter:
         """One control period: the nominal positions (N, 2) m now and after dt s; returns (offset, rate),
         each (N, 2): the reference is now + offset, moving at (after - now) / dt + rate over the period."""
         v, w, u, active, changed = self._v, self._w, self._u, self._active, self._changed
-        offset = self.offset
-        _law(offset, np.ascontiguousarray(now, dtype=float), np.ascontiguousarray(after, dtype=float),
-                      float(dt), *self._constants, v, w, u, active, changed, *self._scratch)
+        current, rate, advanced = np.empty_like(self.offset), np.empty_like(self.offset), np.empty_like(self.offset)
+        largest = _step(self.offset, np.ascontiguousarray(now, dtype=float), np.ascontiguousarray(after, dtype=float),
+                        float(dt), *self._constants, v, w, u, active, changed, *self._scratch, current, rate, advanced)
+        self.offset = advanced
+        self.max_offset = max(self.max_offset, largest)
         if changed.any():
             self.activations += 1
             self.robot_activations += changed
             rows, cols = np.nonzero(active)
             for key in set(zip(np.minimum(rows, cols).tolist(), np.maximum(rows, cols).tolist())):
                 self.pair_activations[key] = self.pair_activations.get(key, 0) + 1
-        rate = v - u
-        current = offset.copy()
-        self.offset = current + dt * rate
-        # an offset recovered to within a micrometre is snapped to 0: the reference is the path's again
-        small = (np.hypot(self.offset[:, 0], self.offset[:, 1]) < SNAP) & np.all(v == w, axis=1)
-        self.offset[small] = 0.0
-        self.max_offset = max(self.max_offset, float(np.max(np.hypot(self.offset[:, 0], self.offset[:, 1]), initial=0.0)))
         return current, rate
 
     def predict(self, nominal: np.ndarray, times: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -319,6 +314,27 @@ def _predict(nominal, times, offset, rate, d_f2, D2, gain, recovery_speed, speed
                 o[i, 1] += dt * r1
                 if np.hypot(o[i, 0], o[i, 1]) < SNAP and v[i, 0] == w[i, 0] and v[i, 1] == w[i, 1]:
                     o[i, 0], o[i, 1] = 0.0, 0.0
+
+
+@numba.njit(cache=True)
+def _step(offset, now, after, dt, rate_gain, d_f2, D2, gain, recovery_speed, speed_cap, v, w, u, active, changed,
+          normals, bounds, others, current, rate, advanced):
+    """SeparationFilter.step's arithmetic: _law, then current = offset, rate = v - u and the offset
+    advanced by dt rate (snapped to 0 within SNAP of the path while the barrier is idle), written in
+    place; returns the largest |advanced offset|."""
+    _law(offset, now, after, dt, rate_gain, d_f2, D2, gain, recovery_speed, speed_cap, v, w, u, active, changed,
+         normals, bounds, others)
+    largest = 0.0
+    for i in range(offset.shape[0]):
+        for c in range(2):
+            current[i, c] = offset[i, c]
+            rate[i, c] = v[i, c] - u[i, c]
+            advanced[i, c] = offset[i, c] + dt * rate[i, c]
+        size = np.hypot(advanced[i, 0], advanced[i, 1])
+        if size < SNAP and v[i, 0] == w[i, 0] and v[i, 1] == w[i, 1]:
+            advanced[i, 0], advanced[i, 1], size = 0.0, 0.0, 0.0
+        largest = max(largest, size)
+    return largest
 
 
 @functools.lru_cache(maxsize=8)
