@@ -496,7 +496,7 @@ class SeparationSection:
     distance: float = 0.16
     # m each robot may be off its reference; the references are kept distance + 2 tracking_allowance apart.
     # The lab profile tracks the paper's paths at 1.7 cm RMS, but its transients reach 6.6 cm (starting
-    # from rest onto a 0.5 m/s reference) and 8 cm when the filter stops a robot (tests/test_separation.py)
+    # from rest onto a 0.5 m/s reference, and where the filter stops a robot: tests/test_separation.py)
     tracking_allowance: float = 0.10
     rate: float = 10.0  # 1/s, the barrier's rate: a pair closes on the filter distance at most e^-(rate t)
     recovery_gain: float = 2.0  # 1/s: a reference moved aside returns to its path with this rate ...
