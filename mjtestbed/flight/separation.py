@@ -55,7 +55,6 @@ tested alone.
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 
@@ -337,27 +336,32 @@ def _step(offset, now, after, dt, rate_gain, d_f2, D2, gain, recovery_speed, spe
     return largest
 
 
-@functools.lru_cache(maxsize=8)
-def _lower_triangle(n: int) -> tuple[np.ndarray, np.ndarray]:
-    return np.tril_indices(n)
-
-
 def closest_pair(points: np.ndarray) -> tuple[int, int, float]:
-    """The closest two of points (N, k): (i, j, distance), i < j; (-1, -1, inf) for fewer than two.
-
-    Called twice every control period (ClosestApproach), so the pair of two robots skips the N x N table.
-    """
-    points = np.asarray(points, dtype=float)
+    """The closest two of points (N, k): (i, j, distance), i < j, the first such pair in (i, j) order
+    on a tie; (-1, -1, inf) for fewer than two. Called twice every control period (ClosestApproach):
+    one compiled pass over the pairs, and the pair of two robots without it."""
+    points = np.ascontiguousarray(points, dtype=float)
     if len(points) < 2:
         return -1, -1, math.inf
     if len(points) == 2:
         return 0, 1, math.dist(points[0], points[1])
-    difference = points[:, None, :] - points[None, :, :]
-    dist2 = np.einsum("ijk,ijk->ij", difference, difference)
-    dist2[_lower_triangle(len(points))] = np.inf
-    k = int(np.argmin(dist2))
-    i, j = divmod(k, len(points))
-    return i, j, float(math.sqrt(dist2[i, j]))
+    i, j, dist2 = _closest(points)
+    return int(i), int(j), math.sqrt(dist2)
+
+
+@numba.njit(cache=True)
+def _closest(points):
+    """(i, j, squared distance) of the closest pair, i < j, by every pair in turn."""
+    best, best_i, best_j = np.inf, -1, -1
+    for i in range(points.shape[0]):
+        for j in range(i + 1, points.shape[0]):
+            dist2 = 0.0
+            for c in range(points.shape[1]):
+                d = points[i, c] - points[j, c]
+                dist2 += d * d
+            if dist2 < best:
+                best, best_i, best_j = dist2, i, j
+    return best_i, best_j, best
 
 
 class ClosestApproach:
