@@ -422,10 +422,27 @@ def _new_highs():
     core = getattr(getattr(highspy, "_core", None), "_Highs", None)
     h = core() if core is not None else highspy.Highs()
     h.setOptionValue("output_flag", False)
+    # With threads = 0 (the default) every run() asks the operating system how many cores there are
+    # (several files opened and read under /sys: ~0.2 ms of a ~0.3 ms warm run of the swarm's LP). The
+    # primal simplex is serial, so the count of HiGHS's task scheduler does not enter the solve.
+    h.setOptionValue("threads", 1)
     return h
 
 
+def _run_highs(h) -> None:
+    """h.run(), with threads = 1 (_new_highs) unless HiGHS's scheduler runs with another count.
+
+    The scheduler is one per thread, started by the first run() in it; a run whose threads option
+    differs from its count fails before solving (kError, model status kNotset). That happens only
+    when another HiGHS instance started it with threads != 1: this instance then takes the default.
+    """
+    if h.run() == highspy.HighsStatus.kError and h.getModelStatus() == _NOTSET and h.getOptionValue("threads")[1]:
+        h.setOptionValue("threads", 0)
+        h.run()
+
+
 _OPTIMAL = highspy.HighsModelStatus.kOptimal
+_NOTSET = highspy.HighsModelStatus.kNotset
 
 
 class SpeedLP:
@@ -697,7 +714,7 @@ class SpeedLP:
             h.clearSolver()  # otherwise HiGHS would start from the last field's basis
         elif basis is not None:
             h.setBasis(basis)
-        h.run()
+        _run_highs(h)
         status = h.getModelStatus()
         iters = int(h.getInfo().simplex_iteration_count)
         if status != _OPTIMAL:
