@@ -788,8 +788,7 @@ def _numpy_chord_geometry(starts, ends, points, rho):
     w2 = rho * rho - offset * offset
     cuts = (w2 > 0.0) & moving
     half = np.sqrt(np.where(cuts, w2, 0.0))
-    chord = np.where(cuts, np.maximum(np.minimum(along + half, length) - np.maximum(along - half, 0.0), 0.0), 0.0)
-    return chord, (along, offset, half, along - half <= 0.0, along + half >= length)
+    return np.where(cuts, np.maximum(np.minimum(along + half, length) - np.maximum(along - half, 0.0), 0.0), 0.0)
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -804,8 +803,5 @@ def test_compiled_chord_geometry_has_the_bits_of_the_numpy_formulation(seed):
     rho = [0.1, 0.06, 0.3][seed % 3]
     points = np.vstack([rng.uniform(0, 1, (50, 2)), starts[3] + [0.02, rho]])  # the last one (nearly) tangent to 3
     geo = _chord_geometry(starts, ends, points, rho)
-    chord, rest = _numpy_chord_geometry(starts, ends, points, rho)
+    chord = _numpy_chord_geometry(starts, ends, points, rho)
     assert np.array_equal(geo.chord, chord) and (chord > 0).any()
-    point, seg = np.nonzero(np.ones_like(chord, dtype=bool))
-    for got, want in zip(geo.at(point, seg), rest):
-        assert got.tobytes() == want[point, seg].tobytes()

@@ -182,7 +182,7 @@ def benchmark_speed_lp(
     c_seg = np.repeat(lp._robot_consumption(prob), prob.sizes)
     lp._load(prob, geo, _CoverageSums(geo.chord, prob.offsets, prob.sizes), c_seg)
     vertex, *_ = lp._run(prob, np.where(phi > 0, phi, -np.inf), 0)
-    y, row_dual = lp._y(prob, vertex.values[None]), vertex.row_duals
+    y, row_dual = lp._speeds(prob, geo, vertex.values[None])[0], vertex.row_duals
     figures["gradient_ms"], _ = median_ms(lambda p: lp._margin_gradients(prob, geo, c_seg, y, row_dual))
     figures["chord_ms"], _ = median_ms(lambda p: _chord_geometry(prob.starts, prob.ends, prob.poi, lp.rho))
     return {

@@ -37,13 +37,17 @@ the coverage rows B holds at their bound (RHS ranging). After consensus the robo
 agree, and one simplex solve serves every field whose vertex stays feasible: one FTRAN each instead
 of a whole-fleet simplex run each, which is what keeps the planner's step linear in N.
 
-Pure numpy + HiGHS (and two numba kernels, the chord lengths and the coverage sums, compiled at
-their first call and cached in __pycache__); no MuJoCo, no casadi.
+Pure numpy + HiGHS, and numba kernels (compiled at their first call, cached in __pycache__) where
+numpy's many small temporaries and calls cost more than the arithmetic: the chord lengths and their
+derivatives, the coverage sums, a basis's layout and its vertex for another field, the speeds, the
+degeneracy test and dS/dp. Each does the numpy formulation's operations in its order, without
+fast-math (tests/test_speed_lp_compiled.py holds them to it, bit for bit). No MuJoCo, no casadi.
 """
 
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import warnings
 from dataclasses import dataclass
@@ -78,7 +82,8 @@ DEFAULT_HALF_CHORD_FLOOR = 1e-2
 @dataclass(frozen=True)
 class _ChordGeometry:
     """Geometry of segments a->b against discs (q, rho), per point (m) and segment (S): the chord
-    lengths for every pair, the rest (what the chord derivatives need) for given pairs (``at``)."""
+    lengths for every pair (the rest of what the chord derivatives need is recomputed for the pairs
+    they are asked at: _chord_gradients)."""
 
     starts: np.ndarray  # (S, 2) a
     points: np.ndarray  # (m, 2) q
@@ -87,18 +92,6 @@ class _ChordGeometry:
     direction: np.ndarray  # (S, 2) unit vector e along the segment (0 for a zero-length segment)
     chord: np.ndarray  # (m, S) l, length of the segment inside the disc
     covered: tuple[np.ndarray, np.ndarray]  # (point, segment) of the pairs with l > 0, by point then segment
-
-    def at(self, point: np.ndarray, seg: np.ndarray):
-        """For the (point, segment) pairs given by index arrays (P,): s0 = (q - a) . e, the arc length
-        from a to the foot of q on the line; h = e x (q - a), the signed distance of q from the line;
-        w = sqrt(rho^2 - h^2) where the line cuts the disc, else 0; whether the covered piece begins at
-        a (a inside the disc) and whether it ends at b. The operations of _chord_kernel, pair by pair."""
-        e, a, q, n = self.direction[seg], self.starts[seg], self.points[point], self.length[seg]
-        along = q[:, 0] * e[:, 0] + q[:, 1] * e[:, 1] - (a[:, 0] * e[:, 0] + a[:, 1] * e[:, 1])
-        offset = q[:, 1] * e[:, 0] - q[:, 0] * e[:, 1] - (a[:, 1] * e[:, 0] - a[:, 0] * e[:, 1])
-        w2 = self.rho * self.rho - offset * offset
-        half = np.sqrt(np.where((w2 > 0.0) & (n > 0.0), w2, 0.0))
-        return along, offset, half, along - half <= 0.0, along + half >= n
 
 
 def _chord_geometry(starts: np.ndarray, ends: np.ndarray, points: np.ndarray, rho: float) -> _ChordGeometry:
@@ -169,23 +162,51 @@ def chord_lengths(starts: np.ndarray, ends: np.ndarray, points: np.ndarray, rho:
 
 def _chord_gradients(geo: _ChordGeometry, point: np.ndarray, seg: np.ndarray, rho: float, half_chord_floor: float):
     """(d l/d start, d l/d end), each (P, 2), for the (point, segment) pairs given by index arrays (P,)."""
-    # l = E n + (1 - E)(s0 + w) - (1 - I)(s0 - w), E = end_inside, I = start_inside, n = |b - a|.
-    # With e along and nu = (-e_y, e_x) across the segment: dn/db = e = -dn/da,
-    # ds0/db = (h/n) nu, ds0/da = -e - (h/n) nu, dw/db = h s0/(n w) nu, dw/da = h (1 - s0/n)/w nu,
-    # which gives dl/da = -I e + c_a nu and dl/db = E e + c_b nu with the scalars below.
-    n = np.where(geo.length > 0.0, geo.length, 1.0)[seg]
-    e = geo.direction[seg]
-    nu = np.column_stack([-e[:, 1], e[:, 0]])
-    covered = geo.chord[point, seg] > 0.0
-    s0, h, half, start_inside, end_inside = geo.at(point, seg)
-    big_e = (covered & end_inside).astype(float)
-    big_i = (covered & start_inside).astype(float)
-    k_s0 = big_i - big_e
-    k_w = np.where(covered, 2.0 - big_e - big_i, 0.0)
-    w = np.maximum(half, half_chord_floor * rho)  # the tangent cap
-    c_a = h * (k_w * (1.0 - s0 / n) / w - k_s0 / n)
-    c_b = h * (k_w * s0 / (n * w) + k_s0 / n)
-    return -big_i[:, None] * e + c_a[:, None] * nu, big_e[:, None] * e + c_b[:, None] * nu
+    return _chord_gradient_kernel(geo.points, geo.starts, geo.direction, geo.length, geo.chord,
+                                  point, seg, float(rho), float(half_chord_floor * rho))
+
+
+@numba.njit(cache=True)
+def _chord_gradient_kernel(points, starts, e, length, chord, point, seg, rho, floor_half):
+    """d l/d start and d l/d end of the pairs (point[i], seg[i]), one pass (numpy wrote ~30 (P,)
+    temporaries per basis: ~0.1 ms of each speed-LP solve of the swarm).
+
+    l = E n + (1 - E)(s0 + w) - (1 - I)(s0 - w), E: the covered piece ends at b, I: it begins at a,
+    n = |b - a|, s0 = (q - a) . e the arc length from a to the foot of q, h = e x (q - a) the signed
+    distance of q from the line, w = sqrt(rho^2 - h^2) the half chord. With e along and
+    nu = (-e_y, e_x) across the segment: dn/db = e = -dn/da, ds0/db = (h/n) nu,
+    ds0/da = -e - (h/n) nu, dw/db = h s0/(n w) nu, dw/da = h (1 - s0/n)/w nu, which gives
+    dl/da = -I e + c_a nu and dl/db = E e + c_b nu with the scalars below; w is floored at
+    ``floor_half`` (the tangent cap). s0, h and w by the operations of _chord_kernel; no fast-math
+    (tests/test_speed_lp.py holds it to the numpy formulation, bit for bit)."""
+    n_pairs = point.shape[0]
+    d_start = np.empty((n_pairs, 2))
+    d_end = np.empty((n_pairs, 2))
+    rho2 = rho * rho
+    for i in range(n_pairs):
+        q, s = point[i], seg[i]
+        e0, e1 = e[s, 0], e[s, 1]
+        qx, qy = points[q, 0], points[q, 1]
+        ax, ay = starts[s, 0], starts[s, 1]
+        length_s = length[s]
+        s0 = (qx * e0 + qy * e1) - (ax * e0 + ay * e1)
+        h = (qy * e0 - qx * e1) - (ay * e0 - ax * e1)
+        w2 = rho2 - h * h
+        half = math.sqrt(w2) if w2 > 0.0 and length_s > 0.0 else 0.0
+        covered = chord[q, s] > 0.0
+        big_e = 1.0 if covered and s0 + half >= length_s else 0.0
+        big_i = 1.0 if covered and s0 - half <= 0.0 else 0.0
+        k_s0 = big_i - big_e
+        k_w = 2.0 - big_e - big_i if covered else 0.0
+        n = length_s if length_s > 0.0 else 1.0
+        w = half if half >= floor_half else floor_half
+        c_a = h * (k_w * (1.0 - s0 / n) / w - k_s0 / n)
+        c_b = h * (k_w * s0 / (n * w) + k_s0 / n)
+        d_start[i, 0] = -big_i * e0 + c_a * -e1
+        d_start[i, 1] = -big_i * e1 + c_a * e0
+        d_end[i, 0] = big_e * e0 + c_b * -e1
+        d_end[i, 1] = big_e * e1 + c_b * e0
+    return d_start, d_end
 
 
 def chord_length_gradients(
@@ -372,6 +393,34 @@ class _Problem:
     next_waypoint: np.ndarray  # (S,) flat index of the waypoint segment s ends at
     poi: np.ndarray  # (m, 2)
     parts: tuple[slice, ...]  # robot r's segments in the flat arrays
+    robot: np.ndarray  # (S,) the robot of each segment
+
+
+@functools.lru_cache(maxsize=16)
+def _layout(sizes: tuple[int, ...]):
+    """(offsets, next_waypoint, parts, robot) of closed paths of ``sizes`` waypoints, read-only: a
+    function of the sizes alone, which the planner keeps from step to step."""
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    index = np.arange(offsets[-1])
+    first = np.repeat(offsets[:-1], sizes)
+    next_waypoint = np.where(index + 1 == np.repeat(offsets[1:], sizes), first, index + 1)  # closed paths
+    robot = np.repeat(np.arange(len(sizes)), sizes)
+    parts = tuple(slice(a, b) for a, b in zip(offsets[:-1].tolist(), offsets[1:].tolist()))
+    for a in (offsets, next_waypoint, robot):
+        a.setflags(write=False)
+    return offsets, next_waypoint, parts, robot
+
+
+def _checked_paths(paths: list) -> list[np.ndarray]:
+    """Each robot's path as a float (n_r, 2) array of finite values and n_r >= 2, or the ValueError
+    naming the first that is not."""
+    arrays = []
+    for r, p in enumerate(paths):
+        a = finite_array(f"waypoints[{r}]", p, (None, 2))
+        if a.shape[0] < 2:
+            raise ValueError(f"waypoints[{r}] needs at least 2 waypoints for a closed path, got {a.shape[0]}")
+        arrays.append(a)
+    return arrays
 
 
 def _problem(waypoints: Sequence[np.ndarray], poi) -> _Problem:
@@ -383,18 +432,15 @@ def _problem(waypoints: Sequence[np.ndarray], poi) -> _Problem:
         raise ValueError("waypoints must be a sequence of (n_r, 2) arrays, one per robot") from None
     if not paths:
         raise ValueError("waypoints must hold at least one robot's path")
-    arrays = []
-    for r, p in enumerate(paths):
-        a = finite_array(f"waypoints[{r}]", p, (None, 2))
-        if a.shape[0] < 2:
-            raise ValueError(f"waypoints[{r}] needs at least 2 waypoints for a closed path, got {a.shape[0]}")
-        arrays.append(a)
-    starts = np.concatenate(arrays)
-    sizes = tuple(a.shape[0] for a in arrays)
-    offsets = np.concatenate([[0], np.cumsum(sizes)])
-    index = np.arange(offsets[-1])
-    first = np.repeat(offsets[:-1], sizes)
-    next_waypoint = np.where(index + 1 == np.repeat(offsets[1:], sizes), first, index + 1)  # closed paths
+    # The planner's paths are float (n_r, 2) arrays: checked all at once, the first bad one named by
+    # _checked_paths; anything else goes through it path by path.
+    plain = all(type(p) is np.ndarray and p.dtype == np.float64 and p.ndim == 2 and p.shape[1] == 2
+                and p.shape[0] >= 2 for p in paths)  # fmt: skip
+    starts = np.concatenate(paths) if plain else None
+    if starts is None or not np.isfinite(starts).all():
+        starts = np.concatenate(_checked_paths(paths))
+    sizes = tuple(len(p) for p in paths)
+    offsets, next_waypoint, parts, robot = _layout(sizes)
     ends = starts[next_waypoint]
     d = ends - starts
     path_length = np.add.reduceat(np.hypot(d[:, 0], d[:, 1]), offsets[:-1])
@@ -402,8 +448,7 @@ def _problem(waypoints: Sequence[np.ndarray], poi) -> _Problem:
         r = int(np.flatnonzero(~(path_length > 0.0))[0])
         raise ValueError(f"waypoints[{r}] is a path of zero length: its period is undefined")
     poi = finite_array("poi", poi, (None, 2))
-    parts = tuple(slice(a, b) for a, b in zip(offsets[:-1].tolist(), offsets[1:].tolist()))
-    return _Problem(starts, ends, sizes, offsets, next_waypoint, poi, parts)
+    return _Problem(starts, ends, sizes, offsets, next_waypoint, poi, parts, robot)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -603,14 +648,12 @@ class SpeedLP:
         """The profiles of the fields with an optimal vertex, into ``profiles``. The fields are stacked
         (K, ...) and each step is one numpy call for all of them: the same elementwise operations and
         per-row reductions as one field at a time (so the same bits), without K times numpy's call cost."""
-        m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
+        n_seg, n_rob = prob.starts.shape[0], len(prob.sizes)
         n_col = n_seg + n_rob + 1
         values = np.stack([o[2] for o in optimal])
-        lower = np.tile(self._bounds[0], (len(optimal), 1))
-        lower[:, n_col : n_col + m] = np.stack([o[3] for o in optimal])
-        degenerate = _is_degenerate(values, np.stack([o[1].duals for o in optimal]), lower, self._bounds[1], n_col)
-        y = self._y(prob, values)
-        alpha, periods = self._inverse_speeds(prob, geo, y)
+        degenerate = _degenerate_vertices(values, np.stack([o[1].duals for o in optimal]), *self._bounds,
+                                          np.stack([o[3] for o in optimal]), n_col, _DEGENERACY_TOLERANCE)
+        y, alpha, periods = self._speeds(prob, geo, values)
         tau = sums.times(alpha)  # (K, m, N)
         grads = np.full((len(optimal), n_seg, 2), np.nan)  # not computed: no silent zeros
         sharing: dict[int, tuple] = {}  # the fields with gradients by the vertex they share
@@ -623,13 +666,15 @@ class SpeedLP:
         # tau_r / T_r, invariant to the choice of period; each field's (N, m) laid out as tau[k].T, so
         # that the matrix-vector product per field is the BLAS call of one field alone
         ratio = tau.transpose(0, 2, 1) / periods[:, :, None]
-        slack = c_robot @ ratio - phis[[o[0] for o in optimal]]  # (K, m)
+        field_phis = phis[[o[0] for o in optimal]]
+        slack = c_robot @ ratio - field_phis  # (K, m)
+        # the margin of the speeds returned (= s* to round-off): the least slack over the points of interest
+        margins = np.where(field_phis > 0.0, slack, np.inf).min(axis=1).tolist()
         coverage = _frozen(tau.transpose(0, 2, 1))
         alpha, periods, grads = _frozen(alpha), _frozen(periods), _frozen(grads)
         for k, (slot, vertex, _, _, status, iters, origin) in enumerate(optimal):
-            margin = float(slack[k][phis[slot] > 0.0].min())  # the margin of the speeds returned, = s* to round-off
             profiles[slot] = self._profile(
-                prob, alpha[k], periods[k], coverage[k], margin, grads[k], SpeedLPStatus.OPTIMAL,
+                prob, alpha[k], periods[k], coverage[k], margins[k], grads[k], SpeedLPStatus.OPTIMAL,
                 solver_status=self._highs.modelStatusToString(status),
                 critical_points=vertex.critical_points,
                 degenerate=bool(degenerate[k]),
@@ -649,7 +694,7 @@ class SpeedLP:
         """Column-wise (CSC) constraint matrix in the shifted variables u = y - t/v_max (see _load):
         ((rows, cols), column starts, row indices, values)."""
         m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
-        robot = np.repeat(np.arange(n_rob), prob.sizes)
+        robot = prob.robot
         seg = np.arange(n_seg)
         # the nonzero c_r l_rj(q) by segment, then point (the order of np.nonzero of the (S, m) matrix)
         by_segment = np.argsort(sums.seg, kind="stable")
@@ -740,50 +785,30 @@ class SpeedLP:
         bound. The FTRAN reuses HiGHS's factorisation of the basis: the HiGHS model has not been
         touched since it solved ``vertex``.
         """
-        held = vertex.held
-        bound = cover_lower[held]
-        if not np.isfinite(bound).all() or np.isfinite(cover_lower[vertex.free_nonbasic]).any():
+        rhs = _held_bound_change(cover_lower, vertex.held, vertex.held_bound, vertex.free_nonbasic,
+                                 len(vertex.row_duals))
+        if rhs is None:
             return None  # a row the basis holds at its bound has no bound here, or a free nonbasic row gained one
-        change = bound - vertex.held_bound
-        values = vertex.values.copy()
-        at = vertex.basic_at
-        if change.any():  # the same bounds (estimates that agree exactly): the same vertex, bit for bit
-            rhs = np.zeros(len(vertex.row_duals))
-            rhs[held] = change
+        step = None
+        if rhs.shape[0]:  # else the same bounds (estimates that agree exactly): the same vertex, bit for bit
             status, step = self._highs.getBasisSolve(rhs)
             if status != highspy.HighsStatus.kOk:
                 return None
-            values[at] += vertex.basic_sign * step
-            values[vertex.held_at] += change  # held rows move with their bound
-        lower = vertex.basic_lower.copy()  # less the tolerance, as upper has it added
-        lower[vertex.basic_cover] = cover_lower[vertex.cover_rows] - self._feasibility_tolerance  # this field's bound
-        basic = values[at]
-        if (basic < lower).any() or (basic > vertex.basic_upper).any():
-            return None
-        return values
+        return _shifted_vertex(vertex.values, vertex.basic_at, vertex.basic_sign, step, rhs, vertex.held,
+                               vertex.held_at, vertex.basic_lower, vertex.basic_upper, vertex.basic_cover,
+                               vertex.cover_rows, cover_lower, self._feasibility_tolerance)
 
     # -- post-processing -----------------------------------------------------------------------------
     @staticmethod
     def _split(prob: _Problem, flat: np.ndarray) -> list[np.ndarray]:
         return [flat[part] for part in prob.parts]
 
-    def _inverse_speeds(self, prob: _Problem, geo: _ChordGeometry, y: np.ndarray):
-        """(alpha (K, S), T (K, N)) of K fields' y (K, S)."""
-        # y fixes alpha = y / t_r only up to t_r in [v_min max y, v_max min y]; take the largest t_r,
-        # the shortest period (the fastest profile with the same margin). Zero-length segments
-        # carry no time and are left out of that choice.
-        starts = prob.offsets[:-1]
-        moving = geo.length > 0.0
-        t = self.v_max * np.minimum.reduceat(np.where(moving, y, np.inf), starts, axis=1)  # (K, N)
-        robot = np.repeat(np.arange(len(prob.sizes)), prob.sizes)
-        alpha = np.where(moving, np.clip(y / t[:, robot], 1.0 / self.v_max, 1.0 / self.v_min), 1.0 / self.v_max)
-        return alpha, np.add.reduceat(alpha * geo.length, starts, axis=1)
-
-    def _y(self, prob: _Problem, values: np.ndarray) -> np.ndarray:
-        """y = u + t / v_max (K, S) of K vertices (K, columns then rows)."""
-        n_seg = prob.starts.shape[0]
-        t = values[:, n_seg : n_seg + len(prob.sizes)]
-        return values[:, :n_seg] + np.repeat(t, prob.sizes, axis=1) / self.v_max
+    def _speeds(self, prob: _Problem, geo: _ChordGeometry, values: np.ndarray):
+        """(y (K, S), alpha (K, S), T (K, N)) of K vertices (K, columns then rows): y = u + t / v_max,
+        the inverse speeds alpha and the periods T."""
+        y, alpha = _inverse_speed_kernel(values, prob.robot, prob.offsets, geo.length, self.v_max,
+                                         1.0 / self.v_max, 1.0 / self.v_min)
+        return y, alpha, np.add.reduceat(alpha * geo.length, prob.offsets[:-1], axis=1)
 
     def _gradient_terms(self, prob: _Problem, geo: _ChordGeometry, row_dual: np.ndarray):
         """What dS/dp needs of a basis besides x: the covered (point, segment) pairs of the coverage
@@ -797,24 +822,10 @@ class SpeedLP:
     def _margin_gradients(self, prob, geo, c_seg, y, row_dual, terms=None) -> np.ndarray:
         """dS/dp (K, S, 2), waypoints stacked, of K fields' y (K, S) that share one basis (its row duals)."""
         m = prob.poi.shape[0]
-        lam = row_dual[:m]
-        mu = row_dual[m : m + len(prob.sizes)]
-        # Envelope theorem with HiGHS's (maximise) convention: dS/dA_kj = -dual_k x_j. Only the
-        # covered (point, segment) pairs of rows with a nonzero dual contribute.
         point, seg, d_start, d_end = self._gradient_terms(prob, geo, row_dual) if terms is None else terms
-        weight = (-lam[point] * c_seg[seg] * y[:, seg])[:, :, None]
-        # Period rows: L = |b - a|, dL/db = e = -dL/da.
-        robot = np.repeat(np.arange(len(prob.sizes)), prob.sizes)
-        d_len = (-mu[robot] * y)[:, :, None] * geo.direction
-        # Segment s runs from waypoint s to waypoint prob.next_waypoint[s] (flat indices). One
-        # bincount for all K fields (field k's waypoints offset by k W): each bin still sums its
-        # own field's terms in the order of one field's bincount.
-        n_wp, n_fields = prob.starts.shape[0], len(y)
-        index = np.concatenate([seg, prob.next_waypoint[seg], np.arange(n_wp), prob.next_waypoint])
-        index = (index + n_wp * np.arange(n_fields)[:, None]).ravel()
-        contrib = np.concatenate([weight * d_start, weight * d_end, -d_len, d_len], axis=1).reshape(-1, 2)
-        grad = np.column_stack([np.bincount(index, contrib[:, k], minlength=n_fields * n_wp) for k in range(2)])
-        return grad.reshape(n_fields, n_wp, 2)
+        return _margin_gradient_sums(point, seg, row_dual[:m], row_dual[m : m + len(prob.sizes)], c_seg,
+                                     np.ascontiguousarray(y), d_start, d_end, geo.direction, prob.next_waypoint,
+                                     prob.robot)
 
     def _uniform(self, prob: _Problem, geo: _ChordGeometry, sums: _CoverageSums):
         alpha = np.full((1, prob.starts.shape[0]), 1.0 / self.v_max)
@@ -869,26 +880,13 @@ class _Vertex:
         self.duals = duals  # column duals then row duals
         self.basis = basis
         _, basic = lp._highs.getBasicVariables()  # HiGHS's order of B^-1's rows: j >= 0 column, -1 - i row i
-        basic = np.asarray(basic, dtype=np.int64)  # one per row
         n_col, m = len(values) - len(basic), prob.poi.shape[0]
         self.row_duals = duals[n_col:]
         self.critical_points = np.flatnonzero(self.row_duals[:m] != 0.0)  # the rows whose dual pins the margin
-        self.basic_at = np.where(basic >= 0, basic, n_col - 1 - basic)  # index into values
-        # HiGHS's logical variable of row i is -(row activity i): B^-1 d moves it the other way
-        self.basic_sign = np.where(basic >= 0, 1.0, -1.0)
-        self.basic_cover = (self.basic_at >= n_col) & (self.basic_at < n_col + m)  # basic coverage rows
-        row_basic = np.zeros(m, dtype=bool)  # status kBasic: the rows among the basic variables
-        rows = -1 - basic[basic < 0]
-        row_basic[rows[rows < m]] = True
-        bounded = np.isfinite(cover_lower)
-        self.held = np.flatnonzero(~row_basic & bounded)  # coverage rows held at their bound phi by the basis
-        self.free_nonbasic = np.flatnonzero(~row_basic & ~bounded)  # free rows left nonbasic (at 0 activity)
-        # for SpeedLP._from_basis: the held rows' bounds and places, the basic variables' bounds with
-        # HiGHS's feasibility tolerance (a basic coverage row's lower bound is the field's)
+        (self.basic_at, self.basic_sign, self.basic_cover, self.held, self.free_nonbasic, self.cover_rows,
+         self.basic_lower, self.basic_upper) = _basis_layout(np.asarray(basic, dtype=np.int64), cover_lower, n_col,
+                                                             *lp._bounds, lp._feasibility_tolerance)
         self.held_bound, self.held_at = cover_lower[self.held], n_col + self.held
-        self.cover_rows = self.basic_at[self.basic_cover] - n_col
-        tol = lp._feasibility_tolerance
-        self.basic_lower, self.basic_upper = lp._bounds[0][self.basic_at] - tol, lp._bounds[1][self.basic_at] + tol
         self._terms = None
 
     def gradient_terms(self, lp: SpeedLP, prob: _Problem, geo: _ChordGeometry):
@@ -897,18 +895,198 @@ class _Vertex:
         return self._terms
 
 
-def _is_degenerate(values, duals, lower, upper, n_col: int, tol: float = 1e-9) -> np.ndarray:
-    """Whether each optimal vertex is primal or dual degenerate (arrays (..., columns then rows); one
-    bool per vertex).
+@numba.njit(cache=True)
+def _margin_gradient_sums(point, seg, lam, mu, c_seg, y, d_start, d_end, direction, next_waypoint, robot):
+    """dS/dp (K, W, 2) by the envelope theorem, with HiGHS's (maximise) convention dS/dA_kj = -dual_k x_j.
+
+    A coverage row q (dual lam_q) holds c_r l_rj(q) y_rj: its covered pairs (point[i], seg[i]) with a
+    nonzero dual give -lam_q c_r y_rj dl/da to segment j's start waypoint and the same with dl/db to
+    its end (next_waypoint); a period row r (dual mu_r) holds L_rj y_rj with dL/db = e = -dL/da.
+    Each waypoint's sum adds its terms in the order of one np.bincount over the concatenated
+    (start terms, end terms, -period terms, +period terms), per field and coordinate; no fast-math
+    (tests/test_speed_lp.py holds it to that numpy formulation, bit for bit)."""
+    n_fields, n_wp = y.shape
+    grad = np.zeros((n_fields, n_wp, 2))
+    for k in range(n_fields):
+        for c in range(2):
+            for i in range(point.shape[0]):
+                s = seg[i]
+                grad[k, s, c] += -lam[point[i]] * c_seg[s] * y[k, s] * d_start[i, c]
+            for i in range(point.shape[0]):
+                s = seg[i]
+                grad[k, next_waypoint[s], c] += -lam[point[i]] * c_seg[s] * y[k, s] * d_end[i, c]
+            for s in range(n_wp):
+                grad[k, s, c] += -(-mu[robot[s]] * y[k, s] * direction[s, c])
+            for s in range(n_wp):
+                grad[k, next_waypoint[s], c] += -mu[robot[s]] * y[k, s] * direction[s, c]
+    return grad
+
+
+@numba.njit(cache=True)
+def _basis_layout(basic, cover_lower, n_col, lower, upper, tol):
+    """What SpeedLP._from_basis needs of an optimal basis, from HiGHS's basic variables ``basic`` (one
+    per row of B^-1: j >= 0 column j, -1 - i row i's logical): where each basic variable sits in
+    (columns then rows) and the sign B^-1 d moves it by (HiGHS's logical of row i is -(row activity
+    i)); which of them are coverage rows, and those rows; the coverage rows the basis holds at their
+    bound phi (nonbasic, bounded) and the free rows it leaves nonbasic (at 0 activity); the basic
+    variables' bounds widened by HiGHS's feasibility tolerance ``tol``."""
+    n_row, m = basic.shape[0], cover_lower.shape[0]
+    basic_at = np.empty(n_row, dtype=np.int64)
+    basic_sign = np.empty(n_row)
+    basic_cover = np.zeros(n_row, dtype=np.bool_)
+    row_basic = np.zeros(m, dtype=np.bool_)
+    n_cover = 0
+    for i in range(n_row):
+        b = basic[i]
+        basic_at[i] = b if b >= 0 else n_col - 1 - b
+        basic_sign[i] = 1.0 if b >= 0 else -1.0
+        if b < 0 and -1 - b < m:
+            row_basic[-1 - b] = True
+            basic_cover[i] = True
+            n_cover += 1
+    cover_rows = np.empty(n_cover, dtype=np.int64)
+    k = 0
+    for i in range(n_row):
+        if basic_cover[i]:
+            cover_rows[k] = basic_at[i] - n_col
+            k += 1
+    n_held = 0
+    for q in range(m):
+        if not row_basic[q] and np.isfinite(cover_lower[q]):
+            n_held += 1
+    held = np.empty(n_held, dtype=np.int64)
+    free_nonbasic = np.empty(m - n_cover - n_held, dtype=np.int64)
+    a = f = 0
+    for q in range(m):
+        if not row_basic[q]:
+            if np.isfinite(cover_lower[q]):
+                held[a] = q
+                a += 1
+            else:
+                free_nonbasic[f] = q
+                f += 1
+    basic_lower = np.empty(n_row)
+    basic_upper = np.empty(n_row)
+    for i in range(n_row):
+        basic_lower[i] = lower[basic_at[i]] - tol
+        basic_upper[i] = upper[basic_at[i]] + tol
+    return basic_at, basic_sign, basic_cover, held, free_nonbasic, cover_rows, basic_lower, basic_upper
+
+
+@numba.njit(cache=True)
+def _held_bound_change(cover_lower, held, held_bound, free_nonbasic, n_row):
+    """The right-hand side change d (n_row,) that moves a basis's vertex to the coverage bounds
+    ``cover_lower``: nonzero only on the rows it holds at their bound (those rows' new bound less
+    the old); empty when no held bound moved; None when a held row has no bound here or a free
+    nonbasic row gained one (the basis is then not this field's)."""
+    for i in range(free_nonbasic.shape[0]):
+        if np.isfinite(cover_lower[free_nonbasic[i]]):
+            return None
+    moved = False
+    for i in range(held.shape[0]):
+        bound = cover_lower[held[i]]
+        if not np.isfinite(bound):
+            return None
+        moved = moved or bound - held_bound[i] != 0.0
+    if not moved:
+        return np.zeros(0)
+    rhs = np.zeros(n_row)
+    for i in range(held.shape[0]):
+        rhs[held[i]] = cover_lower[held[i]] - held_bound[i]
+    return rhs
+
+
+@numba.njit(cache=True)
+def _shifted_vertex(values, basic_at, basic_sign, step, rhs, held, held_at, basic_lower, basic_upper, basic_cover,
+                    cover_rows, cover_lower, tol):
+    """The vertex x' = x + B^-1 d of a basis (``step`` = B^-1 d, None for d = 0; the held rows move
+    with their bound d), or None when a basic variable leaves its bounds (a basic coverage row's
+    lower bound is this field's) by more than HiGHS's feasibility tolerance ``tol``."""
+    out = values.copy()
+    if step is not None:
+        for i in range(basic_at.shape[0]):
+            out[basic_at[i]] += basic_sign[i] * step[i]
+        for i in range(held.shape[0]):
+            out[held_at[i]] += rhs[held[i]]
+    k = 0
+    for i in range(basic_at.shape[0]):
+        lower = basic_lower[i]
+        if basic_cover[i]:
+            lower = cover_lower[cover_rows[k]] - tol
+            k += 1
+        x = out[basic_at[i]]
+        if x < lower or x > basic_upper[i]:
+            return None
+    return out
+
+
+# |x - bound| within this (relative) of a bound counts as on it, |dual| above it as nonzero (_degenerate_vertices)
+_DEGENERACY_TOLERANCE = 1e-9
+
+
+@numba.njit(cache=True, error_model="numpy")  # y / t with t = 0 gives inf or nan, as numpy's division does
+def _inverse_speed_kernel(values, robot, offsets, length, v_max, alpha_min, alpha_max):
+    """(y, alpha), each (K, S), of K vertices' values (K, columns then rows).
+
+    y = u + t_r / v_max, and alpha = y / t_r clipped to [1/v_max, 1/v_min] (1/v_max on a zero-length
+    segment). y fixes alpha only up to t_r in [v_min max y, v_max min y]; take the largest t_r =
+    v_max min_j y_rj over the moving segments, the shortest period (the fastest profile with the same
+    margin): zero-length segments carry no time and are left out of that choice. One pass, the
+    operations of the numpy formulation, NaN propagating as np.minimum and np.clip do
+    (tests/test_speed_lp.py holds it to that formulation, bit for bit)."""
+    n_fields, n_seg, n_rob = values.shape[0], robot.shape[0], offsets.shape[0] - 1
+    y = np.empty((n_fields, n_seg))
+    alpha = np.empty((n_fields, n_seg))
+    for k in range(n_fields):
+        for s in range(n_seg):
+            y[k, s] = values[k, s] + values[k, n_seg + robot[s]] / v_max
+        for r in range(n_rob):
+            least = np.inf
+            for s in range(offsets[r], offsets[r + 1]):
+                if length[s] > 0.0:
+                    v = y[k, s]
+                    if v != v or v < least:
+                        least = v
+            t = v_max * least
+            for s in range(offsets[r], offsets[r + 1]):
+                if length[s] > 0.0:
+                    a = y[k, s] / t
+                    if a < alpha_min:
+                        a = alpha_min
+                    if a > alpha_max:
+                        a = alpha_max
+                    alpha[k, s] = a
+                else:
+                    alpha[k, s] = alpha_min
+    return y, alpha
+
+
+@numba.njit(cache=True)
+def _degenerate_vertices(values, duals, lower, upper, cover_lower, n_col, tol):
+    """Whether each of K optimal vertices (values and duals (K, columns then rows)) is primal or dual
+    degenerate: one bool per vertex. ``lower``, ``upper``: the loaded LP's bounds, except the
+    coverage rows' lower bounds, vertex k's own ``cover_lower[k]``.
 
     A basis has exactly n_col nonbasic entries, each on a bound with (generically) a nonzero dual.
-    More than n_col entries on a bound: a basic one sits on a bound too (primal degenerate, several
-    duals are optimal). Fewer than n_col nonzero duals: a nonbasic one has a zero dual (dual
-    degenerate, several primals are optimal). Either way S may have a kink at this point.
+    More than n_col entries within tol (1 + |x|) of a bound: a basic one sits on a bound too (primal
+    degenerate, several duals are optimal). Fewer than n_col duals above tol: a nonbasic one has a
+    zero dual (dual degenerate, several primals are optimal). Either way S may have a kink here.
     """
-    scale = tol * (1.0 + np.abs(values))
-    on_bound = (np.abs(values - lower) <= scale) | (np.abs(upper - values) <= scale)
-    return (np.count_nonzero(on_bound, axis=-1) != n_col) | (np.count_nonzero(np.abs(duals) > tol, axis=-1) != n_col)
+    n_fields, n, m = values.shape[0], values.shape[1], cover_lower.shape[1]
+    out = np.empty(n_fields, dtype=np.bool_)
+    for k in range(n_fields):
+        on_bound = 0
+        nonzero = 0
+        for j in range(n):
+            v = values[k, j]
+            low = cover_lower[k, j - n_col] if n_col <= j < n_col + m else lower[j]
+            scale = tol * (1.0 + abs(v))
+            if abs(v - low) <= scale or abs(upper[j] - v) <= scale:
+                on_bound += 1
+            if abs(duals[k, j]) > tol:
+                nonzero += 1
+        out[k] = on_bound != n_col or nonzero != n_col
+    return out
 
 
 def solve_speed_lp(
