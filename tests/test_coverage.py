@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mjtestbed.planning.coverage import QuadratureGrid, basis_moments, cost
+from mjtestbed.planning.coverage import BasisMoments, QuadratureGrid, basis_moments, cost
 from mjtestbed.planning.field import Basis
 
 
@@ -95,6 +95,28 @@ def test_b_matrices_are_the_moment_of_k_about_each_waypoint():
         i = np.argmin(np.linalg.norm(points - q, axis=1))
         reference[i] += 2.0 * grid.cell_area * k[:, None] * (q - points[i])[None, :]
     assert np.allclose(moments.b_matrices(), reference, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_b_velocities_have_the_bits_of_the_einsum_over_b_matrices(seed):
+    # the planner's b-terms (eq. 19) feed the chaotic adaptation: held to the plain formulation to the bit,
+    # on moments and velocities of wildly different magnitudes, signed zeros and zero rows included
+    rng = np.random.default_rng(seed)
+    n_waypoints, n_basis = 60, 7
+    moments = BasisMoments(
+        waypoints=rng.uniform(0, 1, (n_waypoints, 2)),
+        labels=np.zeros(10, dtype=np.int64),
+        mass=rng.normal(size=(n_waypoints, n_basis)) * 10.0 ** rng.uniform(-10, 3, (n_waypoints, n_basis)),
+        first=rng.normal(size=(n_waypoints, n_basis, 2)) * 10.0 ** rng.uniform(-10, 3, (n_waypoints, n_basis, 2)),
+        second_about=np.zeros((n_waypoints, n_basis)),
+    )
+    moments.mass[::5] = 0.0
+    moments.first[::5] = 0.0
+    velocity = rng.normal(size=(n_waypoints, 2)) * 10.0 ** rng.uniform(-8, 2, (n_waypoints, 2))
+    velocity[::7] = 0.0
+    velocity[::11, 0] = -0.0
+    want = np.einsum("imk,ik->im", moments.b_matrices(), velocity)
+    assert moments.b_velocities(velocity).tobytes() == want.tobytes()
 
 
 def test_zero_mass_cells_have_no_centroid_error():

@@ -121,6 +121,47 @@ def plain_from_basis(lp, vertex, cover_lower):
     return values
 
 
+def plain_matrix(lp, prob, geo, sums, c_seg):
+    m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
+    robot = np.repeat(np.arange(n_rob), prob.sizes)
+    seg = np.arange(n_seg)
+    by_segment = np.argsort(sums.seg, kind="stable")
+    j, q = sums.seg[by_segment], sums.point[by_segment]
+    cover = sums.chord[by_segment] * c_seg[j]
+    j, q, cover = j[cover != 0.0], q[cover != 0.0], cover[cover != 0.0]
+    cover_t = sums.times(c_seg[None])[0] / lp.v_max
+    path_t = np.add.reduceat(geo.length, prob.offsets[:-1]) / lp.v_max
+    qt, rt = np.nonzero(cover_t)
+    moving = np.flatnonzero(geo.length > 0.0)
+    kappa = 1.0 / lp.v_min - 1.0 / lp.v_max
+    blocks = (
+        (q, j, cover),
+        (m + robot[moving], moving, geo.length[moving]),
+        (m + n_rob + seg, seg, np.ones(n_seg)),
+        (qt, n_seg + rt, cover_t[qt, rt]),
+        (m + np.arange(n_rob), n_seg + np.arange(n_rob), path_t),
+        (m + n_rob + seg, n_seg + robot, np.full(n_seg, -kappa)),
+        (np.arange(m), np.full(m, n_seg + n_rob), np.full(m, -1.0)),
+    )
+    rows, cols, values = (np.concatenate(parts) for parts in zip(*blocks))
+    order = np.argsort(cols, kind="stable")
+    n_col = n_seg + n_rob + 1
+    start = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n_col))]).astype(np.int32)
+    return (m + n_rob + n_seg, n_col), start, rows[order].astype(np.int32), values[order]
+
+
+def plain_block_layout(point, seg, offsets, sizes):
+    n_rob = len(sizes)
+    sizes = np.asarray(sizes)
+    robot = np.repeat(np.arange(n_rob), sizes)[seg]
+    key, group = np.unique(point * n_rob + robot, return_inverse=True)
+    i = seg - offsets[robot] - 1
+    rest = sizes[robot] - 1
+    laned_end = np.where(rest >= 8, rest - rest % 8, 0)
+    lane = np.where(i < 0, -1, np.where(i < laned_end, i % 8, 8))
+    return key, lane, np.searchsorted(group, np.arange(len(key) + 1))
+
+
 # --------------------------------------------------------------------------------------------------
 # instances
 # --------------------------------------------------------------------------------------------------
@@ -300,3 +341,28 @@ def test_a_highs_scheduler_started_with_another_thread_count_is_joined_not_faile
     assert there.margin == here.margin
     assert all(same(a, b) for a, b in zip(there.inverse_speeds + there.margin_gradients,
                                           here.inverse_speeds + here.margin_gradients))
+
+
+def test_compiled_matrix_has_the_layout_and_bits_of_the_numpy_assembly(monkeypatch):
+    def check(original, self, prob, geo, sums, c_seg):
+        got = original(self, prob, geo, sums, c_seg)
+        want = plain_matrix(self, prob, geo, sums, c_seg)
+        assert got[0] == want[0] and all(same(g, w) for g, w in zip(got[1:], want[1:]))
+        return got
+
+    assert run_calls(monkeypatch, "_matrix", check) == 12
+
+
+@pytest.mark.parametrize("sizes", [(3, 5, 7), (8, 9, 12), (20, 20, 20), (17, 44, 129), (1, 2)])
+def test_compiled_nonzero_pairs_and_block_layout_are_the_numpy_ones(sizes):
+    rng = np.random.default_rng(sum(sizes))
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    chord = np.where(rng.uniform(size=(30, int(offsets[-1]))) < 0.2, rng.uniform(size=(30, int(offsets[-1]))), 0.0)
+    chord[0] = rng.uniform(0.5, 1.0, chord.shape[1])  # a point every segment covers
+    chord[1] = 0.0  # and one none does
+    chord[2, 1] = np.nan  # nonzero, as np.nonzero counts it
+    point, seg = speed_lp._nonzero_pairs(chord)
+    want = np.nonzero(chord)
+    assert same(point, want[0]) and same(seg, want[1])
+    got = speed_lp._block_layout(point, seg, offsets)
+    assert all(same(g, w) for g, w in zip(got, plain_block_layout(point, seg, offsets, sizes)))

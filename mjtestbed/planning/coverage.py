@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+import numba
 import numpy as np
 
 from mjtestbed.planning.cells import SparseBasis, assign
@@ -86,9 +87,32 @@ class BasisMoments:
         """int_{V_i} W_s K(q) (q - p_i)^T dq for every waypoint: shape (W, m, 2) (eq. 19)."""
         return self.first - self.mass[:, :, None] * self.waypoints[:, None, :]
 
+    def b_velocities(self, velocity: np.ndarray) -> np.ndarray:
+        """b_matrices()[i] @ velocity[i] for every waypoint (W, m): the per-waypoint terms of eq. (19)
+        for waypoint velocities (W, 2), without the (W, m, 2) temporaries (compiled; the bits of
+        ``np.einsum("imk,ik->im", b_matrices(), velocity)``, tests/test_coverage.py)."""
+        return _b_velocities(self.first, self.mass, self.waypoints, np.ascontiguousarray(velocity, dtype=float))
+
     def sensing_cost(self, a: np.ndarray) -> float:
         """sum_i int_{V_i} W_s/2 |q - p_i|^2 phi(q) dq for parameters a (m,)."""
         return 0.5 * float(np.sum(self.second_about @ a))
+
+
+@numba.njit(cache=True)
+def _b_velocities(first, mass, waypoints, velocity):
+    """(W, m) sum_k (first[i, j, k] - mass[i, j] p_ik) v_ik, summed over k = 0, 1 from 0 in that
+    order, as numpy's einsum does; no fast-math."""
+    n_waypoints, n_basis = mass.shape
+    out = np.empty((n_waypoints, n_basis))
+    for i in range(n_waypoints):
+        vx, vy = velocity[i, 0], velocity[i, 1]
+        px, py = waypoints[i, 0], waypoints[i, 1]
+        for j in range(n_basis):
+            total = 0.0
+            total += (first[i, j, 0] - mass[i, j] * px) * vx
+            total += (first[i, j, 1] - mass[i, j] * py) * vy
+            out[i, j] = total
+    return out
 
 
 def _centroids(mass: np.ndarray, first: np.ndarray, waypoints: np.ndarray) -> np.ndarray:

@@ -233,7 +233,7 @@ class Planner:
         else:
             gate = np.ones(len(stacked))  # I = 1, but the learning phase holds the waypoints still
             velocity = np.zeros_like(u)
-        b_per_waypoint = np.einsum("imk,ik->im", moments.b_matrices(), velocity)
+        b_per_waypoint = moments.b_velocities(velocity)
         if len(set(sizes)) == 1:  # each robot's rows summed in order, as b_per_waypoint[cells].sum(axis=0)
             b_terms = b_per_waypoint.reshape(self.n_robots, sizes[0], -1).sum(axis=1)
         else:

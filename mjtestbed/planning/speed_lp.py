@@ -102,7 +102,28 @@ def _chord_geometry(starts: np.ndarray, ends: np.ndarray, points: np.ndarray, rh
     starts = np.ascontiguousarray(starts, dtype=float)
     chord = _chord_kernel(points, starts, e, length, float(rho))
     return _ChordGeometry(starts=starts, points=points, rho=float(rho), length=length, direction=e, chord=chord,
-                          covered=np.nonzero(chord))
+                          covered=_nonzero_pairs(chord))
+
+
+@numba.njit(cache=True)
+def _nonzero_pairs(chord):
+    """np.nonzero of an (m, S) array, by row then column: a disc meets ~5% of the segments, and
+    numpy's two-dimensional nonzero took twice as long as the chords themselves."""
+    m, n = chord.shape
+    count = 0
+    for q in range(m):
+        for s in range(n):
+            if chord[q, s] != 0.0:
+                count += 1
+    point = np.empty(count, dtype=np.int64)
+    seg = np.empty(count, dtype=np.int64)
+    k = 0
+    for q in range(m):
+        for s in range(n):
+            if chord[q, s] != 0.0:
+                point[k], seg[k] = q, s
+                k += 1
+    return point, seg
 
 
 @numba.njit(cache=True)
@@ -269,14 +290,7 @@ class _CoverageSums:
         self._dense = chord if sizes.max() > 129 else None
         if self._dense is not None:
             return
-        robot = np.repeat(np.arange(n_rob), sizes)[seg]
-        self._key, group = np.unique(point * n_rob + robot, return_inverse=True)  # (q, r) blocks that cover
-        i = seg - offsets[robot] - 1  # index in x_1..x_L; -1 for x_0
-        rest = sizes[robot] - 1
-        laned_end = np.where(rest >= 8, rest - rest % 8, 0)  # P's lanes hold x_1..x_{laned_end}
-        # each term's part in the sum: -1 x_0, 0..7 its lane in P, 8 after the lanes
-        self._lane = np.where(i < 0, -1, np.where(i < laned_end, i % 8, 8))
-        self._blocks = np.searchsorted(group, np.arange(len(self._key) + 1))  # the terms of block g (sorted by key)
+        self._key, self._lane, self._blocks = _block_layout(point, seg, np.asarray(offsets, dtype=np.int64))
 
     def times(self, alpha: np.ndarray) -> np.ndarray:
         """(K, m, N) tau^T for inverse speeds alpha (K, S): tau of profile k is ``times(alpha)[k].T``."""
@@ -286,6 +300,35 @@ class _CoverageSums:
         out = np.zeros((n_fields, self.shape[0] * self.shape[1]))
         out[:, self._key] = _block_sums(self.chord, self.seg, self._lane, self._blocks, np.ascontiguousarray(alpha))
         return out.reshape(n_fields, *self.shape)
+
+
+@numba.njit(cache=True)
+def _block_layout(point, seg, offsets):
+    """The (q, r) blocks of the nonzero chords (``point``, ``seg``, by point then segment, so each
+    block's terms are consecutive): each block's key q N + r, in ascending order; each term's part
+    in numpy's sum of its block (-1 x_0, 0..7 its lane in P, 8 after the lanes: _CoverageSums); and
+    where each block's terms begin (B + 1,)."""
+    n_rob, n_terms = offsets.shape[0] - 1, point.shape[0]
+    robot_of = np.empty(offsets[n_rob], dtype=np.int64)
+    for r in range(n_rob):
+        robot_of[offsets[r] : offsets[r + 1]] = r
+    key = np.empty(n_terms, dtype=np.int64)
+    lane = np.empty(n_terms, dtype=np.int64)
+    blocks = np.empty(n_terms + 1, dtype=np.int64)
+    n_blocks = 0
+    for t in range(n_terms):
+        r = robot_of[seg[t]]
+        k = point[t] * n_rob + r
+        if n_blocks == 0 or k != key[n_blocks - 1]:
+            key[n_blocks] = k
+            blocks[n_blocks] = t
+            n_blocks += 1
+        i = seg[t] - offsets[r] - 1  # index in x_1..x_L; -1 for x_0
+        rest = offsets[r + 1] - offsets[r] - 1
+        laned_end = rest - rest % 8 if rest >= 8 else 0  # P's lanes hold x_1..x_{laned_end}
+        lane[t] = -1 if i < 0 else (i % 8 if i < laned_end else 8)
+    blocks[n_blocks] = n_terms
+    return key[:n_blocks].copy(), lane, blocks[: n_blocks + 1].copy()
 
 
 @numba.njit(cache=True)
@@ -619,15 +662,16 @@ class SpeedLP:
         vertex = None  # the last simplex solve of this call: its basis may serve the fields after it
         # First the vertex of every field, in order (a field that needs its own simplex run makes
         # its basis the one the next fields try), then the fields' profiles all at once.
-        for slot, phi in enumerate(phis):
-            active = phi > 0.0
-            if not active.any():
+        active = phis > 0.0
+        any_active = active.any(axis=1).tolist()
+        cover_lowers = np.where(active, phis, -_INF)  # rows with phi <= 0 stay free: no constraint
+        for slot, cover_lower in enumerate(cover_lowers):
+            if not any_active[slot]:
                 profiles[slot] = self._without_points_of_interest(prob, geo, sums)
                 continue
             if not loaded:
                 self._load(prob, geo, sums, c_seg)
                 loaded = True
-            cover_lower = np.where(active, phi, -_INF)  # rows with phi <= 0 stay free: no constraint
             values = self._from_basis(prob, vertex, cover_lower) if self.share_bases and vertex is not None else None
             if values is None:
                 solved, status, iters = self._run(prob, cover_lower, slot)
@@ -671,16 +715,24 @@ class SpeedLP:
         # the margin of the speeds returned (= s* to round-off): the least slack over the points of interest
         margins = np.where(field_phis > 0.0, slack, np.inf).min(axis=1).tolist()
         coverage = _frozen(tau.transpose(0, 2, 1))
-        alpha, periods, grads = _frozen(alpha), _frozen(periods), _frozen(grads)
+        periods = _frozen(periods)
+        speeds, gradient_parts = self._split_fields(prob, _frozen(alpha)), self._split_fields(prob, _frozen(grads))
+        critical = {id(o[1]): _frozen(np.asarray(o[1].critical_points, dtype=int)) for o in optimal}
+        status_text = self._highs.modelStatusToString(_OPTIMAL)
         for k, (slot, vertex, _, _, status, iters, origin) in enumerate(optimal):
-            profiles[slot] = self._profile(
-                prob, alpha[k], periods[k], coverage[k], margins[k], grads[k], SpeedLPStatus.OPTIMAL,
-                solver_status=self._highs.modelStatusToString(status),
-                critical_points=vertex.critical_points,
+            profiles[slot] = SpeedProfile(
+                inverse_speeds=speeds[k],
+                periods=periods[k],
+                margin=margins[k],
+                coverage_times=coverage[k],
+                margin_gradients=gradient_parts[k],
+                status=SpeedLPStatus.OPTIMAL,
+                solver_status=status_text if status == _OPTIMAL else self._highs.modelStatusToString(status),
+                critical_points=critical[id(vertex)],
                 degenerate=bool(degenerate[k]),
                 simplex_iterations=iters,
                 basis_of=origin,
-            )  # fmt: skip
+            )
 
     # -- LP assembly and solve ---------------------------------------------------------------------
     def _robot_consumption(self, prob: _Problem) -> np.ndarray:
@@ -694,33 +746,12 @@ class SpeedLP:
         """Column-wise (CSC) constraint matrix in the shifted variables u = y - t/v_max (see _load):
         ((rows, cols), column starts, row indices, values)."""
         m, n_seg, n_rob = prob.poi.shape[0], prob.starts.shape[0], len(prob.sizes)
-        robot = prob.robot
-        seg = np.arange(n_seg)
-        # the nonzero c_r l_rj(q) by segment, then point (the order of np.nonzero of the (S, m) matrix)
-        by_segment = np.argsort(sums.seg, kind="stable")
-        j, q = sums.seg[by_segment], sums.point[by_segment]
-        cover = sums.chord[by_segment] * c_seg[j]
-        j, q, cover = j[cover != 0.0], q[cover != 0.0], cover[cover != 0.0]
         cover_t = sums.times(c_seg[None])[0] / self.v_max  # (m, N): t's share, sum_j c_r l_rj(q) / v_max
         path_t = np.add.reduceat(geo.length, prob.offsets[:-1]) / self.v_max
-        qt, rt = np.nonzero(cover_t)
-        moving = np.flatnonzero(geo.length > 0.0)
         kappa = 1.0 / self.v_min - 1.0 / self.v_max
-        # (row, column, value) blocks: u in coverage / period / bound rows, t in the same, s.
-        blocks = (
-            (q, j, cover),
-            (m + robot[moving], moving, geo.length[moving]),
-            (m + n_rob + seg, seg, np.ones(n_seg)),
-            (qt, n_seg + rt, cover_t[qt, rt]),
-            (m + np.arange(n_rob), n_seg + np.arange(n_rob), path_t),
-            (m + n_rob + seg, n_seg + robot, np.full(n_seg, -kappa)),
-            (np.arange(m), np.full(m, n_seg + n_rob), np.full(m, -1.0)),
-        )
-        rows, cols, values = (np.concatenate(parts) for parts in zip(*blocks))
-        order = np.argsort(cols, kind="stable")
-        n_col = n_seg + n_rob + 1
-        start = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n_col))]).astype(np.int32)
-        return (m + n_rob + n_seg, n_col), start, rows[order].astype(np.int32), values[order]
+        start, index, value = _csc_matrix(sums.point, sums.seg, sums.chord, c_seg, cover_t, path_t, geo.length,
+                                          prob.offsets, m, -kappa)
+        return (m + n_rob + n_seg, n_seg + n_rob + 1), start, index, value
 
     def _load(self, prob: _Problem, geo: _ChordGeometry, sums: _CoverageSums, c_seg: np.ndarray) -> None:
         """Pass the LP of these paths to HiGHS, coverage rows still free (set per field in _run).
@@ -803,6 +834,16 @@ class SpeedLP:
     def _split(prob: _Problem, flat: np.ndarray) -> list[np.ndarray]:
         return [flat[part] for part in prob.parts]
 
+    @staticmethod
+    def _split_fields(prob: _Problem, stacked: np.ndarray) -> list[tuple[np.ndarray, ...]]:
+        """Each robot's part of each field's row of ``stacked`` (K, S, ...): K tuples of N views.
+        Robots of equal waypoint counts: the rows of one reshape (the views the slices give, in one
+        C loop)."""
+        sizes = prob.sizes
+        if len(set(sizes)) == 1:
+            return [tuple(row) for row in stacked.reshape(len(stacked), len(sizes), sizes[0], *stacked.shape[2:])]
+        return [tuple(row[part] for part in prob.parts) for row in stacked]
+
     def _speeds(self, prob: _Problem, geo: _ChordGeometry, values: np.ndarray):
         """(y (K, S), alpha (K, S), T (K, N)) of K vertices (K, columns then rows): y = u + t / v_max,
         the inverse speeds alpha and the periods T."""
@@ -867,6 +908,67 @@ class SpeedLP:
             prob, alpha, periods, tau, math.nan, grads, SpeedLPStatus.FAILED,
             solver_status=text, degenerate=True, simplex_iterations=iters,
         )  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _csc_matrix(point, seg, chord, c_seg, cover_t, path_t, length, offsets, m, minus_kappa):
+    """(column starts, row indices, values) of the speed LP's matrix (SpeedLP._matrix, _load).
+
+    Columns: u_j (S), t_r (N), s. Rows: coverage q (m), period r (N), upper speed bound j (S). Column
+    u_j holds c_r l_rj(q) on the coverage rows it covers (the nonzero chords ``point``, ``seg``,
+    ``chord``, by point then segment, and their products with c; a product that underflows to 0 is
+    left out), then L_j on its period row (a moving segment), then 1 on its bound row; column t_r
+    holds ``cover_t`` (m, N) on the coverage rows where it is nonzero, ``path_t`` on its period row,
+    -kappa on the bound rows of its segments; s holds -1 on every coverage row. Within each column
+    the rows ascend: the layout (and the bits) of the numpy assembly it replaces, a stable sort by
+    column of those blocks (tests/test_speed_lp_compiled.py)."""
+    n_seg, n_rob = length.shape[0], path_t.shape[0]
+    n_col = n_seg + n_rob + 1
+    count = np.zeros(n_col, dtype=np.int64)
+    for i in range(point.shape[0]):
+        if chord[i] * c_seg[seg[i]] != 0.0:
+            count[seg[i]] += 1
+    for j in range(n_seg):
+        count[j] += 2 if length[j] > 0.0 else 1
+    for r in range(n_rob):
+        for q in range(m):
+            if cover_t[q, r] != 0.0:
+                count[n_seg + r] += 1
+        count[n_seg + r] += 1 + offsets[r + 1] - offsets[r]
+    count[n_col - 1] = m
+    start = np.zeros(n_col + 1, dtype=np.int32)
+    for c in range(n_col):
+        start[c + 1] = start[c] + count[c]
+    index = np.empty(start[n_col], dtype=np.int32)
+    value = np.empty(start[n_col])
+    at = start[:n_col].astype(np.int64)
+    for i in range(point.shape[0]):  # by point: each column's coverage rows ascend
+        x = chord[i] * c_seg[seg[i]]
+        if x != 0.0:
+            j = seg[i]
+            index[at[j]], value[at[j]] = point[i], x
+            at[j] += 1
+    for r in range(n_rob):
+        for j in range(offsets[r], offsets[r + 1]):
+            if length[j] > 0.0:
+                index[at[j]], value[at[j]] = m + r, length[j]
+                at[j] += 1
+            index[at[j]], value[at[j]] = m + n_rob + j, 1.0
+            at[j] += 1
+        c = n_seg + r
+        for q in range(m):
+            if cover_t[q, r] != 0.0:
+                index[at[c]], value[at[c]] = q, cover_t[q, r]
+                at[c] += 1
+        index[at[c]], value[at[c]] = m + r, path_t[r]
+        at[c] += 1
+        for j in range(offsets[r], offsets[r + 1]):
+            index[at[c]], value[at[c]] = m + n_rob + j, minus_kappa
+            at[c] += 1
+    c = n_col - 1
+    for q in range(m):
+        index[at[c] + q], value[at[c] + q] = q, -1.0
+    return start, index, value
 
 
 class _Vertex:
