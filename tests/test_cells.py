@@ -21,6 +21,9 @@ def waypoint_sets():
     yield "zigzag", np.concatenate(zigzag_paths(2, 44, crossings=5))
     yield "duplicates", np.repeat(rng.uniform(0, 1, size=(10, 2)), 3, axis=0)
     yield "on grid points", grid_centres(10)[::3]
+    # a swarm's many waypoints (more buckets than the points need: the candidates come from nearby buckets)
+    yield "swarm", rng.uniform(0, 1, size=(320, 2))
+    yield "swarm on a lattice", grid_centres(20)  # 400 waypoints, every grid point on a tie
 
 
 @pytest.mark.parametrize("name, waypoints", list(waypoint_sets()), ids=[n for n, _ in waypoint_sets()])
@@ -78,7 +81,7 @@ def test_non_finite_or_missing_waypoints_are_refused():
 def test_assignment_equals_brute_force_on_many_random_layouts():
     rng = np.random.default_rng(11)
     for trial in range(150):
-        n = int(rng.integers(1, 150))
+        n = int(rng.integers(1, 150 if trial % 3 else 500))
         centre, spread = rng.uniform(0, 1, 2), rng.choice([0.01, 0.1, 1.0])
         waypoints = np.clip(centre + spread * rng.standard_normal((n, 2)), 0, 1)
         points = rng.uniform(0, 1, size=(int(rng.integers(1, 3000)), 2))

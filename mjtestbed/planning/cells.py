@@ -5,11 +5,13 @@ to the nearest of W waypoints and sums the basis functions over each cell. In nu
 query plus sparse products (~3.5 ms on the paper scenario); here it is two passes over the grid
 (~0.25 ms, BENCHMARKS.md).
 
-The assignment sorts the points into square buckets. For each bucket's bounding box, the smallest
-farthest-corner distance to any waypoint bounds every point's nearest distance, so only waypoints
-no farther than that from the box are candidates; each point then scans its bucket's few candidates
-in index order. Ties go to the lower waypoint index, as in the brute-force scan `assign_plain` (the
-reference in tests), so the answer does not depend on the buckets.
+The assignment sorts the points and the waypoints into the same square buckets. For each bucket's
+bounding box, the smallest farthest-corner distance to a waypoint of the nearest buckets that hold
+any bounds every point's nearest distance, so only waypoints no farther than that from the box are
+candidates (found among the buckets within that reach, not by a scan of all W: at N = 16, W = 320,
+the scan of all waypoints per bucket was most of the assignment); each point then scans its bucket's
+few candidates in index order. Ties go to the lower waypoint index, as in the brute-force scan
+`assign_plain` (the reference in tests), so the answer does not depend on the buckets.
 """
 
 from __future__ import annotations
@@ -40,8 +42,15 @@ def _buckets(points: np.ndarray, size: int):
 
 
 @numba.njit(cache=True)
+def _cell_of(v, size):
+    """The bucket column (or row) of coordinate v, clipped to the grid as _buckets clips."""
+    return min(max(int(math.floor(v * size)), 0), size - 1)
+
+
+@numba.njit(cache=True)
 def _assign(points, waypoints, size):
     starts, members = _buckets(points, size)
+    w_starts, w_members = _buckets(waypoints, size)
     labels = np.empty(len(points), dtype=np.int64)
     squared = np.empty(len(points))
     candidates = np.empty(len(waypoints), dtype=np.int64)
@@ -50,25 +59,51 @@ def _assign(points, waypoints, size):
             continue
         x0 = y0 = np.inf
         x1 = y1 = -np.inf
-        for k in range(starts[b], starts[b + 1]):  # the bounding box of the bucket's points
+        for k in range(starts[b], starts[b + 1]):
             g = members[k]
             x0, x1 = min(x0, points[g, 0]), max(x1, points[g, 0])
             y0, y1 = min(y0, points[g, 1]), max(y1, points[g, 1])
-        # every point of the box is within `bound` of some waypoint: the nearest waypoint of any of
-        # them is no farther than `bound` from the box, so those are the only candidates
+        bx, by = b % size, b // size
+        # an upper bound on every point's nearest distance: the least farthest-corner distance over
+        # the waypoints of the nearest rings of buckets that hold any (two rings: a tighter bound)
         bound = np.inf
-        for i in range(len(waypoints)):
-            fx = max(waypoints[i, 0] - x0, x1 - waypoints[i, 0])
-            fy = max(waypoints[i, 1] - y0, y1 - waypoints[i, 1])
-            bound = min(bound, fx * fx + fy * fy)
-        bound *= 1.0 + 1e-9  # a candidate too many costs nothing; one lost to rounding would be wrong
+        found_ring = -1
+        for ring in range(size):
+            if found_ring >= 0 and ring > found_ring + 1:
+                break
+            for cy in range(max(by - ring, 0), min(by + ring, size - 1) + 1):
+                for cx in range(max(bx - ring, 0), min(bx + ring, size - 1) + 1):
+                    if max(abs(cx - bx), abs(cy - by)) != ring:
+                        continue
+                    c = cy * size + cx
+                    for k in range(w_starts[c], w_starts[c + 1]):
+                        i = w_members[k]
+                        fx = max(waypoints[i, 0] - x0, x1 - waypoints[i, 0])
+                        fy = max(waypoints[i, 1] - y0, y1 - waypoints[i, 1])
+                        bound = min(bound, fx * fx + fy * fy)
+                        if found_ring < 0:
+                            found_ring = ring
+        bound *= 1.0 + 1e-9
+        reach = math.sqrt(bound) * (1.0 + 1e-9)
         n_candidates = 0
-        for i in range(len(waypoints)):  # ascending: the scan below keeps the lower index on ties
-            gx = max(x0 - waypoints[i, 0], waypoints[i, 0] - x1, 0.0)
-            gy = max(y0 - waypoints[i, 1], waypoints[i, 1] - y1, 0.0)
-            if gx * gx + gy * gy <= bound:
-                candidates[n_candidates] = i
-                n_candidates += 1
+        for cy in range(_cell_of(y0 - reach, size), _cell_of(y1 + reach, size) + 1):
+            for cx in range(_cell_of(x0 - reach, size), _cell_of(x1 + reach, size) + 1):
+                c = cy * size + cx
+                for k in range(w_starts[c], w_starts[c + 1]):
+                    i = w_members[k]
+                    gx = max(x0 - waypoints[i, 0], waypoints[i, 0] - x1, 0.0)
+                    gy = max(y0 - waypoints[i, 1], waypoints[i, 1] - y1, 0.0)
+                    if gx * gx + gy * gy <= bound:
+                        candidates[n_candidates] = i
+                        n_candidates += 1
+        # ascending indices: the scan below keeps the lower index on ties
+        for a in range(1, n_candidates):
+            v = candidates[a]
+            j = a - 1
+            while j >= 0 and candidates[j] > v:
+                candidates[j + 1] = candidates[j]
+                j -= 1
+            candidates[j + 1] = v
         for k in range(starts[b], starts[b + 1]):
             g = members[k]
             x, y = points[g, 0], points[g, 1]
@@ -101,9 +136,10 @@ def _cell_sums(points, labels, squared, n_waypoints, basis_starts, basis_index, 
     return mass, first, second
 
 
-def bucket_count(n_points: int) -> int:
-    """Buckets per side: about 64 points per bucket (a few candidate waypoints each)."""
-    return max(1, int(math.sqrt(n_points / 64.0)))
+def bucket_count(n_points: int, n_waypoints: int = 1) -> int:
+    """Buckets per side: about 64 points per bucket (a few candidate waypoints each), and at most
+    about one waypoint per bucket (so that a bucket's candidates stay few as W grows)."""
+    return max(1, int(math.sqrt(n_points / 64.0)), int(math.sqrt(n_waypoints)))
 
 
 def assign(points: np.ndarray, waypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -117,7 +153,7 @@ def assign(points: np.ndarray, waypoints: np.ndarray) -> tuple[np.ndarray, np.nd
     waypoints = np.ascontiguousarray(waypoints, dtype=float)
     if len(waypoints) == 0 or not (np.isfinite(waypoints).all() and np.isfinite(points).all()):
         raise ValueError("assign needs at least one waypoint, and finite points and waypoints")
-    return _assign(points, waypoints, bucket_count(len(points)))
+    return _assign(points, waypoints, bucket_count(len(points), len(waypoints)))
 
 
 def assign_plain(points: np.ndarray, waypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
