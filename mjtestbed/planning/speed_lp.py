@@ -531,6 +531,7 @@ def _run_highs(h) -> None:
 
 _OPTIMAL = highspy.HighsModelStatus.kOptimal
 _NOTSET = highspy.HighsModelStatus.kNotset
+_HIGHS_OK = highspy.HighsStatus.kOk
 
 
 class SpeedLP:
@@ -694,9 +695,9 @@ class SpeedLP:
         per-row reductions as one field at a time (so the same bits), without K times numpy's call cost."""
         n_seg, n_rob = prob.starts.shape[0], len(prob.sizes)
         n_col = n_seg + n_rob + 1
-        values = np.stack([o[2] for o in optimal])
-        degenerate = _degenerate_vertices(values, np.stack([o[1].duals for o in optimal]), *self._bounds,
-                                          np.stack([o[3] for o in optimal]), n_col, _DEGENERACY_TOLERANCE)
+        values = np.array([o[2] for o in optimal])  # (K, columns then rows); np.array is a third of np.stack here
+        degenerate = _degenerate_vertices(values, np.array([o[1].duals for o in optimal]), *self._bounds,
+                                          np.array([o[3] for o in optimal]), n_col, _DEGENERACY_TOLERANCE)
         y, alpha, periods = self._speeds(prob, geo, values)
         tau = sums.times(alpha)  # (K, m, N)
         grads = np.full((len(optimal), n_seg, 2), np.nan)  # not computed: no silent zeros
@@ -784,7 +785,8 @@ class SpeedLP:
         previous optimal basis starts the solve."""
         h = self._highs
         m = prob.poi.shape[0]
-        h.changeRowsBounds(m, np.arange(m, dtype=np.int32), cover_lower, np.full(m, _INF))
+        rows, free = self._cover_rows(m)
+        h.changeRowsBounds(m, rows, cover_lower, free)
         basis = self._bases.get(slot)
         if not self.warm_start:
             h.clearSolver()  # otherwise HiGHS would start from the last field's basis
@@ -792,7 +794,7 @@ class SpeedLP:
             h.setBasis(basis)
         _run_highs(h)
         status = h.getModelStatus()
-        iters = int(h.getInfo().simplex_iteration_count)
+        iters = int(h.getInfoValue("simplex_iteration_count")[1])
         if status != _OPTIMAL:
             self._bases.pop(slot, None)
             h.clearSolver()  # the next field starts clean
@@ -802,6 +804,15 @@ class SpeedLP:
         values = np.concatenate([sol.col_value, sol.row_value])
         duals = np.concatenate([sol.col_dual, sol.row_dual])
         return _Vertex(self, prob, slot, cover_lower, values, duals, basis), status, iters
+
+    @staticmethod
+    @functools.lru_cache(maxsize=4)
+    def _cover_rows(m: int) -> tuple[np.ndarray, np.ndarray]:
+        """(the coverage rows' indices, their upper bounds +inf), read-only, for changeRowsBounds."""
+        rows, free = np.arange(m, dtype=np.int32), np.full(m, _INF)
+        rows.setflags(write=False)
+        free.setflags(write=False)
+        return rows, free
 
     def _from_basis(self, prob: _Problem, vertex: "_Vertex", cover_lower: np.ndarray) -> np.ndarray | None:
         """The vertex of ``vertex``'s basis for the coverage bounds ``cover_lower`` (columns then
@@ -816,18 +827,15 @@ class SpeedLP:
         bound. The FTRAN reuses HiGHS's factorisation of the basis: the HiGHS model has not been
         touched since it solved ``vertex``.
         """
-        rhs = _held_bound_change(cover_lower, vertex.held, vertex.held_bound, vertex.free_nonbasic,
-                                 len(vertex.row_duals))
+        rhs = _held_bound_change(cover_lower, *vertex.held_rows)
         if rhs is None:
             return None  # a row the basis holds at its bound has no bound here, or a free nonbasic row gained one
         step = None
         if rhs.shape[0]:  # else the same bounds (estimates that agree exactly): the same vertex, bit for bit
             status, step = self._highs.getBasisSolve(rhs)
-            if status != highspy.HighsStatus.kOk:
+            if status != _HIGHS_OK:
                 return None
-        return _shifted_vertex(vertex.values, vertex.basic_at, vertex.basic_sign, step, rhs, vertex.held,
-                               vertex.held_at, vertex.basic_lower, vertex.basic_upper, vertex.basic_cover,
-                               vertex.cover_rows, cover_lower, self._feasibility_tolerance)
+        return _shifted_vertex(step, rhs, cover_lower, *vertex.shift)
 
     # -- post-processing -----------------------------------------------------------------------------
     @staticmethod
@@ -989,6 +997,10 @@ class _Vertex:
          self.basic_lower, self.basic_upper) = _basis_layout(np.asarray(basic, dtype=np.int64), cover_lower, n_col,
                                                              *lp._bounds, lp._feasibility_tolerance)
         self.held_bound, self.held_at = cover_lower[self.held], n_col + self.held
+        # SpeedLP._from_basis's kernels' arguments, in their order
+        self.held_rows = (self.held, self.held_bound, self.free_nonbasic, len(self.row_duals))
+        self.shift = (values, self.basic_at, self.basic_sign, self.held, self.held_at, self.basic_lower,
+                      self.basic_upper, self.basic_cover, self.cover_rows, lp._feasibility_tolerance)
         self._terms = None
 
     def gradient_terms(self, lp: SpeedLP, prob: _Problem, geo: _ChordGeometry):
@@ -1099,8 +1111,8 @@ def _held_bound_change(cover_lower, held, held_bound, free_nonbasic, n_row):
 
 
 @numba.njit(cache=True)
-def _shifted_vertex(values, basic_at, basic_sign, step, rhs, held, held_at, basic_lower, basic_upper, basic_cover,
-                    cover_rows, cover_lower, tol):
+def _shifted_vertex(step, rhs, cover_lower, values, basic_at, basic_sign, held, held_at, basic_lower, basic_upper,
+                    basic_cover, cover_rows, tol):
     """The vertex x' = x + B^-1 d of a basis (``step`` = B^-1 d, None for d = 0; the held rows move
     with their bound d), or None when a basic variable leaves its bounds (a basic coverage row's
     lower bound is this field's) by more than HiGHS's feasibility tolerance ``tol``."""
