@@ -804,4 +804,34 @@ def test_compiled_chord_geometry_has_the_bits_of_the_numpy_formulation(seed):
     points = np.vstack([rng.uniform(0, 1, (50, 2)), starts[3] + [0.02, rho]])  # the last one (nearly) tangent to 3
     geo = _chord_geometry(starts, ends, points, rho)
     chord = _numpy_chord_geometry(starts, ends, points, rho)
-    assert np.array_equal(geo.chord, chord) and (chord > 0).any()
+    assert geo.chord.tobytes() == chord.tobytes() and (chord > 0).any()
+    assert all(np.array_equal(a, b) for a, b in zip(geo.covered, np.nonzero(chord)))
+
+
+@pytest.mark.parametrize("shift", [0.0, 1e3, -7.5])
+@pytest.mark.parametrize("seed", range(4))
+def test_chord_kernel_skips_only_pairs_that_compute_to_zero(seed, shift):
+    # The kernel computes only the pairs near each segment: held to the dense numpy formulation on
+    # points at and around tangency (h = rho to within rounding), at the segments' ends, on a grid
+    # as the planner's points of interest, far off the unit square and with a segment past the points
+    from mjtestbed.planning.speed_lp import _chord_geometry
+
+    rng = np.random.default_rng(100 + seed)
+    rho = [0.06, 0.12, 0.3, 0.01][seed]
+    starts = rng.uniform(0, 1, (80, 2))
+    ends = starts + rng.normal(scale=0.1, size=(80, 2))
+    ends[0] = starts[0] + [2.0, 0.0]  # reaches beyond every point
+    ends[1] = starts[1]
+    d = ends - starts
+    e = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-300)[:, None]
+    nu = np.column_stack([-e[:, 1], e[:, 0]])
+    pick = rng.integers(0, 80, 60)
+    u = rng.uniform(-0.2, 1.2, 60)[:, None]
+    near = starts[pick] + u * d[pick] + nu[pick] * rho * (1.0 + rng.choice([0.0, 1e-15, -1e-15, 1e-9, -1e-9], 60))[:, None]
+    ends_near = ends[pick] + rng.choice([-1.0, 1.0], (60, 1)) * rho * nu[pick] * rng.uniform(0.0, 1.0, (60, 1))
+    grid = np.stack(np.meshgrid((np.arange(10) + 0.5) / 10, (np.arange(10) + 0.5) / 10), -1).reshape(-1, 2)
+    points = np.vstack([grid, near, ends_near]) + shift
+    geo = _chord_geometry(starts + shift, ends + shift, points, rho)
+    chord = _numpy_chord_geometry(starts + shift, ends + shift, points, rho)
+    assert geo.chord.tobytes() == chord.tobytes() and (chord > 0).sum() > 50
+    assert all(np.array_equal(a, b) for a, b in zip(geo.covered, np.nonzero(chord)))

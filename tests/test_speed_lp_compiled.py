@@ -354,15 +354,12 @@ def test_compiled_matrix_has_the_layout_and_bits_of_the_numpy_assembly(monkeypat
 
 
 @pytest.mark.parametrize("sizes", [(3, 5, 7), (8, 9, 12), (20, 20, 20), (17, 44, 129), (1, 2)])
-def test_compiled_nonzero_pairs_and_block_layout_are_the_numpy_ones(sizes):
+def test_compiled_block_layout_is_the_numpy_one(sizes):
     rng = np.random.default_rng(sum(sizes))
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     chord = np.where(rng.uniform(size=(30, int(offsets[-1]))) < 0.2, rng.uniform(size=(30, int(offsets[-1]))), 0.0)
     chord[0] = rng.uniform(0.5, 1.0, chord.shape[1])  # a point every segment covers
     chord[1] = 0.0  # and one none does
-    chord[2, 1] = np.nan  # nonzero, as np.nonzero counts it
-    point, seg = speed_lp._nonzero_pairs(chord)
-    want = np.nonzero(chord)
-    assert same(point, want[0]) and same(seg, want[1])
+    point, seg = np.nonzero(chord)
     got = speed_lp._block_layout(point, seg, offsets)
     assert all(same(g, w) for g, w in zip(got, plain_block_layout(point, seg, offsets, sizes)))

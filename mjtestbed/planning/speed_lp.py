@@ -100,63 +100,106 @@ def _chord_geometry(starts: np.ndarray, ends: np.ndarray, points: np.ndarray, rh
     e = d / np.where(length > 0.0, length, 1.0)[:, None]
     points = np.ascontiguousarray(points, dtype=float)
     starts = np.ascontiguousarray(starts, dtype=float)
-    chord = _chord_kernel(points, starts, e, length, float(rho))
+    chord, point, seg = _chord_kernel(points, starts, np.ascontiguousarray(ends, dtype=float), e, length, float(rho))
     return _ChordGeometry(starts=starts, points=points, rho=float(rho), length=length, direction=e, chord=chord,
-                          covered=_nonzero_pairs(chord))
+                          covered=(point, seg))
 
 
 @numba.njit(cache=True)
-def _nonzero_pairs(chord):
-    """np.nonzero of an (m, S) array, by row then column: a disc meets ~5% of the segments, and
-    numpy's two-dimensional nonzero took twice as long as the chords themselves."""
-    m, n = chord.shape
-    count = 0
-    for q in range(m):
-        for s in range(n):
-            if chord[q, s] != 0.0:
-                count += 1
-    point = np.empty(count, dtype=np.int64)
-    seg = np.empty(count, dtype=np.int64)
-    k = 0
-    for q in range(m):
-        for s in range(n):
-            if chord[q, s] != 0.0:
-                point[k], seg[k] = q, s
-                k += 1
-    return point, seg
-
-
-@numba.njit(cache=True)
-def _chord_kernel(points, starts, e, length, rho):
-    """(m, S) length of segment s inside the disc of radius rho around point q.
+def _chord_kernel(points, starts, ends, e, length, rho):
+    """(m, S) length of segment s inside the disc of radius rho around point q, and its nonzero
+    pairs (point, segment) by point then segment (np.nonzero's order).
 
     Arc-length form of DESIGN.md's u1,2 = (-B -/+ sqrt(D)) / 2A: the line meets the circle at
     s0 -/+ w (sqrt(D) = 2 |d| w), so l = max(0, min(s0 + w, |d|) - max(s0 - w, 0)); D <= 0 <=> w^2 <= 0,
-    with s0 = q.e - a.e and h = q.nu - a.nu (nu = e turned +90 deg). Compiled, one pass: the numpy
-    formulation wrote ~15 (m, S) temporaries, ~1 ms at m = 100, S = 320, most of it in fresh pages
-    of memory. The same operations in the same order, no fast-math: the same bits
-    (tests/test_speed_lp.py holds it to the numpy formulation)."""
+    with s0 = q.e - a.e and h = q.nu - a.nu (nu = e turned +90 deg). The same operations in the
+    same order as the numpy formulation, no fast-math: the same bits (tests/test_speed_lp.py holds
+    it to that formulation). A disc meets a few percent of the segments: only the points in the
+    cells of a grid over them that a segment's bounding box, grown by ``reach``, touches are
+    computed; the others are farther than reach from the segment, and reach exceeds rho by a
+    margin (1e-6 of the coordinates' scale) far above the rounding of s0, h and even of
+    w = sqrt(rho^2 - h^2) at tangency (~sqrt(ulp(rho^2))), so each of them computes to l = 0."""
     m, n_seg = points.shape[0], starts.shape[0]
-    chord = np.empty((m, n_seg))
+    chord = np.zeros((m, n_seg))
     rho2 = rho * rho
-    a_along = np.empty(n_seg)
-    a_offset = np.empty(n_seg)
-    for s in range(n_seg):
-        a_along[s] = starts[s, 0] * e[s, 0] + starts[s, 1] * e[s, 1]  # a.e
-        a_offset[s] = starts[s, 1] * e[s, 0] - starts[s, 0] * e[s, 1]  # a.nu
+    x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
     for q in range(m):
-        qx, qy = points[q, 0], points[q, 1]
-        for s in range(n_seg):
-            n = length[s]
-            h = (qy * e[s, 0] - qx * e[s, 1]) - a_offset[s]
-            w2 = rho2 - h * h
-            piece = 0.0
-            if w2 > 0.0 and n > 0.0:
-                s0 = (qx * e[s, 0] + qy * e[s, 1]) - a_along[s]
-                w = math.sqrt(w2)
-                piece = min(s0 + w, n) - max(s0 - w, 0.0)
-            chord[q, s] = piece if piece > 0.0 else 0.0
-    return chord
+        x0, x1 = min(x0, points[q, 0]), max(x1, points[q, 0])
+        y0, y1 = min(y0, points[q, 1]), max(y1, points[q, 1])
+    scale = max(abs(x0), abs(x1), abs(y0), abs(y1))
+    for s in range(n_seg):
+        scale = max(scale, abs(starts[s, 0]), abs(starts[s, 1]), abs(ends[s, 0]), abs(ends[s, 1]))
+    reach = rho + 1e-6 * (rho + scale)
+    # the points in a size x size grid of cells over their bounding box (CSR, ascending within a cell)
+    size = max(1, int(math.sqrt(m)))
+    cell_w = (x1 - x0) / size if x1 > x0 else 1.0
+    cell_h = (y1 - y0) / size if y1 > y0 else 1.0
+    cell = np.empty(m, dtype=np.int64)
+    cell_start = np.zeros(size * size + 1, dtype=np.int64)
+    for q in range(m):
+        cx = min(int((points[q, 0] - x0) / cell_w), size - 1)
+        cy = min(int((points[q, 1] - y0) / cell_h), size - 1)
+        cell[q] = cy * size + cx
+        cell_start[cell[q] + 1] += 1
+    for c in range(size * size):
+        cell_start[c + 1] += cell_start[c]
+    fill = cell_start[:-1].copy()
+    members = np.empty(m, dtype=np.int64)
+    for q in range(m):
+        members[fill[cell[q]]] = q
+        fill[cell[q]] += 1
+    per_point = np.zeros(m + 1, dtype=np.int64)
+    found = np.empty(max(16, 2 * n_seg), dtype=np.int64)  # q S + s of the nonzero pairs, as found
+    n_found = 0
+    for s in range(n_seg):
+        n = length[s]
+        if not n > 0.0:
+            continue  # a zero-length segment covers nothing
+        e0, e1 = e[s, 0], e[s, 1]
+        a_along = starts[s, 0] * e0 + starts[s, 1] * e1  # a.e
+        a_offset = starts[s, 1] * e0 - starts[s, 0] * e1  # a.nu
+        bx0 = min(starts[s, 0], ends[s, 0]) - reach
+        bx1 = max(starts[s, 0], ends[s, 0]) + reach
+        by0 = min(starts[s, 1], ends[s, 1]) - reach
+        by1 = max(starts[s, 1], ends[s, 1]) + reach
+        if bx1 < x0 or bx0 > x1 or by1 < y0 or by0 > y1:
+            continue
+        cx0 = min(max(int((bx0 - x0) / cell_w), 0), size - 1)
+        cx1 = min(max(int((bx1 - x0) / cell_w), 0), size - 1)
+        cy0 = min(max(int((by0 - y0) / cell_h), 0), size - 1)
+        cy1 = min(max(int((by1 - y0) / cell_h), 0), size - 1)
+        for cy in range(cy0, cy1 + 1):
+            for cx in range(cx0, cx1 + 1):
+                c = cy * size + cx
+                for k in range(cell_start[c], cell_start[c + 1]):
+                    q = members[k]
+                    qx, qy = points[q, 0], points[q, 1]
+                    h = (qy * e0 - qx * e1) - a_offset
+                    w2 = rho2 - h * h
+                    if w2 > 0.0:
+                        s0 = (qx * e0 + qy * e1) - a_along
+                        w = math.sqrt(w2)
+                        piece = min(s0 + w, n) - max(s0 - w, 0.0)
+                        if piece > 0.0:
+                            chord[q, s] = piece
+                            per_point[q + 1] += 1
+                            if n_found == found.shape[0]:
+                                grown = np.empty(2 * n_found, dtype=np.int64)
+                                grown[:n_found] = found
+                                found = grown
+                            found[n_found] = q * n_seg + s
+                            n_found += 1
+    # the nonzero pairs by point, then segment (each point's segments ascend: s is the outer loop)
+    for q in range(m):
+        per_point[q + 1] += per_point[q]
+    point = np.empty(per_point[m], dtype=np.int64)
+    seg = np.empty(per_point[m], dtype=np.int64)
+    at = per_point[:-1].copy()
+    for i in range(n_found):
+        q, s = found[i] // n_seg, found[i] % n_seg
+        point[at[q]], seg[at[q]] = q, s
+        at[q] += 1
+    return chord, point, seg
 
 
 def _check_segments(starts, ends, points, rho) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
