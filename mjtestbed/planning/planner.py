@@ -146,7 +146,13 @@ class Planner:
         The speed LP leaves points with phi <= 0 unconstrained, so every candidate can always be
         passed: the LP keeps its size and HiGHS its warm start as points become of interest.
         """
-        phi = self._poi_basis @ a
+        return self._phis_of_interest(np.asarray(a)[None])[0]
+
+    def _phis_of_interest(self, estimates: np.ndarray) -> np.ndarray:
+        """phi_of_interest of each row of ``estimates`` (K, m): (K, k). One matrix-vector product per
+        estimate (as phi_of_interest alone: a matrix product of all of them would round otherwise),
+        the threshold in one call."""
+        phi = np.array([self._poi_basis @ a for a in estimates])
         return np.where(phi > self.settings.poi_threshold, phi, 0.0)
 
     def solve_speeds(self, robot: int, *, gradients: bool = True) -> SpeedProfile | None:
@@ -185,11 +191,11 @@ class Planner:
         simplex run is then optimal for the others too: SpeedLP.solve_fields answers those from it
         (one FTRAN each), so the step's LP cost is one simplex run plus O(N) per robot, not N runs
         of an LP of size O(N)."""
-        phis = np.vstack([np.stack([self.phi_of_interest(a) for a in estimates]), self._monitored])
+        phis = np.vstack([self._phis_of_interest(estimates), self._monitored])
         gradients = np.arange(len(phis)) < self.n_robots  # field r warm-starts from robot r's basis
         profiles = self._lp.solve_fields(self.paths, self.poi_candidates, phis, gradients=gradients)
         n = self.n_robots
-        robots = [p if np.any(phi > 0) else None for p, phi in zip(profiles[:n], phis[:n])]
+        robots = [p if known else None for p, known in zip(profiles[:n], (phis[:n] > 0).any(axis=1).tolist())]
         return robots, tuple(profiles[n:])
 
     def step(self, robot_positions: np.ndarray, *, shaping: bool) -> PlanStep:
