@@ -89,3 +89,16 @@ def test_assignment_equals_brute_force_on_many_random_layouts():
         plain_labels, plain_squared = assign_plain(points, waypoints)
         assert np.array_equal(labels, plain_labels), trial
         assert np.array_equal(squared, plain_squared), trial
+
+
+def test_a_grid_keeps_its_point_buckets_and_assigns_as_without_them():
+    grid = QuadratureGrid.build(paper_basis(), 60)
+    rng = np.random.default_rng(3)
+    for n in (1, 44, 320):
+        waypoints = rng.uniform(0, 1, size=(n, 2))
+        kept = assign(grid.points, waypoints, point_buckets=grid.point_buckets)
+        fresh = assign(grid.points, waypoints)
+        assert all(np.array_equal(a, b) for a, b in zip(kept, fresh))
+        assert all(np.array_equal(a, b) for a, b in zip(kept, assign_plain(grid.points, waypoints)))
+    assert len(grid.point_buckets.__self__.__dict__["_point_buckets"]) >= 2  # one per bucket count
+    assert not grid.points.flags.writeable

@@ -48,8 +48,8 @@ def _cell_of(v, size):
 
 
 @numba.njit(cache=True)
-def _assign(points, waypoints, size):
-    starts, members = _buckets(points, size)
+def _assign(points, starts, members, waypoints, size):
+    """Nearest waypoint of each point, the points sorted into buckets by _buckets(points, size)."""
     w_starts, w_members = _buckets(waypoints, size)
     labels = np.empty(len(points), dtype=np.int64)
     squared = np.empty(len(points))
@@ -142,18 +142,27 @@ def bucket_count(n_points: int, n_waypoints: int = 1) -> int:
     return max(1, int(math.sqrt(n_points / 64.0)), int(math.sqrt(n_waypoints)))
 
 
-def assign(points: np.ndarray, waypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def assign(points: np.ndarray, waypoints: np.ndarray, *, point_buckets=None) -> tuple[np.ndarray, np.ndarray]:
     """Nearest waypoint of each point: (labels (G,), squared distances (G,)).
 
     Args:
       points: (G, 2) query points in Q = [0, 1]^2.
       waypoints: (W, 2) waypoints in Q, W >= 1.
+      point_buckets: a function of the bucket count giving bucket_points(points, count), for points
+        that stay the same from call to call (QuadratureGrid.point_buckets keeps them).
     """
     points = np.ascontiguousarray(points, dtype=float)
     waypoints = np.ascontiguousarray(waypoints, dtype=float)
     if len(waypoints) == 0 or not (np.isfinite(waypoints).all() and np.isfinite(points).all()):
         raise ValueError("assign needs at least one waypoint, and finite points and waypoints")
-    return _assign(points, waypoints, bucket_count(len(points), len(waypoints)))
+    size = bucket_count(len(points), len(waypoints))
+    starts, members = bucket_points(points, size) if point_buckets is None else point_buckets(size)
+    return _assign(points, starts, members, waypoints, size)
+
+
+def bucket_points(points: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The points' indices by bucket of a size x size grid over Q (CSR: starts (size^2 + 1,), members (G,))."""
+    return _buckets(np.ascontiguousarray(points, dtype=float), size)
 
 
 def assign_plain(points: np.ndarray, waypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

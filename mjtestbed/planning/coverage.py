@@ -14,7 +14,7 @@ from typing import Sequence
 import numba
 import numpy as np
 
-from mjtestbed.planning.cells import SparseBasis, assign
+from mjtestbed.planning.cells import SparseBasis, assign, bucket_points
 from mjtestbed.planning.field import Basis, grid_centres
 from mjtestbed.planning.informative import closed_neighbours
 
@@ -33,8 +33,20 @@ class QuadratureGrid:
         if resolution < 2:
             raise ValueError(f"planner.quadrature must be >= 2, got {resolution}")
         points = grid_centres(resolution)
+        points.setflags(write=False)  # point_buckets keeps their buckets
         values = basis(points)
         return cls(points=points, cell_area=1.0 / resolution**2, basis_values=values, sparse_basis=SparseBasis(values))
+
+    def point_buckets(self, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """cells.bucket_points(points, size), kept per size: the grid's points never move, and sorting
+        them into buckets was a third of each assignment (G = 10^4)."""
+        cache = self.__dict__.setdefault("_point_buckets", {})
+        if size not in cache:
+            starts, members = bucket_points(self.points, size)
+            starts.setflags(write=False)
+            members.setflags(write=False)
+            cache[size] = starts, members
+        return cache[size]
 
 
 @dataclass(frozen=True)
@@ -130,7 +142,7 @@ def basis_moments(grid: QuadratureGrid, waypoints: np.ndarray, *, sensing_weight
       sensing_weight: W_s, integrated inside the moments as in the paper.
     """
     waypoints = np.asarray(waypoints, dtype=float)
-    labels, squared = assign(grid.points, waypoints)
+    labels, squared = assign(grid.points, waypoints, point_buckets=grid.point_buckets)
     mass, first, second_about = grid.sparse_basis.cell_sums(grid.points, labels, squared, len(waypoints),
                                                             weight=sensing_weight * grid.cell_area)
     return BasisMoments(waypoints=waypoints, labels=labels, mass=mass, first=first, second_about=second_about)
