@@ -147,3 +147,17 @@ def test_fleet_centroids_and_neighbour_cost_have_the_bits_of_one_robot_at_a_time
         paths.append(points[start:end])
     plain = 0.5 * 6.0 * sum(float(np.sum((np.roll(p, -1, axis=0) - p) ** 2)) for p in paths)
     assert neighbour_cost(paths, neighbour_weight=6.0) == plain
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_fleet_first_moments_have_the_bits_of_the_einsum(seed):
+    from mjtestbed.planning.coverage import _fleet_first_moments
+
+    rng = np.random.default_rng(seed)
+    n_rob, n, n_basis = 16, 20, 25
+    first = rng.normal(size=(n_rob * n, n_basis, 2)) * 10.0 ** rng.uniform(-8, 3, (n_rob * n, n_basis, 2))
+    first[::7] = 0.0
+    estimates = np.abs(rng.normal(size=(n_rob, n_basis))) * 10.0 ** rng.uniform(-3, 3, (n_rob, n_basis))
+    estimates[3] = 0.0
+    want = np.einsum("rimk,rm->rik", first.reshape(n_rob, n, n_basis, 2), estimates).reshape(-1, 2)
+    assert _fleet_first_moments(first, estimates, n).tobytes() == want.tobytes()

@@ -88,8 +88,7 @@ class BasisMoments:
         starts = ends - np.asarray(sizes)
         mass = np.concatenate([(self.mass @ a)[s:e] for a, s, e in zip(estimates, starts, ends)])
         if len(set(sizes)) == 1:
-            n, m = sizes[0], self.first.shape[1]
-            first = np.einsum("rimk,rm->rik", self.first.reshape(len(sizes), n, m, 2), estimates).reshape(-1, 2)
+            first = _fleet_first_moments(self.first, np.ascontiguousarray(estimates, dtype=float), sizes[0])
         else:
             first = np.concatenate([np.einsum("imk,m->ik", self.first[s:e], a)
                                     for a, s, e in zip(estimates, starts, ends)])
@@ -108,6 +107,23 @@ class BasisMoments:
     def sensing_cost(self, a: np.ndarray) -> float:
         """sum_i int_{V_i} W_s/2 |q - p_i|^2 phi(q) dq for parameters a (m,)."""
         return 0.5 * float(np.sum(self.second_about @ a))
+
+
+@numba.njit(cache=True)
+def _fleet_first_moments(first, estimates, n):
+    """(W, 2) first[i] @ estimates[r] for the waypoints i of robot r (the r-th block of n): each a
+    sum over the basis from 0 in order, as numpy's einsum "rimk,rm->rik" sums it (its summed axis
+    is strided); no fast-math (tests/test_coverage.py holds it to that einsum, bit for bit)."""
+    n_rob, n_basis = estimates.shape
+    out = np.empty((n_rob * n, 2))
+    for r in range(n_rob):
+        for i in range(r * n, (r + 1) * n):
+            for k in range(2):
+                total = 0.0
+                for j in range(n_basis):
+                    total += first[i, j, k] * estimates[r, j]
+                out[i, k] = total
+    return out
 
 
 @numba.njit(cache=True)
