@@ -21,6 +21,9 @@ def waypoint_sets():
     yield "zigzag", np.concatenate(zigzag_paths(2, 44, crossings=5))
     yield "duplicates", np.repeat(rng.uniform(0, 1, size=(10, 2)), 3, axis=0)
     yield "on grid points", grid_centres(10)[::3]
+    # a swarm's many waypoints (more buckets than the points need: the candidates come from nearby buckets)
+    yield "swarm", rng.uniform(0, 1, size=(320, 2))
+    yield "swarm on a lattice", grid_centres(20)  # 400 waypoints, every grid point on a tie
 
 
 @pytest.mark.parametrize("name, waypoints", list(waypoint_sets()), ids=[n for n, _ in waypoint_sets()])
@@ -78,7 +81,7 @@ def test_non_finite_or_missing_waypoints_are_refused():
 def test_assignment_equals_brute_force_on_many_random_layouts():
     rng = np.random.default_rng(11)
     for trial in range(150):
-        n = int(rng.integers(1, 150))
+        n = int(rng.integers(1, 150 if trial % 3 else 500))
         centre, spread = rng.uniform(0, 1, 2), rng.choice([0.01, 0.1, 1.0])
         waypoints = np.clip(centre + spread * rng.standard_normal((n, 2)), 0, 1)
         points = rng.uniform(0, 1, size=(int(rng.integers(1, 3000)), 2))
@@ -86,3 +89,16 @@ def test_assignment_equals_brute_force_on_many_random_layouts():
         plain_labels, plain_squared = assign_plain(points, waypoints)
         assert np.array_equal(labels, plain_labels), trial
         assert np.array_equal(squared, plain_squared), trial
+
+
+def test_a_grid_keeps_its_point_buckets_and_assigns_as_without_them():
+    grid = QuadratureGrid.build(paper_basis(), 60)
+    rng = np.random.default_rng(3)
+    for n in (1, 44, 320):
+        waypoints = rng.uniform(0, 1, size=(n, 2))
+        kept = assign(grid.points, waypoints, point_buckets=grid.point_buckets)
+        fresh = assign(grid.points, waypoints)
+        assert all(np.array_equal(a, b) for a, b in zip(kept, fresh))
+        assert all(np.array_equal(a, b) for a, b in zip(kept, assign_plain(grid.points, waypoints)))
+    assert len(grid.point_buckets.__self__.__dict__["_point_buckets"]) >= 2  # one per bucket count
+    assert not grid.points.flags.writeable

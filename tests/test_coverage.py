@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mjtestbed.planning.coverage import QuadratureGrid, basis_moments, cost
+from mjtestbed.planning.coverage import BasisMoments, QuadratureGrid, basis_moments, cost
 from mjtestbed.planning.field import Basis
 
 
@@ -97,6 +97,28 @@ def test_b_matrices_are_the_moment_of_k_about_each_waypoint():
     assert np.allclose(moments.b_matrices(), reference, atol=1e-12)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_b_velocities_have_the_bits_of_the_einsum_over_b_matrices(seed):
+    # the planner's b-terms (eq. 19) feed the chaotic adaptation: held to the plain formulation to the bit,
+    # on moments and velocities of wildly different magnitudes, signed zeros and zero rows included
+    rng = np.random.default_rng(seed)
+    n_waypoints, n_basis = 60, 7
+    moments = BasisMoments(
+        waypoints=rng.uniform(0, 1, (n_waypoints, 2)),
+        labels=np.zeros(10, dtype=np.int64),
+        mass=rng.normal(size=(n_waypoints, n_basis)) * 10.0 ** rng.uniform(-10, 3, (n_waypoints, n_basis)),
+        first=rng.normal(size=(n_waypoints, n_basis, 2)) * 10.0 ** rng.uniform(-10, 3, (n_waypoints, n_basis, 2)),
+        second_about=np.zeros((n_waypoints, n_basis)),
+    )
+    moments.mass[::5] = 0.0
+    moments.first[::5] = 0.0
+    velocity = rng.normal(size=(n_waypoints, 2)) * 10.0 ** rng.uniform(-8, 2, (n_waypoints, 2))
+    velocity[::7] = 0.0
+    velocity[::11, 0] = -0.0
+    want = np.einsum("imk,ik->im", moments.b_matrices(), velocity)
+    assert moments.b_velocities(velocity).tobytes() == want.tobytes()
+
+
 def test_zero_mass_cells_have_no_centroid_error():
     basis = Basis(centres=np.array([[0.1, 0.1]]), sigma=0.05, rho_trunc=0.1)
     grid = QuadratureGrid.build(basis, 100)
@@ -125,3 +147,17 @@ def test_fleet_centroids_and_neighbour_cost_have_the_bits_of_one_robot_at_a_time
         paths.append(points[start:end])
     plain = 0.5 * 6.0 * sum(float(np.sum((np.roll(p, -1, axis=0) - p) ** 2)) for p in paths)
     assert neighbour_cost(paths, neighbour_weight=6.0) == plain
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_fleet_first_moments_have_the_bits_of_the_einsum(seed):
+    from mjtestbed.planning.coverage import _fleet_first_moments
+
+    rng = np.random.default_rng(seed)
+    n_rob, n, n_basis = 16, 20, 25
+    first = rng.normal(size=(n_rob * n, n_basis, 2)) * 10.0 ** rng.uniform(-8, 3, (n_rob * n, n_basis, 2))
+    first[::7] = 0.0
+    estimates = np.abs(rng.normal(size=(n_rob, n_basis))) * 10.0 ** rng.uniform(-3, 3, (n_rob, n_basis))
+    estimates[3] = 0.0
+    want = np.einsum("rimk,rm->rik", first.reshape(n_rob, n, n_basis, 2), estimates).reshape(-1, 2)
+    assert _fleet_first_moments(first, estimates, n).tobytes() == want.tobytes()

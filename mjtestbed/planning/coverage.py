@@ -11,9 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+import numba
 import numpy as np
 
-from mjtestbed.planning.cells import SparseBasis, assign
+from mjtestbed.planning.cells import SparseBasis, assign, bucket_points
 from mjtestbed.planning.field import Basis, grid_centres
 from mjtestbed.planning.informative import closed_neighbours
 
@@ -32,8 +33,20 @@ class QuadratureGrid:
         if resolution < 2:
             raise ValueError(f"planner.quadrature must be >= 2, got {resolution}")
         points = grid_centres(resolution)
+        points.setflags(write=False)  # point_buckets keeps their buckets
         values = basis(points)
         return cls(points=points, cell_area=1.0 / resolution**2, basis_values=values, sparse_basis=SparseBasis(values))
+
+    def point_buckets(self, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """cells.bucket_points(points, size), kept per size: the grid's points never move, and sorting
+        them into buckets was a third of each assignment (G = 10^4)."""
+        cache = self.__dict__.setdefault("_point_buckets", {})
+        if size not in cache:
+            starts, members = bucket_points(self.points, size)
+            starts.setflags(write=False)
+            members.setflags(write=False)
+            cache[size] = starts, members
+        return cache[size]
 
 
 @dataclass(frozen=True)
@@ -75,8 +88,7 @@ class BasisMoments:
         starts = ends - np.asarray(sizes)
         mass = np.concatenate([(self.mass @ a)[s:e] for a, s, e in zip(estimates, starts, ends)])
         if len(set(sizes)) == 1:
-            n, m = sizes[0], self.first.shape[1]
-            first = np.einsum("rimk,rm->rik", self.first.reshape(len(sizes), n, m, 2), estimates).reshape(-1, 2)
+            first = _fleet_first_moments(self.first, np.ascontiguousarray(estimates, dtype=float), sizes[0])
         else:
             first = np.concatenate([np.einsum("imk,m->ik", self.first[s:e], a)
                                     for a, s, e in zip(estimates, starts, ends)])
@@ -86,9 +98,49 @@ class BasisMoments:
         """int_{V_i} W_s K(q) (q - p_i)^T dq for every waypoint: shape (W, m, 2) (eq. 19)."""
         return self.first - self.mass[:, :, None] * self.waypoints[:, None, :]
 
+    def b_velocities(self, velocity: np.ndarray) -> np.ndarray:
+        """b_matrices()[i] @ velocity[i] for every waypoint (W, m): the per-waypoint terms of eq. (19)
+        for waypoint velocities (W, 2), without the (W, m, 2) temporaries (compiled; the bits of
+        ``np.einsum("imk,ik->im", b_matrices(), velocity)``, tests/test_coverage.py)."""
+        return _b_velocities(self.first, self.mass, self.waypoints, np.ascontiguousarray(velocity, dtype=float))
+
     def sensing_cost(self, a: np.ndarray) -> float:
         """sum_i int_{V_i} W_s/2 |q - p_i|^2 phi(q) dq for parameters a (m,)."""
         return 0.5 * float(np.sum(self.second_about @ a))
+
+
+@numba.njit(cache=True)
+def _fleet_first_moments(first, estimates, n):
+    """(W, 2) first[i] @ estimates[r] for the waypoints i of robot r (the r-th block of n): each a
+    sum over the basis from 0 in order, as numpy's einsum "rimk,rm->rik" sums it (its summed axis
+    is strided); no fast-math (tests/test_coverage.py holds it to that einsum, bit for bit)."""
+    n_rob, n_basis = estimates.shape
+    out = np.empty((n_rob * n, 2))
+    for r in range(n_rob):
+        for i in range(r * n, (r + 1) * n):
+            for k in range(2):
+                total = 0.0
+                for j in range(n_basis):
+                    total += first[i, j, k] * estimates[r, j]
+                out[i, k] = total
+    return out
+
+
+@numba.njit(cache=True)
+def _b_velocities(first, mass, waypoints, velocity):
+    """(W, m) sum_k (first[i, j, k] - mass[i, j] p_ik) v_ik, summed over k = 0, 1 from 0 in that
+    order, as numpy's einsum does; no fast-math."""
+    n_waypoints, n_basis = mass.shape
+    out = np.empty((n_waypoints, n_basis))
+    for i in range(n_waypoints):
+        vx, vy = velocity[i, 0], velocity[i, 1]
+        px, py = waypoints[i, 0], waypoints[i, 1]
+        for j in range(n_basis):
+            total = 0.0
+            total += (first[i, j, 0] - mass[i, j] * px) * vx
+            total += (first[i, j, 1] - mass[i, j] * py) * vy
+            out[i, j] = total
+    return out
 
 
 def _centroids(mass: np.ndarray, first: np.ndarray, waypoints: np.ndarray) -> np.ndarray:
@@ -106,7 +158,7 @@ def basis_moments(grid: QuadratureGrid, waypoints: np.ndarray, *, sensing_weight
       sensing_weight: W_s, integrated inside the moments as in the paper.
     """
     waypoints = np.asarray(waypoints, dtype=float)
-    labels, squared = assign(grid.points, waypoints)
+    labels, squared = assign(grid.points, waypoints, point_buckets=grid.point_buckets)
     mass, first, second_about = grid.sparse_basis.cell_sums(grid.points, labels, squared, len(waypoints),
                                                             weight=sensing_weight * grid.cell_area)
     return BasisMoments(waypoints=waypoints, labels=labels, mass=mass, first=first, second_about=second_about)
