@@ -384,23 +384,84 @@ def test_robot_streams_are_sent_per_entity_as_rerun_builds_them_one_by_one():
     from mjtestbed.flight.frames import wxyz_to_xyzw
     from mjtestbed.output.recording import _FanOutBuffer
 
-    class Stream:
-        def __init__(self):
-            self.sent = {}
-
-        def send_columns(self, entity, *, indexes, columns):
-            self.sent[entity] = [(c.component_descriptor(), c.as_arrow_array()) for c in columns]
-
     rng = np.random.default_rng(2)
     entities = [f"world/robots/robot_{r}" for r in range(5)]
     buffer = _FanOutBuffer(entities, rr.Transform3D, ("sim_time",), convert={"quaternion": wxyz_to_xyzw})
     translations, quaternions = rng.normal(size=(7, 5, 3)), rng.normal(size=(7, 5, 4))
     for k in range(7):
         buffer.append((0.02 * k,), translation=translations[k], quaternion=quaternions[k])
-    stream = Stream()
-    buffer.flush(stream)
+    stream = _SentColumns()
+    buffer.flush(stream, {})
     for r, entity in enumerate(entities):
         plain = [(c.component_descriptor(), c.as_arrow_array()) for c in
                  rr.Transform3D.columns(translation=translations[:, r], quaternion=wxyz_to_xyzw(quaternions[:, r]))]
         assert [d for d, _ in stream.sent[entity]] == [d for d, _ in plain]
         assert all(a.equals(b) and a.type == b.type for (_, a), (_, b) in zip(stream.sent[entity], plain)), entity
+
+
+class _SentColumns:
+    """A stand-in for the recording stream: what send_columns was given, per entity, as arrow."""
+
+    def __init__(self):
+        self.sent, self.times = {}, {}
+
+    def send_columns(self, entity, *, indexes, columns):
+        self.sent[entity] = [(c.component_descriptor(), c.as_arrow_array()) for c in columns]
+        self.times[entity] = [(t.timeline_name(), t.as_arrow_array()) for t in indexes]
+
+
+def _per_entity_columns(archetype, rows, lengths):
+    """What the recorder sent before it batched entities: one columns() call for one entity's rows
+    (components concatenated, or equal line strips stacked), partitioned into its rows unless each
+    holds one instance."""
+    data = {}
+    for name in rows[0]:
+        batches = [row[name] for row in rows]
+        if isinstance(batches[0], list):
+            data[name] = np.stack([item for batch in batches for item in batch])
+        else:
+            data[name] = np.concatenate(batches)
+    columns = archetype.columns(**data)
+    if any(length != 1 for length in lengths):
+        columns = columns.partition(lengths)
+    return [(c.component_descriptor(), c.as_arrow_array()) for c in columns]
+
+
+@pytest.mark.parametrize("kind", ["waypoints", "paths", "poi", "metrics"])
+def test_plan_streams_are_sent_per_entity_as_rerun_builds_them_one_by_one(kind):
+    """_EntitiesBuffer converts all entities' rows to arrow at once and sends each entity its slice,
+    partitioned into its rows: to the bit, what the archetype's columns() makes of that entity's rows
+    alone, robots with different numbers of waypoints included; the index columns too."""
+    import rerun as rr
+
+    from mjtestbed.output.recording import ITERATION, SIM_TIME, _EntitiesBuffer
+
+    rng = np.random.default_rng(3)
+    t, sizes = 6, [5, 8, 3]
+    if kind == "metrics":
+        archetype, sizes = rr.Scalars, [1, 1, 1, 1]
+        rows = [[{"scalars": rng.normal(size=1)} for _ in sizes] for _ in range(t)]
+    elif kind == "poi":
+        archetype, sizes = rr.Points3D, [7]
+        rows = [[{"radii": rng.uniform(size=7), "labels": np.array([f"Z={v:.0f}" for v in rng.uniform(0, 900, 7)])}]
+                for _ in range(t)]
+    elif kind == "paths":
+        archetype = rr.LineStrips3D
+        rows = [[{"strips": [rng.normal(size=(n + 1, 3))]} for n in sizes] for _ in range(t)]
+    else:
+        archetype = rr.Points3D
+        rows = [[{"positions": rng.normal(size=(n, 3))} for n in sizes] for _ in range(t)]
+    entities = [f"world/{kind}/robot_{r}" for r in range(len(sizes))]
+    buffer = _EntitiesBuffer(entities, archetype, (ITERATION, SIM_TIME))
+    for k, row in enumerate(rows):
+        buffer.append((k, 0.1 * k), **{name: [entity_row[name] for entity_row in row] for name in row[0]})
+    stream = _SentColumns()
+    buffer.flush(stream, {})
+    for r, entity in enumerate(entities):
+        lengths = [1 if kind == "paths" else len(next(iter(row[r].values()))) for row in rows]
+        plain = _per_entity_columns(archetype, [row[r] for row in rows], lengths)
+        assert [d for d, _ in stream.sent[entity]] == [d for d, _ in plain]
+        assert all(a.equals(b) and a.type == b.type for (_, a), (_, b) in zip(stream.sent[entity], plain)), entity
+        times = [(name, array) for name, array in stream.times[entity]]
+        assert [name for name, _ in times] == [ITERATION, SIM_TIME]
+        assert times[0][1].to_pylist() == list(range(t))

@@ -125,38 +125,61 @@ class _Buffer:
         self._times.append(times)
         self._rows.append(components)
 
-    def _drain(self) -> tuple[list[rr.TimeColumn], list[dict[str, Any]]]:
-        indexes = _time_columns(self.timelines, self._times)
+    def _drain(self, indexes: dict) -> tuple[list[rr.TimeColumn], list[dict[str, Any]]]:
+        """The rows and their index columns; ``indexes`` holds the index columns this flush has made, by
+        time stamps: the buffers written together (a robot sample's, an iteration's) share theirs."""
+        key = (self.timelines, tuple(self._times))
+        if key not in indexes:
+            indexes[key] = _time_columns(self.timelines, self._times)
         rows, self._times, self._rows = self._rows, [], []
-        return indexes, rows
+        return indexes[key], rows
 
 
-class _ColumnBuffer(_Buffer):
-    """Rows of one entity. A row's batches hold its instances (n waypoints (n, 3), m radii (m,), or a
-    list of line strips), the same count for every component of the row."""
+class _EntitiesBuffer(_Buffer):
+    """Rows of N entities with any number of instances each: a row's component is a sequence of N
+    batches, batch r going to entity r (robot r's n_r waypoints (n_r, 3) or its list of line strips, a
+    metric's one value (1,)), the same instance count for every component of an entity's row.
 
-    def __init__(self, entity: str, archetype: Any, timelines: tuple[str, ...]):
+    One archetype ``columns`` call converts all N entities' rows to arrow at flush (rerun's per-call
+    validation is most of a send's cost); entity r sends its slice of each component, partitioned into
+    its rows: the very values a per-entity ``columns`` makes (tests/test_recording.py holds them to it).
+
+    Args:
+      entities: the N entity paths.
+      archetype, timelines: as for _Buffer.
+    """
+
+    def __init__(self, entities: Sequence[str], archetype: Any, timelines: tuple[str, ...]):
         super().__init__(archetype, timelines)
-        self.entity = entity
+        self.entities = tuple(entities)
 
-    def flush(self, stream: rr.RecordingStream) -> None:
+    def __len__(self) -> int:
+        return len(self._rows) * len(self.entities)
+
+    def flush(self, stream: rr.RecordingStream, indexes: dict) -> None:
         if not self._rows:
             return
-        indexes, rows = self._drain()
-        lengths = [len(next(iter(row.values()))) for row in rows]
-        data = {}
+        index_columns, rows = self._drain(indexes)
+        t, n = len(rows), len(self.entities)
+        data, counts = {}, None
         for name in rows[0]:
-            batches = [row[name] for row in rows]
+            batches = [row[name][r] for r in range(n) for row in rows]  # entity-major: entity r's rows r t .. (r + 1) t
+            if counts is None:  # instances per (entity, row)
+                counts = np.array([len(batch) for batch in batches], dtype=np.int64).reshape(n, t)
             if isinstance(batches[0], list):  # line strips
                 items = [item for batch in batches for item in batch]
                 # equal-length strips as one (k, n, 3) array: rerun's fast path (a list costs ~80 us a strip)
                 data[name] = np.stack(items) if len({item.shape for item in items}) == 1 else items
             else:
                 data[name] = np.concatenate(batches)
-        columns = self.archetype.columns(**data)
-        if any(length != 1 for length in lengths):
-            columns = columns.partition(lengths)
-        stream.send_columns(self.entity, indexes=indexes, columns=columns)
+        flat = [(column.descriptor, column.component_batch.as_arrow_array()) for column in self.archetype.columns(**data)]
+        sizes = counts.sum(axis=1)
+        starts = np.cumsum(sizes) - sizes
+        for r, entity in enumerate(self.entities):
+            lengths = None if np.all(counts[r] == 1) else counts[r]  # None: one instance a row, rerun's default
+            columns = [rr.ComponentColumn(descriptor, _ArrowBatch(array.slice(int(starts[r]), int(sizes[r]))), lengths=lengths)
+                       for descriptor, array in flat]
+            stream.send_columns(entity, indexes=index_columns, columns=columns)
 
 
 class _FanOutBuffer(_Buffer):
@@ -184,10 +207,10 @@ class _FanOutBuffer(_Buffer):
     def __len__(self) -> int:
         return len(self._rows) * len(self.entities)
 
-    def flush(self, stream: rr.RecordingStream) -> None:
+    def flush(self, stream: rr.RecordingStream, indexes: dict) -> None:
         if not self._rows:
             return
-        indexes, rows = self._drain()
+        index_columns, rows = self._drain(indexes)
         t, n = len(rows), len(self.entities)
         stacked = {}
         for name in rows[0]:
@@ -200,7 +223,7 @@ class _FanOutBuffer(_Buffer):
                 for column in self.archetype.columns(**stacked)]
         for r, entity in enumerate(self.entities):
             columns = [rr.ComponentColumn(descriptor, _ArrowBatch(array.slice(r * t, t))) for descriptor, array in flat]
-            stream.send_columns(entity, indexes=indexes, columns=columns)
+            stream.send_columns(entity, indexes=index_columns, columns=columns)
 
 
 class _ArrowBatch:
@@ -276,7 +299,9 @@ class RunRecorder:
       overwrite: replace an existing file at ``path``.
       flush_rows: buffered rows (over all entities) that trigger a ``send_columns`` of every buffer.
         Larger batches mean fewer, bigger chunks: faster and smaller files; the file lags by at most
-        this many rows until ``flush`` or ``close`` ...
+        this many rows until ``flush`` or ``close`` ... The default holds a 16-robot run's ~100 entities
+        to chunks of hundreds of rows, a few MB in memory (benchmark_recording at N = 16, 400 iterations:
+        1.45 ms CPU per iteration and 9.6 MB at 5000 rows, ~50 rows a chunk; 0.82 ms and 7.0 MB at 50000) ...
       flush_seconds: ... or by this many seconds of wall time: then the buffers are sent and the file
         flushed, so that a killed run loses at most this much.
       poi_radius_range: POI marker radius in metres at Z = 0 and at the frame's largest Z.
@@ -296,7 +321,7 @@ class RunRecorder:
         metric_names: Sequence[str] = (),
         application_id: str = "mjtestbed",
         overwrite: bool = False,
-        flush_rows: int = 5000,
+        flush_rows: int = 50_000,
         flush_seconds: float = 1.0,
         poi_radius_range: tuple[float, float] = POI_RADIUS_RANGE,
         phi_grid: np.ndarray | None = None,
@@ -359,10 +384,12 @@ class RunRecorder:
         )
         self._footprints = _FanOutBuffer([f"world/footprints/{name}" for name in robots], rr.Transform3D, (SIM_TIME,))
         self._references = _FanOutBuffer([f"world/references/{name}" for name in robots], rr.Points3D, (SIM_TIME,))
-        self._waypoints = [_ColumnBuffer(f"world/waypoints/{name}", rr.Points3D, both) for name in robots]
-        self._paths = [_ColumnBuffer(f"world/paths/{name}", rr.LineStrips3D, both) for name in robots]
-        self._poi = _ColumnBuffer("world/poi", rr.Points3D, both)
-        self._metrics: dict[str, _ColumnBuffer] = {}
+        self._waypoints = _EntitiesBuffer([f"world/waypoints/{name}" for name in robots], rr.Points3D, both)
+        self._paths = _EntitiesBuffer([f"world/paths/{name}" for name in robots], rr.LineStrips3D, both)
+        self._poi = _EntitiesBuffer(["world/poi"], rr.Points3D, both)
+        self._metrics: set[str] = set()  # the metrics styled so far
+        # metric rows by the names they carry (an iteration's metrics go out as one buffer of entities)
+        self._metric_rows: dict[tuple[str, ...], _EntitiesBuffer] = {}
         self._pending = 0  # rows in all buffers
         self._log_static(poi_world=frame.to_world(poi, z=0.0), footprint_radius=footprint_radius)
         self._log_ground(phi_grid)
@@ -435,15 +462,19 @@ class RunRecorder:
         z = finite_array("accumulation", accumulation, (self.n_poi,), finite=False, copy=True)
         radii = poi_radii(z, radius_range=self._poi_radius_range)
         metrics = {name: np.array([float(value)]) for name, value in (metrics or {}).items()}
-        buffers = [self._metric(name) for name in metrics]
+        for name in metrics:
+            self._style_metric(name)  # first sight of an undeclared name: style it (or refuse it)
         times = (int(iteration), float(sim_time))
-        for r, points in enumerate(world):
-            self._waypoints[r].append(times, positions=points)
-            # repeat the first waypoint: the path is closed
-            self._paths[r].append(times, strips=[np.concatenate([points, points[:1]])])
-        self._poi.append(times, radii=radii, labels=np.array([f"Z={value:.0f}" for value in z]))
-        for buffer, value in zip(buffers, metrics.values()):
-            buffer.append(times, scalars=value)
+        self._waypoints.append(times, positions=world)
+        # repeat the first waypoint: the path is closed
+        self._paths.append(times, strips=[[np.concatenate([points, points[:1]])] for points in world])
+        self._poi.append(times, radii=[radii], labels=[np.array([f"Z={value:.0f}" for value in z])])
+        if metrics:
+            names = tuple(metrics)
+            if names not in self._metric_rows:
+                self._metric_rows[names] = _EntitiesBuffer([f"metrics/{name}" for name in names], rr.Scalars,
+                                                           (ITERATION, SIM_TIME))
+            self._metric_rows[names].append(times, scalars=list(metrics.values()))
         self._pending += 2 * self.n_robots + 1 + len(metrics)
         self._maybe_flush()
 
@@ -552,11 +583,7 @@ class RunRecorder:
             raise ValueError(f"metric {name!r} was not declared; declared: {', '.join(self._metric_names)}")
         _check_metric_name(name)
         self._stream.log(f"metrics/{name}", rr.SeriesLines(names=name), static=True)
-        self._metrics[name] = _ColumnBuffer(f"metrics/{name}", rr.Scalars, (ITERATION, SIM_TIME))
-
-    def _metric(self, name: str) -> _ColumnBuffer:
-        self._style_metric(name)  # first sight of an undeclared name: style it (or refuse it)
-        return self._metrics[name]
+        self._metrics.add(name)
 
     def _maybe_flush(self) -> None:
         if self._pending >= self._flush_rows:
@@ -582,9 +609,13 @@ class RunRecorder:
             raise OSError(code, f"{self.path}: the recording's writer stopped ({error}; {left})") from None
 
     def _send_buffers(self) -> None:
-        buffers = [self._robots, self._footprints, self._references, *self._waypoints, *self._paths, self._poi]
-        for buffer in [*buffers, *self._metrics.values()]:
-            buffer.flush(self._stream)
+        indexes: dict = {}  # this flush's index columns, shared by the buffers with the same time stamps
+        # the iterations' metrics and plans (small) before the robots' streams (the bulk): a file cut
+        # short (a full disk) keeps the metrics of every iteration its last whole flush sent
+        buffers = [*self._metric_rows.values(), self._poi, self._waypoints, self._paths, self._robots,
+                   self._footprints, self._references]
+        for buffer in buffers:
+            buffer.flush(self._stream, indexes)
         self._pending = 0
 
     def _check_open(self) -> None:
