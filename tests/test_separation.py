@@ -355,48 +355,112 @@ def test_predicted_offsets_are_each_rows_own_to_the_bit():
             assert now[r].tobytes() == one_now.tobytes() and rate[r].tobytes() == one_rate.tobytes(), (k, v, r)
 
 
-def test_the_batched_slack_screen_steps_as_the_plain_per_robot_test(monkeypatch):
-    """SeparationFilter.step with its all-pairs screen (separation._maybe_violated) against the plain
-    formulation (every robot with a near neighbour tested on its own), to the bit, over crowded random
-    flights that activate the barrier."""
-    from mjtestbed.flight import separation
+class PlainFilter(SeparationFilter):
+    """SeparationFilter.step in its plain numpy formulation, every robot with a near neighbour worked out
+    on its own (no screen): the reference the compiled step (its kernels and slack screen) is held to."""
 
-    def fly(screen):
-        monkeypatch.setattr(separation, "_maybe_violated", screen)
-        rng = np.random.default_rng(11)
-        nominal = rng.uniform(0.0, 2.5, (16, 2))
-        while closest_pair(nominal)[2] < SETTINGS.filter_distance:  # a legal start
-            nominal = rng.uniform(0.0, 2.5, (16, 2))
-        filt, out = SeparationFilter(SETTINGS, 16), []
-        velocity = rng.normal(0.0, 0.6, (16, 2))
+    def step(self, now, after, dt):
+        from mjtestbed.flight.separation import _project
+
+        s = self.settings
+        n = len(now)
+        u = (after - now) / dt
+        offset = self.offset
+        p = now + offset
+        w = u.copy()
+        lag = np.hypot(offset[:, 0], offset[:, 1])
+        pulled = lag > 0
+        if pulled.any():
+            pull = np.minimum(s.recovery_gain * lag[pulled], s.recovery_speed) / lag[pulled]
+            w[pulled] -= pull[:, None] * offset[pulled]
+        v = w.copy()
+        d_f2 = s.filter_distance**2
+        if n > 1:
+            diff = p[:, None, :] - p[None, :, :]
+            dist2 = np.sum(diff**2, axis=-1)
+            np.fill_diagonal(dist2, np.inf)
+            near = dist2 < s.activation_distance**2
+            changed, pairs = False, set()
+            for i in np.flatnonzero(near.any(axis=1)):
+                others = np.flatnonzero(near[i])
+                rel = diff[i, others]
+                norm = np.sqrt(dist2[i, others])
+                normals = rel / norm[:, None]
+                bounds = -s.rate * (dist2[i, others] - d_f2) / (4.0 * norm)
+                violation = bounds - normals @ w[i]
+                if not np.any(violation > 0):
+                    continue
+                nominal = w[i].copy()
+                for k in np.flatnonzero(violation > 0):
+                    a = normals[k]
+                    nominal += violation[k] * np.array([a[1], -a[0]])
+                v[i], active = _project(nominal, normals, bounds)
+                speed = float(np.hypot(*v[i]))
+                if speed > s.speed_cap:
+                    v[i] *= s.speed_cap / speed
+                changed = True
+                self.robot_activations[i] += 1
+                pairs.update((int(min(i, j)), int(max(i, j))) for j in others[active])
+            for key in pairs:
+                self.pair_activations[key] = self.pair_activations.get(key, 0) + 1
+            self.activations += int(changed)
+        rate = v - u
+        held = v - w
+        current = offset.copy()
+        self.offset = current + dt * rate
+        small = (np.hypot(self.offset[:, 0], self.offset[:, 1]) < 1e-6) & np.all(v == w, axis=1)
+        self.offset[small] = 0.0
+        self.max_offset = max(self.max_offset, float(np.max(np.hypot(self.offset[:, 0], self.offset[:, 1]), initial=0.0)))
+        return current, rate, held
+
+
+@pytest.mark.parametrize("n", [1, 3, 16])
+def test_the_compiled_step_is_the_plain_formulation_to_the_bit(n):
+    """SeparationFilter.step (its compiled nominal velocities, pair table, slack screen and offset advance)
+    against PlainFilter over crowded random flights that activate the barrier: every period's offset,
+    rate and hold, the offsets carried, the counters and the largest offset, to the bit."""
+    def fly(kind):
+        rng = np.random.default_rng(11 + n)
+        side = 2.5 * math.sqrt(n / 16) if n > 3 else 0.5
+        nominal = rng.uniform(0.0, side, (n, 2))
+        while n > 1 and closest_pair(nominal)[2] < SETTINGS.filter_distance:  # a legal start
+            nominal = rng.uniform(0.0, side, (n, 2))
+        filt, out = kind(SETTINGS, n), []
+        velocity = rng.normal(0.0, 0.6, (n, 2))
         for _ in range(300):
-            velocity += rng.normal(0.0, 0.1, (16, 2))
+            velocity += rng.normal(0.0, 0.1, (n, 2))
             after = nominal + DT * velocity
-            out.append(np.concatenate(filt.step(nominal, after, DT)))
+            out.append(np.concatenate([*filt.step(nominal, after, DT), filt.offset]))
             nominal = after
-        return np.array(out), filt.activations
+        return np.array(out), filt
 
-    batched, activations = fly(separation._maybe_violated)
-    plain, plain_activations = fly(lambda diff, dist2, near, *rest: np.flatnonzero(near.any(axis=1)))
-    assert activations == plain_activations > 20
-    assert batched.tobytes() == plain.tobytes()
+    compiled, filt = fly(SeparationFilter)
+    plain, plain_filt = fly(PlainFilter)
+    assert compiled.tobytes() == plain.tobytes()
+    assert filt.report() == plain_filt.report()
+    if n > 1:
+        assert filt.activations > 20
+        assert np.count_nonzero(compiled[:, 3 * n:]) > 0 and np.count_nonzero(compiled[:, 3 * n:] == 0) > 0
 
 
 def test_the_slack_screen_flags_every_breaking_robot_and_passes_the_clearly_slack_ones():
-    """separation._maybe_violated against the half-constraints worked out one pair at a time: a robot
-    with a near pair its nominal velocity breaks is flagged, one keeping every constraint with room is not."""
-    from mjtestbed.flight.separation import _maybe_violated
+    """The slack screen of separation._nominal_kernel against the half-constraints worked out one pair at
+    a time: a robot with a near pair its nominal velocity breaks is flagged, one keeping every constraint
+    with room is not."""
+    from mjtestbed.flight.separation import _compiled
 
     rng = np.random.default_rng(4)
     d_f2, rate, D2 = SETTINGS.filter_distance**2, SETTINGS.rate, SETTINGS.activation_distance**2
     skipped = 0
     for _ in range(200):
         p, w = rng.uniform(0.0, 1.5, (8, 2)), rng.normal(0.0, 0.8, (8, 2))
-        diff = p[:, None, :] - p[None, :, :]
-        dist2 = np.sum(diff**2, axis=-1)
-        np.fill_diagonal(dist2, np.inf)
-        near = dist2 < D2
-        flagged = set(_maybe_violated(diff, dist2, near, w, rate, d_f2).tolist())
+        # no offset: w is the path's velocity (after - now) / dt, and the references are `now`
+        u, nominal = np.empty((8, 2)), np.empty((8, 2))
+        diff, dist2, near, flags = np.empty((8, 8, 2)), np.empty((8, 8)), np.empty((8, 8), bool), np.empty(8, bool)
+        _compiled("_nominal_kernel")(p, p + w, 1.0, np.zeros((8, 2)), SETTINGS.recovery_gain, SETTINGS.recovery_speed,
+                                     D2, rate, d_f2, u, nominal, diff, dist2, near, flags)
+        w = nominal
+        flagged = set(np.flatnonzero(flags).tolist())
         for i in range(8):
             worst = max(((-rate * (dist2[i, j] - d_f2) / 4 - diff[i, j] @ w[i]) / math.sqrt(dist2[i, j])
                          for j in np.flatnonzero(near[i])), default=-math.inf)

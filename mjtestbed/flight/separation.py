@@ -147,57 +147,53 @@ class SeparationFilter:
     def step(self, now: np.ndarray, after: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One control period: the nominal positions (N, 2) m now and after dt s; returns (offset, rate,
         held), each (N, 2): the reference is now + offset, moving at (after - now) / dt + rate over the
-        period; ``held`` = v - w is the part of the rate the barrier took (0 for a robot it left alone)."""
+        period; ``held`` = v - w is the part of the rate the barrier took (0 for a robot it left alone).
+
+        The per-robot nominal velocities, the pair table and the slack screen (`_nominal_kernel`), and
+        the offsets' advance (`_advance_kernel`), are compiled passes: in a swarm most periods have no
+        constraint that binds, and these ~30 numpy calls on (N, 2) and (N, N) arrays were the filter's
+        cost (tests/test_separation.py holds them to the plain numpy formulation, to the bit). The
+        robots the screen flags are worked out here one by one, exactly."""
         s = self.settings
         n = len(now)
-        u = (after - now) / dt
+        now, after = np.ascontiguousarray(now, dtype=float), np.ascontiguousarray(after, dtype=float)
         offset = self.offset
-        p = now + offset
-        w = u.copy()
-        lag = np.hypot(offset[:, 0], offset[:, 1])
-        pulled = lag > 0
-        if pulled.any():
-            pull = np.minimum(s.recovery_gain * lag[pulled], s.recovery_speed) / lag[pulled]
-            w[pulled] -= pull[:, None] * offset[pulled]
+        u, w = np.empty((n, 2)), np.empty((n, 2))
+        diff, dist2 = np.empty((n, n, 2)), np.empty((n, n))
+        near, flagged = np.empty((n, n), dtype=np.bool_), np.empty(n, dtype=np.bool_)
+        _compiled("_nominal_kernel")(now, after, float(dt), offset, float(s.recovery_gain), float(s.recovery_speed),
+                                     float(s.activation_distance**2), float(s.rate), float(s.filter_distance**2),
+                                     u, w, diff, dist2, near, flagged)
         v = w.copy()
+        changed, pairs = False, set()
         d_f2 = s.filter_distance**2
-        if n > 1:
-            diff = p[:, None, :] - p[None, :, :]
-            dist2 = np.sum(diff**2, axis=-1)
-            np.fill_diagonal(dist2, np.inf)
-            near = dist2 < s.activation_distance**2
-            changed, pairs = False, set()
-            for i in _maybe_violated(diff, dist2, near, w, s.rate, d_f2):
-                others = np.flatnonzero(near[i])
-                rel = diff[i, others]
-                norm = np.sqrt(dist2[i, others])
-                normals = rel / norm[:, None]
-                bounds = -s.rate * (dist2[i, others] - d_f2) / (4.0 * norm)
-                violation = bounds - normals @ w[i]
-                if not np.any(violation > 0):
-                    continue  # every constraint slack: the nominal velocity stands, untouched
-                nominal = w[i].copy()
-                for k in np.flatnonzero(violation > 0):  # the right-hand rule against head-on deadlock
-                    a = normals[k]
-                    nominal += violation[k] * np.array([a[1], -a[0]])
-                v[i], active = _project(nominal, normals, bounds)
-                speed = float(np.hypot(*v[i]))
-                if speed > s.speed_cap:
-                    v[i] *= s.speed_cap / speed
-                changed = True
-                self.robot_activations[i] += 1
-                pairs.update((int(min(i, j)), int(max(i, j))) for j in others[active])
-            for key in pairs:
-                self.pair_activations[key] = self.pair_activations.get(key, 0) + 1
-            self.activations += int(changed)
-        rate = v - u
-        held = v - w
-        current = offset.copy()
-        self.offset = current + dt * rate
-        # an offset recovered to within a micrometre is snapped to 0: the reference is the path's again
-        small = (np.hypot(self.offset[:, 0], self.offset[:, 1]) < 1e-6) & np.all(v == w, axis=1)
-        self.offset[small] = 0.0
-        self.max_offset = max(self.max_offset, float(np.max(np.hypot(self.offset[:, 0], self.offset[:, 1]), initial=0.0)))
+        for i in np.flatnonzero(flagged):
+            others = np.flatnonzero(near[i])
+            rel = diff[i, others]
+            norm = np.sqrt(dist2[i, others])
+            normals = rel / norm[:, None]
+            bounds = -s.rate * (dist2[i, others] - d_f2) / (4.0 * norm)
+            violation = bounds - normals @ w[i]
+            if not np.any(violation > 0):
+                continue  # every constraint slack: the nominal velocity stands, untouched
+            nominal = w[i].copy()
+            for k in np.flatnonzero(violation > 0):  # the right-hand rule against head-on deadlock
+                a = normals[k]
+                nominal += violation[k] * np.array([a[1], -a[0]])
+            v[i], active = _project(nominal, normals, bounds)
+            speed = float(np.hypot(*v[i]))
+            if speed > s.speed_cap:
+                v[i] *= s.speed_cap / speed
+            changed = True
+            self.robot_activations[i] += 1
+            pairs.update((int(min(i, j)), int(max(i, j))) for j in others[active])
+        for key in pairs:
+            self.pair_activations[key] = self.pair_activations.get(key, 0) + 1
+        self.activations += int(changed)
+        rate, held, moved = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
+        largest = _compiled("_advance_kernel")(v, u, w, offset, float(dt), rate, held, moved)
+        current, self.offset = offset.copy(), moved
+        self.max_offset = max(self.max_offset, float(largest))
         return current, rate, held
 
     def report(self) -> dict:
@@ -232,29 +228,35 @@ def predicted_hold(held: np.ndarray, times: np.ndarray, hold_time: float = HOLD_
     return (hold_time * (1.0 - fade))[:, None] * held, fade[:, None] * held
 
 
-def _maybe_violated(diff: np.ndarray, dist2: np.ndarray, near: np.ndarray, w: np.ndarray, rate: float,
-                    d_f2: float) -> np.ndarray:
-    """The robots (indices) whose nominal velocity w (N, 2) may break a near pair's half-constraint:
-    SeparationFilter.step works these out one by one, exactly; every other robot keeps its w.
-
-    Why a screen: in a swarm most robots have a neighbour within the activation distance and keep
-    every constraint slack, and the per-robot test of step is ~10 numpy calls each (0.15 ms a period
-    for 16 robots). Here all pairs are tested in one compiled pass (`_screen_kernel`) with step's
-    arithmetic but for the dot product (written out, where step's matmul may round differently in the
-    last bits), so a robot counts as slack only with a margin far above that rounding; the borderline
-    ones go to the exact test, and step's result is the same to the bit (tests/test_separation.py).
-    """
-    return np.flatnonzero(_compiled_screen()(diff, dist2, near, w, float(rate), float(d_f2)))
-
-
 SCREEN_MARGIN = 1e-12  # relative: a violation above -margin (1 + |bound| + |w|) goes to the exact test
 
 
-def _screen_kernel(diff, dist2, near, w, rate, d_f2):  # pragma: no cover (compiled)
-    """(N,) bool: robot i has a near pair j whose half-constraint w_i may break (within the margin)."""
-    n = len(w)
-    out = np.zeros(n, dtype=np.bool_)
+def _nominal_kernel(now, after, dt, offset, gain, recovery_speed, activation2, rate, d_f2, u, w, diff, dist2, near,
+                    flagged):  # pragma: no cover (compiled)
+    """SeparationFilter.step's first part, element by element in the order its numpy formulation computes
+    it: the path velocities u = (after - now) / dt; the nominal ones w = u - min(k |o|, recovery speed)
+    o / |o| (|o| = hypot); the references p = now + o, their differences diff[i, j] = p_i - p_j, squared
+    distances dist2 (inf on the diagonal) and `near` (dist2 < D^2); and `flagged`, the slack screen.
+
+    The screen: the robots whose w_i may break a near pair's half-constraint. Most robots of a swarm
+    have a neighbour within D and keep every constraint slack; a robot counts as slack here only with a
+    margin far above the last-bit rounding by which this written-out dot product may differ from step's
+    matmul, so the borderline ones go to step's exact test and its result is the same to the bit."""
+    n = len(now)
     for i in range(n):
+        lag = np.hypot(offset[i, 0], offset[i, 1])
+        pull = min(gain * lag, recovery_speed) / lag if lag > 0 else 0.0
+        for k in range(2):
+            u[i, k] = (after[i, k] - now[i, k]) / dt
+            w[i, k] = u[i, k] - pull * offset[i, k] if lag > 0 else u[i, k]
+    for i in range(n):
+        for j in range(n):
+            for k in range(2):
+                diff[i, j, k] = (now[i, k] + offset[i, k]) - (now[j, k] + offset[j, k])
+            dist2[i, j] = np.inf if i == j else diff[i, j, 0] * diff[i, j, 0] + diff[i, j, 1] * diff[i, j, 1]
+            near[i, j] = dist2[i, j] < activation2
+    for i in range(n):
+        flagged[i] = False
         speed = np.hypot(w[i, 0], w[i, 1])
         for j in range(n):
             if not near[i, j]:
@@ -263,17 +265,37 @@ def _screen_kernel(diff, dist2, near, w, rate, d_f2):  # pragma: no cover (compi
             bound = -rate * (dist2[i, j] - d_f2) / (4.0 * norm)
             violation = bound - (diff[i, j, 0] / norm * w[i, 0] + diff[i, j, 1] / norm * w[i, 1])
             if violation > -SCREEN_MARGIN * (1.0 + abs(bound) + speed):
-                out[i] = True
+                flagged[i] = True
                 break
-    return out
+
+
+def _advance_kernel(v, u, w, offset, dt, rate, held, moved):  # pragma: no cover (compiled)
+    """SeparationFilter.step's last part, element by element as its numpy formulation: rate = v - u,
+    held = v - w, the offset moved by dt rate, snapped to 0 where it is within a micrometre of 0 and the
+    barrier left the robot alone (v == w: the reference is the path's again); returns the largest |offset|
+    (NaN if one is, as np.max)."""
+    largest = 0.0
+    for i in range(len(v)):
+        alone = True
+        for k in range(2):
+            rate[i, k] = v[i, k] - u[i, k]
+            held[i, k] = v[i, k] - w[i, k]
+            moved[i, k] = offset[i, k] + dt * rate[i, k]
+            alone = alone and v[i, k] == w[i, k]
+        if np.hypot(moved[i, 0], moved[i, 1]) < 1e-6 and alone:
+            moved[i, 0], moved[i, 1] = 0.0, 0.0
+        size = np.hypot(moved[i, 0], moved[i, 1])
+        if size > largest or size != size:
+            largest = size
+    return largest
 
 
 @functools.cache
-def _compiled_screen():
-    """`_screen_kernel` compiled by numba on first use (cached on disk), not at import."""
+def _compiled(name: str):
+    """The kernel ``name`` of this module compiled by numba on first use (cached on disk), not at import."""
     import numba
 
-    return numba.njit(cache=True)(_screen_kernel)
+    return numba.njit(cache=True)(globals()[name])
 
 
 def predicted_offsets(offsets: np.ndarray, times: np.ndarray, gain: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
