@@ -64,6 +64,44 @@ def test_motion_capture_noise_std_and_latency_are_as_configured():
     assert jumped[0] == 10000
 
 
+def test_normal_draws_are_each_robots_own_stream_in_order_across_blocks():
+    """NormalDraws hands every robot the next values of its own Generator: the takes, concatenated,
+    equal one standard_normal call per robot to the bit, across refills (a block smaller than some takes)."""
+    seeds = np.random.SeedSequence(3).spawn(3)
+    draws = realism.NormalDraws([np.random.default_rng(s) for s in seeds], block=50)
+    counts = [30, 30, 6, 49, 1, 120, 30, 17]
+    taken = [draws.take(k).copy() for k in counts]
+    assert [t.shape for t in taken] == [(3, k) for k in counts]
+    plain = np.stack([np.random.default_rng(s).standard_normal(sum(counts)) for s in seeds])
+    assert np.concatenate(taken, axis=1).tobytes() == plain.tobytes()
+
+
+def test_motion_capture_fix_noise_is_one_draw_per_robot_and_delivery():
+    """The fixes' noise, drawn ahead in blocks, is what one standard_normal((count, 6)) per robot and
+    delivery (the plain formulation) would give, to the bit."""
+    seeds = np.random.SeedSequence(5).spawn(4)
+    mocap = realism.MotionCapture(every=2, delay=3, position_std=0.01, attitude_std=0.02,
+                                  rngs=[np.random.default_rng(s) for s in seeds])
+    plain_rngs = [np.random.default_rng(s) for s in seeds]
+    rng = np.random.default_rng(0)
+    delivered, history = 0, {}  # step taken -> (true position, true attitude)
+    for step in range(1, 3000):
+        truth, attitude = rng.normal(size=(4, 3)), rng.normal(size=(4, 4))
+        mocap.sample(step, truth, attitude)
+        history[step] = (truth, attitude)
+        fixes = mocap.arrived(step) if step % 7 else []  # some periods deliver several fixes at once
+        if not fixes:
+            continue
+        noise = np.stack([r.standard_normal((len(fixes), 6)) for r in plain_rngs])
+        for j, (age, position, quaternion, attitude_noise) in enumerate(fixes):
+            taken = step - age
+            assert position.tobytes() == (history[taken][0] + 0.01 * noise[:, j, :3]).tobytes()
+            assert quaternion is history[taken][1]
+            assert attitude_noise.tobytes() == (0.02 * noise[:, j, 3:]).tobytes()
+            delivered += 1
+    assert delivered > 1000
+
+
 def test_radio_latency_delays_commands_by_its_steps():
     buffer = realism.LatencyBuffer(3, np.zeros(4))
     out = [buffer.push(np.full(4, float(k)))[0] for k in range(10)]

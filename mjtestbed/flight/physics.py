@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from dataclasses import asdict
 from typing import Callable
@@ -197,12 +198,13 @@ class PhysicsFleet(FollowerFleet):
                                     self.estimator.quaternion.copy(), np.zeros((n, 3)), self.motor_model.thrusts)
 
     def _noise(self, effect: str, shape: tuple, std: float) -> np.ndarray:
-        """(N, *shape) white noise of one effect, each robot's row from its own stream."""
-        out = np.empty((self.arena.n_robots, *shape))
-        for row, rng in zip(out, self._streams[effect]):
-            rng.standard_normal(out=row)
-        out *= std
-        return out
+        """(N, *shape) white noise of one effect, each robot's row from its own stream: its next values,
+        drawn ahead in blocks (realism.NormalDraws, made at the effect's first draw; the same numbers as
+        one Generator call per robot and draw)."""
+        draws = vars(self).setdefault("_normal_draws", {})
+        if effect not in draws:
+            draws[effect] = realism.NormalDraws(self._streams[effect])
+        return draws[effect].take(math.prod(shape)).reshape(self.arena.n_robots, *shape) * std
 
     def advance(self, dt: float) -> None:
         """Fly one control period of dt seconds (an integer number of physics steps)."""

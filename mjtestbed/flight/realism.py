@@ -63,6 +63,34 @@ def rotor_gains(realism: FlightRealism, rngs: list[np.random.Generator]) -> np.n
     return 1.0 + realism.thrust_coef_scatter * draws
 
 
+class NormalDraws:
+    """Standard normal draws of N robots, robot r's from its own Generator, handed out in order: each
+    ``take(k)`` gives every robot the next k values of its stream, those its own ``standard_normal``
+    calls would have returned (a Generator's normals are drawn one after another, so one call for
+    2k values yields the values of two calls for k, to the bit). They are drawn ahead ``block`` values
+    a robot at a time: the noise of a period is a few dozen values a robot, and one Generator call
+    per robot per period (16 robots: ~2 us each) cost more than the values.
+    """
+
+    def __init__(self, rngs: list[np.random.Generator], block: int = 4096):
+        self._rngs, self._block = rngs, int(block)
+        self._values = np.empty((len(rngs), 0))
+        self._at = 0  # the next value's column in _values
+
+    def take(self, count: int) -> np.ndarray:
+        """(N, count): each robot's next ``count`` values (a view: read it, do not write it)."""
+        if self._at + count > self._values.shape[1]:
+            left = self._values[:, self._at:]
+            values = np.empty((len(self._rngs), left.shape[1] + max(self._block, count)))
+            values[:, : left.shape[1]] = left  # the values not yet taken come first
+            for row, rng in zip(values, self._rngs):
+                rng.standard_normal(out=row[left.shape[1]:])
+            self._values, self._at = values, 0  # a new array: views handed out before stay valid
+        out = self._values[:, self._at : self._at + count]
+        self._at += count
+        return out
+
+
 class BatterySag:
     """Thrust per command falling linearly with flight time: gain(t) = 1 - sag * min(t / duration, 1).
 
@@ -114,7 +142,7 @@ class MotionCapture:
                  rngs: list[np.random.Generator]):
         self.every, self.delay = int(every), int(delay)
         self.position_std, self.attitude_std = float(position_std), float(attitude_std)
-        self._rngs = rngs
+        self._noise = NormalDraws(rngs)
         self._pending: list = []  # (step taken, true position (N, 3), true quaternion (N, 4)), oldest first
 
     def sample(self, step: int, positions: np.ndarray, quaternions: np.ndarray) -> None:
@@ -130,9 +158,7 @@ class MotionCapture:
             count += 1
         if not count:
             return []
-        noise = np.empty((len(self._rngs), count, 6))
-        for row, rng in zip(noise, self._rngs):
-            rng.standard_normal(out=row)
+        noise = self._noise.take(count * 6).reshape(-1, count, 6)  # each robot's draws in (fix, axis) order
         fixes = [(step - taken, position + self.position_std * noise[:, j, :3], quaternion,
                   self.attitude_std * noise[:, j, 3:])
                  for j, (taken, position, quaternion) in enumerate(self._pending[:count])]
