@@ -225,6 +225,42 @@ def test_crash_detection_floor_flip_and_nan():
     assert not arena.crashed().any()
 
 
+def plain_state_faults(arena):
+    """Arena.crashed's per-robot part in numpy: a non-finite position, quaternion or velocity, or upside
+    down (R[2, 2] = 1 - 2 (x^2 + y^2) < 0): the reference of the compiled arena._state_faults."""
+    d = arena.data
+    q = d.qpos[arena._quat_idx]
+    finite = (np.isfinite(d.qpos[arena._pos_idx]).all(axis=1) & np.isfinite(q).all(axis=1)
+              & np.isfinite(d.qvel[arena._vel_idx]).all(axis=1))
+    return ~finite | (1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2) < 0)
+
+
+def test_compiled_state_faults_are_the_numpy_formulation():
+    """arena._state_faults against plain_state_faults on random states: tilts either side of the
+    horizon (and exactly on it), NaN and inf in each part of a robot's state."""
+    from mjtestbed.flight.world.arena import _state_faults
+
+    arena = Arena(6)
+    rng = np.random.default_rng(8)
+    seen = set()
+    for trial in range(400):
+        arena.data.qpos[:] = rng.normal(size=arena.model.nq)
+        arena.data.qvel[:] = rng.normal(size=arena.model.nv)
+        r = trial % 6
+        part = [arena._pos_idx, arena._quat_idx, arena._vel_idx][trial % 3][r]
+        where = arena.data.qvel if trial % 3 == 2 else arena.data.qpos
+        if trial % 4 == 0:
+            where[rng.choice(part)] = [np.nan, np.inf, -np.inf][trial % 5 % 3]
+        if trial % 7 == 0:  # on the horizon: x^2 + y^2 = 1/2 exactly
+            arena.data.qpos[arena._quat_idx[(r + 1) % 6]] = [0.5, 0.5, 0.5, 0.5]
+        out = np.empty(6, dtype=bool)
+        _state_faults(arena.data.qpos, arena.data.qvel, arena._pos_idx, arena._quat_idx, arena._vel_idx, out)
+        plain = plain_state_faults(arena)
+        np.testing.assert_array_equal(out, plain)
+        seen.update(plain.tolist())
+    assert seen == {True, False}
+
+
 def test_arena_size_scales_floor_and_cameras():
     for size in (2.0, 4.0):
         model = Arena(1, arena_size=size).model

@@ -8,6 +8,7 @@ Robot r's elements are named `robot_r/...`; `QuadrotorParams` describes each of 
 from __future__ import annotations
 
 import mujoco
+import numba
 import numpy as np
 
 from mjtestbed.controllers.state import FleetState, RobotState
@@ -302,16 +303,30 @@ class Arena:
         d = self.data
         if d.warning.number[_DIVERGED].any():  # MuJoCo found a NaN/inf state and reset the simulation
             return np.ones(self.n_robots, dtype=bool)
-        q = d.qpos[self._quat_idx]
-        finite = (np.isfinite(d.qpos[self._pos_idx]).all(axis=1) & np.isfinite(q).all(axis=1)
-                  & np.isfinite(d.qvel[self._vel_idx]).all(axis=1))
-        # Body z axis in the world: R[2, 2] = 1 - 2 (x^2 + y^2) for the quaternion (w, x, y, z).
-        upside_down = 1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2) < 0
-        touching = np.zeros(self.n_robots, dtype=bool)
+        crashed = np.empty(self.n_robots, dtype=bool)
+        _state_faults(d.qpos, d.qvel, self._pos_idx, self._quat_idx, self._vel_idx, crashed)
         if d.ncon:
             bodies = self.model.geom_bodyid[d.contact.geom[: d.ncon]].ravel()
-            touching = np.isin(self._body_ids, bodies)
-        return ~finite | upside_down | touching
+            crashed |= np.isin(self._body_ids, bodies)
+        return crashed
+
+
+@numba.njit(cache=True)
+def _state_faults(qpos, qvel, pos_idx, quat_idx, vel_idx, out):  # pragma: no cover (compiled)
+    """out (N,) bool: robot r's position, quaternion or velocity (qpos / qvel at its index rows) is not
+    finite, or it is upside down: its body z axis points down, R[2, 2] = 1 - 2 (x^2 + y^2) < 0 for its
+    quaternion (w, x, y, z). Compiled: Arena.crashed runs every control period and these were ~15 numpy
+    calls on a few elements each (tests/test_world.py holds it to that numpy formulation)."""
+    for r in range(len(out)):
+        finite = True
+        for k in range(pos_idx.shape[1]):
+            finite = finite and np.isfinite(qpos[pos_idx[r, k]])
+        for k in range(quat_idx.shape[1]):
+            finite = finite and np.isfinite(qpos[quat_idx[r, k]])
+        for k in range(vel_idx.shape[1]):
+            finite = finite and np.isfinite(qvel[vel_idx[r, k]])
+        x, y = qpos[quat_idx[r, 1]], qpos[quat_idx[r, 2]]
+        out[r] = not finite or 1 - 2 * (x * x + y * y) < 0
 
 
 def _rotate_into_body(quats: np.ndarray, vectors: np.ndarray) -> np.ndarray:
