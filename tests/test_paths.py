@@ -190,3 +190,17 @@ def test_compiled_timetable_equals_the_numpy_expressions(seed):
             for got, want in zip(compiled, _plain_timetable(follower)):
                 assert np.array_equal(got, want)
             follower.advance(1.0)  # past the blend's end: the speeds asked for are flown again
+
+
+def test_blend_duration_and_deformation_speed_are_the_largest_norm_step_exactly():
+    """set_path's largest waypoint step (sqrt of the largest squared norm) is np.linalg.norm's largest,
+    to the bit: the blend's duration and deformation speed as the plain formulation gives them."""
+    rng = np.random.default_rng(6)
+    for trial in range(300):
+        waypoints = rng.uniform(0.0, 1.0, (12, 2))
+        follower = PathFollower(waypoints, 0.1, speed_limit=0.25)
+        target = waypoints + rng.normal(0.0, 10.0 ** rng.uniform(-8, -1), (12, 2))
+        largest = float(np.max(np.linalg.norm(target - waypoints, axis=1), initial=0.0))
+        duration = max(0.1, largest / (0.5 * 0.25))
+        follower.set_path(target, blend=0.1)
+        assert follower._blend[3] == duration and follower.deformation_speed == largest / duration

@@ -137,9 +137,12 @@ class PathFollower:
         if waypoints.shape != self._waypoints.shape:
             raise ValueError(f"path shape changed from {self._waypoints.shape} to {waypoints.shape}")
         step = waypoints - self._waypoints
-        largest = float(np.max(np.linalg.norm(step, axis=1), initial=0.0))
+        # the largest waypoint step: sqrt of the largest squared norm, which is the largest norm exactly
+        # (sqrt is correctly rounded, hence monotonic); the norms' own sums, without norm's and max's
+        # Python wrappers (this runs for every robot every iteration)
+        largest = math.sqrt(float((step * step).sum(axis=1).max(initial=0.0)))
         if blend > 0.0 and largest > 0.0:
-            duration = max(float(blend), largest / (0.5 * self.speed_limit)) if np.isfinite(self.speed_limit) else float(blend)
+            duration = max(float(blend), largest / (0.5 * self.speed_limit)) if math.isfinite(self.speed_limit) else float(blend)
             self._blend = (self._waypoints.copy(), step / duration, 0.0, duration)
             self._deformation_speed = largest / duration
             self._timetable()
@@ -160,8 +163,10 @@ class PathFollower:
         return self._deformation_speed
 
     def set_speeds(self, speeds: np.ndarray | float) -> None:
-        speeds = np.broadcast_to(np.asarray(speeds, dtype=float), (self.n_segments,)).copy()
-        if not np.all(np.isfinite(speeds) & (speeds > 0)):
+        given = speeds
+        speeds = np.empty(self.n_segments)
+        speeds[...] = given  # broadcast: one speed for all, or one per segment
+        if not all(0.0 < speed < math.inf for speed in speeds.tolist()):  # NaN fails both
             raise ValueError("segment speeds must be finite and positive")
         self._speeds = speeds
         self._timetable()
