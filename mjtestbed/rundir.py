@@ -175,8 +175,9 @@ class RunDirectory:
             raise storage_error(error, f"--out {str(self.path)!r}") from None
         self._paths: dict[str, list] = {"iteration": [], "time": [], "waypoints": [], "accumulation": [],
                                         "periods": [], "speeds": []}
-        self._trajectory: dict[str, list] = {"time": [], "position": [], "reference": [], "quaternion": [],
-                                             "estimate": []}
+        n = self._shape[0]
+        self._trajectory = {"time": _Rows(()), "position": _Rows((n, 3)), "reference": _Rows((n, 3)),
+                            "quaternion": _Rows((n, 4)), "estimate": _Rows((n, 3))}
         self._static: dict[str, np.ndarray] = {}
 
     def _remove_created(self, created: list[Path]) -> None:
@@ -281,18 +282,40 @@ class RunDirectory:
         """One sample: positions and references (N, 3) in metres, body quaternions (N, 4) w, x, y, z,
         and the robots' estimated positions (N, 3) m (default: the true positions)."""
         self._trajectory["time"].append(time)
-        self._trajectory["estimate"].append(np.array(positions if estimates is None else estimates, dtype=float))
-        self._trajectory["position"].append(np.array(positions, dtype=float))
-        self._trajectory["reference"].append(np.array(references, dtype=float))
-        self._trajectory["quaternion"].append(np.array(quaternions, dtype=float))
+        self._trajectory["estimate"].append(positions if estimates is None else estimates)
+        self._trajectory["position"].append(positions)
+        self._trajectory["reference"].append(references)
+        self._trajectory["quaternion"].append(quaternions)
 
     def flush_trajectory(self) -> None:
-        n_robots = self._shape[0]
-        empty = {"time": (0,), "position": (0, n_robots, 3), "reference": (0, n_robots, 3),
-                 "quaternion": (0, n_robots, 4), "estimate": (0, n_robots, 3)}
-        arrays = {key: np.asarray(values, dtype=float) if values else np.zeros(empty[key])
-                  for key, values in self._trajectory.items()}
+        arrays = {key: rows.array() for key, rows in self._trajectory.items()}
         atomic_write(self.path / "trajectory.npz", lambda f: np.savez(f, **arrays))
+
+
+class _Rows:
+    """Float rows of one shape, appended one at a time (copied) into an array that doubles when full.
+
+    Why not a list of rows: trajectory.npz is rewritten every 50 iterations (a cut run keeps it), and
+    stacking every row so far each time cost ~10 ms at 16 robots late in a run; here a flush reads the
+    rows as they lie."""
+
+    def __init__(self, shape: tuple, capacity: int = 1024):
+        self.shape = tuple(shape)
+        self._data = np.empty((capacity, *self.shape))
+        self._count = 0
+
+    def append(self, row) -> None:
+        row = np.asarray(row, dtype=float)
+        if row.shape != self.shape:
+            raise ValueError(f"a row of shape {self.shape} expected, got {row.shape}")
+        if self._count == len(self._data):
+            self._data = np.concatenate([self._data, np.empty_like(self._data)])
+        self._data[self._count] = row
+        self._count += 1
+
+    def array(self) -> np.ndarray:
+        """(rows, *shape): the rows so far (a view, valid until the next append)."""
+        return self._data[: self._count]
 
 
 def _json_default(value: Any) -> Any:

@@ -83,3 +83,36 @@ def test_each_phase_bar_runs_from_zero_to_its_total(tmp_path, budget, converges)
         assert renderings[0][0] == 0, (phase, renderings[:3])  # starts at 0
         assert renderings[-1] == (counts[phase], counts[phase]), (phase, renderings[-3:])  # ends full
         assert all(n <= total for n, total in renderings)  # never past its total
+
+
+def test_trajectory_npz_holds_every_sample_as_the_stacked_rows(tmp_path):
+    """RunDirectory's trajectory rows (kept in arrays that grow by doubling) flush as the plain stack
+    of every sample so far, to the bit: empty at first, across growth, flushed mid-run and at the end."""
+    from mjtestbed.rundir import RunDirectory
+
+    rng = np.random.default_rng(9)
+    run = RunDirectory(tmp_path / "run", scenario_toml="", n_robots=3, n_waypoints=4)
+    samples = []
+
+    def check():
+        run.flush_trajectory()
+        with np.load(tmp_path / "run" / "trajectory.npz") as z:
+            for key, width in (("time", None), ("position", 3), ("reference", 3), ("quaternion", 4), ("estimate", 3)):
+                plain = np.asarray([s[key] for s in samples], dtype=float) if samples else \
+                    np.zeros((0,) if width is None else (0, 3, width))
+                assert z[key].dtype == plain.dtype and z[key].tobytes() == plain.tobytes() and z[key].shape == plain.shape
+
+    check()
+    for k in range(2500):
+        sample = {"time": 0.02 * k, "position": rng.normal(size=(3, 3)), "reference": rng.normal(size=(3, 3)),
+                  "quaternion": rng.normal(size=(3, 4)), "estimate": rng.normal(size=(3, 3))}
+        run.add_trajectory(sample["time"], sample["position"], sample["reference"], sample["quaternion"],
+                           estimates=sample["estimate"])
+        sample = {key: np.copy(value) for key, value in sample.items()}
+        samples.append(sample)
+        if k in (0, 1023, 1024, 2047):
+            check()
+    check()
+    with pytest.raises(ValueError, match="shape"):
+        run.add_trajectory(1.0, np.zeros((2, 3)), np.zeros((3, 3)), np.zeros((3, 4)))
+    run.close()
