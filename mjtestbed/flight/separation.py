@@ -307,24 +307,54 @@ def predicted_offsets(offsets: np.ndarray, times: np.ndarray, gain: float, speed
     tracking the horizon is shown where its reference will be (an uncapped exponential would show a
     reference catching up at up to k |o|, and ran a quadrotor 0.25 m ahead of it). All robots at once,
     the linear and the exponential phase chosen per element: the physics fleet moves the horizon of
-    every robot the filter has touched each control period (tests/test_separation.py holds each row to
-    a plain one-robot formulation, to the bit)."""
-    times = np.asarray(times, dtype=float)
-    offsets = np.asarray(offsets, dtype=float)
-    lag = np.hypot(offsets[:, 0], offsets[:, 1])
-    pulled = lag > 0
-    knee = speed / gain
-    t1 = np.maximum(lag - knee, 0.0) / speed if speed > 0 else np.full(len(lag), np.inf)
-    linear = times[None, :] < t1[:, None]
-    start = np.where(np.isfinite(t1), t1, 0.0)
+    every robot the filter has touched each control period, so the arithmetic is two compiled passes
+    round numpy's own exp of every element's exponent (`_pull_back_exponents`, `_pull_back`; the
+    exponential is numpy's: a compiled exp may differ from it in the last bit). tests/test_separation.py
+    holds each row to a plain one-robot formulation, to the bit."""
+    times = np.ascontiguousarray(times, dtype=float)
+    offsets = np.ascontiguousarray(offsets, dtype=float)
+    m, h = len(offsets), len(times)
+    lag, linear_until, exponent = np.empty(m), np.empty(m), np.empty((m, h))
+    _compiled("_pull_back_exponents")(offsets, times, float(gain), float(speed), lag, linear_until, exponent)
     with np.errstate(over="ignore"):  # exp of the linear phase's elements, not used
-        decay = np.minimum(lag, knee)[:, None] * np.exp(-gain * (times[None, :] - start[:, None]))
-    keep = pulled[:, None]  # a robot without offset stays at 0 (exactly: +0, not -gain * 0)
-    radius = np.where(keep, np.where(linear, lag[:, None] - speed * times[None, :], decay), 0.0)
-    shrink = np.where(keep, np.where(linear, -speed, -gain * decay), 0.0)
-    direction = np.zeros_like(offsets)
-    np.divide(offsets, lag[:, None], out=direction, where=pulled[:, None])
-    return radius[:, :, None] * direction[:, None, :], shrink[:, :, None] * direction[:, None, :]
+        decay = np.exp(exponent)
+    now, rate = np.empty((m, h, 2)), np.empty((m, h, 2))
+    _compiled("_pull_back")(offsets, times, float(gain), float(speed), lag, linear_until, decay, now, rate)
+    return now, rate
+
+
+def _pull_back_exponents(offsets, times, gain, speed, lag, linear_until, exponent):  # pragma: no cover (compiled)
+    """predicted_offsets' first pass, per robot r and time h as the numpy formulation computes it:
+    |o_r| (hypot), the end of its linear phase t1 = max(|o| - knee, 0) / speed (inf without a cap), and
+    the exponent -k (t - t1) of its exponential phase (t1 taken as 0 where it is inf)."""
+    knee = speed / gain
+    for r in range(len(offsets)):
+        lag[r] = np.hypot(offsets[r, 0], offsets[r, 1])
+        linear_until[r] = max(lag[r] - knee, 0.0) / speed if speed > 0 else np.inf
+        start = linear_until[r] if np.isfinite(linear_until[r]) else 0.0
+        for h in range(len(times)):
+            exponent[r, h] = -gain * (times[h] - start)
+
+
+def _pull_back(offsets, times, gain, speed, lag, linear_until, decay, now, rate):  # pragma: no cover (compiled)
+    """predicted_offsets' second pass: the radius |o|(t) (lag - speed t while linear, else
+    min(lag, knee) e^(-k (t - t1))) and its rate (-speed, or -k times the exponential radius) along
+    the offset's direction o / |o|; a robot without offset stays at 0 (exactly: +0, not -k * 0)."""
+    knee = speed / gain
+    for r in range(len(offsets)):
+        pulled = lag[r] > 0
+        dx = offsets[r, 0] / lag[r] if pulled else 0.0
+        dy = offsets[r, 1] / lag[r] if pulled else 0.0
+        for h in range(len(times)):
+            radius, shrink = 0.0, 0.0
+            if pulled:
+                if times[h] < linear_until[r]:
+                    radius, shrink = lag[r] - speed * times[h], -speed
+                else:
+                    exponential = min(lag[r], knee) * decay[r, h]
+                    radius, shrink = exponential, -gain * exponential
+            now[r, h, 0], now[r, h, 1] = radius * dx, radius * dy
+            rate[r, h, 0], rate[r, h, 1] = shrink * dx, shrink * dy
 
 
 @functools.lru_cache(maxsize=8)
