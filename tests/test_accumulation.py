@@ -43,3 +43,30 @@ def test_covering_counts_boundary_is_inclusive():
     points = np.array([[0.0, 0.0], [0.3, 0.0]])
     assert covering_counts(points, np.array([[0.1, 0.0]]), 0.2).tolist() == [1, 1]
     assert covering_counts(points, np.array([[0.1, 0.0]]), 0.1999).tolist() == [1, 0]
+
+
+def plain_step(field, robot_positions, dt):
+    """AccumulationField.step in numpy: the reference its compiled pass is held to."""
+    rate = field.growth - field.consumption_rate * covering_counts(field.points, robot_positions, field.radius)
+    np.maximum(field.values + rate * dt, 0.0, out=field.values)
+
+
+def test_compiled_step_is_the_numpy_formulation_to_the_bit():
+    """Robots wandering over the points, some on a footprint's boundary exactly, Z reaching 0 and
+    growing again: every step's Z equals the numpy formulation's, bit for bit."""
+    rng = np.random.default_rng(5)
+    points = rng.uniform(0.0, 1.0, (60, 2))
+    growth = rng.uniform(0.0, 50.0, 60)
+    growth[:5] = 0.0
+    fields = [AccumulationField(points, growth, consumption_rate=300.0, radius=0.125) for _ in range(2)]
+    robots = rng.uniform(0.0, 1.0, (5, 2))
+    hits = 0
+    for k in range(2000):
+        robots = np.clip(robots + rng.normal(0.0, 0.02, robots.shape), 0.0, 1.0)
+        if k % 50 == 0:  # a robot exactly on the boundary of point 7's footprint (0.125 away in x)
+            robots[0] = points[7] + [0.125, 0.0]
+        fields[0].step(robots, 0.02)
+        plain_step(fields[1], robots, 0.02)
+        assert fields[0].values.tobytes() == fields[1].values.tobytes()
+        hits += np.count_nonzero(fields[0].values == 0.0)
+    assert hits > 0 and np.count_nonzero(fields[0].values) > 0

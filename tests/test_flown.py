@@ -223,3 +223,20 @@ def test_robots_learn_at_their_estimated_position_and_consume_z_at_the_true_one(
     learning = truth["phase"] == "learning"
     assert not np.allclose(truth["coef_error"][learning], believed["coef_error"][learning])
     assert np.array_equal(truth["max_accumulation"][learning], believed["max_accumulation"][learning])
+
+
+def test_compiled_sample_counts_are_the_numpy_formulation():
+    """FlownMargin.sample's compiled counts against the numpy formulation of one sample (robot - point
+    squared distances against each squared radius, added to the previous counts), across the ring."""
+    rng = np.random.default_rng(12)
+    poi = rng.uniform(0.0, 1.0, (30, 2))
+    flown = FlownMargin(poi, np.ones(30), consumption_rate=1.0, radii=(0.1, 0.2, 0.05), n_robots=4, sample_dt=0.02)
+    plain = np.zeros((3, 4, 30), dtype=np.int64)
+    for k in range(INITIAL_CAPACITY + 300):
+        positions = rng.uniform(0.0, 1.0, (4, 2))
+        if k % 40 == 0:
+            positions[1] = poi[3] + [0.0, 0.2]  # on a boundary
+        flown.sample(positions)
+        dx, dy = positions[:, 0:1] - poi[:, 0], positions[:, 1:2] - poi[:, 1]
+        plain = plain + ((dx * dx + dy * dy)[None] <= (np.array([0.1, 0.2, 0.05]) ** 2)[:, None, None])
+        assert np.array_equal(flown._sums[flown.samples % flown.capacity], plain)

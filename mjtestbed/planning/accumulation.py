@@ -7,6 +7,8 @@ Z(t + dt) = max(0, Z(t) + (phi - c n_covering) dt) is the exact solution of (9),
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -35,9 +37,11 @@ class AccumulationField:
         self.values = np.zeros(len(self.points))
 
     def step(self, robot_positions: np.ndarray, dt: float) -> None:
-        """Advance Z by dt with the robots held at robot_positions (N, 2) over the step."""
-        rate = self.growth - self.consumption_rate * covering_counts(self.points, robot_positions, self.radius)
-        np.maximum(self.values + rate * dt, 0.0, out=self.values)
+        """Advance Z by dt with the robots held at robot_positions (N, 2) over the step: Z = max(0, Z +
+        (phi - c n_covering) dt), n_covering as `covering_counts` counts it, in one compiled pass (it runs
+        every control period; tests/test_accumulation.py holds it to that numpy formulation, to the bit)."""
+        _compiled_step()(self.points, np.ascontiguousarray(robot_positions, dtype=float), float(self.radius**2),
+                         self.growth, self.consumption_rate, float(dt), self.values)
 
     @property
     def mean(self) -> float:
@@ -46,3 +50,25 @@ class AccumulationField:
     @property
     def max(self) -> float:
         return float(np.max(self.values)) if len(self.values) else 0.0
+
+
+def _step_kernel(points, robots, radius2, growth, consumption_rate, dt, values):  # pragma: no cover (compiled)
+    """AccumulationField.step element by element: point q's covering count (dx^2 + dy^2 <= rho^2, dx as
+    covering_counts takes it), its rate phi - c n, and Z + rate dt clipped at 0 as np.maximum does
+    (NaN kept; a tie of signed zeros keeps Z + rate dt)."""
+    for q in range(len(points)):
+        count = 0
+        for r in range(len(robots)):
+            dx, dy = points[q, 0] - robots[r, 0], points[q, 1] - robots[r, 1]
+            if dx * dx + dy * dy <= radius2:
+                count += 1
+        z = values[q] + (growth[q] - consumption_rate * count) * dt
+        values[q] = z if z >= 0.0 or z != z else 0.0
+
+
+@functools.cache
+def _compiled_step():
+    """`_step_kernel` compiled by numba on first use (cached on disk), not at import."""
+    import numba
+
+    return numba.njit(cache=True)(_step_kernel)

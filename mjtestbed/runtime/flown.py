@@ -14,6 +14,7 @@ last period than over the period before.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -66,13 +67,13 @@ class FlownMargin:
         return len(self._sums)
 
     def sample(self, positions: np.ndarray) -> None:
-        """One sample: the robots' true planar positions (N, 2), held over the next sample_dt."""
-        positions = np.asarray(positions, dtype=float)
-        dx, dy = positions[:, 0:1] - self._poi_x, positions[:, 1:2] - self._poi_y  # (N, m) each
-        inside = (dx * dx + dy * dy)[None] <= self._squared_radii[:, None, None]  # (R, N, m)
+        """One sample: the robots' true planar positions (N, 2), held over the next sample_dt. The counts
+        after it are those before plus, per radius, robot and point, whether dx^2 + dy^2 <= radius^2: one
+        compiled pass, every control period (tests/test_flown.py holds it to the numpy formulation)."""
         previous = self._sums[self.samples % self.capacity]
         self.samples += 1
-        np.add(previous, inside, out=self._sums[self.samples % self.capacity])
+        _compiled_count()(np.ascontiguousarray(positions, dtype=float), self._poi_x, self._poi_y, self._squared_radii,
+                          previous, self._sums[self.samples % self.capacity])
 
     def _reserve(self, window: int) -> None:
         """Keep at least twice the longest window asked for. History already overwritten stays lost:
@@ -118,6 +119,25 @@ class FlownMargin:
         if not interest.any() or np.isnan(fractions).any():
             return np.full(len(self._squared_radii), np.nan)
         return np.min((self.consumption_rate * fractions.sum(axis=1) - self.phi)[:, interest], axis=1)
+
+
+def _count_kernel(positions, poi_x, poi_y, squared_radii, previous, out):  # pragma: no cover (compiled)
+    """out[k, r, q] = previous[k, r, q] + (robot r's footprint of radius k covers point q): the squared
+    distance dx * dx + dy * dy against the squared radius, as FlownMargin's numpy formulation takes it."""
+    for r in range(len(positions)):
+        for q in range(len(poi_x)):
+            dx, dy = positions[r, 0] - poi_x[q], positions[r, 1] - poi_y[q]
+            distance2 = dx * dx + dy * dy
+            for k in range(len(squared_radii)):
+                out[k, r, q] = previous[k, r, q] + (1 if distance2 <= squared_radii[k] else 0)
+
+
+@functools.cache
+def _compiled_count():
+    """`_count_kernel` compiled by numba on first use (cached on disk), not at import."""
+    import numba
+
+    return numba.njit(cache=True)(_count_kernel)
 
 
 class PeakGrowth:
