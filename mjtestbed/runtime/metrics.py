@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import numpy as np
@@ -22,11 +23,20 @@ def consensus_error(estimates: np.ndarray) -> float:
     np.linalg.norm takes of one vector (the same BLAS sum), so each norm has the bits of
     np.linalg.norm(a_hat_i - a_hat_j) (tests/test_metrics.py).
     """
-    first, second = np.triu_indices(len(estimates), 1)  # (0, 1), (0, 2), ..., (1, 2), ...: pairs i < j in order
+    first, second = _pairs(len(estimates))  # (0, 1), (0, 2), ..., (1, 2), ...: pairs i < j in order
     if not len(first):
         return 0.0
     differences = estimates[first] - estimates[second]
     return float(np.mean(np.sqrt(np.vecdot(differences, differences))))
+
+
+@functools.lru_cache(maxsize=8)
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """np.triu_indices(n, 1), made once per fleet size (every metrics row asks; read-only)."""
+    first, second = np.triu_indices(n, 1)
+    first.setflags(write=False)
+    second.setflags(write=False)
+    return first, second
 
 
 def integral_parameter_error(estimates: np.ndarray, truth: np.ndarray, information: np.ndarray) -> float:
