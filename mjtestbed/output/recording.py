@@ -458,7 +458,9 @@ class RunRecorder:
         # validate everything before buffering anything: a refused call logs nothing
         if len(waypoints) != self.n_robots:
             raise ValueError(f"waypoints must hold {self.n_robots} arrays (one per robot), got {len(waypoints)}")
-        world = [self.frame.to_world(_polygon(points, f"waypoints[{r}]")) for r, points in enumerate(waypoints)]
+        planar = [_polygon(points, f"waypoints[{r}]") for r, points in enumerate(waypoints)]
+        # every robot's waypoints through the frame at once (elementwise: each robot's own values)
+        world = np.split(self.frame.to_world(np.concatenate(planar)), np.cumsum([len(p) for p in planar])[:-1])
         z = finite_array("accumulation", accumulation, (self.n_poi,), finite=False, copy=True)
         radii = poi_radii(z, radius_range=self._poi_radius_range)
         metrics = {name: np.array([float(value)]) for name, value in (metrics or {}).items()}
@@ -468,7 +470,7 @@ class RunRecorder:
         self._waypoints.append(times, positions=world)
         # repeat the first waypoint: the path is closed
         self._paths.append(times, strips=[[np.concatenate([points, points[:1]])] for points in world])
-        self._poi.append(times, radii=[radii], labels=[np.array([f"Z={value:.0f}" for value in z])])
+        self._poi.append(times, radii=[radii], labels=[np.array([f"Z={value:.0f}" for value in z.tolist()])])
         if metrics:
             names = tuple(metrics)
             if names not in self._metric_rows:
