@@ -204,3 +204,31 @@ def test_blend_duration_and_deformation_speed_are_the_largest_norm_step_exactly(
         duration = max(0.1, largest / (0.5 * 0.25))
         follower.set_path(target, blend=0.1)
         assert follower._blend[3] == duration and follower.deformation_speed == largest / duration
+
+
+def plain_position(follower):
+    """PathFollower's point in plain floats: start + fraction (end - start) of its segment, coordinate by
+    coordinate (the formulation follower_positions' kernel is held to)."""
+    x0, y0 = follower.waypoints[follower.segment].tolist()
+    x1, y1 = follower.waypoints[(follower.segment + 1) % follower.n_segments].tolist()
+    f = follower.fraction
+    return np.array([x0 + f * (x1 - x0), y0 + f * (y1 - y0)])
+
+
+def test_follower_positions_are_each_followers_plain_point_to_the_bit():
+    """follower_positions (one compiled pass) and PathFollower.position against plain_position, over
+    followers of one and of different segment counts walking and blending along their paths."""
+    from mjtestbed.planning.paths import follower_positions
+
+    rng = np.random.default_rng(4)
+    for sizes in ([12] * 5, [5, 9, 12]):
+        followers = [PathFollower(rng.uniform(0.0, 1.0, (n, 2)), rng.uniform(0.05, 0.3, n), speed_limit=0.4)
+                     for n in sizes]
+        for k in range(400):
+            for f in followers:
+                if k % 50 == 0:
+                    f.set_path(f.waypoints + rng.normal(0.0, 0.01, f.waypoints.shape), blend=0.3)
+                f.advance(float(rng.uniform(0.0, 0.1)))
+            plain = np.stack([plain_position(f) for f in followers])
+            assert follower_positions(followers).tobytes() == plain.tobytes()
+            assert all(f.position.tobytes() == plain_position(f).tobytes() for f in followers)

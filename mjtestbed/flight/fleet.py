@@ -17,7 +17,7 @@ from mjtestbed.controllers.base import FleetReference, TrackingReference
 from mjtestbed.errors import ScenarioError
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.separation import SeparationFilter, SeparationSettings
-from mjtestbed.planning.paths import PathFollower, sample_followers_scaled
+from mjtestbed.planning.paths import PathFollower, follower_positions, sample_followers_scaled
 
 
 class Fleet(Protocol):
@@ -74,7 +74,7 @@ class FollowerFleet:
 
     def _nominal_planar(self) -> np.ndarray:
         """(N, 2) m: the followers' positions, the nominal references in the plane."""
-        return self.frame.scale * np.stack([f.position for f in self.followers])
+        return self.frame.scale * follower_positions(self.followers)
 
     def _separate(self, dt: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The separation filter's (offset, rate) (N, 2) m, m/s for the coming control period of dt s,
@@ -108,7 +108,7 @@ class FollowerFleet:
 
     def references(self) -> np.ndarray:
         """(N, 3) m: the followers' points, moved by the separation filter's offsets."""
-        world = self.frame.to_world(np.array([f.position for f in self.followers]))
+        world = self.frame.to_world(follower_positions(self.followers))
         if self.separation is not None:
             world[:, :2] += self.separation.offset
         return world

@@ -262,12 +262,8 @@ class PathFollower:
 
     @property
     def position(self) -> np.ndarray:
-        """(2,) where the point is: start + fraction (end - start) of its segment, in plain floats
-        (read every control period; the same operations as on the arrays, coordinate by coordinate)."""
-        x0, y0 = self._waypoints[self.segment].tolist()
-        x1, y1 = self._waypoints[(self.segment + 1) % self.n_segments].tolist()
-        f = self.fraction
-        return np.array([x0 + f * (x1 - x0), y0 + f * (y1 - y0)])
+        """(2,) where the point is: start + fraction (end - start) of its segment (`follower_positions`)."""
+        return follower_positions([self])[0]
 
     def sample(self, times: np.ndarray) -> ReferenceSample:
         """The reference at ``times`` (H,) seconds ahead (>= 0), without moving the point."""
@@ -282,6 +278,31 @@ class PathFollower:
             position = position + moving[:, None] * under
             velocity = velocity + (times < duration - elapsed)[:, None] * under
         return ReferenceSample(times=times, position=position, velocity=velocity)
+
+
+def follower_positions(followers: Sequence[PathFollower]) -> np.ndarray:
+    """(N, 2) every follower's point: start + fraction (end - start) of its segment.
+
+    One compiled pass (`_position_kernel`) for followers of one segment count: a fleet reads its
+    references every control period, and a follower's own read was ~10 Python and numpy steps
+    (tests/test_paths.py holds the kernel to that plain formulation, to the bit)."""
+    n = followers[0].n_segments
+    if any(f.n_segments != n for f in followers):
+        return np.concatenate([follower_positions([f]) for f in followers])
+    out = np.empty((len(followers), 2))
+    _compiled("_position_kernel")(np.array([f._waypoints for f in followers]),
+                                  np.array([f.segment for f in followers], dtype=np.int64),
+                                  np.array([f.fraction for f in followers], dtype=float), out)
+    return out
+
+
+def _position_kernel(waypoints, segments, fractions, out):  # pragma: no cover (compiled)
+    """follower_positions for follower r: x0 + f (x1 - x0) per coordinate, its segment's ends x0, x1."""
+    n = waypoints.shape[1]
+    for r in range(len(out)):
+        start, end, f = segments[r], (segments[r] + 1) % n, fractions[r]
+        for k in range(2):
+            out[r, k] = waypoints[r, start, k] + f * (waypoints[r, end, k] - waypoints[r, start, k])
 
 
 def sample_followers(followers: Sequence[PathFollower], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
