@@ -67,3 +67,16 @@ def test_the_horizons_of_all_moved_robots_are_moved_as_each_ones_own():
             untouched += 1
     assert 0 < untouched < n
     assert not np.shares_memory(batched.position, references.position)  # the followers' arrays untouched
+
+
+def test_the_counts_are_each_controllers_as_a_dict():
+    """PhysicsFleet.counts (read by the health check every iteration) is asdict of each controller's
+    ControllerCounts, after some flight."""
+    from dataclasses import asdict
+
+    fleet = swarm_fleet()
+    for _ in range(5):
+        fleet.advance(DT)
+    counts = fleet.counts()
+    assert counts == {f"robot_{r}": asdict(c.counts) for r, c in enumerate(fleet.controllers)}
+    assert counts["robot_0"]["updates"] == 5

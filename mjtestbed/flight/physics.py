@@ -437,8 +437,9 @@ class PhysicsFleet(FollowerFleet):
         return dict(self._timing)
 
     def counts(self) -> dict:
-        """Each controller's counters (`ControllerCounts` as a dict): cheap, for the per-iteration checks."""
-        return {f"robot_{r}": asdict(controller.counts) for r, controller in enumerate(self.controllers)}
+        """Each controller's counters (`ControllerCounts` as a dict): cheap, for the per-iteration checks
+        (its fields are ints: a shallow copy is asdict's result, without asdict's recursive copy, ~15 us a robot)."""
+        return {f"robot_{r}": dict(vars(controller.counts)) for r, controller in enumerate(self.controllers)}
 
     def report(self) -> dict:
         """Controller counters for summary.json (solves, failures, fallbacks, ...)."""
