@@ -34,6 +34,10 @@ _CODE_VERSION = "rti-hpipm-2"
 # HPIPM's settings (the ones the NMPC used through casadi's interface): "speed_abs" was the fastest
 # mode that converged (~3 iterations); the QP changes too much between calls for a warm start.
 _QP_ITER_MAX = 30
+# no contraction of a * b + c into one fused multiply-add where the target has one (aarch64 does,
+# x86-64's baseline does not): every library then computes the IEEE operations casadi's C spells out,
+# the same bits on every target (controllers/lanes.py relies on it). Part of each library's name.
+_GCC_FLAGS = ("-O3", "-fPIC", "-shared", "-ffp-contract=off")
 _QP_MODE = "speed_abs"
 
 
@@ -54,11 +58,12 @@ def compiler_available() -> bool:
 def build_library(functions: list[ca.Function], name: str, *, source: str = "", link: tuple[str, ...] = (),
                   what: str = "the NMPC stage functions") -> pathlib.Path | None:
     """The shared library `name`.so in cache_dir() holding casadi's C of `functions` (CodeGenerator,
-    without header) followed by `source`, compiled by gcc -O3 with the extra `link` arguments: built
-    once and reused by later processes (`name` is a hash of what goes in). None without a compiler or
+    without header) followed by `source`, compiled by gcc with _GCC_FLAGS and the extra `link`
+    arguments: built once and reused by later processes (`name` is a hash of what goes in; the file
+    name adds one of the flags). None without a compiler or
     if compiling fails (warning that `what` runs without it)."""
     directory = cache_dir()
-    library = directory / f"{name}.so"
+    library = directory / f"{name}_{hashlib.sha1(' '.join(_GCC_FLAGS).encode()).hexdigest()[:6]}.so"
     if library.exists():
         return library
     if not compiler_available():
@@ -73,7 +78,7 @@ def build_library(functions: list[ca.Function], name: str, *, source: str = "", 
     try:
         if source:
             code.write_text(code.read_text() + source)
-        subprocess.run(["gcc", "-O3", "-fPIC", "-shared", str(code), "-o", str(tmp), *link, "-lm"],
+        subprocess.run(["gcc", *_GCC_FLAGS, str(code), "-o", str(tmp), *link, "-lm"],
                        check=True, capture_output=True, text=True)
     except (OSError, subprocess.CalledProcessError) as error:
         warnings.warn(f"compiling {what} failed ({error}); running without it", RuntimeWarning)
@@ -158,6 +163,7 @@ class RealTimeIteration:
         self.qp = StageQP(n, nx, nu, iter_max=_QP_ITER_MAX, mode=_QP_MODE)
         data, check = self._stage_data(problem), self._primal_residual(problem)
         self.key = problem.key
+        self.problem = problem
         # the two functions as compiled into the library (None when they run un-jitted): the fleet's
         # one-call step (controllers/fleet_rti.py) generates the same code from them
         self.generated: tuple[ca.Function, ca.Function] | None = None
@@ -180,23 +186,28 @@ class RealTimeIteration:
         self._evaluate_check = _bind(check, [qp.step, qp.A, qp.B, qp.b, qp.lbu, qp.ubu], [self._primal])
 
     @staticmethod
-    def _stage_data(problem: OcpProblem) -> ca.Function:
-        """rti_stage_data(w, y) -> A, B, b, Q, S, R, q, r, lbu, ubu, cost: StageQP's arrays, and the cost at w."""
+    def _stage_data(problem: OcpProblem, *, dynamics: bool = True) -> ca.Function:
+        """rti_stage_data(w, y) -> A, B, b, Q, S, R, q, r, lbu, ubu, cost: StageQP's arrays, and the cost at w.
+
+        dynamics=False: rti_stage_cost(w, y) -> Q, S, R, q, r, lbu, ubu, cost, the same without the
+        linearised dynamics (b = F - x_next and stage_lin's Jacobians A, B), which the fleet's one-call
+        step evaluates for all stages at once (controllers/lanes.py)."""
         n, nx, nu, ny = problem.horizon, problem.nx, problem.nu, problem.ny
         lin, qp, terminal = _stage_functions(problem)
         w, y = ca.MX.sym("w", (n + 1) * nx + n * nu), ca.MX.sym("y", ny * (n + 1))
         grid = ca.reshape(ca.vertcat(w, ca.MX(nu, 1)), nx + nu, n + 1)
         X, U, Y = grid[:nx, :], grid[nx:, :n], ca.reshape(y, ny, n + 1)
-        F, A, B = lin.map(n, "serial")(X[:, :n], U)
         Q, S, R, q, r, c = qp.map(n, "serial")(X[:, :n], U, Y[:, :n])
         Q_n, q_n, c_n = terminal(X[:, n], Y[:, n])
         # stage N has no input: its S, R, r, lbu, ubu columns are zeros that HPIPM does not read
         no_u = ca.MX(nu, 1)
         lbu, ubu = ca.DM(problem.lbu), ca.DM(problem.ubu)
-        outputs = [_dense(A), _dense(B), _dense(F - X[:, 1:]), _dense(Q, Q_n), _dense(S, ca.MX(nu, nx)),
-                   _dense(R, ca.MX(nu, nu)), _dense(q, q_n), _dense(r, no_u), _dense(lbu - U, no_u),
-                   _dense(ubu - U, no_u), ca.sum2(c) + c_n]
-        return ca.Function("rti_stage_data", [w, y], outputs)
+        outputs = [_dense(Q, Q_n), _dense(S, ca.MX(nu, nx)), _dense(R, ca.MX(nu, nu)), _dense(q, q_n),
+                   _dense(r, no_u), _dense(lbu - U, no_u), _dense(ubu - U, no_u), ca.sum2(c) + c_n]
+        if not dynamics:
+            return ca.Function("rti_stage_cost", [w, y], outputs)
+        F, A, B = lin.map(n, "serial")(X[:, :n], U)
+        return ca.Function("rti_stage_data", [w, y], [_dense(A), _dense(B), _dense(F - X[:, 1:]), *outputs])
 
     @staticmethod
     def _primal_residual(problem: OcpProblem) -> ca.Function:
