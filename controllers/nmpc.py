@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import collections
 import functools
-import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -189,15 +188,11 @@ def flat_attitudes(thrust_vectors: np.ndarray, yaws: np.ndarray | None = None) -
     q = q_yaw (x) q_tilt, q_tilt the shortest rotation taking e3 to R_z(yaw)^T b3: exact for the
     thrust direction, and the heading of body x is yaw up to the tilt's second-order twist.
     """
-    b3 = thrust_vectors / np.sqrt(np.einsum("ij,ij->i", thrust_vectors, thrust_vectors))[:, None]
     if yaws is None:  # zero yaw (every path reference): the general formulas below with c = 1, s = 0
-        tilt_w, tilt_x, tilt_y = 1.0 + b3[:, 2], -b3[:, 1], b3[:, 0]
-        scale = 1.0 / np.sqrt(tilt_w * tilt_w + tilt_x * tilt_x + tilt_y * tilt_y)
-        out = np.zeros((len(b3), 4))
-        np.multiply(scale, tilt_w, out=out[:, 0])
-        np.multiply(scale, tilt_x, out=out[:, 1])
-        np.multiply(scale, tilt_y, out=out[:, 2])
+        out = np.empty((len(thrust_vectors), 4))
+        _kernels().zero_yaw_attitudes(thrust_vectors, out)
         return out
+    b3 = thrust_vectors / np.sqrt(np.einsum("ij,ij->i", thrust_vectors, thrust_vectors))[:, None]
     c, s = np.cos(yaws), np.sin(yaws)
     # tilt = (1 + l_z, -l_y, l_x, 0) / norm with l = R_z(yaw)^T b3; thrust straight down is excluded upstream
     tilt_w, tilt_x, tilt_y = 1.0 + b3[:, 2], s * b3[:, 0] - c * b3[:, 1], c * b3[:, 0] + s * b3[:, 1]
@@ -215,48 +210,45 @@ def stage_references(params, reference: TrackingReference | FleetReference) -> n
     T_ref and q_ref by differential flatness from the acceleration (zero if absent), with the
     drag of the reference velocity (body ~ world near hover) included; omega_ref = 0. Each stage's
     row depends on that stage's sample alone, so the fleet's samples are taken as one (N (H+1), 3)
-    batch: the same operations per row as one robot's (tests/test_nmpc.py holds them equal).
+    batch: the same operations per row as one robot's (tests/test_controllers_contract.py holds them
+    equal). The rows are nmpc_kernels.reference_rows' (with the zero-yaw attitude), the attitudes at a
+    yaw flat_attitudes' from its thrust vectors.
     """
     position = reference.position
     rows = position.shape[:-1]
-    out = np.zeros(rows + (NY,))
+    out = np.empty(rows + (NY,))
     flat = out.reshape(-1, NY)
-    velocity = reference.velocity.reshape(-1, 3)
-    flat[:, 0:3] = position.reshape(-1, 3)
-    flat[:, 3:6] = velocity
-    force = np.asarray(params.linear_drag, dtype=float) * velocity
-    if reference.acceleration is not None:
-        force += params.mass * reference.acceleration.reshape(-1, 3)
-    force[:, 2] = np.maximum(force[:, 2] + params.mass * params.gravity,
-                             0.1 * params.mass * params.gravity)  # never ask for thrust down
-    flat[:, 6:10] = flat_attitudes(force, None if reference.yaw is None else reference.yaw.reshape(-1))
-    flat[:, 10] = np.sqrt(np.einsum("ij,ij->i", force, force))
+    force = np.empty((len(flat), 3))
+    acceleration = _NO_ACCELERATION if reference.acceleration is None else reference.acceleration.reshape(-1, 3)
+    mass, gravity = params.mass, params.gravity
+    _kernels().reference_rows(position.reshape(-1, 3), reference.velocity.reshape(-1, 3), acceleration,
+                              np.asarray(params.linear_drag, dtype=float), mass, mass * gravity,
+                              0.1 * mass * gravity,  # never ask for thrust down
+                              reference.yaw is None, flat, force)
+    if reference.yaw is not None:
+        flat[:, 6:10] = flat_attitudes(force, reference.yaw.reshape(-1))
     return out
 
 
 def _state_vectors(positions: np.ndarray, velocities: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
     """The OCP's state vectors (n, 10) [p, v, q] of n measured states (n, 3), (n, 3), (n, 4), each
     quaternion normalised to the w >= 0 one of q and -q (the same attitude; the cost's error term
-    wants w > 0). Each row's squared norm is summed in order, ((w^2 + x^2) + y^2) + z^2, for all rows at
-    once (so one robot's vector is the same whether it comes alone or in a fleet; it is also the sum
-    `q @ q` gives, which this loop over the rows replaced); a zero quaternion gives NaN (the state is
-    then not finite)."""
-    x = np.concatenate((positions, velocities, quaternions), axis=1)
-    q = x[:, 6:10]
-    w, i, j, k = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    norm = np.sqrt(((w * w + i * i) + j * j) + k * k)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        scale = np.where(w >= 0, 1.0, -1.0) / norm
-        q *= np.where(norm > 0, scale, math.nan)[:, None]
+    wants w > 0), row by row (nmpc_kernels.state_rows: one robot's vector is the same whether it comes
+    alone or in a fleet); a zero quaternion gives NaN (the state is then not finite)."""
+    x = np.empty((len(positions), NX))
+    _kernels().state_rows(positions, velocities, quaternions, x)
     return x
 
 
-def _normalise_quaternions(X: np.ndarray) -> None:
-    """Make the quaternions X[..., 6:10] of state vectors (..., 10) unit, in place: every row's norm
-    from one einsum over all rows (the same 4-element sum for each row however many rows there are)."""
-    quaternions = X[..., 6:10]
-    rows = quaternions.reshape(-1, 4)  # (read only: a view or a copy, the same numbers)
-    quaternions /= np.sqrt(np.einsum("ij,ij->i", rows, rows)).reshape(quaternions.shape[:-1] + (1,))
+@functools.cache
+def _kernels():
+    """controllers/nmpc_kernels.py, imported on first use (numba stays off the CLI's start-up path)."""
+    from mjtestbed.controllers import nmpc_kernels
+
+    return nmpc_kernels
+
+
+_NO_ACCELERATION = np.zeros((0, 3))
 
 
 @functools.cache
@@ -441,11 +433,10 @@ class NMPCController:
                    and (c.config.horizon, c.config.dt, c.control_dt) == shape for c in controllers):
             return None
         below, above, weight, u_index = first._shift_table(first.control_dt)
-        plans = np.array([c._plan.X for c in controllers])
-        X_below = plans[:, below]
-        X = X_below + weight * (plans[:, above] - X_below)  # linear interpolation
-        _normalise_quaternions(X)
-        return X, np.array([c._plan.U for c in controllers])[:, u_index]
+        X, U = np.empty((len(controllers), len(below), NX)), np.empty((len(controllers), len(u_index), NU))
+        _kernels().shifted_rows(np.array([c._plan.X for c in controllers]), np.array([c._plan.U for c in controllers]),
+                                below, above, weight, u_index, X, U)
+        return X, U
 
     def _update(self, state: RobotState, reference: TrackingReference, y_ref: np.ndarray, x0: np.ndarray | None = None,
                 finite: bool | None = None, guess: tuple[np.ndarray, np.ndarray] | None = None) -> None:
@@ -562,23 +553,23 @@ class NMPCController:
     def _shifted(self, solution: OcpSolution, shift: float) -> tuple[np.ndarray, np.ndarray]:
         """The solution's X (N+1, 10), U (N, 4) advanced by `shift` seconds, the end held."""
         below, above, weight, u_index = self._shift_table(shift)
-        X_below = solution.X[below]
-        X = X_below + weight * (solution.X[above] - X_below)  # linear interpolation
-        _normalise_quaternions(X)
-        return X, solution.U[u_index]
+        X, U = np.empty((len(below), NX)), np.empty((len(u_index), NU))
+        _kernels().shifted_rows(solution.X[None], solution.U[None], below, above, weight, u_index, X[None], U[None])
+        return X, U
 
     def _shift_table(self, shift: float):
         """Node indices and weights of `_shifted` for one shift, computed once per shift (a few exist).
 
-        Returns (below (N+1,), above (N+1,), weight (N+1, 1), u_index (N,)): X(t_k + shift) =
-        X[below] + weight (X[above] - X[below]), and the input interval that holds at t_k + shift.
+        Returns (below (N+1,), above (N+1,), weight (N+1,), u_index (N,)): X(t_k + shift) =
+        X[below] + weight (X[above] - X[below]) (the quaternions then normalised: nmpc_kernels.shifted_rows),
+        and the input interval that holds at t_k + shift.
         """
         table = self._shift_tables.get(shift)
         if table is None:
             c = self.config
             t = np.minimum(self._node_times + shift, self._node_times[-1])
             below = np.minimum(np.floor(t / c.dt + 1e-9).astype(int), c.horizon - 1)
-            weight = np.clip((t - self._node_times[below]) / c.dt, 0.0, 1.0)[:, None]
+            weight = np.clip((t - self._node_times[below]) / c.dt, 0.0, 1.0)
             u_index = np.minimum((t[:-1] / c.dt + 1e-9).astype(int), c.horizon - 1)
             table = self._shift_tables[shift] = (below, below + 1, weight, u_index)
         return table
