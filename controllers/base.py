@@ -233,6 +233,9 @@ def check_rates(control_dt: float, physics_dt: float, *, owner: str) -> int:
     return int(round(ratio))
 
 
+_FLYABLE = frozenset({"solved", "rti_step"})  # the codes of SolverStatus.SOLVED and RTI_STEP
+
+
 class SolverStatus(enum.Enum):
     """Outcome of one optimal-control solve. `.ok` says whether its plan may be flown."""
 
@@ -251,7 +254,7 @@ class SolverStatus(enum.Enum):
 
     @property
     def ok(self) -> bool:
-        return self in (SolverStatus.SOLVED, SolverStatus.RTI_STEP)
+        return self.code in _FLYABLE  # (the member's own attribute: no lookup of the class's members)
 
     def describe(self, solver: str = "the solver") -> str:
         return f"{solver} {self.message}"

@@ -412,15 +412,18 @@ class NMPCController:
             usable = np.isfinite(ws).all(axis=1).tolist()
             costs, qp_status, done = costs.tolist(), qp_status.tolist(), done.tolist()
             feasible, seconds = feasible.tolist(), seconds.tolist()
+            Xs, Us, ws = list(Xs), list(Us), list(ws)
+            commands = list(out[:, 0, nx:].copy())  # each robot's first input, as _record copies it
         j = 0
+        solution, finite = OcpSolution.of_fields, finite.tolist()
         for i, controller in enumerate(controllers):
             controller._updates += 1
             if not finite[i]:
                 controller._fail(SolverStatus.NOT_FINITE, "the measured state is not finite")
                 continue
             status, return_status = rti_outcome(feasible[j], STATUS[qp_status[j]], usable[j])
-            controller._record(OcpSolution(Xs[j], Us[j], status, done[j], seconds[j], costs[j], ws[j],
-                                           _NO_MULTIPLIERS, _NO_MULTIPLIERS, return_status))
+            controller._record(solution(Xs[j], Us[j], status, done[j], seconds[j], costs[j], ws[j], _NO_MULTIPLIERS,
+                                        _NO_MULTIPLIERS, return_status), commands[j])
             j += 1
 
     @staticmethod
@@ -454,8 +457,9 @@ class NMPCController:
         X_guess, U_guess, lam_g, lam_x = self._warm_start(x0) if guess is None else (*guess, None, None)
         self._record(self.ocp.solve(x0, y_ref, X_guess=X_guess, U_guess=U_guess, lam_g=lam_g, lam_x=lam_x))
 
-    def _record(self, solution: OcpSolution) -> None:
-        """A solve's result: counted, and flown if it is ok, else a failure (`_fail`)."""
+    def _record(self, solution: OcpSolution, command: np.ndarray | None = None) -> None:
+        """A solve's result: counted, and flown if it is ok, else a failure (`_fail`). command: a copy of
+        solution.U[0] if the caller has one (the fleet copies every robot's at once)."""
         self._last_solve = solution
         self._solves += 1
         self._solve_times.append(solution.solve_time)
@@ -465,7 +469,7 @@ class NMPCController:
         if status.ok:
             self._plan, self._plan_age, self._consecutive_failures = solution, 0, 0
             self._mode = "nmpc"
-            self._command = solution.U[0].copy()
+            self._command = solution.U[0].copy() if command is None else command
         else:
             self._fail(status, status.describe(self.config.solver) + f" ({solution.return_status})")
 

@@ -70,3 +70,13 @@ class OcpSolution:
     lam_g: np.ndarray
     lam_x: np.ndarray
     return_status: str
+
+    @classmethod
+    def of_fields(cls, X, U, status, iterations, solve_time, cost, w, lam_g, lam_x, return_status) -> "OcpSolution":
+        """OcpSolution(X, U, ...) without the frozen dataclass's __init__ (ten object.__setattr__ calls,
+        ~2 us: a fleet's NMPC builds one per robot per control period); the same object, every field
+        set (tests/test_nmpc_kernels.py compares the two field by field)."""
+        solution = object.__new__(cls)
+        solution.__dict__.update(X=X, U=U, status=status, iterations=iterations, solve_time=solve_time, cost=cost,
+                                 w=w, lam_g=lam_g, lam_x=lam_x, return_status=return_status)
+        return solution

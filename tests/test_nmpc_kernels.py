@@ -145,3 +145,16 @@ def test_shifted_plans_are_the_numpy_formulas_to_the_bit(shift_periods, params):
     for r in (0, 1, 2):  # one plan alone (the per-robot warm start): the same rows
         X_one, U_one = _plain_shifted(X[r], U[r], below, above, weight, u_index)
         assert _same(X_out[r], X_one) and _same(U_out[r], U_one)
+
+
+def test_a_solution_of_fields_is_the_dataclasss_own():
+    """OcpSolution.of_fields (the fleet's per-robot solutions) sets exactly the fields __init__ sets, frozen."""
+    import dataclasses
+
+    from mjtestbed.controllers.problem import OcpSolution
+
+    values = {f.name: object() for f in dataclasses.fields(OcpSolution)}
+    fast, plain = OcpSolution.of_fields(**values), OcpSolution(**values)
+    assert type(fast) is OcpSolution and vars(fast) == vars(plain)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fast.cost = 0.0
