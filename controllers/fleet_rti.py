@@ -40,7 +40,7 @@ import numpy as np
 from mjtestbed.controllers import lanes
 from mjtestbed.controllers.hpipm import _library
 from mjtestbed.controllers.lanes import lanes_source
-from mjtestbed.controllers.rti import RealTimeIteration, _stage_functions, build_library
+from mjtestbed.controllers.rti import RealTimeIteration, _stage_functions, build_library, library_file
 
 __all__ = ["FleetRTI", "fleet_of"]
 
@@ -184,6 +184,8 @@ def _library_path(rti, name: str) -> pathlib.Path | None:
     lane code where it has one (else rti_stage_data as the per-robot step runs it), and the loop over
     the robots, linked against the libhpipm next to casadi (rti.build_library: built once into
     cache_dir()), or None."""
+    if library_file(name).exists():  # built by an earlier process: no code to generate
+        return library_file(name)
     data, check = rti.generated
     stage_lin = _stage_functions(rti.problem)[0]
     lane_code = lanes_source(stage_lin, "mjt_stage_lin")

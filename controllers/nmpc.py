@@ -280,6 +280,7 @@ class NMPCController:
                                        jit=c.jit)
         self._node_times = _node_times(c.horizon, c.dt)
         self._hover_u = np.r_[params.mass * params.gravity, 0.0, 0.0, 0.0]
+        self._hover_thrust = float(params.hover_thrust)  # (read per control period by rate_loop_batch)
         self._shift_tables: dict[float, tuple] = {}
         self._plan: OcpSolution | None = None
         self._reset_counters()
@@ -521,7 +522,7 @@ class NMPCController:
         if not all(c._mode != "se3" and c.rate_loop.key == key for c in controllers):
             return None
         return (controllers[0].rate_loop, np.array([c._command for c in controllers]),
-                np.array([c.params.hover_thrust for c in controllers], dtype=float))
+                np.array([c._hover_thrust for c in controllers]))
 
     def count_non_finite(self, count: int) -> None:
         """`count` commands of this controller were not finite and were replaced by hover thrust."""

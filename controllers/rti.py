@@ -62,8 +62,8 @@ def build_library(functions: list[ca.Function], name: str, *, source: str = "", 
     arguments: built once and reused by later processes (`name` is a hash of what goes in; the file
     name adds one of the flags). None without a compiler or
     if compiling fails (warning that `what` runs without it)."""
-    directory = cache_dir()
-    library = directory / f"{name}_{hashlib.sha1(' '.join(_GCC_FLAGS).encode()).hexdigest()[:6]}.so"
+    library = library_file(name)
+    directory = library.parent
     if library.exists():
         return library
     if not compiler_available():
@@ -88,6 +88,11 @@ def build_library(functions: list[ca.Function], name: str, *, source: str = "", 
         code.unlink(missing_ok=True)
     os.replace(tmp, library)  # atomic: a concurrent process sees the whole library or none
     return library
+
+
+def library_file(name: str) -> pathlib.Path:
+    """Where `build_library` keeps the library `name` (whether built yet or not)."""
+    return cache_dir() / f"{name}_{hashlib.sha1(' '.join(_GCC_FLAGS).encode()).hexdigest()[:6]}.so"
 
 
 def _compiled(functions: list[ca.Function], name: str) -> list[ca.Function]:
