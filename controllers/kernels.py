@@ -118,15 +118,16 @@ def lead_rows(wanted, produced, lo, hi, lag_compensation):
 
 
 @numba.njit(cache=True)
-def rate_loop_row(setpoint, rates, produced, inertia_gains, gyroscopic, inverse, lo, hi, lag_compensation, out):
+def rate_loop_row(setpoint, rates, produced, inertia_gains, gyroscopic, inverse, lo, hi, lag_compensation, out,
+                  wrench):
     """One robot's inner rate loop: setpoint (4,) [T, omega_des], body rates (3,), rotor thrusts
-    produced now (4,) -> rotor commands (4,) into `out`.
+    produced now (4,) -> rotor commands (4,) into `out`; wrench (4,) is scratch (the caller's, so that a
+    loop over robots and physics steps allocates nothing per call).
 
     tau = J K (omega_des - omega) + omega x J omega (J diagonal: (J_z - J_y) w_y w_z, ...), the
     wrench [T, tau] mixed, then the motor-lag lead wanted + c (wanted - produced) clipped to the
     rotor limits (c = 0: no lead, no clip).
     """
-    wrench = np.empty(4)
     wrench[0] = setpoint[0]
     wrench[1] = inertia_gains[0] * (setpoint[1] - rates[0]) + gyroscopic[0] * (rates[1] * rates[2])
     wrench[2] = inertia_gains[1] * (setpoint[2] - rates[1]) + gyroscopic[1] * (rates[2] * rates[0])
@@ -138,6 +139,7 @@ def rate_loop_row(setpoint, rates, produced, inertia_gains, gyroscopic, inverse,
 @numba.njit(cache=True)
 def rate_loop_rows(setpoints, rates, produced, inertia_gains, gyroscopic, inverse, lo, hi, lag_compensation, out):
     """`rate_loop_row` of n robots: setpoints (n, 4), rates (n, 3), produced (n, 4) -> out (n, 4)."""
+    wrench = np.empty(4)
     for r in range(setpoints.shape[0]):
         rate_loop_row(setpoints[r], rates[r], produced[r], inertia_gains, gyroscopic, inverse, lo, hi,
-                      lag_compensation, out[r])
+                      lag_compensation, out[r], wrench)

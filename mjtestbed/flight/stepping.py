@@ -98,6 +98,7 @@ def fly_steps(model, data, steps, estimated, qpos, qvel, qfrc_applied, sensordat
     n = setpoints.shape[0]
     delay = ring.shape[0] - 1
     commands = np.empty((n, 4))
+    wrench = np.empty(4)  # the rate loop's scratch
     state_rates = np.empty(3)
     wind = np.empty(3)
     fixes = 0
@@ -105,12 +106,12 @@ def fly_steps(model, data, steps, estimated, qpos, qvel, qfrc_applied, sensordat
         for r in range(n):
             if estimated:
                 rate_loop_row(setpoints[r], rates[r], produced[r], inertia_gains, gyroscopic, inverse, lo, hi,
-                              lag_compensation, commands[r])
+                              lag_compensation, commands[r], wrench)
             else:
                 for i in range(3):
                     state_rates[i] = qvel[rate_idx[r, i]]
                 rate_loop_row(setpoints[r], state_rates, rotors[r], inertia_gains, gyroscopic, inverse, lo, hi,
-                              lag_compensation, commands[r])
+                              lag_compensation, commands[r], wrench)
             if not (np.isfinite(commands[r, 0]) and np.isfinite(commands[r, 1]) and np.isfinite(commands[r, 2])
                     and np.isfinite(commands[r, 3])):
                 commands[r, :] = hover[r]
