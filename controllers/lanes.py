@@ -14,7 +14,8 @@ gives None and the caller keeps casadi's). tests/test_fleet_rti.py holds the res
 evaluation of the same function, to the bit.
 
 The exported function is compiled twice (GCC's target_clones: AVX2 where the CPU has it, the
-x86-64 baseline's SSE2 otherwise), the choice made when the library loads: the same numbers either way.
+x86-64 baseline's SSE2 otherwise), the choice made when the library loads: the same numbers either way
+(tests/test_lanes.py also builds the baseline alone, MJT_LANES_BASELINE_ONLY defined).
 """
 
 from __future__ import annotations
@@ -105,7 +106,7 @@ static inline __attribute__((always_inline)) void {name}_block(const double *con
   {statements}
 }}
 
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(MJT_LANES_BASELINE_ONLY)
 __attribute__((target_clones("avx2", "default")))
 #endif
 void {name}(int count, const double *const *arg, const long long *arg_stride, double *const *res,

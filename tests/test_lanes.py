@@ -16,12 +16,15 @@ from mjtestbed.flight.world import quadrotor
 pytestmark = pytest.mark.skipif(not compiler_available(), reason="no compiler")
 
 
-def _compiled(function: ca.Function, tmp_path, monkeypatch):
-    """(casadi's C of `function` loaded as an external, the lane code's C function) from one library."""
+def _compiled(function: ca.Function, tmp_path, monkeypatch, baseline: bool = False):
+    """(casadi's C of `function` loaded as an external, the lane code's C function) from one library;
+    baseline: the lane code compiled for the x86-64 baseline alone (no AVX2 clone to pick)."""
     monkeypatch.setenv("MJTESTBED_CACHE_DIR", str(tmp_path))
     source = lanes_source(function, "lanes_under_test")
     assert source is not None
-    library = build_library([function], f"lanes_{function.name()}", source=source)
+    if baseline:
+        source = "#define MJT_LANES_BASELINE_ONLY 1\n" + source
+    library = build_library([function], f"lanes_{function.name()}_{baseline}", source=source)
     assert library is not None
     return ca.external(function.name(), str(library)), ctypes.CDLL(str(library)).lanes_under_test
 
@@ -58,10 +61,11 @@ def _assert_bitwise_equal(ours: list[np.ndarray], reference: list[np.ndarray]) -
         assert np.array_equal(a[~nan].view(np.uint64), b[~nan].view(np.uint64)), f"output {o} differs"
 
 
-def test_the_nmpc_stage_linearisation_in_lanes_is_casadis_to_the_bit(tmp_path, monkeypatch):
+@pytest.mark.parametrize("baseline", [False, True])
+def test_the_nmpc_stage_linearisation_in_lanes_is_casadis_to_the_bit(baseline, tmp_path, monkeypatch):
     problem = build_problem(quadrotor.default_params(), NMPCConfig())
     stage_lin = _stage_functions(problem)[0]
-    external, call = _compiled(stage_lin, tmp_path, monkeypatch)
+    external, call = _compiled(stage_lin, tmp_path, monkeypatch, baseline)
     rng = np.random.default_rng(3)
     for count in (1, LANES - 1, LANES, LANES + 1, 10, 3 * LANES + 2):
         x = rng.standard_normal((count, problem.nx))
