@@ -224,12 +224,16 @@ class FleetRTI:
         self._qp = qp  # holds the arrays, tables and workspaces the pointers below point into
         self._call = ctypes.CDLL(str(library)).mjt_fleet_rti
         self._call.restype = ctypes.c_int
+        # declared: the call then converts plain ints (sizes, addresses) itself, the cheapest way in
+        self._call.argtypes = [ctypes.c_int] * 6 + [ctypes.c_void_p] * 12
         tables = [*qp._set_all, *qp._get_all]
         self._tables = (ctypes.c_void_p * len(tables))(*[_address(t) for t in tables])
         solvers = [getattr(s, name) for s in (qp._free, qp._boxed) for name in ("qp", "sol", "arg", "ws")]
         self._solvers = (ctypes.c_void_p * 8)(*[_address(s) for s in solvers])
         arrays = [qp.A, qp.B, qp.b, qp.Q, qp.S, qp.R, qp.q, qp.r, qp.lbu, qp.ubu, qp.step]
         self._arrays = (ctypes.c_void_p * len(arrays))(*[a.ctypes.data for a in arrays])
+        self._constants = (qp.horizon, qp.nx, qp.nu, self.ny)
+        self._pointer_tables = tuple(ctypes.addressof(t) for t in (self._tables, self._solvers, self._arrays))
         self.qp_clock: list[float] | None = None
 
     @classmethod
@@ -262,18 +266,15 @@ class FleetRTI:
                 and references.shape == (n, self.horizon + 1, self.ny)):
             raise ValueError("step_many: grids (n, N+1, nx+nu) and references (n, N+1, ny), C-contiguous float64")
         out = np.empty_like(grids)
-        cost, seconds = np.empty(n), np.empty(n)
-        status, done, feasible = np.empty(n, np.intc), np.empty(n, np.intc), np.empty(n, np.intc)
+        reals, ints = np.empty((2, n)), np.empty((3, n), np.intc)  # rows: cost, seconds; status, steps, feasible
         clock = np.zeros(1) if self.qp_clock is not None else None
-        error = self._call(
-            ctypes.c_int(n), ctypes.c_int(int(max_iter)), ctypes.c_int(self.horizon), ctypes.c_int(self.nx),
-            ctypes.c_int(self.nu), ctypes.c_int(self.ny), self._tables, self._solvers, self._arrays,
-            ctypes.c_void_p(grids.ctypes.data), ctypes.c_void_p(references.ctypes.data),
-            ctypes.c_void_p(out.ctypes.data), ctypes.c_void_p(cost.ctypes.data), ctypes.c_void_p(status.ctypes.data),
-            ctypes.c_void_p(done.ctypes.data), ctypes.c_void_p(feasible.ctypes.data),
-            ctypes.c_void_p(seconds.ctypes.data), None if clock is None else ctypes.c_void_p(clock.ctypes.data))
+        at_reals, at_ints, int_row = reals.ctypes.data, ints.ctypes.data, n * ints.itemsize
+        error = self._call(n, int(max_iter), *self._constants, *self._pointer_tables, grids.ctypes.data,
+                           references.ctypes.data, out.ctypes.data, at_reals, at_ints, at_ints + int_row,
+                           at_ints + 2 * int_row, at_reals + n * reals.itemsize,
+                           None if clock is None else clock.ctypes.data)
         if error:
             raise MemoryError("mjt_fleet_rti could not allocate its work arrays")
         if clock is not None:
             self.qp_clock[0] += float(clock[0])
-        return out, cost, status, done, feasible.astype(bool), seconds
+        return out, reals[0], ints[0], ints[1], ints[2].astype(bool), reals[1]
