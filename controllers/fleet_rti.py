@@ -181,24 +181,28 @@ def _address(obj) -> int:
 
 def _library_path(rti, name: str) -> pathlib.Path | None:
     """The fleet library of `rti` (a jitted RealTimeIteration): the generated functions, stage_lin's
-    lane code where it has one (else rti_stage_data as the per-robot step runs it), and the loop over
-    the robots, linked against the libhpipm next to casadi (rti.build_library: built once into
-    cache_dir()), or None."""
-    if library_file(name).exists():  # built by an earlier process: no code to generate
-        return library_file(name)
-    data, check = rti.generated
-    stage_lin = _stage_functions(rti.problem)[0]
-    lane_code = lanes_source(stage_lin, "mjt_stage_lin")
-    if lane_code is None:
-        functions, source = [data, check], "#define MJT_STAGE_LANES 0\n" + _LOOP
-    else:
-        cost = RealTimeIteration._stage_data(rti.problem, dynamics=False)
-        functions, source = [cost, check], "#define MJT_STAGE_LANES 1\n" + lane_code + _LOOP
+    lane code (controllers/lanes.py) and the loop over the robots, linked against the libhpipm next to
+    casadi (rti.build_library: built once into cache_dir()), or None. Without lane code (an
+    instruction it does not translate) or where it does not compile (GCC's target_clones needs the
+    platform's ifunc), the library `name`_scalar runs rti_stage_data as the per-robot step does."""
+    scalar = f"{name}_scalar"
+    for built in (name, scalar):
+        if library_file(built).exists():  # built by an earlier process: no code to generate
+            return library_file(built)
     hpipm_dir = pathlib.Path(_library()._name).parent
     # -Bsymbolic: the loop calls this library's own generated functions, never a same-named one
     # of another problem's library loaded earlier in the process
-    return build_library(functions, name, source=source, what="the fleet's real-time iteration",
-                         link=(f"-L{hpipm_dir}", "-l:libhpipm.so", f"-Wl,-rpath,{hpipm_dir}", "-Wl,-Bsymbolic"))
+    link = (f"-L{hpipm_dir}", "-l:libhpipm.so", f"-Wl,-rpath,{hpipm_dir}", "-Wl,-Bsymbolic")
+    data, check = rti.generated
+    lane_code = lanes_source(_stage_functions(rti.problem)[0], "mjt_stage_lin")
+    if lane_code is not None:
+        cost = RealTimeIteration._stage_data(rti.problem, dynamics=False)
+        library = build_library([cost, check], name, source="#define MJT_STAGE_LANES 1\n" + lane_code + _LOOP,
+                                what="the fleet's stage linearisation in SIMD lanes", link=link)
+        if library is not None:
+            return library
+    return build_library([data, check], scalar, source="#define MJT_STAGE_LANES 0\n" + _LOOP,
+                         what="the fleet's real-time iteration", link=link)
 
 
 def fleet_of(rti) -> "FleetRTI | None":

@@ -171,3 +171,23 @@ def test_without_a_compiler_each_robot_steps_on_its_own(params, rti, monkeypatch
     finally:
         rti._fleet = saved
     assert not list(tmp_path.rglob("*.so"))
+
+
+def test_lane_code_that_does_not_compile_leaves_the_scalar_fleet_library(params, rti, monkeypatch, tmp_path):
+    """Where the lane code does not compile, the fleet library is built without it (rti_stage_data in
+    the loop, as the per-robot step runs it): the same steps, to the bit, as the library with lanes."""
+    from mjtestbed.controllers import fleet_rti
+
+    monkeypatch.setenv("MJTESTBED_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(fleet_rti, "lanes_source", lambda function, name: "#error no lanes on this platform\n")
+    with pytest.warns(RuntimeWarning, match="SIMD lanes"):
+        scalar = fleet_rti.FleetRTI.build(rti)
+    assert scalar is not None and [p.name for p in tmp_path.rglob("fleet_rti_*.so")][0].count("_scalar") == 1
+    grids, refs = _batch(params, build_problem(params, NMPCConfig()))
+    # (the last output, each robot's wall seconds, is no result)
+    for ours, theirs in zip(scalar.step_many(grids, refs, 2)[:-1], fleet_of(rti).step_many(grids, refs, 2)[:-1]):
+        if ours.dtype.kind == "f":
+            ours, theirs = np.nan_to_num(ours, nan=7.0), np.nan_to_num(theirs, nan=7.0)
+            assert np.array_equal(ours.view(np.uint64), theirs.view(np.uint64))
+        else:
+            assert np.array_equal(ours, theirs)
