@@ -283,6 +283,9 @@ class NMPCController:
         self._hover_thrust = float(params.hover_thrust)  # (read per control period by rate_loop_batch)
         self._shift_tables: dict[float, tuple] = {}
         self._plan: OcpSolution | None = None
+        # (new iterates (n, N+1, nx + nu), the solutions, row i robot i's) of the last fleet step this
+        # controller led (_update_fleet): its fleet's plans without gathering them (_shifted_plans)
+        self._fleet_iterates: tuple[np.ndarray, list] | None = None
         self._reset_counters()
 
     # -- Protocol ----------------------------------------------------------------------------------
@@ -416,16 +419,19 @@ class NMPCController:
             Xs, Us, ws = list(Xs), list(Us), list(ws)
             commands = list(out[:, 0, nx:].copy())  # each robot's first input, as _record copies it
         j = 0
-        solution, finite = OcpSolution.of_fields, finite.tolist()
+        solution, finite, solutions = OcpSolution.of_fields, finite.tolist(), []
         for i, controller in enumerate(controllers):
             controller._updates += 1
             if not finite[i]:
                 controller._fail(SolverStatus.NOT_FINITE, "the measured state is not finite")
                 continue
             status, return_status = rti_outcome(feasible[j], STATUS[qp_status[j]], usable[j])
-            controller._record(solution(Xs[j], Us[j], status, done[j], seconds[j], costs[j], ws[j], _NO_MULTIPLIERS,
-                                        _NO_MULTIPLIERS, return_status), commands[j])
+            solutions.append(solution(Xs[j], Us[j], status, done[j], seconds[j], costs[j], ws[j], _NO_MULTIPLIERS,
+                                      _NO_MULTIPLIERS, return_status))
+            controller._record(solutions[-1], commands[j])
             j += 1
+        # the new iterates and whose rows they are (robot i's solution: row i), for the next warm starts
+        first._fleet_iterates = (out, solutions) if everyone and len(rows) else None
 
     @staticmethod
     def _shifted_plans(controllers: Sequence["NMPCController"]) -> tuple[np.ndarray, np.ndarray] | None:
@@ -437,9 +443,15 @@ class NMPCController:
                    and (c.config.horizon, c.config.dt, c.control_dt) == shape for c in controllers):
             return None
         below, above, weight, u_index = first._shift_table(first.control_dt)
+        # every plan robot i flies is row i of the fleet's last new iterates (_update_fleet): read them there
+        last = first._fleet_iterates
+        if last is not None and len(last[1]) == len(controllers) and all(
+                c._plan is solution for c, solution in zip(controllers, last[1])):
+            plans_X, plans_U = last[0][:, :, :NX], last[0][:, : len(u_index), NX:]
+        else:
+            plans_X, plans_U = np.array([c._plan.X for c in controllers]), np.array([c._plan.U for c in controllers])
         X, U = np.empty((len(controllers), len(below), NX)), np.empty((len(controllers), len(u_index), NU))
-        _kernels().shifted_rows(np.array([c._plan.X for c in controllers]), np.array([c._plan.U for c in controllers]),
-                                below, above, weight, u_index, X, U)
+        _kernels().shifted_rows(plans_X, plans_U, below, above, weight, u_index, X, U)
         return X, U
 
     def _update(self, state: RobotState, reference: TrackingReference, y_ref: np.ndarray, x0: np.ndarray | None = None,

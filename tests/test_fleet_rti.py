@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -191,3 +192,26 @@ def test_lane_code_that_does_not_compile_leaves_the_scalar_fleet_library(params,
             assert np.array_equal(ours.view(np.uint64), theirs.view(np.uint64))
         else:
             assert np.array_equal(ours, theirs)
+
+
+def test_warm_starts_read_from_the_fleet_iterates_equal_the_gathered_plans(params, rti):
+    """After a fleet step every robot's plan is a row of its new iterates: _shifted_plans reads them there,
+    the same numbers as gathering each controller's plan; a plan replaced since is gathered again."""
+    controllers = [NMPCController(params) for _ in range(3)]
+    times = controllers[0].reference_times
+    states = FleetState(np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.2]]), np.zeros((3, 3)),
+                        np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)), np.zeros((3, 3)), np.full((3, 4), params.hover_thrust))
+    position = states.position[:, None, :] + np.linspace(0, 0.3, len(times))[None, :, None] * [1.0, -0.5, 0.1]
+    for c, state in zip(controllers, (states.robot(i) for i in range(3))):
+        c.reset(state)
+    for _ in range(3):
+        NMPCController.update_many(controllers, states, FleetReference(times, position, np.ones(position.shape)))
+    assert controllers[0]._fleet_iterates is not None
+    read = NMPCController._shifted_plans(controllers)
+    saved, controllers[0]._fleet_iterates = controllers[0]._fleet_iterates, None
+    gathered = NMPCController._shifted_plans(controllers)
+    assert all(np.array_equal(a, b) for a, b in zip(read, gathered))
+    controllers[0]._fleet_iterates = saved
+    controllers[1]._plan = dataclasses.replace(controllers[1]._plan, X=controllers[1]._plan.X + 1e-3)
+    moved = NMPCController._shifted_plans(controllers)
+    assert not np.array_equal(moved[0][1], read[0][1]) and np.array_equal(moved[0][0], read[0][0])
