@@ -50,6 +50,24 @@ def test_flown_fractions_equal_direct_counts_also_after_the_ring_wraps_and_grows
     assert np.all(np.isnan(tracker.margins(np.array([np.nan, 3.0]))))
 
 
+def test_counts_that_wrap_around_the_integer_range_give_the_same_fractions():
+    """The running counts are int32 and only their differences are read: counts shifted to just below
+    2^31, so that the next samples wrap around to negative values, give the same fractions, exactly."""
+    rng = np.random.default_rng(8)
+    poi, phi = rng.uniform(0, 1, (9, 2)), rng.uniform(1, 50, 9)
+    plain, wrapped = (FlownMargin(poi, phi, consumption_rate=100.0, radii=(0.3, 0.2), n_robots=3, sample_dt=0.02)
+                      for _ in range(2))
+    for step in range(400):
+        positions = rng.uniform(0, 1, (3, 2))
+        plain.sample(positions)
+        wrapped.sample(positions)
+        if step == 50:  # every count so far moved by the same constant: the differences are unchanged
+            wrapped._sums += np.int32(2**31 - 100)
+    assert wrapped._sums.min() < 0 < plain._sums.min() + 1  # the shifted counts did wrap
+    periods = np.array([0.02 * 37, 0.02 * 300])
+    assert wrapped.fractions(periods).tobytes() == plain.fractions(periods).tobytes()
+
+
 def test_peak_growth_is_zero_for_a_periodic_sawtooth_and_the_rise_per_period_for_a_growing_one():
     dt, period = 0.02, 4.0
     t = np.arange(0, 40, dt)

@@ -20,6 +20,11 @@ import math
 import numpy as np
 
 INITIAL_CAPACITY = 4096  # samples of history kept per robot to start with (82 s at 50 Hz); it grows
+# The running counts' type. Only differences of counts W samples apart are read, and int32 arithmetic wraps
+# modulo 2^32, so the difference is exact for any length of run while a window holds < 2^31 samples (~1.4
+# years at 50 Hz); int32 halves the ring against int64 (105 -> 52 MB at swarm16's 16 robots, 100 points,
+# 2 radii) and the memory every sample writes
+COUNT_DTYPE = np.int32
 
 
 def window_samples(period: float, sample_dt: float) -> int:
@@ -60,7 +65,7 @@ class FlownMargin:
         self.samples = 0  # samples taken so far
         self._kept_from = 0  # the oldest sample count whose sums are kept (raised when the ring grows)
         # sums[k % capacity] = covered-sample counts (R, N, m) after k samples; sums[0] = 0
-        self._sums = np.zeros((INITIAL_CAPACITY, len(self._squared_radii), self.n_robots, len(self.poi)), dtype=np.int64)
+        self._sums = np.zeros((INITIAL_CAPACITY, len(self._squared_radii), self.n_robots, len(self.poi)), dtype=COUNT_DTYPE)
 
     @property
     def capacity(self) -> int:
@@ -83,7 +88,7 @@ class FlownMargin:
         capacity = self.capacity
         while capacity <= 2 * window:
             capacity *= 2
-        grown = np.zeros((capacity,) + self._sums.shape[1:], dtype=np.int64)
+        grown = np.zeros((capacity,) + self._sums.shape[1:], dtype=COUNT_DTYPE)
         kept = min(self.samples, self.capacity - 1)
         for k in range(self.samples - kept, self.samples + 1):
             grown[k % capacity] = self._sums[k % self.capacity]
