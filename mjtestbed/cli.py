@@ -244,9 +244,26 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as interrupt:  # e.g. Ctrl-C while the heavy modules are imported
         print("mjtestbed: interrupted", file=sys.stderr)
         return interrupted_exit(interrupt.name if isinstance(interrupt, Interrupted) else None)
+    except ImportError as error:  # Ctrl-C inside an extension module's initialisation (highspy's) ends as
+        interrupt = _interrupt_behind(error)  # "ImportError: initialization failed", caused by the interrupt
+        if interrupt is None:
+            raise
+        print("mjtestbed: interrupted", file=sys.stderr)
+        return interrupted_exit(interrupt.name if isinstance(interrupt, Interrupted) else None)
     except (RenderError, StorageError) as error:  # no GL here, a full disk: one line, no traceback
         print(f"mjtestbed: error: {error}", file=sys.stderr)
         return EXIT_FAILED
+
+
+def _interrupt_behind(error: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt that caused ``error`` (its __cause__ / __context__ chain), or None."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, KeyboardInterrupt):
+            return error
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return None
 
 
 def _console() -> None:

@@ -322,6 +322,30 @@ def test_ctrl_c_during_start_up_is_one_line_exit_130(tmp_path):
     assert early >= 1 and early + before_ours >= 2  # the moments did fall into the start-up
 
 
+def test_ctrl_c_inside_an_extensions_import_is_one_line_exit_130(monkeypatch, capsys):
+    """Ctrl-C while a C extension initialises (highspy's) surfaces as "ImportError: initialization
+    failed" caused by the KeyboardInterrupt: still the one line and exit 130; any other ImportError is
+    not taken for an interrupt."""
+    from mjtestbed import cli
+
+    def interrupted_import(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as interrupt:
+            raise ImportError("initialization failed") from interrupt
+
+    monkeypatch.setattr(cli, "_cmd_run", interrupted_import)
+    assert cli.main(["run", "--out", "unused"]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["mjtestbed: interrupted"]
+
+    def missing(args):
+        raise ImportError("No module named 'highspy'")
+
+    monkeypatch.setattr(cli, "_cmd_run", missing)
+    with pytest.raises(ImportError, match="highspy"):
+        cli.main(["run", "--out", "unused"])
+
+
 # -- damaged files -----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
