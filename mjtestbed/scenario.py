@@ -103,8 +103,9 @@ class WorldSection:
 
 # The most robots one run flies (README "Swarms"). The planner is the bound, not memory: its step grows a
 # little faster than N (BENCHMARKS.md "Planner scaling": the speed LPs share one simplex run, but each
-# field's coverage times stay O(N)). Measured here (CPU, `planner_step_ms`): 37 ms per step at N = 32 and
-# 113 ms at N = 64, for 0.1 s of flight each: at 64 robots planning alone runs at real time.
+# field's coverage times stay O(N)). Measured here (CPU, `planner_step_ms`, 2026-12-16): 12.9 ms per step at
+# N = 32, 43 ms at 64 and 107 ms at 96, for 0.1 s of flight each: beyond 64 robots planning alone would run
+# slower than real time.
 ROBOTS_MAX = 64
 
 
@@ -123,7 +124,7 @@ class RobotsSection:
 
     def validate(self, prefix: str) -> None:
         _integer(f"{prefix}.count", self.count, 1, ROBOTS_MAX,
-                 why=f"at most {ROBOTS_MAX}: a planner step of 64 robots already takes as long as its flight")
+                 why=f"at most {ROBOTS_MAX}: a planner step of 96 robots takes longer than the flight it plans")
         _integer(f"{prefix}.waypoints", self.waypoints, 3, 1000)
         _integer(f"{prefix}.zigzag_crossings", self.zigzag_crossings, 1, 1000)
         _integer(f"{prefix}.zigzag_rows", self.zigzag_rows, 1, ROBOTS_MAX)
