@@ -96,10 +96,58 @@ def test_motion_capture_fix_noise_is_one_draw_per_robot_and_delivery():
         for j, (age, position, quaternion, attitude_noise) in enumerate(fixes):
             taken = step - age
             assert position.tobytes() == (history[taken][0] + 0.01 * noise[:, j, :3]).tobytes()
-            assert quaternion is history[taken][1]
+            assert quaternion.tobytes() == history[taken][1].tobytes()
             assert attitude_noise.tobytes() == (0.02 * noise[:, j, 3:]).tobytes()
             delivered += 1
     assert delivered > 1000
+
+
+def _plain_rate_offsets(fleet):
+    """The gyro error of a period in numpy: the reference of PhysicsFleet._rate_offsets."""
+    r, S = fleet.realism, fleet.steps_per_control
+    return fleet._noise("imu", (S, 3), r.imu_gyro_std).swapaxes(0, 1) + (fleet._gyro_bias - fleet.estimator.gyro_bias)
+
+
+def _plain_estimate_period(fleet):
+    """A period of the estimator as numpy and Python calls: the reference of PhysicsFleet._estimate_period
+    (StateEstimator.update's one compiled call)."""
+    r, S, est, estimate = fleet.realism, fleet.steps_per_control, fleet.estimator, fleet._estimate
+    accel = fleet._imu_batch[:, :, 3:] + fleet._accel_bias + fleet._noise("imu", (S, 3), r.imu_accel_std).swapaxes(0, 1)
+    est.predict(fleet._rates_batch, accel)
+    for fix in fleet.mocap.arrived(fleet._step):
+        est.correct(*fix)
+    estimate.position[:] = est.position
+    estimate.velocity[:] = est.velocity
+    estimate.quaternion[:] = est.quaternion
+
+
+@pytest.mark.parametrize("profile, extra", [("lab", ()), ("outdoor", ()), ("lab", ("flight.mocap_latency=0.017",))])
+def test_compiled_estimator_period_is_the_plain_one_bit_for_bit(profile, extra):
+    """Three robots fly 80 periods (the history moves to the front past 64) twice, one fleet with the
+    compiled estimator period and gyro offsets, the other with the plain numpy formulation: the same
+    estimates, biases, pending fixes and noise streams to the bit."""
+    from mjtestbed.flight.frames import WorldFrame
+    from mjtestbed.flight.physics import PhysicsFleet
+    from mjtestbed.planning.paths import zigzag_paths
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=["robots.count=3", f"flight.profile={profile}", *extra])
+    frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
+    paths = zigzag_paths(3, scenario.robots.waypoints, crossings=scenario.robots.zigzag_crossings)
+    compiled, plain = (PhysicsFleet(scenario, paths, scenario.speeds.learning, frame) for _ in range(2))
+    plain._estimate_period = lambda: _plain_estimate_period(plain)
+    plain._rate_offsets = lambda: _plain_rate_offsets(plain)
+    for _ in range(80):
+        compiled.advance(scenario.control_dt)
+        plain.advance(scenario.control_dt)
+        for name in ("position", "velocity", "quaternion", "body_rates"):
+            assert getattr(compiled._estimate, name).tobytes() == getattr(plain._estimate, name).tobytes(), name
+        for name in ("p", "v", "q", "accel_bias", "gyro_bias"):
+            assert getattr(compiled.estimator, name).tobytes() == getattr(plain.estimator, name).tobytes(), name
+        assert compiled.estimator.end == plain.estimator.end
+        assert [s for s, _, _ in compiled.mocap.pending()] == [s for s, _, _ in plain.mocap.pending()]
+        assert compiled._draws("imu").take(1).tobytes() == plain._draws("imu").take(1).tobytes()
+        assert compiled.mocap.noise(1).tobytes() == plain.mocap.noise(1).tobytes()
+    assert np.abs(compiled.estimator.gyro_bias).max() > 0  # fixes arrived and were applied
 
 
 def test_radio_latency_delays_commands_by_its_steps():

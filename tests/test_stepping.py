@@ -48,8 +48,8 @@ def assert_same_flight(fused: PhysicsFleet, python: PhysicsFleet) -> None:
         assert fused.radio.ring_state()[1] == python.radio.ring_state()[1]
         assert np.array_equal(fused.radio.ring_state()[0], python.radio.ring_state()[0])
         assert fused._step == python._step
-        assert [s for s, _, _ in fused.mocap._pending] == [s for s, _, _ in python.mocap._pending]
-        for (_, p1, q1), (_, p2, q2) in zip(fused.mocap._pending, python.mocap._pending):
+        assert [s for s, _, _ in fused.mocap.pending()] == [s for s, _, _ in python.mocap.pending()]
+        for (_, p1, q1), (_, p2, q2) in zip(fused.mocap.pending(), python.mocap.pending()):
             assert np.array_equal(p1, p2) and np.array_equal(q1, q2)
 
 
@@ -240,3 +240,4 @@ def test_compiled_estimator_is_the_numpy_estimator(robots):
         for name in ("p", "v", "q", "accel_bias", "gyro_bias"):
             np.testing.assert_allclose(getattr(compiled, name), getattr(numpy, name), rtol=0, atol=1e-12, err_msg=name)
     assert np.abs(compiled.q[compiled.end - 1, :, 1:]).max() > 0.05  # it really turned
+

@@ -3,7 +3,9 @@
 `StateEstimator.predict` integrates a control period's S IMU samples of N robots into S history
 entries, and `correct` spreads a delayed fix over the history since it was taken (realism.py says
 why, with the math). In numpy that is some 40 small array operations per call; here it is one loop
-over steps and robots, and StateEstimator calls these (the one definition).
+over steps and robots, and StateEstimator calls these (the one definition). `update` is a whole
+period of the physics fleet's estimator in one call (16 robots: the Python around predict, the fixes'
+delivery and correct cost more than their arithmetic); it calls the same two.
 
 The order of every sum is written down, as the numpy version's BLAS and einsum calls did it on this
 machine for two robots (so the default run's numbers did not move): a quaternion product or
@@ -122,3 +124,52 @@ def correct(p, v, q, end, age, position, attitude, attitude_noise, cp, cv, cq, k
                 q[i0 + j, r, i] = corrected[i]
         for i in range(3):
             gyro_bias[r, i] += kq_bias * rotation_error[i]
+
+
+@numba.njit(cache=True)
+def rate_offsets(noise, std, gyro_bias, estimated_bias, out):
+    """out (S, N, 3) = std * noise + (gyro_bias - estimated_bias): the gyro error of each step of a period
+    on top of the true rate (PhysicsFleet._rate_offsets); noise (N, 3 S) each robot's draws in (step, axis)
+    order."""
+    for k in range(out.shape[0]):
+        for r in range(out.shape[1]):
+            for i in range(3):
+                out[k, r, i] = noise[r, 3 * k + i] * std + (gyro_bias[r, i] - estimated_bias[r, i])
+
+
+@numba.njit(cache=True)
+def update(p, v, q, end, rates, imu, sensor_bias, accel_noise, accel_std, dt, accel_bias, gravity, hamilton,
+           rotation, step, count, taken, positions, quaternions, fix_noise, position_std, attitude_std, cp, cv, cq,
+           kp_bias, kq_bias, gyro_bias, conjugate, out_p, out_v, out_q):
+    """One control period of the estimator (StateEstimator.update), all robots in one call.
+
+    The measured specific force of step k is the accelerometer sample imu[k, :, 3:] plus its bias and
+    accel_std * accel_noise (each robot's (N, 3 S) draws in (step, axis) order); `predict` integrates it
+    with the rates flown on. Then the first `count` pending fixes (taken[j] the step, positions[j] /
+    quaternions[j] the true pose), measured with position_std / attitude_std times fix_noise (N, 6 count,
+    in (fix, axis) order) are applied oldest first by `correct`.
+    out_p, out_v, out_q get the current estimate. Every element is the arithmetic of the numpy formulation
+    (sum, product and order), so the numbers are those of predict and correct called one by one."""
+    steps, n = rates.shape[0], rates.shape[1]
+    accel = np.empty((steps, n, 3))
+    for k in range(steps):
+        for r in range(n):
+            for i in range(3):
+                accel[k, r, i] = (imu[k, r, 3 + i] + sensor_bias[r, i]) + accel_noise[r, 3 * k + i] * accel_std
+    predict(p, v, q, end, rates, accel, dt, accel_bias, gravity, hamilton, rotation)
+    end += steps
+    measured = np.empty((n, 3))
+    attitude_noise = np.empty((n, 3))
+    for j in range(count):
+        for r in range(n):
+            for i in range(3):
+                measured[r, i] = positions[j, r, i] + position_std * fix_noise[r, 6 * j + i]
+                attitude_noise[r, i] = attitude_std * fix_noise[r, 6 * j + 3 + i]
+        correct(p, v, q, end, step - taken[j], measured, quaternions[j], attitude_noise, cp, cv, cq, kp_bias,
+                kq_bias, accel_bias, gyro_bias, hamilton, conjugate)
+    for r in range(n):
+        for i in range(3):
+            out_p[r, i] = p[end - 1, r, i]
+            out_v[r, i] = v[end - 1, r, i]
+        for i in range(4):
+            out_q[r, i] = q[end - 1, r, i]

@@ -29,7 +29,7 @@ from mjtestbed import controllers
 from mjtestbed.controllers.base import FleetReference, TrackingReference
 from mjtestbed.controllers.state import FleetState
 from mjtestbed.errors import FlightFault
-from mjtestbed.flight import realism, stepping
+from mjtestbed.flight import estimation, realism, stepping
 from mjtestbed.flight.fleet import FollowerFleet, reference_from_path, references_from_paths, separation_settings
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.separation import SeparationFilter
@@ -215,14 +215,17 @@ class PhysicsFleet(FollowerFleet):
         self._estimate = FleetState(self.estimator.position.copy(), self.estimator.velocity.copy(),
                                     self.estimator.quaternion.copy(), np.zeros((n, 3)), self.motor_model.thrusts)
 
-    def _noise(self, effect: str, shape: tuple, std: float) -> np.ndarray:
-        """(N, *shape) white noise of one effect, each robot's row from its own stream: its next values,
-        drawn ahead in blocks (realism.NormalDraws, made at the effect's first draw; the same numbers as
-        one Generator call per robot and draw)."""
+    def _draws(self, effect: str) -> realism.NormalDraws:
+        """One effect's standard normal draws, each robot's from its own stream (made at the first use)."""
         draws = vars(self).setdefault("_normal_draws", {})
         if effect not in draws:
             draws[effect] = realism.NormalDraws(self._streams[effect])
-        return draws[effect].take(math.prod(shape)).reshape(self.arena.n_robots, *shape) * std
+        return draws[effect]
+
+    def _noise(self, effect: str, shape: tuple, std: float) -> np.ndarray:
+        """(N, *shape) white noise of one effect, each robot's row from its own stream: its next values,
+        drawn ahead in blocks (realism.NormalDraws; the same numbers as one Generator call per robot and draw)."""
+        return self._draws(effect).take(math.prod(shape)).reshape(self.arena.n_robots, *shape) * std
 
     def advance(self, dt: float) -> None:
         """Fly one control period of dt seconds (an integer number of physics steps)."""
@@ -327,7 +330,10 @@ class PhysicsFleet(FollowerFleet):
     def _rate_offsets(self) -> np.ndarray:
         """(S, N, 3) gyro noise + bias - estimated bias for each step of the period (drawn once per period)."""
         r, S = self.realism, self.steps_per_control
-        return self._noise("imu", (S, 3), r.imu_gyro_std).swapaxes(0, 1) + (self._gyro_bias - self.estimator.gyro_bias)
+        out = np.empty((S, self.arena.n_robots, 3))
+        estimation.rate_offsets(self._draws("imu").take(S * 3), r.imu_gyro_std, self._gyro_bias,
+                                self.estimator.gyro_bias, out)
+        return out
 
     def _steps_python(self, rate_offsets: np.ndarray) -> None:
         """lab / outdoor: one control period of physics steps on estimates, in Python (the reference of
@@ -398,15 +404,12 @@ class PhysicsFleet(FollowerFleet):
 
     def _estimate_period(self) -> None:
         """After a period's physics steps: the estimator integrates its IMU samples (accelerometer noise
-        and bias added here) and applies the fixes that arrived; the controllers' state follows it."""
-        r, S, est, estimate = self.realism, self.steps_per_control, self.estimator, self._estimate
-        accel = self._imu_batch[:, :, 3:] + self._accel_bias + self._noise("imu", (S, 3), r.imu_accel_std).swapaxes(0, 1)
-        est.predict(self._rates_batch, accel)
-        for fix in self.mocap.arrived(self._step):
-            est.correct(*fix)
-        estimate.position[:] = est.position
-        estimate.velocity[:] = est.velocity
-        estimate.quaternion[:] = est.quaternion
+        and bias added here) and applies the fixes that arrived; the controllers' state follows it
+        (StateEstimator.update, one compiled call for all robots)."""
+        S = self.steps_per_control
+        self.estimator.update(self._rates_batch, self._imu_batch, self._accel_bias,
+                              self._draws("imu").take(S * 3), self.realism.imu_accel_std, self.mocap,
+                              self._step, self._estimate)
 
     def estimated_positions(self) -> np.ndarray:
         """(N, 3) where the robots believe they are, m (the truth under the ideal profile)."""

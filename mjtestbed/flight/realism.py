@@ -136,6 +136,10 @@ class MotionCapture:
     true pose is sampled; it is delivered `delay` steps later with white noise added (position std
     `position_std` m per axis, attitude a small body-frame rotation of std `attitude_std` rad per axis),
     each robot's noise from its own stream. Noise is drawn at delivery, all arrived fixes at once.
+
+    The fixes not yet delivered are rows [0, count) of preallocated arrays, oldest first (`pending`):
+    a compiled estimator pass (StateEstimator.update) reads them there and drops the delivered ones
+    itself, with no per-fix Python objects; `arrived` is the same delivery in plain numpy.
     """
 
     def __init__(self, every: int, delay: int, position_std: float, attitude_std: float,
@@ -143,26 +147,56 @@ class MotionCapture:
         self.every, self.delay = int(every), int(delay)
         self.position_std, self.attitude_std = float(position_std), float(attitude_std)
         self._noise = NormalDraws(rngs)
-        self._pending: list = []  # (step taken, true position (N, 3), true quaternion (N, 4)), oldest first
+        rows = self.delay // self.every + 2  # the most a steady delivery once per control period holds; grows
+        self.taken = np.zeros(rows, dtype=np.int64)  # the pending fixes' steps, positions (N, 3), quaternions (N, 4)
+        self.positions = np.zeros((rows, len(rngs), 3))
+        self.quaternions = np.zeros((rows, len(rngs), 4))
+        self.count = 0
 
     def sample(self, step: int, positions: np.ndarray, quaternions: np.ndarray) -> None:
-        """Called after physics step `step` (1, 2, ...) with the true poses (copies): samples on its period."""
-        if step % self.every == 0:
-            self._pending.append((step, positions, quaternions))
+        """Called after physics step `step` (1, 2, ...) with the true poses: samples on its period."""
+        if step % self.every:
+            return
+        if self.count == len(self.taken):
+            grow = lambda a: np.concatenate([a, np.zeros_like(a)])  # noqa: E731
+            self.taken, self.positions, self.quaternions = map(grow, (self.taken, self.positions, self.quaternions))
+        self.taken[self.count] = step
+        self.positions[self.count] = positions
+        self.quaternions[self.count] = quaternions
+        self.count += 1
+
+    def pending(self) -> list:
+        """The fixes not yet delivered, oldest first: (step taken, true positions, true quaternions)."""
+        return [(int(self.taken[j]), self.positions[j], self.quaternions[j]) for j in range(self.count)]
+
+    def due(self, step: int) -> int:
+        """How many of the pending fixes are delivered by step `step`."""
+        count, taken, last = 0, self.taken, step - self.delay
+        while count < self.count and taken[count] <= last:
+            count += 1
+        return count
+
+    def noise(self, count: int) -> np.ndarray:
+        """(N, 6 count) standard normal draws for `count` deliveries: each robot's in (fix, axis) order."""
+        return self._noise.take(count * 6)
+
+    def drop(self, count: int) -> None:
+        """Forget the `count` oldest pending fixes (delivered)."""
+        rest = self.count - count
+        for rows in (self.taken, self.positions, self.quaternions):
+            rows[:rest] = rows[count : self.count]
+        self.count = rest
 
     def arrived(self, step: int) -> list:
         """The fixes delivered by step `step`, oldest first: (age in steps, measured positions (N, 3),
         true quaternions (N, 4), attitude noise (N, 3) rad)."""
-        count = 0
-        while count < len(self._pending) and self._pending[count][0] + self.delay <= step:
-            count += 1
+        count = self.due(step)
         if not count:
             return []
-        noise = self._noise.take(count * 6).reshape(-1, count, 6)  # each robot's draws in (fix, axis) order
-        fixes = [(step - taken, position + self.position_std * noise[:, j, :3], quaternion,
-                  self.attitude_std * noise[:, j, 3:])
-                 for j, (taken, position, quaternion) in enumerate(self._pending[:count])]
-        del self._pending[:count]
+        noise = self.noise(count).reshape(-1, count, 6)
+        fixes = [(step - int(self.taken[j]), self.positions[j] + self.position_std * noise[:, j, :3],
+                  self.quaternions[j].copy(), self.attitude_std * noise[:, j, 3:]) for j in range(count)]
+        self.drop(count)
         return fixes
 
 
@@ -305,6 +339,29 @@ class StateEstimator:
                            np.ascontiguousarray(accel, dtype=float), self.dt, self.accel_bias, self._gravity,
                            _HAMILTON_16, _ROTATION_16)
         self.end = end + S
+
+    def update(self, rates: np.ndarray, imu: np.ndarray, sensor_bias: np.ndarray, accel_noise: np.ndarray,
+               accel_std: float, mocap: MotionCapture, step: int, out: FleetState) -> None:
+        """One control period in one compiled call (estimation.update): `predict` on the rates (S, N, 3)
+        and the specific forces imu[:, :, 3:] + sensor_bias + accel_std * accel_noise (N, 3 S, each
+        robot's draws in (step, axis) order), then `correct` with each fix `mocap` delivers by `step`
+        (its `arrived`), the current estimate into out's position, velocity and quaternion."""
+        from mjtestbed.flight import estimation
+
+        S, end = self.S, self.end
+        if end + S > len(self.p):
+            for history in (self.p, self.v, self.q):
+                history[: self.L] = history[end - self.L : end]
+            end = self.L
+        count = mocap.due(step)
+        estimation.update(self.p, self.v, self.q, end, rates, imu, sensor_bias, accel_noise, accel_std, self.dt,
+                          self.accel_bias, self._gravity, _HAMILTON_16, _ROTATION_16, step, count, mocap.taken,
+                          mocap.positions, mocap.quaternions, mocap.noise(count), mocap.position_std,
+                          mocap.attitude_std, self._cp, self._cv, self._cq, float(self.Kp[2]), float(self.Kq[1]),
+                          self.gyro_bias, _CONJUGATE, out.position, out.velocity, out.quaternion)
+        self.end = end + S
+        if count:
+            mocap.drop(count)
 
     def correct(self, age: int, position: np.ndarray, attitude: np.ndarray, attitude_noise: np.ndarray) -> None:
         """Apply a fix taken `age` physics steps ago to that history entry and, through the transition
