@@ -241,3 +241,29 @@ def test_compiled_estimator_is_the_numpy_estimator(robots):
             np.testing.assert_allclose(getattr(compiled, name), getattr(numpy, name), rtol=0, atol=1e-12, err_msg=name)
     assert np.abs(compiled.q[compiled.end - 1, :, 1:]).max() > 0.05  # it really turned
 
+
+def test_estimator_products_are_one_fma_chain_per_output_bit_for_bit():
+    """estimation._product advances its 4 or 9 FMA chains together: each output is still the chain
+    (a_0 b_0) T[0, c], then fma(a_i b_j, T[4 i + j, c], .) in k order, to the bit, for quaternion
+    products and rotation matrices of random (unnormalised) quaternions."""
+    import numba
+    from mjtestbed.controllers.kernels import fma
+
+    from mjtestbed.flight import estimation
+
+    @numba.njit
+    def one_chain_at_a_time(a, b, tensor, out):
+        for c in range(tensor.shape[1]):
+            s = (a[0] * b[0]) * tensor[0, c]
+            for k in range(1, 16):
+                s = fma(a[k // 4] * b[k % 4], tensor[k, c], s)
+            out[c] = s
+
+    rng = np.random.default_rng(11)
+    for tensor in (realism._HAMILTON_16, realism._ROTATION_16):
+        for _ in range(200):
+            a, b = rng.normal(size=4), rng.normal(size=4)
+            out, plain = np.empty(tensor.shape[1]), np.empty(tensor.shape[1])
+            estimation._product(a, b, tensor, out)
+            one_chain_at_a_time(a, b, tensor, plain)
+            assert out.tobytes() == plain.tobytes()

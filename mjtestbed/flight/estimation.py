@@ -26,12 +26,26 @@ from mjtestbed.controllers.kernels import fma
 
 @numba.njit(cache=True)
 def _product(a, b, tensor, out):
-    """out (m,) = sum_k (a_i b_j) tensor[k, c], k = 4 i + j, as a chain of FMAs in k order."""
-    for c in range(tensor.shape[1]):
-        s = (a[0] * b[0]) * tensor[0, c]
+    """out (m,) = sum_k (a_i b_j) tensor[k, c], k = 4 i + j, as a chain of FMAs in k order; m = 4 (a
+    quaternion product) or 9 (a rotation matrix). The m chains advance together, k outermost, in
+    locals: each output's operations and their order are those of its own chain, but the m independent
+    FMAs of a k overlap in the pipeline instead of one chain's latency after the other's."""
+    ab = a[0] * b[0]
+    s0, s1, s2, s3 = ab * tensor[0, 0], ab * tensor[0, 1], ab * tensor[0, 2], ab * tensor[0, 3]
+    if tensor.shape[1] == 4:
         for k in range(1, 16):
-            s = fma(a[k // 4] * b[k % 4], tensor[k, c], s)
-        out[c] = s
+            ab = a[k // 4] * b[k % 4]
+            s0, s1 = fma(ab, tensor[k, 0], s0), fma(ab, tensor[k, 1], s1)
+            s2, s3 = fma(ab, tensor[k, 2], s2), fma(ab, tensor[k, 3], s3)
+        out[0], out[1], out[2], out[3] = s0, s1, s2, s3
+        return
+    s4, s5, s6, s7, s8 = ab * tensor[0, 4], ab * tensor[0, 5], ab * tensor[0, 6], ab * tensor[0, 7], ab * tensor[0, 8]
+    for k in range(1, 16):
+        ab = a[k // 4] * b[k % 4]
+        s0, s1, s2 = fma(ab, tensor[k, 0], s0), fma(ab, tensor[k, 1], s1), fma(ab, tensor[k, 2], s2)
+        s3, s4, s5 = fma(ab, tensor[k, 3], s3), fma(ab, tensor[k, 4], s4), fma(ab, tensor[k, 5], s5)
+        s6, s7, s8 = fma(ab, tensor[k, 6], s6), fma(ab, tensor[k, 7], s7), fma(ab, tensor[k, 8], s8)
+    out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8] = s0, s1, s2, s3, s4, s5, s6, s7, s8
 
 
 @numba.njit(cache=True)
