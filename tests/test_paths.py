@@ -6,9 +6,11 @@ from paper_claims import path_distances
 
 from mjtestbed.planning.field import grid_centres
 from mjtestbed.planning.paths import (
+    FollowerStack,
     PathFollower,
     resample_closed,
     sample_followers,
+    sample_followers_scaled,
     segment_lengths,
     zigzag_paths,
 )
@@ -232,3 +234,28 @@ def test_follower_positions_are_each_followers_plain_point_to_the_bit():
             plain = np.stack([plain_position(f) for f in followers])
             assert follower_positions(followers).tobytes() == plain.tobytes()
             assert all(f.position.tobytes() == plain_position(f).tobytes() for f in followers)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_stack_advance_equals_each_followers_own_advance(seed):
+    """FollowerStack.advance (the fleet's one compiled walk per control period, over the points it adopted)
+    moves every follower exactly as its own `advance` does, bit for bit: blends under way and ending,
+    a zero-length segment, a point on a waypoint, steps that cross waypoints; and sampling the stack
+    reads the adopted points (equal to a fresh stack's gather)."""
+    mine, twins = _fleet_of_followers(seed), _fleet_of_followers(seed)
+    stack = FollowerStack(mine, adopt=True)
+    rng = np.random.default_rng(100 + seed)
+    times = np.arange(11) * 0.08
+    for k in range(60):
+        dt = [0.01, 0.0, 0.37, 1.9][k % 4] * rng.random()
+        stack.advance(dt)
+        for twin in twins:
+            twin.advance(dt)
+        for f, twin in zip(mine, twins):
+            assert (f.segment, f.fraction, f.distance_travelled, f.segments_completed) == \
+                (twin.segment, twin.fraction, twin.distance_travelled, twin.segments_completed)
+        ours, theirs = stack.sample(times, scale=2.0, height=1.0), sample_followers_scaled(twins, times, scale=2.0, height=1.0)
+        assert np.array_equal(ours[0], theirs[0]) and np.array_equal(ours[1], theirs[1])
+    assert any(f._blend is None for f in mine) and sum(f.segments_completed for f in mine) > 20
+    with pytest.raises(ValueError):
+        stack.advance(-1.0)

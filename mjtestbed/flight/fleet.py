@@ -17,7 +17,7 @@ from mjtestbed.controllers.base import FleetReference, TrackingReference
 from mjtestbed.errors import ScenarioError
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.flight.separation import SeparationFilter, SeparationSettings
-from mjtestbed.planning.paths import PathFollower, follower_positions, sample_followers_scaled
+from mjtestbed.planning.paths import FollowerStack, PathFollower, follower_positions, sample_followers_scaled
 
 
 class Fleet(Protocol):
@@ -62,6 +62,7 @@ class FollowerFleet:
                  separation: SeparationSettings | None = None):
         self.frame = frame
         self.followers = [PathFollower(p, speed) for p in paths]
+        self._stack = FollowerStack(self.followers, adopt=True)  # their timetables stacked for the batched sample and advance
         self.separation = None if separation is None else SeparationFilter(separation, len(paths))
         if self.separation is not None:
             close = self.separation.check_start(self._nominal_planar())
@@ -82,7 +83,7 @@ class FollowerFleet:
         if self.separation is None:
             return None
         # every follower at once (one compiled call; each row equals its own sample, scaled, exactly)
-        position, _ = sample_followers_scaled(self.followers, np.array([0.0, dt]), scale=self.frame.scale, height=0.0)
+        position, _ = sample_followers_scaled(self._stack, np.array([0.0, dt]), scale=self.frame.scale, height=0.0)
         return self.separation.step(position[:, 0, :2], position[:, 1, :2], dt)
 
     def separation_report(self) -> dict:
@@ -131,8 +132,7 @@ class KinematicFleet(FollowerFleet):
 
     def advance(self, dt: float) -> None:
         self._separate(dt)  # the offsets move on with the followers; positions() adds them
-        for follower in self.followers:
-            follower.advance(dt)
+        self._stack.advance(dt)
 
     def positions(self) -> np.ndarray:
         return self.references()  # a kinematic robot is exactly where its reference is

@@ -236,21 +236,20 @@ class PhysicsFleet(FollowerFleet):
         if separation is not None:
             references = separated_references(references, *separation, self.separation, self._nominal_at)
         self.fly_period(references)
-        for follower in self.followers:
-            follower.advance(dt)
+        self._stack.advance(dt)
 
     def sample_references(self) -> FleetReference | list:
         """Every robot's reference over its controller's horizon, from its follower, not moved: one
         FleetReference for all (one batched sample) when the controllers share their horizon, else a list."""
         if self._reference_times is not None:
-            return references_from_paths(self.followers, self._reference_times, frame=self.frame)
+            return references_from_paths(self._stack, self._reference_times, frame=self.frame)
         return [reference_from_path(follower, controller.reference_times, frame=self.frame)
                 for controller, follower in zip(self.controllers, self.followers)]
 
     def _nominal_at(self, times: np.ndarray) -> np.ndarray:
         """Every robot's nominal planar reference (N, H, 2) m at ``times`` s ahead (its follower's point)."""
         frame = self.frame
-        return sample_followers_scaled(self.followers, np.asarray(times, dtype=float), scale=frame.scale,
+        return sample_followers_scaled(self._stack, np.asarray(times, dtype=float), scale=frame.scale,
                                        height=frame.altitude)[0][:, :, :2]
 
     def _sample_and_separate(self, dt: float) -> tuple[FleetReference, tuple]:
@@ -263,7 +262,7 @@ class PhysicsFleet(FollowerFleet):
         if extended is None:
             extended = self._extended_times[dt] = np.append(times, dt)
         frame = self.frame
-        position, velocity = sample_followers_scaled(self.followers, extended, scale=frame.scale, height=frame.altitude)
+        position, velocity = sample_followers_scaled(self._stack, extended, scale=frame.scale, height=frame.altitude)
         separation = self.separation.step(position[:, 0, :2], position[:, -1, :2], dt)
         # contiguous copies of the horizon's rows: what references_from_paths hands the controllers
         references = FleetReference(times, np.ascontiguousarray(position[:, :-1]), np.ascontiguousarray(velocity[:, :-1]))

@@ -8,6 +8,7 @@ last segment wraps back to waypoint 0 (the paper's closed paths). Units are what
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -89,6 +90,9 @@ class ReferenceSample:
     velocity: np.ndarray
 
 
+_STAMPS = itertools.count()  # PathFollower._timetable's stamps, unique over all followers
+
+
 class PathFollower:
     """A point that advances along a closed path at a per-segment speed.
 
@@ -106,14 +110,51 @@ class PathFollower:
         """waypoints (n, 2); speeds (n,) per segment (> 0) or one speed for all; speed_limit: the most
         the reference may move per second (path units), inf = no cap."""
         self._waypoints = np.array(waypoints, dtype=float)
+        # the point's state, one row of (segment, fraction, distance, segments completed) arrays: its own
+        # until a fleet's FollowerStack adopts it (then that stack's rows, advanced in one compiled call)
+        self._points, self._row = (np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros(1), np.zeros(1, dtype=np.int64)), 0
         self.segment = int(segment)
         self.fraction = float(fraction)
-        self.distance_travelled = 0.0
-        self.segments_completed = 0
         self.speed_limit = float(speed_limit)
         self._blend = None  # (start waypoints, waypoint velocities (n, 2), seconds elapsed, duration) or None
         self._deformation_speed = 0.0  # the fastest waypoint's speed of the blend under way
         self.set_speeds(speeds)
+
+    @property
+    def segment(self) -> int:
+        """The segment the point is on."""
+        return int(self._points[0][self._row])
+
+    @segment.setter
+    def segment(self, value: int) -> None:
+        self._points[0][self._row] = value
+
+    @property
+    def fraction(self) -> float:
+        """How far along its segment the point is, in [0, 1]."""
+        return float(self._points[1][self._row])
+
+    @fraction.setter
+    def fraction(self, value: float) -> None:
+        self._points[1][self._row] = value
+
+    @property
+    def distance_travelled(self) -> float:
+        """Path length walked so far (path units)."""
+        return float(self._points[2][self._row])
+
+    @distance_travelled.setter
+    def distance_travelled(self, value: float) -> None:
+        self._points[2][self._row] = value
+
+    @property
+    def segments_completed(self) -> int:
+        """Segments walked to their end so far."""
+        return int(self._points[3][self._row])
+
+    @segments_completed.setter
+    def segments_completed(self, value: int) -> None:
+        self._points[3][self._row] = value
 
     @property
     def waypoints(self) -> np.ndarray:
@@ -199,6 +240,7 @@ class PathFollower:
         self._vectors, self._velocities = np.empty((n, 2)), np.empty((n, 2))
         self._lengths, self._flown, self._durations = np.empty(n), np.empty(n), np.empty(n)
         self._clock = np.empty(n + 1)
+        self._stamp = next(_STAMPS)  # new arrays: a FollowerStack restacks this follower's rows
         _compiled("_timetable_kernel")(self._waypoints, self._speeds, cap, self._vectors, self._lengths, self._flown,
                                        self._durations, self._clock, self._velocities)
 
@@ -229,22 +271,27 @@ class PathFollower:
             raise ValueError(f"advance: dt must be >= 0, got {dt}")
         if self._blend is not None:
             self._deform(dt)
+        self._walk(dt)
+
+    def _walk(self, dt: float) -> None:
+        """advance's walk along the path (after the blend's share, `_deform`)."""
         lengths, speeds, n = self._lengths, self._flown, self.n_segments
         if not self._clock[-1] > 0.0:
             return  # a path of zero length (no period): the point stays where it is
         segment, fraction, remaining = self.segment, self.fraction, dt
+        travelled, completed = self.distance_travelled, self.segments_completed
         while True:
             length, speed = float(lengths[segment]), float(speeds[segment])
             left = (1.0 - fraction) * length / speed  # time to the end of this segment
             if remaining < left:  # stays on this segment (a segment ending exactly at dt is passed)
-                self.distance_travelled += remaining * speed
+                travelled += remaining * speed
                 fraction = min(fraction + remaining * speed / length, 1.0)
                 break
             remaining -= left
-            self.distance_travelled += (1.0 - fraction) * length
+            travelled += (1.0 - fraction) * length
             segment, fraction = (segment + 1) % n, 0.0
-            self.segments_completed += 1
-        self.segment, self.fraction = segment, fraction
+            completed += 1
+        self.segment, self.fraction, self.distance_travelled, self.segments_completed = segment, fraction, travelled, completed
 
     def _deform(self, dt: float) -> None:
         """The blend's share of dt: the waypoints move first (the point keeps its fraction), then the
@@ -312,45 +359,150 @@ def sample_followers(followers: Sequence[PathFollower], times: np.ndarray) -> tu
     return position[..., :2], velocity[..., :2]
 
 
-def sample_followers_scaled(followers: Sequence[PathFollower], times: np.ndarray, *, scale: float,
+def sample_followers_scaled(followers: Sequence[PathFollower] | FollowerStack, times: np.ndarray, *, scale: float,
                             height: float) -> tuple[np.ndarray, np.ndarray]:
     """`sample_followers` with the positions and velocities scaled by ``scale`` and a third
     coordinate (``height`` for the positions, 0 for the velocities): (N, H, 3) each, e.g. metres
     at a flight altitude (planar x scale, as flight.frames.WorldFrame.to_world computes it).
+    `FollowerStack.sample`; ``followers`` may be one (a fleet keeps a stack of its followers)."""
+    stack = followers if isinstance(followers, FollowerStack) else FollowerStack(followers)
+    return stack.sample(times, scale=scale, height=height)
 
-    Why one compiled kernel: a fleet samples every robot's reference over the same horizon each
-    control period, and one follower's `sample` is ~25 numpy calls on arrays of H elements (call
-    overhead, more than the NMPC's QP solve). The kernel does `sample`'s arithmetic element by element
-    in its order (the segment found by bisection on the start times as searchsorted(side="right")
-    does; the path time by fmod, which is np.mod for the non-negative times here), so each robot's
-    rows equal its own sample exactly (tests/test_paths.py). Followers of different segment counts,
-    or a path of zero length, are sampled one by one.
+
+class FollowerStack:
+    """A fixed list of followers with their timetables stacked (N, ...) for the compiled kernels of
+    `sample` and `advance`: a fleet samples and advances all its followers every control period, and
+    per follower that was ~10 Python and numpy steps each.
+
+    The stacked timetables are a cache: a follower's timetable arrays are new at each `_timetable` (a
+    new stamp), and only the rows whose stamp changed are copied again (mid-blend, every period; else
+    never). ``adopt``: the followers' points (segment, fraction, distance, segments completed) move
+    into this stack's arrays (the followers read and write their row), so `advance` walks them all in
+    one call with nothing gathered or written back; a follower belongs to the last stack that adopted it.
     """
-    times = np.ascontiguousarray(times, dtype=float)
-    n = followers[0].n_segments
-    if any(f.n_segments != n or not f._clock[-1] > 0.0 for f in followers):
-        samples = [f.sample(times) for f in followers]
-        position = np.full((len(followers), len(times), 3), float(height))
-        velocity = np.zeros((len(followers), len(times), 3))
-        for r, sample in enumerate(samples):
-            np.multiply(sample.position, scale, out=position[r, :, :2])
-            np.multiply(sample.velocity, scale, out=velocity[r, :, :2])
+
+    def __init__(self, followers: Sequence[PathFollower], *, adopt: bool = False):
+        self.followers = list(followers)
+        n = self.followers[0].n_segments
+        # the kernels need one segment count; a path of zero length is checked per call (it can change)
+        self.uniform = all(f.n_segments == n for f in self.followers)
+        m = len(self.followers)
+        self._stamps, self._periodic = [None] * m, [False] * m
+        if self.uniform:
+            self._clocks, self._durations = np.empty((m, n + 1)), np.empty((m, n))
+            self._waypoints, self._vectors, self._velocities = np.empty((m, n, 2)), np.empty((m, n, 2)), np.empty((m, n, 2))
+            self._lengths, self._flown = np.empty((m, n)), np.empty((m, n))
+        self._points = None
+        if adopt:
+            points = (np.array([f.segment for f in self.followers], dtype=np.int64),
+                      np.array([f.fraction for f in self.followers], dtype=float),
+                      np.array([f.distance_travelled for f in self.followers], dtype=float),
+                      np.array([f.segments_completed for f in self.followers], dtype=np.int64))
+            for r, f in enumerate(self.followers):
+                f._points, f._row = points, r
+            self._points = points
+
+    def _refresh(self) -> bool:
+        """Restack the rows of followers whose timetable changed; False if a kernel cannot run (segment
+        counts differ, or a path of zero length)."""
+        if not self.uniform:
+            return False
+        stamps, periodic = self._stamps, self._periodic
+        for r, f in enumerate(self.followers):
+            if f._stamp != stamps[r]:
+                self._clocks[r], self._durations[r], self._waypoints[r] = f._clock, f._durations, f._waypoints
+                self._vectors[r], self._velocities[r] = f._vectors, f._velocities
+                self._lengths[r], self._flown[r] = f._lengths, f._flown
+                stamps[r], periodic[r] = f._stamp, bool(f._clock[-1] > 0.0)
+        return all(periodic)
+
+    def _own_points(self) -> tuple | None:
+        """The adopted points (segments, fractions, distances, completed), if every follower still reads them."""
+        points = self._points
+        if points is None or any(f._points is not points for f in self.followers):
+            return None
+        return points
+
+    def sample(self, times: np.ndarray, *, scale: float, height: float) -> tuple[np.ndarray, np.ndarray]:
+        """`sample_followers_scaled` of the stacked followers.
+
+        Why one compiled kernel: a fleet samples every robot's reference over the same horizon each
+        control period, and one follower's `sample` is ~25 numpy calls on arrays of H elements (call
+        overhead, more than the NMPC's QP solve). The kernel does `sample`'s arithmetic element by element
+        in its order (the segment found by bisection on the start times as searchsorted(side="right")
+        does; the path time by fmod, which is np.mod for the non-negative times here), so each robot's
+        rows equal its own sample exactly (tests/test_paths.py). Followers of different segment counts,
+        or a path of zero length, are sampled one by one.
+        """
+        times = np.ascontiguousarray(times, dtype=float)
+        followers = self.followers
+        if not self._refresh():
+            samples = [f.sample(times) for f in followers]
+            position = np.full((len(followers), len(times), 3), float(height))
+            velocity = np.zeros((len(followers), len(times), 3))
+            for r, sample in enumerate(samples):
+                np.multiply(sample.position, scale, out=position[r, :, :2])
+                np.multiply(sample.velocity, scale, out=velocity[r, :, :2])
+            return position, velocity
+        blends = [f._blend for f in followers]
+        if any(b is not None for b in blends):
+            n = followers[0].n_segments
+            blending = np.array([b is not None for b in blends])
+            rates = np.array([b[1] if b is not None else np.zeros((n, 2)) for b in blends])
+            remaining = np.array([b[3] - b[2] if b is not None else 0.0 for b in blends])
+        else:
+            blending = np.zeros(len(followers), dtype=bool)
+            rates, remaining = np.zeros((len(followers), 1, 2)), np.zeros(len(followers))
+        points = self._own_points()
+        if points is None:
+            segments = np.array([f.segment for f in followers], dtype=np.int64)
+            fractions = np.array([f.fraction for f in followers], dtype=float)
+        else:
+            segments, fractions = points[0], points[1]
+        position = np.empty((len(followers), len(times), 3))
+        velocity = np.empty((len(followers), len(times), 3))
+        _compiled("_sample_kernel")(self._clocks, self._durations, self._waypoints, self._vectors, self._velocities,
+                                    segments, fractions, blending, rates, remaining, times, float(scale), float(height),
+                                    position, velocity)
         return position, velocity
-    blends = [f._blend for f in followers]
-    blending = np.array([b is not None for b in blends])
-    if blending.any():
-        rates = np.array([b[1] if b is not None else np.zeros((n, 2)) for b in blends])
-        remaining = np.array([b[3] - b[2] if b is not None else 0.0 for b in blends])
-    else:
-        rates, remaining = np.zeros((len(followers), 1, 2)), np.zeros(len(followers))
-    position = np.empty((len(followers), len(times), 3))
-    velocity = np.empty((len(followers), len(times), 3))
-    _compiled("_sample_kernel")(np.array([f._clock for f in followers]), np.array([f._durations for f in followers]),
-              np.array([f._waypoints for f in followers]), np.array([f._vectors for f in followers]),
-              np.array([f._velocities for f in followers]), np.array([f.segment for f in followers]),
-              np.array([f.fraction for f in followers]), blending, rates, remaining, times, float(scale),
-              float(height), position, velocity)
-    return position, velocity
+
+    def advance(self, dt: float) -> None:
+        """Every follower's `PathFollower.advance(dt)`: the blends' waypoint moves first (in Python,
+        `_deform`), then the walks along the paths in one compiled pass over the adopted points
+        (`_advance_kernel`, `PathFollower._walk`'s float arithmetic in its order: tests/test_paths.py
+        holds it to the followers' own advance to the bit). One by one where the kernel cannot run."""
+        dt = float(dt)
+        if not dt >= 0.0:
+            raise ValueError(f"advance: dt must be >= 0, got {dt}")
+        followers = self.followers
+        for f in followers:
+            if f._blend is not None:
+                f._deform(dt)
+        points = self._own_points()
+        if points is None or not self._refresh():
+            for f in followers:  # their blends have moved: only the walks are left
+                f._walk(dt)
+            return
+        _compiled("_advance_kernel")(self._lengths, self._flown, dt, *points)
+
+
+def _advance_kernel(lengths, flown, dt, segments, fractions, distances, completed):  # pragma: no cover (compiled)
+    """PathFollower._walk for every follower r (its path of positive length), in place."""
+    n = lengths.shape[1]
+    for r in range(len(segments)):
+        segment, fraction, remaining = segments[r], fractions[r], dt
+        while True:
+            length, speed = lengths[r, segment], flown[r, segment]
+            left = (1.0 - fraction) * length / speed
+            if remaining < left:
+                distances[r] += remaining * speed
+                fraction = min(fraction + remaining * speed / length, 1.0)
+                break
+            remaining -= left
+            distances[r] += (1.0 - fraction) * length
+            segment, fraction = (segment + 1) % n, 0.0
+            completed[r] += 1
+        segments[r], fractions[r] = segment, fraction
 
 
 def _sample_kernel(clocks, durations, waypoints, vectors, velocities, segments, fractions, blending, rates,
