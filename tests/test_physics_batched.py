@@ -67,6 +67,14 @@ def test_the_horizons_of_all_moved_robots_are_moved_as_each_ones_own():
             untouched += 1
     assert 0 < untouched < n
     assert not np.shares_memory(batched.position, references.position)  # the followers' arrays untouched
+    moved = np.empty(n, dtype=bool)  # the prediction's moved robots: those whose offsets or rates are not all 0
+    fleet.separation.predict(references.position[:, :, :2], references.times, offset, moved=moved)
+    assert np.array_equal(moved, offsets.any(axis=(1, 2)) | rates.any(axis=(1, 2))) and 0 < moved.sum() < n
+    owned = FleetReference(references.times, references.position.copy(), references.velocity.copy())
+    in_place = separated_references(owned, offset, rate, fleet.separation, fleet._nominal_at, owned=True)
+    assert in_place.position is owned.position and in_place.velocity is owned.velocity  # moved in place, not copied
+    assert in_place.position.tobytes() == batched.position.tobytes()
+    assert in_place.velocity.tobytes() == batched.velocity.tobytes()
 
 
 def test_the_counts_are_each_controllers_as_a_dict():

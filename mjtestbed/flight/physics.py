@@ -23,6 +23,7 @@ import time
 from dataclasses import asdict
 from typing import Callable
 
+import numba
 import numpy as np
 
 from mjtestbed import controllers
@@ -74,7 +75,8 @@ def batched_actuate(fleet: list) -> Callable[[FleetState], np.ndarray]:
     return lambda states: np.stack([c.actuate(states.robot(r)) for r, c in enumerate(fleet)])
 
 
-def separated_references(references, offset: np.ndarray, rate: np.ndarray, separation: SeparationFilter, nominal_at):
+def separated_references(references, offset: np.ndarray, rate: np.ndarray, separation: SeparationFilter, nominal_at,
+                         *, owned: bool = False):
     """The references (a FleetReference, or a list of TrackingReferences) moved by the separation
     filter: its step's offsets (N, 2) m and rates (N, 2) m/s for the coming period, the filter, and
     ``nominal_at(times)`` -> (N, H, 2) m, every robot's nominal planar point at those times (needed
@@ -91,37 +93,36 @@ def separated_references(references, offset: np.ndarray, rate: np.ndarray, separ
     0.284 m; this one 0.153 / 0.143 m, 0.080 / 0.075 m, 0.347 / 0.342 m, the largest errors now the
     same as with the filter off (the paths' own speed steps at the start of shaping); the head-on and
     crossing encounters of tests/test_separation.py 0.082 / 0.092 -> 0.066 / 0.066 m, closest 0.247 /
-    0.279 -> 0.342 / 0.361 m."""
-    if isinstance(references, FleetReference):
-        groups = [(references.times, np.arange(len(offset)))]
-        nominal = {0: references.position[:, :, :2]}
-    else:  # the robots grouped by their horizons' times
-        keys: dict[bytes, list[int]] = {}
-        for r, ref in enumerate(references):
-            keys.setdefault(np.asarray(ref.times, dtype=float).tobytes(), []).append(r)
-        groups = [(references[rows[0]].times, np.array(rows)) for rows in keys.values()]
-        nominal = {g: nominal_at(times) for g, (times, _) in enumerate(groups)}
-    moved_any = False
-    out = references if isinstance(references, FleetReference) else list(references)
-    for g, (times, rows) in enumerate(groups):
-        offsets, rates = separation.predict(nominal[g], times, offset)
+    0.279 -> 0.342 / 0.361 m.
+
+    ``owned``: a FleetReference's arrays are the caller's to move in place (else they are copied first)."""
+    if isinstance(references, FleetReference):  # every robot at once, in one compiled pass
+        moved = np.empty(len(offset), dtype=np.bool_)
+        offsets, rates = separation.predict(references.position[:, :, :2], references.times, offset, moved=moved)
+        if not _moved_rows(moved, np.asarray(rate, dtype=float)):
+            return references
+        position, velocity = references.position, references.velocity
+        if not owned:  # the followers' arrays are the caller's: copy once
+            position, velocity = position.copy(), velocity.copy()
+        _move_rows(position, velocity, offsets, rates, rate, moved)
+        return dataclasses.replace(references, position=position, velocity=velocity)
+    # the robots grouped by their horizons' times
+    keys: dict[bytes, list[int]] = {}
+    for r, ref in enumerate(references):
+        keys.setdefault(np.asarray(ref.times, dtype=float).tobytes(), []).append(r)
+    out, moved_any = list(references), False
+    for rows in keys.values():
+        rows = np.array(rows)
+        times = references[rows[0]].times
+        offsets, rates = separation.predict(nominal_at(times), times, offset)
         moved = rows[np.any(offsets[rows] != 0.0, axis=(1, 2)) | np.any(rates[rows] != 0.0, axis=(1, 2))
                      | np.any(rate[rows] != 0.0, axis=1)]
-        if len(moved) == 0:
-            continue
-        if isinstance(references, FleetReference):  # the followers' arrays are the caller's: copy once
-            position, velocity = references.position.copy(), references.velocity.copy()
-            moved_position, moved_velocity = position[moved], velocity[moved]  # every moved robot at once
-            _move(moved_position, moved_velocity, offsets[moved], rates[moved], rate[moved])
-            position[moved], velocity[moved] = moved_position, moved_velocity
-            out = dataclasses.replace(references, position=position, velocity=velocity)
-        else:
-            for r in moved:
-                ref = references[r]
-                position, velocity = ref.position.copy(), ref.velocity.copy()
-                _move(position[None], velocity[None], offsets[r:r + 1], rates[r:r + 1], rate[r:r + 1])
-                out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
-        moved_any = True
+        for r in moved:
+            ref = references[r]
+            position, velocity = ref.position.copy(), ref.velocity.copy()
+            _move(position[None], velocity[None], offsets[r:r + 1], rates[r:r + 1], rate[r:r + 1])
+            out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
+            moved_any = True
     return out if moved_any else references
 
 
@@ -132,6 +133,31 @@ def _move(position, velocity, offsets, rates, rate):
     position[:, :, :2] += offsets
     velocity[:, :, :2] += rates
     velocity[:, 0, :2] = first
+
+
+@numba.njit(cache=True)
+def _moved_rows(moved, rate):  # pragma: no cover (compiled)
+    """moved (N,) from the prediction, or'd in place with a non-zero step rate (N, 2); returns how many moved."""
+    count = 0
+    for i in range(len(moved)):
+        moved[i] = moved[i] or rate[i, 0] != 0.0 or rate[i, 1] != 0.0
+        count += moved[i]
+    return count
+
+
+@numba.njit(cache=True)
+def _move_rows(position, velocity, offsets, rates, rate, moved):  # pragma: no cover (compiled)
+    """`_move` of the rows where moved (N, H, 3 horizons, all robots' arrays), element by element in its
+    order (tests/test_physics_batched.py holds the two to the bit): one call, no gathered copies."""
+    for i in range(len(moved)):
+        if not moved[i]:
+            continue
+        for c in range(2):
+            first = velocity[i, 0, c] + rate[i, c]
+            for h in range(position.shape[1]):
+                position[i, h, c] += offsets[i, h, c]
+                velocity[i, h, c] += rates[i, h, c]
+            velocity[i, 0, c] = first
 
 
 class PhysicsFleet(FollowerFleet):
@@ -233,8 +259,9 @@ class PhysicsFleet(FollowerFleet):
             references, separation = self._sample_and_separate(dt)
         else:
             references, separation = self.sample_references(), self._separate(dt)
-        if separation is not None:
-            references = separated_references(references, *separation, self.separation, self._nominal_at)
+        if separation is not None:  # _sample_and_separate's arrays are fresh: moved in place
+            references = separated_references(references, *separation, self.separation, self._nominal_at,
+                                              owned=self._reference_times is not None)
         self.fly_period(references)
         self._stack.advance(dt)
 

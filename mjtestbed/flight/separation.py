@@ -139,11 +139,13 @@ class SeparationFilter:
         each (N, 2): the reference is now + offset, moving at (after - now) / dt + rate over the period."""
         v, w, u, active, changed = self._v, self._w, self._u, self._active, self._changed
         current, rate, advanced = np.empty_like(self.offset), np.empty_like(self.offset), np.empty_like(self.offset)
-        largest = _step(self.offset, np.ascontiguousarray(now, dtype=float), np.ascontiguousarray(after, dtype=float),
-                        float(dt), *self._constants, v, w, u, active, changed, *self._scratch, current, rate, advanced)
+        # planar views of a horizon's samples as they come (the kernels read strided arrays: no copies)
+        largest, any_changed = _step(self.offset, np.asarray(now, dtype=float), np.asarray(after, dtype=float),
+                                     float(dt), *self._constants, v, w, u, active, changed, *self._scratch, current,
+                                     rate, advanced)
         self.offset = advanced
         self.max_offset = max(self.max_offset, largest)
-        if changed.any():
+        if any_changed:
             self.activations += 1
             self.robot_activations += changed
             rows, cols = np.nonzero(active)
@@ -151,10 +153,13 @@ class SeparationFilter:
                 self.pair_activations[key] = self.pair_activations.get(key, 0) + 1
         return current, rate
 
-    def predict(self, nominal: np.ndarray, times: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, nominal: np.ndarray, times: np.ndarray, offset: np.ndarray, *,
+                moved: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """What the filter will do over a horizon if every nominal reference goes as sampled: the offsets
         and their rates (N, H, 2) at ``times`` (H,) s ahead, from ``offset`` (N, 2) at times[0], for the
-        nominal positions (N, H, 2) m there. Nothing is counted or advanced.
+        nominal positions (N, H, 2) m there (a strided view will do). Nothing is counted or advanced.
+        ``moved`` (N,) bool, if given, is set where a robot's offsets or rates are not all zero (the
+        robots whose horizons the prediction moves; the others' references stay untouched).
 
         Why: a controller tracking a horizon needs to be shown where its reference will be. The
         barrier's future holds depend on every robot's future, so the law itself is run forward over
@@ -162,10 +167,12 @@ class SeparationFilter:
         in steps short enough for the discrete barrier (rate dt < 1, and k dt < 1 for the pull back). A
         robot heading for a neighbour is shown the slow-down it will get, not its path running on (which
         ran a lab quadrotor on swarm16 0.17 m past a reference the barrier then held: README "Swarms")."""
-        nominal = np.ascontiguousarray(nominal, dtype=float)
+        nominal = np.asarray(nominal, dtype=float)
         times = np.ascontiguousarray(times, dtype=float)
-        offsets, rates = np.empty_like(nominal), np.empty_like(nominal)
-        _predict(nominal, times, np.array(offset, dtype=float), *self._constants, offsets, rates)
+        offsets, rates = np.empty(nominal.shape), np.empty(nominal.shape)
+        if moved is None:
+            moved = np.empty(nominal.shape[0], dtype=np.bool_)
+        _predict(nominal, times, np.asarray(offset, dtype=float), *self._constants, offsets, rates, moved)
         return offsets, rates
 
     def report(self) -> dict:
@@ -278,8 +285,9 @@ def _project(w0, w1, normals, bounds, k):
 
 @numba.njit(cache=True)
 def _predict(nominal, times, offset, rate, d_f2, D2, gain, recovery_speed, speed_cap, offsets,
-             rates):
-    """SeparationFilter.predict's loop: _law stepped over the horizon (offsets, rates written in place)."""
+             rates, moved):
+    """SeparationFilter.predict's loop: _law stepped over the horizon (offsets, rates written in place),
+    then moved[i]: robot i's offsets or rates not all zero."""
     n, h = nominal.shape[0], nominal.shape[1]
     v, w, u = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
     active, changed = np.empty((n, n), dtype=np.bool_), np.empty(n, dtype=np.bool_)
@@ -313,6 +321,12 @@ def _predict(nominal, times, offset, rate, d_f2, D2, gain, recovery_speed, speed
                 o[i, 1] += dt * r1
                 if np.hypot(o[i, 0], o[i, 1]) < SNAP and v[i, 0] == w[i, 0] and v[i, 1] == w[i, 1]:
                     o[i, 0], o[i, 1] = 0.0, 0.0
+    for i in range(n):
+        moved[i] = False
+        for k in range(h):
+            for c in range(2):
+                if offsets[i, k, c] != 0.0 or rates[i, k, c] != 0.0:
+                    moved[i] = True
 
 
 @numba.njit(cache=True)
@@ -320,7 +334,7 @@ def _step(offset, now, after, dt, rate_gain, d_f2, D2, gain, recovery_speed, spe
           normals, bounds, others, current, rate, advanced):
     """SeparationFilter.step's arithmetic: _law, then current = offset, rate = v - u and the offset
     advanced by dt rate (snapped to 0 within SNAP of the path while the barrier is idle), written in
-    place; returns the largest |advanced offset|."""
+    place; returns the largest |advanced offset| and whether any robot's velocity was changed."""
     _law(offset, now, after, dt, rate_gain, d_f2, D2, gain, recovery_speed, speed_cap, v, w, u, active, changed,
          normals, bounds, others)
     largest = 0.0
@@ -333,7 +347,10 @@ def _step(offset, now, after, dt, rate_gain, d_f2, D2, gain, recovery_speed, spe
         if size < SNAP and v[i, 0] == w[i, 0] and v[i, 1] == w[i, 1]:
             advanced[i, 0], advanced[i, 1], size = 0.0, 0.0, 0.0
         largest = max(largest, size)
-    return largest
+    any_changed = False
+    for i in range(offset.shape[0]):
+        any_changed = any_changed or changed[i]
+    return largest, any_changed
 
 
 def closest_pair(points: np.ndarray) -> tuple[int, int, float]:
