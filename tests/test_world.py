@@ -309,3 +309,17 @@ def test_top_camera_renders_the_robots():
     assert changed.sum() > 20
     # Robot 0 was at x = 0.5 m: the left half of the image (image right = world +x).
     assert xs.mean() < 160
+
+
+@pytest.mark.parametrize("warning", ["mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC"])
+def test_a_diverged_simulation_counts_every_robot_crashed_until_reset(warning):
+    """Arena.crashed reads MuJoCo's warning counts through a view kept from the start: a count of a
+    diverged state (MuJoCo reset the simulation) set later is seen, and reset clears it."""
+    arena = Arena(3, physics_dt=0.002)
+    arena.reset()
+    arena.step(2)
+    assert not arena.crashed().any()
+    arena.data.warning[int(getattr(mujoco.mjtWarning, warning))].number = 1
+    assert arena.crashed().all()
+    arena.reset()
+    assert not arena.crashed().any()

@@ -106,6 +106,7 @@ class Arena:
                        quadrotor_xml=model_xml, actuators=self._forces is None)
         self.model = compile_mjcf(root, origin=f"{quadrotor.SCENE_XML} + {self.n_robots} x {model_xml}")
         self.data = mujoco.MjData(self.model)
+        self._warnings = self.data.warning.number  # a live view of MuJoCo's warning counts (crashed reads it)
 
         try:
             if self._forces is not None:  # all robots are the same model: one params.
@@ -301,7 +302,8 @@ class Arena:
         position, velocity or acceleration) every robot counts as crashed until `reset`.
         """
         d = self.data
-        if d.warning.number[_DIVERGED].any():  # MuJoCo found a NaN/inf state and reset the simulation
+        warnings = self._warnings.tolist()  # plain ints: ~0.5 us, where the fancy index and any() took 3
+        if any(warnings[w] for w in _DIVERGED):  # MuJoCo found a NaN/inf state and reset the simulation
             return np.ones(self.n_robots, dtype=bool)
         crashed = np.empty(self.n_robots, dtype=bool)
         _state_faults(d.qpos, d.qvel, self._pos_idx, self._quat_idx, self._vel_idx, crashed)
