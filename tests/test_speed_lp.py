@@ -791,17 +791,24 @@ def _numpy_chord_geometry(starts, ends, points, rho):
     return np.where(cuts, np.maximum(np.minimum(along + half, length) - np.maximum(along - half, 0.0), 0.0), 0.0)
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_compiled_chord_geometry_has_the_bits_of_the_numpy_formulation(seed):
-    from mjtestbed.planning.speed_lp import _chord_geometry
-
+def chord_case(seed: int, tangents=(1.0,)):
+    """Random segments (60) with three of zero length, points (50) and, for each factor f of ``tangents``,
+    one point at f rho beside segment 3 (f = 1: tangent to it): (starts, ends, points, rho)."""
     rng = np.random.default_rng(seed)
     starts = rng.uniform(0, 1, (60, 2))
     ends = starts + rng.normal(scale=0.1, size=(60, 2))
     ends[:3] = starts[:3]  # zero-length segments
     ends[3] = starts[3] + [0.05, 0.0]
     rho = [0.1, 0.06, 0.3][seed % 3]
-    points = np.vstack([rng.uniform(0, 1, (50, 2)), starts[3] + [0.02, rho]])  # the last one (nearly) tangent to 3
+    points = np.vstack([rng.uniform(0, 1, (50, 2)), *[starts[3] + [0.02, rho * f] for f in tangents]])
+    return starts, ends, points, rho
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_chord_geometry_has_the_bits_of_the_numpy_formulation(seed):
+    from mjtestbed.planning.speed_lp import _chord_geometry
+
+    starts, ends, points, rho = chord_case(seed)  # the last point (nearly) tangent to segment 3
     geo = _chord_geometry(starts, ends, points, rho)
     chord = _numpy_chord_geometry(starts, ends, points, rho)
     assert geo.chord.tobytes() == chord.tobytes() and (chord > 0).any()

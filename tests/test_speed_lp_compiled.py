@@ -11,6 +11,7 @@ import warnings
 
 import numpy as np
 import pytest
+from test_speed_lp import chord_case
 
 from mjtestbed.planning import speed_lp
 from mjtestbed.planning.speed_lp import SpeedLP, _chord_geometry, _problem
@@ -222,13 +223,7 @@ def same(a, b):
 # --------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("seed", range(6))
 def test_compiled_chord_gradients_have_the_bits_of_the_numpy_formulation(seed):
-    rng = np.random.default_rng(seed)
-    starts = rng.uniform(0, 1, (60, 2))
-    ends = starts + rng.normal(scale=0.1, size=(60, 2))
-    ends[:3] = starts[:3]  # zero-length segments
-    ends[3] = starts[3] + [0.05, 0.0]
-    rho = [0.1, 0.06, 0.3][seed % 3]
-    points = np.vstack([rng.uniform(0, 1, (50, 2)), starts[3] + [0.02, rho], starts[3] + [0.02, rho * (1 - 1e-6)]])
+    starts, ends, points, rho = chord_case(seed, tangents=(1.0, 1 - 1e-6))
     geo = _chord_geometry(starts, ends, points, rho)
     for floor in (1e-2, 0.3):
         # every pair (covered or not), and the covered ones as the LP asks for them
