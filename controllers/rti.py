@@ -20,6 +20,7 @@ import os
 import pathlib
 import shutil
 import subprocess
+import sys
 import warnings
 
 import casadi as ca
@@ -68,6 +69,9 @@ def build_library(functions: list[ca.Function], name: str, *, source: str = "", 
         return library
     if not compiler_available():
         return None
+    if sys.stderr.isatty():  # a person waits at a terminal: say why the first run pauses (logs stay clean)
+        print(f"mjtestbed: compiling {what} with gcc (once per machine and casadi version; up to ~10 s)",
+              file=sys.stderr, flush=True)
     directory.mkdir(parents=True, exist_ok=True)
     stem = f"{name}_{os.getpid()}"
     generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})

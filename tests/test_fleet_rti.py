@@ -174,6 +174,34 @@ def test_without_a_compiler_each_robot_steps_on_its_own(params, rti, monkeypatch
     assert not list(tmp_path.rglob("*.so"))
 
 
+@pytest.mark.parametrize("terminal", [True, False])
+def test_a_compile_says_so_at_a_terminal_only_and_once(monkeypatch, tmp_path, terminal):
+    """build_library's one line while gcc runs, on a terminal's stderr only (logs and pipes stay as they
+    were), and not again once the library is in the cache."""
+    import io
+    import sys
+
+    import casadi as ca
+    from mjtestbed.controllers import rti as rti_module
+
+    class Stderr(io.StringIO):
+        def isatty(self):
+            return terminal
+
+    monkeypatch.setenv("MJTESTBED_CACHE_DIR", str(tmp_path))
+    x = ca.SX.sym("x")
+    tiny = ca.Function("mjt_test_tiny", [x], [2 * x])
+    for attempt in range(2):
+        stderr = Stderr()
+        monkeypatch.setattr(sys, "stderr", stderr)
+        assert rti_module.build_library([tiny], "tiny", what="a test function") is not None
+        said = stderr.getvalue().splitlines()
+        if terminal and attempt == 0:
+            assert len(said) == 1 and said[0].startswith("mjtestbed: compiling a test function with gcc")
+        else:
+            assert said == []
+
+
 def test_lane_code_that_does_not_compile_leaves_the_scalar_fleet_library(params, rti, monkeypatch, tmp_path):
     """Where the lane code does not compile, the fleet library is built without it (rti_stage_data in
     the loop, as the per-robot step runs it): the same steps, to the bit, as the library with lanes."""
