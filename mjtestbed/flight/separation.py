@@ -284,6 +284,23 @@ def _project(w0, w1, normals, bounds, k):
 
 
 @numba.njit(cache=True)
+def _advance(offset, v, w, u, dt, rate, advanced):
+    """One step's offsets after the law: rate = v - u and advanced = offset + dt rate, snapped to 0 within
+    SNAP of the path while the barrier is idle (v = w: the reference is the path's again); advanced may be
+    offset itself. Returns the largest |advanced|."""
+    largest = 0.0
+    for i in range(offset.shape[0]):
+        for c in range(2):
+            rate[i, c] = v[i, c] - u[i, c]
+            advanced[i, c] = offset[i, c] + dt * rate[i, c]
+        size = np.hypot(advanced[i, 0], advanced[i, 1])
+        if size < SNAP and v[i, 0] == w[i, 0] and v[i, 1] == w[i, 1]:
+            advanced[i, 0], advanced[i, 1], size = 0.0, 0.0, 0.0
+        largest = max(largest, size)
+    return largest
+
+
+@numba.njit(cache=True)
 def _predict(nominal, times, offset, rate, d_f2, D2, gain, recovery_speed, speed_cap, offsets,
              rates, moved):
     """SeparationFilter.predict's loop: _law stepped over the horizon (offsets, rates written in place),
@@ -292,7 +309,7 @@ def _predict(nominal, times, offset, rate, d_f2, D2, gain, recovery_speed, speed
     v, w, u = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
     active, changed = np.empty((n, n), dtype=np.bool_), np.empty(n, dtype=np.bool_)
     normals, bounds, others = np.empty((n, 2)), np.empty(n), np.empty(n, dtype=np.int64)
-    now, after, o = np.empty((n, 2)), np.empty((n, 2)), offset.copy()
+    now, after, o, step_rate = np.empty((n, 2)), np.empty((n, 2)), offset.copy(), np.empty((n, 2))
     for k in range(h):
         offsets[:, k, :] = o
         if k == h - 1:  # the last sample moves on as the one before it (a one-sample horizon, at the path's)
@@ -313,14 +330,9 @@ def _predict(nominal, times, offset, rate, d_f2, D2, gain, recovery_speed, speed
                         nominal[i, k, c] + step * ((s + 1) / substeps)
             _law(o, now, after, dt, rate, d_f2, D2, gain, recovery_speed, speed_cap, v, w, u, active, changed,
                  normals, bounds, others)
-            for i in range(n):
-                r0, r1 = v[i, 0] - u[i, 0], v[i, 1] - u[i, 1]
-                if s == 0:
-                    rates[i, k, 0], rates[i, k, 1] = r0, r1
-                o[i, 0] += dt * r0
-                o[i, 1] += dt * r1
-                if np.hypot(o[i, 0], o[i, 1]) < SNAP and v[i, 0] == w[i, 0] and v[i, 1] == w[i, 1]:
-                    o[i, 0], o[i, 1] = 0.0, 0.0
+            _advance(o, v, w, u, dt, step_rate, o)
+            if s == 0:
+                rates[:, k, :] = step_rate
     for i in range(n):
         moved[i] = False
         for k in range(h):
@@ -337,16 +349,8 @@ def _step(offset, now, after, dt, rate_gain, d_f2, D2, gain, recovery_speed, spe
     place; returns the largest |advanced offset| and whether any robot's velocity was changed."""
     _law(offset, now, after, dt, rate_gain, d_f2, D2, gain, recovery_speed, speed_cap, v, w, u, active, changed,
          normals, bounds, others)
-    largest = 0.0
-    for i in range(offset.shape[0]):
-        for c in range(2):
-            current[i, c] = offset[i, c]
-            rate[i, c] = v[i, c] - u[i, c]
-            advanced[i, c] = offset[i, c] + dt * rate[i, c]
-        size = np.hypot(advanced[i, 0], advanced[i, 1])
-        if size < SNAP and v[i, 0] == w[i, 0] and v[i, 1] == w[i, 1]:
-            advanced[i, 0], advanced[i, 1], size = 0.0, 0.0, 0.0
-        largest = max(largest, size)
+    current[:, :] = offset
+    largest = _advance(offset, v, w, u, dt, rate, advanced)
     any_changed = False
     for i in range(offset.shape[0]):
         any_changed = any_changed or changed[i]
