@@ -44,6 +44,15 @@ def test_one_sample_gives_the_references_and_the_filters_step_of_two():
     assert batched_filter.offset.tobytes() == plain_filter.offset.tobytes()
 
 
+def plain_move(position, velocity, offsets, rates, rate):
+    """Horizons (M, H, 3), in place, moved by the predicted offsets and rates (M, H, 2), the first
+    sample's velocity the path's plus the step's rate (M, 2): the numpy formulation of physics._move_rows."""
+    first = velocity[:, 0, :2] + rate
+    position[:, :, :2] += offsets
+    velocity[:, :, :2] += rates
+    velocity[:, 0, :2] = first
+
+
 def test_the_horizons_of_all_moved_robots_are_moved_as_each_ones_own():
     """The FleetReference branch (every robot's horizon predicted and moved at once) against the list
     branch (the robots' TrackingReferences, each moved on its own): robots with an offset, with only a
@@ -65,6 +74,11 @@ def test_the_horizons_of_all_moved_robots_are_moved_as_each_ones_own():
         if not (offsets[r].any() or rates[r].any() or rate[r].any()):
             assert batched.position[r].tobytes() == references.position[r].tobytes()
             untouched += 1
+        else:  # moved as the plain formulation moves it
+            position, velocity = references.position[r:r + 1].copy(), references.velocity[r:r + 1].copy()
+            plain_move(position, velocity, offsets[r:r + 1], rates[r:r + 1], rate[r:r + 1])
+            assert batched.position[r].tobytes() == position[0].tobytes(), r
+            assert batched.velocity[r].tobytes() == velocity[0].tobytes(), r
     assert 0 < untouched < n
     assert not np.shares_memory(batched.position, references.position)  # the followers' arrays untouched
     moved = np.empty(n, dtype=bool)  # the prediction's moved robots: those whose offsets or rates are not all 0

@@ -110,29 +110,20 @@ def separated_references(references, offset: np.ndarray, rate: np.ndarray, separ
     keys: dict[bytes, list[int]] = {}
     for r, ref in enumerate(references):
         keys.setdefault(np.asarray(ref.times, dtype=float).tobytes(), []).append(r)
-    out, moved_any = list(references), False
+    out, moved_any, rate = list(references), False, np.asarray(rate, dtype=float)
+    one = np.ones(1, dtype=np.bool_)
     for rows in keys.values():
-        rows = np.array(rows)
         times = references[rows[0]].times
-        offsets, rates = separation.predict(nominal_at(times), times, offset)
-        moved = rows[np.any(offsets[rows] != 0.0, axis=(1, 2)) | np.any(rates[rows] != 0.0, axis=(1, 2))
-                     | np.any(rate[rows] != 0.0, axis=1)]
-        for r in moved:
+        moved = np.empty(len(offset), dtype=np.bool_)
+        offsets, rates = separation.predict(nominal_at(times), times, offset, moved=moved)
+        _moved_rows(moved, rate)
+        for r in (r for r in rows if moved[r]):
             ref = references[r]
             position, velocity = ref.position.copy(), ref.velocity.copy()
-            _move(position[None], velocity[None], offsets[r:r + 1], rates[r:r + 1], rate[r:r + 1])
+            _move_rows(position[None], velocity[None], offsets[r:r + 1], rates[r:r + 1], rate[r:r + 1], one)
             out[r] = TrackingReference.of_arrays(ref.times, position, velocity)
             moved_any = True
     return out if moved_any else references
-
-
-def _move(position, velocity, offsets, rates, rate):
-    """Horizons (M, H, 3), in place: moved by the predicted offsets and rates (M, H, 2), the first
-    sample's velocity the step's own (the path's plus rate (M, 2))."""
-    first = velocity[:, 0, :2] + rate
-    position[:, :, :2] += offsets
-    velocity[:, :, :2] += rates
-    velocity[:, 0, :2] = first
 
 
 @numba.njit(cache=True)
@@ -147,8 +138,9 @@ def _moved_rows(moved, rate):  # pragma: no cover (compiled)
 
 @numba.njit(cache=True)
 def _move_rows(position, velocity, offsets, rates, rate, moved):  # pragma: no cover (compiled)
-    """`_move` of the rows where moved (N, H, 3 horizons, all robots' arrays), element by element in its
-    order (tests/test_physics_batched.py holds the two to the bit): one call, no gathered copies."""
+    """Horizons (N, H, 3), in place, at the rows where moved: shifted by the predicted offsets and rates
+    (N, H, 2), the first sample's velocity the step's own (the path's plus rate (N, 2)); one call, no
+    gathered copies (tests/test_physics_batched.py holds it to the plain numpy formulation, to the bit)."""
     for i in range(len(moved)):
         if not moved[i]:
             continue
