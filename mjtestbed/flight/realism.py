@@ -324,17 +324,23 @@ class StateEstimator:
         self._cv = k[1] - e * k[2]
         self._cq = self.Kq[0] - e * self.Kq[1]
 
+    def _room(self) -> int:
+        """Where the next period's S estimates go: the history's end, after moving its last L entries
+        (what a fix may still reach back to) to the front when S more would not fit."""
+        end = self.end
+        if end + self.S > len(self.p):
+            for history in (self.p, self.v, self.q):
+                history[: self.L] = history[end - self.L : end]
+            end = self.L
+        return end
+
     def predict(self, rates: np.ndarray, accel: np.ndarray) -> None:
         """Integrate one control period's IMU samples (S, N, 3) and append the S per-step estimates to
         the history. Step k: `rates` the gyro at its start less the estimated gyro bias (what the inner
         loop flew on), `accel` the measured specific force over it."""
         from mjtestbed.flight import estimation
 
-        S, end = self.S, self.end
-        if end + S > len(self.p):
-            for history in (self.p, self.v, self.q):
-                history[: self.L] = history[end - self.L : end]
-            end = self.L
+        S, end = self.S, self._room()
         estimation.predict(self.p, self.v, self.q, end, np.ascontiguousarray(rates, dtype=float),
                            np.ascontiguousarray(accel, dtype=float), self.dt, self.accel_bias, self._gravity,
                            _HAMILTON_16, _ROTATION_16)
@@ -348,11 +354,7 @@ class StateEstimator:
         (its `arrived`), the current estimate into out's position, velocity and quaternion."""
         from mjtestbed.flight import estimation
 
-        S, end = self.S, self.end
-        if end + S > len(self.p):
-            for history in (self.p, self.v, self.q):
-                history[: self.L] = history[end - self.L : end]
-            end = self.L
+        S, end = self.S, self._room()
         count = mocap.due(step)
         estimation.update(self.p, self.v, self.q, end, rates, imu, sensor_bias, accel_noise, accel_std, self.dt,
                           self.accel_bias, self._gravity, _HAMILTON_16, _ROTATION_16, step, count, mocap.taken,
