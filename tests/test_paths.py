@@ -236,6 +236,49 @@ def test_follower_positions_are_each_followers_plain_point_to_the_bit():
             assert all(f.position.tobytes() == plain_position(f).tobytes() for f in followers)
 
 
+def plain_walk(follower, dt):
+    """A follower's walk along its path over dt s in plain Python floats, segment by segment, counting the
+    segments completed (a segment ending exactly at dt is passed): the formulation of paths._advance_kernel.
+    Returns (segment, fraction, distance travelled, segments completed) after it, the follower untouched."""
+    segment, fraction, remaining = follower.segment, follower.fraction, dt
+    travelled, completed = follower.distance_travelled, follower.segments_completed
+    if not follower._clock[-1] > 0.0:
+        return segment, fraction, travelled, completed  # a path of zero length: the point stays
+    lengths, speeds, n = follower._lengths, follower._flown, follower.n_segments
+    while True:
+        length, speed = float(lengths[segment]), float(speeds[segment])
+        left = (1.0 - fraction) * length / speed
+        if remaining < left:
+            travelled += remaining * speed
+            fraction = min(fraction + remaining * speed / length, 1.0)
+            break
+        remaining -= left
+        travelled += (1.0 - fraction) * length
+        segment, fraction = (segment + 1) % n, 0.0
+        completed += 1
+    return segment, fraction, travelled, completed
+
+
+def test_a_followers_walk_is_the_plain_one_to_the_bit():
+    """PathFollower.advance without a blend (the compiled walk on its own row) against the plain walk:
+    short steps, steps that cross one or many waypoints, a zero step; and a path of zero length."""
+    rng = np.random.default_rng(12)
+    for n in (3, 12):
+        follower = PathFollower(rng.uniform(0.0, 1.0, (n, 2)), rng.uniform(0.05, 0.3, n))
+        crossed = 0
+        for k in range(300):
+            dt = [0.02, 0.0, 1.3, float(rng.uniform(0.0, 6.0))][k % 4]
+            expected = plain_walk(follower, dt)
+            follower.advance(dt)
+            got = (follower.segment, follower.fraction, follower.distance_travelled, follower.segments_completed)
+            assert got == expected and type(got[0]) is int, (n, k)
+        crossed += follower.segments_completed
+        assert crossed > 3 * n
+    still = PathFollower(np.zeros((3, 2)), 0.1)  # zero length: the point stays
+    still.advance(1.0)
+    assert (still.segment, still.fraction, still.distance_travelled) == (0, 0.0, 0.0)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_stack_advance_equals_each_followers_own_advance(seed):
     """FollowerStack.advance (the fleet's one compiled walk per control period, over the points it adopted)

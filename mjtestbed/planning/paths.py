@@ -274,24 +274,12 @@ class PathFollower:
         self._walk(dt)
 
     def _walk(self, dt: float) -> None:
-        """advance's walk along the path (after the blend's share, `_deform`)."""
-        lengths, speeds, n = self._lengths, self._flown, self.n_segments
+        """advance's walk along the path (after the blend's share, `_deform`), segment by segment, counting
+        the segments completed: `_advance_kernel` on this follower's one row (its points may be a stack's)."""
         if not self._clock[-1] > 0.0:
             return  # a path of zero length (no period): the point stays where it is
-        segment, fraction, remaining = self.segment, self.fraction, dt
-        travelled, completed = self.distance_travelled, self.segments_completed
-        while True:
-            length, speed = float(lengths[segment]), float(speeds[segment])
-            left = (1.0 - fraction) * length / speed  # time to the end of this segment
-            if remaining < left:  # stays on this segment (a segment ending exactly at dt is passed)
-                travelled += remaining * speed
-                fraction = min(fraction + remaining * speed / length, 1.0)
-                break
-            remaining -= left
-            travelled += (1.0 - fraction) * length
-            segment, fraction = (segment + 1) % n, 0.0
-            completed += 1
-        self.segment, self.fraction, self.distance_travelled, self.segments_completed = segment, fraction, travelled, completed
+        row = slice(self._row, self._row + 1)
+        _compiled("_advance_kernel")(self._lengths[None], self._flown[None], dt, *(p[row] for p in self._points))
 
     def _deform(self, dt: float) -> None:
         """The blend's share of dt: the waypoints move first (the point keeps its fraction), then the
@@ -469,8 +457,8 @@ class FollowerStack:
     def advance(self, dt: float) -> None:
         """Every follower's `PathFollower.advance(dt)`: the blends' waypoint moves first (in Python,
         `_deform`), then the walks along the paths in one compiled pass over the adopted points
-        (`_advance_kernel`, `PathFollower._walk`'s float arithmetic in its order: tests/test_paths.py
-        holds it to the followers' own advance to the bit). One by one where the kernel cannot run."""
+        (`_advance_kernel`, which each follower's own walk runs on its one row). One by one where the
+        stack's kernel cannot run."""
         dt = float(dt)
         if not dt >= 0.0:
             raise ValueError(f"advance: dt must be >= 0, got {dt}")
@@ -487,7 +475,9 @@ class FollowerStack:
 
 
 def _advance_kernel(lengths, flown, dt, segments, fractions, distances, completed):  # pragma: no cover (compiled)
-    """PathFollower._walk for every follower r (its path of positive length), in place."""
+    """The walk of every follower r (its path of positive length) over dt s, in place: it runs at the
+    controller rate and usually stays on its segment or crosses one waypoint (a segment ending exactly at
+    dt is passed). tests/test_paths.py holds it to a plain per-follower walk in Python floats, to the bit."""
     n = lengths.shape[1]
     for r in range(len(segments)):
         segment, fraction, remaining = segments[r], fractions[r], dt
