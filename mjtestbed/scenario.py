@@ -276,10 +276,18 @@ class SpeedsSection:
     # moves at most eta * v_max / outer_hz per iteration and the reference flies along its path at
     # most (1 - eta) * v_max while its path deforms (informative.limit_waypoint_steps)
     deformation_share: float = 0.25
+    # physics mode: how fast a reference takes up a change of the speed under it (new LP speeds, the
+    # deformation cap set or lifted; PathFollower.accel_limit), environment units / s^2; inf steps it.
+    # 0.5 = 1 m/s^2 at the paper's 2 m per unit, the limit Crazyswarm's trajectory tool flies Crazyflies
+    # at (whoenig/uav_trajectories README: genTrajectory --v_max 1.0 --a_max 1.0). Kinematic runs step.
+    accel_max: float = 0.5
 
     def validate(self, prefix: str) -> None:
         for name in ("v_min", "v_max", "learning"):
             _range(f"{prefix}.{name}", getattr(self, name), 0, SPEED_MAX, why="environment units / s")
+        _check(isinstance(self.accel_max, (int, float)) and not isinstance(self.accel_max, bool) and self.accel_max > 0,
+               f"{prefix}.accel_max", "must be a positive number (environment units / s^2; inf steps speed changes)",
+               self.accel_max)
         _check(self.v_min < self.v_max, f"{prefix}.v_min", f"must be below speeds.v_max = {self.v_max}", self.v_min)
         _check(self.v_min <= self.learning <= self.v_max, f"{prefix}.learning", "must lie in [v_min, v_max]", self.learning)
         top = 1.0 - self.v_min / self.v_max  # the slowed reference must not fall below v_min

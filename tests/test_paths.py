@@ -1,5 +1,7 @@
 """Closed paths, the zig-zag initial paths and the path follower."""
 
+import math
+
 import numpy as np
 import pytest
 from paper_claims import path_distances
@@ -302,3 +304,197 @@ def test_stack_advance_equals_each_followers_own_advance(seed):
     assert any(f._blend is None for f in mine) and sum(f.segments_completed for f in mine) > 20
     with pytest.raises(ValueError):
         stack.advance(-1.0)
+
+
+# --------------------------------------------------------------------------------------------------
+# Speed changes under the point, taken up at accel_limit (PathFollower.speed_excess)
+# --------------------------------------------------------------------------------------------------
+def _plain_excess_flight(speed, excess, accel, t):
+    """(distance, excess left) after t s at speed + e(t), e decaying from ``excess`` at ``accel``: the
+    exact integral, written out in plain floats."""
+    settle = abs(excess) / accel
+    if t < settle:
+        a = accel if excess > 0.0 else -accel
+        return t * (speed + excess - 0.5 * a * t), excess - a * t
+    return settle * (speed + 0.5 * excess) + (t - settle) * speed, 0.0
+
+
+def _plain_excess_exit(speed, excess, accel, distance):
+    """The time to fly ``distance`` at speed + e(t): the quadratic's root while e decays, then linear."""
+    settle = abs(excess) / accel
+    decayed = settle * (speed + 0.5 * excess)
+    if distance <= decayed:
+        u, a = speed + excess, accel if excess > 0.0 else -accel
+        return 2.0 * distance / (u + math.sqrt(max(u * u - 2.0 * a * distance, 0.0)))
+    return settle + (distance - decayed) / speed
+
+
+def plain_excess_walk(follower, dt):
+    """plain_walk with the follower's speed excess: flown out (decaying) on its segment, ended at its end.
+    Returns (segment, fraction, distance travelled, segments completed, excess)."""
+    excess = follower.speed_excess
+    if excess == 0.0 or not follower._clock[-1] > 0.0:
+        return (*plain_walk(follower, dt), excess)
+    segment, fraction = follower.segment, follower.fraction
+    length, speed = float(follower._lengths[segment]), float(follower._flown[segment])
+    accel, left = follower.accel_limit, (1.0 - fraction) * length
+    leaving = _plain_excess_exit(speed, excess, accel, left)
+    if dt < leaving:
+        covered, excess = _plain_excess_flight(speed, excess, accel, dt)
+        return (segment, min(fraction + covered / length, 1.0), follower.distance_travelled + covered,
+                follower.segments_completed, excess)
+    twin = PathFollower(follower.waypoints, follower.speeds)  # the rest: the plain walk from the next waypoint
+    twin._flown, twin._lengths, twin._clock = follower._flown, follower._lengths, follower._clock
+    twin.segment, twin.fraction = (segment + 1) % follower.n_segments, 0.0
+    twin.distance_travelled = follower.distance_travelled + left
+    twin.segments_completed = follower.segments_completed + 1
+    return (*plain_walk(twin, dt - leaving), 0.0)
+
+
+def plain_sample(follower, times):
+    """PathFollower.sample in numpy: speeds stepped (accel_limit inf), the point's path time plus each time,
+    modulo the period, found in the start times by searchsorted; a finite accel_limit, the plain walk to
+    each time and the speed there. The rest of a blend moves the point with its segment's ends."""
+    times = np.asarray(times, dtype=float)
+    clock, durations, n = follower._clock, follower._durations, follower.n_segments
+    gain = np.ones(len(times))
+    if not clock[-1] > 0.0:
+        segment, fraction = np.full(len(times), follower.segment), np.full(len(times), follower.fraction)
+    elif follower.accel_limit < np.inf:
+        walks = [plain_excess_walk(follower, float(t)) for t in times]
+        segment = np.array([w[0] for w in walks])
+        fraction = np.array([w[1] for w in walks])
+        flown = follower._flown[segment]
+        gain = (flown + np.array([w[4] for w in walks])) / flown
+    else:
+        now = clock[follower.segment] + follower.fraction * durations[follower.segment]
+        path_time = np.mod(now + times, clock[-1])
+        segment = np.minimum(np.searchsorted(clock, path_time, side="right") - 1, n - 1)
+        duration = durations[segment]
+        fraction = np.where(duration > 0, (path_time - clock[segment]) / np.where(duration > 0, duration, 1.0), 0.0)
+        fraction = np.clip(fraction, 0.0, 1.0)
+    position = follower.waypoints[segment] + fraction[:, None] * follower._vectors[segment]
+    velocity = follower._velocities[segment] * gain[:, None]
+    if follower._blend is not None:
+        _, rate, elapsed, duration = follower._blend
+        under = (1.0 - fraction)[:, None] * rate[segment] + fraction[:, None] * rate[(segment + 1) % n]
+        position = position + np.clip(duration - elapsed, 0.0, times)[:, None] * under
+        velocity = velocity + (times < duration - elapsed)[:, None] * under
+    return position, velocity
+
+
+def _excess_followers(seed: int, *, blends: bool = True) -> list[PathFollower]:
+    """_fleet_of_followers' states with accel_limit finite, each with an excess from new speeds (faster or
+    slower), one whose excess has decayed, one on a zero-length segment's path; and a stepped one."""
+    rng = np.random.default_rng(50 + seed)
+    followers = []
+    for r, path in enumerate(zigzag_paths(5, 12)):
+        path = path.copy()
+        if r == 1:
+            path[4] = path[3]
+        follower = PathFollower(path, 0.2 + 0.2 * rng.random(len(path)), speed_limit=0.5,
+                                accel_limit=np.inf if r == 4 else 0.3 + rng.random())
+        follower.advance(rng.random() * 7.0)
+        if r != 3 and blends:
+            follower.set_path(path + 0.02 * rng.standard_normal(path.shape), blend=0.1 + 0.3 * rng.random())
+        follower.set_speeds(0.05 + 0.4 * rng.random(len(path)))
+        follower.advance(rng.random() * (2.0 if r == 2 else 0.1))
+        followers.append(follower)
+    return followers
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sample_is_the_plain_formulation_to_the_bit(seed):
+    """PathFollower.sample (the compiled kernel on its own row) and the stack's batched sample equal the
+    plain formulation bit for bit: speeds stepped and taken up at a finite accel_limit, blends under way,
+    a zero-length segment, a point on a waypoint, a path of zero length, a horizon longer than a lap."""
+    times = np.concatenate([np.arange(11) * 0.08, [0.013, 3.3, 9.0, 40.0]])
+    followers = _fleet_of_followers(seed) + _excess_followers(seed) + [PathFollower(np.zeros((3, 2)), 0.3)]
+    assert any(f.speed_excess != 0.0 for f in followers)
+    for follower in followers:
+        sample = follower.sample(times)
+        position, velocity = plain_sample(follower, times)
+        assert np.array_equal(sample.position, position) and np.array_equal(sample.velocity, velocity)
+    stacked = _excess_followers(seed)
+    position, velocity = FollowerStack(stacked, adopt=True).sample(times, scale=1.0, height=0.0)
+    for r, follower in enumerate(stacked):
+        assert np.array_equal(position[r, :, :2], plain_sample(follower, times)[0])
+        assert np.array_equal(velocity[r, :, :2], plain_sample(follower, times)[1])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_walk_with_an_excess_is_the_plain_one_to_the_bit(seed):
+    """The stack's advance and each follower's own, with speed excesses flown out (new speeds every few
+    steps), equal the plain walk bit for bit."""
+    mine, twins = _excess_followers(seed, blends=False), _excess_followers(seed, blends=False)
+    stack = FollowerStack(mine, adopt=True)
+    rng = np.random.default_rng(70 + seed)
+    seen = 0
+    for k in range(60):
+        dt = [0.02, 0.0, 0.37, 1.9][k % 4] * rng.random()
+        if k % 5 == 4:
+            speeds = [0.05 + 0.4 * rng.random(f.n_segments) for f in mine]
+            for f, twin, new in zip(mine, twins, speeds):
+                f.set_speeds(new)
+                twin.set_speeds(new)
+        expected = [plain_excess_walk(f, dt) for f in mine]
+        seen += sum(f.speed_excess != 0.0 for f in mine)
+        stack.advance(dt)
+        for twin in twins:
+            twin.advance(dt)
+        for f, twin, want in zip(mine, twins, expected):
+            assert (f.segment, f.fraction, f.distance_travelled, f.segments_completed, f.speed_excess) == want
+            assert (twin.segment, twin.fraction, twin.distance_travelled, twin.segments_completed,
+                    twin.speed_excess) == want
+    assert seen > 20
+
+
+def test_a_speed_change_under_the_point_is_taken_up_at_the_accel_limit():
+    """New speeds mid-segment: the point keeps its speed and goes to the new one at accel_limit, so the
+    reference's velocity is continuous (|dv| <= a dt per step); the distance flown is the exact integral;
+    the excess ends at the waypoint (the next segment at its own speed); sample shows all of it ahead."""
+    square = np.array([[0, 0], [4, 0], [4, 4], [0, 4]], dtype=float)
+    a, dt = 0.5, 0.02
+    follower = PathFollower(square, 0.6, accel_limit=a)
+    follower.advance(1.0)
+    follower.set_speeds(np.array([0.1, 0.3, 0.3, 0.3]))
+    assert follower.speed_now == pytest.approx(0.6) and follower.speed_excess == pytest.approx(0.5)
+    ahead = follower.sample(np.array([0.0, 0.4, 1.0, 2.0]))
+    assert np.hypot(*ahead.velocity.T) == pytest.approx([0.6, 0.4, 0.1, 0.1])  # 0.6 - a t, down to 0.1
+    # 1 s at 0.6 - a t until t = 1 (0.35 units), then 0.1: x = 0.6 + 0.35 + 0.1
+    assert ahead.position[3] == pytest.approx([0.6 + 0.35 + 0.1, 0.0])
+    speeds = []
+    for _ in range(100):
+        follower.advance(dt)
+        speeds.append(follower.speed_now)
+    steps = np.abs(np.diff([0.6] + speeds))
+    assert steps.max() <= a * dt + 1e-12 and speeds[-1] == pytest.approx(0.1)
+    assert follower.position == pytest.approx([0.6 + 0.35 + 0.1, 0.0])
+    # a speed-up: at +a until the new speed; then the waypoint: the next segment at its own speed
+    follower.set_speeds(np.array([0.9, 0.3, 0.3, 0.3]))
+    assert follower.speed_now == pytest.approx(0.1)
+    follower.advance(1.0)
+    assert follower.speed_now == pytest.approx(0.6) and follower.position[0] == pytest.approx(1.05 + 0.35)
+    follower.advance(10.0)
+    assert follower.segment == 1 and follower.speed_excess == 0.0 and follower.speed_now == pytest.approx(0.3)
+    # stepped (accel_limit inf, the kinematic robots): the new speed at once
+    stepped = PathFollower(square, 0.6)
+    stepped.advance(1.0)
+    stepped.set_speeds(0.1)
+    assert stepped.speed_excess == 0.0 and stepped.speed_now == 0.1
+    with pytest.raises(ValueError, match="accel_limit"):
+        PathFollower(square, 0.6, accel_limit=0.0)
+
+
+def test_a_cap_below_the_points_speed_is_taken_at_once():
+    """The blend's cap bounds the reference's total speed (speed_limit): a cap that falls below the point's
+    speed is flown at once, not taken up; lifting it is taken up at accel_limit."""
+    square = np.array([[0, 0], [4, 0], [4, 4], [0, 4]], dtype=float)
+    follower = PathFollower(square, 0.5, speed_limit=0.5, accel_limit=0.5)
+    follower.advance(1.0)
+    follower.set_path(square + [[0.0, 0.05], [0.0, 0.05], [0.0, 0.0], [0.0, 0.0]], blend=0.1)  # 0.25 a s over 0.2 s
+    assert follower.deformation_speed == pytest.approx(0.25)
+    assert follower.speed_now == pytest.approx(0.25) and follower.speed_excess == 0.0
+    follower.advance(0.3)  # the blend is over: its cap is lifted at the first advance after it
+    follower.advance(0.02)
+    assert 0.25 < follower.speed_now < 0.5 and follower.speed_excess < 0.0

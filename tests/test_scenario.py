@@ -46,6 +46,8 @@ BAD = {
     "rates": ("[loop]\ncontrol_hz = 55\n", "loop.control_hz must be an integer multiple of loop.outer_hz"),
     "top margin": ("[render]\ntop_margin = 1.5\n", "render.top_margin must be a number in [0, 1]"),
     "label": ("[render]\nlabel = 1\n", "render.label must be true or false"),
+    "no acceleration": ("[speeds]\naccel_max = 0.0\n", "speeds.accel_max must be a positive number"),
+    "acceleration flag": ("[speeds]\naccel_max = true\n", "speeds.accel_max must be"),
 }
 
 

@@ -59,9 +59,11 @@ class FollowerFleet:
     has_estimator = False
 
     def __init__(self, paths: list[np.ndarray], speed: float, frame: WorldFrame, *,
-                 separation: SeparationSettings | None = None):
+                 separation: SeparationSettings | None = None, accel_limit: float = math.inf):
+        """accel_limit: how fast the references take up a change of speed under them (environment units
+        / s^2, PathFollower); inf, the kinematic robots', steps them as the paper's simulation does."""
         self.frame = frame
-        self.followers = [PathFollower(p, speed) for p in paths]
+        self.followers = [PathFollower(p, speed, accel_limit=accel_limit) for p in paths]
         self._stack = FollowerStack(self.followers, adopt=True)  # their timetables stacked for the batched sample and advance
         self.separation = None if separation is None else SeparationFilter(separation, len(paths))
         if self.separation is not None:

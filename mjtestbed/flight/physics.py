@@ -159,7 +159,8 @@ class PhysicsFleet(FollowerFleet):
                  fused: bool = True):
         """fused: fly the physics steps in the compiled loop of flight/stepping.py where it applies (the
         same numbers as the Python loop, which `fused=False` keeps: tests compare the two)."""
-        super().__init__(paths, speed, frame, separation=separation_settings(scenario))
+        super().__init__(paths, speed, frame, separation=separation_settings(scenario),
+                         accel_limit=scenario.speeds.accel_max)
         world = scenario.world
         self.realism = scenario.flight.resolved()
         wind_speed, gusts = world.wind_speed, world.gust_intensity

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
+import numba
 import numpy as np
 
 
@@ -103,19 +104,36 @@ class PathFollower:
     speed along the path is capped at ``speed_limit`` minus the fastest waypoint's speed, so the
     reference's total speed (along the path plus the path's deformation under it) never exceeds
     ``speed_limit`` (derivation in mjtestbed.planning.informative.limit_waypoint_steps).
+
+    With a finite ``accel_limit`` a change of the speed under the point (new LP speeds, a blend's cap
+    set or lifted) does not step the point's speed: the point keeps the speed it flew, and the
+    difference (``speed_excess``) decays to zero at ``accel_limit`` while the point stays on its
+    segment, and ends at its end: path updates reach the controller continuous in velocity (DESIGN.md
+    section 4), and `sample` shows the decay exactly over a controller's horizon. The speed still steps
+    at waypoints where the LP's speeds differ, as the paper's speed profile does: those steps are in
+    every horizon that reaches them, a controller brakes or speeds up ahead of them. Carrying the speed
+    over waypoints instead (tried) flies fast through the LP's slow, dwelling segments: in swarm16 the
+    flown margin fell from -21 to -43 and Z's peaks grew 40 times faster. accel_limit inf (the
+    kinematic robots, the paper's simulation): every speed change at once.
     """
 
     def __init__(self, waypoints: np.ndarray, speeds: np.ndarray | float, *, segment: int = 0, fraction: float = 0.0,
-                 speed_limit: float = np.inf):
+                 speed_limit: float = np.inf, accel_limit: float = np.inf):
         """waypoints (n, 2); speeds (n,) per segment (> 0) or one speed for all; speed_limit: the most
-        the reference may move per second (path units), inf = no cap."""
+        the reference may move per second (path units), inf = no cap; accel_limit (> 0): how fast a
+        change of speed under the point is taken up (path units / s^2), inf = at once."""
+        if not accel_limit > 0.0:
+            raise ValueError(f"accel_limit must be positive, got {accel_limit}")
         self._waypoints = np.array(waypoints, dtype=float)
-        # the point's state, one row of (segment, fraction, distance, segments completed) arrays: its own
-        # until a fleet's FollowerStack adopts it (then that stack's rows, advanced in one compiled call)
-        self._points, self._row = (np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros(1), np.zeros(1, dtype=np.int64)), 0
+        # the point's state, one row of (segment, fraction, distance, segments completed, speed excess)
+        # arrays: its own until a fleet's FollowerStack adopts it (then that stack's rows, advanced in
+        # one compiled call)
+        self._points, self._row = (np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros(1), np.zeros(1, dtype=np.int64),
+                                   np.zeros(1)), 0
         self.segment = int(segment)
         self.fraction = float(fraction)
         self.speed_limit = float(speed_limit)
+        self._accel_limit = float(accel_limit)
         self._blend = None  # (start waypoints, waypoint velocities (n, 2), seconds elapsed, duration) or None
         self._deformation_speed = 0.0  # the fastest waypoint's speed of the blend under way
         self.set_speeds(speeds)
@@ -155,6 +173,26 @@ class PathFollower:
     @segments_completed.setter
     def segments_completed(self, value: int) -> None:
         self._points[3][self._row] = value
+
+    @property
+    def accel_limit(self) -> float:
+        """How fast a change of speed under the point is taken up (path units / s^2; set at construction)."""
+        return self._accel_limit
+
+    @property
+    def speed_excess(self) -> float:
+        """The point's speed along its segment less the segment's flown speed (path units / s): nonzero
+        only with a finite accel_limit, after the speed under the point changed; it decays at accel_limit."""
+        return float(self._points[4][self._row])
+
+    @speed_excess.setter
+    def speed_excess(self, value: float) -> None:
+        self._points[4][self._row] = value
+
+    @property
+    def speed_now(self) -> float:
+        """The point's speed along its path now (path units / s): its segment's flown speed plus the excess."""
+        return float(self._flown[self.segment]) + self.speed_excess
 
     @property
     def waypoints(self) -> np.ndarray:
@@ -237,28 +275,19 @@ class PathFollower:
         n = len(self._waypoints)
         capped = self._blend is not None and np.isfinite(self.speed_limit)
         cap = self.speed_limit - self._deformation_speed if capped else math.inf
+        # the speed the point flies now, before the flown speeds change (none yet at the first timetable)
+        before = self.speed_now if self.accel_limit < math.inf and hasattr(self, "_flown") else None
         self._vectors, self._velocities = np.empty((n, 2)), np.empty((n, 2))
         self._lengths, self._flown, self._durations = np.empty(n), np.empty(n), np.empty(n)
         self._clock = np.empty(n + 1)
         self._stamp = next(_STAMPS)  # new arrays: a FollowerStack restacks this follower's rows
         _compiled("_timetable_kernel")(self._waypoints, self._speeds, cap, self._vectors, self._lengths, self._flown,
                                        self._durations, self._clock, self._velocities)
-
-    def _locate(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Where the point is after each of ``times`` (k,) seconds: (segment, fraction), each (k,).
-
-        The point's own time along the path, plus each query, modulo the period, found in the
-        segments' start times (a zero-length segment is never the answer: it lasts no time).
-        """
-        period = self._clock[-1]
-        if not period > 0.0:  # a path of zero length: the point stays where it is
-            return np.full(len(times), self.segment), np.full(len(times), self.fraction)
-        now = self._clock[self.segment] + self.fraction * self._durations[self.segment]
-        path_time = np.mod(now + times, period)
-        segment = np.minimum(np.searchsorted(self._clock, path_time, side="right") - 1, self.n_segments - 1)
-        duration = self._durations[segment]
-        fraction = np.where(duration > 0, (path_time - self._clock[segment]) / np.where(duration > 0, duration, 1.0), 0.0)
-        return segment, np.clip(fraction, 0.0, 1.0)
+        if before is not None:
+            # the point keeps its speed, but never above the cap: the cap bounds the reference's total
+            # speed (speed_limit), a hard bound, so a cap that falls below the point's speed is taken at once
+            flown = float(self._flown[self.segment])
+            self.speed_excess = min(before, cap) - flown
 
     def advance(self, dt: float) -> None:
         """Move the point forward by dt seconds (dt >= 0).
@@ -279,7 +308,8 @@ class PathFollower:
         if not self._clock[-1] > 0.0:
             return  # a path of zero length (no period): the point stays where it is
         row = slice(self._row, self._row + 1)
-        _compiled("_advance_kernel")(self._lengths[None], self._flown[None], dt, *(p[row] for p in self._points))
+        _compiled("_advance_kernel")(self._lengths[None], self._flown[None], np.array([self._accel_limit]), dt,
+                                     *(p[row] for p in self._points))
 
     def _deform(self, dt: float) -> None:
         """The blend's share of dt: the waypoints move first (the point keeps its fraction), then the
@@ -301,18 +331,22 @@ class PathFollower:
         return follower_positions([self])[0]
 
     def sample(self, times: np.ndarray) -> ReferenceSample:
-        """The reference at ``times`` (H,) seconds ahead (>= 0), without moving the point."""
-        times = np.asarray(times, dtype=float)
-        segment, fraction = self._locate(times)
-        position = self._waypoints[segment] + fraction[:, None] * self._vectors[segment]
-        velocity = self._velocities[segment]
-        if self._blend is not None:  # the rest of the blend moves the point with its segment's ends
-            _, rate, elapsed, duration = self._blend
-            under = (1.0 - fraction)[:, None] * rate[segment] + fraction[:, None] * rate[(segment + 1) % self.n_segments]
-            moving = np.clip(duration - elapsed, 0.0, times)
-            position = position + moving[:, None] * under
-            velocity = velocity + (times < duration - elapsed)[:, None] * under
-        return ReferenceSample(times=times, position=position, velocity=velocity)
+        """The reference at ``times`` (H,) seconds ahead (>= 0), without moving the point: `_sample_kernel`
+        on this follower's one row (tests/test_paths.py holds it to a plain formulation, to the bit)."""
+        times = np.ascontiguousarray(times, dtype=float)
+        blend = self._blend
+        if blend is not None:
+            blending, rates, remaining = np.ones(1, dtype=bool), blend[1][None], np.array([blend[3] - blend[2]])
+        else:
+            blending, rates, remaining = np.zeros(1, dtype=bool), np.zeros((1, 1, 2)), np.zeros(1)
+        row = slice(self._row, self._row + 1)
+        segments, fractions, excesses = self._points[0][row], self._points[1][row], self._points[4][row]
+        position, velocity = np.empty((1, len(times), 3)), np.empty((1, len(times), 3))
+        _compiled("_sample_kernel")(self._clock[None], self._durations[None], self._waypoints[None], self._vectors[None],
+                                    self._velocities[None], self._lengths[None], self._flown[None],
+                                    np.array([self._accel_limit]), segments, fractions, excesses, blending, rates,
+                                    remaining, times, 1.0, 0.0, position, velocity)
+        return ReferenceSample(times=times, position=position[0, :, :2], velocity=velocity[0, :, :2])
 
 
 def follower_positions(followers: Sequence[PathFollower]) -> np.ndarray:
@@ -380,12 +414,14 @@ class FollowerStack:
             self._clocks, self._durations = np.empty((m, n + 1)), np.empty((m, n))
             self._waypoints, self._vectors, self._velocities = np.empty((m, n, 2)), np.empty((m, n, 2)), np.empty((m, n, 2))
             self._lengths, self._flown = np.empty((m, n)), np.empty((m, n))
+        self._accels = np.array([f.accel_limit for f in self.followers])  # fixed at each follower's construction
         self._points = None
         if adopt:
             points = (np.array([f.segment for f in self.followers], dtype=np.int64),
                       np.array([f.fraction for f in self.followers], dtype=float),
                       np.array([f.distance_travelled for f in self.followers], dtype=float),
-                      np.array([f.segments_completed for f in self.followers], dtype=np.int64))
+                      np.array([f.segments_completed for f in self.followers], dtype=np.int64),
+                      np.array([f.speed_excess for f in self.followers], dtype=float))
             for r, f in enumerate(self.followers):
                 f._points, f._row = points, r
             self._points = points
@@ -445,13 +481,14 @@ class FollowerStack:
         if points is None:
             segments = np.array([f.segment for f in followers], dtype=np.int64)
             fractions = np.array([f.fraction for f in followers], dtype=float)
+            excesses = np.array([f.speed_excess for f in followers], dtype=float)
         else:
-            segments, fractions = points[0], points[1]
+            segments, fractions, excesses = points[0], points[1], points[4]
         position = np.empty((len(followers), len(times), 3))
         velocity = np.empty((len(followers), len(times), 3))
         _compiled("_sample_kernel")(self._clocks, self._durations, self._waypoints, self._vectors, self._velocities,
-                                    segments, fractions, blending, rates, remaining, times, float(scale), float(height),
-                                    position, velocity)
+                                    self._lengths, self._flown, self._accels, segments, fractions, excesses, blending,
+                                    rates, remaining, times, float(scale), float(height), position, velocity)
         return position, velocity
 
     def advance(self, dt: float) -> None:
@@ -471,53 +508,107 @@ class FollowerStack:
             for f in followers:  # their blends have moved: only the walks are left
                 f._walk(dt)
             return
-        _compiled("_advance_kernel")(self._lengths, self._flown, dt, *points)
+        _compiled("_advance_kernel")(self._lengths, self._flown, self._accels, dt, *points)
 
 
-def _advance_kernel(lengths, flown, dt, segments, fractions, distances, completed):  # pragma: no cover (compiled)
-    """The walk of every follower r (its path of positive length) over dt s, in place: it runs at the
-    controller rate and usually stays on its segment or crosses one waypoint (a segment ending exactly at
-    dt is passed). tests/test_paths.py holds it to a plain per-follower walk in Python floats, to the bit."""
-    n = lengths.shape[1]
+@numba.njit(cache=True)
+def _excess_exit(speed, excess, accel, distance):
+    """Seconds for a point to cover ``distance`` along its segment at speed + e(t), where e starts at
+    ``excess`` and decays to 0 at ``accel`` (|de/dt| = accel; see PathFollower): the root of
+    d(t) = (speed + excess) t - a t^2 / 2 (a = +-accel, the sign of the excess) while e decays, in the
+    form 2 d / (u + sqrt(u^2 - 2 a d)) that does not cancel; after it, the rest at ``speed``."""
+    settle = abs(excess) / accel
+    decayed = settle * (speed + 0.5 * excess)  # the distance flown while the excess decays
+    if distance <= decayed:
+        u, a = speed + excess, accel if excess > 0.0 else -accel
+        return 2.0 * distance / (u + np.sqrt(max(u * u - 2.0 * a * distance, 0.0)))
+    return settle + (distance - decayed) / speed
+
+
+@numba.njit(cache=True)
+def _excess_flight(speed, excess, accel, t):
+    """(distance flown in t s, the excess left at t) for a point at speed + e(t) (see `_excess_exit`)."""
+    settle = abs(excess) / accel
+    if t < settle:
+        a = accel if excess > 0.0 else -accel
+        return t * (speed + excess - 0.5 * a * t), excess - a * t
+    return settle * (speed + 0.5 * excess) + (t - settle) * speed, 0.0
+
+
+@numba.njit(cache=True)
+def _walk(lengths, flown, accel, segment, fraction, excess, travelled, t):
+    """A point's walk over t s from (segment, fraction) along a path of positive length: (segment,
+    fraction, speed excess, distance travelled (from ``travelled``: the sums in the walk's order),
+    segments completed on the way) after it. A segment ending exactly at t
+    is passed. The point flies at flown[segment] + excess, the excess decaying at ``accel``, until it
+    leaves its segment; from the next waypoint on at the flown speeds (PathFollower)."""
+    n = len(lengths)
+    completed = 0
+    while True:
+        length, speed = lengths[segment], flown[segment]
+        left = (1.0 - fraction) * length
+        leaving = left / speed if excess == 0.0 else _excess_exit(speed, excess, accel, left)
+        if t < leaving:
+            if excess == 0.0:
+                covered = t * speed
+            else:
+                covered, excess = _excess_flight(speed, excess, accel, t)
+            return segment, min(fraction + covered / length, 1.0), excess, travelled + covered, completed
+        t -= leaving
+        travelled += left
+        segment, fraction, excess = (segment + 1) % n, 0.0, 0.0
+        completed += 1
+
+
+def _advance_kernel(lengths, flown, accels, dt, segments, fractions, distances, completed,
+                    excesses):  # pragma: no cover (compiled)
+    """The walk (`_walk`) of every follower r (its path of positive length) over dt s, in place: it runs
+    at the controller rate and usually stays on its segment or crosses one waypoint. tests/test_paths.py
+    holds it to a plain per-follower walk in Python floats, to the bit."""
     for r in range(len(segments)):
-        segment, fraction, remaining = segments[r], fractions[r], dt
-        while True:
-            length, speed = lengths[r, segment], flown[r, segment]
-            left = (1.0 - fraction) * length / speed
-            if remaining < left:
-                distances[r] += remaining * speed
-                fraction = min(fraction + remaining * speed / length, 1.0)
-                break
-            remaining -= left
-            distances[r] += (1.0 - fraction) * length
-            segment, fraction = (segment + 1) % n, 0.0
-            completed[r] += 1
-        segments[r], fractions[r] = segment, fraction
+        segment, fraction, excess, distance, passed = _walk(lengths[r], flown[r], accels[r], segments[r], fractions[r],
+                                                            excesses[r], distances[r], dt)
+        segments[r], fractions[r], excesses[r], distances[r] = segment, fraction, excess, distance
+        completed[r] += passed
 
 
-def _sample_kernel(clocks, durations, waypoints, vectors, velocities, segments, fractions, blending, rates,
-                   remaining, times, scale, height, position, velocity):  # pragma: no cover (compiled)
-    """PathFollower._locate and .sample for every follower r and time h (see sample_followers_scaled)."""
+def _sample_kernel(clocks, durations, waypoints, vectors, velocities, lengths, flown, accels, segments, fractions,
+                   excesses, blending, rates, remaining, times, scale, height, position, velocity):  # pragma: no cover
+    """PathFollower.sample for every follower r and time h (see sample_followers_scaled), compiled.
+
+    Speeds that step at waypoints (accel_limit inf): the point's path time now plus each time, modulo the
+    period, found in the segments' start times (a zero-length segment is never the answer: it lasts no
+    time). A finite accel_limit: where the point's walk (`_walk`) takes it, at the speed it has there. A
+    path of zero length keeps the point where it is."""
     n_robots, n = durations.shape
     for r in range(n_robots):
         period = clocks[r, n]
         now = clocks[r, segments[r]] + fractions[r] * durations[r, segments[r]]
+        stepped = not accels[r] < np.inf
         for h in range(len(times)):
-            path_time = np.fmod(now + times[h], period)
-            lo, hi = 0, n + 1  # the number of start times <= path_time
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if clocks[r, mid] <= path_time:
-                    lo = mid + 1
-                else:
-                    hi = mid
-            segment = min(lo - 1, n - 1)
-            duration = durations[r, segment]
-            fraction = (path_time - clocks[r, segment]) / duration if duration > 0 else 0.0
-            fraction = min(max(fraction, 0.0), 1.0)
+            gain = 1.0  # the speed along the segment over its flown speed
+            if not period > 0.0:
+                segment, fraction = segments[r], fractions[r]
+            elif not stepped:
+                segment, fraction, excess, _, _ = _walk(lengths[r], flown[r], accels[r], segments[r], fractions[r],
+                                                        excesses[r], 0.0, times[h])
+                gain = (flown[r, segment] + excess) / flown[r, segment]
+            else:
+                path_time = np.fmod(now + times[h], period)
+                lo, hi = 0, n + 1  # the number of start times <= path_time
+                while lo < hi:
+                    mid = (lo + hi) // 2
+                    if clocks[r, mid] <= path_time:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                segment = min(lo - 1, n - 1)
+                duration = durations[r, segment]
+                fraction = (path_time - clocks[r, segment]) / duration if duration > 0 else 0.0
+                fraction = min(max(fraction, 0.0), 1.0)
             for k in range(2):
                 p = waypoints[r, segment, k] + fraction * vectors[r, segment, k]
-                v = velocities[r, segment, k]
+                v = velocities[r, segment, k] * gain
                 if blending[r]:  # the rest of the blend moves the point with its segment's ends
                     under = (1.0 - fraction) * rates[r, segment, k] + fraction * rates[r, (segment + 1) % n, k]
                     p = p + min(max(remaining[r], 0.0), times[h]) * under
@@ -550,6 +641,4 @@ def _timetable_kernel(waypoints, speeds, cap, vectors, lengths, flown, durations
 @functools.cache
 def _compiled(name: str):
     """The kernel ``name`` of this module compiled by numba on first use (cached on disk), not at import."""
-    import numba
-
     return numba.njit(cache=True)(globals()[name])
