@@ -102,3 +102,34 @@ def test_the_counts_are_each_controllers_as_a_dict():
     counts = fleet.counts()
     assert counts == {f"robot_{r}": asdict(c.counts) for r, c in enumerate(fleet.controllers)}
     assert counts["robot_0"]["updates"] == 5
+
+
+def test_new_lp_speeds_reach_the_controllers_continuous_in_velocity():
+    """The fleet's followers take up speeds.accel_max (environment units / s^2; the kinematic fleet's
+    step): new speeds mid-flight, as every shaping iteration sets them, leave the first horizon point's
+    velocity where it was, and each period after moves it by at most accel_max * dt (in metres: x scale)."""
+    from mjtestbed.flight.fleet import KinematicFleet
+
+    fleet = swarm_fleet()
+    scenario = scenarios.load_scenario("swarm16")
+    assert all(f.accel_limit == scenario.speeds.accel_max < np.inf for f in fleet.followers)
+    kinematic = KinematicFleet(initial_paths(scenario), scenario.speeds.learning, fleet.frame)
+    assert all(f.accel_limit == np.inf for f in kinematic.followers)
+    for _ in range(5):
+        fleet.advance(DT)
+    before = fleet.sample_references().velocity[:, 0].copy()
+    slow = [np.full(f.n_segments, scenario.speeds.v_min) for f in fleet.followers]
+    fleet.set_paths([f.waypoints for f in fleet.followers], slow, speed_limit=scenario.speeds.v_max)
+    after = fleet.sample_references().velocity[:, 0]
+    np.testing.assert_allclose(after, before, rtol=0, atol=1e-12)
+    step = scenario.speeds.accel_max * fleet.frame.scale * DT
+    held = 0
+    for _ in range(30):
+        fleet.advance(DT)
+        now = fleet.sample_references().velocity[:, 0]
+        speeds = np.hypot(now[:, 0], now[:, 1]), np.hypot(before[:, 0], before[:, 1])
+        on_segment = [f.speed_excess != 0.0 for f in fleet.followers]  # a waypoint passed: the path turns
+        assert np.all(np.abs(speeds[0] - speeds[1])[on_segment] <= step + 1e-12)
+        held += sum(on_segment)
+        before = now.copy()
+    assert held > 100 and any(f.speed_excess == 0.0 for f in fleet.followers)
