@@ -223,3 +223,16 @@ def test_update_cost_benchmark_reports_its_parts(kind):
         assert 0 < figures["hpipm_us"] < figures["update_us"] and figures["ratio"] > 1
     else:
         assert figures["hpipm_us"] == 0 and np.isnan(figures["ratio"])
+
+
+def test_flight_cost_benchmark_times_a_twin_of_the_flight():
+    """flight_cost_per_robot times the flight on one fleet and its floors on a twin: the two fly the same
+    states (to the bit), the HPIPM solves and the MuJoCo steps are each less than the whole flight, and the
+    floor on the flown states and the hover one are both measured."""
+    from mjtestbed.bench.flight import flight_cost_per_robot
+
+    figures = flight_cost_per_robot(2, periods=6, warmup=2, block=4)
+    assert figures["same_flight"]
+    assert 0 < figures["solve_us"] < figures["flight_us"] and 0 < figures["mujoco_us"] < figures["flight_us"]
+    assert figures["mujoco_hover_us"] > 0
+    assert figures["over_floor"] == figures["flight_us"] / (figures["solve_us"] + figures["mujoco_us"])

@@ -257,16 +257,26 @@ def swarm_scenario(n_robots: int, overrides=()):
 
 
 def flight_cost_per_robot(n_robots: int, kind: str = "nmpc", profile: str = "lab", *, periods: int = 200,
-                          warmup: int = 30) -> dict:
+                          warmup: int = 30, block: int = 25) -> dict:
     """CPU microseconds per robot per control period of the physics fleet's whole flight, next to its floors.
 
-    The swarm scenario's fleet (`swarm_scenario`) flies `warmup` + `periods` control periods of its
-    learning-lap paths; `flight_us` is the process CPU time of `PhysicsFleet.advance` (reference
+    Two fleets of the swarm scenario (`swarm_scenario`) fly `warmup` + `periods` control periods of
+    their learning-lap paths side by side, in alternating blocks of `block` periods (the machine's
+    load hits both alike); their flights are the same to the bit (the same states, the same QPs). One
+    is timed alone: `flight_us` is the process CPU time of its `PhysicsFleet.advance` (reference
     sampling, separation, updates, the physics steps, the estimator, the crash check) per robot and
-    period. The floors: `solve_us`, the HPIPM solves alone (timed where the RTI calls them, inside
-    the fleet's one-call step once that runs: HPIPM's calls and the bound check, without the ctypes
-    wrapper the Python path's timer includes; 0 for SE(3)); `mujoco_us`, MuJoCo's `mj_step` alone, the same arena stepped as many times with the
-    hover thrusts. `over_floor` = flight_us / (solve_us + mujoco_us).
+    period. The other, the twin, carries the floors' clocks, which the flight does not pay otherwise
+    (the HPIPM clock reads the process CPU time twice per robot and period, a system call each: ~2.5
+    us per robot and period more on a fleet timed with it, measured). The floors: `solve_us`, the
+    twin's HPIPM solves alone (timed where the RTI calls them, inside the fleet's one-call step once
+    that runs: HPIPM's calls and the bound check, without the ctypes wrapper the Python path's timer
+    includes; 0 for SE(3)); `mujoco_us`, MuJoCo's `mj_step` alone on
+    the states flown: each period's start state (mjSTATE_INTEGRATION, the rotors' qfrc_applied
+    included) restored and stepped as many times as a period has physics steps (twice, the second
+    timed: the first warms the caches, which the flight's other work leaves cold). `mujoco_hover_us`:
+    the same arena at its start, at rest at hover thrust, stepped as often (the floor this benchmark
+    took before: identity attitudes and zero rates step ~8% cheaper than a flight's states).
+    `over_floor` = flight_us / (solve_us + mujoco_us).
     """
     import mujoco
 
@@ -276,30 +286,51 @@ def flight_cost_per_robot(n_robots: int, kind: str = "nmpc", profile: str = "lab
 
     scenario = swarm_scenario(n_robots, [f"controller.kind={kind}", f"flight.profile={profile}"])
     frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
-    fleet = PhysicsFleet(scenario, initial_paths(scenario), scenario.speeds.learning, frame)
+    fleet, twin = (PhysicsFleet(scenario, initial_paths(scenario), scenario.speeds.learning, frame) for _ in range(2))
     dt, clock = scenario.control_dt, time.process_time
     for _ in range(warmup):  # numba's first calls, the NMPC's first iterations
         fleet.advance(dt)
-    solves = _time_hpipm(fleet)
-    try:
+        twin.advance(dt)
+    model, spec = twin.arena.model, mujoco.mjtState.mjSTATE_INTEGRATION
+    starts = np.empty((periods, mujoco.mj_stateSize(model, spec)))
+    flight = solve = 0.0
+    done = 0
+    while done < periods:
+        count = min(block, periods - done)
         start = clock()
-        for _ in range(periods):
+        for _ in range(count):
             fleet.advance(dt)
-        flight = clock() - start
-    finally:
-        _untime_hpipm(fleet)
+        flight += clock() - start
+        solves = _time_hpipm(twin)  # (the fleets' controllers share their RTI: timed only around the twin)
+        try:
+            for k in range(done, done + count):
+                mujoco.mj_getState(model, twin.arena.data, starts[k], spec)
+                twin.advance(dt)
+        finally:
+            _untime_hpipm(twin)
+        solve += solves[0]
+        done += count
+    steps, data = scenario.physics_steps_per_control, mujoco.MjData(model)
+    physics = 0.0
+    for state in starts:  # each period's steps twice, the second timed: in caches warm for them
+        for timed in (False, True):
+            mujoco.mj_setState(model, data, state, spec)
+            start = clock()
+            for _ in range(steps):
+                mujoco.mj_step(model, data)
+            physics += (clock() - start) if timed else 0.0
     arena = Arena(n_robots, physics_dt=scenario.world.physics_dt,
                   initial_positions=frame.to_world(np.stack([p[0] for p in initial_paths(scenario)])),
                   arena_size=2 * frame.scale)
     arena.apply_rotor_thrusts(np.full((n_robots, 4), arena.params.hover_thrust))
-    model, data, steps = arena.model, arena.data, periods * scenario.physics_steps_per_control
     start = clock()
-    for _ in range(steps):
-        mujoco.mj_step(model, data)
-    physics = clock() - start
+    for _ in range(periods * steps):
+        mujoco.mj_step(arena.model, arena.data)
+    hover = clock() - start
     per = 1e6 / (periods * n_robots)
     figures = {"n_robots": n_robots, "kind": kind, "profile": profile, "flight_us": flight * per,
-               "solve_us": solves[0] * per, "mujoco_us": physics * per}
+               "solve_us": solve * per, "mujoco_us": physics * per, "mujoco_hover_us": hover * per,
+               "same_flight": bool(np.array_equal(fleet.arena.data.qpos, twin.arena.data.qpos))}
     figures["over_floor"] = figures["flight_us"] / (figures["solve_us"] + figures["mujoco_us"])
     return figures
 
