@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import collections
 import functools
+import itertools
+import operator
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -260,6 +262,38 @@ def _node_times(horizon: int, dt: float) -> np.ndarray:
     return times
 
 
+_PLAN, _PLAN_AGE = operator.attrgetter("_plan"), operator.attrgetter("_plan_age")
+
+
+class _FleetChecks:
+    """What `update_many` checks of a fleet's controllers that holds as long as they are the same ones
+    (`NMPCController._fleet_checks`): checked once, not per control period (~1.5 us per robot and period).
+
+    Attributes:
+      controllers: the controllers, in order.
+      uniform: they share their model and shooting nodes (the batched stage references and states apply).
+      rti: the RealTimeIteration they all solve on (`NMPCController._shared_rti`), or None.
+      shifts: each solves by "rti" on one horizon, dt and control_dt (one batch of shifted plans applies).
+      fallbacks: their SE(3) fallbacks, in order.
+    """
+
+    def __init__(self, controllers: tuple):
+        first = controllers[0]
+        nodes, shape = first._node_times, (first.config.horizon, first.config.dt, first.control_dt)
+        self.controllers = controllers
+        self.uniform = all(c.params is first.params and c._node_times is nodes for c in controllers)
+        self.rti = NMPCController._shared_rti(controllers)
+        self.shifts = all(c.config.solver == "rti" and (c.config.horizon, c.config.dt, c.control_dt) == shape
+                          for c in controllers)
+        self.fallbacks = [c.fallback for c in controllers]
+
+    @property
+    def step(self):
+        """Their one-call step (controllers/fleet_rti.py), or None: looked up on the RealTimeIteration at
+        each call (fleet_of keeps it there, built on the first call), not kept here."""
+        return None if self.rti is None else fleet_of(self.rti)
+
+
 class NMPCController:
     """The casadi NMPC with an inner body-rate loop. See the module docstring."""
 
@@ -286,6 +320,7 @@ class NMPCController:
         # (new iterates (n, N+1, nx + nu), the solutions, row i robot i's) of the last fleet step this
         # controller led (_update_fleet): its fleet's plans without gathering them (_shifted_plans)
         self._fleet_iterates: tuple[np.ndarray, list] | None = None
+        self._checks: _FleetChecks | None = None  # the same-configuration checks of the fleet this one leads
         self._reset_counters()
 
     # -- Protocol ----------------------------------------------------------------------------------
@@ -358,98 +393,127 @@ class NMPCController:
         """
         first = controllers[0]
         nodes = first._node_times
-        if not ((references.times is nodes or np.array_equal(references.times, nodes))
-                and all(c.params is first.params and c._node_times is nodes for c in controllers)):
+        fleet = NMPCController._fleet_checks(controllers)
+        if not (fleet.uniform and (references.times is nodes or np.array_equal(references.times, nodes))):
             for i, controller in enumerate(controllers):
                 controller.update(states.robot(i), references[i])
             return
         y_refs = stage_references(first.params, references)
         x0s = _state_vectors(states.position, states.velocity, states.quaternion)
-        finite = np.isfinite(x0s).all(axis=1)
-        guesses = NMPCController._shifted_plans(controllers)
-        fleet = NMPCController._fleet_step(controllers)
-        if fleet is not None:
-            NMPCController._update_fleet(controllers, fleet, references, y_refs, x0s, finite, guesses)
+        # None: every state finite (the common case, one scalar check), else the finite rows
+        finite = None if np.isfinite(x0s).all() else np.isfinite(x0s).all(axis=1)
+        guesses = NMPCController._shifted_plans(controllers, fleet)
+        step = fleet.step
+        if step is not None:
+            NMPCController._update_fleet(controllers, step, fleet.fallbacks, references, y_refs, x0s, finite, guesses)
             return
         for i, controller in enumerate(controllers):
             guess = None if guesses is None else (guesses[0][i], guesses[1][i])
-            controller._update(states.robot(i), references[i], y_refs[i], x0s[i], bool(finite[i]), guess)
+            ok = True if finite is None else bool(finite[i])
+            controller._update(states.robot(i), references[i], y_refs[i], x0s[i], ok, guess)
 
     @staticmethod
-    def _fleet_step(controllers: Sequence["NMPCController"]):
-        """The one-call step of all robots (controllers/fleet_rti.py) when every controller solves by "rti"
-        on one RealTimeIteration (the fleet's: one problem) with one iteration count >= 1; else None."""
+    def _fleet_checks(controllers: Sequence["NMPCController"]) -> "_FleetChecks":
+        """The same-configuration checks of these controllers, made once per fleet: a controller's params,
+        nodes, OCP, config and control_dt are set at its construction and never change, so the checks of
+        one sequence of controllers hold while it holds the same controllers (kept on the first one)."""
+        first = controllers[0]
+        cached = first._checks
+        members = tuple(controllers)
+        if cached is None or cached.controllers != members:  # (tuple equality: identity, element by element)
+            cached = first._checks = _FleetChecks(members)
+        return cached
+
+    @staticmethod
+    def _shared_rti(controllers: Sequence["NMPCController"]):
+        """The one RealTimeIteration every controller solves by "rti" on (the fleet's: one problem) with one
+        iteration count >= 1, whose one-call step (controllers/fleet_rti.py, `fleet_of`) can step them all;
+        else None."""
         ocp = controllers[0].ocp
         rti, max_iter = ocp.function, ocp.max_iter
         if not (ocp.solver == "rti" and max_iter >= 1
                 and all(c.ocp.function is rti and c.ocp.max_iter == max_iter for c in controllers)):
             return None
-        return fleet_of(rti)
+        return rti
 
     @staticmethod
-    def _update_fleet(controllers: Sequence["NMPCController"], fleet, references: FleetReference, y_refs: np.ndarray,
-                      x0s: np.ndarray, finite: np.ndarray, guesses: tuple[np.ndarray, np.ndarray] | None) -> None:
+    def _update_fleet(controllers: Sequence["NMPCController"], fleet, fallbacks: list, references: FleetReference,
+                      y_refs: np.ndarray, x0s: np.ndarray, finite: np.ndarray | None,
+                      guesses: tuple[np.ndarray, np.ndarray] | None) -> None:
         """`_update` of every controller with the steps of all robots in one `fleet.step_many` (the steps of
         ocp.py's `_solve_rti`, to the bit): the fallbacks' updates in one `SE3Controller.update_rows` (the
         reference of robot i is built only if its fallback reads it), the robots whose state is not
-        finite failed as in `_update`, every other robot's iterate loaded as `RealTimeIteration.load` does.
-        A solution's solve_time is the robot's own wall time inside the call."""
+        finite (finite: their rows False; None: every state finite) failed as in `_update`, every other
+        robot's iterate loaded as `RealTimeIteration.load` does. A solution's solve_time is the robot's own
+        wall time inside the call. The common case (every state finite, every step feasible and finite:
+        every robot's outcome rti_outcome's RTI_STEP) builds no index lists and checks no robot alone."""
         first = controllers[0]
         n, nx = first.config.horizon, NX
         ocp = first.ocp
-        SE3Controller.update_rows([c.fallback for c in controllers], references)
-        rows = np.flatnonzero(finite)
-        everyone = len(rows) == len(controllers)
-        grids = np.zeros((len(rows), n + 1, nx + NU))
+        SE3Controller.update_rows(fallbacks, references)
+        everyone = finite is None
+        rows = None if everyone else np.flatnonzero(finite)
+        grids = np.zeros((len(controllers) if everyone else len(rows), n + 1, nx + NU))
         if guesses is not None:
             grids[:, :, :nx] = guesses[0] if everyone else guesses[0][rows]
             grids[:, :n, nx:] = guesses[1] if everyone else guesses[1][rows]
         else:
-            for j, i in enumerate(rows):
+            for j, i in enumerate(range(len(controllers)) if everyone else rows):
                 grids[j, :, :nx], grids[j, :n, nx:] = controllers[i]._warm_start(x0s[i])[:2]
         grids[:, 0, :nx] = x0s if everyone else x0s[rows]
         refs = y_refs if everyone else np.ascontiguousarray(y_refs[rows])
-        if len(rows):
+        first._fleet_iterates = None
+        solution = OcpSolution.of_fields
+        if len(grids):
             out, costs, qp_status, done, feasible, seconds = fleet.step_many(grids, refs, ocp.max_iter)
             # each robot's solution as _solve_rti gives it: views of its row of the new iterates
-            Xs, Us, ws = out[:, :, :nx], out[:, :n, nx:], out.reshape(len(rows), -1)[:, : ocp._nw]
+            Xs, Us, ws = out[:, :, :nx], out[:, :n, nx:], out.reshape(len(grids), -1)[:, : ocp._nw]
+            commands = out[:, 0, nx:].copy()  # each robot's first input, as _record copies it
+            if everyone and feasible.all() and np.isfinite(ws).all():
+                status, return_status = rti_outcome(True, "", True)
+                solutions = []
+                for controller, X, U, w, iterations, wall, cost, command in zip(
+                        controllers, Xs, Us, ws, done.tolist(), seconds.tolist(), costs.tolist(), commands):
+                    controller._updates += 1
+                    solutions.append(solution(X, U, status, iterations, wall, cost, w, _NO_MULTIPLIERS,
+                                              _NO_MULTIPLIERS, return_status))
+                    controller._record(solutions[-1], command)
+                # the new iterates, row i robot i's flown plan, for the next warm starts (_shifted_plans)
+                first._fleet_iterates = (out, solutions)
+                return
             usable = np.isfinite(ws).all(axis=1).tolist()
             costs, qp_status, done = costs.tolist(), qp_status.tolist(), done.tolist()
             feasible, seconds = feasible.tolist(), seconds.tolist()
-            Xs, Us, ws = list(Xs), list(Us), list(ws)
-            commands = list(out[:, 0, nx:].copy())  # each robot's first input, as _record copies it
         j = 0
-        solution, finite, solutions = OcpSolution.of_fields, finite.tolist(), []
         for i, controller in enumerate(controllers):
             controller._updates += 1
-            if not finite[i]:
+            if not (everyone or finite[i]):
                 controller._fail(SolverStatus.NOT_FINITE, "the measured state is not finite")
                 continue
             status, return_status = rti_outcome(feasible[j], STATUS[qp_status[j]], usable[j])
-            solutions.append(solution(Xs[j], Us[j], status, done[j], seconds[j], costs[j], ws[j], _NO_MULTIPLIERS,
-                                      _NO_MULTIPLIERS, return_status))
-            controller._record(solutions[-1], commands[j])
+            controller._record(solution(Xs[j], Us[j], status, done[j], seconds[j], costs[j], ws[j], _NO_MULTIPLIERS,
+                                        _NO_MULTIPLIERS, return_status), commands[j])
             j += 1
-        # the new iterates and whose rows they are (robot i's solution: row i), for the next warm starts
-        first._fleet_iterates = (out, solutions) if everyone and len(rows) else None
 
     @staticmethod
-    def _shifted_plans(controllers: Sequence["NMPCController"]) -> tuple[np.ndarray, np.ndarray] | None:
+    def _shifted_plans(controllers: Sequence["NMPCController"],
+                       fleet: "_FleetChecks | None" = None) -> tuple[np.ndarray, np.ndarray] | None:
         """Every controller's `_warm_start` guess (X (n, N+1, 10), U (n, N, 4)) as one batch of `_shifted`,
-        when each flies its last plan (age 0), solved by "rti" (no multipliers), on one shift table; else None."""
+        when each flies its last plan (age 0), solved by "rti" (no multipliers), on one shift table; else None.
+        fleet: the controllers' `_fleet_checks`, if the caller has them."""
         first = controllers[0]
-        shape = (first.config.horizon, first.config.dt, first.control_dt)
-        if not all(c._plan is not None and c._plan_age == 0 and c.config.solver == "rti"
-                   and (c.config.horizon, c.config.dt, c.control_dt) == shape for c in controllers):
+        if not (fleet or NMPCController._fleet_checks(controllers)).shifts:
+            return None
+        plans = list(map(_PLAN, controllers))
+        if not all(map(operator.is_not, plans, itertools.repeat(None))) or any(map(_PLAN_AGE, controllers)):
             return None
         below, above, weight, u_index = first._shift_table(first.control_dt)
         # every plan robot i flies is row i of the fleet's last new iterates (_update_fleet): read them there
         last = first._fleet_iterates
-        if last is not None and len(last[1]) == len(controllers) and all(
-                c._plan is solution for c, solution in zip(controllers, last[1])):
+        if last is not None and len(last[1]) == len(controllers) and all(map(operator.is_, plans, last[1])):
             plans_X, plans_U = last[0][:, :, :NX], last[0][:, : len(u_index), NX:]
         else:
-            plans_X, plans_U = np.array([c._plan.X for c in controllers]), np.array([c._plan.U for c in controllers])
+            plans_X, plans_U = np.array([plan.X for plan in plans]), np.array([plan.U for plan in plans])
         X, U = np.empty((len(controllers), len(below), NX)), np.empty((len(controllers), len(u_index), NU))
         _kernels().shifted_rows(plans_X, plans_U, below, above, weight, u_index, X, U)
         return X, U
