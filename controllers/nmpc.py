@@ -267,7 +267,7 @@ _PLAN, _PLAN_AGE = operator.attrgetter("_plan"), operator.attrgetter("_plan_age"
 
 class _FleetChecks:
     """What `update_many` checks of a fleet's controllers that holds as long as they are the same ones
-    (`NMPCController._fleet_checks`): checked once, not per control period (~1.5 us per robot and period).
+    (`NMPCController._fleet_checks`): checked once, not per control period (~1.3 us per robot and period, measured).
 
     Attributes:
       controllers: the controllers, in order.
@@ -275,6 +275,9 @@ class _FleetChecks:
       rti: the RealTimeIteration they all solve on (`NMPCController._shared_rti`), or None.
       shifts: each solves by "rti" on one horizon, dt and control_dt (one batch of shifted plans applies).
       fallbacks: their SE(3) fallbacks, in order.
+      one_rate_loop: their rate loops share one key (one batch of `actuate_many` / `rate_loop_batch`).
+      hover_thrusts: (n,) their hover thrusts, N (read-only).
+      records: their all-ok fleet steps' records (`_FleetRecords`).
     """
 
     def __init__(self, controllers: tuple):
@@ -286,6 +289,10 @@ class _FleetChecks:
         self.shifts = all(c.config.solver == "rti" and (c.config.horizon, c.config.dt, c.control_dt) == shape
                           for c in controllers)
         self.fallbacks = [c.fallback for c in controllers]
+        self.one_rate_loop = all(c.rate_loop.key == first.rate_loop.key for c in controllers)
+        self.hover_thrusts = np.array([c._hover_thrust for c in controllers])
+        self.hover_thrusts.setflags(write=False)
+        self.records = _FleetRecords(controllers)
 
     @property
     def step(self):
@@ -294,12 +301,109 @@ class _FleetChecks:
         return None if self.rti is None else fleet_of(self.rti)
 
 
+class _FleetRecords:
+    """The per-robot records of a fleet's control periods in which every robot's step was ok, kept for all
+    robots at once: one append per period (the new iterates, iteration counts, times, costs, commands)
+    instead of ~2 us of Python per robot and period (a solution object, the counters, the deques, the
+    status count, the command). A robot is attached (its `_records` is (this, row)) from the first such
+    period on; its record fields (`_record_field`) are brought up to date from here on their first read
+    or write (`apply`), which detaches it: the values its own `_record` of each period would have left
+    (tests/test_fleet_rti.py compares them field by field). Every robot is applied when the log grows
+    past `LIMIT` periods. While every robot is attached, the plans each flies are the rows of the last
+    period's new iterates and its commands their first inputs (`_shifted_plans`, `rate_loop_batch`)."""
+
+    LIMIT = 1000  # periods kept before every robot's records are applied (memory: two (n,) lists a period)
+
+    def __init__(self, controllers: tuple):
+        first = controllers[0]
+        self.controllers = controllers
+        self.horizon, self.nw = first.config.horizon, first.ocp._nw
+        self.status, self.return_status = rti_outcome(True, "", True)  # every robot's outcome here
+        self.attached, self.start = [False] * len(controllers), [0] * len(controllers)
+        self.missing = len(controllers)  # robots not attached
+        self.iterations: list[list] = []  # per period, every robot's (steps taken)
+        self.seconds: list[list] = []  # per period, every robot's solve time
+        self.last: tuple | None = None  # the last period's (new iterates (n, N+1, nx+nu), costs, commands (n, 4))
+
+    def record(self, out: np.ndarray, costs: list, iterations: list, seconds: list, commands: np.ndarray) -> None:
+        """One period in which every robot's step was ok: robot i's results are row i."""
+        if len(self.seconds) >= self.LIMIT:
+            for controller in self.controllers:
+                if controller._records is not None and controller._records[0] is self:
+                    controller._sync()
+            self.iterations.clear()
+            self.seconds.clear()
+        if self.missing:
+            for row, controller in enumerate(self.controllers):
+                if not self.attached[row]:
+                    if controller._records is not None:  # pending in another fleet's records
+                        controller._sync()
+                    controller._records = (self, row)
+                    self.attached[row], self.start[row] = True, len(self.seconds)
+            self.missing = 0
+        self.iterations.append(iterations)
+        self.seconds.append(seconds)
+        self.last = (out, costs, commands)
+
+    def apply(self, controller: "NMPCController", row: int) -> None:
+        """Robot `row`'s pending periods into its own record fields (written under their storage names), as
+        its `_record` of each would have left them; detached."""
+        self.attached[row] = False
+        self.missing += 1
+        start = self.start[row]
+        periods = len(self.seconds) - start
+        if not periods:
+            return
+        d, n = vars(controller), self.horizon
+        d["_updates_"] += periods
+        d["_solves_"] += periods
+        d["_solve_times_"].extend([seconds[row] for seconds in self.seconds[start:]])
+        d["_iterations_"].extend([iterations[row] for iterations in self.iterations[start:]])
+        counts, code = d["_status_counts_"], self.status.code
+        counts[code] = counts.get(code, 0) + periods
+        out, costs, commands = self.last
+        d["_last_status_"] = self.status
+        d["_last_solve_"] = d["_plan_"] = OcpSolution.of_fields(
+            out[row, :, :NX], out[row, :n, NX:], self.status, self.iterations[-1][row], self.seconds[-1][row],
+            costs[row], out[row].reshape(-1)[: self.nw], _NO_MULTIPLIERS, _NO_MULTIPLIERS, self.return_status)
+        d["_plan_age_"] = d["_consecutive_failures_"] = 0
+        d["_mode_"] = "nmpc"
+        d["_command_"] = commands[row]
+
+
+def _record_field(name: str) -> property:
+    """A per-robot record of NMPCController (counters, statuses, plan, command), stored as name + "_": its
+    read or write first applies the periods pending for the robot in its fleet's records (_FleetRecords)."""
+    slot = name + "_"
+
+    def get(self):
+        if self._records is not None:
+            self._sync()
+        return self.__dict__[slot]
+
+    def set(self, value):
+        if self._records is not None:
+            self._sync()
+        self.__dict__[slot] = value
+
+    return property(get, set, doc=f"{name} (a record field: see _record_field)")
+
+
 class NMPCController:
     """The casadi NMPC with an inner body-rate loop. See the module docstring."""
 
     kind = "nmpc"
 
+    # the records a fleet step writes for all robots at once (_FleetRecords), applied on their first use
+    _updates, _solves = _record_field("_updates"), _record_field("_solves")
+    _solve_times, _iterations = _record_field("_solve_times"), _record_field("_iterations")
+    _status_counts, _last_status = _record_field("_status_counts"), _record_field("_last_status")
+    _last_solve, _plan, _plan_age = _record_field("_last_solve"), _record_field("_plan"), _record_field("_plan_age")
+    _consecutive_failures = _record_field("_consecutive_failures")
+    _mode, _command = _record_field("_mode"), _record_field("_command")
+
     def __init__(self, params, config: NMPCConfig | None = None):
+        self._records: tuple[_FleetRecords, int] | None = None  # (the fleet's records, row) while attached
         self.params = params
         self.config = NMPCConfig() if config is None else config
         c = self.config
@@ -317,9 +421,6 @@ class NMPCController:
         self._hover_thrust = float(params.hover_thrust)  # (read per control period by rate_loop_batch)
         self._shift_tables: dict[float, tuple] = {}
         self._plan: OcpSolution | None = None
-        # (new iterates (n, N+1, nx + nu), the solutions, row i robot i's) of the last fleet step this
-        # controller led (_update_fleet): its fleet's plans without gathering them (_shifted_plans)
-        self._fleet_iterates: tuple[np.ndarray, list] | None = None
         self._checks: _FleetChecks | None = None  # the same-configuration checks of the fleet this one leads
         self._reset_counters()
 
@@ -405,7 +506,7 @@ class NMPCController:
         guesses = NMPCController._shifted_plans(controllers, fleet)
         step = fleet.step
         if step is not None:
-            NMPCController._update_fleet(controllers, step, fleet.fallbacks, references, y_refs, x0s, finite, guesses)
+            NMPCController._update_fleet(controllers, step, fleet, references, y_refs, x0s, finite, guesses)
             return
         for i, controller in enumerate(controllers):
             guess = None if guesses is None else (guesses[0][i], guesses[1][i])
@@ -437,7 +538,7 @@ class NMPCController:
         return rti
 
     @staticmethod
-    def _update_fleet(controllers: Sequence["NMPCController"], fleet, fallbacks: list, references: FleetReference,
+    def _update_fleet(controllers: Sequence["NMPCController"], fleet, checks: _FleetChecks, references: FleetReference,
                       y_refs: np.ndarray, x0s: np.ndarray, finite: np.ndarray | None,
                       guesses: tuple[np.ndarray, np.ndarray] | None) -> None:
         """`_update` of every controller with the steps of all robots in one `fleet.step_many` (the steps of
@@ -445,12 +546,13 @@ class NMPCController:
         reference of robot i is built only if its fallback reads it), the robots whose state is not
         finite (finite: their rows False; None: every state finite) failed as in `_update`, every other
         robot's iterate loaded as `RealTimeIteration.load` does. A solution's solve_time is the robot's own
-        wall time inside the call. The common case (every state finite, every step feasible and finite:
-        every robot's outcome rti_outcome's RTI_STEP) builds no index lists and checks no robot alone."""
+        wall time inside the call. checks: the controllers' `_fleet_checks`. The common case (every state
+        finite, every step feasible and finite: every robot's outcome rti_outcome's RTI_STEP) builds no
+        index lists, checks no robot alone and writes every robot's records at once (`_FleetRecords`)."""
         first = controllers[0]
         n, nx = first.config.horizon, NX
         ocp = first.ocp
-        SE3Controller.update_rows(fallbacks, references)
+        SE3Controller.update_rows(checks.fallbacks, references)
         everyone = finite is None
         rows = None if everyone else np.flatnonzero(finite)
         grids = np.zeros((len(controllers) if everyone else len(rows), n + 1, nx + NU))
@@ -462,29 +564,18 @@ class NMPCController:
                 grids[j, :, :nx], grids[j, :n, nx:] = controllers[i]._warm_start(x0s[i])[:2]
         grids[:, 0, :nx] = x0s if everyone else x0s[rows]
         refs = y_refs if everyone else np.ascontiguousarray(y_refs[rows])
-        first._fleet_iterates = None
-        solution = OcpSolution.of_fields
         if len(grids):
             out, costs, qp_status, done, feasible, seconds = fleet.step_many(grids, refs, ocp.max_iter)
             # each robot's solution as _solve_rti gives it: views of its row of the new iterates
             Xs, Us, ws = out[:, :, :nx], out[:, :n, nx:], out.reshape(len(grids), -1)[:, : ocp._nw]
             commands = out[:, 0, nx:].copy()  # each robot's first input, as _record copies it
             if everyone and feasible.all() and np.isfinite(ws).all():
-                status, return_status = rti_outcome(True, "", True)
-                solutions = []
-                for controller, X, U, w, iterations, wall, cost, command in zip(
-                        controllers, Xs, Us, ws, done.tolist(), seconds.tolist(), costs.tolist(), commands):
-                    controller._updates += 1
-                    solutions.append(solution(X, U, status, iterations, wall, cost, w, _NO_MULTIPLIERS,
-                                              _NO_MULTIPLIERS, return_status))
-                    controller._record(solutions[-1], command)
-                # the new iterates, row i robot i's flown plan, for the next warm starts (_shifted_plans)
-                first._fleet_iterates = (out, solutions)
+                checks.records.record(out, costs.tolist(), done.tolist(), seconds.tolist(), commands)
                 return
             usable = np.isfinite(ws).all(axis=1).tolist()
             costs, qp_status, done = costs.tolist(), qp_status.tolist(), done.tolist()
             feasible, seconds = feasible.tolist(), seconds.tolist()
-        j = 0
+        j, solution = 0, OcpSolution.of_fields
         for i, controller in enumerate(controllers):
             controller._updates += 1
             if not (everyone or finite[i]):
@@ -502,17 +593,19 @@ class NMPCController:
         when each flies its last plan (age 0), solved by "rti" (no multipliers), on one shift table; else None.
         fleet: the controllers' `_fleet_checks`, if the caller has them."""
         first = controllers[0]
-        if not (fleet or NMPCController._fleet_checks(controllers)).shifts:
-            return None
-        plans = list(map(_PLAN, controllers))
-        if not all(map(operator.is_not, plans, itertools.repeat(None))) or any(map(_PLAN_AGE, controllers)):
+        fleet = fleet or NMPCController._fleet_checks(controllers)
+        if not fleet.shifts:
             return None
         below, above, weight, u_index = first._shift_table(first.control_dt)
-        # every plan robot i flies is row i of the fleet's last new iterates (_update_fleet): read them there
-        last = first._fleet_iterates
-        if last is not None and len(last[1]) == len(controllers) and all(map(operator.is_, plans, last[1])):
-            plans_X, plans_U = last[0][:, :, :NX], last[0][:, : len(u_index), NX:]
+        records = fleet.records
+        if not records.missing and records.last is not None:
+            # every robot attached: the plan robot i flies (age 0) is row i of the last new iterates
+            out = records.last[0]
+            plans_X, plans_U = out[:, :, :NX], out[:, : len(u_index), NX:]
         else:
+            plans = list(map(_PLAN, controllers))
+            if not all(map(operator.is_not, plans, itertools.repeat(None))) or any(map(_PLAN_AGE, controllers)):
+                return None
             plans_X, plans_U = np.array([plan.X for plan in plans]), np.array([plan.U for plan in plans])
         X, U = np.empty((len(controllers), len(below), NX)), np.empty((len(controllers), len(u_index), NU))
         _kernels().shifted_rows(plans_X, plans_U, below, above, weight, u_index, X, U)
@@ -594,6 +687,11 @@ class NMPCController:
         replacement of a non-finite command) when every controller flies its plan with one rate-loop
         key; None otherwise (some robot is on the SE(3) fallback: call `actuate_many`). The caller
         reports the non-finite commands it replaced with `count_non_finite`."""
+        fleet = NMPCController._fleet_checks(controllers)
+        records = fleet.records
+        if not records.missing and records.last is not None and fleet.one_rate_loop:
+            # every robot attached (on its plan): its command is row i of the last period's
+            return controllers[0].rate_loop, records.last[2].copy(), fleet.hover_thrusts.copy()
         key = controllers[0].rate_loop.key
         if not all(c._mode != "se3" and c.rate_loop.key == key for c in controllers):
             return None
@@ -617,6 +715,12 @@ class NMPCController:
         return self.actuate(state)
 
     # -- internals ---------------------------------------------------------------------------------
+    def _sync(self) -> None:
+        """Apply the periods pending for this robot in its fleet's records (_FleetRecords.apply); detached."""
+        records, row = self._records
+        self._records = None
+        records.apply(self, row)
+
     def _reset_counters(self) -> None:
         self._updates = self._solves = self._failures = 0
         self._fallback_plan = self._fallback_se3 = self._non_finite = 0

@@ -222,9 +222,9 @@ def test_lane_code_that_does_not_compile_leaves_the_scalar_fleet_library(params,
             assert np.array_equal(ours, theirs)
 
 
-def test_warm_starts_read_from_the_fleet_iterates_equal_the_gathered_plans(params, rti):
-    """After a fleet step every robot's plan is a row of its new iterates: _shifted_plans reads them there,
-    the same numbers as gathering each controller's plan; a plan replaced since is gathered again."""
+def test_warm_starts_read_from_the_fleet_records_equal_the_gathered_plans(params, rti):
+    """After all-ok fleet steps every robot's plan is a row of the last new iterates (_FleetRecords): _shifted_plans
+    reads them there, the same numbers as gathering each controller's plan; a plan replaced since is gathered again."""
     controllers = [NMPCController(params) for _ in range(3)]
     times = controllers[0].reference_times
     states = FleetState(np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.2]]), np.zeros((3, 3)),
@@ -234,12 +234,52 @@ def test_warm_starts_read_from_the_fleet_iterates_equal_the_gathered_plans(param
         c.reset(state)
     for _ in range(3):
         NMPCController.update_many(controllers, states, FleetReference(times, position, np.ones(position.shape)))
-    assert controllers[0]._fleet_iterates is not None
+    records = controllers[0]._checks.records
+    assert records.missing == 0 and records.last is not None  # every robot attached
     read = NMPCController._shifted_plans(controllers)
-    saved, controllers[0]._fleet_iterates = controllers[0]._fleet_iterates, None
+    assert all(c.plan is not None for c in controllers)  # (each read applies its records: detached)
+    assert records.missing == 3
     gathered = NMPCController._shifted_plans(controllers)
     assert all(np.array_equal(a, b) for a, b in zip(read, gathered))
-    controllers[0]._fleet_iterates = saved
+    NMPCController.update_many(controllers, states, FleetReference(times, position, np.ones(position.shape)))
+    read = NMPCController._shifted_plans(controllers)
+    assert records.missing == 0
     controllers[1]._plan = dataclasses.replace(controllers[1]._plan, X=controllers[1]._plan.X + 1e-3)
     moved = NMPCController._shifted_plans(controllers)
     assert not np.array_equal(moved[0][1], read[0][1]) and np.array_equal(moved[0][0], read[0][0])
+
+
+@pytest.mark.parametrize("limit", [3, 1000])
+def test_fleet_records_applied_late_equal_each_robots_own_records(limit, params, rti, monkeypatch):
+    """The records an all-ok fleet step writes for all robots at once (_FleetRecords), read only after many
+    periods (and with a log short enough to be applied on its way), equal each robot's own `_record` of
+    every period: counters, status counts, iteration and solve-time logs, plan, last solve, command, mode."""
+    from mjtestbed.controllers.nmpc import _FleetRecords
+
+    monkeypatch.setattr(_FleetRecords, "LIMIT", limit)
+    fleets = [[NMPCController(params) for _ in range(3)] for _ in range(2)]
+    times = fleets[0][0].reference_times
+    start = np.array([[0.5, 0.5, 1.0], [1.5, 0.5, 1.0], [1.0, 1.5, 1.0]])
+    for k in range(8):
+        states = FleetState(start + 0.01 * k, np.zeros((3, 3)), np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)),
+                            np.zeros((3, 3)), np.full((3, 4), params.hover_thrust))
+        position = start[:, None, :] + np.array([0.3, -0.1, 0.05]) * times[:, None]
+        reference = FleetReference(times, position, np.broadcast_to([0.3, -0.1, 0.05], position.shape).copy())
+        NMPCController.update_many(fleets[0], states, reference)
+        rti = fleets[1][0].ocp.function
+        saved, rti._fleet = rti._fleet, None
+        try:
+            NMPCController.update_many(fleets[1], states, reference)
+        finally:
+            rti._fleet = saved
+    assert fleets[0][0]._records is not None  # the last periods still pending, applied by the reads below
+    for batched, single in zip(*fleets):
+        assert batched.counts == single.counts and batched._mode == single._mode
+        assert batched._status_counts == single._status_counts and list(batched._iterations) == list(single._iterations)
+        assert len(batched._solve_times) == len(single._solve_times) == 8
+        assert batched._plan_age == single._plan_age and batched._consecutive_failures == single._consecutive_failures
+        assert np.array_equal(batched._command, single._command) and batched._last_status == single._last_status
+        assert batched.last_solve is batched.plan
+        a, b = batched.last_solve, single.last_solve
+        assert all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("X", "U", "w", "lam_g", "lam_x"))
+        assert (a.status, a.iterations, a.cost, a.return_status) == (b.status, b.iterations, b.cost, b.return_status)
