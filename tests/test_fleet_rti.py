@@ -101,6 +101,17 @@ def test_step_many_checks_its_arrays(rti):
         fleet_of(rti).step_many(grids, np.zeros((2, 3, 14)), 1)
 
 
+def update_each_on_its_own(controllers, states, reference) -> None:
+    """`NMPCController.update_many` with the RealTimeIteration's one-call step switched off: every robot
+    updated by its own path (the reference the fleet step is held to)."""
+    rti = controllers[0].ocp.function
+    saved, rti._fleet = rti._fleet, None
+    try:
+        NMPCController.update_many(controllers, states, reference)
+    finally:
+        rti._fleet = saved
+
+
 @pytest.mark.parametrize("sqp_iterations", [1, 2])
 def test_update_many_on_the_fleet_step_equals_the_per_robot_path(sqp_iterations, params, rti):
     """NMPCController.update_many through the fleet step and through each robot's _update (the fleet step
@@ -126,12 +137,7 @@ def test_update_many_on_the_fleet_step_equals_the_per_robot_path(sqp_iterations,
         velocity = np.broadcast_to([0.3, -0.1, 0.05], ref_position.shape).copy()
         reference = FleetReference(times, ref_position, velocity)
         NMPCController.update_many(fleets[0], states, reference)
-        rti = fleets[1][0].ocp.function
-        saved, rti._fleet = rti._fleet, None
-        try:
-            NMPCController.update_many(fleets[1], states, reference)
-        finally:
-            rti._fleet = saved
+        update_each_on_its_own(fleets[1], states, reference)
         for batched, single in zip(*fleets):
             assert batched._mode == single._mode and batched.counts == single.counts
             assert np.array_equal(batched._command, single._command)
@@ -266,12 +272,7 @@ def test_fleet_records_applied_late_equal_each_robots_own_records(limit, params,
         position = start[:, None, :] + np.array([0.3, -0.1, 0.05]) * times[:, None]
         reference = FleetReference(times, position, np.broadcast_to([0.3, -0.1, 0.05], position.shape).copy())
         NMPCController.update_many(fleets[0], states, reference)
-        rti = fleets[1][0].ocp.function
-        saved, rti._fleet = rti._fleet, None
-        try:
-            NMPCController.update_many(fleets[1], states, reference)
-        finally:
-            rti._fleet = saved
+        update_each_on_its_own(fleets[1], states, reference)
     assert fleets[0][0]._records is not None  # the last periods still pending, applied by the reads below
     for batched, single in zip(*fleets):
         assert batched.counts == single.counts and batched._mode == single._mode
