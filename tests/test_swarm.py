@@ -58,12 +58,13 @@ def test_swarm16_physics_learns_shapes_and_never_collides(tmp_path):
 
 
 def test_the_swarm_scenarios_keep_the_papers_speeds_in_metres():
-    """world.scale maps the speed bounds to the paper's 0.1 ... 1.0 m/s and the footprint to its 0.24 m."""
+    """world.scale maps the speed bounds to the paper's 0.1 ... 1.0 m/s, the references' acceleration limit to
+    the same 1 m/s^2, and the footprint to its 0.24 m."""
     paper = scenarios.load_scenario("paper")
     for name, count in (("swarm16", 16), ("swarm32", 32)):
         swarm = scenarios.load_scenario(name)
         assert swarm.robots.count == count and swarm.separation.enabled
-        for key in ("v_min", "v_max"):
+        for key in ("v_min", "v_max", "accel_max"):
             assert getattr(swarm.speeds, key) * swarm.world.scale == pytest.approx(
                 getattr(paper.speeds, key) * paper.world.scale)
         assert swarm.sensor.rho * swarm.world.scale == pytest.approx(paper.sensor.rho * paper.world.scale)
