@@ -334,11 +334,7 @@ class PathFollower:
         """The reference at ``times`` (H,) seconds ahead (>= 0), without moving the point: `_sample_kernel`
         on this follower's one row (tests/test_paths.py holds it to a plain formulation, to the bit)."""
         times = np.ascontiguousarray(times, dtype=float)
-        blend = self._blend
-        if blend is not None:
-            blending, rates, remaining = np.ones(1, dtype=bool), blend[1][None], np.array([blend[3] - blend[2]])
-        else:
-            blending, rates, remaining = np.zeros(1, dtype=bool), np.zeros((1, 1, 2)), np.zeros(1)
+        blending, rates, remaining = _blend_arrays([self])
         row = slice(self._row, self._row + 1)
         segments, fractions, excesses = self._points[0][row], self._points[1][row], self._points[4][row]
         position, velocity = np.empty((1, len(times), 3)), np.empty((1, len(times), 3))
@@ -372,6 +368,18 @@ def _position_kernel(waypoints, segments, fractions, out):  # pragma: no cover (
         start, end, f = segments[r], (segments[r] + 1) % n, fractions[r]
         for k in range(2):
             out[r, k] = waypoints[r, start, k] + f * (waypoints[r, end, k] - waypoints[r, start, k])
+
+
+def _blend_arrays(followers: Sequence[PathFollower]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The followers' blends as `_sample_kernel` reads them: (blending (N,), the waypoints' rates (N, n, 2),
+    zeros for a follower not blending, and (N, 1, 2) when none is; the blends' seconds left (N,))."""
+    blends = [f._blend for f in followers]
+    if not any(b is not None for b in blends):
+        return np.zeros(len(followers), dtype=bool), np.zeros((len(followers), 1, 2)), np.zeros(len(followers))
+    n = followers[0].n_segments
+    return (np.array([b is not None for b in blends]),
+            np.array([b[1] if b is not None else np.zeros((n, 2)) for b in blends]),
+            np.array([b[3] - b[2] if b is not None else 0.0 for b in blends]))
 
 
 def sample_followers(followers: Sequence[PathFollower], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -441,7 +449,8 @@ class FollowerStack:
         return all(periodic)
 
     def _own_points(self) -> tuple | None:
-        """The adopted points (segments, fractions, distances, completed), if every follower still reads them."""
+        """The adopted points (segments, fractions, distances, completed, speed excesses), if every follower
+        still reads them."""
         points = self._points
         if points is None or any(f._points is not points for f in self.followers):
             return None
@@ -468,15 +477,7 @@ class FollowerStack:
                 np.multiply(sample.position, scale, out=position[r, :, :2])
                 np.multiply(sample.velocity, scale, out=velocity[r, :, :2])
             return position, velocity
-        blends = [f._blend for f in followers]
-        if any(b is not None for b in blends):
-            n = followers[0].n_segments
-            blending = np.array([b is not None for b in blends])
-            rates = np.array([b[1] if b is not None else np.zeros((n, 2)) for b in blends])
-            remaining = np.array([b[3] - b[2] if b is not None else 0.0 for b in blends])
-        else:
-            blending = np.zeros(len(followers), dtype=bool)
-            rates, remaining = np.zeros((len(followers), 1, 2)), np.zeros(len(followers))
+        blending, rates, remaining = _blend_arrays(followers)
         points = self._own_points()
         if points is None:
             segments = np.array([f.segment for f in followers], dtype=np.int64)
