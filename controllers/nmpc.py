@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import collections
 import functools
-import itertools
-import operator
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -260,9 +258,6 @@ def _node_times(horizon: int, dt: float) -> np.ndarray:
     times = np.arange(horizon + 1) * dt
     times.setflags(write=False)
     return times
-
-
-_PLAN, _PLAN_AGE = operator.attrgetter("_plan"), operator.attrgetter("_plan_age")
 
 
 class _FleetChecks:
@@ -603,8 +598,8 @@ class NMPCController:
             out = records.last[0]
             plans_X, plans_U = out[:, :, :NX], out[:, : len(u_index), NX:]
         else:
-            plans = list(map(_PLAN, controllers))
-            if not all(map(operator.is_not, plans, itertools.repeat(None))) or any(map(_PLAN_AGE, controllers)):
+            plans = [c._plan for c in controllers]
+            if any(plan is None for plan in plans) or any(c._plan_age for c in controllers):
                 return None
             plans_X, plans_U = np.array([plan.X for plan in plans]), np.array([plan.U for plan in plans])
         X, U = np.empty((len(controllers), len(below), NX)), np.empty((len(controllers), len(u_index), NU))
