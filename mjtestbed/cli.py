@@ -8,8 +8,8 @@ files) exits 1; a run stopped by SIGINT, SIGTERM or SIGHUP exits 128 + the signa
 
 from __future__ import annotations
 
+import _signal  # the C module, already loaded: `import signal` builds its enums first, a window Ctrl-C found
 import os
-import signal
 import sys
 
 
@@ -20,16 +20,18 @@ def _interrupted_while_importing(signum, frame) -> None:
 
 
 try:  # only while the imports below run; the caller's handler is put back after them
-    _caller_sigint = signal.signal(signal.SIGINT, _interrupted_while_importing)
+    _caller_sigint = _signal.signal(_signal.SIGINT, _interrupted_while_importing)
 except ValueError:  # imported outside the main thread: signals are not ours to handle
     _caller_sigint = None
 
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
+import signal  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from mjtestbed.errors import InputError, Interrupted, RenderError, StorageError, UsageError  # noqa: E402
+from mjtestbed.runtime.clock import NotedSigint  # noqa: E402
 
 if _caller_sigint is not None:
     signal.signal(signal.SIGINT, _caller_sigint)
@@ -233,6 +235,13 @@ def _cmd_study(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=os.environ.get("MJTESTBED_LOG", "WARNING"), format="%(levelname)s %(name)s: %(message)s")
+    sigint = NotedSigint()
+    try:  # only where Ctrl-C is Python's default: a caller's own handler stays
+        noting = signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        if noting:
+            signal.signal(signal.SIGINT, sigint)
+    except ValueError:  # not the main thread: signals are not ours to handle
+        noting = False
     try:
         args = _parser().parse_args(argv)
         handler = {"run": _cmd_run, "scenarios": _cmd_scenarios, "render": _cmd_render, "bench": _cmd_bench,
@@ -246,13 +255,16 @@ def main(argv: list[str] | None = None) -> int:
         return interrupted_exit(interrupt.name if isinstance(interrupt, Interrupted) else None)
     except ImportError as error:  # Ctrl-C inside an extension module's initialisation (highspy's) ends as
         interrupt = _interrupt_behind(error)  # "ImportError: initialization failed", caused by the interrupt
-        if interrupt is None:
+        if interrupt is None and not sigint.received:  # (or not chained to it: then only the note knows)
             raise
         print("mjtestbed: interrupted", file=sys.stderr)
         return interrupted_exit(interrupt.name if isinstance(interrupt, Interrupted) else None)
     except (RenderError, StorageError) as error:  # no GL here, a full disk: one line, no traceback
         print(f"mjtestbed: error: {error}", file=sys.stderr)
         return EXIT_FAILED
+    finally:
+        if noting:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _interrupt_behind(error: BaseException) -> KeyboardInterrupt | None:

@@ -346,6 +346,46 @@ def test_ctrl_c_inside_an_extensions_import_is_one_line_exit_130(monkeypatch, ca
         cli.main(["run", "--out", "unused"])
 
 
+def test_a_ctrl_c_lost_at_start_up_still_stops_the_command(monkeypatch, capsys, tmp_path):
+    """A real SIGINT that Python loses: an extension turns it into an ImportError that does not chain it
+    (numpy's "PyCapsule_Import could not import module datetime" was seen), or an import's weakref callback
+    only prints it. The command's note of the signal still makes the first one, and the second (a run
+    taking SIGINT over after the lost Ctrl-C) one line and exit 130, and the run writes nothing."""
+    from mjtestbed import cli
+
+    def unchained(args):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)  # through the handler main installed
+            time.sleep(1.0)  # (the interpreter runs the handler before the next bytecode)
+        except KeyboardInterrupt:
+            raise ImportError('PyCapsule_Import could not import module "datetime"') from None
+        raise AssertionError("the SIGINT was not delivered")
+
+    monkeypatch.setattr(cli, "_cmd_run", unchained)
+    assert cli.main(["run", "--out", "unused"]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["mjtestbed: interrupted"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # main put Python's own back
+
+    from mjtestbed.runtime.clock import DeferredInterrupt, NotedSigint
+
+    noted = NotedSigint()
+    previous = signal.signal(signal.SIGINT, noted)
+    try:
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass  # swallowed, as the weakref callback did
+        with DeferredInterrupt() as interrupt:
+            assert interrupt.requested and interrupt.signal_number == signal.SIGINT
+            with pytest.raises(KeyboardInterrupt):
+                interrupt.check()
+        with DeferredInterrupt() as interrupt:
+            assert not interrupt.requested  # taken once: it stops one run
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 # -- damaged files -----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):

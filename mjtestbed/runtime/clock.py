@@ -30,6 +30,24 @@ class Stopwatch:
         self.totals[part] = self.totals.get(part, 0.0) + seconds
 
 
+class NotedSigint:
+    """Python's own Ctrl-C (it raises KeyboardInterrupt), noting that it came.
+
+    The note is for a Ctrl-C that Python loses: raised inside an import's weakref callback it is only
+    printed ("Exception ignored in ... _get_module_lock"), and inside a C extension's initialisation
+    (numpy's PyCapsule_Import, highspy's module init) it can become an ImportError that does not chain
+    it. The command installs this before its imports; a run that takes over SIGINT (DeferredInterrupt)
+    takes a noted Ctrl-C as asked for, so that no Ctrl-C at start-up is lost.
+    """
+
+    def __init__(self):
+        self.received = False
+
+    def __call__(self, signum, frame) -> None:
+        self.received = True
+        signal.default_int_handler(signum, frame)
+
+
 class DeferredInterrupt:
     """SIGINT, SIGTERM and SIGHUP taken at the next iteration boundary instead of wherever they land.
 
@@ -57,6 +75,10 @@ class DeferredInterrupt:
         if threading.current_thread() is threading.main_thread():
             for number in self.SIGNALS:
                 self._previous[number] = signal.signal(number, self._handle)
+            noted = self._previous.get(signal.SIGINT)
+            if isinstance(noted, NotedSigint) and noted.received and not self.requested:
+                self.signal_number = signal.SIGINT  # a Ctrl-C at start-up that Python lost: taken now, once
+                noted.received = False
         return self
 
     def __exit__(self, *exc_info) -> None:
