@@ -283,7 +283,8 @@ def test_sigint_while_the_figures_are_drawn_never_leaves_completed_with_missing_
 @pytest.mark.slow
 def test_a_killed_run_keeps_a_recording_readable_to_its_last_flush(tmp_path):
     out = tmp_path / "run"
-    process = launch(out, "--set", "loop.learning_laps=5", render=False)
+    # 50 laps: the run cannot end before the kill (with 5 it had ended once, its recording closed, on a loaded machine)
+    process = launch(out, "--set", "loop.learning_laps=50", render=False)
     wait_for(lambda: len(rows(out)) >= 10, process)
     time.sleep(2.5)  # past the recording's time-based flush (1 s)
     process.kill()

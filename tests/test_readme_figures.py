@@ -20,8 +20,10 @@ TOLERANCE = {"kinematic_final_margin": 0.05, "physics_final_margin": 0.05, "phys
 # amplifies that: measured 2026-12-16, a2587b5 on an AMD EPYC (avx2, fma) against the README made on the
 # 2026-12-15 machine: S 43.43 vs 43.47 (kinematic), 45.36 vs 43.9 (physics), flown margin 46.8 vs 44.7,
 # flight 204.2 vs 206.6 s; and 1e-13 relative changes of c alone move the kinematic S between 38.4 and
-# 46.4. Beyond these spreads a quoted figure is stale, whatever the machine.
-ACROSS_MACHINES = {"kinematic_final_margin": 8.0, "physics_final_margin": 8.0, "physics_flown_margin": 8.0,
+# 46.4; 2026-12-25, f292350 on an AMD EPYC with avx512f / avx512_bf16: kinematic S 47.5 against the
+# README's 38.7 (physics S 43.7, flown margin 42.8, RMS 1.7 cm, flight 206 s: within the spreads above).
+# Beyond these spreads a quoted figure is stale, whatever the machine.
+ACROSS_MACHINES = {"kinematic_final_margin": 10.0, "physics_final_margin": 8.0, "physics_flown_margin": 8.0,
                    "physics_tracking_rms_cm": 0.5, "physics_flight_s": 10.0}
 
 
