@@ -39,6 +39,7 @@ METRIC_NAMES = (
     # from the true flight (runtime/flown.py)
     "flown_margin",
     "flown_margin_planning_radius",
+    "flown_margin_settled",
     "z_peak_growth",
     "estimation_error",
     # life-long (field events): the index of the last event started (-1 before any), and how many

@@ -25,13 +25,16 @@ def horizontal_speeds(run_dir: Path, key: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def flown_margins_by_loops(run_dir: Path, rows) -> dict[str, np.ndarray]:
-    """The flown margins of the given metrics rows recounted: {"flown_margin", "flown_margin_planning_radius"},
-    each (len(rows),). A loop over the window's samples, one point of interest ... at a time is slow in
-    Python, so the check takes a spread of rows rather than all of them.
+    """The flown margins of the given metrics rows recounted: {"flown_margin", "flown_margin_planning_radius",
+    "flown_margin_settled"}, each (len(rows),). A loop over the window's samples, one point of interest ... at
+    a time is slow in Python, so the check takes a spread of rows rather than all of them.
 
     Row k's window for robot r is the last round(T_r * control_hz) trajectory samples up to the end
     of the row's flight (time + 1 / outer_hz), or all of them if fewer exist; T_r is paths.npz
     `periods` in shaping and settling, the lap of the initial path at the learning speed in learning.
+    The settled margin (consuming radius, settling rows only, NaN elsewhere) takes K_r whole periods instead:
+    as many as fit in the settling flown by the row's end (from the first row of its run of settling rows),
+    but no more than in two periods of the slowest robot, and at least one.
     """
     run_dir = Path(run_dir)
     scenario = tomllib.loads((run_dir / "scenario.toml").read_text())
@@ -47,15 +50,24 @@ def flown_margins_by_loops(run_dir: Path, rows) -> dict[str, np.ndarray]:
     initial = paths["waypoints"][0]
     laps = [np.sum(np.linalg.norm(np.roll(p, -1, 0) - p, axis=1)) / scenario["speeds"]["learning"] for p in initial]
     shaping_row = {int(k): i for i, k in enumerate(paths["iteration"])}
-    out = {name: np.full(len(rows), np.nan) for name in radii}
+    settled_radius = radii["flown_margin"]
+    out = {name: np.full(len(rows), np.nan) for name in (*radii, "flown_margin_settled")}
     for i, row in enumerate(rows):
         iteration, start, phase = metrics["iteration"][row], metrics["time"][row], metrics["phase"][row]
         periods = laps if phase == "learning" else paths["periods"][shaping_row[int(iteration)]]
         end = int(np.searchsorted(times, start + 1.0 / loop["outer_hz"] + 1e-9, side="right"))
-        for name, radius in radii.items():
+        names, lap_counts = dict(radii), {name: np.ones(len(periods)) for name in radii}
+        if phase == "settling":
+            settling_from = row
+            while settling_from > 0 and metrics["phase"][settling_from - 1] == "settling":
+                settling_from -= 1
+            span = min(start + 1.0 / loop["outer_hz"] - metrics["time"][settling_from], 2 * max(periods))
+            names["flown_margin_settled"] = settled_radius
+            lap_counts["flown_margin_settled"] = np.array([max(1.0, np.floor(span / t + 1e-9)) for t in periods])
+        for name, radius in names.items():
             covered = np.zeros(len(poi))
             for r, period in enumerate(periods):
-                window = int(np.floor(period * loop["control_hz"] + 0.5))
+                window = int(np.floor(lap_counts[name][r] * period * loop["control_hz"] + 0.5))
                 first = max(0, end - window)
                 inside = np.zeros(len(poi))
                 for sample in planar[first:end, r]:  # count the window sample by sample

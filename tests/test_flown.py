@@ -11,7 +11,14 @@ from flown_check import flown_margins_by_loops, horizontal_speeds
 from mjtestbed.planning.informative import limit_waypoint_steps
 from mjtestbed.planning.paths import PathFollower, zigzag_paths
 from mjtestbed.rundir import read_metrics
-from mjtestbed.runtime.flown import INITIAL_CAPACITY, FlownMargin, PeakGrowth, window_samples
+from mjtestbed.runtime.flown import (
+    INITIAL_CAPACITY,
+    SETTLED_SPAN,
+    FlownMargin,
+    PeakGrowth,
+    settled_windows,
+    window_samples,
+)
 
 
 def direct_fractions(history, poi, radius, windows):
@@ -48,6 +55,38 @@ def test_flown_fractions_equal_direct_counts_also_after_the_ring_wraps_and_grows
     assert tracker.fractions(long)[0] == pytest.approx(direct_fractions(np.array(history), poi, radii[0], windows))
     assert tracker.capacity > 2 * 2500
     assert np.all(np.isnan(tracker.margins(np.array([np.nan, 3.0]))))
+
+
+def test_settled_windows_are_whole_laps_of_the_settling_flown_capped_at_two_slowest_periods():
+    periods = np.array([7.9, 17.5, 12.0])
+    assert SETTLED_SPAN == 2
+    assert np.array_equal(settled_windows(periods, 0.1), periods)  # at least one lap, from the first settling row
+    assert np.array_equal(settled_windows(periods, 24.0), np.array([3, 1, 2]) * periods)
+    assert np.array_equal(settled_windows(periods, 52.5), np.array([4, 2, 2]) * periods)  # 35 s: two of 17.5 s
+    assert np.array_equal(settled_windows(periods, 2 * 17.5), np.array([4, 2, 2]) * periods)  # an exact fit counts
+
+
+def test_one_late_lap_sinks_the_one_lap_margin_and_half_as_much_the_settled_one():
+    """A robot covers its point 2 s of every 10 s lap (c 0.2 - phi = +5), until its fourth visit comes 3 s
+    late (held by a neighbour): at t = 34 s the last lap's window (24 .. 34 s) holds no visit, two whole
+    laps (14 .. 34 s) hold one."""
+    dt, c, phi = 0.02, 100.0, np.array([15.0])
+    tracker = FlownMargin(np.array([[0.0, 0.0]]), phi, consumption_rate=c, radii=(0.1,), n_robots=1, sample_dt=dt)
+    lap, visits = 10.0, [(1.0, 3.0), (11.0, 13.0), (21.0, 23.0), (34.0, 36.0)]  # the fourth due at 31 s
+    for k in range(int(round(34.0 / dt))):
+        t = (k + 0.5) * dt
+        tracker.sample(np.array([[0.0 if any(a <= t < b for a, b in visits) else 1.0, 0.0]]))
+    assert tracker.margins(np.array([lap]))[0] == pytest.approx(-15.0, abs=1e-9)
+    settled = settled_windows(np.array([lap]), 34.0)
+    assert np.array_equal(settled, [2 * lap])
+    assert tracker.margins(settled)[0] == pytest.approx(c * 2.0 / 20.0 - 15.0, abs=1e-9)  # -5
+    # on time, both are the lap's own +5
+    on_time = FlownMargin(np.array([[0.0, 0.0]]), phi, consumption_rate=c, radii=(0.1,), n_robots=1, sample_dt=dt)
+    for k in range(int(round(34.0 / dt))):
+        t = (k + 0.5) * dt
+        on_time.sample(np.array([[0.0 if (t % lap) >= 1.0 and (t % lap) < 3.0 else 1.0, 0.0]]))
+    assert on_time.margins(np.array([lap]))[0] == pytest.approx(5.0, abs=1e-9)
+    assert on_time.margins(settled)[0] == pytest.approx(5.0, abs=1e-9)
 
 
 def test_counts_that_wrap_around_the_integer_range_give_the_same_fractions():
@@ -150,7 +189,7 @@ def check_flown_margin_column(run_dir):
     rows = sorted({*range(0, n, n // 12), int(np.argmax(phases == "shaping")), int(np.argmax(phases == "settling")), n - 1})
     recount = flown_margins_by_loops(run_dir, rows)
     for name, values in recount.items():
-        assert values == pytest.approx(metrics[name][rows], abs=1e-9), name
+        assert values == pytest.approx(metrics[name][rows], abs=1e-9, nan_ok=True), name
     return metrics
 
 
@@ -178,6 +217,9 @@ def test_kinematic_run_flies_within_v_max_and_its_flown_margin_is_recounted(kine
     # points flying the LP speeds: at rho, the flown margin is the LP's up to the sampling of the window
     assert final["flown_margin_planning_radius"] == pytest.approx(final["stability_margin"], rel=0.1)
     assert final["flown_margin"] >= final["flown_margin_planning_radius"] > 0
+    # a periodic flight: its whole laps average to one lap's margin, up to the sampling of the windows
+    assert final["flown_margin_settled"] == pytest.approx(final["flown_margin"], rel=0.02)
+    assert np.all(np.isnan(metrics["flown_margin_settled"][metrics["phase"] != "settling"]))
     assert np.all(np.isnan(metrics["estimation_error"]))  # no state estimator
     check_bounded_z(metrics)
 

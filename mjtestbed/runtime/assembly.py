@@ -230,6 +230,9 @@ def summary_text(out: os.PathLike, summary: dict, metrics: dict | None = None) -
         if math.isfinite(flown):
             lines.append(f"  flown margin: {flown:+.1f} (consuming radius), "
                          f"{number(final.get('flown_margin_planning_radius')):+.1f} (planning radius)")
+            settled = number(final.get("flown_margin_settled"))
+            if math.isfinite(settled):
+                lines.append(f"  flown margin over the last whole laps of settling: {settled:+.1f} (consuming radius)")
         tracking = metrics["tracking_error"][np.isfinite(metrics["tracking_error"])]
         if len(tracking):
             lines.append(f"  tracking error: {tracking.mean():.3f} m mean, {tracking.max():.3f} m max, "

@@ -3,7 +3,8 @@
 The speed LP's margin S is a promise made on the planned paths and speeds: S = min_q c sum_r
 tau_r(q) / T_r - phi(q), with tau_r(q) / T_r the fraction of robot r's period its footprint covers q.
 The *flown* margin keeps the promise's form but takes the fractions from the true trajectory: the share
-of robot r's last T_r seconds of flight in which q lay inside its footprint. Physics robots lag their
+of robot r's last T_r seconds of flight in which q lay inside its footprint. In settling, the *settled*
+flown margin takes them over the last whole laps instead (``settled_windows``). Physics robots lag their
 reference, and while the paths deform the references slow down (paths.PathFollower), so the flown
 margin is what Z actually sees; with the kinematic robots of a settled run it equals the LP margin up
 to the sampling of the window.
@@ -25,6 +26,26 @@ INITIAL_CAPACITY = 4096  # samples of history kept per robot to start with (82 s
 # years at 50 Hz); int32 halves the ring against int64 (105 -> 52 MB at swarm16's 16 robots, 100 points,
 # 2 radii) and the memory every sample writes
 COUNT_DTYPE = np.int32
+
+
+# flown_margin_settled looks back over at most this many periods of the slowest robot: two laps of it, and
+# of the faster robots as many whole laps as fit; within the ring FlownMargin keeps anyway (its first
+# 4096 samples hold 2 x 2 periods of up to 41 s at 50 Hz), where the whole of a long settling would grow it
+SETTLED_SPAN = 2
+
+
+def settled_windows(periods, elapsed: float) -> np.ndarray:
+    """(N,) each robot's window for flown_margin_settled, seconds: the most whole periods T_r that fit in
+    the settling flown so far, ``elapsed`` seconds, capped at SETTLED_SPAN slowest periods; at least one.
+
+    One window of T_r (flown_margin) is a snapshot: where robots hold each other (the separation filter)
+    or gusts delay them, no two laps are alike, and the last one decides. Z stays bounded when the
+    coverage over many laps beats the growth, so the settled margin averages whole laps (a whole number of
+    them: in a periodic flight it is the one-lap margin again, up to the sampling of the windows).
+    """
+    periods = np.asarray(periods, dtype=float)
+    span = min(float(elapsed), SETTLED_SPAN * float(np.max(periods)))
+    return np.maximum(1.0, np.floor(span / periods + 1e-9)) * periods
 
 
 def window_samples(period: float, sample_dt: float) -> int:

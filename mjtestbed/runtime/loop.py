@@ -39,7 +39,7 @@ from mjtestbed.planning.planner import Planner, PlannerSettings
 from mjtestbed.rundir import METRIC_NAMES, RunDirectory
 from mjtestbed.runtime import stops
 from mjtestbed.runtime.clock import DeferredInterrupt, Stopwatch
-from mjtestbed.runtime.flown import FlownMargin, PeakGrowth
+from mjtestbed.runtime.flown import FlownMargin, PeakGrowth, settled_windows
 from mjtestbed.runtime.hooks import ControlStep, IterationEnd, Phase, Progress, RunHooks, Snapshot
 from mjtestbed.runtime.metrics import MetricsTracker
 from mjtestbed.runtime.stops import Status
@@ -156,6 +156,7 @@ class Run:
                                  sample_dt=scenario.control_dt)
         self.peaks = PeakGrowth(scenario.control_dt)
         self.flown_periods = np.full(self.planner.n_robots, np.nan)  # the T_r of the last flown margin
+        self.settling_since = math.nan  # flight time the current settling began at (NaN: not settling)
         self.lp_speeds = None  # each robot's segment speeds (n,) of the last shaping step's LP
         self._noise = measurement_rng(scenario)
         self.frame = WorldFrame(scenario.world.scale, scenario.world.altitude)
@@ -262,9 +263,14 @@ class Run:
         """The metrics of the iteration's true flight (DESIGN.md section 5)."""
         self.flown_periods = self._flight_periods(phase)
         consuming, planning = self.flown.margins(self.flown_periods)
-        slowest = float(np.max(self.flown_periods)) if phase is Phase.SETTLING else float("nan")
+        slowest = settled = float("nan")
+        if phase is Phase.SETTLING:
+            slowest = float(np.max(self.flown_periods))
+            windows = settled_windows(self.flown_periods, self.sim_time - self.settling_since)
+            settled = float(self.flown.margins(windows)[0])
         return {"flown_margin": float(consuming), "flown_margin_planning_radius": float(planning),
-                "z_peak_growth": self.peaks.growth(slowest), "estimation_error": estimation}
+                "flown_margin_settled": settled, "z_peak_growth": self.peaks.growth(slowest),
+                "estimation_error": estimation}
 
     def _iterate(self, phase: Phase, iteration: int) -> tuple[dict[str, float], IterationEnd]:
         """One outer-loop iteration; returns its metrics and, for the hooks, its record (without progress)."""
@@ -483,7 +489,7 @@ class Run:
                 self._progress(phase, iteration - settle_first, settle_total, end)
             if settle_until is not None and self.schedule is not None and self._disturbed_since(settle_start):
                 log.info("a field change at t = %.1f s: back to shaping", self.sim_time)
-                settle_until, stint_start = None, iteration
+                settle_until, stint_start, self.settling_since = None, iteration, math.nan
             if settle_until is None:
                 converged = metrics["mean_waypoint_error"] <= loop.convergence_tol * max(first_error, 1e-12)
                 if self.schedule is not None:
@@ -495,6 +501,7 @@ class Run:
                     period = math.ceil(slowest * loop.outer_hz - 1e-9) / loop.outer_hz
                     settle = min(loop.settle_periods * period, loop.max_settle_iterations / loop.outer_hz)
                     settle_until, settle_start, settle_first = self.sim_time + settle, self.sim_time, iteration
+                    self.settling_since = settle_start
                     # for the progress bar (an estimate: settling ends on sim time, so the bar's hook
                     # closes it at the count actually run)
                     settle_total = max(1, int(round(settle * loop.outer_hz)))

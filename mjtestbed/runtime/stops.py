@@ -49,12 +49,12 @@ class Status(str, enum.Enum):
 # signal's number (130 SIGINT, 143 SIGTERM, 129 SIGHUP)
 EXIT_CODES = {Status.COMPLETED: 0, Status.FAILED: 1}
 
-# Metrics whose NaN is a value, not a fault: undefined until their phase (z_peak_growth: settling;
-# stability_margin_est: before the first speed LP on the estimate), or without an estimator.
-MAY_BE_UNDEFINED = frozenset({"stability_margin_est", "z_peak_growth", "estimation_error"})
+# Metrics whose NaN is a value, not a fault: undefined until their phase (z_peak_growth, flown_margin_settled:
+# settling; stability_margin_est: before the first speed LP on the estimate), or without an estimator.
+MAY_BE_UNDEFINED = frozenset({"stability_margin_est", "z_peak_growth", "flown_margin_settled", "estimation_error"})
 # Margins are +inf when there is no point of interest to cover (speed_lp NO_POINTS_OF_INTEREST).
 MAY_BE_INFINITE = frozenset({"stability_margin", "stability_margin_est", "flown_margin",
-                             "flown_margin_planning_radius"})
+                             "flown_margin_planning_radius", "flown_margin_settled"})
 
 
 def reference_bound(scale: float, altitude: float, configured: float = 0.0) -> float:
