@@ -240,6 +240,7 @@ def main(argv: list[str] | None = None) -> int:
         noting = signal.getsignal(signal.SIGINT) is signal.default_int_handler
         if noting:
             signal.signal(signal.SIGINT, sigint)
+            sys.unraisablehook = sigint.unraisable
     except ValueError:  # not the main thread: signals are not ours to handle
         noting = False
     try:
@@ -265,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if noting:
             signal.signal(signal.SIGINT, signal.default_int_handler)
+            sys.unraisablehook = sigint.previous_unraisable
 
 
 def _interrupt_behind(error: BaseException) -> KeyboardInterrupt | None:

@@ -387,6 +387,39 @@ def test_a_ctrl_c_lost_at_start_up_still_stops_the_command(monkeypatch, capsys, 
         signal.signal(signal.SIGINT, previous)
 
 
+def test_a_ctrl_c_python_cannot_raise_is_neither_printed_nor_lost(monkeypatch, capsys):
+    """A real SIGINT inside a destructor (as inside llvmlite's ctypes callback or an import's weakref
+    callback): Python cannot raise its KeyboardInterrupt there and hands it to sys.unraisablehook, which
+    printed "Exception ignored ... Traceback". The command's hook keeps quiet about it, the note keeps
+    it (a run takes it over), and any other unraisable error is still printed."""
+    from mjtestbed import cli
+    from mjtestbed.runtime.clock import DeferredInterrupt
+
+    class Interrupting:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)
+
+    class Failing:
+        def __del__(self):
+            raise ValueError("a destructor's own error")
+
+    def lost_in_a_destructor(args):
+        Interrupting()  # dropped at once: its KeyboardInterrupt is unraisable
+        Failing()
+        with DeferredInterrupt() as interrupt:
+            return 130 if interrupt.requested else 0
+
+    handed_on = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda unraisable: handed_on.append(unraisable.exc_type))
+    before = sys.unraisablehook
+    monkeypatch.setattr(cli, "_cmd_run", lost_in_a_destructor)
+    assert cli.main(["run", "--out", "unused"]) == 130
+    assert handed_on == [ValueError]  # the interrupt kept quiet, the destructor's error handed on
+    assert "KeyboardInterrupt" not in capsys.readouterr().err
+    assert sys.unraisablehook is before  # main put the hook back
+
+
 # -- damaged files -----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):

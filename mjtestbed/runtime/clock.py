@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 import threading
 import time as wallclock
 
@@ -42,10 +43,19 @@ class NotedSigint:
 
     def __init__(self):
         self.received = False
+        self.previous_unraisable = sys.unraisablehook  # put back by whoever installed `unraisable`
 
     def __call__(self, signum, frame) -> None:
         self.received = True
         signal.default_int_handler(signum, frame)
+
+    def unraisable(self, unraisable) -> None:
+        """sys.unraisablehook while noting: a noted Ctrl-C that Python could not raise (inside a ctypes
+        callback of llvmlite's, a weakref callback) is not printed as "Exception ignored ... Traceback";
+        the note stands for it. Anything else goes to the hook that was there before."""
+        if self.received and issubclass(unraisable.exc_type, KeyboardInterrupt):
+            return
+        self.previous_unraisable(unraisable)
 
 
 class DeferredInterrupt:
