@@ -37,6 +37,7 @@ if _caller_sigint is not None:
     signal.signal(signal.SIGINT, _caller_sigint)
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+_ctrl_c_caught_by_main = False  # set by main when a KeyboardInterrupt reached it (console then skips shutdown)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -234,6 +235,8 @@ def _cmd_study(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    global _ctrl_c_caught_by_main
+    _ctrl_c_caught_by_main = False
     logging.basicConfig(level=os.environ.get("MJTESTBED_LOG", "WARNING"), format="%(levelname)s %(name)s: %(message)s")
     sigint = NotedSigint()
     try:  # only where Ctrl-C is Python's default: a caller's own handler stays
@@ -253,12 +256,14 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt as interrupt:  # e.g. Ctrl-C while the heavy modules are imported
         print("mjtestbed: interrupted", file=sys.stderr)
+        _ctrl_c_caught_by_main = True
         return interrupted_exit(interrupt.name if isinstance(interrupt, Interrupted) else None)
     except ImportError as error:  # Ctrl-C inside an extension module's initialisation (highspy's) ends as
         interrupt = _interrupt_behind(error)  # "ImportError: initialization failed", caused by the interrupt
         if interrupt is None and not sigint.received:  # (or not chained to it: then only the note knows)
             raise
         print("mjtestbed: interrupted", file=sys.stderr)
+        _ctrl_c_caught_by_main = True
         return interrupted_exit(interrupt.name if isinstance(interrupt, Interrupted) else None)
     except (RenderError, StorageError) as error:  # no GL here, a full disk: one line, no traceback
         print(f"mjtestbed: error: {error}", file=sys.stderr)
@@ -280,15 +285,26 @@ def _interrupt_behind(error: BaseException) -> KeyboardInterrupt | None:
     return None
 
 
-def _console() -> None:
-    """`python -m mjtestbed.cli`: main, with Ctrl-C before main's own handling still one line."""
+def console() -> None:
+    """The `mjtestbed` command (and `python -m mjtestbed.cli`): main's status as the exit status, with a
+    Ctrl-C before main's own handling still one line.
+
+    A Ctrl-C that main caught itself (in the imports or elsewhere outside a run's own orderly stop) ends
+    the process at once, stdout and stderr flushed, without Python's shutdown: an extension module
+    interrupted inside its import can crash that shutdown ("free(): double free detected", SIGABRT after
+    the one line; seen in 1 of 20 interrupted start-ups). Nothing of a run is open then."""
+    caught_here = False
     try:
         status = main()
     except KeyboardInterrupt:
         print("mjtestbed: interrupted", file=sys.stderr)
-        status = EXIT_INTERRUPTED
+        status, caught_here = EXIT_INTERRUPTED, True
+    if caught_here or _ctrl_c_caught_by_main:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
     sys.exit(status)
 
 
 if __name__ == "__main__":
-    _console()
+    console()
