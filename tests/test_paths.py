@@ -354,7 +354,7 @@ def plain_excess_walk(follower, dt):
 def plain_sample(follower, times):
     """PathFollower.sample in numpy: speeds stepped (accel_limit inf), the point's path time plus each time,
     modulo the period, found in the start times by searchsorted; a finite accel_limit, the plain walk to
-    each time and the speed there. The rest of a blend moves the point with its segment's ends."""
+    each time and the speed there. A blend moves the point with its segment's ends at its rate, over all the times."""
     times = np.asarray(times, dtype=float)
     clock, durations, n = follower._clock, follower._durations, follower.n_segments
     gain = np.ones(len(times))
@@ -376,10 +376,10 @@ def plain_sample(follower, times):
     position = follower.waypoints[segment] + fraction[:, None] * follower._vectors[segment]
     velocity = follower._velocities[segment] * gain[:, None]
     if follower._blend is not None:
-        _, rate, elapsed, duration = follower._blend
+        rate = follower._blend[1]
         under = (1.0 - fraction)[:, None] * rate[segment] + fraction[:, None] * rate[(segment + 1) % n]
-        position = position + np.clip(duration - elapsed, 0.0, times)[:, None] * under
-        velocity = velocity + (times < duration - elapsed)[:, None] * under
+        position = position + times[:, None] * under
+        velocity = velocity + under
     return position, velocity
 
 
@@ -498,3 +498,34 @@ def test_a_cap_below_the_points_speed_is_taken_at_once():
     follower.advance(0.3)  # the blend is over: its cap is lifted at the first advance after it
     follower.advance(0.02)
     assert 0.25 < follower.speed_now < 0.5 and follower.speed_excess < 0.0
+
+
+def test_a_horizon_shows_a_path_that_keeps_deforming_where_the_point_will_be():
+    """A path translated sideways at a constant rate, one blended update per 0.1 s iteration as the
+    planner sends them: the follower's samples ahead (past the blend's end too) are where the point
+    then is, to rounding; holding the path still at the blend's end (the old horizon) was behind by
+    the rate times the time past it."""
+    square = np.array([[0, 0], [4, 0], [4, 4], [0, 4]], dtype=float)
+    rate, iteration, dt = np.array([0.0, 0.05]), 0.1, 0.02
+    follower = PathFollower(square, 0.3)
+    shift = np.zeros(2)
+
+    def fly(seconds):  # whole control periods, an update at the start of each iteration
+        nonlocal shift
+        for _ in range(int(round(seconds / dt))):
+            if follower._blend is None or follower._blend[2] >= follower._blend[3]:
+                shift = shift + rate * iteration
+                follower.set_path(square + shift, blend=iteration)
+            follower.advance(dt)
+
+    fly(0.52)  # mid-blend: 0.08 s of this one left
+    assert follower._blend is not None and follower._blend[3] - follower._blend[2] == pytest.approx(0.08)
+    times = np.array([0.0, 0.04, 0.08, 0.3, 0.62, 0.8])
+    predicted = follower.sample(times).position
+    actual, flown = [], 0.0
+    for t in times:
+        fly(t - flown)
+        flown = t
+        actual.append(follower.position)
+    assert np.allclose(predicted, np.array(actual), rtol=0, atol=1e-12)
+    assert np.linalg.norm(rate) * (0.8 - 0.08) > 0.03  # what a horizon held still at the blend's end missed

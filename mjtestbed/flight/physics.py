@@ -92,7 +92,8 @@ def separated_references(references, offset: np.ndarray, rate: np.ndarray, separ
     pull back shrinks it, plus the current hold fading over 0.8 s) 0.17 / 0.18 m, 0.134 / 0.137 m, 0.267 /
     0.284 m; this one 0.153 / 0.143 m, 0.080 / 0.075 m, 0.347 / 0.342 m, the largest errors then the
     same as with the filter off (LP speed changes stepping the references; taken up at speeds.accel_max
-    since: 0.0998 / 0.091 m, 0.073 / 0.069 m, 0.346 / 0.340 m); the head-on and
+    since: 0.0998 / 0.091 m, 0.073 / 0.069 m, 0.346 / 0.340 m; with horizons that show the paths deforming
+    (PathFollower.sample), 2026-12-25 on another machine: 0.074 / 0.070 m, 0.064 / 0.065 m, 0.346 / 0.342 m); the head-on and
     crossing encounters of tests/test_separation.py 0.082 / 0.092 -> 0.066 / 0.066 m, closest 0.247 /
     0.279 -> 0.342 / 0.361 m.
 

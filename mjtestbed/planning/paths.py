@@ -332,16 +332,24 @@ class PathFollower:
 
     def sample(self, times: np.ndarray) -> ReferenceSample:
         """The reference at ``times`` (H,) seconds ahead (>= 0), without moving the point: `_sample_kernel`
-        on this follower's one row (tests/test_paths.py holds it to a plain formulation, to the bit)."""
+        on this follower's one row (tests/test_paths.py holds it to a plain formulation, to the bit).
+
+        While a blend moves the waypoints, the samples show the path deforming at the blend's rate over all
+        of ``times``, also past the blend's end: in shaping each iteration's blend takes over from the last
+        (it lasts at least the iteration), so the path keeps moving, and a horizon that held it still at the
+        blend's end showed a controller a line that then moved away under it (waypoints at up to
+        speeds.deformation_share v_max). swarm16 in physics, seeds 0 / 5: largest tracking error 0.0998 /
+        0.102 m -> 0.074 / 0.079 m, 99.9th percentile 0.073 / 0.074 -> 0.064 / 0.065 m; the paper run 0.069 ->
+        0.067 m. Where the path then stops (the gate closes), the next iteration's update says so."""
         times = np.ascontiguousarray(times, dtype=float)
-        blending, rates, remaining = _blend_arrays([self])
+        blending, rates = _blend_arrays([self])
         row = slice(self._row, self._row + 1)
         segments, fractions, excesses = self._points[0][row], self._points[1][row], self._points[4][row]
         position, velocity = np.empty((1, len(times), 3)), np.empty((1, len(times), 3))
         _compiled("_sample_kernel")(self._clock[None], self._durations[None], self._waypoints[None], self._vectors[None],
                                     self._velocities[None], self._lengths[None], self._flown[None],
                                     np.array([self._accel_limit]), segments, fractions, excesses, blending, rates,
-                                    remaining, times, 1.0, 0.0, position, velocity)
+                                    times, 1.0, 0.0, position, velocity)
         return ReferenceSample(times=times, position=position[0, :, :2], velocity=velocity[0, :, :2])
 
 
@@ -370,16 +378,15 @@ def _position_kernel(waypoints, segments, fractions, out):  # pragma: no cover (
             out[r, k] = waypoints[r, start, k] + f * (waypoints[r, end, k] - waypoints[r, start, k])
 
 
-def _blend_arrays(followers: Sequence[PathFollower]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _blend_arrays(followers: Sequence[PathFollower]) -> tuple[np.ndarray, np.ndarray]:
     """The followers' blends as `_sample_kernel` reads them: (blending (N,), the waypoints' rates (N, n, 2),
-    zeros for a follower not blending, and (N, 1, 2) when none is; the blends' seconds left (N,))."""
+    zeros for a follower not blending, and (N, 1, 2) when none is)."""
     blends = [f._blend for f in followers]
     if not any(b is not None for b in blends):
-        return np.zeros(len(followers), dtype=bool), np.zeros((len(followers), 1, 2)), np.zeros(len(followers))
+        return np.zeros(len(followers), dtype=bool), np.zeros((len(followers), 1, 2))
     n = followers[0].n_segments
     return (np.array([b is not None for b in blends]),
-            np.array([b[1] if b is not None else np.zeros((n, 2)) for b in blends]),
-            np.array([b[3] - b[2] if b is not None else 0.0 for b in blends]))
+            np.array([b[1] if b is not None else np.zeros((n, 2)) for b in blends]))
 
 
 def sample_followers(followers: Sequence[PathFollower], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -477,7 +484,7 @@ class FollowerStack:
                 np.multiply(sample.position, scale, out=position[r, :, :2])
                 np.multiply(sample.velocity, scale, out=velocity[r, :, :2])
             return position, velocity
-        blending, rates, remaining = _blend_arrays(followers)
+        blending, rates = _blend_arrays(followers)
         points = self._own_points()
         if points is None:
             segments = np.array([f.segment for f in followers], dtype=np.int64)
@@ -489,7 +496,7 @@ class FollowerStack:
         velocity = np.empty((len(followers), len(times), 3))
         _compiled("_sample_kernel")(self._clocks, self._durations, self._waypoints, self._vectors, self._velocities,
                                     self._lengths, self._flown, self._accels, segments, fractions, excesses, blending,
-                                    rates, remaining, times, float(scale), float(height), position, velocity)
+                                    rates, times, float(scale), float(height), position, velocity)
         return position, velocity
 
     def advance(self, dt: float) -> None:
@@ -574,7 +581,7 @@ def _advance_kernel(lengths, flown, accels, dt, segments, fractions, distances, 
 
 
 def _sample_kernel(clocks, durations, waypoints, vectors, velocities, lengths, flown, accels, segments, fractions,
-                   excesses, blending, rates, remaining, times, scale, height, position, velocity):  # pragma: no cover
+                   excesses, blending, rates, times, scale, height, position, velocity):  # pragma: no cover
     """PathFollower.sample for every follower r and time h (see sample_followers_scaled), compiled.
 
     Speeds that step at waypoints (accel_limit inf): the point's path time now plus each time, modulo the
@@ -610,10 +617,10 @@ def _sample_kernel(clocks, durations, waypoints, vectors, velocities, lengths, f
             for k in range(2):
                 p = waypoints[r, segment, k] + fraction * vectors[r, segment, k]
                 v = velocities[r, segment, k] * gain
-                if blending[r]:  # the rest of the blend moves the point with its segment's ends
+                if blending[r]:  # the path deforming at its blend's rate moves the point with its segment's ends
                     under = (1.0 - fraction) * rates[r, segment, k] + fraction * rates[r, (segment + 1) % n, k]
-                    p = p + min(max(remaining[r], 0.0), times[h]) * under
-                    v = v + (1.0 if times[h] < remaining[r] else 0.0) * under
+                    p = p + times[h] * under
+                    v = v + under
                 position[r, h, k] = scale * p
                 velocity[r, h, k] = v * scale
             position[r, h, 2] = height
