@@ -228,3 +228,20 @@ def test_ray_backend_gives_the_same_tables(tiny, tmp_path):
     assert result.completed and len(result.ran) == 2 and result.backend == "ray"
     for name, text in tables.items():
         assert (study / name).read_text() == text, name
+
+
+@pytest.mark.slow
+def test_a_settled_case_reports_the_settled_flown_margin_beside_the_worst_window(physics_paper_run):
+    """The paper's physics run, measured as a study case: its settled flown margin is the last settling row's
+    metrics.csv flown_margin_settled, and the results table carries it."""
+    import numpy as np
+
+    from mjtestbed.study.analysis import measure_run
+
+    out, _ = physics_paper_run
+    measured = measure_run(out, warmup=0.0, phases=("settling",))
+    metrics = read_metrics(out)
+    settling = np.flatnonzero(metrics["phase"] == "settling")
+    assert len(settling) and measured.insufficient is None, measured.insufficient
+    assert measured.flown_margin_settled == metrics["flown_margin_settled"][settling[-1]]
+    assert np.isfinite(measured.flown_margin_settled) and measured.flown_margin <= measured.flown_margin_settled + 1.0

@@ -13,6 +13,9 @@ settling (the rows whose window lies inside settling) and reports:
     flown_margin_rho        the worst flown margin with the planning radius rho (no inflation)
     flown_margin            ... with the inflation it flew (the scenario's, the paper's 5%)
     flown_at                ... at each inflation of sweep.inflation (replayed)
+    flown_margin_settled    at the flown inflation, over the last whole laps of settling (metrics.csv's), beside
+                            the worst window: where laps differ (gusts, robots holding each other) the worst
+                            window is the last lap's luck, whole laps are what keeps Z bounded
     inflation_to_lp         the smallest inflation whose flown margin reaches the plan's LP margin S
                             at every row of that period
     inflation_to_positive   the smallest that keeps it > 0 there (Z bounded along this flight)
@@ -83,6 +86,7 @@ class Measurement:
     flown_margin: float = NAN  # worst over the last period, at flown_inflation (metrics.csv flown_margin)
     flown_margin_rho: float = NAN  # worst over the last period, planning radius (flown_margin_planning_radius)
     flown_change: float = NAN  # worst flown margin of the last period minus that of the period before
+    flown_margin_settled: float = NAN  # over the last whole laps of settling, at flown_inflation (its last row)
     flown_at: tuple = ()  # ((inflation, replayed worst flown margin over the last period), ...) over sweep.inflation
     inflation_to_lp: float = NAN  # smallest inflation whose flown margin >= final_margin (replay); inf: > 100%
     inflation_to_positive: float = NAN  # smallest inflation whose flown margin > 0 (replay); inf: > 100%
@@ -187,6 +191,9 @@ def _flown(record: FlightRecord, status: str, inflations: Sequence[float]) -> di
     last = inside[-period_rows:] if len(inside) else np.array([record.rows - 1])
     figures.update(flown_margin=float(np.min(metrics["flown_margin"][last])),
                    flown_margin_rho=float(np.min(metrics["flown_margin_planning_radius"][last])))
+    settled = metrics.get("flown_margin_settled")  # (runs before it have no such column)
+    if settled is not None and len(settling):
+        figures["flown_margin_settled"] = float(settled[settling[-1]])
     if period_rows and len(inside) >= 2 * period_rows:
         before = inside[-2 * period_rows:-period_rows]
         figures["flown_change"] = figures["flown_margin"] - float(np.min(metrics["flown_margin"][before]))

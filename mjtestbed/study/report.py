@@ -63,6 +63,7 @@ CASE_COLUMNS: tuple[tuple[str, Callable[[CaseResult], Any], str], ...] = (
     ("flown_inflation", lambda r: r.measurement.flown_inflation, "pct"),
     ("flown_margin", lambda r: r.measurement.flown_margin, ".1f"),
     ("flown_change", lambda r: r.measurement.flown_change, ".2f"),
+    ("flown_margin_settled", lambda r: r.measurement.flown_margin_settled, ".1f"),
     ("flown_at", lambda r: " ".join(f"{100 * x:g}%:{m:.2f}" for x, m in r.measurement.flown_at), "s"),
     ("inflation_to_lp", lambda r: r.measurement.inflation_to_lp, "pct"),
     ("inflation_to_positive", lambda r: r.measurement.inflation_to_positive, "pct"),
@@ -98,7 +99,9 @@ CRITERION = (
     "trajectory (mjtestbed/runtime/replay.py). "
     "required_inflation = max horizontal tracking error / (rho x world.scale) is the geometric bound (sufficient, "
     "not necessary). A flight that did not complete, never settled for three periods, ended with S <= 0 or whose "
-    "worst flown margin still moved from one period to the next is 'insufficient' and recommends nothing.")
+    "worst flown margin still moved from one period to the next is 'insufficient' and recommends nothing. "
+    "flown_margin_settled (results) is the flown margin over the last whole laps of settling: where laps differ "
+    "(gusts, robots holding each other) the worst window is the last lap's luck, whole laps keep Z bounded.")
 
 def _csv_value(value: Any) -> str:
     if value is None:
