@@ -31,6 +31,7 @@ def run_dir(tmp_path_factory):
         values.update(coef_error=decay[k], consensus_error=decay[k], integral_param_error=decay[k],
                       mean_waypoint_error=decay[k], stability_margin=40.0 - 80 * decay[k],
                       flown_margin=38.0 - 80 * decay[k], flown_margin_planning_radius=35.0 - 80 * decay[k],
+                      flown_margin_settled=39.0 - 80 * decay[k] if phase[k] == "settling" else float("nan"),
                       mean_accumulation=float(k if k < N_LEARN else N_LEARN * (1 + decay[k])),
                       event=-1.0, relearning=0.0)  # a run without field events
         rows.append([int(iteration[k]), repr(float(time[k])), phase[k]] + [repr(float(values[n])) for n in METRICS_COLUMNS[3:]])
@@ -100,7 +101,11 @@ def test_fig10_keeps_the_flown_margins_and_their_legend(metrics):
     assert any(t.startswith("LP margin S") for t in texts)
     assert any(f"{gaps['flown_margin']:+.1f} from S" in t for t in texts)
     assert any(f"{gaps['flown_margin_planning_radius']:+.1f} from S" in t for t in texts)
-    assert len(ax.get_lines()) == 4  # S, two flown margins, the zero line
+    assert any(t.startswith("flown over whole laps") and f"{gaps['flown_margin_settled']:+.1f} from S" in t for t in texts)
+    assert len(ax.get_lines()) == 5  # S, three flown margins, the zero line
+    unsettled = {**metrics, "flown_margin_settled": np.full(len(metrics["time"]), np.nan)}  # a run that never settled
+    assert "flown_margin_settled" not in figures.flown_margin_gaps(unsettled)
+    assert len(build_figure(unsettled, spec).axes[0].get_lines()) == 4
 
 
 def test_any_metric_column_by_spec_alone(run_dir, metrics):

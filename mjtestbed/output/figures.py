@@ -149,13 +149,16 @@ def plot_transition(run_dir: os.PathLike) -> Path | None:
 FLOWN_MARGINS = (  # drawn beside the LP margin in Fig. 10: what the true flight achieved
     ("flown_margin", "flown, consuming radius", "tab:orange"),
     ("flown_margin_planning_radius", r"flown, planning radius $\rho$", "tab:green"),
+    ("flown_margin_settled", "flown over whole laps of settling", "tab:red"),  # NaN before settling: not drawn there
 )
 
 
 def flown_margin_gaps(metrics: dict) -> dict[str, float]:
-    """At the run's last row: each flown margin minus the LP margin S (what the flight cost, or won)."""
+    """At the run's last row: each flown margin minus the LP margin S (what the flight cost, or won); a
+    margin the run has no value of at its end (the settled one of a run that never settled) is left out."""
     planned = float(metrics["stability_margin"][-1])
-    return {name: float(metrics[name][-1]) - planned for name, _, _ in FLOWN_MARGINS if name in metrics}
+    return {name: float(metrics[name][-1]) - planned for name, _, _ in FLOWN_MARGINS
+            if name in metrics and np.isfinite(metrics[name][-1])}
 
 
 def _draw_flown_margins(ax, x, metrics, rows) -> None:

@@ -68,6 +68,7 @@ METRIC_TITLES = {  # short enough to be read whole above a plot in a two-column 
     "tracking_error": "tracking error (m)",
     "flown_margin": "flown S",
     "flown_margin_planning_radius": "flown S (rho)",
+    "flown_margin_settled": "flown S (laps)",
     "z_peak_growth": "Z peak growth",
     "estimation_error": "estimation error (m)",
 }
