@@ -458,11 +458,11 @@ class Run:
         """
         loop, snapshots = self.scenario.loop, self.scenario.render.snapshot_iterations
         last_snapshot = max(snapshots, default=0)
-        # settle_start: the iteration settling begins at; the bar counts each phase's own iterations
+        # the bar counts each phase's own iterations
         first_error, settle_until, settle_total, iteration = None, None, 0, 0
         budget = loop.shaping_iterations
-        # iteration the shaping stint began; time and iteration settling began
-        stint_start, settle_start, settle_first = 0, -math.inf, 0
+        # iteration the shaping stint began; iteration settling began (its flight time: self.settling_since)
+        stint_start, settle_first = 0, 0
         shaping_start_time = self.sim_time
         while True:
             phase = Phase.SHAPING if settle_until is None else Phase.SETTLING
@@ -487,7 +487,7 @@ class Run:
                 self._progress(phase, iteration - stint_start, budget, end)
             else:
                 self._progress(phase, iteration - settle_first, settle_total, end)
-            if settle_until is not None and self.schedule is not None and self._disturbed_since(settle_start):
+            if settle_until is not None and self.schedule is not None and self._disturbed_since(self.settling_since):
                 log.info("a field change at t = %.1f s: back to shaping", self.sim_time)
                 settle_until, stint_start, self.settling_since = None, iteration, math.nan
             if settle_until is None:
@@ -500,8 +500,7 @@ class Run:
                     # (study.analysis: ceil(T outer_hz) rows), so that settle_periods periods hold as many windows
                     period = math.ceil(slowest * loop.outer_hz - 1e-9) / loop.outer_hz
                     settle = min(loop.settle_periods * period, loop.max_settle_iterations / loop.outer_hz)
-                    settle_until, settle_start, settle_first = self.sim_time + settle, self.sim_time, iteration
-                    self.settling_since = settle_start
+                    settle_until, self.settling_since, settle_first = self.sim_time + settle, self.sim_time, iteration
                     # for the progress bar (an estimate: settling ends on sim time, so the bar's hook
                     # closes it at the count actually run)
                     settle_total = max(1, int(round(settle * loop.outer_hz)))
