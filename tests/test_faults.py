@@ -283,7 +283,7 @@ def test_sigint_while_the_figures_are_drawn_never_leaves_completed_with_missing_
 @pytest.mark.slow
 def test_a_killed_run_keeps_a_recording_readable_to_its_last_flush(tmp_path):
     out = tmp_path / "run"
-    # 50 laps: the run cannot end before the kill (with 5 it had ended once, its recording closed, on a loaded machine)
+    # 50 laps: the run cannot end before the kill (a 5-lap run can end within the wait after its 10th row)
     process = launch(out, "--set", "loop.learning_laps=50", render=False)
     wait_for(lambda: len(rows(out)) >= 10, process)
     time.sleep(2.5)  # past the recording's time-based flush (1 s)
@@ -347,11 +347,11 @@ def test_ctrl_c_inside_an_extensions_import_is_one_line_exit_130(monkeypatch, ca
         cli.main(["run", "--out", "unused"])
 
 
-def test_a_ctrl_c_lost_at_start_up_still_stops_the_command(monkeypatch, capsys, tmp_path):
+def test_a_ctrl_c_lost_at_start_up_still_stops_the_command(monkeypatch, capsys):
     """A real SIGINT that Python loses: an extension turns it into an ImportError that does not chain it
     (numpy's "PyCapsule_Import could not import module datetime" was seen), or an import's weakref callback
-    only prints it. The command's note of the signal still makes the first one, and the second (a run
-    taking SIGINT over after the lost Ctrl-C) one line and exit 130, and the run writes nothing."""
+    only prints it. The command's note of the signal still makes the first one line and exit 130, and a
+    run that takes SIGINT over after the lost Ctrl-C stops at its first check, once."""
     from mjtestbed import cli
 
     def unchained(args):

@@ -528,4 +528,5 @@ def test_a_horizon_shows_a_path_that_keeps_deforming_where_the_point_will_be():
         flown = t
         actual.append(follower.position)
     assert np.allclose(predicted, np.array(actual), rtol=0, atol=1e-12)
-    assert np.linalg.norm(rate) * (0.8 - 0.08) > 0.03  # what a horizon held still at the blend's end missed
+    held = predicted - np.maximum(times - 0.08, 0.0)[:, None] * rate  # the path held still at the blend's end
+    assert np.linalg.norm(np.array(actual)[-1] - held[-1]) > 0.03  # what that horizon missed at 0.8 s
