@@ -342,6 +342,12 @@ class AdaptationSection:
     relearn_time: float = 30.0  # s of re-learning after an alarm; 0 = never (detection only reported)
     detection_window: float = 1.0  # s of residuals averaged
     detection_floor: float = 5.0  # phi units of residual a learned estimate may leave
+    # physics mode: a measurement whose believed position lies within this many position-fix stds
+    # (flight profile: mocap_position_std or gnss_position_std) of a basis truncation circle is not
+    # learnt from (Planner._unambiguous says why); 0 learns from every one (the paper's exact positions).
+    # 2 by measurement (swarm16, learning lap, seeds 0..3): lab (0.5 mm fix) 1 and 2 mm bands alike,
+    # outdoor (15 mm) 20 mm best, 30 mm close, 60 mm drops too many samples (README "Real flight")
+    truncation_guard: float = 2.0
 
     def validate(self, prefix: str) -> None:
         _range(f"{prefix}.gamma", self.gamma, 0, 1e3 * GAIN_MAX)
@@ -356,6 +362,7 @@ class AdaptationSection:
         _check(0 < self.detection_window <= 100, f"{prefix}.detection_window", "must be a time in (0, 100] s",
                self.detection_window)
         _non_negative(f"{prefix}.detection_floor", self.detection_floor)
+        _range(f"{prefix}.truncation_guard", self.truncation_guard, 0, 10.0, low_open=False, why="position-fix stds")
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,25 @@ def test_basis_value_at_centre_and_truncation():
     assert outside == 0.0
 
 
+def test_near_truncation_is_within_the_band_of_some_truncation_circle():
+    """Against a plain loop over points and centres, on points placed at known distances from the
+    circle of centre 13 (0.5, 0.5) and at random."""
+    basis = paper_basis()
+    band = 1e-3
+    offsets = np.array([-2.0, -0.999, -0.5, 0.0, 0.5, 0.999, 2.0]) * band  # from the circle, radially
+    ray = np.array([np.cos(np.radians(45)), np.sin(np.radians(45))])  # where no other circle comes within 0.04
+    on_ray = basis.centres[12] + (basis.rho_trunc + offsets)[:, None] * ray
+    points = np.concatenate([on_ray, np.random.default_rng(3).uniform(0, 1, (400, 2))])
+    expected = [any(abs(np.hypot(*(q - mu)) - basis.rho_trunc) < band for mu in basis.centres) for q in points]
+    got = basis.near_truncation(points, band)
+    assert got.tolist() == expected
+    # the ray's points: near exactly where |offset| < band
+    assert got[:7].tolist() == [False, True, True, True, True, True, False]
+    assert 0 < np.count_nonzero(expected) < len(expected) - 7  # the random points test both outcomes
+    assert not basis.near_truncation(points, 0.0).any()
+    assert basis.near_truncation(points.reshape(-1, 1, 2), band).shape == (len(points), 1)
+
+
 def test_centres_are_numbered_row_by_row_from_one():
     centres = paper_basis().centres
     assert np.allclose(centres[0], [0.1, 0.1])  # j = 1

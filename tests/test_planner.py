@@ -116,3 +116,49 @@ def test_paths_held_still_keep_their_voronoi_moments():
     moved = planner.step(positions, shaping=True).moments  # the first shaping step starts from the same waypoints
     assert moved is first
     assert planner.step(positions, shaping=True).moments is not first  # which it moved
+
+
+def test_measurements_near_a_truncation_circle_are_not_learnt_from_in_learning_or_relearning():
+    """With a truncation band, a robot whose believed position is within it of a truncation circle
+    adds nothing to Lambda_r, lambda_r; the others add exactly what they add without a band (learning
+    and re-learning alike); the left-out samples are counted."""
+    from mjtestbed.planning.adaptation import RelearningSettings
+
+    scenario = scenarios.load(scenarios.default_path(), overrides=["mode=kinematic"])
+    field = true_field(scenario)
+    basis = field.basis
+    centre = basis.centres[12]
+    positions = np.array([centre + [basis.rho_trunc + 2e-4, 0.0],  # 0.2 mm of env units outside the circle
+                          centre + [0.05, 0.05]])  # well inside, far from every circle
+    assert basis.near_truncation(positions, 1e-3).tolist() == [True, False]
+    phi = field(positions)
+    for relearn in (False, True):
+        planners = []
+        for band in (0.0, 1e-3):
+            planner = build_planner(scenario, basis)
+            planner.truncation_band = band
+            if relearn:  # a detected change has turned both robots' weights back on
+                planner.relearning.until[:] = 1e9
+            planner.observe(positions, phi, 0.02, learning=not relearn, time=1.0)
+            planners.append(planner)
+        plain, banded = (p.estimator for p in planners)
+        assert np.any(plain.information[0]) and np.any(plain.measurements[0])
+        assert not np.any(banded.information[0]) and not np.any(banded.measurements[0])
+        np.testing.assert_array_equal(banded.information[1], plain.information[1])
+        np.testing.assert_array_equal(banded.measurements[1], plain.measurements[1])
+        assert (planners[0].ambiguous_samples, planners[1].ambiguous_samples) == (0, 1)
+    assert isinstance(planners[0].relearning.settings, RelearningSettings)
+
+
+def test_the_truncation_band_is_the_guard_in_position_fix_stds_of_a_physics_flight_on_estimates():
+    from mjtestbed.runtime.loop import truncation_band
+
+    def band(*overrides):
+        return truncation_band(scenarios.load_scenario("swarm16", overrides=list(overrides)))
+
+    # lab: 0.5 mm mocap fix, outdoor: 15 mm GNSS (mjtestbed/profiles.py); swarm16 is 4 m per unit
+    assert band() == pytest.approx(2.0 * 0.0005 / 4.0, rel=1e-12)
+    assert band("flight.profile=outdoor", "adaptation.truncation_guard=1.5") == pytest.approx(1.5 * 0.015 / 4.0)
+    assert band("flight.profile=ideal") == 0.0  # flies on the true state
+    assert band("mode=kinematic") == 0.0
+    assert band("adaptation.truncation_guard=0") == 0.0

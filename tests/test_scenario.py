@@ -48,6 +48,8 @@ BAD = {
     "label": ("[render]\nlabel = 1\n", "render.label must be true or false"),
     "no acceleration": ("[speeds]\naccel_max = 0.0\n", "speeds.accel_max must be a positive number"),
     "acceleration flag": ("[speeds]\naccel_max = true\n", "speeds.accel_max must be"),
+    "truncation guard": ("[adaptation]\ntruncation_guard = -1\n",
+                         "adaptation.truncation_guard must be a number in [0, 10] (position-fix stds)"),
 }
 
 

@@ -9,6 +9,7 @@ from paper_claims import check_learning, check_shaping
 
 from mjtestbed import scenario as scenarios
 from mjtestbed.flight.separation import closest_pair
+from mjtestbed.rundir import read_metrics
 from mjtestbed.runtime.assembly import run_scenario
 
 
@@ -68,3 +69,37 @@ def test_the_swarm_scenarios_keep_the_papers_speeds_in_metres():
             assert getattr(swarm.speeds, key) * swarm.world.scale == pytest.approx(
                 getattr(paper.speeds, key) * paper.world.scale)
         assert swarm.sensor.rho * swarm.world.scale == pytest.approx(paper.sensor.rho * paper.world.scale)
+
+
+def straddles(out, basis, scale: float, band: float, until: float) -> tuple[int, int]:
+    """Robot-samples of trajectory.npz up to ``until`` s whose true and believed positions lie on two
+    sides of a truncation circle (K at the one and phi at the other disagree by a jump): how many, and
+    how many of them have the believed position within ``band`` of a circle (those are not learnt from)."""
+    trajectory = np.load(out / "trajectory.npz")
+    rows = trajectory["time"] <= until + 1e-9
+    true, believed = (trajectory[key][rows][..., :2] / scale for key in ("position", "estimate"))
+    inside = [np.linalg.norm(q[..., None, :] - basis.centres, axis=-1) <= basis.rho_trunc for q in (true, believed)]
+    straddling = np.any(inside[0] != inside[1], axis=-1)
+    return int(np.count_nonzero(straddling)), int(np.count_nonzero(straddling & basis.near_truncation(believed, band)))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 2])
+def test_swarm16_physics_learning_lap_keeps_the_papers_claims_whatever_the_positioning_noise(tmp_path, seed):
+    """The learning lap on the lab profile (0.5 mm motion-capture noise): positions believed within
+    adaptation.truncation_guard fix stds of a truncation circle are not learnt from, so Figs. 4-7 hold
+    for every draw of the noise. Seed 2 is the draw that failed Fig. 6 without the guard (the end of
+    learning at 3.1e-3 of the peak of integral_param_error for the 1e-3 asked: 8 of its samples
+    straddled a circle); in the guard run's own flight the noise straddles circles too, and the guard
+    leaves out every such sample of the learning lap."""
+    from mjtestbed.runtime.loop import true_field
+
+    scenario, out, summary = run(tmp_path, "swarm16", [f"seed={seed}", "loop.shaping_iterations=0"])
+    assert summary["status"] == "completed", summary["error"]
+    check_learning(out)
+    band = summary["learning"]["truncation_band"]
+    assert band == pytest.approx(scenario.adaptation.truncation_guard * 0.0005 / scenario.world.scale)
+    assert summary["learning"]["ambiguous_samples"] > 0
+    learning_end = float(np.max(read_metrics(out)["time"]))  # shaping_iterations = 0: every row is learning's
+    straddling, caught = straddles(out, true_field(scenario).basis, scenario.world.scale, band, learning_end)
+    assert straddling > 0 and caught == straddling

@@ -194,13 +194,19 @@ class Relearning:
 
     def relearning(self) -> np.ndarray:
         """(N,) bool: robots whose measurement weight is on now."""
-        return self.time < self.until
+        return self.relearning_at(self.time)
+
+    def relearning_at(self, flight_time: float) -> np.ndarray:
+        """(N,) bool: robots whose measurement weight is on at ``flight_time`` (s)."""
+        return flight_time < self.until
 
     def _restart_window(self) -> None:
         self._count = 0
 
     def observe(self, estimator: ParameterEstimator, basis_values: np.ndarray, phi_values: np.ndarray,
-                dt: float, flight_time: float) -> None:
+                dt: float, flight_time: float, *, usable: np.ndarray | None = None) -> None:
+        """One control period's measurements: learnt from by the robots re-learning (``usable`` (N,)
+        False leaves a robot's sample out of that, Planner._unambiguous), else watched for a change."""
         s = self.settings
         self.time = float(flight_time)
         if self._buffer is None:
@@ -209,7 +215,7 @@ class Relearning:
             self.threshold = detection_threshold(s.floor, s.noise, samples, s.false_alarm)
         active = self.relearning()
         if active.any():
-            weights = np.where(active, self.weight, 0.0)
+            weights = np.where(active if usable is None else active & usable, self.weight, 0.0)
             if s.forgetting == "exponential":
                 decay = math.exp(-dt / s.forgetting_time)
                 estimator.information[active] *= decay

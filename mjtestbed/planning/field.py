@@ -58,6 +58,19 @@ class Basis:
         values = np.exp(-squared / (2 * self.sigma**2)) / (2 * np.pi * self.sigma**2)
         return np.where(squared <= self.rho_trunc**2, values, 0.0)
 
+    def near_truncation(self, q: np.ndarray, band: float) -> np.ndarray:
+        """Whether each point q (..., 2) lies within ``band`` of some truncation circle |q - mu_j| = rho_trunc.
+
+        K_j jumps there from exp(-rho_trunc^2 / (2 sigma^2)) of its peak to 0 (0.88 with the paper's
+        sigma = 0.4, rho_trunc = 0.2: a jump of 53 phi units under a hot spot of 60), so a position
+        known only to within ``band`` cannot tell which side of the jump the sensor was: K at the
+        believed position and phi at the true one then disagree by up to that much (Planner.observe).
+        Returns (...,) bool; band 0 gives all False.
+        """
+        q = np.asarray(q, dtype=float)
+        distances = np.sqrt(np.sum((q[..., None, :] - self.centres) ** 2, axis=-1))
+        return np.any(np.abs(distances - self.rho_trunc) < band, axis=-1)
+
 
 def paper_basis(*, sigma: float = PAPER_SIGMA, rho_trunc: float = PAPER_RHO_TRUNC, grid: int = PAPER_GRID) -> Basis:
     """The basis of the paper's Section IV: a grid x grid lattice of centres over Q."""

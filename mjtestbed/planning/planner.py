@@ -94,9 +94,14 @@ class Planner:
         *,
         adaptation: AdaptationGains,
         relearning: RelearningSettings | None = None,
+        truncation_band: float = 0.0,
     ):
         self.settings = settings
         self.basis = basis
+        # measurements whose believed position lies within this of a truncation circle are not learnt
+        # from (observe says why); environment units, 0 = every measurement (exact positions, the paper)
+        self.truncation_band = float(truncation_band)
+        self.ambiguous_samples = 0  # robot-samples left out for it, over the run
         self.paths = [np.array(p, dtype=float) for p in initial_paths]
         self.poi_candidates = np.asarray(poi_candidates, dtype=float)
         self._poi_basis = basis(self.poi_candidates)
@@ -134,11 +139,32 @@ class Planner:
         """Feed the measurements phi(p_r) taken at positions (N, 2) over dt seconds of flight, ending at
         flight time ``time`` (s)."""
         if learning:  # the measurement term (17)-(18) is off after the learning phase (w_r = 0) ...
+            weight, usable = self.estimator.gains.learning_weight, self._unambiguous(positions)
             self.estimator.observe(self.basis(positions), phi_measured, dt,
-                                   weight=self.estimator.gains.learning_weight)
+                                   weight=weight if usable is None else np.where(usable, weight, 0.0))
         elif self.relearning is not None:  # ... unless a detected change turns it back on
+            usable = self._unambiguous(positions) if self.relearning.relearning_at(time).any() else None
             self.relearning.observe(self.estimator, self.basis(positions), np.asarray(phi_measured, dtype=float),
-                                    dt, time)
+                                    dt, time, usable=usable)
+
+    def _unambiguous(self, positions: np.ndarray) -> np.ndarray | None:
+        """(N,) which robots' measurements may be learnt from; None: all (no truncation band).
+
+        Why. phi is measured where a robot is, K is evaluated where it believes it is (DESIGN.md
+        section 4). K jumps at every truncation circle (Basis.near_truncation), so a sample whose
+        believed position is within the positioning error of one can pair phi from one side with K from
+        the other: a regressor wrong by ~0.88 a_j in one sample, which the stiff law (gamma = 3000) then
+        holds. Measured on swarm16, lab profile (0.29 mm RMS estimate error per axis): 4-12 such
+        samples in the learning lap, depending on the seed, left integral_param_error at 0.29-11 at its
+        end (8e-5 to 3e-3 of its peak); with exact positions 0.35, and with these samples left out
+        (a 1 mm band) 0.37-1.43 over the same seeds. Leaving a sample out loses little: a robot crosses
+        the band in a fraction of one control period.
+        """
+        if self.truncation_band <= 0.0:
+            return None
+        usable = ~self.basis.near_truncation(positions, self.truncation_band)
+        self.ambiguous_samples += int(usable.size - np.count_nonzero(usable))
+        return usable
 
     def phi_of_interest(self, a: np.ndarray) -> np.ndarray:
         """phi = K^T a on the candidate grid (k,), zeroed where it does not exceed the threshold.

@@ -99,7 +99,19 @@ def build_planner(scenario: Scenario, basis) -> Planner:
         window=a.detection_window, floor=a.detection_floor, noise=scenario.sensor.measurement_noise,
     )
     return Planner(settings, basis, initial_paths(scenario), grid_centres(scenario.planner.poi_grid), adaptation=gains,
-                   relearning=relearning)
+                   relearning=relearning, truncation_band=truncation_band(scenario))
+
+
+def truncation_band(scenario: Scenario) -> float:
+    """How near a truncation circle (environment units) a believed position may not be learnt from:
+    adaptation.truncation_guard position-fix stds in a physics flight on estimates, else 0 (kinematic
+    robots and the ideal profile know where they are)."""
+    if scenario.mode != "physics":
+        return 0.0
+    realism = scenario.flight.resolved()
+    if not realism.estimated:
+        return 0.0
+    return scenario.adaptation.truncation_guard * realism.fix()[2] / scenario.world.scale
 
 
 def field_schedule(scenario: Scenario, field: SensoryField) -> FieldSchedule | None:
@@ -619,6 +631,9 @@ class Run:
             # swarm: the separation filter's settings and activations, the closest approach of the true
             # positions (and of the references) over the run
             "separation": self.separation_summary(),
+            # measurements not learnt from for a believed position within the band of a truncation circle
+            "learning": {"truncation_band": self.planner.truncation_band,
+                         "ambiguous_samples": self.planner.ambiguous_samples},
             "warnings": self.warnings[-50:],
             "warning_count": len(self.warnings),
             "versions": provenance.versions(),
