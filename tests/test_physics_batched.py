@@ -115,7 +115,7 @@ def test_new_lp_speeds_reach_the_controllers_continuous_in_velocity():
     assert all(f.accel_limit == scenario.speeds.accel_max < np.inf for f in fleet.followers)
     kinematic = KinematicFleet(initial_paths(scenario), scenario.speeds.learning, fleet.frame)
     assert all(f.accel_limit == np.inf for f in kinematic.followers)
-    for _ in range(5):
+    for _ in range(30):  # past the take-off's ramp (0.5 s to the learning speed)
         fleet.advance(DT)
     before = fleet.sample_references().velocity[:, 0].copy()
     slow = [np.full(f.n_segments, scenario.speeds.v_min) for f in fleet.followers]
@@ -133,3 +133,26 @@ def test_new_lp_speeds_reach_the_controllers_continuous_in_velocity():
         held += sum(on_segment)
         before = now.copy()
     assert held > 100 and any(f.speed_excess == 0.0 for f in fleet.followers)
+
+
+def test_the_references_start_at_rest_and_take_up_their_speed_at_accel_max():
+    """The quadrotors start at rest, so do the physics fleet's references: speed 0 at t = 0, then
+    a t (a = speeds.accel_max x world.scale, m/s^2) until the learning speed (or the first waypoint,
+    where the LP's speeds step anyway); the kinematic fleet's points, the paper's, fly it at once."""
+    from mjtestbed.flight.fleet import KinematicFleet
+
+    fleet = swarm_fleet()
+    scenario = scenarios.load_scenario("swarm16")
+    scale, accel, speed = fleet.frame.scale, scenario.speeds.accel_max, scenario.speeds.learning
+    # every robot starts on its first segment, longer than the ramp
+    assert all(f.segment == 0 and f.fraction == 0.0 and f._lengths[0] > speed**2 / (2 * accel) for f in fleet.followers)
+    speeds = np.linalg.norm(fleet.sample_references().velocity, axis=-1)  # the horizon at t = 0, (N, H+1)
+    expected = np.minimum(accel * fleet.controllers[0].reference_times, speed) * scale
+    np.testing.assert_allclose(speeds, np.broadcast_to(expected, speeds.shape), rtol=0, atol=1e-12)
+    start = np.array([f.position for f in fleet.followers])
+    for _ in range(10):  # and the points fly it: a t^2 / 2 in the 0.2 s the speed ramps
+        fleet.advance(DT)
+    moved = np.linalg.norm(np.array([f.position for f in fleet.followers]) - start, axis=1)
+    np.testing.assert_allclose(moved, 0.5 * accel * (10 * DT) ** 2, rtol=1e-9)
+    kinematic = KinematicFleet(initial_paths(scenario), speed, fleet.frame)
+    assert all(f.speed_now == speed and f.speed_excess == 0.0 for f in kinematic.followers)

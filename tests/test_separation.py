@@ -232,11 +232,12 @@ def test_physics_encounters_never_closer_than_the_set_distance(tmp_path, kind):
 
 
 def test_filter_on_but_never_near_flies_the_paper_bit_identically(tmp_path):
-    """The paper's physics run (learning lap and 20 shaping iterations: its robots stay > D apart) with
-    the filter on and off: metrics.csv and trajectory.npz byte for byte the same, no activation."""
+    """The paper's physics run (learning lap and 6 shaping iterations: its references stay > D apart;
+    they come within 0.55 m after 1.2 s of shaping) with the filter on and off: metrics.csv and
+    trajectory.npz byte for byte the same, no activation."""
     from mjtestbed.runtime.assembly import run_scenario
 
-    short = ["loop.shaping_iterations=20", "loop.settle_periods=0", "render.snapshot_iterations=[0]"]
+    short = ["loop.shaping_iterations=6", "loop.settle_periods=0", "render.snapshot_iterations=[0]"]
     outs = {}
     for enabled in (False, True):
         scenario = scenarios.load_scenario("paper", overrides=[*short, f"separation.enabled={str(enabled).lower()}"])

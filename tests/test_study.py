@@ -40,7 +40,9 @@ from mjtestbed.study.spec import case_key
 
 REPO = Path(__file__).resolve().parent.parent
 # 0.1 of the learning lap at x1 is 1.8 s of flight, at x2 0.9 s; then one shaping iteration
-TINY = StudySpec(name="tiny", overrides=("loop.learning_laps=0.1", "loop.shaping_iterations=1", "loop.settle_periods=0"),
+# warmup 1 s: the x2 case's references take 1 s to reach its learning speed from rest (1 m/s at 1 m/s^2)
+TINY = StudySpec(name="tiny", overrides=("loop.learning_laps=0.2", "loop.shaping_iterations=1", "loop.settle_periods=0"),
+                 warmup=1.0,
                  sweep=Sweep(speed_scale=(1.0, 2.0), wind=(Wind(),), controller=("nmpc",), horizon=(10,), inflation=(0.0,)))
 
 

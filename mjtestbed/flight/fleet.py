@@ -64,6 +64,9 @@ class FollowerFleet:
         / s^2, PathFollower); inf, the kinematic robots', steps them as the paper's simulation does."""
         self.frame = frame
         self.followers = [PathFollower(p, speed, accel_limit=accel_limit) for p in paths]
+        if math.isfinite(accel_limit):  # the robots start at rest: so do their references, taking up their speed
+            for follower in self.followers:  # at accel_limit (a step from 0 was the take-off's tracking transient)
+                follower.speed_excess = -follower.speed_now
         self._stack = FollowerStack(self.followers, adopt=True)  # their timetables stacked for the batched sample and advance
         self.separation = None if separation is None else SeparationFilter(separation, len(paths))
         if self.separation is not None:
