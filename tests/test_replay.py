@@ -3,7 +3,8 @@
 At the run's own inflation it must be metrics.csv's flown_margin column (the replay feeds the run's
 own FlownMargin the saved samples); at another inflation it must equal a plain recount (tests/
 flown_check.py) on a copy of the run whose scenario says that inflation; it never falls when the
-inflation grows; the bisection's answer is the step where the margin crosses its target.
+inflation grows; the bisection's answer is the step where the margin crosses its target. The same for the
+settled flown margin (flown_margin_settled, whole laps of settling).
 """
 
 from __future__ import annotations
@@ -40,6 +41,11 @@ def test_replay_at_the_runs_inflation_is_the_metrics_column(paper_run):
     # the last rows alone (what a study replays): the same numbers as the whole replay
     assert np.array_equal(record.flown_margins([own], rows=[-3, -2, -1])[0], consuming[-3:])
     assert np.array_equal(replay_flown_margin(paper_run, own, rows=[-1]), consuming[-1:])
+    # and the settled flown margin (whole laps of the settling so far): the column to the last bit
+    settled = record.flown_margins([own], settled=True)[0]
+    assert np.isfinite(settled).sum() > 10  # the settling rows (NaN before, as in the column)
+    assert np.array_equal(settled, metrics["flown_margin_settled"], equal_nan=True)
+    assert np.array_equal(record.flown_margins([own], rows=[-2, -1], settled=True)[0], settled[-2:])
 
 
 @pytest.mark.slow
@@ -63,8 +69,12 @@ def test_replay_at_another_inflation_equals_a_plain_recount(paper_run, tmp_path)
     assert count == 1
     path.write_text(text)
     rows = np.linspace(0, len(read_metrics(copy)["iteration"]) - 1, 5).astype(int)
-    recount = flown_margins_by_loops(copy, rows)["flown_margin"]
-    np.testing.assert_allclose(FlightRecord.load(paper_run).flown_margins([0.2], rows=rows)[0], recount, rtol=0, atol=1e-9)
+    recount = flown_margins_by_loops(copy, rows)
+    record = FlightRecord.load(paper_run)
+    np.testing.assert_allclose(record.flown_margins([0.2], rows=rows)[0], recount["flown_margin"], rtol=0, atol=1e-9)
+    assert np.isfinite(recount["flown_margin_settled"][-1])  # the last row settles
+    np.testing.assert_allclose(record.flown_margins([0.2], rows=rows, settled=True)[0], recount["flown_margin_settled"],
+                               rtol=0, atol=1e-9)
 
 
 @pytest.mark.slow
@@ -84,3 +94,23 @@ def test_minimal_inflation_is_where_the_margin_crosses(paper_run):
         if x > 0:
             assert not reaches(margin(max(0.0, x - tol)))
     assert record.minimal_inflation(margin(1.0) + 1.0) == math.inf  # out of reach within 100%
+
+
+@pytest.mark.slow
+def test_minimal_inflation_over_whole_laps_is_where_the_settled_margin_crosses(paper_run):
+    record = FlightRecord.load(paper_run)
+    lp = float(record.metrics["stability_margin"][-1])
+    tol = 1e-4
+
+    def settled(x):
+        return float(record.flown_margins([x], rows=[-1], settled=True)[0, 0])
+
+    for target, strict in ((lp, False), (0.0, True)):
+        x = record.minimal_inflation(target, strict=strict, tol=tol, settled=True)
+        reaches = (lambda m: m > target) if strict else (lambda m: m >= target)
+        assert math.isfinite(x) and reaches(settled(x))
+        if x > 0:
+            assert not reaches(settled(max(0.0, x - tol)))
+    # a row before settling has no settled margin, so no inflation reaches anything there
+    learning_row = int(np.flatnonzero(record.phase == "learning")[-1])
+    assert math.isnan(record.minimal_inflation(0.0, rows=[learning_row], settled=True))

@@ -247,3 +247,17 @@ def test_a_settled_case_reports_the_settled_flown_margin_beside_the_worst_window
     assert len(settling) and measured.insufficient is None, measured.insufficient
     assert measured.flown_margin_settled == metrics["flown_margin_settled"][settling[-1]]
     assert np.isfinite(measured.flown_margin_settled) and measured.flown_margin <= measured.flown_margin_settled + 1.0
+    # the inflations over whole laps: where the replayed settled margin of the last row crosses S and 0
+    from mjtestbed.runtime.replay import FlightRecord
+
+    record, lp, last = FlightRecord.load(out), measured.final_margin, [int(settling[-1])]
+    for inflation, target, strict in ((measured.inflation_to_lp_settled, lp, False),
+                                      (measured.inflation_to_positive_settled, 0.0, True)):
+        assert 0.0 <= inflation <= 1.0
+        margin = record.worst_margin(inflation, last, settled=True)
+        assert margin > target if strict else margin >= target
+        if inflation > 0:
+            below = record.worst_margin(max(0.0, inflation - 1e-4), last, settled=True)
+            assert not (below > target if strict else below >= target)
+    # at the flown inflation it is the column: it reaches S exactly when the column's value does
+    assert (measured.inflation_to_lp_settled <= measured.flown_inflation) == (measured.flown_margin_settled >= lp)

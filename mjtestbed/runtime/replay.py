@@ -26,7 +26,7 @@ import tomllib
 from mjtestbed.errors import RunDirectoryError
 from mjtestbed.flight.frames import WorldFrame
 from mjtestbed.rundir import read_metrics
-from mjtestbed.runtime.flown import FlownMargin, window_samples
+from mjtestbed.runtime.flown import FlownMargin, settled_windows, window_samples
 from mjtestbed.runtime.loop import initial_paths, lap_period
 from mjtestbed.scenario import Scenario, from_dict
 
@@ -116,50 +116,71 @@ class FlightRecord:
         """The consuming radius at ``inflation``: the scenario's own definition (SensorSection.consume_radius)."""
         return dataclasses.replace(self.scenario.sensor, consume_inflation=float(inflation)).consume_radius
 
-    def flown_margins(self, inflations: Sequence[float], rows: Sequence[int] | None = None) -> np.ndarray:
+    def flown_margins(self, inflations: Sequence[float], rows: Sequence[int] | None = None, *,
+                      settled: bool = False) -> np.ndarray:
         """(len(inflations) + 1, len(rows)): the flown margin of each row at each inflation, and in the last
-        line at the planning radius rho (no inflation). ``rows`` default: every row.
+        line at the planning radius rho (no inflation). ``rows`` default: every row. ``settled``: the
+        settled flown margin instead (metrics.csv flown_margin_settled: whole laps of the settling flown up
+        to the row; NaN for a row outside settling).
 
         The samples fed start where the earliest requested window begins, so one row costs its window.
         """
         rows = np.arange(self.rows) if rows is None else np.asarray(rows, dtype=int) % max(self.rows, 1)
         radii = [self.radius(x) for x in inflations] + [self.scenario.sensor.rho]
         out = np.full((len(radii), len(rows)), np.nan)
-        if not len(rows):
+        looks = [self._look_back(int(r), settled) for r in rows]  # the seconds each robot's window spans
+        wanted = [j for j, look in enumerate(looks) if look is not None]
+        if not wanted:
             return out
         dt = self.scenario.control_dt
         tracker = FlownMargin(self.poi, self.phi, consumption_rate=self.scenario.sensor.consumption_rate, radii=radii,
                               n_robots=self.planar.shape[1], sample_dt=dt)
-        windows = [max((window_samples(float(t), dt) for t in self.periods[r]), default=0) for r in rows]
+        windows = {j: max((window_samples(float(t), dt) for t in looks[j]), default=0) for j in wanted}
         # every requested window lies after `first`; a window longer than the flight so far starts at 0, as in the run
-        first = max(0, min(int(self.ends[r]) - w for r, w in zip(rows, windows)))
-        order = np.argsort(self.ends[rows], kind="stable")
+        first = max(0, min(int(self.ends[rows[j]]) - windows[j] for j in wanted))
         sample = first
-        for j in order:
+        for j in sorted(wanted, key=lambda j: self.ends[rows[j]]):
             end = int(self.ends[rows[j]])
             while sample < end:
                 tracker.sample(self.planar[sample])
                 sample += 1
-            out[:, j] = tracker.margins(self.periods[rows[j]])
+            out[:, j] = tracker.margins(looks[j])
         return out
 
-    def worst_margin(self, inflation: float, rows: Sequence[int] = (-1,)) -> float:
-        """The lowest flown margin over ``rows`` at ``inflation`` (NaN if any is missing)."""
-        return float(np.min(self.flown_margins([inflation], rows=rows)[0]))
+    def _look_back(self, row: int, settled: bool) -> np.ndarray | None:
+        """(N,) the seconds robot r's window of ``row`` spans: its period T_r, or with ``settled`` its
+        settled window (runtime/flown.settled_windows of the settling flown up to the row, which began
+        at the end of the row before its run of settling rows, as in the run); None: a settled window of a
+        row outside settling."""
+        if not settled:
+            return self.periods[row]
+        if self.phase[row] != "settling":
+            return None
+        start = row
+        while start > 0 and self.phase[start - 1] == "settling":
+            start -= 1
+        time = self.metrics["time"]
+        since = float(time[start - 1]) if start > 0 else 0.0
+        return settled_windows(self.periods[row], float(time[row]) - since)
+
+    def worst_margin(self, inflation: float, rows: Sequence[int] = (-1,), *, settled: bool = False) -> float:
+        """The lowest flown margin (``settled``: settled flown margin) over ``rows`` at ``inflation`` (NaN if
+        any is missing)."""
+        return float(np.min(self.flown_margins([inflation], rows=rows, settled=settled)[0]))
 
     def minimal_inflation(self, target: float, *, strict: bool = False, rows: Sequence[int] = (-1,),
-                          upper: float = 1.0, tol: float = 1e-4) -> float:
-        """The smallest inflation in [0, upper] whose flown margin is >= ``target`` (> if ``strict``) at
-        every one of ``rows``, to ``tol`` above the true value; inf if not even ``upper`` reaches it, NaN
-        if a row has no flown margin.
+                          upper: float = 1.0, tol: float = 1e-4, settled: bool = False) -> float:
+        """The smallest inflation in [0, upper] whose flown margin (``settled``: settled flown margin) is
+        >= ``target`` (> if ``strict``) at every one of ``rows``, to ``tol`` above the true value; inf if
+        not even ``upper`` reaches it, NaN if a row has no flown margin.
 
         Bisection on the replay: the flown margin is a non-decreasing step function of the inflation.
         """
         def reaches(x: float) -> bool:
-            margin = self.worst_margin(x, rows)
+            margin = self.worst_margin(x, rows, settled=settled)
             return margin > target if strict else margin >= target
 
-        if not (math.isfinite(target) and math.isfinite(self.worst_margin(upper, rows))):
+        if not (math.isfinite(target) and math.isfinite(self.worst_margin(upper, rows, settled=settled))):
             return math.nan
         if reaches(0.0):
             return 0.0

@@ -19,8 +19,12 @@ settling (the rows whose window lies inside settling) and reports:
     inflation_to_lp         the smallest inflation whose flown margin reaches the plan's LP margin S
                             at every row of that period
     inflation_to_positive   the smallest that keeps it > 0 there (Z bounded along this flight)
+    inflation_to_lp_settled, inflation_to_positive_settled
+                            the same for the settled flown margin at the last row: over whole laps. The
+                            verdict reads the worst window (every lap of the last period must reach
+                            S); where laps differ the whole-lap figures say what keeps Z bounded on average
 
-both by bisection on the replay (the flown margin never falls when the inflation grows).
+all by bisection on the replay (the flown margin never falls when the inflation grows).
 
 Verdicts only from enough data: a case gives a number only when it completed, reached settling, the
 plan's S is positive (shaping converged to paths that cover every point of interest), settling lasted
@@ -90,6 +94,8 @@ class Measurement:
     flown_at: tuple = ()  # ((inflation, replayed worst flown margin over the last period), ...) over sweep.inflation
     inflation_to_lp: float = NAN  # smallest inflation whose flown margin >= final_margin (replay); inf: > 100%
     inflation_to_positive: float = NAN  # smallest inflation whose flown margin > 0 (replay); inf: > 100%
+    inflation_to_lp_settled: float = NAN  # ... whose settled flown margin (last row) >= final_margin
+    inflation_to_positive_settled: float = NAN  # ... whose settled flown margin (last row) > 0
     insufficient: str | None = "no run"  # why the case supports no verdict; None: it does
 
 
@@ -203,6 +209,10 @@ def _flown(record: FlightRecord, status: str, inflations: Sequence[float]) -> di
     if math.isfinite(lp):
         figures["inflation_to_lp"] = record.minimal_inflation(lp, rows=last)
         figures["inflation_to_positive"] = record.minimal_inflation(0.0, strict=True, rows=last)
+        if len(settling):
+            laps = [int(settling[-1])]
+            figures["inflation_to_lp_settled"] = record.minimal_inflation(lp, rows=laps, settled=True)
+            figures["inflation_to_positive_settled"] = record.minimal_inflation(0.0, strict=True, rows=laps, settled=True)
     figures["insufficient"] = _insufficient(status, shaping, figures, lp)
     return figures
 
@@ -279,6 +289,8 @@ class Recommendation:
     flown_at: tuple  # ((inflation, flown margin), ...) replayed
     inflation_to_lp: float
     inflation_to_positive: float
+    inflation_to_lp_settled: float  # the same over whole laps of settling (settled flown margin)
+    inflation_to_positive_settled: float
     required_inflation: float  # the geometric bound max_xy / rho_m (sufficient, not necessary)
     coverage_inflation: float
     insufficient: str | None
@@ -295,7 +307,8 @@ class Recommendation:
             return f"insufficient: {self.insufficient}"
         paper = "5% is enough" if self.paper_enough else "5% is not enough"
         return (f"{_pct(self.inflation_to_lp)} reaches the LP margin ({paper}); {_pct(self.inflation_to_positive)} "
-                "keeps the flown margin > 0")
+                f"keeps the flown margin > 0; over whole laps {_pct(self.inflation_to_lp_settled)} and "
+                f"{_pct(self.inflation_to_positive_settled)}")
 
 
 def recommend(results: Sequence) -> tuple[Recommendation, ...]:
@@ -309,6 +322,8 @@ def recommend(results: Sequence) -> tuple[Recommendation, ...]:
             profile=m.profile, rms_xy=m.rms_xy, max_xy=m.max_xy, final_margin=m.final_margin,
             flown_margin_rho=m.flown_margin_rho, flown_inflation=m.flown_inflation, flown_margin=m.flown_margin,
             flown_at=m.flown_at, inflation_to_lp=m.inflation_to_lp, inflation_to_positive=m.inflation_to_positive,
+            inflation_to_lp_settled=m.inflation_to_lp_settled,
+            inflation_to_positive_settled=m.inflation_to_positive_settled,
             required_inflation=m.required_inflation, coverage_inflation=m.coverage_inflation,
             insufficient=m.insufficient, stale=getattr(result, "stale", False)))
     return tuple(out)

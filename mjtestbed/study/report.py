@@ -35,6 +35,7 @@ def summary_rows(study) -> list[dict]:
                      "lp_margin": rec.final_margin, "flown_margin_rho": rec.flown_margin_rho,
                      "inflation_to_lp": None if rec.insufficient else rec.inflation_to_lp,
                      "inflation_to_positive": None if rec.insufficient else rec.inflation_to_positive,
+                     "inflation_to_lp_settled": None if rec.insufficient else rec.inflation_to_lp_settled,
                      "verdict": rec.verdict})
     return rows
 
@@ -67,6 +68,8 @@ CASE_COLUMNS: tuple[tuple[str, Callable[[CaseResult], Any], str], ...] = (
     ("flown_at", lambda r: " ".join(f"{100 * x:g}%:{m:.2f}" for x, m in r.measurement.flown_at), "s"),
     ("inflation_to_lp", lambda r: r.measurement.inflation_to_lp, "pct"),
     ("inflation_to_positive", lambda r: r.measurement.inflation_to_positive, "pct"),
+    ("inflation_to_lp_settled", lambda r: r.measurement.inflation_to_lp_settled, "pct"),
+    ("inflation_to_positive_settled", lambda r: r.measurement.inflation_to_positive_settled, "pct"),
     ("mean_accumulation", lambda r: r.measurement.mean_accumulation, ".2f"),
     ("max_accumulation", lambda r: r.measurement.max_accumulation, ".2f"),
     ("missed_coverage", lambda r: r.measurement.missed_coverage, "pct"),
@@ -85,6 +88,9 @@ RECOMMENDATION_COLUMNS: tuple[tuple[str, Callable[[Recommendation], Any], str], 
     ("flown_inflation", lambda r: r.flown_inflation, "pct"),
     ("inflation_to_lp", lambda r: r.inflation_to_lp if r.insufficient is None else None, "pct"),
     ("inflation_to_positive", lambda r: r.inflation_to_positive if r.insufficient is None else None, "pct"),
+    ("inflation_to_lp_settled", lambda r: r.inflation_to_lp_settled if r.insufficient is None else None, "pct"),
+    ("inflation_to_positive_settled", lambda r: r.inflation_to_positive_settled if r.insufficient is None else None,
+     "pct"),
     ("paper_inflation", lambda r: PAPER_INFLATION, "pct"),
     ("required_inflation", lambda r: r.required_inflation, "pct"),
     ("verdict", lambda r: r.verdict, "s"),
@@ -101,7 +107,9 @@ CRITERION = (
     "not necessary). A flight that did not complete, never settled for three periods, ended with S <= 0 or whose "
     "worst flown margin still moved from one period to the next is 'insufficient' and recommends nothing. "
     "flown_margin_settled (results) is the flown margin over the last whole laps of settling: where laps differ "
-    "(gusts, robots holding each other) the worst window is the last lap's luck, whole laps keep Z bounded.")
+    "(gusts, robots holding each other) the worst window is the last lap's luck, whole laps keep Z bounded; "
+    "inflation_to_lp_settled and inflation_to_positive_settled are the inflations that bring it to S and above 0 "
+    "(the verdict's 'over whole laps').")
 
 def _csv_value(value: Any) -> str:
     if value is None:
