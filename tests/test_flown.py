@@ -57,6 +57,30 @@ def test_flown_fractions_equal_direct_counts_also_after_the_ring_wraps_and_grows
     assert np.all(np.isnan(tracker.margins(np.array([np.nan, 3.0]))))
 
 
+def test_a_window_longer_than_the_first_ring_is_whole_when_announced():
+    """A replay feeds exactly a window's samples and asks once: told the window up front, the tracker
+    counts all of it (a direct count); not told, the ring it starts with has already overwritten the
+    first samples when the query grows it, and the window is cut to what was kept (the settled flown
+    margin of the inflation study's slow flights, two 47 s laps: 4730 samples, replayed 62.7% where the
+    run's column said under 5%)."""
+    rng = np.random.default_rng(5)
+    poi, phi = rng.uniform(0, 1, (5, 2)), rng.uniform(1, 50, 5)
+    window = INITIAL_CAPACITY + 634
+    history = rng.uniform(0, 1, (window, 3, 2))
+    told = FlownMargin(poi, phi, consumption_rate=100.0, radii=(0.3,), n_robots=3, sample_dt=0.02, longest_window=window)
+    untold = FlownMargin(poi, phi, consumption_rate=100.0, radii=(0.3,), n_robots=3, sample_dt=0.02)
+    for positions in history:
+        told.sample(positions)
+        untold.sample(positions)
+    periods = np.full(3, window * 0.02)
+    expected = direct_fractions(history, poi, 0.3, [window] * 3)
+    np.testing.assert_allclose(told.fractions(periods)[0], expected, rtol=0, atol=1e-12)
+    assert told.capacity > 2 * window
+    cut = direct_fractions(history[-(INITIAL_CAPACITY - 1):], poi, 0.3, [window] * 3)
+    np.testing.assert_allclose(untold.fractions(periods)[0], cut, rtol=0, atol=1e-12)
+    assert not np.allclose(cut, expected)
+
+
 def test_settled_windows_are_whole_laps_of_the_settling_flown_capped_at_two_slowest_periods():
     periods = np.array([7.9, 17.5, 12.0])
     assert SETTLED_SPAN == 2

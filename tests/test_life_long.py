@@ -353,3 +353,26 @@ def test_snapshots_before_during_and_after_the_change(changing):
     assert all(path in written for path in tops)
     first, last = (np.asarray(Image.open(path)).astype(int) for path in (tops[0], tops[-1]))
     assert np.any(np.abs(first - last) > 24, axis=-1).mean() > 0.005  # the paths moved to the new spots
+
+
+def test_samples_left_out_at_truncation_circles_never_trip_the_detector_and_still_count_when_kept():
+    """Positions believed a hair from a truncation circle: K at the believed side, phi at the other (the
+    jump of K_j, 0.88 of its peak, x a_j = 60). One sample in eight such (a path along a circle, or the
+    outdoor profile's 15 mm errors: 7% of the samples at the paper's scale) trips the detector when the
+    samples are kept; left out (``usable`` False, Planner._unambiguous) they never do, and the window
+    mean is over the samples kept."""
+    basis, truth, estimator, relearning = detector(noise=0.0)
+    _, _, kept_estimator, kept = detector(noise=0.0)
+    path, period = hot_spot_loop()
+    dt = period / len(path)
+    k = basis(path)
+    jump = 60.0 * float(basis(basis.centres[2] + [basis.rho_trunc - 1e-9, 0.0])[2])  # a_3's share of phi at its circle
+    assert jump > 50.0
+    assert jump / 8 > relearning.settings.floor  # the premise: kept, one in eight trips the threshold (noise 0)
+    for i in range(3 * len(path)):  # three laps
+        straddle, kk = i % 8 == 3, k[i % len(path)][None]
+        phi = kk @ truth + (jump if straddle else 0.0)
+        relearning.observe(estimator, kk, phi, dt, i * dt, usable=np.array([not straddle]))
+        kept.observe(kept_estimator, kk, phi, dt, i * dt, usable=np.array([True]))
+    assert relearning.detections == [] and relearning.statistic[0] == 0.0  # an exact estimate: residual 0 when left out
+    assert kept.detections

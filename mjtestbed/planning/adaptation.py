@@ -194,19 +194,19 @@ class Relearning:
 
     def relearning(self) -> np.ndarray:
         """(N,) bool: robots whose measurement weight is on now."""
-        return self.relearning_at(self.time)
-
-    def relearning_at(self, flight_time: float) -> np.ndarray:
-        """(N,) bool: robots whose measurement weight is on at ``flight_time`` (s)."""
-        return flight_time < self.until
+        return self.time < self.until
 
     def _restart_window(self) -> None:
         self._count = 0
 
     def observe(self, estimator: ParameterEstimator, basis_values: np.ndarray, phi_values: np.ndarray,
                 dt: float, flight_time: float, *, usable: np.ndarray | None = None) -> None:
-        """One control period's measurements: learnt from by the robots re-learning (``usable`` (N,)
-        False leaves a robot's sample out of that, Planner._unambiguous), else watched for a change."""
+        """One control period's measurements: learnt from by the robots re-learning, else watched for a
+        change. ``usable`` (N,) False leaves a robot's sample out of both (Planner._unambiguous): a
+        believed position at a truncation circle gives a residual of up to a jump of K (53 phi units
+        under a hot spot of 60), which outdoors (15 mm GNSS, 7% of the samples at the paper's scale)
+        tripped the detector with no change of the field. The window mean is then over the samples
+        kept (the threshold's bound, for n samples, loosens a little with fewer)."""
         s = self.settings
         self.time = float(flight_time)
         if self._buffer is None:
@@ -224,13 +224,18 @@ class Relearning:
             self._restart_window()
             return
         residual = np.abs(phi_values - np.einsum("rm,rm->r", basis_values, estimator.estimates))
+        if usable is not None:
+            residual = np.where(usable, residual, np.nan)  # left out of the window's mean
         samples = len(self._buffer)
         self._buffer[self._count % samples] = residual
         self._count += 1
         if self._count < samples or self.time < self.hold_until:
             return
-        # the window mean as np.mean computes it (the sum over the window, then / count), per control period
-        self.statistic = np.add.reduce(self._buffer, axis=0) / samples
+        if usable is None:  # the window mean as np.mean computes it (the sum over the window, then / count)
+            self.statistic = np.add.reduce(self._buffer, axis=0) / samples
+        else:
+            kept = np.count_nonzero(~np.isnan(self._buffer), axis=0)
+            self.statistic = np.nansum(self._buffer, axis=0) / np.maximum(kept, 1)
         tripped = self.statistic > self.threshold
         if not tripped.any():
             return

@@ -101,7 +101,7 @@ class Planner:
         # measurements whose believed position lies within this of a truncation circle are not learnt
         # from (observe says why); environment units, 0 = every measurement (exact positions, the paper)
         self.truncation_band = float(truncation_band)
-        self.ambiguous_samples = 0  # robot-samples left out for it, over the run
+        self.ambiguous_samples = 0  # robot-samples left out for it (learning and change detection), over the run
         self.paths = [np.array(p, dtype=float) for p in initial_paths]
         self.poi_candidates = np.asarray(poi_candidates, dtype=float)
         self._poi_basis = basis(self.poi_candidates)
@@ -143,7 +143,7 @@ class Planner:
             self.estimator.observe(self.basis(positions), phi_measured, dt,
                                    weight=weight if usable is None else np.where(usable, weight, 0.0))
         elif self.relearning is not None:  # ... unless a detected change turns it back on
-            usable = self._unambiguous(positions) if self.relearning.relearning_at(time).any() else None
+            usable = self._unambiguous(positions)  # (the detector watches the same samples the learning would use)
             self.relearning.observe(self.estimator, self.basis(positions), np.asarray(phi_measured, dtype=float),
                                     dt, time, usable=usable)
 

@@ -72,10 +72,13 @@ class FlownMargin:
       radii: (R,) footprint radii, environment units (e.g. the consuming radius and the planning rho).
       n_robots: N.
       sample_dt: seconds between samples (the control period).
+      longest_window: samples the longest window asked for will span, when known before sampling (a
+        replay): the ring is made to hold it from the start, else the history a window needs is
+        overwritten before the first query grows the ring.
     """
 
     def __init__(self, poi: np.ndarray, phi: np.ndarray, *, consumption_rate: float, radii, n_robots: int,
-                 sample_dt: float):
+                 sample_dt: float, longest_window: int = 0):
         self.poi = np.asarray(poi, dtype=float)
         self.phi = np.asarray(phi, dtype=float)
         self._poi_x, self._poi_y = self.poi[:, 0].copy(), self.poi[:, 1].copy()  # contiguous, for sample()
@@ -86,7 +89,10 @@ class FlownMargin:
         self.samples = 0  # samples taken so far
         self._kept_from = 0  # the oldest sample count whose sums are kept (raised when the ring grows)
         # sums[k % capacity] = covered-sample counts (R, N, m) after k samples; sums[0] = 0
-        self._sums = np.zeros((INITIAL_CAPACITY, len(self._squared_radii), self.n_robots, len(self.poi)), dtype=COUNT_DTYPE)
+        capacity = INITIAL_CAPACITY
+        while capacity <= 2 * longest_window:  # as _reserve grows it
+            capacity *= 2
+        self._sums = np.zeros((capacity, len(self._squared_radii), self.n_robots, len(self.poi)), dtype=COUNT_DTYPE)
 
     @property
     def capacity(self) -> int:

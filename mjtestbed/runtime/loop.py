@@ -631,7 +631,7 @@ class Run:
             # swarm: the separation filter's settings and activations, the closest approach of the true
             # positions (and of the references) over the run
             "separation": self.separation_summary(),
-            # measurements not learnt from for a believed position within the band of a truncation circle
+            # robot-samples left out of learning and change detection: believed within the band of a truncation circle
             "learning": {"truncation_band": self.planner.truncation_band,
                          "ambiguous_samples": self.planner.ambiguous_samples},
             "warnings": self.warnings[-50:],

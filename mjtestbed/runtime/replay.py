@@ -133,11 +133,11 @@ class FlightRecord:
         if not wanted:
             return out
         dt = self.scenario.control_dt
-        tracker = FlownMargin(self.poi, self.phi, consumption_rate=self.scenario.sensor.consumption_rate, radii=radii,
-                              n_robots=self.planar.shape[1], sample_dt=dt)
         windows = {j: max((window_samples(float(t), dt) for t in looks[j]), default=0) for j in wanted}
         # every requested window lies after `first`; a window longer than the flight so far starts at 0, as in the run
         first = max(0, min(int(self.ends[rows[j]]) - windows[j] for j in wanted))
+        tracker = FlownMargin(self.poi, self.phi, consumption_rate=self.scenario.sensor.consumption_rate, radii=radii,
+                              n_robots=self.planar.shape[1], sample_dt=dt, longest_window=max(windows.values()))
         sample = first
         for j in sorted(wanted, key=lambda j: self.ends[rows[j]]):
             end = int(self.ends[rows[j]])
