@@ -344,7 +344,7 @@ class AdaptationSection:
     detection_floor: float = 5.0  # phi units of residual a learned estimate may leave
     # physics mode: a measurement whose believed position lies within this many position-fix stds
     # (flight profile: mocap_position_std or gnss_position_std) of a basis truncation circle is not
-    # learnt from (Planner._unambiguous says why); 0 learns from every one (the paper's exact positions).
+    # learnt from (Planner._basis_values says why); 0 learns from every one (the paper's exact positions).
     # 2 by measurement (swarm16, learning lap, seeds 0..3): lab (0.5 mm fix) 1 and 2 mm bands alike,
     # outdoor (15 mm) 20 mm best, 30 mm close, 60 mm drops too many samples (README "Real flight")
     truncation_guard: float = 2.0

@@ -94,12 +94,13 @@ def test_swarm16_physics_learning_lap_keeps_the_papers_claims_whatever_the_posit
     leaves out every such sample of the learning lap."""
     from mjtestbed.runtime.loop import true_field
 
-    scenario, out, summary = run(tmp_path, "swarm16", [f"seed={seed}", "loop.shaping_iterations=0"])
+    scenario, out, summary = run(tmp_path, "swarm16", [f"seed={seed}", "loop.shaping_iterations=1", "loop.settle_periods=0"])
     assert summary["status"] == "completed", summary["error"]
     check_learning(out)
     band = summary["learning"]["truncation_band"]
     assert band == pytest.approx(scenario.adaptation.truncation_guard * 0.0005 / scenario.world.scale)
     assert summary["learning"]["ambiguous_samples"] > 0
-    learning_end = float(np.max(read_metrics(out)["time"]))  # shaping_iterations = 0: every row is learning's
+    metrics = read_metrics(out)
+    learning_end = float(np.max(metrics["time"][metrics["phase"] == "learning"]))
     straddling, caught = straddles(out, true_field(scenario).basis, scenario.world.scale, band, learning_end)
     assert straddling > 0 and caught == straddling

@@ -202,7 +202,7 @@ class Relearning:
     def observe(self, estimator: ParameterEstimator, basis_values: np.ndarray, phi_values: np.ndarray,
                 dt: float, flight_time: float, *, usable: np.ndarray | None = None) -> None:
         """One control period's measurements: learnt from by the robots re-learning, else watched for a
-        change. ``usable`` (N,) False leaves a robot's sample out of both (Planner._unambiguous): a
+        change. ``usable`` (N,) False leaves a robot's sample out of both (Planner._basis_values): a
         believed position at a truncation circle gives a residual of up to a jump of K (53 phi units
         under a hot spot of 60), which outdoors (15 mm GNSS, 7% of the samples at the paper's scale)
         tripped the detector with no change of the field. The window mean is then over the samples

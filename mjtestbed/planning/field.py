@@ -53,10 +53,7 @@ class Basis:
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
         """K(q) for points q of shape (..., 2); returns (..., m)."""
-        q = np.asarray(q, dtype=float)
-        squared = np.sum((q[..., None, :] - self.centres) ** 2, axis=-1)
-        values = np.exp(-squared / (2 * self.sigma**2)) / (2 * np.pi * self.sigma**2)
-        return np.where(squared <= self.rho_trunc**2, values, 0.0)
+        return self._values(self._squared_distances(q))
 
     def near_truncation(self, q: np.ndarray, band: float) -> np.ndarray:
         """Whether each point q (..., 2) lies within ``band`` of some truncation circle |q - mu_j| = rho_trunc.
@@ -67,9 +64,29 @@ class Basis:
         believed position and phi at the true one then disagree by up to that much (Planner.observe).
         Returns (...,) bool; band 0 gives all False.
         """
+        return self._near(self._squared_distances(q), band)
+
+    def values_near_truncation(self, q: np.ndarray, band: float) -> tuple[np.ndarray, np.ndarray]:
+        """(K(q), near_truncation(q, band)) from one computation of the distances (the learning's
+        per-period call)."""
+        squared = self._squared_distances(q)
+        return self._values(squared), self._near(squared, band)
+
+    def _squared_distances(self, q: np.ndarray) -> np.ndarray:
         q = np.asarray(q, dtype=float)
-        distances = np.sqrt(np.sum((q[..., None, :] - self.centres) ** 2, axis=-1))
-        return np.any(np.abs(distances - self.rho_trunc) < band, axis=-1)
+        return np.sum((q[..., None, :] - self.centres) ** 2, axis=-1)
+
+    def _values(self, squared: np.ndarray) -> np.ndarray:
+        values = np.exp(-squared / (2 * self.sigma**2)) / (2 * np.pi * self.sigma**2)
+        return np.where(squared <= self.rho_trunc**2, values, 0.0)
+
+    def _near(self, squared: np.ndarray, band: float) -> np.ndarray:
+        """|d - rho_trunc| < band from d^2: d < rho_trunc + band, and d > rho_trunc - band (always, if that is < 0)."""
+        inner = self.rho_trunc - band
+        near = squared < (self.rho_trunc + band) ** 2
+        if inner >= 0.0:
+            near &= squared > inner**2
+        return np.any(near, axis=-1)
 
 
 def paper_basis(*, sigma: float = PAPER_SIGMA, rho_trunc: float = PAPER_RHO_TRUNC, grid: int = PAPER_GRID) -> Basis:

@@ -138,17 +138,20 @@ class Planner:
                 time: float = 0.0) -> None:
         """Feed the measurements phi(p_r) taken at positions (N, 2) over dt seconds of flight, ending at
         flight time ``time`` (s)."""
+        if not learning and self.relearning is None:
+            return
+        basis_values, usable = self._basis_values(positions)
         if learning:  # the measurement term (17)-(18) is off after the learning phase (w_r = 0) ...
-            weight, usable = self.estimator.gains.learning_weight, self._unambiguous(positions)
-            self.estimator.observe(self.basis(positions), phi_measured, dt,
+            weight = self.estimator.gains.learning_weight
+            self.estimator.observe(basis_values, phi_measured, dt,
                                    weight=weight if usable is None else np.where(usable, weight, 0.0))
-        elif self.relearning is not None:  # ... unless a detected change turns it back on
-            usable = self._unambiguous(positions)  # (the detector watches the same samples the learning would use)
-            self.relearning.observe(self.estimator, self.basis(positions), np.asarray(phi_measured, dtype=float),
-                                    dt, time, usable=usable)
+        else:  # ... unless a detected change turns it back on (the detector watches the samples learning would use)
+            self.relearning.observe(self.estimator, basis_values, np.asarray(phi_measured, dtype=float), dt, time,
+                                    usable=usable)
 
-    def _unambiguous(self, positions: np.ndarray) -> np.ndarray | None:
-        """(N,) which robots' measurements may be learnt from; None: all (no truncation band).
+    def _basis_values(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """K at the believed positions (N, m), and (N,) which robots' measurements may be learnt from;
+        None: all (no truncation band).
 
         Why. phi is measured where a robot is, K is evaluated where it believes it is (DESIGN.md
         section 4). K jumps at every truncation circle (Basis.near_truncation), so a sample whose
@@ -158,13 +161,13 @@ class Planner:
         samples in the learning lap, depending on the seed, left integral_param_error at 0.29-11 at its
         end (8e-5 to 3e-3 of its peak); with exact positions 0.35, and with these samples left out
         (a 1 mm band) 0.37-1.43 over the same seeds. Leaving a sample out loses little: a robot crosses
-        the band in a fraction of one control period.
+        the band in a fraction of one control period (about 1.2% of the samples in the lab).
         """
         if self.truncation_band <= 0.0:
-            return None
-        usable = ~self.basis.near_truncation(positions, self.truncation_band)
-        self.ambiguous_samples += int(usable.size - np.count_nonzero(usable))
-        return usable
+            return self.basis(positions), None
+        values, near = self.basis.values_near_truncation(positions, self.truncation_band)
+        self.ambiguous_samples += int(np.count_nonzero(near))
+        return values, ~near
 
     def phi_of_interest(self, a: np.ndarray) -> np.ndarray:
         """phi = K^T a on the candidate grid (k,), zeroed where it does not exceed the threshold.
