@@ -346,7 +346,7 @@ class AdaptationSection:
     # (flight profile: mocap_position_std or gnss_position_std) of a basis truncation circle is not
     # learnt from (Planner._basis_values says why); 0 learns from every one (the paper's exact positions).
     # 2 by measurement (swarm16, learning lap, seeds 0..3): lab (0.5 mm fix) 1 and 2 mm bands alike,
-    # outdoor (15 mm) 20 mm best, 30 mm close, 60 mm drops too many samples (README "Real flight")
+    # outdoor (15 mm) 20 mm best, 30 mm close, 60 mm drops too many samples (README, "Measurements")
     truncation_guard: float = 2.0
 
     def validate(self, prefix: str) -> None:
