@@ -188,6 +188,7 @@ class Relearning:
         self.detections: list[tuple[float, tuple[int, ...], float]] = []  # (flight time, robots, statistic)
         self.threshold = math.nan
         self._buffer: np.ndarray | None = None
+        self._kept: np.ndarray | None = None  # 1 where the buffer's sample counts (with ``usable`` samples), else all do
         self._count = 0
         self._n_robots = n_robots
         self.statistic = np.zeros(n_robots)
@@ -224,18 +225,20 @@ class Relearning:
             self._restart_window()
             return
         residual = np.abs(phi_values - np.einsum("rm,rm->r", basis_values, estimator.estimates))
-        if usable is not None:
-            residual = np.where(usable, residual, np.nan)  # left out of the window's mean
         samples = len(self._buffer)
-        self._buffer[self._count % samples] = residual
+        slot = self._count % samples
+        if usable is not None:  # a sample left out adds 0 to the window's sum and nothing to its count
+            residual = np.where(usable, residual, 0.0)
+            if self._kept is None:
+                self._kept = np.ones(self._buffer.shape)
+            self._kept[slot] = usable
+        self._buffer[slot] = residual
         self._count += 1
         if self._count < samples or self.time < self.hold_until:
             return
-        if usable is None:  # the window mean as np.mean computes it (the sum over the window, then / count)
-            self.statistic = np.add.reduce(self._buffer, axis=0) / samples
-        else:
-            kept = np.count_nonzero(~np.isnan(self._buffer), axis=0)
-            self.statistic = np.nansum(self._buffer, axis=0) / np.maximum(kept, 1)
+        # the window mean as np.mean computes it (the sum over the window, then / count), per control period
+        total = np.add.reduce(self._buffer, axis=0)
+        self.statistic = total / samples if self._kept is None else total / np.maximum(np.add.reduce(self._kept, axis=0), 1.0)
         tripped = self.statistic > self.threshold
         if not tripped.any():
             return
