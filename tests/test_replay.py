@@ -77,22 +77,27 @@ def test_replay_at_another_inflation_equals_a_plain_recount(paper_run, tmp_path)
                                rtol=0, atol=1e-9)
 
 
-@pytest.mark.slow
-def test_minimal_inflation_is_where_the_margin_crosses(paper_run):
-    record = FlightRecord.load(paper_run)
-    lp = float(record.metrics["stability_margin"][-1])
-    tol = 1e-4
-
+def assert_minimal_inflations(record, targets, *, settled: bool, tol: float = 1e-4):
+    """minimal_inflation's answer for each (target, strict) reaches the target at the last row, and
+    ``tol`` below it does not (the bisection's step); returns the margin at an inflation (a function)."""
     def margin(x):
-        return float(record.flown_margins([x], rows=[-1])[0, 0])
+        return float(record.flown_margins([x], rows=[-1], settled=settled)[0, 0])
 
-    for target, strict in ((lp, False), (0.0, True), (margin(0.3), False)):
-        x = record.minimal_inflation(target, strict=strict, tol=tol)
+    for target, strict in targets(margin):
+        x = record.minimal_inflation(target, strict=strict, tol=tol, settled=settled)
         reaches = (lambda m: m > target) if strict else (lambda m: m >= target)
         assert math.isfinite(x) and 0 <= x <= 1
         assert reaches(margin(x))
         if x > 0:
             assert not reaches(margin(max(0.0, x - tol)))
+    return margin
+
+
+@pytest.mark.slow
+def test_minimal_inflation_is_where_the_margin_crosses(paper_run):
+    record = FlightRecord.load(paper_run)
+    lp = float(record.metrics["stability_margin"][-1])
+    margin = assert_minimal_inflations(record, lambda m: ((lp, False), (0.0, True), (m(0.3), False)), settled=False)
     assert record.minimal_inflation(margin(1.0) + 1.0) == math.inf  # out of reach within 100%
 
 
@@ -100,17 +105,7 @@ def test_minimal_inflation_is_where_the_margin_crosses(paper_run):
 def test_minimal_inflation_over_whole_laps_is_where_the_settled_margin_crosses(paper_run):
     record = FlightRecord.load(paper_run)
     lp = float(record.metrics["stability_margin"][-1])
-    tol = 1e-4
-
-    def settled(x):
-        return float(record.flown_margins([x], rows=[-1], settled=True)[0, 0])
-
-    for target, strict in ((lp, False), (0.0, True)):
-        x = record.minimal_inflation(target, strict=strict, tol=tol, settled=True)
-        reaches = (lambda m: m > target) if strict else (lambda m: m >= target)
-        assert math.isfinite(x) and reaches(settled(x))
-        if x > 0:
-            assert not reaches(settled(max(0.0, x - tol)))
+    assert_minimal_inflations(record, lambda m: ((lp, False), (0.0, True)), settled=True)
     # a row before settling has no settled margin, so no inflation reaches anything there
     learning_row = int(np.flatnonzero(record.phase == "learning")[-1])
     assert math.isnan(record.minimal_inflation(0.0, rows=[learning_row], settled=True))
