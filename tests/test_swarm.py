@@ -71,16 +71,19 @@ def test_the_swarm_scenarios_keep_the_papers_speeds_in_metres():
         assert swarm.sensor.rho * swarm.world.scale == pytest.approx(paper.sensor.rho * paper.world.scale)
 
 
-def straddles(out, basis, scale: float, band: float, until: float) -> tuple[int, int]:
+def straddles(out, basis, scale: float, band: float, until: float) -> tuple[int, int, int]:
     """Robot-samples of trajectory.npz up to ``until`` s whose true and believed positions lie on two
-    sides of a truncation circle (K at the one and phi at the other disagree by a jump): how many, and
-    how many of them have the believed position within ``band`` of a circle (those are not learnt from)."""
+    sides of a truncation circle (K at the one and phi at the other disagree by a jump): how many; how
+    many of them were believed within ``band`` of their position (so within ``band`` of the circle
+    between them); how many of those the guard's test (Basis.near_truncation) holds near a circle."""
     trajectory = np.load(out / "trajectory.npz")
     rows = trajectory["time"] <= until + 1e-9
     true, believed = (trajectory[key][rows][..., :2] / scale for key in ("position", "estimate"))
     inside = [np.linalg.norm(q[..., None, :] - basis.centres, axis=-1) <= basis.rho_trunc for q in (true, believed)]
     straddling = np.any(inside[0] != inside[1], axis=-1)
-    return int(np.count_nonzero(straddling)), int(np.count_nonzero(straddling & basis.near_truncation(believed, band)))
+    close = straddling & (np.linalg.norm(believed - true, axis=-1) < band)
+    return (int(np.count_nonzero(straddling)), int(np.count_nonzero(close)),
+            int(np.count_nonzero(close & basis.near_truncation(believed, band))))
 
 
 @pytest.mark.slow
@@ -90,8 +93,9 @@ def test_swarm16_physics_learning_lap_keeps_the_papers_claims_whatever_the_posit
     adaptation.truncation_guard fix stds of a truncation circle are not learnt from, so Figs. 4-7 hold
     for every draw of the noise. Seed 2 is the draw that failed Fig. 6 without the guard (the end of
     learning at 3.1e-3 of the peak of integral_param_error for the 1e-3 asked: 8 of its samples
-    straddled a circle); in the guard run's own flight the noise straddles circles too, and the guard
-    leaves out every such sample of the learning lap."""
+    straddled a circle); in the guard run's own flight the noise straddles circles too, and every such
+    sample believed within the band of its true position was left out (the rare one with a larger
+    error is past what the guard promises)."""
     from mjtestbed.runtime.loop import true_field
 
     scenario, out, summary = run(tmp_path, "swarm16", [f"seed={seed}", "loop.shaping_iterations=1", "loop.settle_periods=0"])
@@ -102,5 +106,5 @@ def test_swarm16_physics_learning_lap_keeps_the_papers_claims_whatever_the_posit
     assert summary["learning"]["ambiguous_samples"] > 0
     metrics = read_metrics(out)
     learning_end = float(np.max(metrics["time"][metrics["phase"] == "learning"]))
-    straddling, caught = straddles(out, true_field(scenario).basis, scenario.world.scale, band, learning_end)
-    assert straddling > 0 and caught == straddling
+    straddling, close, caught = straddles(out, true_field(scenario).basis, scenario.world.scale, band, learning_end)
+    assert straddling > 0 and close > 0.8 * straddling and caught == close
