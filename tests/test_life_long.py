@@ -358,9 +358,8 @@ def test_snapshots_before_during_and_after_the_change(changing):
 def test_samples_left_out_at_truncation_circles_never_trip_the_detector_and_still_count_when_kept():
     """Positions believed a hair from a truncation circle: K at the believed side, phi at the other (the
     jump of K_j, 0.88 of its peak, x a_j = 60). One sample in eight such (a path along a circle, or the
-    outdoor profile's 15 mm errors: 7% of the samples at the paper's scale) trips the detector when the
-    samples are kept; left out (``usable`` False, Planner._basis_values) they never do, and the window
-    mean is over the samples kept."""
+    outdoor profile's 15 mm errors) trips the detector when the samples are kept; left out (``usable``
+    False, Planner._basis_values) they never do, and the window mean is over the samples kept."""
     basis, truth, estimator, relearning = detector(noise=0.0)
     _, _, kept_estimator, kept = detector(noise=0.0)
     path, period = hot_spot_loop()

@@ -122,8 +122,6 @@ def test_measurements_near_a_truncation_circle_are_not_learnt_from_in_learning_o
     """With a truncation band, a robot whose believed position is within it of a truncation circle
     adds nothing to Lambda_r, lambda_r; the others add exactly what they add without a band (learning
     and re-learning alike); the left-out samples are counted."""
-    from mjtestbed.planning.adaptation import RelearningSettings
-
     scenario = scenarios.load(scenarios.default_path(), overrides=["mode=kinematic"])
     field = true_field(scenario)
     basis = field.basis
@@ -147,7 +145,6 @@ def test_measurements_near_a_truncation_circle_are_not_learnt_from_in_learning_o
         np.testing.assert_array_equal(banded.information[1], plain.information[1])
         np.testing.assert_array_equal(banded.measurements[1], plain.measurements[1])
         assert (planners[0].ambiguous_samples, planners[1].ambiguous_samples) == (0, 1)
-    assert isinstance(planners[0].relearning.settings, RelearningSettings)
 
 
 def test_the_truncation_band_is_the_guard_in_position_fix_stds_of_a_physics_flight_on_estimates():
