@@ -155,7 +155,7 @@ class StudySpec:
     # [flight] profile of every case, applied only if the scenario has a [flight] section; "" = the scenario's
     flight_profile: str = "lab"
     overrides: tuple = VERDICT_BUDGET  # scenario settings "section.key=value" applied to every case
-    warmup: float = 0.5  # s: the take-off from hover onto a moving reference is not steady tracking
+    warmup: float = 0.5  # s: the take-off (the reference ramping from rest at speeds.accel_max) is not steady tracking
     # The reshaping transient (waypoints jumping while the estimate is poor) adds a finite amount to Z
     # but cannot make it grow without bound, so by default it does not count towards the inflation.
     phases: tuple = ("learning", "settling")
