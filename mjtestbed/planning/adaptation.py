@@ -239,7 +239,8 @@ class Relearning:
             return
         # the window mean as np.mean computes it (the sum over the window, then / count), per control period
         total = np.add.reduce(self._buffer, axis=0)
-        self.statistic = total / samples if self._kept is None else total / np.maximum(np.add.reduce(self._kept, axis=0), 1.0)
+        counted = samples if self._kept is None else np.maximum(np.add.reduce(self._kept, axis=0), 1.0)
+        self.statistic = total / counted
         tripped = self.statistic > self.threshold
         if not tripped.any():
             return

@@ -99,7 +99,7 @@ class Planner:
         self.settings = settings
         self.basis = basis
         # measurements whose believed position lies within this of a truncation circle are not learnt
-        # from (observe says why); environment units, 0 = every measurement (exact positions, the paper)
+        # from (_basis_values says why); environment units, 0 = every measurement (exact positions, the paper)
         self.truncation_band = float(truncation_band)
         self.ambiguous_samples = 0  # robot-samples left out for it (learning and change detection), over the run
         self.paths = [np.array(p, dtype=float) for p in initial_paths]

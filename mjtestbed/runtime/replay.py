@@ -15,6 +15,7 @@ held), which is what makes `minimal_inflation`'s bisection exact up to its toler
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -149,19 +150,28 @@ class FlightRecord:
 
     def _look_back(self, row: int, settled: bool) -> np.ndarray | None:
         """(N,) the seconds robot r's window of ``row`` spans: its period T_r, or with ``settled`` its
-        settled window (runtime/flown.settled_windows of the settling flown up to the row, which began
-        at the end of the row before its run of settling rows, as in the run); None: a settled window of a
-        row outside settling."""
+        settled window (runtime/flown.settled_windows of the settling flown up to the row); None: a
+        settled window of a row outside settling."""
         if not settled:
             return self.periods[row]
-        if self.phase[row] != "settling":
+        since = self._settling_since[row]
+        if math.isnan(since):
             return None
-        start = row
-        while start > 0 and self.phase[start - 1] == "settling":
-            start -= 1
-        time = self.metrics["time"]
-        since = float(time[start - 1]) if start > 0 else 0.0
-        return settled_windows(self.periods[row], float(time[row]) - since)
+        return settled_windows(self.periods[row], float(self.metrics["time"][row]) - since)
+
+    @functools.cached_property
+    def _settling_since(self) -> np.ndarray:
+        """(rows,) the flight time the settling of each row began at, NaN outside settling: the end of the
+        row before its run of settling rows, as the run's Run.settling_since."""
+        time, out, since = self.metrics["time"], np.full(self.rows, np.nan), math.nan
+        for row, phase in enumerate(self.phase):
+            if phase != "settling":
+                since = math.nan
+                continue
+            if math.isnan(since):
+                since = float(time[row - 1]) if row > 0 else 0.0
+            out[row] = since
+        return out
 
     def worst_margin(self, inflation: float, rows: Sequence[int] = (-1,), *, settled: bool = False) -> float:
         """The lowest flown margin (``settled``: settled flown margin) over ``rows`` at ``inflation`` (NaN if

@@ -210,9 +210,10 @@ def _flown(record: FlightRecord, status: str, inflations: Sequence[float]) -> di
         figures["inflation_to_lp"] = record.minimal_inflation(lp, rows=last)
         figures["inflation_to_positive"] = record.minimal_inflation(0.0, strict=True, rows=last)
         if len(settling):
-            laps = [int(settling[-1])]
-            figures["inflation_to_lp_settled"] = record.minimal_inflation(lp, rows=laps, settled=True)
-            figures["inflation_to_positive_settled"] = record.minimal_inflation(0.0, strict=True, rows=laps, settled=True)
+            last_settling = [int(settling[-1])]
+            figures["inflation_to_lp_settled"] = record.minimal_inflation(lp, rows=last_settling, settled=True)
+            figures["inflation_to_positive_settled"] = record.minimal_inflation(0.0, strict=True, rows=last_settling,
+                                                                                settled=True)
     figures["insufficient"] = _insufficient(status, shaping, figures, lp)
     return figures
 
