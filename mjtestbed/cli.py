@@ -37,7 +37,6 @@ if _caller_sigint is not None:
     signal.signal(signal.SIGINT, _caller_sigint)
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
-_ctrl_c_caught_by_main = False  # set by main when a KeyboardInterrupt reached it (console then skips shutdown)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -235,8 +234,13 @@ def _cmd_study(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    global _ctrl_c_caught_by_main
-    _ctrl_c_caught_by_main = False
+    """The command line's exit status for ``argv`` (default sys.argv[1:])."""
+    return _dispatch(argv)[0]
+
+
+def _dispatch(argv: list[str] | None) -> tuple[int, bool]:
+    """(exit status, whether a Ctrl-C reached this function's own handler): `console` ends the process
+    at once after such a Ctrl-C (its docstring says why)."""
     logging.basicConfig(level=os.environ.get("MJTESTBED_LOG", "WARNING"), format="%(levelname)s %(name)s: %(message)s")
     sigint = NotedSigint()
     try:  # only where Ctrl-C is Python's default: a caller's own handler stays
@@ -250,24 +254,22 @@ def main(argv: list[str] | None = None) -> int:
         args = _parser().parse_args(argv)
         handler = {"run": _cmd_run, "scenarios": _cmd_scenarios, "render": _cmd_render, "bench": _cmd_bench,
                    "study": _cmd_study, "export": _cmd_export, "compare": _cmd_compare}[args.command]
-        return handler(args)
+        return handler(args), False
     except InputError as error:
         print(f"mjtestbed: error: {error}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_USAGE, False
     except KeyboardInterrupt as interrupt:  # e.g. Ctrl-C while the heavy modules are imported
         print("mjtestbed: interrupted", file=sys.stderr)
-        _ctrl_c_caught_by_main = True
-        return interrupted_exit(interrupt.name if isinstance(interrupt, Interrupted) else None)
+        return interrupted_exit(interrupt.name if isinstance(interrupt, Interrupted) else None), True
     except ImportError as error:  # Ctrl-C inside an extension module's initialisation (highspy's) ends as
         interrupt = _interrupt_behind(error)  # "ImportError: initialization failed", caused by the interrupt
         if interrupt is None and not sigint.received:  # (or not chained to it: then only the note knows)
             raise
         print("mjtestbed: interrupted", file=sys.stderr)
-        _ctrl_c_caught_by_main = True
-        return interrupted_exit(interrupt.name if isinstance(interrupt, Interrupted) else None)
+        return interrupted_exit(interrupt.name if isinstance(interrupt, Interrupted) else None), True
     except (RenderError, StorageError) as error:  # no GL here, a full disk: one line, no traceback
         print(f"mjtestbed: error: {error}", file=sys.stderr)
-        return EXIT_FAILED
+        return EXIT_FAILED, False
     finally:
         if noting:
             signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -289,17 +291,16 @@ def console() -> None:
     """The `mjtestbed` command (and `python -m mjtestbed.cli`): main's status as the exit status, with a
     Ctrl-C before main's own handling still one line.
 
-    A Ctrl-C that main caught itself (in the imports or elsewhere outside a run's own orderly stop) ends
-    the process at once, stdout and stderr flushed, without Python's shutdown: an extension module
+    A Ctrl-C that `_dispatch` caught itself (in the imports or elsewhere outside a run's own orderly stop)
+    ends the process at once, stdout and stderr flushed, without Python's shutdown: an extension module
     interrupted inside its import can crash that shutdown ("free(): double free detected", SIGABRT after
     the one line; seen in 1 of 20 interrupted start-ups). Nothing of a run is open then."""
-    caught_here = False
     try:
-        status = main()
+        status, caught = _dispatch(None)
     except KeyboardInterrupt:
         print("mjtestbed: interrupted", file=sys.stderr)
-        status, caught_here = EXIT_INTERRUPTED, True
-    if caught_here or _ctrl_c_caught_by_main:
+        status, caught = EXIT_INTERRUPTED, True
+    if caught:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(status)
