@@ -194,13 +194,13 @@ ENCOUNTERS = {  # two robots' closed paths (environment units, 2 m arena) that m
 }
 
 
-def encounter(tmp_path, kind: str, mode: str):
+def encounter(tmp_path, kind: str, mode: str, *, enabled: bool = True, summary_out: list | None = None):
     from mjtestbed.runtime.assembly import run_scenario
 
     paths = ENCOUNTERS[kind]
     text = (f'name = "{kind}"\nmode = "{mode}"\n[robots]\ncount = 2\nwaypoints = 4\ninitial_paths = {list(paths)!r}\n'
             '[loop]\nshaping_iterations = 1\nsettle_periods = 0\n[render]\nsnapshot_iterations = [0]\n'
-            '[separation]\nenabled = true\n')
+            f'[separation]\nenabled = {str(enabled).lower()}\n')
     path = tmp_path / f"{kind}.toml"
     path.write_text(text)
     scenario = scenarios.load(path)
@@ -209,6 +209,8 @@ def encounter(tmp_path, kind: str, mode: str):
     assert summary["status"] == "completed", summary["error"]
     positions = np.load(out / "trajectory.npz")["position"]
     closest = min(math.dist(p[0], p[1]) for p in positions)
+    if summary_out is not None:
+        summary_out.append(summary)
     return scenario, summary["separation"], closest
 
 
@@ -218,6 +220,18 @@ def test_kinematic_encounters_keep_the_filter_distance(tmp_path, kind):
     assert separation["activations"] > 0
     assert closest == pytest.approx(separation["closest_approach_m"])
     assert closest >= separation["filter_distance_m"] - 1e-9
+
+
+def test_an_encounter_without_the_filter_is_said_at_the_runs_end(tmp_path):
+    """The head-on paths with the filter off: the points fly through each other, and the run's end warns
+    with the closest approach the trajectory shows, against separation.distance."""
+    summaries = []
+    scenario, separation, closest = encounter(tmp_path, "head-on", "kinematic", enabled=False, summary_out=summaries)
+    assert separation["enabled"] is False and closest < scenario.separation.distance
+    warned = [w for w in summaries[0]["warnings"] if w.startswith("separation:")]
+    assert len(warned) == 1
+    assert f"came {closest:.3f} m apart" in warned[0] and "with the separation filter off" in warned[0]
+    assert f"separation.distance = {scenario.separation.distance} m" in warned[0]
 
 
 @pytest.mark.parametrize("kind", sorted(ENCOUNTERS))
@@ -275,13 +289,18 @@ def test_separation_warning_says_when_the_guarantee_did_not_hold():
     report = {"enabled": True, "distance_m": 0.16, "tracking_allowance_m": 0.10, "closest_approach_m": 0.28,
               "closest_approach_time": 48.7, "closest_pair": [8, 12], "max_tracking_error_m": 0.08,
               "max_tracking_error_time": 33.7, "max_tracking_error_robot": 8}
-    assert separation_warning(report) is None
-    assert separation_warning({"enabled": False}) is None
-    over = separation_warning({**report, "max_tracking_error_m": 0.24})
+    assert separation_warning(report, 0.16) is None
+    assert separation_warning({"enabled": False}, 0.16) is None  # one robot: no pair
+    off = {"enabled": False, "closest_approach_m": 0.148, "closest_approach_time": 32.18, "closest_pair": [0, 1]}
+    assert separation_warning(off, 0.16).startswith("separation: robots [0, 1] came 0.148 m apart at t = 32.18 s "
+                                                    "with the separation filter off, closer than separation.distance = 0.16 m")
+    assert separation_warning(off, 0.148) is None  # at the distance: not closer
+    over = separation_warning({**report, "max_tracking_error_m": 0.24}, 0.16)
     assert "robot 8 flew 0.240 m off its reference at t = 33.70 s" in over and "tracking_allowance = 0.1" in over
-    alone = separation_warning({**report, "max_tracking_error_m": 0.24, "closest_approach_m": None, "closest_pair": None})
+    alone = separation_warning({**report, "max_tracking_error_m": 0.24, "closest_approach_m": None, "closest_pair": None},
+                               0.16)
     assert alone.endswith("did not hold then (one robot: no pair)")
-    closer = separation_warning({**report, "max_tracking_error_m": 0.24, "closest_approach_m": 0.15})
+    closer = separation_warning({**report, "max_tracking_error_m": 0.24, "closest_approach_m": 0.15}, 0.16)
     assert closer.startswith("separation: robots [8, 12] came 0.150 m apart at t = 48.70 s")
 
 

@@ -412,12 +412,12 @@ class Run:
         return {**self.fleet.separation_report(), **self.approach.report()}
 
     def _end_warnings(self) -> None:
-        """What the fleet's counters say about the whole run: failed solves, a fallback that flew much, a
-        separation guarantee whose condition failed."""
+        """What the fleet's counters say about the whole run: failed solves, a fallback that flew much, robots
+        that came closer than the separation distance (filter off) or a guarantee whose condition failed."""
         report = self.fleet.report()
         for problem in (stops.failed_solves(report),
                         stops.fallback_warning(report, self.scenario.health.fallback_warn_share),
-                        stops.separation_warning(self.separation_summary())):
+                        stops.separation_warning(self.separation_summary(), self.scenario.separation.distance)):
             if problem:
                 self.warn(problem)
 

@@ -123,12 +123,19 @@ def failed_solves(report: Mapping[str, Mapping]) -> str | None:
     return f"controller solves failed: {', '.join(failing)}" if failing else None
 
 
-def separation_warning(report: Mapping) -> str | None:
-    """A warning when the separation filter's guarantee did not hold throughout (run's end): it keeps the
-    true centres `distance_m` apart only while every robot stays within `tracking_allowance_m` of its
-    reference, so a robot that flew further off is said, with the closest approach the run measured."""
+def separation_warning(report: Mapping, distance: float) -> str | None:
+    """A warning when two robots came closer than ``distance`` (scenario separation.distance, where two
+    hulls can touch) with the separation filter off, or when the filter's guarantee did not hold
+    throughout (run's end): it keeps the true centres `distance_m` apart only while every robot stays
+    within `tracking_allowance_m` of its reference, so a robot that flew further off is said, with the
+    closest approach the run measured."""
     if not report.get("enabled"):
-        return None
+        closest = report.get("closest_approach_m")
+        if closest is None or closest >= distance:
+            return None
+        return (f"separation: robots {report['closest_pair']} came {closest:.3f} m apart at t = "
+                f"{report['closest_approach_time']:.2f} s with the separation filter off, closer than "
+                f"separation.distance = {distance} m, where two hulls can touch (separation.enabled = true keeps them apart)")
     error, allowance = report.get("max_tracking_error_m") or 0.0, report["tracking_allowance_m"]
     closest, distance = report.get("closest_approach_m"), report["distance_m"]
     if closest is not None and closest < distance:
