@@ -87,6 +87,11 @@ def params():
     return quadrotor.default_params()
 
 
+# the NaN and zero rows below are on purpose (the kernels must give numpy's NaNs): numpy's warning about them is not news
+NAN_ROWS = pytest.mark.filterwarnings("ignore:invalid value encountered in divide:RuntimeWarning")
+
+
+@NAN_ROWS
 @pytest.mark.parametrize("extras", ["none", "acceleration", "acceleration_and_yaw"])
 def test_stage_references_are_the_numpy_formulas_to_the_bit(extras, params):
     rng = np.random.default_rng(5)
@@ -104,6 +109,7 @@ def test_stage_references_are_the_numpy_formulas_to_the_bit(extras, params):
     assert _same(stage_references(params, one), _plain_stage_references(params, one))
 
 
+@NAN_ROWS
 def test_zero_yaw_attitudes_are_the_numpy_formulas_to_the_bit():
     rng = np.random.default_rng(9)
     thrust = _wide(rng, (2000, 3))
