@@ -261,3 +261,46 @@ def test_a_settled_case_reports_the_settled_flown_margin_beside_the_worst_window
             assert not (below > target if strict else below >= target)
     # at the flown inflation it is the column: it reaches S exactly when the column's value does
     assert (measured.inflation_to_lp_settled <= measured.flown_inflation) == (measured.flown_margin_settled >= lp)
+    # whole laps settled too: the column's change over the last slowest period, within the bound
+    period_rows = int(np.ceil(np.max(record.periods[-1]) * record.scenario.loop.outer_hz - 1e-9))
+    settled = metrics["flown_margin_settled"]
+    assert measured.settled_change == settled[settling[-1]] - settled[settling[-1] - period_rows]
+    assert measured.insufficient_laps is None, measured.insufficient_laps
+
+
+def _recommendation(insufficient, insufficient_laps):
+    from mjtestbed.study.analysis import Recommendation
+
+    return Recommendation(
+        flight_label="nmpc h=10, speed x1", controller="nmpc", horizon=10, speed_scale=1.0, wind_speed=1.0,
+        gust_intensity=0.3, v_max=1.0, profile="outdoor", rms_xy=0.035, max_xy=0.09, final_margin=43.9,
+        flown_margin_rho=-13.7, flown_inflation=0.05, flown_margin=14.0, flown_at=(), inflation_to_lp=0.215,
+        inflation_to_positive=0.03, inflation_to_lp_settled=0.072, inflation_to_positive_settled=0.0,
+        required_inflation=0.39, coverage_inflation=0.28, insufficient=insufficient, insufficient_laps=insufficient_laps)
+
+
+def test_a_flight_whose_laps_differ_gets_its_verdict_from_the_whole_laps():
+    """Outdoors the worst one-lap window swings by tens between periods: no verdict from it, but the whole laps,
+    once settled, give one; neither settled: no verdict; both: the worst window's, whole laps beside it."""
+    from mjtestbed.study.analysis import _insufficient
+
+    unsettled = "the flown margin has not settled (its worst value moved by +40.1 from one period to the next)"
+    laps = _recommendation(unsettled, None).verdict
+    assert laps.startswith("over whole laps 7.2% reaches the LP margin (5% is not enough), 0.0% keeps the flown "
+                           "margin > 0; one lap gives no verdict: the flown margin has not settled")
+    assert _recommendation(unsettled, "the flown margin over whole laps has not settled").verdict == (
+        f"insufficient: {unsettled}")
+    both = _recommendation(None, None).verdict
+    assert both.startswith("21.5% reaches the LP margin (5% is not enough)") and both.endswith(
+        "over whole laps 7.2% and 0.0%")
+    assert _recommendation(None, "moved").verdict.endswith("over whole laps no verdict: moved")
+    # the bound is the worst window's: 10% of |S| (at least 1)
+    figures = {"settling_time": 30.0, "slowest_period": 10.0, "flown_change": 40.1, "settled_change": 4.3}
+    assert _insufficient("completed", 100, figures, 43.9, whole_laps=True) is None
+    assert _insufficient("completed", 100, figures, 43.9).startswith("the flown margin has not settled")
+    figures["settled_change"] = -4.5
+    assert _insufficient("completed", 100, figures, 43.9, whole_laps=True).startswith(
+        "the flown margin over whole laps has not settled (it moved by -4.5")
+    del figures["settled_change"]
+    assert _insufficient("completed", 100, figures, 43.9, whole_laps=True).startswith("no flown margin over whole laps")
+    assert _insufficient("failed", 100, figures, 43.9, whole_laps=True) == "the run is failed"

@@ -30,7 +30,11 @@ Verdicts only from enough data: a case gives a number only when it completed, re
 plan's S is positive (shaping converged to paths that cover every point of interest), settling lasted
 three slowest periods (one to fill the flown margin's window, two to compare) and the flown margin has
 settled: its worst value over the last period differs from the period before by at most
-SETTLED_CHANGE. Otherwise the case is "insufficient: <why>" and no inflation is recommended from it.
+SETTLED_CHANGE. Otherwise the case is "insufficient: <why>" and no inflation is recommended from its worst
+window. The whole-lap figures have their own last condition: the settled flown margin at the last row differs
+from the one a slowest period earlier by at most SETTLED_CHANGE (`insufficient_laps`). Where laps differ
+(outdoors the position fix's noise makes each lap's worst window luck: its worst value moves by tens from one
+period to the next) the whole laps may still settle, and the verdict is then theirs alone.
 
 Two geometric figures cross-check it: `required_inflation` = max horizontal tracking error / (rho
 world.scale) over the analysis window (with it the true footprint contains the planned one at every
@@ -91,12 +95,14 @@ class Measurement:
     flown_margin_rho: float = NAN  # worst over the last period, planning radius (flown_margin_planning_radius)
     flown_change: float = NAN  # worst flown margin of the last period minus that of the period before
     flown_margin_settled: float = NAN  # over the last whole laps of settling, at flown_inflation (its last row)
+    settled_change: float = NAN  # flown_margin_settled at the last row minus that one slowest period earlier
     flown_at: tuple = ()  # ((inflation, replayed worst flown margin over the last period), ...) over sweep.inflation
     inflation_to_lp: float = NAN  # smallest inflation whose flown margin >= final_margin (replay); inf: > 100%
     inflation_to_positive: float = NAN  # smallest inflation whose flown margin > 0 (replay); inf: > 100%
     inflation_to_lp_settled: float = NAN  # ... whose settled flown margin (last row) >= final_margin
     inflation_to_positive_settled: float = NAN  # ... whose settled flown margin (last row) > 0
     insufficient: str | None = "no run"  # why the case supports no verdict; None: it does
+    insufficient_laps: str | None = "no run"  # ... no verdict over whole laps (settled flown margin); None: it does
 
 
 @dataclass(frozen=True)
@@ -116,7 +122,8 @@ class CaseResult:
 
 def _missing(status: str, error: str | None) -> Measurement:
     return Measurement(status, NAN, NAN, 0, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, error,
-                       insufficient=f"no readable run ({error})" if error else "no readable run")
+                       insufficient=f"no readable run ({error})" if error else "no readable run",
+                       insufficient_laps=f"no readable run ({error})" if error else "no readable run")
 
 
 def measure_run(run_dir: Path, *, warmup: float, phases: Sequence[str], error: str | None = None,
@@ -203,6 +210,8 @@ def _flown(record: FlightRecord, status: str, inflations: Sequence[float]) -> di
     if period_rows and len(inside) >= 2 * period_rows:
         before = inside[-2 * period_rows:-period_rows]
         figures["flown_change"] = figures["flown_margin"] - float(np.min(metrics["flown_margin"][before]))
+        if settled is not None:
+            figures["settled_change"] = float(settled[inside[-1]]) - float(settled[before[-1]])
     if len(inflations):
         grid = record.flown_margins(inflations, rows=last)[:-1]
         figures["flown_at"] = tuple((float(x), float(np.min(m))) for x, m in zip(inflations, grid))
@@ -215,10 +224,13 @@ def _flown(record: FlightRecord, status: str, inflations: Sequence[float]) -> di
             figures["inflation_to_positive_settled"] = record.minimal_inflation(0.0, strict=True, rows=last_settling,
                                                                                 settled=True)
     figures["insufficient"] = _insufficient(status, shaping, figures, lp)
+    figures["insufficient_laps"] = _insufficient(status, shaping, figures, lp, whole_laps=True)
     return figures
 
 
-def _insufficient(status: str, shaping: int, figures: dict, lp: float) -> str | None:
+def _insufficient(status: str, shaping: int, figures: dict, lp: float, *, whole_laps: bool = False) -> str | None:
+    """Why the case gives no verdict from its worst one-lap window (or, ``whole_laps``, from its settled flown
+    margin), or None. The same conditions for both but the last: the figure read must have settled."""
     if status != "completed":
         return f"the run is {status}"
     if shaping == 0:
@@ -232,6 +244,14 @@ def _insufficient(status: str, shaping: int, figures: dict, lp: float) -> str | 
         return (f"settling lasted {figures['settling_time']:.1f} s, less than three slowest periods "
                 f"(3 x {slowest:.1f} s): one fills the flown margin's window, two compare (raise loop.settle_periods)")
     tolerance = max(SETTLED_CHANGE * abs(lp), 1.0)
+    if whole_laps:
+        change = figures.get("settled_change", NAN)
+        if not math.isfinite(change):
+            return "no flown margin over whole laps (a run from before metrics.csv had flown_margin_settled)"
+        if abs(change) > tolerance:
+            return (f"the flown margin over whole laps has not settled (it moved by {change:+.3g} in the last "
+                    f"period; at most {tolerance:.3g})")
+        return None
     if abs(figures["flown_change"]) > tolerance:
         return (f"the flown margin has not settled (its worst value moved by {figures['flown_change']:+.3g} from one "
                 f"period to the next; at most {tolerance:.3g})")
@@ -295,6 +315,7 @@ class Recommendation:
     required_inflation: float  # the geometric bound max_xy / rho_m (sufficient, not necessary)
     coverage_inflation: float
     insufficient: str | None
+    insufficient_laps: str | None = None  # why no verdict over whole laps either; None: one (below)
     stale: bool = False  # flown by other code than this one's (--reuse-stale)
 
     @property
@@ -304,12 +325,21 @@ class Recommendation:
 
     @property
     def verdict(self) -> str:
+        """From the worst one-lap window when it settled (and the whole laps beside it); where laps differ too
+        much for that (a noisy position fix, gusts: the worst lap is luck) but the whole laps settled, from
+        those alone; else why neither gives one."""
         if self.insufficient is not None:
-            return f"insufficient: {self.insufficient}"
+            if self.insufficient_laps is not None:
+                return f"insufficient: {self.insufficient}"
+            paper = "5% is enough" if PAPER_INFLATION >= self.inflation_to_lp_settled else "5% is not enough"
+            return (f"over whole laps {_pct(self.inflation_to_lp_settled)} reaches the LP margin ({paper}), "
+                    f"{_pct(self.inflation_to_positive_settled)} keeps the flown margin > 0; one lap gives no "
+                    f"verdict: {self.insufficient}")
         paper = "5% is enough" if self.paper_enough else "5% is not enough"
+        laps = (f"over whole laps {_pct(self.inflation_to_lp_settled)} and {_pct(self.inflation_to_positive_settled)}"
+                if self.insufficient_laps is None else f"over whole laps no verdict: {self.insufficient_laps}")
         return (f"{_pct(self.inflation_to_lp)} reaches the LP margin ({paper}); {_pct(self.inflation_to_positive)} "
-                f"keeps the flown margin > 0; over whole laps {_pct(self.inflation_to_lp_settled)} and "
-                f"{_pct(self.inflation_to_positive_settled)}")
+                f"keeps the flown margin > 0; {laps}")
 
 
 def recommend(results: Sequence) -> tuple[Recommendation, ...]:
@@ -326,5 +356,5 @@ def recommend(results: Sequence) -> tuple[Recommendation, ...]:
             inflation_to_lp_settled=m.inflation_to_lp_settled,
             inflation_to_positive_settled=m.inflation_to_positive_settled,
             required_inflation=m.required_inflation, coverage_inflation=m.coverage_inflation,
-            insufficient=m.insufficient, stale=getattr(result, "stale", False)))
+            insufficient=m.insufficient, insufficient_laps=m.insufficient_laps, stale=getattr(result, "stale", False)))
     return tuple(out)

@@ -35,7 +35,7 @@ def summary_rows(study) -> list[dict]:
                      "lp_margin": rec.final_margin, "flown_margin_rho": rec.flown_margin_rho,
                      "inflation_to_lp": None if rec.insufficient else rec.inflation_to_lp,
                      "inflation_to_positive": None if rec.insufficient else rec.inflation_to_positive,
-                     "inflation_to_lp_settled": None if rec.insufficient else rec.inflation_to_lp_settled,
+                     "inflation_to_lp_settled": None if rec.insufficient_laps else rec.inflation_to_lp_settled,
                      "verdict": rec.verdict})
     return rows
 
@@ -65,6 +65,7 @@ CASE_COLUMNS: tuple[tuple[str, Callable[[CaseResult], Any], str], ...] = (
     ("flown_margin", lambda r: r.measurement.flown_margin, ".1f"),
     ("flown_change", lambda r: r.measurement.flown_change, ".2f"),
     ("flown_margin_settled", lambda r: r.measurement.flown_margin_settled, ".1f"),
+    ("settled_change", lambda r: r.measurement.settled_change, ".2f"),
     ("flown_at", lambda r: " ".join(f"{100 * x:g}%:{m:.2f}" for x, m in r.measurement.flown_at), "s"),
     ("inflation_to_lp", lambda r: r.measurement.inflation_to_lp, "pct"),
     ("inflation_to_positive", lambda r: r.measurement.inflation_to_positive, "pct"),
@@ -76,6 +77,7 @@ CASE_COLUMNS: tuple[tuple[str, Callable[[CaseResult], Any], str], ...] = (
     ("required_inflation", lambda r: r.measurement.required_inflation, "pct"),
     ("coverage_inflation", lambda r: r.measurement.coverage_inflation, "pct"),
     ("insufficient", lambda r: r.measurement.insufficient, "s"),
+    ("insufficient_laps", lambda r: r.measurement.insufficient_laps, "s"),
 )
 
 RECOMMENDATION_COLUMNS: tuple[tuple[str, Callable[[Recommendation], Any], str], ...] = (
@@ -88,9 +90,9 @@ RECOMMENDATION_COLUMNS: tuple[tuple[str, Callable[[Recommendation], Any], str], 
     ("flown_inflation", lambda r: r.flown_inflation, "pct"),
     ("inflation_to_lp", lambda r: r.inflation_to_lp if r.insufficient is None else None, "pct"),
     ("inflation_to_positive", lambda r: r.inflation_to_positive if r.insufficient is None else None, "pct"),
-    ("inflation_to_lp_settled", lambda r: r.inflation_to_lp_settled if r.insufficient is None else None, "pct"),
-    ("inflation_to_positive_settled", lambda r: r.inflation_to_positive_settled if r.insufficient is None else None,
-     "pct"),
+    ("inflation_to_lp_settled", lambda r: r.inflation_to_lp_settled if r.insufficient_laps is None else None, "pct"),
+    ("inflation_to_positive_settled",
+     lambda r: r.inflation_to_positive_settled if r.insufficient_laps is None else None, "pct"),
     ("paper_inflation", lambda r: PAPER_INFLATION, "pct"),
     ("required_inflation", lambda r: r.required_inflation, "pct"),
     ("verdict", lambda r: r.verdict, "s"),
@@ -105,11 +107,13 @@ CRITERION = (
     "trajectory (mjtestbed/runtime/replay.py). "
     "required_inflation = max horizontal tracking error / (rho x world.scale) is the geometric bound (sufficient, "
     "not necessary). A flight that did not complete, never settled for three periods, ended with S <= 0 or whose "
-    "worst flown margin still moved from one period to the next is 'insufficient' and recommends nothing. "
-    "flown_margin_settled (results) is the flown margin over the last whole laps of settling: where laps differ "
-    "(gusts, robots holding each other) the worst window is the last lap's luck, whole laps keep Z bounded; "
-    "inflation_to_lp_settled and inflation_to_positive_settled are the inflations that bring it to S and above 0 "
-    "(the verdict's 'over whole laps').")
+    "worst flown margin still moved from one period to the next is 'insufficient' and recommends nothing from its "
+    "worst window. flown_margin_settled (results) is the flown margin over the last whole laps of settling: where "
+    "laps differ (gusts, a noisy position fix, robots holding each other) the worst window is the last lap's luck, "
+    "whole laps keep Z bounded; inflation_to_lp_settled and inflation_to_positive_settled are the inflations that "
+    "bring it to S and above 0 (the verdict's 'over whole laps'), given where it settled too (settled_change within "
+    "the same bound; else insufficient_laps says why): then a flight whose worst window never settles still "
+    "gets a verdict, over whole laps alone.")
 
 def _csv_value(value: Any) -> str:
     if value is None:
@@ -158,7 +162,7 @@ def write_report(study) -> list[Path]:
     }
     budget = ", ".join(spec.overrides) or "the scenario's"
     stale = [r for r in study.results if r.stale]
-    verdicts = [r for r in study.recommendations if r.insufficient is None]
+    verdicts = [r for r in study.recommendations if r.insufficient is None or r.insufficient_laps is None]
     profiles = sorted({r.measurement.profile for r in study.results if r.measurement.status != "missing"})
     notes = []
     if "ideal" in profiles:
