@@ -100,6 +100,23 @@ def test_unreachable_ray_address_is_a_clear_error(tmp_path):
     assert not (tmp_path / "other").exists()
 
 
+@pytest.mark.parametrize("name, profile, flights", [("inflation_study", "lab", 20), ("inflation_study_outdoor", "outdoor", 6)])
+def test_the_shipped_inflation_specs_fly_their_profile(name, profile, flights):
+    """tools/ specs of docs/inflation_study.md: each loads, its cases are the flights the page counts, and each
+    case's resolved scenario flies the spec's profile with the profile's wind when the sweep sets none."""
+    spec = load_spec(REPO / "tools" / f"{name}.toml")
+    cases = expand_cases(spec)
+    assert len(cases) == flights == len({c.key for c in cases})
+    for case in cases:
+        resolved = scenarios.from_dict(tomllib.loads(case.toml))
+        assert resolved.flight.profile == profile == case.flight_profile
+    if profile == "outdoor":  # its one wind is the profile's own (a sweep wind of 0 would keep the profile's)
+        from mjtestbed.profiles import PROFILE_CONSTANTS
+
+        outdoor = PROFILE_CONSTANTS["outdoor"]
+        assert {(c.wind.speed, c.wind.gust) for c in cases} == {(outdoor["wind_speed"], outdoor["gust_intensity"])}
+
+
 def test_default_spec_file_and_cases():
     spec = load_spec(REPO / "tools" / "tracking_study.toml")
     assert spec == DEFAULT_SPEC
