@@ -299,7 +299,9 @@ def test_separation_warning_says_when_the_guarantee_did_not_hold():
     assert "robot 8 flew 0.240 m off its reference at t = 33.70 s" in over and "tracking_allowance = 0.1" in over
     alone = separation_warning({**report, "max_tracking_error_m": 0.24, "closest_approach_m": None, "closest_pair": None},
                                0.16)
-    assert alone.endswith("did not hold then (one robot: no pair)")
+    assert alone.endswith("did not hold then (one robot: no pair; an allowance of 0.24 m would cover this flight)")
+    assert separation_warning({**report, "max_tracking_error_m": 0.138}, 0.16).endswith(
+        "(closest approach 0.280 m; an allowance of 0.14 m would cover this flight)")
     closer = separation_warning({**report, "max_tracking_error_m": 0.24, "closest_approach_m": 0.15}, 0.16)
     assert closer.startswith("separation: robots [8, 12] came 0.150 m apart at t = 48.70 s")
 

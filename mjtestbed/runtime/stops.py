@@ -144,7 +144,9 @@ def separation_warning(report: Mapping, distance: float) -> str | None:
                 f"(the largest tracking error {error:.3f} m, allowance {allowance} m)")
     if error > allowance:
         approach = "one robot: no pair" if closest is None else f"closest approach {closest:.3f} m"
+        covering = math.ceil(round(error * 100.0, 9)) / 100.0  # in whole cm: the allowance that would have held
         return (f"separation: robot {report['max_tracking_error_robot']} flew {error:.3f} m off its reference at "
                 f"t = {report['max_tracking_error_time']:.2f} s, beyond separation.tracking_allowance = {allowance} m: "
-                f"the {distance} m guarantee did not hold then ({approach})")
+                f"the {distance} m guarantee did not hold then ({approach}; an allowance of {covering:.2f} m would "
+                f"cover this flight)")
     return None
