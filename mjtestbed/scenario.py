@@ -512,7 +512,7 @@ class SeparationSection:
     distance: float = 0.16
     # m each robot may be off its reference; the references are kept distance + 2 tracking_allowance apart.
     # The lab profile tracks the paper's paths at 1.7 cm RMS; its largest errors, 3-6 cm, come where the
-    # filter stops a robot (tests/test_separation.py encounters 3.4 / 3.1 cm; swarm16 seeds 0..5 5.4-6.2 cm)
+    # filter stops a robot (tests/test_separation.py encounters 3.9 / 2.8 cm; swarm16 seeds 0..5 6.2-8.0 cm)
     tracking_allowance: float = 0.10
     rate: float = 10.0  # 1/s, the barrier's rate: a pair closes on the filter distance at most e^-(rate t)
     recovery_gain: float = 2.0  # 1/s: a reference moved aside returns to its path with this rate ...

@@ -350,7 +350,11 @@ def plain_law(s, offset, now, after, dt):
         violation = bounds - normals @ w[i]
         if not np.any(violation > 0):
             continue
-        nominal = w[i] + sum(violation[k] * np.array([normals[k, 1], -normals[k, 0]]) for k in np.flatnonzero(violation > 0))
+        # the right-hand rule, in full head-on and fading out at 45 degrees from it
+        heading = -(normals @ w[i]) / np.linalg.norm(w[i]) if np.any(w[i]) else np.zeros(len(normals))
+        weight = np.clip((heading - math.cos(math.radians(45))) / (1 - math.cos(math.radians(45))), 0, None)
+        nominal = w[i] + sum(weight[k] * violation[k] * np.array([normals[k, 1], -normals[k, 0]])
+                             for k in np.flatnonzero(violation > 0))
         v[i], active = plain_project(nominal, normals, bounds)
         speed = math.hypot(*v[i])
         if speed > s.speed_cap:

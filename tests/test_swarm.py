@@ -45,6 +45,12 @@ def test_swarm16_kinematic_completes_the_paper_claims_and_keeps_apart(tmp_path):
     assert summary["separation"]["closest_approach_m"] >= scenario.separation.distance + \
         2 * scenario.separation.tracking_allowance - 1e-9
     assert summary["separation"]["activations"] > 0
+    # what keeping them apart costs over whole laps: with the right-hand rule on every broken constraint the
+    # references swerved around each other (offsets up to 0.51 m) and the settled flown margin fell to 39.0 of
+    # S = 83.6; with the rule for head-on pairs only, 66.7 (0.21 m) on the machine of README's figures
+    final = summary["final"]
+    assert final["flown_margin_settled"] >= 0.6 * final["stability_margin"] > 0
+    assert summary["separation"]["max_offset_m"] < 0.3
 
 
 @pytest.mark.slow

@@ -35,7 +35,14 @@ follower's displacement over the coming period / dt, so that p moves by exactly 
 the path at rate k, capped at recovery_speed. A head-on pair whose nominal velocities are opposite would
 stop at d_f forever (a CBF deadlock); each robot whose nominal velocity breaks a constraint adds to it that
 violation along the constraint's right-hand tangent before the projection, so both veer to their right
-and pass (the addition is 0 where the constraint just becomes active: continuous). The result is capped
+and pass (the addition is 0 where the constraint just becomes active: continuous). Only head-on needs
+it: where w_i meets the constraint at an angle the projection keeps w_i's tangential part and the robot
+slides past, or slows behind a robot it follows, without leaving its path further than it must. So the
+addition is weighted by how head-on w_i is, 1 straight at the other robot, falling linearly in the cosine
+to 0 at 45 degrees from it (HEAD_ON_COS; continuous again). In swarm16 the rule on every broken
+constraint swerved robots round each other wherever they met (offsets up to 0.51 m kinematic, 0.73 m in
+physics) and its settled flown margin fell to 39.0 (kinematic) / +24.9 .. +59.9 (physics, six seeds) of
+S = 83.6; weighted, 66.7 / +51.9 .. +73.6, offsets 0.21 / 0.22-0.28 m. The result is capped
 at v_cap = max_speed + recovery_speed, a scaling towards 0 that keeps every constraint (b <= 0).
 
 Distances. `distance` d is the guaranteed distance between the true centres; each robot may be up to
@@ -185,6 +192,8 @@ class SeparationFilter:
 
 SNAP = 1e-6  # m: an offset this small, with the barrier idle, is the path's reference again
 TOLERANCE = 1e-12  # the projection's feasibility tolerance (m/s)
+# The right-hand rule acts in full on a head-on pair and not at all beyond 45 degrees of head-on (module docstring)
+HEAD_ON_COS = math.cos(math.radians(45.0))
 
 
 @numba.njit(cache=True)
@@ -230,12 +239,17 @@ def _law(offset, now, after, dt, rate, d_f2, D2, gain, recovery_speed, speed_cap
             continue
         t0, t1 = w[i, 0], w[i, 1]
         violated = False
+        nominal_speed = np.hypot(w[i, 0], w[i, 1])
         for c in range(near):
-            violation = bounds[c] - (normals[c, 0] * w[i, 0] + normals[c, 1] * w[i, 1])
-            if violation > 0:  # the right-hand rule against a head-on deadlock
+            along = normals[c, 0] * w[i, 0] + normals[c, 1] * w[i, 1]
+            violation = bounds[c] - along
+            if violation > 0:  # the right-hand rule against a head-on deadlock, weighted by how head-on
                 violated = True
-                t0 += violation * normals[c, 1]
-                t1 -= violation * normals[c, 0]
+                weight = 0.0
+                if nominal_speed > 0:
+                    weight = max(0.0, (-along / nominal_speed - HEAD_ON_COS) / (1.0 - HEAD_ON_COS))
+                t0 += weight * violation * normals[c, 1]
+                t1 -= weight * violation * normals[c, 0]
         if not violated:
             continue  # every constraint slack: the nominal velocity stands, untouched
         x0, x1 = _project(t0, t1, normals, bounds, near)
