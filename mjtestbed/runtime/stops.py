@@ -137,7 +137,7 @@ def separation_warning(report: Mapping, distance: float) -> str | None:
                 f"{report['closest_approach_time']:.2f} s with the separation filter off, closer than "
                 f"separation.distance = {distance} m, where two hulls can touch (separation.enabled = true keeps them apart)")
     error, allowance = report.get("max_tracking_error_m") or 0.0, report["tracking_allowance_m"]
-    closest, distance = report.get("closest_approach_m"), report["distance_m"]
+    closest = report.get("closest_approach_m")  # distance is the filter's own (summary.json distance_m)
     if closest is not None and closest < distance:
         return (f"separation: robots {report['closest_pair']} came {closest:.3f} m apart at t = "
                 f"{report['closest_approach_time']:.2f} s, closer than separation.distance = {distance} m "

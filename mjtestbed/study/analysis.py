@@ -315,7 +315,7 @@ class Recommendation:
     required_inflation: float  # the geometric bound max_xy / rho_m (sufficient, not necessary)
     coverage_inflation: float
     insufficient: str | None
-    insufficient_laps: str | None = None  # why no verdict over whole laps either; None: one (below)
+    insufficient_laps: str | None = "not measured"  # why no verdict over whole laps either; None: one (below)
     stale: bool = False  # flown by other code than this one's (--reuse-stale)
 
     @property
