@@ -48,6 +48,13 @@ def settled_windows(periods, elapsed: float) -> np.ndarray:
     return np.maximum(1.0, np.floor(span / periods + 1e-9)) * periods
 
 
+def _holding(capacity: int, window: int) -> int:
+    """The ring's size to hold twice ``window`` samples: ``capacity`` doubled until it is above 2 window."""
+    while capacity <= 2 * window:
+        capacity *= 2
+    return capacity
+
+
 def window_samples(period: float, sample_dt: float) -> int:
     """The number of samples in a window of ``period`` seconds: round(period / sample_dt); 0 if not finite.
 
@@ -89,9 +96,7 @@ class FlownMargin:
         self.samples = 0  # samples taken so far
         self._kept_from = 0  # the oldest sample count whose sums are kept (raised when the ring grows)
         # sums[k % capacity] = covered-sample counts (R, N, m) after k samples; sums[0] = 0
-        capacity = INITIAL_CAPACITY
-        while capacity <= 2 * longest_window:  # as _reserve grows it
-            capacity *= 2
+        capacity = _holding(INITIAL_CAPACITY, longest_window)
         self._sums = np.zeros((capacity, len(self._squared_radii), self.n_robots, len(self.poi)), dtype=COUNT_DTYPE)
 
     @property
@@ -112,9 +117,7 @@ class FlownMargin:
         a window longer than what is kept is cut to what is kept (see ``fractions``)."""
         if window < self.capacity // 2:
             return
-        capacity = self.capacity
-        while capacity <= 2 * window:
-            capacity *= 2
+        capacity = _holding(self.capacity, window)
         grown = np.zeros((capacity,) + self._sums.shape[1:], dtype=COUNT_DTYPE)
         kept = min(self.samples, self.capacity - 1)
         for k in range(self.samples - kept, self.samples + 1):
