@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -465,3 +467,34 @@ def test_plan_streams_are_sent_per_entity_as_rerun_builds_them_one_by_one(kind):
         times = [(name, array) for name, array in stream.times[entity]]
         assert [name for name, _ in times] == [ITERATION, SIM_TIME]
         assert times[0][1].to_pylist() == list(range(t))
+
+
+@pytest.mark.parametrize("flush_stops", [True, False])
+def test_a_writer_that_never_returns_ends_the_recording_with_one_error_not_a_hang(tmp_path, monkeypatch, flush_stops):
+    """On a full disk rerun-sdk 0.41's flush, and then its disconnect, sometimes wait forever for a file
+    writer that has stopped (tests/test_faults.py's real full disk hung 2 runs in 8 before this guard).
+    Played on a real recording whose stream's flush times out (or succeeds) and whose disconnect blocks:
+    close() raises one OSError within seconds and drops rerun's exit hook, which would block the same way."""
+    from mjtestbed.output import recording
+
+    monkeypatch.setattr(recording, "FLUSH_PATIENCE", 0.3)
+    monkeypatch.setattr(recording, "DISCONNECT_WAIT_STOPPED", 0.3)
+    dropped = []
+    monkeypatch.setattr(recording.rr, "unregister_shutdown", lambda: dropped.append(True))
+    recorder = RunRecorder(tmp_path / "stuck.rrd", n_robots=1, frame=FRAME, poi=np.zeros((1, 2)), footprint_radius=RHO)
+    stream, release = recorder._stream, threading.Event()
+    real_disconnect = stream.disconnect
+
+    def timed_out(timeout_sec):
+        time.sleep(min(timeout_sec, 0.05))
+        raise RuntimeError("Flush timed out - not all log messages were sent")
+
+    if flush_stops:
+        monkeypatch.setattr(stream, "flush", timed_out)
+    monkeypatch.setattr(stream, "disconnect", release.wait)
+    start = time.monotonic()
+    with pytest.raises(OSError, match="writer stopped" if flush_stops else "did not finish the file in 0.3 s"):
+        recorder.close()
+    assert time.monotonic() - start < 3.0 and dropped == [True]
+    release.set()
+    real_disconnect()

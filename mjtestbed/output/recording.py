@@ -42,6 +42,7 @@ import errno
 import functools
 import os
 import re
+import threading
 import time
 import uuid
 from collections.abc import Mapping, Sequence
@@ -82,6 +83,12 @@ FOOTPRINT_LINE_RADIUS = 0.004
 WAYPOINT_RADIUS = 0.012
 REFERENCE_RADIUS = 0.015
 FOOTPRINT_SEGMENTS = 64
+
+# s: one wait for rerun's flush, and the longest a flush may take on a disk with room (a flush writes at
+# most flush_rows rows, milliseconds on a local disk)
+FLUSH_WAIT = 1.0
+FLUSH_PATIENCE = 120.0
+DISCONNECT_WAIT_STOPPED = 2.0  # s: rerun's disconnect after its writer stopped (it returns at once, or never)
 
 _METRIC_NAME = re.compile(r"^[A-Za-z0-9_]+$")
 
@@ -494,10 +501,37 @@ class RunRecorder:
         try:
             self._send_buffers()
             self._flush_stream()
-        finally:
-            # disconnect() finalizes the file sink and writes the footer (chunk manifest) that
-            # read_recording checks; a file without it is treated as truncated.
-            self._stream.disconnect()
+        except BaseException:
+            self._disconnect(DISCONNECT_WAIT_STOPPED)  # the error that stopped the writer is the one to report
+            raise
+        if not self._disconnect(FLUSH_PATIENCE):
+            raise OSError(errno.EIO, f"{self.path}: the recording's writer did not finish the file in "
+                                     f"{FLUSH_PATIENCE:g} s ({self._free_bytes()} bytes free)")
+
+    def _disconnect(self, wait: float) -> bool:
+        """rerun's disconnect(), which finalizes the file sink and writes the footer (chunk manifest) that
+        read_recording checks (a file without it is treated as truncated); whether it returned within
+        `wait` seconds. After its writer stopped on a full disk, disconnect (and rerun's exit hook, which
+        does the same) can wait forever (rerun-sdk 0.41, tests/test_faults.py): so it runs in a thread of
+        its own, and if that is still waiting the exit hook is dropped, so that the process still ends;
+        the file then stays as its last whole flush left it."""
+        raised: list[BaseException] = []
+
+        def disconnect():
+            try:
+                self._stream.disconnect()
+            except BaseException as error:  # handed to the caller below
+                raised.append(error)
+
+        worker = threading.Thread(target=disconnect, name="rerun-disconnect", daemon=True)
+        worker.start()
+        worker.join(wait)
+        if worker.is_alive():
+            rr.unregister_shutdown()
+            return False
+        if raised:
+            raise raised[0]
+        return True
 
     # -- internals -------------------------------------------------------------------------------
     def _log_static(self, *, poi_world: np.ndarray, footprint_radius: float) -> None:
@@ -596,19 +630,31 @@ class RunRecorder:
             self._last_flush = time.monotonic()
 
     def _flush_stream(self) -> None:
-        """rerun's blocking flush; its writer thread dying (it does on a full disk) becomes an OSError
-        naming the file and the space left, instead of rerun's "File-writer thread shut down"."""
-        try:
-            self._stream.flush()
-        except RuntimeError as error:
+        """rerun's flush, waited for FLUSH_WAIT seconds at a time. Its writer thread dying (it does on a
+        full disk) becomes an OSError naming the file and the space left, instead of rerun's "File-writer
+        thread shut down"; so does a flush that cannot finish with the disk nearly full, since on ENOSPC
+        rerun's flush sometimes never returns (it waits for a writer that has stopped; rerun-sdk 0.41,
+        tests/test_faults.py). A slow disk with room is waited for up to FLUSH_PATIENCE seconds."""
+        deadline = time.monotonic() + FLUSH_PATIENCE
+        while True:
             try:
-                stat = os.statvfs(self.path.parent)
-                free = stat.f_bavail * stat.f_frsize
-            except OSError:
-                free = None
-            code = errno.ENOSPC if free is not None and free < 1 << 20 else errno.EIO
-            left = "free space unknown" if free is None else f"{free} bytes free"
-            raise OSError(code, f"{self.path}: the recording's writer stopped ({error}; {left})") from None
+                self._stream.flush(timeout_sec=FLUSH_WAIT)
+                return
+            except RuntimeError as error:
+                free = self._free_bytes()
+                full = free is not None and free < 1 << 20
+                if "timed out" in str(error) and not full and time.monotonic() < deadline:
+                    continue
+                code = errno.ENOSPC if full else errno.EIO
+                left = "free space unknown" if free is None else f"{free} bytes free"
+                raise OSError(code, f"{self.path}: the recording's writer stopped ({error}; {left})") from None
+
+    def _free_bytes(self) -> int | None:
+        try:
+            stat = os.statvfs(self.path.parent)
+        except OSError:
+            return None
+        return stat.f_bavail * stat.f_frsize
 
     def _send_buffers(self) -> None:
         indexes: dict = {}  # this flush's index columns, shared by the buffers with the same time stamps
