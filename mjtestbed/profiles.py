@@ -23,7 +23,9 @@ LIMITS = {
     "attitude_std": (0.0, 0.5, "rad", "attitude measurement noise per axis"),
     "gnss_rate": (1.0, 1000.0, "Hz", "GNSS fix rate (outdoor)"),
     "gnss_latency": (0.0, 0.5, "s", "GNSS fix latency (outdoor)"),
-    "gnss_position_std": (0.0, 1.0, "m", "GNSS position noise per axis (outdoor)"),
+    "gnss_position_std": (0.0, 1.0, "m", "GNSS position white noise per axis and fix (outdoor)"),
+    "gnss_drift_std": (0.0, 1.0, "m", "GNSS slowly varying position error, its std per axis (outdoor)"),
+    "gnss_drift_time": (0.1, 1e5, "s", "correlation time of that error (first-order Gauss-Markov)"),
     "imu_accel_std": (0.0, 10.0, "m/s^2", "accelerometer white noise per sample"),
     "imu_gyro_std": (0.0, 1.0, "rad/s", "gyro white noise per sample"),
     "imu_accel_bias": (0.0, 2.0, "m/s^2", "accelerometer bias std per axis (constant per robot)"),
@@ -41,13 +43,14 @@ LIMITS = {
 CONSTANTS = tuple(LIMITS)
 
 _NO_EFFECTS = {name: 0.0 for name in CONSTANTS} | {
-    "mocap_rate": 100.0, "gnss_rate": 10.0, "battery_sag_duration": 420.0}
+    "mocap_rate": 100.0, "gnss_rate": 10.0, "gnss_drift_time": 115.0, "battery_sag_duration": 420.0}
 _LAB = _NO_EFFECTS | {
     "mocap_rate": 100.0, "mocap_latency": 0.010, "mocap_position_std": 0.0005, "attitude_std": 0.005,
     "imu_accel_std": 0.1, "imu_gyro_std": 0.005, "imu_accel_bias": 0.05, "imu_gyro_bias": 0.005,
     "radio_latency": 0.004, "mass_error": 0.03, "inertia_error": 0.1, "thrust_coef_scatter": 0.01,
     "motor_time_constant_error": 0.2, "battery_sag": 0.05, "battery_sag_duration": 420.0,
-    "gnss_rate": 10.0, "gnss_latency": 0.05, "gnss_position_std": 0.015,
+    "gnss_rate": 10.0, "gnss_latency": 0.05, "gnss_position_std": 0.005, "gnss_drift_std": 0.014,
+    "gnss_drift_time": 115.0,
 }
 PROFILE_CONSTANTS = {
     "ideal": _NO_EFFECTS,
@@ -61,7 +64,8 @@ class FlightRealism:
     """A profile's resolved constants (SI units; `LIMITS` gives each one's meaning and bounds).
 
     `positioning` follows from the profile: "truth" (ideal), "mocap" (lab), "gnss" (outdoor: position
-    at gnss_rate / gnss_latency / gnss_position_std, attitude at the same rate with attitude_std).
+    at gnss_rate / gnss_latency, its error a slowly varying part (gnss_drift_std, gnss_drift_time) plus
+    white noise (gnss_position_std); attitude at the same rate with attitude_std).
     """
 
     profile: str = "ideal"
@@ -72,6 +76,8 @@ class FlightRealism:
     gnss_rate: float = 10.0
     gnss_latency: float = 0.0
     gnss_position_std: float = 0.0
+    gnss_drift_std: float = 0.0
+    gnss_drift_time: float = 115.0
     imu_accel_std: float = 0.0
     imu_gyro_std: float = 0.0
     imu_accel_bias: float = 0.0
@@ -115,10 +121,22 @@ class FlightRealism:
         return {"ideal": "truth", "lab": "mocap", "outdoor": "gnss"}[self.profile]
 
     def fix(self) -> tuple[float, float, float]:
-        """(rate Hz, latency s, position std m) of the position fix the estimator corrects with."""
+        """(rate Hz, latency s, white-noise std m per axis) of the position fix the estimator corrects with."""
         if self.positioning == "gnss":
             return self.gnss_rate, self.gnss_latency, self.gnss_position_std
         return self.mocap_rate, self.mocap_latency, self.mocap_position_std
+
+    def fix_drift(self) -> tuple[float, float]:
+        """(std m per axis, correlation time s) of the fix's slowly varying error: GNSS only (a motion
+        capture system's error is white at its sub-millimetre level; std 0 = none)."""
+        if self.positioning == "gnss":
+            return self.gnss_drift_std, self.gnss_drift_time
+        return 0.0, math.inf
+
+    def fix_error_std(self) -> float:
+        """The fix's whole position error std per axis (white and slowly varying): what the receiver
+        reports as its accuracy, hence the estimator's measurement noise and the learning's band."""
+        return math.hypot(self.fix()[2], self.fix_drift()[0])
 
     def steps(self, seconds: float, physics_dt: float) -> int:
         """A latency in whole physics steps (rounded to the nearest)."""

@@ -343,10 +343,11 @@ class AdaptationSection:
     detection_window: float = 1.0  # s of residuals averaged
     detection_floor: float = 5.0  # phi units of residual a learned estimate may leave
     # physics mode: a measurement whose believed position lies within this many position-fix stds
-    # (flight profile: mocap_position_std or gnss_position_std) of a basis truncation circle is not
-    # learnt from (Planner._basis_values says why); 0 learns from every one (the paper's exact positions).
-    # 2 by measurement (swarm16, learning lap, seeds 0..3): lab (0.5 mm fix) 1 and 2 mm bands alike,
-    # outdoor (15 mm) 20 mm best, 30 mm close, 60 mm drops too many samples (README, "Measurements")
+    # (FlightRealism.fix_error_std: mocap_position_std, or GNSS drift and white noise together) of a basis
+    # truncation circle is not learnt from (Planner._basis_values says why); 0 learns from every one (the
+    # paper's exact positions). 2 by measurement (swarm16, learning lap, seeds 0..3): lab (0.5 mm fix) 1
+    # and 2 mm bands alike; outdoor (14.9 mm) 15 and 30 mm bands alike, 0 three to four times worse
+    # (README, "Measurements")
     truncation_guard: float = 2.0
 
     def validate(self, prefix: str) -> None:

@@ -1,5 +1,7 @@
 """The planner's one LP build for all robots and the monitored truth."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -153,9 +155,12 @@ def test_the_truncation_band_is_the_guard_in_position_fix_stds_of_a_physics_flig
     def band(*overrides):
         return truncation_band(scenarios.load_scenario("swarm16", overrides=list(overrides)))
 
-    # lab: 0.5 mm mocap fix, outdoor: 15 mm GNSS (mjtestbed/profiles.py); swarm16 is 4 m per unit
+    # lab: 0.5 mm mocap fix; outdoor: GNSS, 14 mm of drift and 5 mm of white noise, 14.9 mm in all
+    # (mjtestbed/profiles.py); swarm16 is 4 m per unit
     assert band() == pytest.approx(2.0 * 0.0005 / 4.0, rel=1e-12)
-    assert band("flight.profile=outdoor", "adaptation.truncation_guard=1.5") == pytest.approx(1.5 * 0.015 / 4.0)
+    assert band("flight.profile=outdoor", "adaptation.truncation_guard=1.5") == pytest.approx(
+        1.5 * math.hypot(0.014, 0.005) / 4.0)
+    assert band("flight.profile=outdoor", "flight.gnss_drift_std=0") == pytest.approx(2.0 * 0.005 / 4.0)
     assert band("flight.profile=ideal") == 0.0  # flies on the true state
     assert band("mode=kinematic") == 0.0
     assert band("adaptation.truncation_guard=0") == 0.0

@@ -102,6 +102,71 @@ def test_motion_capture_fix_noise_is_one_draw_per_robot_and_delivery():
     assert delivered > 1000
 
 
+def drifting_fixes(n_robots: int, steps: int, *, drift_std: float, drift_time: float, position_std: float = 0.0):
+    """(fixes, N, 3) position errors of a MotionCapture with a GNSS drift, every 50 steps of 2 ms (10 Hz)
+    at zero latency, the truth at 0; and the same fixes' errors without the drift (the same white streams)."""
+    seeds = np.random.SeedSequence(11).spawn(2 * n_robots)
+    make = lambda drift: realism.MotionCapture(  # noqa: E731
+        every=50, delay=0, position_std=position_std, attitude_std=0.0,
+        rngs=[np.random.default_rng(s) for s in seeds[:n_robots]], drift_std=drift, drift_time=drift_time,
+        drift_rngs=[np.random.default_rng(s) for s in seeds[n_robots:]], physics_dt=0.002)
+    errors = []
+    for mocap in (make(drift_std), make(0.0)):
+        zeros, level = np.zeros((n_robots, 3)), np.tile([1.0, 0, 0, 0], (n_robots, 1))
+        fixes = []
+        for step in range(1, steps + 1):
+            mocap.sample(step, zeros, level)
+            fixes += [position for _, position, _, _ in mocap.arrived(step)]
+        errors.append(np.stack(fixes))
+    return errors
+
+
+def test_gnss_drift_is_a_gauss_markov_error_of_its_std_and_correlation_time():
+    """The fix's slowly varying error against the first-order Gauss-Markov law it implements: std
+    drift_std at every fix (it starts stationary) and autocorrelation exp(-lag / drift_time), here at
+    lags of 0.1 s, 1 s and 3 s for a 1 s correlation time; 300 robots x 3 axes of independent chains."""
+    std, tau = 0.01, 1.0
+    drift, _ = drifting_fixes(300, 5000, drift_std=std, drift_time=tau)  # 100 fixes, 10 s
+    chains = drift.reshape(len(drift), -1)  # (fixes, 900)
+    assert chains[0].std() == pytest.approx(std, rel=0.08)  # stationary from the first fix
+    assert chains.std(axis=1).mean() == pytest.approx(std, rel=0.05)
+    for lag in (1, 10, 30):  # fixes, 0.1 s apart
+        correlation = np.mean(chains[:-lag] * chains[lag:]) / np.mean(chains**2)
+        assert correlation == pytest.approx(np.exp(-0.1 * lag / tau), abs=0.04)
+
+
+def test_gnss_drift_adds_to_the_white_noise_draw_for_draw():
+    """With a drift the white noise is the same draws (its own streams); the difference is the drift alone,
+    which changes little from one fix to the next at a correlation time of minutes: a stationary
+    Gauss-Markov error moves by std sqrt(2 (1 - a)) per fix, 0.58 mm for the outdoor 14 mm and 115 s."""
+    with_drift, white = drifting_fixes(10, 3000, drift_std=0.014, drift_time=115.0, position_std=0.005)
+    drift = with_drift - white
+    assert np.abs(drift).max() > 0.014  # the drift is there ...
+    a = np.exp(-0.1 / 115.0)
+    assert np.diff(drift, axis=0).std() == pytest.approx(0.014 * np.sqrt(2 * (1 - a)), rel=0.15)  # ... and slow
+    assert np.diff(white, axis=0).std() == pytest.approx(0.005 * np.sqrt(2), rel=0.15)  # white noise is not
+
+
+def test_a_drifting_fix_moves_the_estimate_and_the_robot_by_the_drift():
+    """No filter can tell a slowly varying fix error from the robot being there: in hover the estimate is
+    off by the drift d, and the controller, holding the estimate at the reference, puts the true robot at
+    reference - d. Outdoor with only a 2 cm drift (correlation time 1000 s: constant over the 4 s; every
+    other effect, the wind and the white noise off): over the last 2 s both are d to within 1.5 mm."""
+    scenario = scenarios.load(scenarios.default_path(), overrides=[
+        "flight.profile=outdoor", *NO_EFFECTS, "flight.wind_speed=0", "flight.gust_intensity=0",
+        "flight.gnss_position_std=0", "flight.gnss_drift_std=0.02", "flight.gnss_drift_time=1000"])
+    fleet = one_robot_fleet(scenario, HOVER)
+    estimate_error, offset = [], []
+    for k, _ in enumerate(hover(fleet, 4.0)):
+        if k >= 100:
+            drift = fleet.mocap.drift[0]
+            estimate_error.append(fleet.estimated_positions()[0] - fleet.positions()[0] - drift)
+            offset.append(fleet.positions()[0] - HOVER + drift)
+    assert np.linalg.norm(fleet.mocap.drift[0]) > 0.01  # a drift well above the 1.5 mm
+    assert np.all(np.abs(np.mean(estimate_error, axis=0)) < 0.0015)
+    assert np.all(np.abs(np.mean(offset, axis=0)) < 0.0015)
+
+
 def _plain_rate_offsets(fleet):
     """The gyro error of a period in numpy: the reference of PhysicsFleet._rate_offsets."""
     r, S = fleet.realism, fleet.steps_per_control
@@ -224,7 +289,9 @@ def test_outdoor_flies_on_gnss_with_a_bounded_estimate():
     assert resolved.positioning == "gnss" and resolved.wind_speed > 0
     source = lambda t, times: TrackingReference.hover(HOVER, times)  # noqa: E731
     flight = fly_manoeuvre(scenario, source, 4.0, after=1.0)
-    assert flight["rms_estimate_m"] < 2 * resolved.gnss_position_std
+    # the 3D estimate error against the fix's per-axis std (drift and white): its slowly varying part
+    # passes into the estimate whole (test_a_drifting_fix_moves_the_estimate_and_the_robot_by_the_drift)
+    assert flight["rms_estimate_m"] < 3 * resolved.fix_error_std()
     assert 0.002 < flight["rms_m"] < 0.1
 
 

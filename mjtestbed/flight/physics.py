@@ -217,13 +217,18 @@ class PhysicsFleet(FollowerFleet):
         self._gyro_bias = self._noise("imu_bias", (3,), r.imu_gyro_bias)
         self._accel_bias = self._noise("imu_bias", (3,), r.imu_accel_bias)
         rate, latency, position_std = r.fix()
+        drift_std, drift_time = r.fix_drift()
         self.mocap = realism.MotionCapture(int(round(1.0 / (rate * dt))), r.steps(latency, dt), position_std,
-                                           r.attitude_std, streams["mocap"])
+                                           r.attitude_std, streams["mocap"], drift_std=drift_std,
+                                           drift_time=drift_time, drift_rngs=streams["gnss_drift"], physics_dt=dt)
         S = self.steps_per_control
+        # the estimate starts where the fixes put the robot: on the ground it has had minutes of them, so
+        # a slowly varying fix error (GNSS drift) is in it from the start, not a jump at the first fix
+        believed = dataclasses.replace(truth, position=truth.position + self.mocap.drift)
         self.estimator = realism.StateEstimator(
-            truth, physics_dt=dt, steps_per_control=S, fix_steps=self.mocap.every,
+            believed, physics_dt=dt, steps_per_control=S, fix_steps=self.mocap.every,
             max_age=self.mocap.delay + self.mocap.every, accel_std=r.imu_accel_std, gyro_std=r.imu_gyro_std,
-            position_std=position_std, attitude_std=r.attitude_std, gravity=self.arena.params.gravity)
+            position_std=r.fix_error_std(), attitude_std=r.attitude_std, gravity=self.arena.params.gravity)
         hover = np.full((n, 4), self.arena.params.hover_thrust)
         self.motor_model = realism.MotorModel(self.controller_params.motor_time_constant, dt, hover)
         self.radio = realism.LatencyBuffer(r.steps(r.radio_latency, dt), hover)

@@ -11,7 +11,8 @@ assets/quadrotor/README.md, "Flight profiles"):
   off from the simulated one (`perturbed_params`) and the real rotors scatter around it per rotor;
   no rotor-thrust measurement (`MotorModel` is the controller's own guess); battery sag (`BatterySag`).
 * `outdoor`: lab with a GNSS-class (RTK) position fix at a lower rate and larger latency instead of
-  motion capture, an AHRS-class attitude measurement, and a default wind.
+  motion capture, its error mostly a slow drift (`MotionCapture`), an AHRS-class attitude measurement,
+  and a default wind.
 
 All randomness comes from numpy Generators spawned from the scenario seed, one stream per effect
 and robot (`realism_streams`). The profiles' constants are data in mjtestbed/profiles.py; this module
@@ -29,7 +30,8 @@ import numpy as np
 from mjtestbed.controllers.state import FleetState
 from mjtestbed.profiles import FlightRealism
 
-EFFECTS = ("mismatch", "scatter", "mocap", "imu", "imu_bias")
+# appended, never inserted: SeedSequence children are numbered, so the earlier effects keep their streams
+EFFECTS = ("mismatch", "scatter", "mocap", "imu", "imu_bias", "gnss_drift")
 
 
 def realism_streams(seed: int, n_robots: int) -> dict[str, list[np.random.Generator]]:
@@ -137,16 +139,35 @@ class MotionCapture:
     `position_std` m per axis, attitude a small body-frame rotation of std `attitude_std` rad per axis),
     each robot's noise from its own stream. Noise is drawn at delivery, all arrived fixes at once.
 
+    A GNSS position error is mostly not white: multipath and the atmosphere's residuals keep an RTK
+    fix's error correlated over minutes (assets/quadrotor/README.md), and a filter cannot average such
+    an error away as it does white noise. With `drift_std` > 0 each robot's sampled position carries a
+    first-order Gauss-Markov error d per axis, advanced exactly at every fix (T = every physics steps):
+        d_(k+1) = a d_k + drift_std sqrt(1 - a^2) w_k,   a = exp(-T / drift_time),   w_k ~ N(0, 1),
+    started from its stationary law N(0, drift_std^2), so its std is drift_std at every fix and its
+    autocorrelation a^k at a lag of k fixes. Its draws are a stream of their own (`drift_rngs`), so the
+    white noise is the same draw for draw with or without it.
+
     The fixes not yet delivered are rows [0, count) of preallocated arrays, oldest first (`pending`):
     a compiled estimator pass (StateEstimator.update) reads them there and drops the delivered ones
     itself, with no per-fix Python objects; `arrived` is the same delivery in plain numpy.
     """
 
     def __init__(self, every: int, delay: int, position_std: float, attitude_std: float,
-                 rngs: list[np.random.Generator]):
+                 rngs: list[np.random.Generator], *, drift_std: float = 0.0, drift_time: float = math.inf,
+                 drift_rngs: list[np.random.Generator] | None = None, physics_dt: float = 0.0):
         self.every, self.delay = int(every), int(delay)
         self.position_std, self.attitude_std = float(position_std), float(attitude_std)
         self._noise = NormalDraws(rngs)
+        self.drift_std = float(drift_std)
+        self.drift = np.zeros((len(rngs), 3))  # each robot's slowly varying position error (m), per axis
+        if self.drift_std > 0:
+            if drift_rngs is None or not physics_dt > 0 or not drift_time > 0:
+                raise ValueError("MotionCapture: a drift needs drift_rngs, physics_dt > 0 and drift_time > 0")
+            self._drift_draws = NormalDraws(drift_rngs)
+            self._drift_decay = math.exp(-self.every * physics_dt / drift_time)
+            self._drift_gain = self.drift_std * math.sqrt(1.0 - self._drift_decay**2)
+            self.drift = self.drift_std * self._drift_draws.take(3).reshape(len(rngs), 3)
         rows = self.delay // self.every + 2  # the most a steady delivery once per control period holds; grows
         self.taken = np.zeros(rows, dtype=np.int64)  # the pending fixes' steps, positions (N, 3), quaternions (N, 4)
         self.positions = np.zeros((rows, len(rngs), 3))
@@ -161,7 +182,12 @@ class MotionCapture:
             grow = lambda a: np.concatenate([a, np.zeros_like(a)])  # noqa: E731
             self.taken, self.positions, self.quaternions = map(grow, (self.taken, self.positions, self.quaternions))
         self.taken[self.count] = step
-        self.positions[self.count] = positions
+        if self.drift_std > 0:
+            self.drift *= self._drift_decay
+            self.drift += self._drift_gain * self._drift_draws.take(3).reshape(self.drift.shape)
+            np.add(positions, self.drift, out=self.positions[self.count])
+        else:
+            self.positions[self.count] = positions
         self.quaternions[self.count] = quaternions
         self.count += 1
 

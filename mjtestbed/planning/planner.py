@@ -161,8 +161,9 @@ class Planner:
         samples in the learning lap, depending on the seed, left integral_param_error at 0.29-11 at its
         end (8e-5 to 3e-3 of its peak); with exact positions 0.35, and with these samples left out
         (a 1 mm band) 0.37-1.43 over the same seeds. Leaving a sample out loses little: a robot crosses
-        the band in a fraction of one control period (about 1% of the samples in the lab; outdoors, 15 mm
-        GNSS, the 30 mm band holds 31-57%, and the learning still gains: 17% -> 3.5-6% coefficient error).
+        the band in a fraction of one control period (about 1% of the samples in the lab; outdoors, GNSS with
+        a 14 mm drift, the 30 mm band holds about a third, and the learning still gains: 19-25% -> 4.4-9.5%
+        coefficient error, README "Measurements").
         """
         if self.truncation_band <= 0.0:
             return self.basis(positions), None

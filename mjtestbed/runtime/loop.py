@@ -111,7 +111,7 @@ def truncation_band(scenario: Scenario) -> float:
     realism = scenario.flight.resolved()
     if not realism.estimated:
         return 0.0
-    return scenario.adaptation.truncation_guard * realism.fix()[2] / scenario.world.scale
+    return scenario.adaptation.truncation_guard * realism.fix_error_std() / scenario.world.scale
 
 
 def field_schedule(scenario: Scenario, field: SensoryField) -> FieldSchedule | None:
