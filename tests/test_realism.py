@@ -352,6 +352,7 @@ BAD = {
     "unknown key": ("flight.mocap_jitter=1", "flight.mocap_jitter is not a known setting"),
     "not a number": ("flight.mass_error='big'", "flight.mass_error must be a number"),
     "rate": ("flight.mocap_rate=120", "flight.mocap_rate must divide the physics rate"),
+    "no drift time": ("flight.gnss_drift_time=0", "flight.gnss_drift_time must be a number in [0.1, 100000] s"),
 }
 
 
