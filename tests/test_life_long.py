@@ -238,6 +238,10 @@ def test_after_the_change_the_robots_relearn_and_reshape(changing):
     (record,) = summary["events"]
     # detected within one path period of the slower robot, and the estimates converge to the new a
     assert record["detected_after"] is not None and record["detected_after"] < max(summary["periods"])
+    # summary.json `learning` lists the same alarms, the first at the detection
+    learning = summary["learning"]
+    assert learning["alarms"] == record["detections"] >= 1 and learning["detection_threshold"] == pytest.approx(5.0)
+    assert learning["alarm_times"][0] == pytest.approx(event_time + record["detected_after"], abs=0.03)
     points, final_a = new_points(scenario)
     assert metrics["coef_error"][-1] < 0.01 * np.linalg.norm(final_a)
     assert record["coef_error_recovered_after"] is not None
@@ -305,6 +309,7 @@ def test_without_events_forgetting_on_gives_the_paper_claims(tmp_path):
     check_shaping(out)
     metrics = read_metrics(out)
     assert np.all(metrics["relearning"] == 0) and np.all(metrics["event"] == -1) and summary["events"] == []
+    assert summary["learning"]["alarms"] == 0 and summary["learning"]["alarm_times"] == []
 
 
 @pytest.mark.slow

@@ -557,6 +557,14 @@ class Run:
         wait = 0.0 if periods is None else float(np.max(periods))
         return self.sim_time - self._last_disturbance() >= wait
 
+    def alarm_summary(self) -> dict:
+        """The change detector's threshold (phi units; None before it ran) and its alarms' flight times (s)."""
+        relearning = self.planner.relearning
+        if relearning is None or math.isnan(relearning.threshold):
+            return {"detection_threshold": None, "alarms": 0, "alarm_times": []}
+        return {"detection_threshold": relearning.threshold, "alarms": len(relearning.detections),
+                "alarm_times": [t for t, _, _ in relearning.detections[:50]]}
+
     def event_summary(self) -> list[dict]:
         """summary.json ``events``: per field event, from the metrics rows and the robots' detections.
 
@@ -631,9 +639,10 @@ class Run:
             # swarm: the separation filter's settings and activations, the closest approach of the true
             # positions (and of the references) over the run
             "separation": self.separation_summary(),
-            # robot-samples left out of learning and change detection: believed within the band of a truncation circle
+            # robot-samples left out of learning and change detection: believed within the band of a truncation circle;
+            # the change detector's threshold and its alarms (with or without a field event: a false alarm shows here)
             "learning": {"truncation_band": self.planner.truncation_band,
-                         "ambiguous_samples": self.planner.ambiguous_samples},
+                         "ambiguous_samples": self.planner.ambiguous_samples, **self.alarm_summary()},
             "warnings": self.warnings[-50:],
             "warning_count": len(self.warnings),
             "versions": provenance.versions(),
