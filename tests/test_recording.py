@@ -493,7 +493,8 @@ def test_a_writer_that_never_returns_ends_the_recording_with_one_error_not_a_han
         monkeypatch.setattr(stream, "flush", timed_out)
     monkeypatch.setattr(stream, "disconnect", release.wait)
     start = time.monotonic()
-    with pytest.raises(OSError, match="writer stopped" if flush_stops else "did not finish the file in 0.3 s"):
+    expected = "did not finish a flush in 0.3 s" if flush_stops else "did not finish the file in 0.3 s"
+    with pytest.raises(OSError, match=expected):
         recorder.close()
     assert time.monotonic() - start < 3.0 and dropped == [True]
     release.set()
