@@ -643,15 +643,13 @@ class RunRecorder:
             except RuntimeError as error:
                 free = self._free_bytes()
                 full = free is not None and free < 1 << 20
-                timed_out = "timed out" in str(error)
-                if timed_out and not full and time.monotonic() < deadline:
-                    continue
                 left = "free space unknown" if free is None else f"{free} bytes free"
-                if timed_out and not full:
+                if full or "timed out" not in str(error):
+                    code = errno.ENOSPC if full else errno.EIO
+                    raise OSError(code, f"{self.path}: the recording's writer stopped ({error}; {left})") from None
+                if time.monotonic() >= deadline:
                     raise OSError(errno.EIO, f"{self.path}: the recording's writer did not finish a flush in "
                                              f"{FLUSH_PATIENCE:g} s ({left})") from None
-                code = errno.ENOSPC if full else errno.EIO
-                raise OSError(code, f"{self.path}: the recording's writer stopped ({error}; {left})") from None
 
     def _free_bytes(self) -> int | None:
         try:

@@ -205,10 +205,10 @@ class Relearning:
         """One control period's measurements: learnt from by the robots re-learning, else watched for a
         change. ``usable`` (N,) False leaves a robot's sample out of both (Planner._basis_values): a
         believed position at a truncation circle gives a residual of up to a jump of K (53 phi units
-        under a hot spot of 60), which outdoors (15 mm GNSS) tripped the detector with no change of
-        the field. The window mean is then over the samples kept (the threshold's bound, for n
-        samples, loosens with fewer: outdoors the 30 mm band holds 57% of the paper run's samples,
-        in the lab 1%)."""
+        under a hot spot of 60), which outdoors tripped the detector with no change of the field
+        before such samples were left out. The window mean is then over the samples kept (the
+        threshold's bound, for n samples, loosens with fewer: outdoors the 30 mm band holds 44-47% of
+        the paper run's samples, seeds 0..3, in the lab 1%)."""
         s = self.settings
         self.time = float(flight_time)
         if self._buffer is None:

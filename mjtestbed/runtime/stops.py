@@ -129,18 +129,16 @@ def separation_warning(report: Mapping, distance: float) -> str | None:
     throughout (run's end): it keeps the true centres `distance_m` apart only while every robot stays
     within `tracking_allowance_m` of its reference, so a robot that flew further off is said, with the
     closest approach the run measured."""
+    closest = report.get("closest_approach_m")  # with the filter on, distance is its own (summary.json distance_m)
+    too_close = closest is not None and closest < distance
+    came = (f"separation: robots {report['closest_pair']} came {closest:.3f} m apart at t = "
+            f"{report['closest_approach_time']:.2f} s" if too_close else "")
     if not report.get("enabled"):
-        closest = report.get("closest_approach_m")
-        if closest is None or closest >= distance:
-            return None
-        return (f"separation: robots {report['closest_pair']} came {closest:.3f} m apart at t = "
-                f"{report['closest_approach_time']:.2f} s with the separation filter off, closer than "
-                f"separation.distance = {distance} m, where two hulls can touch (separation.enabled = true keeps them apart)")
+        return (f"{came} with the separation filter off, closer than separation.distance = {distance} m, where two "
+                f"hulls can touch (separation.enabled = true keeps them apart)" if too_close else None)
     error, allowance = report.get("max_tracking_error_m") or 0.0, report["tracking_allowance_m"]
-    closest = report.get("closest_approach_m")  # distance is the filter's own (summary.json distance_m)
-    if closest is not None and closest < distance:
-        return (f"separation: robots {report['closest_pair']} came {closest:.3f} m apart at t = "
-                f"{report['closest_approach_time']:.2f} s, closer than separation.distance = {distance} m "
+    if too_close:
+        return (f"{came}, closer than separation.distance = {distance} m "
                 f"(the largest tracking error {error:.3f} m, allowance {allowance} m)")
     if error > allowance:
         approach = "one robot: no pair" if closest is None else f"closest approach {closest:.3f} m"
